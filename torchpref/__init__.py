@@ -1,0 +1,1 @@
+"""torchpref: batch active preference-based learning of reward functions in PyTorch."""
