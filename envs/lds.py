@@ -21,7 +21,7 @@ class LDS(Task):
         self.feature_names = tuple(f"u{i}" for i in range(dim))
 
     def _features(self, inputs: Tensor) -> Tensor:
-        return inputs
+        return inputs.clone()
 
     def _rollout(self, inputs: Tensor) -> Rollout:
         n = inputs.shape[0]

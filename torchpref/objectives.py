@@ -109,11 +109,10 @@ class VolumeRemoval(Objective):
             pos = ((1 - e) * (y > 0)).sum(-1)
             return torch.minimum(pos, (1 - e).sum(-1) - pos) / M
         # One exp(-|y|) per element serves both terms: a term is 1 - e where y has its sign.
-        sign_sum = torch.sign(y).sum(-1)
-        e = y.abs().neg_().exp_()
+        sign = torch.sign(y)
+        e = y.abs_().neg_().exp_()
         total = M - e.sum(-1)  # sum over m of (1 - e)
-        signed_e = torch.copysign(e, y, out=e).sum(-1)
-        diff = sign_sum - signed_e  # (sum over y>0) - (sum over y<0) of (1 - e)
+        diff = sign.sum(-1) - torch.linalg.vecdot(sign, e)  # (sum over y>0) - (sum over y<0) of (1 - e)
         return torch.minimum(total + diff, total - diff) / (2 * M)
 
     def extra_repr(self) -> str:

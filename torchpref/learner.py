@@ -1,0 +1,411 @@
+"""The active learning loop: sample the posterior, score the pool, select a batch, ask, update."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import selectors
+from .checks import as_unit, check_answers, check_batch, check_positive
+from .objectives import OBJECTIVES, make_objective, two_stage_scores
+from .pool import QueryPool
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Queries handed to a user.
+
+    Attributes:
+        ids: ``b`` int64 query ids (unique within a learner; pass them back to ``tell``).
+        indices: ``b`` int64 pool indices (``-1`` for synthesised queries).
+        inputs: ``b x 2 x z`` both sides' inputs.
+        psi: ``b x d`` feature differences.
+        values: ``b`` objective values (NaN for the random first batch).
+    """
+
+    ids: Tensor
+    indices: Tensor
+    inputs: Tensor
+    psi: Tensor
+    values: Tensor
+
+    def __len__(self) -> int:
+        return self.ids.numel()
+
+
+@dataclass(frozen=True)
+class BatchRecord:
+    """What happened in one batch, emitted to callbacks after its answers.
+
+    Attributes:
+        queries: queries answered so far.
+        alignment: ``w_true . w_hat / |w_hat|`` (None without ``w_true``).
+        w_hat: ``d`` posterior mean of the unit samples.
+        diagnostics: the sampler's (acceptance rate, ESS, R-hat, ...).
+        indices: pool indices of the batch (``-1`` where synthesised).
+        answers: the batch's answers.
+        objective: objective values of the chosen queries (NaN for a random batch).
+        sample_seconds: seconds to draw the posterior after this batch's answers.
+        select_seconds: seconds to score and select this batch (0 for the random first batch).
+        holdout_accuracy: share of held-out pairs whose true answer ``w_hat`` predicts.
+        extra: method-specific fields (e.g. synthesised inputs and psi).
+    """
+
+    queries: int
+    alignment: float | None
+    w_hat: list[float]
+    diagnostics: dict[str, float]
+    indices: list[int]
+    answers: list[int]
+    objective: list[float]
+    sample_seconds: float
+    select_seconds: float
+    holdout_accuracy: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "extra"}
+        out.update(self.extra)
+        return out
+
+
+class Callback(Protocol):
+    def on_batch(self, record: BatchRecord) -> None: ...
+
+
+def derive_seed(seed: int, stream: str) -> int:
+    """A seed for one named random stream of a run (sampler, selector, ...)."""
+    words = [int(seed), *stream.encode()]
+    return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def _generator(seed: int, stream: str) -> torch.Generator:
+    return torch.Generator().manual_seed(derive_seed(seed, stream))
+
+
+class ActiveLearner:
+    """Batch active preference learning over a query pool.
+
+    Args:
+        pool: the candidate queries.
+        method: a selector name (``torchpref.selectors``) or ``"nonbatch"``.
+        objective: ``"volume_removal"`` or ``"information_gain"``.
+        likelihood: the model's noise model for the sampler and volume removal
+            (``"paper"`` or ``"softmax"``).
+        beta: the model's rationality.
+        batch_size: b, queries per batch.
+        prefilter: B, candidates the diversity selectors look at (default 20 b).
+        num_samples: M, posterior samples per batch.
+        sampler: ``"adaptive_metropolis"``, ``"adaptive_metropolis_chain"`` or ``"nuts"``.
+        sampler_options: extra options for the sampler.
+        scoring: ``"exact"`` (default) or ``"two_stage"`` (score with a sample subset, rescore
+            a shortlist exactly).
+        allow_repeats: ask queries again that were answered before (the paper's code does).
+        w_true: ``d`` true weights, to report alignment.
+        holdout: ``H x d`` psi of held-out pairs, to report holdout accuracy (needs ``w_true``).
+        callbacks: objects with ``on_batch(record)``.
+        seed: seeds every random stream of the run.
+        device: where the math runs.
+        task: the task (needed by ``"nonbatch"``).
+        selector_options: extra options for the selector (e.g. dpp's ``gamma``).
+    """
+
+    def __init__(
+        self,
+        pool: QueryPool,
+        method: str = "successive_elimination",
+        objective: str = "volume_removal",
+        likelihood: str = "paper",
+        beta: float = 1.0,
+        batch_size: int = 10,
+        prefilter: int | None = None,
+        num_samples: int = 1000,
+        sampler: str = "adaptive_metropolis",
+        sampler_options: dict | None = None,
+        scoring: str = "exact",
+        allow_repeats: bool = False,
+        w_true: Tensor | None = None,
+        holdout: Tensor | None = None,
+        callbacks: Sequence[Callback] = (),
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        task=None,
+        selector_options: dict | None = None,
+    ):
+        from .likelihood import NOISE_MODELS
+        from .posterior import make_sampler
+
+        self.device = torch.device(device)
+        self.pool = pool.to(self.device)
+        if method != "nonbatch":
+            selectors.SELECTORS.get(method)
+        OBJECTIVES.get(objective)
+        NOISE_MODELS.get(likelihood)
+        if scoring not in ("exact", "two_stage"):
+            raise ValueError(f"unknown scoring '{scoring}'; known: exact, two_stage")
+        check_batch(len(self.pool), batch_size)
+        check_positive(num_samples, "num_samples")
+        if prefilter is not None:
+            check_positive(prefilter, "prefilter")
+        if method == "nonbatch":
+            if batch_size != 1:
+                raise ValueError(f"the nonbatch method asks one query at a time; got batch size {batch_size}")
+            if task is None:
+                task = self.pool.make_task()
+        self.method, self.objective_name, self.likelihood, self.beta = method, objective, likelihood, beta
+        self.batch_size, self.prefilter, self.num_samples = batch_size, prefilter, int(num_samples)
+        self.scoring, self.allow_repeats, self.task = scoring, allow_repeats, task
+        self.selector_options = dict(selector_options or {})
+        self.callbacks = list(callbacks)
+        self.seed = int(seed)
+        self.sampler = make_sampler(
+            sampler,
+            self.pool.dim,
+            likelihood=likelihood,
+            beta=beta,
+            device=self.device,
+            **(sampler_options or {}),
+        )
+        self.w_true = (
+            None if w_true is None else as_unit(torch.as_tensor(w_true, dtype=torch.float32), "w_true")
+        )
+        if self.w_true is not None and self.w_true.numel() != self.pool.dim:
+            raise ValueError(
+                f"w_true has {self.w_true.numel()} entries but the pool's features have {self.pool.dim}"
+            )
+        self.holdout = None if holdout is None else holdout.to(self.device, torch.float32)
+        self._sampler_gen = _generator(seed, "sampler")
+        self._selector_gen = _generator(seed, "selector")
+        self._scoring_gen = _generator(seed, "scoring")
+        self._synth_gen = _generator(seed, "synthesis")
+        # answered queries
+        self._psi: list[Tensor] = []
+        self._answers: list[int] = []
+        self._asked_indices = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
+        self._answered_indices = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
+        # pending queries: id -> (pool index, psi, inputs)
+        self._pending: dict[int, tuple[int, Tensor, Tensor]] = {}
+        self._next_id = 0
+        self._samples = None  # posterior Samples for the answers so far
+        self._samples_n = -1
+        self._sample_seconds = 0.0
+        self._last_batch: dict[str, Any] | None = None
+
+    # ---- state -----------------------------------------------------------------------------
+    @property
+    def num_answered(self) -> int:
+        return len(self._answers)
+
+    @property
+    def num_pending(self) -> int:
+        return len(self._pending)
+
+    def data(self) -> tuple[Tensor, Tensor]:
+        """Answered queries: ``psi [n, d]`` (float32) and ``answers [n]`` (int64)."""
+        d = self.pool.dim
+        if not self._psi:
+            return torch.zeros(0, d, device=self.device), torch.zeros(0, dtype=torch.long, device=self.device)
+        return torch.stack(self._psi), torch.tensor(self._answers, dtype=torch.long, device=self.device)
+
+    def posterior(self):
+        """Posterior samples for the answers so far (``Samples``: ``M x d`` unit rows),
+        re-sampled only when answers arrived since the last draw."""
+        if self._samples_n != self.num_answered:
+            psi, answers = self.data()
+            start = time.perf_counter()
+            self._samples = self.sampler.sample(psi, answers, self.num_samples, generator=self._sampler_gen)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            self._sample_seconds = time.perf_counter() - start
+            self._samples_n = self.num_answered
+        return self._samples
+
+    def w_hat(self) -> Tensor:
+        """``d`` posterior mean of the unit weight samples."""
+        return self.posterior().samples.mean(0)
+
+    # ---- asking ----------------------------------------------------------------------------
+    def ask(self, b: int | None = None) -> Batch:
+        """The next ``b`` queries (default the batch size); never one still awaiting its answer.
+
+        The first batch of a run is random, as in the paper; later ones come from the method.
+        """
+        b = self.batch_size if b is None else b
+        start = time.perf_counter()
+        if self.method == "nonbatch" and self.num_answered + self.num_pending > 0:
+            batch = self._ask_synthesised(b)
+        else:
+            batch = self._ask_pool(b)
+        self._last_batch = {
+            "select_seconds": time.perf_counter() - start if batch.values.isfinite().any() else 0.0,
+            "indices": batch.indices.tolist(),
+            "objective": batch.values.tolist(),
+        }
+        if self.method == "nonbatch" and batch.indices[0] < 0:
+            self._last_batch["inputs"] = batch.inputs.tolist()
+            self._last_batch["psi"] = batch.psi.tolist()
+            self._last_batch.update(self._synthesis_info)
+        return batch
+
+    def _excluded(self) -> Tensor:
+        return self._asked_indices if not self.allow_repeats else self._pending_mask()
+
+    def _pending_mask(self) -> Tensor:
+        mask = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
+        idx = [i for i, _, _ in self._pending.values() if i >= 0]
+        if idx:
+            mask[torch.tensor(idx, device=self.device)] = True
+        return mask
+
+    def _ask_pool(self, b: int) -> Batch:
+        excluded = self._excluded()
+        available = len(self.pool) - int(excluded.sum())
+        if b > available:
+            raise ValueError(f"batch size b={b} is larger than the queries left in the pool ({available})")
+        first = self.num_answered + self.num_pending == 0
+        if first or self.method == "random":
+            values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
+            idx = selectors.select("random", self.pool.psi, values, b, generator=self._selector_gen)
+            chosen = torch.full((b,), math.nan, device=self.device)
+        else:
+            values = self.score(excluded)
+            idx = selectors.select(
+                self.method,
+                self.pool.psi,
+                values,
+                b,
+                prefilter=self.prefilter,
+                generator=self._selector_gen,
+                **self.selector_options,
+            )
+            chosen = values[idx]
+        return self._hand_out(idx, self.pool.psi[idx], self.pool.inputs[idx], chosen)
+
+    def score(self, excluded: Tensor | None = None) -> Tensor:
+        """Objective values of every pool query under the current posterior: ``K``
+        (``-inf`` for excluded queries, and outside the shortlist in two-stage scoring)."""
+        samples = self.posterior().samples.to(self.device)
+        objective = make_objective(self.objective_name, samples, likelihood=self.likelihood, beta=self.beta)
+        if self.scoring == "two_stage":
+            prefilter = self.prefilter or 20 * self.batch_size
+            values, _ = two_stage_scores(
+                objective, self.pool.psi, keep=10 * prefilter, generator=self._scoring_gen
+            )
+        else:
+            values = objective(self.pool.psi)
+        if excluded is not None:
+            values = values.masked_fill(excluded, -math.inf)
+        return values
+
+    def _ask_synthesised(self, b: int) -> Batch:
+        from .optim import synthesize_query
+
+        samples = self.posterior().samples.to(self.device)
+        objective = make_objective(self.objective_name, samples, likelihood=self.likelihood, beta=self.beta)
+        result = synthesize_query(self.task, objective, pool=self.pool, generator=self._synth_gen)
+        self._synthesis_info = {
+            "synthesis": {
+                "value": result.value,
+                "pool_value": result.pool_value,
+                "iterations": result.iterations,
+                "status": result.status,
+                "seconds": result.seconds,
+                "gradient": result.gradient,
+                "starts": result.starts,
+            }
+        }
+        idx = torch.full((1,), -1, dtype=torch.long, device=self.device)
+        values = torch.tensor([result.value], device=self.device)
+        return self._hand_out(
+            idx,
+            result.psi.reshape(1, -1).to(self.device, torch.float32),
+            result.inputs.reshape(1, 2, -1).to(self.device),
+            values,
+        )
+
+    def _hand_out(self, idx: Tensor, psi: Tensor, inputs: Tensor, values: Tensor) -> Batch:
+        ids = torch.arange(self._next_id, self._next_id + idx.numel(), dtype=torch.long)
+        self._next_id += idx.numel()
+        for qid, i, p, x in zip(ids.tolist(), idx.tolist(), psi, inputs):
+            self._pending[qid] = (i, p, x)
+        pool_idx = idx[idx >= 0]
+        self._asked_indices[pool_idx] = True
+        return Batch(ids, idx, inputs, psi, values)
+
+    # ---- answers ---------------------------------------------------------------------------
+    def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:
+        """Record answers (+1: A preferred, -1: B) for pending query ids, in any order; part of
+        a batch may be answered now and the rest later."""
+        ids = torch.as_tensor(ids, dtype=torch.long).reshape(-1)
+        answers = torch.as_tensor(answers).reshape(-1).cpu()
+        check_answers(answers, ids.numel())
+        if ids.unique().numel() != ids.numel():
+            raise ValueError("tell got the same query id twice")
+        unknown = [int(i) for i in ids if int(i) not in self._pending]
+        if unknown:
+            raise ValueError(f"query ids {unknown[:5]} are not awaiting answers")
+        for qid, a in zip(ids.tolist(), answers.tolist()):
+            i, p, _ = self._pending.pop(qid)
+            self._psi.append(p.to(self.device, torch.float32))
+            self._answers.append(int(a))
+            if i >= 0:
+                self._answered_indices[i] = True
+
+    # ---- reporting -------------------------------------------------------------------------
+    def record(self, answers: Sequence[int] = ()) -> BatchRecord:
+        """A record of the state after the latest answers (draws the posterior if needed)."""
+        samples = self.posterior()
+        w_hat = samples.samples.mean(0).float().cpu()
+        alignment = holdout = None
+        if self.w_true is not None:
+            alignment = float(w_hat @ self.w_true / w_hat.norm().clamp_min(1e-12))
+            if self.holdout is not None and self.holdout.shape[0] > 0:
+                truth = self.holdout @ self.w_true.to(self.device) >= 0
+                guess = self.holdout @ w_hat.to(self.device) >= 0
+                holdout = float((truth == guess).float().mean())
+        last = dict(self._last_batch or {"select_seconds": 0.0, "indices": [], "objective": []})
+        select_seconds = last.pop("select_seconds")
+        indices, objective = last.pop("indices"), last.pop("objective")
+        return BatchRecord(
+            queries=self.num_answered,
+            alignment=alignment,
+            w_hat=w_hat.tolist(),
+            diagnostics={k: float(v) for k, v in samples.diagnostics.items()},
+            indices=indices,
+            answers=[int(a) for a in answers],
+            objective=objective,
+            sample_seconds=self._sample_seconds,
+            select_seconds=select_seconds,
+            holdout_accuracy=holdout,
+            extra=last,
+        )
+
+    def run(self, user, num_queries: int) -> list[BatchRecord]:
+        """Ask ``num_queries`` queries in batches, answering each batch with ``user``.
+
+        Returns:
+            One record per batch.
+        """
+        check_positive(num_queries, "num_queries")
+        if num_queries % self.batch_size:
+            raise ValueError(f"--queries {num_queries} is not a multiple of --batch-size {self.batch_size}")
+        records = []
+        for cb in self.callbacks:
+            getattr(cb, "on_start", lambda learner: None)(self)
+        while self.num_answered < num_queries:
+            batch = self.ask(self.batch_size)  # sample the posterior, score the pool, select
+            answers = user.answer(batch.psi)  # the human (or a simulation) answers
+            self.tell(batch.ids, answers)
+            records.append(self.record(answers.tolist()))  # alignment, timings, diagnostics
+            for cb in self.callbacks:
+                cb.on_batch(records[-1])
+        for cb in self.callbacks:
+            getattr(cb, "on_end", lambda records: None)(records)
+        return records

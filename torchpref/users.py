@@ -1,0 +1,75 @@
+"""Users answer queries: ``+1`` when they prefer A, ``-1`` when they prefer B."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+from torch import Tensor
+
+from .checks import as_unit, check_matrix, check_positive
+from .registry import Registry
+
+USERS: Registry[type[User]] = Registry("user")
+
+
+class User(ABC):
+    """Something that answers a batch of queries."""
+
+    @abstractmethod
+    def answer(self, psi: Tensor) -> Tensor:
+        """Answers to ``b`` queries given their ``psi [b, d]``: int64 ``b`` in {+1, -1}."""
+
+
+def random_w_true(dim: int, seed: int = 0) -> Tensor:
+    """A direction drawn uniformly on the unit sphere from ``seed``: ``d`` float32."""
+    g = torch.Generator().manual_seed(int(seed) + 7_919)  # stream apart from the learner's
+    return as_unit(torch.randn(dim, generator=g, dtype=torch.float64)).float()
+
+
+class SimulatedUser(User):
+    """A simulated human with true weights ``w_true`` (normalised to unit length, so the noise
+    is set by ``beta`` alone).
+
+    Args:
+        w_true: ``d`` true reward weights (any non-zero length).
+        kind: ``"softmax"`` (Bradley-Terry: ``P(+1) = sigmoid(beta w . psi)``) or
+            ``"oracle"`` (always the sign of ``w . psi``; a tie answers +1).
+        beta: rationality of the softmax user.
+        seed: seeds the user's own generator (its noise).
+    """
+
+    def __init__(self, w_true: Tensor, kind: str = "softmax", beta: float = 1.0, seed: int | None = None):
+        w_true = torch.as_tensor(w_true, dtype=torch.float32)
+        if w_true.dim() != 1:
+            raise ValueError(f"w_true must be a vector, got shape {tuple(w_true.shape)}")
+        if kind not in ("softmax", "oracle"):
+            raise ValueError(f"unknown user '{kind}'; known: oracle, softmax")
+        check_positive(beta, "user beta")
+        self.w_true = as_unit(w_true, "w_true")
+        self.kind, self.beta = kind, float(beta)
+        self.generator = torch.Generator()
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+
+    @property
+    def dim(self) -> int:
+        return self.w_true.numel()
+
+    def preference(self, psi: Tensor) -> Tensor:
+        """The noiseless answer ``sign(w_true . psi)`` (ties +1): int64 ``b``."""
+        check_matrix(psi, "psi", cols=self.dim)
+        y = psi.to(self.w_true) @ self.w_true.to(psi.device)
+        return torch.where(y >= 0, 1, -1).long()
+
+    def answer(self, psi: Tensor) -> Tensor:
+        if self.kind == "oracle":
+            return self.preference(psi)
+        check_matrix(psi, "psi", cols=self.dim)
+        p = torch.sigmoid(self.beta * (psi.detach().cpu().float() @ self.w_true))
+        u = torch.rand(p.shape, generator=self.generator)
+        return torch.where(u < p, 1, -1).long().to(psi.device)
+
+
+USERS.add("softmax", SimulatedUser)
+USERS.add("oracle", SimulatedUser)
