@@ -165,7 +165,7 @@ def cmd_run(args) -> int:
 
     from torchpref.callbacks import ProgressCallback, TensorBoardCallback
     from torchpref.learner import ActiveLearner, derive_seed
-    from torchpref.pool import QueryPool, versions
+    from torchpref.pool import cached_pool, versions
     from torchpref.users import SimulatedUser, random_w_true
 
     if args.threads < 1:
@@ -202,8 +202,9 @@ def cmd_run(args) -> int:
     user = SimulatedUser(w_true, kind=args.user, beta=args.user_beta, seed=derive_seed(args.seed, "user"))
     holdout = None
     if args.holdout and w_true is not None:
+        # independent pairs, not in the pool, from their own seed (cached: simulators are slow)
         hseed = derive_seed(pool.manifest["seed"], "holdout") % (2**31)
-        holdout = QueryPool.sample(task, args.holdout, seed=hseed).psi
+        holdout = cached_pool(task, args.holdout, hseed, progress=not args.quiet)[0].psi
     callbacks = []
     if not args.quiet:
         callbacks.append(ProgressCallback(args.queries, desc=f"{args.method}"))

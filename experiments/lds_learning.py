@@ -1,0 +1,97 @@
+"""Learning quality on LDS: alignment against queries for every method, over seeds.
+
+The issue-2 setting (defaults): d = 4, noisy softmax user with beta 1, b = 10, K = 50 000,
+M = 1000, 10 seeds, N up to 200. Each seed draws its own w_true (uniform on the sphere) and
+pool (pool seed = seed); every method sees the same w_true and pool under the same seed.
+
+    python experiments/lds_learning.py --out results/lds_learning.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+METHODS = ["random", "greedy", "medoids", "boundary_medoids", "successive_elimination", "dpp"]
+
+
+def one_run(args: tuple) -> dict:
+    method, seed, cfg = args
+    import torch
+
+    torch.set_num_threads(1)
+    from torchpref import ActiveLearner, QueryPool, SimulatedUser, envs
+    from torchpref.learner import derive_seed
+    from torchpref.users import random_w_true
+
+    task = envs.make("lds", dim=cfg["dim"])
+    pool = QueryPool.sample(task, cfg["pool_size"], seed=seed)
+    user = SimulatedUser(random_w_true(cfg["dim"], seed), kind=cfg["user"], beta=cfg["user_beta"],
+                         seed=derive_seed(seed, "user"))
+    learner = ActiveLearner(pool, method=method, objective=cfg["objective"], batch_size=cfg["batch_size"],
+                            num_samples=cfg["samples"], w_true=user.w_true, seed=seed,
+                            likelihood=cfg["likelihood"])
+    start = time.perf_counter()
+    records = learner.run(user, cfg["queries"])
+    return {
+        "method": method, "seed": seed, "seconds": time.perf_counter() - start,
+        "queries": [r.queries for r in records], "alignment": [r.alignment for r in records],
+        "sample_seconds": [r.sample_seconds for r in records], "select_seconds": [r.select_seconds for r in records],
+    }
+
+
+def summarise(runs: list[dict], checkpoints: list[int]) -> dict:
+    table = {}
+    for method in sorted({r["method"] for r in runs}, key=METHODS.index):
+        rows = [r for r in runs if r["method"] == method]
+        entry = {}
+        for n in checkpoints:
+            vals = [r["alignment"][r["queries"].index(n)] for r in rows if n in r["queries"]]
+            mean = sum(vals) / len(vals)
+            sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / max(len(vals) - 1, 1))
+            entry[str(n)] = {"mean": mean, "sd": sd, "se": sd / math.sqrt(len(vals)), "runs": len(vals)}
+        entry["seconds_per_run"] = sum(r["seconds"] for r in rows) / len(rows)
+        table[method] = entry
+    return table
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--dim", type=int, default=4)
+    p.add_argument("--pool-size", type=int, default=50_000)
+    p.add_argument("--samples", type=int, default=1000)
+    p.add_argument("--batch-size", type=int, default=10)
+    p.add_argument("--queries", type=int, default=200)
+    p.add_argument("--objective", default="volume_removal")
+    p.add_argument("--likelihood", default="paper")
+    p.add_argument("--user", default="softmax")
+    p.add_argument("--user-beta", type=float, default=1.0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="results/lds_learning.json")
+    a = p.parse_args()
+    cfg = {"dim": a.dim, "pool_size": a.pool_size, "samples": a.samples, "batch_size": a.batch_size,
+           "queries": a.queries, "objective": a.objective, "likelihood": a.likelihood, "user": a.user,
+           "user_beta": a.user_beta}
+    jobs = [(m, s, cfg) for s in range(a.seeds) for m in a.methods.split(",")]
+    from tqdm import tqdm
+
+    with ProcessPoolExecutor(a.workers) as ex:
+        runs = list(tqdm(ex.map(one_run, jobs), total=len(jobs), desc="runs"))
+    checkpoints = [n for n in (50, 100, 150, 200) if n <= a.queries]
+    table = summarise(runs, checkpoints)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps({"config": cfg, "summary": table, "runs": runs}, indent=1))
+    print(f"{'method':24s}" + "".join(f"  N={n:<14d}" for n in checkpoints) + "  s/run")
+    for method, entry in table.items():
+        cells = "".join(f"  {entry[str(n)]['mean']:.3f}±{entry[str(n)]['sd']:.3f}   " for n in checkpoints)
+        print(f"{method:24s}{cells}  {entry['seconds_per_run']:.1f}")
+
+
+if __name__ == "__main__":
+    main()
