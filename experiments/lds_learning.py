@@ -30,17 +30,32 @@ def one_run(args: tuple) -> dict:
 
     task = envs.make("lds", dim=cfg["dim"])
     pool = QueryPool.sample(task, cfg["pool_size"], seed=seed)
-    user = SimulatedUser(random_w_true(cfg["dim"], seed), kind=cfg["user"], beta=cfg["user_beta"],
-                         seed=derive_seed(seed, "user"))
-    learner = ActiveLearner(pool, method=method, objective=cfg["objective"], batch_size=cfg["batch_size"],
-                            num_samples=cfg["samples"], w_true=user.w_true, seed=seed,
-                            likelihood=cfg["likelihood"])
+    user = SimulatedUser(
+        random_w_true(cfg["dim"], seed),
+        kind=cfg["user"],
+        beta=cfg["user_beta"],
+        seed=derive_seed(seed, "user"),
+    )
+    learner = ActiveLearner(
+        pool,
+        method=method,
+        objective=cfg["objective"],
+        batch_size=cfg["batch_size"],
+        num_samples=cfg["samples"],
+        w_true=user.w_true,
+        seed=seed,
+        likelihood=cfg["likelihood"],
+    )
     start = time.perf_counter()
     records = learner.run(user, cfg["queries"])
     return {
-        "method": method, "seed": seed, "seconds": time.perf_counter() - start,
-        "queries": [r.queries for r in records], "alignment": [r.alignment for r in records],
-        "sample_seconds": [r.sample_seconds for r in records], "select_seconds": [r.select_seconds for r in records],
+        "method": method,
+        "seed": seed,
+        "seconds": time.perf_counter() - start,
+        "queries": [r.queries for r in records],
+        "alignment": [r.alignment for r in records],
+        "sample_seconds": [r.sample_seconds for r in records],
+        "select_seconds": [r.select_seconds for r in records],
     }
 
 
@@ -75,9 +90,17 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="results/lds_learning.json")
     a = p.parse_args()
-    cfg = {"dim": a.dim, "pool_size": a.pool_size, "samples": a.samples, "batch_size": a.batch_size,
-           "queries": a.queries, "objective": a.objective, "likelihood": a.likelihood, "user": a.user,
-           "user_beta": a.user_beta}
+    cfg = {
+        "dim": a.dim,
+        "pool_size": a.pool_size,
+        "samples": a.samples,
+        "batch_size": a.batch_size,
+        "queries": a.queries,
+        "objective": a.objective,
+        "likelihood": a.likelihood,
+        "user": a.user,
+        "user_beta": a.user_beta,
+    }
     jobs = [(m, s, cfg) for s in range(a.seeds) for m in a.methods.split(",")]
     from tqdm import tqdm
 

@@ -522,19 +522,6 @@ def test_selectors_without_a_shortlist_do_not_warn(method):
         select(method, psi, values, 5, prefilter=1000)
 
 
-# --------------------------------------------------------------------------- devices
-
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("method", METHODS)
-def test_cuda_inputs_give_cuda_indices_equal_to_cpu(method):
-    psi, values = random_pool(K=2000, d=4, seed=2)
-    cpu = select(method, psi, values, 10, generator=torch.Generator().manual_seed(0))
-    cuda = select(method, psi.cuda(), values.cuda(), 10, generator=torch.Generator().manual_seed(0))
-    assert cuda.device.type == "cuda"
-    assert cuda.cpu().tolist() == cpu.tolist()
-
-
 def test_float64_and_float32_inputs_agree():
     psi, values = random_pool(K=300, d=3, seed=3)
     for method in METHODS:

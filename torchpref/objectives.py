@@ -146,7 +146,9 @@ def _binary_entropy(p: Tensor) -> Tensor:
     return -(p * p.log() + (1 - p) * (1 - p).log())
 
 
-def make_objective(name: str, samples: Tensor, likelihood: str = "paper", beta: float = 1.0, **kw) -> Objective:
+def make_objective(
+    name: str, samples: Tensor, likelihood: str = "paper", beta: float = 1.0, **kw
+) -> Objective:
     """An objective by registry name (``"volume_removal"`` or ``"information_gain"``)."""
     return OBJECTIVES.get(name)(samples, likelihood=likelihood, beta=beta, **kw)
 

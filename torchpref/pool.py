@@ -19,12 +19,12 @@ and is a maximiser of volume removal under Bradley-Terry.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import platform
 import time
-import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,10 +52,8 @@ def versions() -> dict[str, str]:
 
     out = {"python": platform.python_version()}
     for name in ("torchpref", "torch", "numpy", "gymnasium", "mujoco", "pytorch-kinematics"):
-        try:
+        with contextlib.suppress(metadata.PackageNotFoundError):
             out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            pass
     return out
 
 
@@ -512,40 +510,44 @@ def cache_dir() -> Path:
     return Path(root) / "pools"
 
 
-def cache_key(spec: dict, size: int, seed: int, chunk_size: int = DEFAULT_CHUNK) -> str:
+def cache_key(
+    spec: dict, size: int | None, seed: int, chunk_size: int = DEFAULT_CHUNK, pairs_from: int | None = None
+) -> str:
     """A readable, collision-safe folder name for a pool's identity."""
-    blob = json.dumps([spec, size, seed, chunk_size, FORMAT_VERSION], sort_keys=True).encode()
-    return f"{spec['task']}-K{size}-seed{seed}-{hashlib.sha256(blob).hexdigest()[:12]}"
+    blob = json.dumps([spec, size, seed, chunk_size, FORMAT_VERSION, pairs_from], sort_keys=True).encode()
+    kind = f"-pairs{pairs_from}" if pairs_from is not None else ""
+    return f"{spec['task']}-K{size}{kind}-seed{seed}-{hashlib.sha256(blob).hexdigest()[:12]}"
 
 
 def cached_pool(
     task,
-    size: int,
+    size: int | None,
     seed: int,
     *,
+    pairs_from: int | None = None,
     device="cpu",
     progress: bool = True,
     chunk_size: int = DEFAULT_CHUNK,
     workers: int = 1,
 ) -> tuple[QueryPool, Path, bool]:
-    """Load the pool for ``(task, size, seed)`` from the cache, building it if missing.
+    """Load the pool for ``(task, size, seed, pairs_from)`` from the cache, building it if missing.
 
     Returns:
         ``(pool, directory, was_cached)``.
     """
-    directory = cache_dir() / cache_key(task.spec(), size, seed, chunk_size)
+    directory = cache_dir() / cache_key(task.spec(), size, seed, chunk_size, pairs_from)
     manifest = directory / MANIFEST
     if manifest.exists() and json.loads(manifest.read_text()).get("complete"):
         return QueryPool.load(directory, spec=task.spec(), device=device), directory, True
-    with warnings.catch_warnings():
-        pool = QueryPool.build(
-            task,
-            directory,
-            size,
-            seed,
-            chunk_size=chunk_size,
-            workers=workers,
-            progress=progress,
-            device=device,
-        )
+    pool = QueryPool.build(
+        task,
+        directory,
+        size,
+        seed,
+        pairs_from=pairs_from,
+        chunk_size=chunk_size,
+        workers=workers,
+        progress=progress,
+        device=device,
+    )
     return pool, directory, False
