@@ -55,9 +55,11 @@ def main() -> None:
             out.exp_()
 
     emit({"bench": "exp_floor (matmul + in-place exp)", "K": K, "M": M, "d": d, **timeit(exp_floor, 3)})
-    for name, obj in [("volume_removal_paper", VolumeRemoval(W)),
-                      ("volume_removal_softmax", VolumeRemoval(W, likelihood="softmax")),
-                      ("information_gain", InformationGain(W))]:
+    for name, obj in [
+        ("volume_removal_paper", VolumeRemoval(W)),
+        ("volume_removal_softmax", VolumeRemoval(W, likelihood="softmax")),
+        ("information_gain", InformationGain(W)),
+    ]:
         emit({"bench": f"score {name}", "K": K, "M": M, "d": d, **timeit(lambda o=obj: o(pool.psi), 3)})
 
     # two-stage scoring: agreement of the top B with exact scoring on real posteriors
@@ -75,16 +77,26 @@ def main() -> None:
         exact = obj(pool.psi)
         t_exact += time.perf_counter() - start
         start = time.perf_counter()
-        approx, _ = two_stage_scores(obj, pool.psi, keep=max(50 * B, K // 50), subset=200,
-                                     generator=torch.Generator().manual_seed(b))
+        approx, _ = two_stage_scores(
+            obj, pool.psi, keep=max(50 * B, K // 50), subset=200, generator=torch.Generator().manual_seed(b)
+        )
         t_two += time.perf_counter() - start
         top_exact = set(torch.topk(exact, B).indices.tolist())
         top_two = set(torch.topk(approx, B).indices.tolist())
         same += top_exact == top_two
         n_batches += 1
-    emit({"bench": "two_stage vs exact (top B identical)", "K": K, "M": M, "B": B, "batches": n_batches,
-          "identical_share": same / n_batches, "exact_s_mean": t_exact / n_batches,
-          "two_stage_s_mean": t_two / n_batches})
+    emit(
+        {
+            "bench": "two_stage vs exact (top B identical)",
+            "K": K,
+            "M": M,
+            "B": B,
+            "batches": n_batches,
+            "identical_share": same / n_batches,
+            "exact_s_mean": t_exact / n_batches,
+            "two_stage_s_mean": t_two / n_batches,
+        }
+    )
 
     # one full batch iteration after 50 answers: sample, score, select
     user = SimulatedUser(random_w_true(d, 0), seed=0)
@@ -97,8 +109,16 @@ def main() -> None:
         return selectors.select("successive_elimination", pool.psi, values, 10)
 
     t_sample = timeit(lambda: sampler.sample(psi50, ans50, M, generator=torch.Generator().manual_seed(1)), 3)
-    emit({"bench": "full batch iteration (AM sample + exact score + successive elimination)", "K": K, "M": M,
-          "answers": 50, **timeit(iteration, 3), "of_which_sample_median_s": t_sample["median_s"]})
+    emit(
+        {
+            "bench": "full batch iteration (AM sample + exact score + successive elimination)",
+            "K": K,
+            "M": M,
+            "answers": 50,
+            **timeit(iteration, 3),
+            "of_which_sample_median_s": t_sample["median_s"],
+        }
+    )
     _ = math
 
 

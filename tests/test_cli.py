@@ -23,8 +23,17 @@ def test_run_end_to_end_writes_json(tmp_path, capsys):
     assert result["config"]["method"] == "successive_elimination" and "git" in result["config"]
     batches = result["batches"]
     assert [b["queries"] for b in batches] == [10, 20]
-    for key in ("alignment", "w_hat", "sample_seconds", "select_seconds", "indices", "answers", "objective",
-                "diagnostics", "holdout_accuracy"):
+    for key in (
+        "alignment",
+        "w_hat",
+        "sample_seconds",
+        "select_seconds",
+        "indices",
+        "answers",
+        "objective",
+        "diagnostics",
+        "holdout_accuracy",
+    ):
         assert key in batches[-1]
     assert len(result["w_true"]) == 4 and abs(sum(w * w for w in result["w_true"]) - 1) < 1e-6
     assert "built in" in capsys.readouterr().err
@@ -41,29 +50,63 @@ def test_run_reuses_its_cached_pool_and_prints_a_table(capsys):
 
 def test_run_with_a_saved_pool(tmp_path, capsys):
     pool_dir = tmp_path / "pool"
-    assert main(["pool", "--task", "lds", "--task-dim", "3", "--size", "500", "--seed", "2",
-                 "--out", str(pool_dir)]) == 0
-    assert main(["run", "--pool", str(pool_dir), "--queries", "10", "--samples", "100", "--quiet",
-                 "--holdout", "0"]) == 0
+    assert (
+        main(
+            [
+                "pool",
+                "--task",
+                "lds",
+                "--task-dim",
+                "3",
+                "--size",
+                "500",
+                "--seed",
+                "2",
+                "--out",
+                str(pool_dir),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "run",
+                "--pool",
+                str(pool_dir),
+                "--queries",
+                "10",
+                "--samples",
+                "100",
+                "--quiet",
+                "--holdout",
+                "0",
+            ]
+        )
+        == 0
+    )
     assert main(["run", "--pool", str(pool_dir), "--pool-seed", "3", "--queries", "10", "--quiet"]) == 2
     assert "--pool-seed 3 conflicts with the pool" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--queries", "25"], "--queries 25 is not a multiple of --batch-size 10"),
-    (["--task", "lunar_volcano"], "unknown task 'lunar_volcano'; known: arm, driver, lds"),
-    (["--method", "fastest"], "unknown method 'fastest'"),
-    (["--objective", "entropy"], "unknown objective 'entropy'"),
-    (["--sampler", "gibbs"], "unknown sampler 'gibbs'"),
-    (["--user", "grumpy"], "unknown user 'grumpy'"),
-    (["--w-true=1,2"], "--w-true has 2 entries but task 'lds' has 4 features"),
-    (["--w-true=0,0,0,0"], "w_true is all zeros"),
-    (["--batch-size", "0"], "--batch-size must be positive"),
-    (["--samples", "0"], "--samples must be positive"),
-    (["--pool-size", "5"], "batch size b=10 is larger than the pool (5 queries)"),
-    (["--pool-size", "0"], "pool size must be a positive integer"),
-    (["--task", "driver", "--task-dim", "3"], "--task-dim applies only to tasks of variable dimension"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--queries", "25"], "--queries 25 is not a multiple of --batch-size 10"),
+        (["--task", "lunar_volcano"], "unknown task 'lunar_volcano'; known: arm, driver, lds"),
+        (["--method", "fastest"], "unknown method 'fastest'"),
+        (["--objective", "entropy"], "unknown objective 'entropy'"),
+        (["--sampler", "gibbs"], "unknown sampler 'gibbs'"),
+        (["--user", "grumpy"], "unknown user 'grumpy'"),
+        (["--w-true=1,2"], "--w-true has 2 entries but task 'lds' has 4 features"),
+        (["--w-true=0,0,0,0"], "w_true is all zeros"),
+        (["--batch-size", "0"], "--batch-size must be positive"),
+        (["--samples", "0"], "--samples must be positive"),
+        (["--pool-size", "5"], "batch size b=10 is larger than the pool (5 queries)"),
+        (["--pool-size", "0"], "pool size must be a positive integer"),
+        (["--task", "driver", "--task-dim", "3"], "--task-dim applies only to tasks of variable dimension"),
+    ],
+)
 def test_bad_input_is_one_line_and_nonzero(args, message, capsys):
     assert main(["run", "--quiet", "--pool-size", "300", *args]) == 2
     err = capsys.readouterr().err
@@ -72,8 +115,12 @@ def test_bad_input_is_one_line_and_nonzero(args, message, capsys):
 
 
 def test_error_from_the_installed_command_has_no_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "torchpref.cli", "run", "--queries", "15"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchpref.cli", "run", "--queries", "15"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip() == "error: --queries 15 is not a multiple of --batch-size 10"
 
@@ -86,7 +133,16 @@ def test_tensorboard_events_read_back(tmp_path):
     acc = EventAccumulator(str(logdir))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    assert {"alignment/by_queries", "alignment/by_milliseconds", "time/sample_seconds", "time/select_seconds",
-            "w_hat/u0", "w_hat/u2", "diagnostics/acceptance_rate", "objective/mean", "holdout/accuracy"} <= tags
+    assert {
+        "alignment/by_queries",
+        "alignment/by_milliseconds",
+        "time/sample_seconds",
+        "time/select_seconds",
+        "w_hat/u0",
+        "w_hat/u2",
+        "diagnostics/acceptance_rate",
+        "objective/mean",
+        "holdout/accuracy",
+    } <= tags
     assert [e.step for e in acc.Scalars("alignment/by_queries")] == [10, 20]
     assert "objective/batch" in acc.Tags()["histograms"]

@@ -116,8 +116,9 @@ def test_records_carry_what_the_issue_names(pool):
     assert last.holdout_accuracy == pytest.approx(expected)
 
 
-@pytest.mark.parametrize("method", ["random", "greedy", "medoids", "boundary_medoids",
-                                    "successive_elimination", "dpp"])
+@pytest.mark.parametrize(
+    "method", ["random", "greedy", "medoids", "boundary_medoids", "successive_elimination", "dpp"]
+)
 def test_every_method_learns_lds_with_an_oracle(pool, method):
     user = SimulatedUser(torch.tensor([0.6, -0.64, 0.48]), kind="oracle")
     lrn = learner(pool, method=method, w_true=user.w_true, seed=0, batch_size=10)
@@ -127,8 +128,15 @@ def test_every_method_learns_lds_with_an_oracle(pool, method):
 
 def test_information_gain_and_softmax_likelihood_run(pool):
     user = SimulatedUser(torch.tensor([0.6, -0.64, 0.48]), kind="oracle")
-    lrn = learner(pool, objective="information_gain", likelihood="softmax", beta=5.0,
-                  w_true=user.w_true, seed=0, batch_size=10)
+    lrn = learner(
+        pool,
+        objective="information_gain",
+        likelihood="softmax",
+        beta=5.0,
+        w_true=user.w_true,
+        seed=0,
+        batch_size=10,
+    )
     assert lrn.run(user, 30)[-1].alignment > 0.85
 
 

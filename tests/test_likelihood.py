@@ -29,7 +29,9 @@ def test_log_prob_matches_brute_force(kind, beta):
     answers = torch.tensor([1, -1, 1, 1, -1, -1, 1])
     W = unit_rows(5, 3, seed=2, dtype=torch.float64)
     got = make_noise_model(kind, beta).log_prob(psi, answers, W)
-    np.testing.assert_allclose(got.numpy(), brute_log_prob(kind, psi, answers, W, beta), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        got.numpy(), brute_log_prob(kind, psi, answers, W, beta), rtol=1e-10, atol=1e-12
+    )
 
 
 def test_no_overflow_for_large_products():

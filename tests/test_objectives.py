@@ -72,8 +72,10 @@ def test_values_are_means_and_do_not_scale_with_M():
         torch.testing.assert_close(once, twice, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("name,likelihood", [("volume_removal", "paper"), ("volume_removal", "softmax"),
-                                             ("information_gain", "softmax")])
+@pytest.mark.parametrize(
+    "name,likelihood",
+    [("volume_removal", "paper"), ("volume_removal", "softmax"), ("information_gain", "softmax")],
+)
 def test_prefers_informative_query_over_predictable_one(name, likelihood):
     # Samples split between w = e1 and w = -e1 disagree about e1-queries and agree about e2-queries
     # (all samples have a positive second component).
@@ -93,8 +95,12 @@ def test_paper_form_has_no_degenerate_maximum_at_zero():
 
 def test_gradients_flow_for_the_optimiser():
     W = unit_rows(64, 3, seed=10, dtype=torch.float64)
-    psi = (torch.rand(5, 3, generator=torch.Generator().manual_seed(11), dtype=torch.float64) - 0.5)
-    for name, lik in [("volume_removal", "paper"), ("volume_removal", "softmax"), ("information_gain", "softmax")]:
+    psi = torch.rand(5, 3, generator=torch.Generator().manual_seed(11), dtype=torch.float64) - 0.5
+    for name, lik in [
+        ("volume_removal", "paper"),
+        ("volume_removal", "softmax"),
+        ("information_gain", "softmax"),
+    ]:
         p = psi.clone().requires_grad_(True)
         make_objective(name, W, likelihood=lik)(p).sum().backward()
         assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
@@ -103,12 +109,15 @@ def test_gradients_flow_for_the_optimiser():
 def test_two_stage_shortlist_is_exact_and_finds_the_top():
     # a posterior-like sample cloud around one direction
     g = torch.Generator().manual_seed(12)
-    W = torch.nn.functional.normalize(torch.tensor([0.5, -0.5, 0.5, 0.5]) + torch.randn(1000, 4, generator=g), dim=1)
+    W = torch.nn.functional.normalize(
+        torch.tensor([0.5, -0.5, 0.5, 0.5]) + torch.randn(1000, 4, generator=g), dim=1
+    )
     psi = torch.rand(20000, 4, generator=g) * 2 - 1
     objective = VolumeRemoval(W)
     exact = objective(psi)
-    values, index = two_stage_scores(objective, psi, keep=5000, subset=200,
-                                     generator=torch.Generator().manual_seed(0))
+    values, index = two_stage_scores(
+        objective, psi, keep=5000, subset=200, generator=torch.Generator().manual_seed(0)
+    )
     torch.testing.assert_close(values[index], exact[index])
     assert torch.isinf(values).sum() == 20000 - 5000
     top = set(torch.topk(exact, 200).indices.tolist())

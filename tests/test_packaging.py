@@ -17,25 +17,50 @@ def test_editable_install_maps_envs():
 
 
 def test_import_is_light():
-    code = ("import sys, torchpref, torchpref.envs, torchpref.objectives, torchpref.selectors; "
-            "print([m for m in ('pyro', 'mujoco', 'gymnasium', 'tensorboard', 'Box2D') if m in sys.modules])")
+    code = (
+        "import sys, torchpref, torchpref.envs, torchpref.objectives, torchpref.selectors; "
+        "print([m for m in ('pyro', 'mujoco', 'gymnasium', 'tensorboard', 'Box2D') if m in sys.modules])"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
 
 @pytest.mark.slow
 def test_wheel_contains_envs_and_imports(tmp_path):
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        check=True,
+        capture_output=True,
+    )
     wheel = next(tmp_path.glob("torchpref-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     assert "torchpref/envs/__init__.py" in names and "torchpref/envs/lds.py" in names
     assert not any(n.startswith("envs/") for n in names)
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
-                    str(wheel)], check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+        check=True,
+        capture_output=True,
+    )
     code = "import torchpref.envs as e; print(e.__file__); print(e.make('lds', dim=2).feature_dim)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=tmp_path, env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
+    )
     path, dim = out.stdout.split()
     assert path.startswith(str(target)) and dim == "2"

@@ -14,7 +14,9 @@ def lds():
 
 def test_sample_shapes_psi_and_bounds(lds):
     pool = QueryPool.sample(lds, 250, seed=1, chunk_size=100)
-    assert pool.inputs.shape == (250, 2, 3) and pool.features.shape == (250, 2, 3) and pool.psi.shape == (250, 3)
+    assert (
+        pool.inputs.shape == (250, 2, 3) and pool.features.shape == (250, 2, 3) and pool.psi.shape == (250, 3)
+    )
     torch.testing.assert_close(pool.psi, pool.features[:, 0] - pool.features[:, 1])
     assert pool.inputs.abs().max() <= 1
     assert pool.manifest["task"] == "lds" and pool.manifest["seed"] == 1
@@ -40,8 +42,12 @@ def test_save_load_round_trip(tmp_path, lds):
     pool = QueryPool.sample(lds, 130, seed=2, chunk_size=50)
     pool.save(tmp_path / "p")
     files = sorted(p.name for p in (tmp_path / "p").iterdir())
-    assert files == ["chunk_00000.safetensors", "chunk_00001.safetensors", "chunk_00002.safetensors",
-                     "manifest.json"]
+    assert files == [
+        "chunk_00000.safetensors",
+        "chunk_00001.safetensors",
+        "chunk_00002.safetensors",
+        "manifest.json",
+    ]
     manifest = json.loads((tmp_path / "p" / "manifest.json").read_text())
     assert manifest["spec"]["feature_names"] == ["u0", "u1", "u2"] and "torch" in manifest["versions"]
     back = QueryPool.load(tmp_path / "p", spec=lds.spec())

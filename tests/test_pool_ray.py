@@ -14,8 +14,9 @@ def test_ray_backend_gives_the_same_pool(tmp_path):
     task = envs.make("lds", dim=3)
     local = QueryPool.build(task, tmp_path / "local", 90, seed=4, chunk_size=30, progress=False)
     try:
-        remote = QueryPool.build(task, tmp_path / "ray", 90, seed=4, chunk_size=30, workers=2, backend="ray",
-                                 progress=False)
+        remote = QueryPool.build(
+            task, tmp_path / "ray", 90, seed=4, chunk_size=30, workers=2, backend="ray", progress=False
+        )
     finally:
         ray.shutdown()
     assert torch.equal(local.inputs, remote.inputs) and torch.equal(local.features, remote.features)
