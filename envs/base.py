@@ -88,7 +88,11 @@ class Task(ABC):
 
     # ---- inputs ------------------------------------------------------------------------
     def sample_inputs(
-        self, n: int, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32, device=None
+        self,
+        n: int,
+        generator: torch.Generator | None = None,
+        dtype: torch.dtype = torch.float32,
+        device=None,
     ) -> Tensor:
         """``n x z`` inputs drawn uniformly inside the bounds (on CPU from ``generator``)."""
         low, high = self.bounds(torch.float64)

@@ -16,7 +16,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-METHODS = ["random", "greedy", "medoids", "boundary_medoids", "successive_elimination", "dpp"]
+METHODS = ["random", "greedy", "medoids", "boundary_medoids", "successive_elimination", "dpp", "nonbatch"]
+DEFAULT_METHODS = METHODS[:-1]
 
 
 def one_run(args: tuple) -> dict:
@@ -68,7 +69,20 @@ def summarise(runs: list[dict], checkpoints: list[int]) -> dict:
             vals = [r["alignment"][r["queries"].index(n)] for r in rows if n in r["queries"]]
             mean = sum(vals) / len(vals)
             sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / max(len(vals) - 1, 1))
-            entry[str(n)] = {"mean": mean, "sd": sd, "se": sd / math.sqrt(len(vals)), "runs": len(vals)}
+            # seconds spent choosing queries and sampling up to N (the user's waiting time)
+            spent = [
+                sum(r["sample_seconds"][: k + 1]) + sum(r["select_seconds"][: k + 1])
+                for r in rows
+                for k in [r["queries"].index(n)]
+                if n in r["queries"]
+            ]
+            entry[str(n)] = {
+                "mean": mean,
+                "sd": sd,
+                "se": sd / math.sqrt(len(vals)),
+                "runs": len(vals),
+                "seconds": sum(spent) / len(spent),
+            }
         entry["seconds_per_run"] = sum(r["seconds"] for r in rows) / len(rows)
         table[method] = entry
     return table
@@ -76,7 +90,7 @@ def summarise(runs: list[dict], checkpoints: list[int]) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"from {', '.join(METHODS)}")
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--dim", type=int, default=4)
     p.add_argument("--pool-size", type=int, default=50_000)
@@ -113,6 +127,7 @@ def main() -> None:
     print(f"{'method':24s}" + "".join(f"  N={n:<14d}" for n in checkpoints) + "  s/run")
     for method, entry in table.items():
         cells = "".join(f"  {entry[str(n)]['mean']:.3f}±{entry[str(n)]['sd']:.3f}   " for n in checkpoints)
+        cells += "  s@N: " + "/".join(f"{entry[str(n)]['seconds']:.1f}" for n in checkpoints)
         print(f"{method:24s}{cells}  {entry['seconds_per_run']:.1f}")
 
 

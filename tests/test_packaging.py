@@ -1,5 +1,6 @@
 """The package installs as the README says: envs/ becomes torchpref.envs, in editable and wheel form."""
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -43,6 +44,7 @@ def test_wheel_contains_envs_and_imports(tmp_path):
         check=True,
         capture_output=True,
     )
+    shutil.rmtree(ROOT / "build", ignore_errors=True)  # setuptools' in-tree build folder
     wheel = next(tmp_path.glob("torchpref-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     assert "torchpref/envs/__init__.py" in names and "torchpref/envs/lds.py" in names

@@ -1,0 +1,268 @@
+"""Small helpers for frames: subsampling, the Driver's drawing, side-by-side clips, GIF/MP4 files.
+
+Frames are always ``F x H x W x 3`` uint8 numpy arrays. Pillow, matplotlib and imageio are
+imported inside the functions that use them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+CLIP_SUFFIXES = (".gif", ".mp4")
+
+
+def _need(module: str, extra: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ImportError(
+            f'{module} is needed here; install it with: pip install "torchpref[{extra}]"'
+        ) from None
+
+
+def check_frames(frames, name: str = "frames") -> np.ndarray:
+    """Check that ``frames`` is ``F x H x W x 3`` uint8 with ``F >= 1`` and return it as an array."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or min(frames.shape[:3]) < 1:
+        raise ValueError(f"{name} must have shape (F, H, W, 3) with F, H, W >= 1, got {frames.shape}")
+    if frames.dtype != np.uint8:
+        raise TypeError(f"{name} must be uint8, got {frames.dtype}")
+    return frames
+
+
+def frame_indices(num_states: int, max_frames: int) -> list[int]:
+    """At most ``max_frames`` evenly spaced indices into ``num_states`` states, first and last kept.
+
+    Raises:
+        ValueError: if either number is below 1.
+    """
+    if num_states < 1:
+        raise ValueError(f"there must be at least one state to render, got {num_states}")
+    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
+        raise ValueError(f"max_frames must be a positive integer, got {max_frames!r}")
+    if num_states <= max_frames:
+        return list(range(num_states))
+    if max_frames == 1:
+        return [num_states - 1]
+    picks = np.linspace(0, num_states - 1, max_frames).round().astype(int)
+    return sorted(set(picks.tolist()))
+
+
+# ---- side by side ----------------------------------------------------------------------
+def _label_font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: bitmap font only
+        return ImageFont.load_default()
+
+
+def side_by_side(
+    frames_a,
+    frames_b,
+    labels: Sequence[str] = ("A", "B"),
+    gap: int = 8,
+    header: int = 36,
+    background: int = 255,
+) -> np.ndarray:
+    """Two clips next to each other with a label above each, for a query ``(A, B)``.
+
+    The shorter clip holds its last frame; clips of different heights are centred vertically.
+
+    Args:
+        frames_a: ``F_a x H_a x W_a x 3`` uint8 frames of trajectory A (left).
+        frames_b: ``F_b x H_b x W_b x 3`` uint8 frames of trajectory B (right).
+        labels: the two labels drawn in the header strip.
+        gap: pixels between the clips.
+        header: height in pixels of the label strip above the clips.
+        background: grey level (0-255) of the canvas.
+
+    Returns:
+        ``max(F_a, F_b) x (header + max(H)) x (W_a + gap + W_b) x 3`` uint8 frames.
+    """
+    a, b = check_frames(frames_a, "frames_a"), check_frames(frames_b, "frames_b")
+    if len(labels) != 2:
+        raise ValueError(f"side_by_side needs two labels, got {list(labels)}")
+    if gap < 0 or header < 0:
+        raise ValueError(f"gap and header must be >= 0, got gap={gap}, header={header}")
+    from PIL import Image, ImageDraw
+
+    num = max(a.shape[0], b.shape[0])
+    height = header + max(a.shape[1], b.shape[1])
+    width = a.shape[2] + gap + b.shape[2]
+    canvas = Image.new("RGB", (width, header), (background,) * 3)
+    if header > 0:
+        draw = ImageDraw.Draw(canvas)
+        font = _label_font(max(10, int(header * 0.7)))
+        ink = (0, 0, 0) if background > 127 else (255, 255, 255)
+        for label, left, w in ((labels[0], 0, a.shape[2]), (labels[1], a.shape[2] + gap, b.shape[2])):
+            box = draw.textbbox((0, 0), str(label), font=font)
+            x = left + (w - (box[2] - box[0])) // 2 - box[0]
+            y = (header - (box[3] - box[1])) // 2 - box[1]
+            draw.text((x, y), str(label), fill=ink, font=font)
+    strip = np.asarray(canvas, dtype=np.uint8)
+    out = np.full((num, height, width, 3), background, dtype=np.uint8)
+    out[:, :header] = strip
+    for clip, left in ((a, 0), (b, a.shape[2] + gap)):
+        top = header + (height - header - clip.shape[1]) // 2
+        idx = np.minimum(np.arange(num), clip.shape[0] - 1)
+        out[:, top : top + clip.shape[1], left : left + clip.shape[2]] = clip[idx]
+    return out
+
+
+# ---- files -----------------------------------------------------------------------------
+def _pad_to(frames: np.ndarray, multiple: int) -> np.ndarray:
+    """Pad height and width up to a multiple of ``multiple`` by repeating the edge pixels."""
+    h, w = frames.shape[1:3]
+    ph, pw = (-h) % multiple, (-w) % multiple
+    if ph == 0 and pw == 0:
+        return frames
+    return np.pad(frames, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
+
+
+def write_clip(frames, path: str | Path, fps: float = 25.0) -> Path:
+    """Write frames to a GIF (Pillow) or an MP4 (imageio + ffmpeg, H.264), chosen by the suffix.
+
+    MP4 frames are padded (edge pixels) to multiples of 16 so that no codec rescales them.
+
+    Args:
+        frames: ``F x H x W x 3`` uint8 frames.
+        path: file to write, ending in ``.gif`` or ``.mp4``; parent folders are created.
+        fps: frames per second.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: for another suffix or a non-positive fps.
+        ImportError: naming the extra to install when Pillow or imageio-ffmpeg is missing.
+    """
+    frames = check_frames(frames)
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in CLIP_SUFFIXES:
+        raise ValueError(f"clip file must end in one of {', '.join(CLIP_SUFFIXES)}, got '{path.name}'")
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number, got {fps!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".gif":
+        image = _need("PIL.Image", "viz")
+        images = [image.fromarray(f) for f in frames]
+        images[0].save(
+            path, save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0
+        )
+    else:
+        _need("imageio_ffmpeg", "video")
+        iio = _need("imageio.v3", "video")
+        iio.imwrite(path, _pad_to(frames, 16), fps=fps, codec="libx264", macro_block_size=1)
+    return path
+
+
+def write_image(frame, path: str | Path) -> Path:
+    """Write one ``H x W x 3`` uint8 frame as an image (format from the suffix, e.g. ``.png``)."""
+    frame = check_frames(np.asarray(frame)[None], "frame")[0]
+    image = _need("PIL.Image", "viz")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image.fromarray(frame).save(path)
+    return path
+
+
+# ---- the Driver's picture ----------------------------------------------------------------
+CAR_LENGTH, CAR_WIDTH = 0.12, 0.06
+
+
+def _car_corners(x: float, y: float, h: float) -> np.ndarray:
+    """``5 x 2`` outline of a car (a rectangle with a pointed nose) centred at ``(x, y)``."""
+    half_l, half_w = CAR_LENGTH / 2, CAR_WIDTH / 2
+    local = np.array(
+        [
+            [-half_l, -half_w],
+            [0.6 * half_l, -half_w],
+            [half_l, 0.0],
+            [0.6 * half_l, half_w],
+            [-half_l, half_w],
+        ]
+    )
+    c, s = math.cos(h), math.sin(h)
+    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+
+def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = (480, 320)) -> np.ndarray:
+    """Draw the Driver scene from above with matplotlib (Agg, no display).
+
+    Args:
+        path: ``(T + 1) x 8`` states ``[robot x, y, heading, speed, other x, y, heading, speed]``,
+            the initial state first.
+        max_frames: most frames returned.
+        size: ``(H, W)`` pixels of each frame.
+
+    Returns:
+        ``F x H x W x 3`` uint8 frames; the camera follows the robot (orange), the other car is
+        white, both leave a trail.
+    """
+    _need("matplotlib", "viz")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon, Rectangle
+
+    from .driver import FENCES, LANE_CENTRES, LANE_WIDTH
+
+    path = np.asarray(path, dtype=np.float64)
+    height, width = size
+    dpi = 100
+    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_axis_off()
+    ax.set_facecolor("#4a8c3a")  # grass
+    fig.set_facecolor("#4a8c3a")
+    half_w = 0.5
+    half_h = half_w * height / width
+    ylo, yhi = path[:, [1, 5]].min() - 2 * half_h, path[:, [1, 5]].max() + 2 * half_h
+    ax.add_patch(Rectangle((FENCES[0], ylo), FENCES[1] - FENCES[0], yhi - ylo, color="#555555", zorder=0))
+    for edge in (LANE_CENTRES[0] - LANE_WIDTH / 2, LANE_CENTRES[-1] + LANE_WIDTH / 2):
+        ax.plot([edge, edge], [ylo, yhi], color="white", lw=2, zorder=1)
+    for c0, c1 in zip(LANE_CENTRES[:-1], LANE_CENTRES[1:]):
+        mid = (c0 + c1) / 2
+        ax.plot([mid, mid], [ylo, yhi], color="white", lw=1.5, ls=(0, (6, 6)), zorder=1)
+    for fence in FENCES:
+        ax.plot([fence, fence], [ylo, yhi], color="#c8c8c8", lw=4, zorder=1)
+    (trail_r,) = ax.plot([], [], color="#ff8c00", lw=2, alpha=0.8, zorder=2)
+    (trail_h,) = ax.plot([], [], color="white", lw=2, alpha=0.8, zorder=2)
+    car_r = Polygon(_car_corners(*path[0, :3]), closed=True, fc="#ff8c00", ec="black", lw=1, zorder=3)
+    car_h = Polygon(_car_corners(*path[0, 4:7]), closed=True, fc="white", ec="black", lw=1, zorder=3)
+    ax.add_patch(car_r)
+    ax.add_patch(car_h)
+    text = ax.text(
+        0.03,
+        0.97,
+        "",
+        transform=ax.transAxes,
+        va="top",
+        ha="left",
+        color="white",
+        fontsize=9,
+        bbox={"facecolor": "black", "alpha": 0.5, "pad": 2, "lw": 0},
+    )
+    frames = []
+    for i in frame_indices(path.shape[0], max_frames):
+        trail_r.set_data(path[: i + 1, 0], path[: i + 1, 1])
+        trail_h.set_data(path[: i + 1, 4], path[: i + 1, 5])
+        car_r.set_xy(_car_corners(*path[i, :3]))
+        car_h.set_xy(_car_corners(*path[i, 4:7]))
+        text.set_text(f"t = {i}  v = {path[i, 3]:.2f}")
+        cy = path[i, 1] + 0.4 * half_h
+        ax.set_xlim(-half_w, half_w)
+        ax.set_ylim(cy - half_h, cy + half_h)
+        canvas.draw()
+        rgba = np.asarray(canvas.buffer_rgba())
+        frames.append(rgba[..., :3].copy())
+    return np.stack(frames)

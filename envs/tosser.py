@@ -1,0 +1,144 @@
+"""Tosser: a wall-mounted hand (slide + hinge) flicks a capsule towards two baskets.
+
+The model is ``assets/tosser.xml``, written from the parameter table of the task definition.
+The input is ``[5 initial qpos, a1, a2 (steps 150-174), a1, a2 (steps 175-199)]``, zero
+control at every other step; 1000 steps of 0.002 s are recorded and the features use the
+recorded states 200 to 999.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import mujoco_util as mu
+from .base import Rollout, Task
+from .render import frame_indices
+
+HORIZON = 1000
+FIRST_PUSH = (150, 175)  # 0-based steps [start, stop) holding the first action
+SECOND_PUSH = (175, 200)
+FEATURE_START = 200  # features use the recorded states 200 .. 999
+# qpos columns
+WR_JS, WR_JR, BALLZ, BALLY, BALLX = range(5)
+# basket centres in the object's joint coordinates (y relative to the object's start body y)
+BASKET_Y = (-0.9, -1.4)
+BASKET_Z = -0.85
+
+
+class Tosser(Task):
+    """The paper's Tosser.
+
+    Input ``z = 9``: initial qpos ``[wr_js in [-0.2, 0.2], wr_jr in [-0.785, 0.785],
+    ballz in [-0.1, 0.1], bally in [-0.1, -0.07], ballx in [-1.5, 1.5]]`` (zero velocities),
+    then ``[a1, a2]`` held at steps 150-174 and ``[a1, a2]`` held at steps 175-199, each in
+    ``[-1, 1]`` (a1 drives the slide, a2 the hinge, gear 35).
+    Features ``d = 4`` over the recorded states 200..999 (object joint coordinates):
+    horizontal range ``-min y``; maximum altitude ``max z``; flips ``sum |d angle| / (2 pi)``;
+    closeness to the nearest basket at the end
+    ``exp(-3 |(min(|y + 0.9|, |y + 1.4|), z + 0.85)|)``.
+
+    Args:
+        nthread: threads for ``mujoco.rollout`` (results do not depend on it).
+        chunk: trajectories simulated per rollout call (bounds memory).
+    """
+
+    name = "tosser"
+    feature_names = ("horizontal_range", "max_altitude", "flips", "basket_closeness")
+    differentiable = False
+    version = 1
+
+    def __init__(self, nthread: int = 1, chunk: int = 128):
+        super().__init__(
+            [-0.2, -0.785, -0.1, -0.1, -1.5],
+            [0.2, 0.785, 0.1, -0.07, 1.5],
+            [-1.0] * 4,
+            [1.0] * 4,
+            [0.0, 0.0, 0.0, -0.085, 0.0],
+        )
+        for value, what in ((nthread, "nthread"), (chunk, "chunk")):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"tosser {what} must be a positive integer, got {value!r}")
+        self.nthread, self.chunk = nthread, chunk
+        self._model: Any = None
+
+    @property
+    def model(self) -> Any:
+        """The compiled ``MjModel`` of ``assets/tosser.xml``, built on first use."""
+        if self._model is None:
+            self._model = mu.load_model(mu.ASSETS / "tosser.xml", task="the Tosser")
+        return self._model
+
+    @staticmethod
+    def controls(inputs: np.ndarray) -> np.ndarray:
+        """Per-step controls ``N x 1000 x 2`` from inputs ``N x 9`` (float64)."""
+        control = np.zeros((inputs.shape[0], HORIZON, 2))
+        control[:, FIRST_PUSH[0] : FIRST_PUSH[1]] = inputs[:, None, 5:7]
+        control[:, SECOND_PUSH[0] : SECOND_PUSH[1]] = inputs[:, None, 7:9]
+        return control
+
+    def _simulate(self, inputs: Tensor):
+        x = mu.as_numpy64(inputs)
+        return mu.rollout_states(
+            self.model, x[:, :5], self.controls(x), nthread=self.nthread, chunk=self.chunk
+        )
+
+    @staticmethod
+    def features_from_states(states: np.ndarray) -> np.ndarray:
+        """Features from recorded states.
+
+        Args:
+            states: ``N x 1000 x S`` recorded states whose first five columns are the qpos
+                ``[wr_js, wr_jr, ballz, bally, ballx]``.
+
+        Returns:
+            ``N x 4`` float64 features.
+        """
+        late = states[:, FEATURE_START:]
+        z, y, angle = late[:, :, BALLZ], late[:, :, BALLY], late[:, :, BALLX]
+        y_end, z_end = y[:, -1], z[:, -1]
+        dy = np.minimum(np.abs(y_end - BASKET_Y[0]), np.abs(y_end - BASKET_Y[1]))
+        closeness = np.exp(-3.0 * np.hypot(dy, z_end - BASKET_Z))
+        flips = np.abs(np.diff(angle, axis=1)).sum(1) / (2 * math.pi)
+        return np.stack([-y.min(1), z.max(1), flips, closeness], axis=1)
+
+    def _features(self, inputs: Tensor) -> Tensor:
+        out = np.empty((inputs.shape[0], 4))
+        for rows, states in self._simulate(inputs):
+            out[rows] = self.features_from_states(states)
+        return torch.as_tensor(out, device=inputs.device)
+
+    def _rollout(self, inputs: Tensor) -> Rollout:
+        """States ``N x 1000 x 10``: qpos ``[wr_js, wr_jr, ballz, bally, ballx]`` then qvel."""
+        n = inputs.shape[0]
+        out = np.empty((n, HORIZON, 10))
+        for rows, states in self._simulate(inputs):
+            out[rows] = states
+        lengths = torch.full((n,), HORIZON, dtype=torch.int64, device=inputs.device)
+        return Rollout(torch.as_tensor(out, device=inputs.device), lengths)
+
+    def render(
+        self, inputs: Tensor, max_frames: int = 60, *, height: int = 240, width: int = 320
+    ) -> np.ndarray:
+        """Frames of one toss seen from the side (the hand on the right, the baskets left).
+
+        Args:
+            inputs: ``z`` one input.
+            max_frames: at most this many frames, evenly spaced over the initial state and the
+                1000 recorded states (first and last included).
+            height, width: frame size in pixels.
+
+        Returns:
+            ``F x height x width x 3`` uint8 frames, ``F <= max_frames``.
+        """
+        inputs = self.check_inputs(torch.as_tensor(inputs).reshape(1, -1))
+        qpos0 = mu.as_numpy64(inputs)[:, :5]
+        states = self._rollout(inputs).states[0].numpy()
+        path = np.concatenate([qpos0, states[:, :5]])
+        picked = path[frame_indices(path.shape[0], max_frames)]
+        camera = {"lookat": [0.0, -0.75, 0.5], "distance": 2.6, "azimuth": 180.0, "elevation": -10.0}
+        return mu.render_qpos(self.model, picked, camera, height=height, width=width)
