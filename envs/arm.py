@@ -64,6 +64,7 @@ class Arm(Task):
     """
 
     name = "arm"
+    pool_chunk = 2000
     feature_names = ("mean_height", "target_distance", "path_length", "roughness")
     differentiable = True
     version = 1

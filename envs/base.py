@@ -38,6 +38,7 @@ class Task(ABC):
     feature_names: tuple[str, ...] = ()
     differentiable: bool = False
     version: int = 1
+    pool_chunk: int = 10_000  # pairs per pool chunk: smaller for slow simulators (resume granularity)
 
     def __init__(self, state_low, state_high, control_low, control_high, nominal_state=None, **options):
         def vec(x) -> Tensor:

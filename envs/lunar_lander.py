@@ -95,6 +95,7 @@ class LunarLander(Task):
     """
 
     name = "lunar_lander"
+    pool_chunk = 500
     feature_names = (
         "mean_angle",
         "final_distance",

@@ -269,6 +269,8 @@ class MountainCarGym(MountainCar):
     environment is created lazily per task object.
     """
 
+    pool_chunk = 500
+
     differentiable = False
     backend = "gymnasium"
 

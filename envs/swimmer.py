@@ -57,6 +57,7 @@ class Swimmer(Task):
     """
 
     name = "swimmer"
+    pool_chunk = 500
     feature_names = ("final_x", "final_y", "distance")
     differentiable = False
     version = 1

@@ -48,6 +48,7 @@ class Tosser(Task):
     """
 
     name = "tosser"
+    pool_chunk = 500
     feature_names = ("horizontal_range", "max_altitude", "flips", "basket_closeness")
     differentiable = False
     version = 1

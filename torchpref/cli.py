@@ -79,7 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
     pool.add_argument("--out", required=True, help="pool directory")
     pool.add_argument("--workers", type=int, default=1)
     pool.add_argument("--pairs-from", type=int, default=None, help="all pairs of N simulated trajectories")
-    pool.add_argument("--chunk-size", type=int, default=None, help="pairs per chunk (default 10000)")
+    pool.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        help="pairs per chunk (default: 10000 for torch tasks, 500 for simulators)",
+    )
     pool.add_argument("--backend", default="process", help="process (local) or ray")
 
     render = sub.add_parser("render", help="render a query as a side-by-side clip (A | B)")
@@ -275,7 +280,7 @@ def summary_table(records) -> str:
 
 
 def cmd_pool(args) -> int:
-    from torchpref.pool import DEFAULT_CHUNK, QueryPool
+    from torchpref.pool import QueryPool
 
     task = make_task(args.task, args.task_dim)
     if args.size is None and args.pairs_from is None:
@@ -287,7 +292,7 @@ def cmd_pool(args) -> int:
         args.size,
         args.seed,
         pairs_from=args.pairs_from,
-        chunk_size=args.chunk_size or DEFAULT_CHUNK,
+        chunk_size=args.chunk_size,
         workers=args.workers,
         backend=args.backend,
         progress=True,

@@ -108,6 +108,11 @@ class PoolPlan:
         }
 
 
+def default_chunk(task) -> int:
+    """Pairs per chunk for ``task``: large for torch tasks, small for slow simulators."""
+    return int(getattr(task, "pool_chunk", DEFAULT_CHUNK))
+
+
 def _chunk_path(directory: Path, index: int) -> Path:
     return directory / f"chunk_{index:05d}.safetensors"
 
@@ -179,7 +184,7 @@ class QueryPool:
         size: int,
         seed: int = 0,
         *,
-        chunk_size: int = DEFAULT_CHUNK,
+        chunk_size: int | None = None,
         device="cpu",
         progress: bool = False,
     ) -> QueryPool:
@@ -193,7 +198,7 @@ class QueryPool:
             device: where the returned tensors live.
             progress: show a progress bar.
         """
-        plan = _plan(task, size, seed, chunk_size, None)
+        plan = _plan(task, size, seed, chunk_size or default_chunk(task), None)
         chunks = _run_chunks(plan, task, range(len(plan.rows)), progress=progress)
         return _assemble(plan, [chunks[i] for i in range(len(plan.rows))], device)
 
@@ -206,7 +211,7 @@ class QueryPool:
         seed: int = 0,
         *,
         pairs_from: int | None = None,
-        chunk_size: int = DEFAULT_CHUNK,
+        chunk_size: int | None = None,
         workers: int = 1,
         backend: str = "process",
         progress: bool = True,
@@ -229,7 +234,7 @@ class QueryPool:
             progress: show a progress bar.
             device: where the returned pool lives.
         """
-        plan = _plan(task, size, seed, chunk_size, pairs_from)
+        plan = _plan(task, size, seed, chunk_size or default_chunk(task), pairs_from)
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         manifest_path = directory / MANIFEST
@@ -527,7 +532,7 @@ def cached_pool(
     pairs_from: int | None = None,
     device="cpu",
     progress: bool = True,
-    chunk_size: int = DEFAULT_CHUNK,
+    chunk_size: int | None = None,
     workers: int = 1,
 ) -> tuple[QueryPool, Path, bool]:
     """Load the pool for ``(task, size, seed, pairs_from)`` from the cache, building it if missing.
@@ -535,6 +540,7 @@ def cached_pool(
     Returns:
         ``(pool, directory, was_cached)``.
     """
+    chunk_size = chunk_size or default_chunk(task)
     directory = cache_dir() / cache_key(task.spec(), size, seed, chunk_size, pairs_from)
     manifest = directory / MANIFEST
     if manifest.exists() and json.loads(manifest.read_text()).get("complete"):
