@@ -1,0 +1,325 @@
+"""Posterior samplers: statistical agreement with independently computed posteriors, seeding,
+warm starts, diagnostics and input errors.
+
+Ground truth is computed here with NumPy, independently of torchpref's noise models: for
+d = 2 a dense midpoint grid over the unit disk (uniform prior = uniform grid weights), for
+d = 3 importance sampling with 400k draws from the uniform ball (weights = likelihood). The
+statistics compared are those of the normalised samples: the mean direction (cosine between
+the sampler's and the truth's mean unit vector) and the spread (mean resultant length
+``R = |E[w / |w|]|``).
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from torchpref.likelihood import make_noise_model
+from torchpref.posterior import (
+    NUTS,
+    SAMPLERS,
+    AdaptiveMetropolis,
+    AdaptiveMetropolisChain,
+    Samples,
+    effective_sample_size,
+    make_sampler,
+    r_hat,
+)
+from torchpref.posterior.nuts import ball_transform
+
+# Stated tolerances (several Monte-Carlo standard deviations, calibrated over 6-20 seeds):
+COS_TOL = 0.98  # cosine between mean directions (an angle of at most ~11 degrees)
+R_TOL = {"paper": 0.06, "softmax": 0.025}  # |R_sampler - R_truth|; halving/doubling the softmax
+# beta moves R by ~0.04 here, more than its tolerance.
+
+
+def preference_data(d: int, n: int, seed: int, user_beta: float = 2.0):
+    """``psi [n, d]`` uniform in [-1, 1]^d and answers of a noisy softmax user."""
+    g = torch.Generator().manual_seed(seed)
+    w = torch.randn(d, generator=g, dtype=torch.float64)
+    w /= w.norm()
+    psi = torch.rand(n, d, generator=g, dtype=torch.float64) * 2 - 1
+    p = torch.sigmoid(user_beta * psi @ w)
+    answers = torch.where(torch.rand(n, generator=g, dtype=torch.float64) < p, 1.0, -1.0)
+    return psi.float(), answers
+
+
+def _log_lik_np(W: np.ndarray, psi: np.ndarray, answers: np.ndarray, lik: str, beta: float) -> np.ndarray:
+    y = beta * (W @ (psi * answers[:, None]).T)
+    if lik == "paper":
+        return np.minimum(0.0, y).sum(1)  # log min(1, exp(beta y))
+    return -np.logaddexp(0.0, -y).sum(1)  # log sigmoid(beta y)
+
+
+def ground_truth_mean_direction(psi, answers, lik: str, beta: float) -> np.ndarray:
+    """``E[w / |w|]`` under the posterior (``d``-vector), by grid (d = 2) or importance sampling."""
+    psi, answers = psi.double().numpy(), answers.double().numpy()
+    d = psi.shape[1]
+    if d == 2:
+        k = 800
+        x = -1 + (np.arange(k) + 0.5) * 2 / k
+        X, Y = np.meshgrid(x, x)
+        W = np.stack([X.ravel(), Y.ravel()], 1)
+        W = W[(W**2).sum(1) <= 1]
+    else:
+        rng = np.random.default_rng(0)
+        z = rng.standard_normal((400_000, d))
+        W = z / np.linalg.norm(z, axis=1, keepdims=True) * rng.random((400_000, 1)) ** (1 / d)
+    lw = _log_lik_np(W, psi, answers, lik, beta)
+    p = np.exp(lw - lw.max())
+    p /= p.sum()
+    return (p[:, None] * W / np.linalg.norm(W, axis=1, keepdims=True)).sum(0)
+
+
+def assert_matches(samples: torch.Tensor, truth: np.ndarray, lik: str) -> None:
+    m = samples.double().mean(0).numpy()
+    cos = float(m @ truth / np.linalg.norm(m) / np.linalg.norm(truth))
+    dR = abs(float(np.linalg.norm(m) - np.linalg.norm(truth)))
+    assert cos >= COS_TOL, f"mean direction off: cos {cos:.4f} < {COS_TOL}"
+    assert dR <= R_TOL[lik], f"spread off: |R - R_true| = {dR:.4f} > {R_TOL[lik]}"
+
+
+BETA = {"paper": 1.0, "softmax": 2.0}
+# (sampler, likelihood, d, M, options); the slow ones are marked below.
+CASES = [
+    ("adaptive_metropolis", "paper", 2, 2000, {}),
+    ("adaptive_metropolis", "softmax", 2, 2000, {}),
+    ("adaptive_metropolis", "paper", 3, 2000, {}),
+    ("adaptive_metropolis", "softmax", 3, 2000, {}),
+    ("adaptive_metropolis_chain", "paper", 2, 300, {}),
+    pytest.param("adaptive_metropolis_chain", "softmax", 3, 300, {}, marks=pytest.mark.slow),
+    pytest.param("nuts", "softmax", 2, 300, {"warmup": 150}, marks=pytest.mark.slow),
+    pytest.param("nuts", "paper", 3, 300, {"warmup": 150}, marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("name, lik, d, M, options", CASES)
+def test_sampler_matches_ground_truth_posterior(name, lik, d, M, options):
+    psi, answers = preference_data(d, 30, seed=d)
+    truth = ground_truth_mean_direction(psi, answers, lik, BETA[lik])
+    sampler = make_sampler(name, d, lik, BETA[lik], **options)
+    out = sampler.sample(psi, answers, M, torch.Generator().manual_seed(0))
+    assert_matches(out.samples, truth, lik)
+
+
+def test_the_test_detects_a_wrong_posterior():
+    # The tolerance check must reject samples of a different posterior (here: beta halved).
+    psi, answers = preference_data(2, 30, seed=2)
+    truth = ground_truth_mean_direction(psi, answers, "softmax", 2.0)
+    wrong = make_sampler("adaptive_metropolis", 2, "softmax", 1.0)
+    out = wrong.sample(psi, answers, 2000, torch.Generator().manual_seed(0))
+    with pytest.raises(AssertionError, match="spread off"):
+        assert_matches(out.samples, truth, "softmax")
+    flipped = make_sampler("adaptive_metropolis", 2, "softmax", 2.0).sample(
+        psi, -answers, 1000, torch.Generator().manual_seed(0)
+    )
+    with pytest.raises(AssertionError, match="direction off"):
+        assert_matches(flipped.samples, truth, "softmax")
+
+
+def test_registry_lists_the_three_samplers():
+    assert SAMPLERS.names() == ["adaptive_metropolis", "adaptive_metropolis_chain", "nuts"]
+    assert isinstance(make_sampler("adaptive_metropolis", 3), AdaptiveMetropolis)
+    assert isinstance(make_sampler("adaptive_metropolis_chain", 3), AdaptiveMetropolisChain)
+    assert isinstance(make_sampler("nuts", 3), NUTS)
+
+
+@pytest.mark.parametrize(
+    "name, options",
+    [
+        ("adaptive_metropolis", {}),
+        ("adaptive_metropolis_chain", {"burn_in": 100, "thin": 5}),
+        ("nuts", {"warmup": 20}),
+    ],
+)
+def test_same_seed_gives_identical_unit_samples(name, options):
+    psi, answers = preference_data(3, 15, seed=1)
+    a = make_sampler(name, 3, "softmax", **options).sample(psi, answers, 40, torch.Generator().manual_seed(5))
+    b = make_sampler(name, 3, "softmax", **options).sample(psi, answers, 40, torch.Generator().manual_seed(5))
+    c = make_sampler(name, 3, "softmax", **options).sample(psi, answers, 40, torch.Generator().manual_seed(6))
+    assert isinstance(a, Samples)
+    assert a.samples.shape == (40, 3) and a.samples.dtype == torch.float32
+    assert torch.equal(a.samples, b.samples)
+    assert not torch.equal(a.samples, c.samples)
+    assert torch.allclose(a.samples.norm(dim=1), torch.ones(40), atol=1e-5)
+    for key in ("acceptance_rate", "ess", "num_chains", "steps"):
+        assert isinstance(a.diagnostics[key], float)
+    assert 0 < a.diagnostics["acceptance_rate"] <= 1
+
+
+def test_float64_option_and_noise_model_instance():
+    psi, answers = preference_data(3, 10, seed=3)
+    s = AdaptiveMetropolis(3, make_noise_model("softmax", 2.0), dtype=torch.float64)
+    assert s.noise.beta == 2.0
+    out = s.sample(psi, answers.long(), 150, torch.Generator().manual_seed(0))
+    assert out.samples.dtype == torch.float64 and out.samples.shape == (150, 3)
+    assert torch.allclose(out.samples.norm(dim=1), torch.ones(150, dtype=torch.float64), atol=1e-12)
+
+
+def test_vectorised_sampler_runs_fewer_chains_for_small_m():
+    psi, answers = preference_data(2, 10, seed=4)
+    s = AdaptiveMetropolis(2, num_chains=100, thin=5)
+    assert s.sample(psi, answers, 1000).diagnostics["num_chains"] == 100
+    small = s.sample(psi, answers, 25)
+    assert small.samples.shape == (25, 2)
+    assert small.diagnostics["num_chains"] == 2  # 25 // min_draws (10), at least 2
+    assert small.diagnostics["steps"] == s.warm_warmup + 5 * 13
+
+
+def test_thread_setting_is_restored():
+    psi, answers = preference_data(2, 10, seed=4)
+    before = torch.get_num_threads()
+    make_sampler("adaptive_metropolis", 2, num_threads=before + 1).sample(psi, answers, 20)
+    assert torch.get_num_threads() == before
+    with pytest.raises(ValueError, match="num_threads must be a positive integer or None"):
+        make_sampler("adaptive_metropolis", 2, num_threads=0)
+
+
+def test_chain_runs_the_papers_schedule():
+    psi, answers = preference_data(2, 10, seed=4)
+    out = AdaptiveMetropolisChain(2).sample(psi, answers, 20, torch.Generator().manual_seed(0))
+    assert out.diagnostics["steps"] == 1000 + 50 * 20
+    assert out.diagnostics["num_chains"] == 1
+
+
+@pytest.mark.parametrize(
+    "name, M, options",
+    [
+        ("adaptive_metropolis", 2000, {}),
+        ("adaptive_metropolis_chain", 400, {"thin": 10}),
+        pytest.param("nuts", 300, {"warmup": 50}, marks=pytest.mark.slow),
+    ],
+)
+def test_no_answers_gives_uniform_directions(name, M, options):
+    d = 4
+    psi, answers = torch.zeros(0, d), torch.zeros(0)
+    out = make_sampler(name, d, "paper", **options).sample(psi, answers, M, torch.Generator().manual_seed(1))
+    u = out.samples.double()
+    # Uniform on the sphere: E[u] = 0 (|mean| ~ 1/sqrt(ESS)) and E[u_i^2] = 1/d.
+    assert float(u.mean(0).norm()) < 0.12
+    assert torch.allclose(u.square().mean(0), torch.full((d,), 1 / d, dtype=torch.float64), atol=0.06)
+
+
+def test_warm_start_after_more_answers_stays_accurate():
+    d, lik = 2, "softmax"
+    psi, answers = preference_data(d, 30, seed=2)
+    sampler = AdaptiveMetropolis(d, lik, BETA[lik])
+    first = sampler.sample(psi[:15], answers[:15], 1000, torch.Generator().manual_seed(0))
+    assert first.diagnostics["warm_started"] == 0.0
+    second = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1))
+    assert second.diagnostics["warm_started"] == 1.0
+    assert second.diagnostics["warmup"] == sampler.warm_warmup
+    assert_matches(second.samples, ground_truth_mean_direction(psi, answers, lik, BETA[lik]), lik)
+    # Data that does not extend the previous data starts cold.
+    other = sampler.sample(psi[5:], answers[5:], 100, torch.Generator().manual_seed(2))
+    assert other.diagnostics["warm_started"] == 0.0
+
+
+def test_warm_start_from_the_prior_keeps_a_short_warmup_when_weights_allow():
+    # From n = 0 to a broad n = 30 posterior the importance weights keep ESS > C / 4.
+    d, lik = 3, "paper"
+    psi, answers = preference_data(d, 30, seed=3)
+    sampler = AdaptiveMetropolis(d, lik, BETA[lik])
+    sampler.sample(psi[:0], answers[:0], 1000, torch.Generator().manual_seed(0))
+    out = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1))
+    assert out.diagnostics["warm_started"] == 1.0
+    assert out.diagnostics["warmup"] == sampler.warm_warmup
+    assert_matches(out.samples, ground_truth_mean_direction(psi, answers, lik, BETA[lik]), lik)
+
+
+def test_warm_start_into_a_narrow_posterior_warms_up_fully():
+    # From n = 0 to 40 sharp answers (beta 5) the weights collapse (ESS ~ 22 < C / 4 = 25).
+    d = 3
+    psi, answers = preference_data(d, 40, seed=3, user_beta=5.0)
+    sampler = AdaptiveMetropolis(d, "softmax", 5.0)
+    sampler.sample(psi[:0], answers[:0], 1000, torch.Generator().manual_seed(0))
+    out = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1))
+    assert out.diagnostics["warm_started"] == 1.0
+    assert out.diagnostics["warmup"] == sampler.warmup
+    assert_matches(out.samples, ground_truth_mean_direction(psi, answers, "softmax", 5.0), "softmax")
+
+
+@pytest.mark.parametrize("lik", ["paper", "softmax"])
+def test_vectorised_chains_mix(lik):
+    psi, answers = preference_data(4, 50, seed=7, user_beta=1.0)
+    sampler = AdaptiveMetropolis(4, lik)
+    cold = sampler.sample(psi[:40], answers[:40], 1000, torch.Generator().manual_seed(0))
+    warm = sampler.sample(psi, answers, 1000, torch.Generator().manual_seed(1))
+    for out in (cold, warm):
+        assert out.diagnostics["r_hat"] < 1.05
+        assert out.diagnostics["ess"] > 300
+        assert 0.1 < out.diagnostics["acceptance_rate"] < 0.6
+
+
+def test_samplers_leave_global_rng_untouched():
+    psi, answers = preference_data(2, 10, seed=1)
+    torch_state, py_state, np_state = torch.get_rng_state(), random.getstate(), np.random.get_state()
+    make_sampler("nuts", 2, warmup=10).sample(psi, answers, 10, torch.Generator().manual_seed(0))
+    make_sampler("adaptive_metropolis", 2).sample(psi, answers, 10, torch.Generator().manual_seed(0))
+    assert torch.equal(torch_state, torch.get_rng_state())
+    assert py_state == random.getstate()
+    assert all(np.array_equal(a, b) for a, b in zip(np_state, np.random.get_state()))
+
+
+def test_bad_inputs_name_the_problem():
+    s = make_sampler("adaptive_metropolis", 3)
+    psi, answers = preference_data(3, 5, seed=0)
+    with pytest.raises(ValueError, match="3 columns"):
+        s.sample(psi[:, :2], answers, 10)
+    bad = psi.clone()
+    bad[1, 2] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        s.sample(bad, answers, 10)
+    with pytest.raises(ValueError, match=r"answers must be in \(-1, 1\)"):
+        s.sample(psi, torch.tensor([1.0, -1.0, 0.5, 1.0, 1.0]), 10)
+    with pytest.raises(ValueError, match=r"answers must have shape \(5,\)"):
+        s.sample(psi, answers[:4], 10)
+    with pytest.raises(ValueError, match="num_samples must be a positive integer, got 0"):
+        s.sample(psi, answers, 0)
+    with pytest.raises(TypeError, match="generator"):
+        s.sample(psi, answers, 10, generator=0)
+    with pytest.raises(ValueError, match="unknown sampler 'gibbs'; known: adaptive_metropolis, "):
+        make_sampler("gibbs", 3)
+    with pytest.raises(ValueError, match="unknown option.*num_chain.*valid:.*num_chains"):
+        make_sampler("adaptive_metropolis", 3, num_chain=10)
+    with pytest.raises(ValueError, match="unknown likelihood 'probit'"):
+        make_sampler("nuts", 3, "probit")
+    with pytest.raises(ValueError, match="dim must be a positive integer"):
+        make_sampler("adaptive_metropolis", 0)
+    with pytest.raises(ValueError, match="thin must be an integer >= 1, got 0"):
+        make_sampler("adaptive_metropolis_chain", 3, thin=0)
+
+
+def test_ball_transform_jacobian_and_stability():
+    torch.manual_seed(0)  # test-local data only
+    for d in (1, 2, 4):
+        for scale in (0.0, 1e-3, 0.0099, 0.0101, 0.3, 1.0, 2.5):
+            v = (torch.randn(d, dtype=torch.float64) * scale).requires_grad_()
+            w, log_det = ball_transform(v)
+            assert math.isclose(float(w.detach().norm()), math.tanh(float(v.detach().norm())), abs_tol=1e-12)
+            J = torch.autograd.functional.jacobian(lambda u: ball_transform(u)[0], v)
+            assert math.isclose(float(log_det.detach()), float(torch.linalg.slogdet(J)[1]), abs_tol=1e-9)
+            assert torch.isfinite(torch.autograd.grad(log_det + w.sum(), v)[0]).all()
+    w, log_det = ball_transform(torch.full((3,), 40.0))
+    assert torch.isfinite(log_det) and float(w.norm()) <= 1
+
+
+def test_diagnostics_against_known_chains():
+    g = torch.Generator().manual_seed(0)
+    iid = torch.randn(4, 500, 3, generator=g, dtype=torch.float64)
+    assert r_hat(iid) < 1.01
+    shifted = iid + torch.arange(4, dtype=torch.float64)[:, None, None]
+    assert r_hat(shifted) > 1.5
+    assert 1500 < effective_sample_size(iid) <= 2500
+    # AR(1) with rho = 0.8: ESS ~ N (1 - rho) / (1 + rho) = 2000 / 9 ~ 222.
+    rho, x = 0.8, torch.zeros(2000, 2, dtype=torch.float64)
+    noise = torch.randn(2000, 2, generator=g, dtype=torch.float64) * math.sqrt(1 - rho**2)
+    for t in range(1, 2000):
+        x[t] = rho * x[t - 1] + noise[t]
+    assert 150 < effective_sample_size(x) < 300
+    with pytest.raises(ValueError, match="at least 2 chains"):
+        r_hat(iid[:1])

@@ -1,0 +1,334 @@
+"""Adaptive Metropolis (Haario, Saksman & Tamminen 2001) on the unit ball.
+
+Two forms:
+
+- :class:`AdaptiveMetropolisChain` (``"adaptive_metropolis_chain"``): the paper's classic
+  single chain (burn-in 1000, thinning 50, initial proposal covariance ``I / 10000``), with
+  Haario's proposal covariance ``s_d Cov(x_0 .. x_{t-1}) + s_d eps I``, ``s_d = 2.4^2 / d``.
+- :class:`AdaptiveMetropolis` (``"adaptive_metropolis"``): ``C`` chains advanced as one
+  ``C x d`` tensor per step with no host synchronisation inside the loop; the proposal
+  covariance is pooled over the chains' states during warm-up, then frozen; repeated calls
+  warm-start from the previous call's samples.
+
+Both propose Gaussian random-walk moves; a proposal outside the ball has prior 0 and is
+rejected. Random numbers are drawn in blocks from a device generator seeded from the caller's
+generator.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..likelihood import NoiseModel
+from .base import SAMPLERS, Sampler, Samples, normalise
+from .diagnostics import effective_sample_size, r_hat
+
+
+def _check_int(value: int, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _check_float(value: float, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or math.isinf(value):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _stats_dtype(device: torch.device, dtype: torch.dtype) -> torch.dtype:
+    """float64 for running moments where the device has it (MPS has not)."""
+    return dtype if device.type == "mps" else torch.float64
+
+
+def _cholesky(cov: Tensor, scale: float, eps: float) -> Tensor:
+    """Lower Cholesky factor of ``scale * (cov + eps I)``, without a host sync."""
+    eye = torch.eye(cov.shape[0], dtype=cov.dtype, device=cov.device)
+    return torch.linalg.cholesky_ex(scale * (cov + eps * eye)).L
+
+
+@SAMPLERS.register("adaptive_metropolis_chain")
+class AdaptiveMetropolisChain(Sampler):
+    """The paper's single adaptive Metropolis chain (its baseline; slow by design).
+
+    ``M`` samples take ``burn_in + thin * M`` steps of a Python loop (``51000`` for the
+    paper's ``M = 1000``). The chain starts at a draw from the prior. For steps
+    ``t <= adapt_start`` the proposal covariance is ``initial_cov``; afterwards it is
+    ``s_d Cov(x_0 .. x_{t-1}) + s_d eps I`` (Haario et al. 2001, ``s_d = 2.4^2 / d``), with
+    the chain's running mean and covariance updated from its whole history every
+    ``adapt_every`` steps (Chan's merge of block moments: O(d^2) per step, exact).
+
+    Args:
+        dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
+        burn_in: steps discarded before the first kept sample.
+        thin: steps between kept samples.
+        initial_cov: the first proposal covariance: a number (times ``I``) or a ``d x d``
+            positive-definite tensor.
+        adapt_start: Haario's initial period ``t0`` (steps with the initial covariance).
+        adapt_every: steps between proposal updates (the random numbers are drawn in blocks of
+            this many steps).
+        eps: Haario's regularisation ``eps``.
+    """
+
+    name = "adaptive_metropolis_chain"
+
+    def __init__(
+        self,
+        dim: int,
+        likelihood: str | NoiseModel = "paper",
+        beta: float = 1.0,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        num_threads: int | None = 1,
+        *,
+        burn_in: int = 1000,
+        thin: int = 50,
+        initial_cov: float | Tensor = 1e-4,
+        adapt_start: int = 500,
+        adapt_every: int = 50,
+        eps: float = 1e-6,
+    ):
+        super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
+        self.burn_in = _check_int(burn_in, "burn_in", 0)
+        self.thin = _check_int(thin, "thin", 1)
+        self.adapt_start = _check_int(adapt_start, "adapt_start", 1)
+        self.adapt_every = _check_int(adapt_every, "adapt_every", 1)
+        self.eps = _check_float(eps, "eps")
+        if isinstance(initial_cov, Tensor):
+            if initial_cov.shape != (dim, dim):
+                raise ValueError(f"initial_cov must be {dim} x {dim}, got shape {tuple(initial_cov.shape)}")
+            cov0 = initial_cov.to(self.device, self.dtype)
+        else:
+            cov0 = _check_float(initial_cov, "initial_cov") * torch.eye(
+                dim, device=self.device, dtype=self.dtype
+            )
+        L0, info = torch.linalg.cholesky_ex(cov0)
+        if int(info) != 0:
+            raise ValueError("initial_cov must be symmetric positive definite")
+        self.initial_chol = L0
+
+    @torch.no_grad()
+    def _sample(self, psi: Tensor, answers: Tensor, num_samples: int, generator: torch.Generator) -> Samples:
+        d, dev, dt = self.dim, self.device, self.dtype
+        gen = self.device_generator(generator)
+        spsi = psi * answers[:, None]  # n x d, signed: y = spsi @ w
+        sdt = _stats_dtype(dev, dt)
+        s_d = 2.4**2 / d
+        neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
+
+        x = self.uniform_ball(1, gen)[0]
+        lp = self.log_likelihood(x[None], spsi)[0]
+        L = self.initial_chol
+        count, mean, m2 = 0, torch.zeros(d, device=dev, dtype=sdt), torch.zeros(d, d, device=dev, dtype=sdt)
+        total = self.burn_in + self.thin * num_samples
+        kept: list[Tensor] = []
+        accepted: list[Tensor] = []
+        t = 0  # steps done
+        while t < total:
+            B = min(self.adapt_every, total - t)
+            inc = (torch.randn(B, d, generator=gen, device=dev, dtype=dt) @ L.T).unbind(0)
+            log_u = torch.rand(B, generator=gen, device=dev, dtype=dt).log().unbind(0)
+            history = [x]  # x_t .. x_{t+B-1} (the states before each step)
+            for j in range(B):
+                prop = x + inc[j]
+                lp_prop = torch.where(prop.dot(prop) <= 1, self.noise.log_lik(spsi @ prop).sum(), neg_inf)
+                acc = log_u[j] < lp_prop - lp
+                x = torch.where(acc, prop, x)
+                lp = torch.where(acc, lp_prop, lp)
+                accepted.append(acc)
+                step = t + j + 1
+                if step > self.burn_in and (step - self.burn_in) % self.thin == 0:
+                    kept.append(x)
+                if j + 1 < B:
+                    history.append(x)
+            t += B
+            # Fold x_{t-B} .. x_{t-1} into the running moments (Chan et al.'s parallel update).
+            block = torch.stack(history).to(sdt)
+            nb = block.shape[0]
+            bmean = block.mean(0)
+            centred = block - bmean
+            delta = bmean - mean
+            new_count = count + nb
+            mean = mean + delta * (nb / new_count)
+            m2 = m2 + centred.T @ centred + torch.outer(delta, delta) * (count * nb / new_count)
+            count = new_count
+            if t >= self.adapt_start and count >= 2:
+                L = _cholesky((m2 / (count - 1)).to(dt), s_d, self.eps)
+        chain = torch.stack(kept)  # M x d, inside the ball
+        samples = normalise(chain)
+        acc_rate = float(torch.stack(accepted).to(dt).mean())
+        diagnostics = {
+            "acceptance_rate": acc_rate,
+            "ess": effective_sample_size(samples) if num_samples >= 2 else float("nan"),
+            "num_chains": 1.0,
+            "steps": float(total),
+            "burn_in": float(self.burn_in),
+            "thin": float(self.thin),
+        }
+        return Samples(samples, diagnostics)
+
+
+@SAMPLERS.register("adaptive_metropolis")
+class AdaptiveMetropolis(Sampler):
+    """Vectorised adaptive Metropolis: ``C`` chains as one ``C x d`` tensor.
+
+    Each call runs ``warmup`` steps (``warm_warmup`` when warm-started), adapting the proposal
+    covariance every ``adapt_every`` steps to ``2.4^2 / d`` times the covariance pooled over
+    all chains (of the ``C x adapt_every`` states they visited since the previous adaptation,
+    plus ``eps I``); then it freezes the proposal (so the sampling phase is an exact Metropolis
+    chain per chain) and keeps every ``thin``-th state of every chain until ``M`` samples are
+    collected (``ceil(M / C)`` per chain; the latest ``M`` are returned). For small ``M`` fewer
+    chains run, so that each gives at least ``min_draws`` samples:
+    ``C = clamp(M // min_draws, 2, num_chains)``. No host synchronisation happens in the loop:
+    acceptances are counted in tensors.
+
+    Warm starts: the sampler remembers its last unnormalised samples and data. When the next
+    call's data extends the last (same first rows, possibly more answers), the chains start
+    from ``C`` of those samples drawn (without replacement where possible) with probability
+    proportional to the likelihood of the new answers, i.e. an importance-resampled
+    approximation of the new posterior, and warm up for only ``warm_warmup`` steps (the full
+    ``warmup`` if the resampling weights' effective size is below ``C / 4``). Other data, or
+    ``warm_start=False``, start the chains from the prior.
+
+    Defaults (``C = 100``, warm-up 300 / 100, thinning 30) draw ``M = 1000`` in 600 (warm:
+    400) steps of the ``100 x d`` state; see ``benchmarks/bench_samplers.py`` for timings and
+    R-hat (below 1.05 at d = 4 with n = 50 and 200 answers). Diagnostics: ``acceptance_rate``
+    (sampling phase), ``ess`` and ``r_hat`` over the ``C`` chains of normalised samples (where
+    each chain has at least 4 draws), ``num_chains``, ``steps``, ``warmup``, ``thin``,
+    ``warm_started``.
+
+    Args:
+        dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
+        num_chains: ``C`` (the most chains; see ``min_draws``).
+        warmup: warm-up steps from a cold start.
+        warm_warmup: warm-up steps after a warm start.
+        thin: steps between kept states of a chain.
+        min_draws: the fewest samples per chain (fewer chains run for small ``M``).
+        adapt_every: steps between proposal updates during warm-up.
+        warm_start: reuse the previous call's samples as starting points.
+        eps: covariance regularisation (times ``I``).
+        diagnostics: compute ESS and R-hat (via Pyro; about a millisecond).
+    """
+
+    name = "adaptive_metropolis"
+
+    def __init__(
+        self,
+        dim: int,
+        likelihood: str | NoiseModel = "paper",
+        beta: float = 1.0,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        num_threads: int | None = 1,
+        *,
+        num_chains: int = 100,
+        warmup: int = 300,
+        warm_warmup: int = 100,
+        thin: int = 30,
+        min_draws: int = 10,
+        adapt_every: int = 20,
+        warm_start: bool = True,
+        eps: float = 1e-6,
+        diagnostics: bool = True,
+    ):
+        super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
+        self.num_chains = _check_int(num_chains, "num_chains", 2)
+        self.warmup = _check_int(warmup, "warmup", 0)
+        self.warm_warmup = _check_int(warm_warmup, "warm_warmup", 0)
+        self.thin = _check_int(thin, "thin", 1)
+        self.min_draws = _check_int(min_draws, "min_draws", 1)
+        self.adapt_every = _check_int(adapt_every, "adapt_every", 1)
+        self.warm_start = bool(warm_start)
+        self.eps = _check_float(eps, "eps")
+        self.diagnostics = bool(diagnostics)
+        self._last: tuple[Tensor, Tensor, Tensor] | None = None  # raw samples M x d, psi, answers
+
+    def reset(self) -> None:
+        """Forget the previous samples (the next call starts cold)."""
+        self._last = None
+
+    def _starting_points(
+        self, psi: Tensor, answers: Tensor, C: int, gen: torch.Generator
+    ) -> tuple[Tensor, bool, int]:
+        """``C x d`` starting states, whether they are warm, and the warm-up length."""
+        last = self._last if self.warm_start else None
+        if last is not None:
+            raw, old_psi, old_answers = last
+            n_old = old_psi.shape[0]
+            if (
+                n_old <= psi.shape[0]
+                and torch.equal(psi[:n_old], old_psi)
+                and torch.equal(answers[:n_old], old_answers)
+            ):
+                new_spsi = psi[n_old:] * answers[n_old:, None]
+                weights = torch.softmax(self.log_likelihood(raw, new_spsi), 0)
+                ess = float(1.0 / weights.square().sum())
+                idx = torch.multinomial(weights, C, replacement=raw.shape[0] < C, generator=gen)
+                steps = self.warm_warmup if ess >= C / 4 else self.warmup
+                return raw[idx], True, steps
+        return self.uniform_ball(C, gen), False, self.warmup
+
+    @torch.no_grad()
+    def _sample(self, psi: Tensor, answers: Tensor, num_samples: int, generator: torch.Generator) -> Samples:
+        d, dev, dt = self.dim, self.device, self.dtype
+        C = min(max(num_samples // self.min_draws, 2), self.num_chains)
+        gen = self.device_generator(generator)
+        spsi = psi * answers[:, None]  # n x d: y = W @ spsi.T
+        s_d = 2.4**2 / d
+        neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
+
+        x, warm, warmup = self._starting_points(psi, answers, C, gen)
+        lp = self.log_likelihood(x, spsi)
+        per_chain = -(-num_samples // C)
+        total = warmup + self.thin * per_chain
+        L = _cholesky(torch.cov(x.T).reshape(d, d), s_d, self.eps)
+        visited: list[Tensor] = []  # states since the last adaptation (warm-up only)
+        kept: list[Tensor] = []
+        accepted: list[Tensor] = []
+        t = 0
+        while t < total:
+            # Blocks end at every adaptation point and at the end of warm-up.
+            B = min(self.adapt_every, warmup - t) if t < warmup else min(256, total - t)
+            inc = (torch.randn(B, C, d, generator=gen, device=dev, dtype=dt) @ L.T).unbind(0)
+            log_u = torch.rand(B, C, generator=gen, device=dev, dtype=dt).log().unbind(0)
+            for j in range(B):
+                prop = x + inc[j]
+                inside = prop.square().sum(-1) <= 1
+                lp_prop = torch.where(inside, self.log_likelihood(prop, spsi), neg_inf)
+                acc = log_u[j] < lp_prop - lp
+                x = torch.where(acc[:, None], prop, x)
+                lp = torch.where(acc, lp_prop, lp)
+                step = t + j + 1
+                if step > warmup:
+                    accepted.append(acc)
+                    if (step - warmup) % self.thin == 0:
+                        kept.append(x)
+                else:
+                    visited.append(x)
+            t += B
+            if t <= warmup:
+                L = _cholesky(torch.cov(torch.cat(visited).T).reshape(d, d), s_d, self.eps)
+                visited = []
+
+        chains = torch.stack(kept, 1)  # C x T x d, inside the ball
+        raw = chains.transpose(0, 1).reshape(-1, d)[-num_samples:]  # step-major, latest M
+        self._last = (raw, psi.clone(), answers.clone())
+        samples = normalise(raw)
+        diagnostics = {
+            "acceptance_rate": float(torch.stack(accepted).to(dt).mean()),
+            "num_chains": float(C),
+            "steps": float(total),
+            "warmup": float(warmup),
+            "thin": float(self.thin),
+            "warm_started": float(warm),
+        }
+        if self.diagnostics and per_chain >= 4:
+            unit = normalise(chains)
+            diagnostics["ess"] = effective_sample_size(unit)
+            diagnostics["r_hat"] = r_hat(unit)
+        else:
+            diagnostics["ess"] = float("nan")
+        return Samples(samples, diagnostics)

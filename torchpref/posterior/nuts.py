@@ -1,0 +1,167 @@
+"""Pyro's No-U-Turn sampler on the unit-ball model, through a smooth bijection.
+
+NUTS needs an unconstrained space: ``v`` in ``R^d`` maps to the open unit ball by
+
+    ``w = tanh(s) v / s``,  ``s = |v|``,
+
+a radial map with ``log |det dw/dv| = log sech^2(s) + (d - 1) log(tanh(s) / s)``. The
+potential is ``-(log-likelihood(w) + log |det J|)`` (the uniform prior on the ball is
+constant). Pyro is imported inside the class, so importing this module stays light.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+import torch
+from torch import Tensor
+
+from ..likelihood import NoiseModel
+from .base import SAMPLERS, Sampler, Samples, normalise
+from .diagnostics import effective_sample_size, r_hat
+
+_SMALL = 1e-2  # below this |v| the series expansions are exact to float64 precision
+
+
+def ball_transform(v: Tensor) -> tuple[Tensor, Tensor]:
+    """Map unconstrained ``v [..., d]`` into the open unit ball, with the log-Jacobian.
+
+    Stable and differentiable everywhere, including ``v = 0`` (series expansions below
+    ``|v| = 0.01``) and large ``|v|``.
+
+    Returns:
+        ``w [..., d]`` with ``|w| = tanh(|v|) < 1`` and ``log |det dw/dv|`` of shape ``[...]``.
+    """
+    d = v.shape[-1]
+    s2 = v.square().sum(-1)
+    small = s2 < _SMALL**2
+    s = torch.where(small, torch.ones_like(s2), s2).sqrt()  # the "double where": no NaN gradients
+    # tanh(s)/s and its log; log sech^2(s) = 2 log 2 - 2 s - 2 softplus(-2 s).
+    ratio = torch.where(small, 1 - s2 / 3 + 2 * s2.square() / 15, torch.tanh(s) / s)
+    e = torch.exp(-2 * s)
+    log_ratio_big = torch.log1p(-e) - torch.log1p(e) - torch.log(s)
+    log_ratio = torch.where(small, -s2 / 3 + 7 * s2.square() / 90, log_ratio_big)
+    log_sech2_big = 2 * math.log(2.0) - 2 * s - 2 * torch.nn.functional.softplus(-2 * s)
+    log_sech2 = torch.where(small, -s2 + s2.square() / 6, log_sech2_big)
+    return ratio[..., None] * v, log_sech2 + (d - 1) * log_ratio
+
+
+@SAMPLERS.register("nuts")
+class NUTS(Sampler):
+    """Pyro NUTS (one chain) on ``v`` with ``w = tanh(|v|) v / |v|``.
+
+    Pyro's global seeds are set inside :func:`torch.random.fork_rng` from a seed drawn from
+    the caller's generator, and Python's ``random`` and NumPy's global states are restored
+    afterwards, so the caller's global random states are untouched.
+
+    Args:
+        dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
+        warmup: NUTS warm-up steps (step size and diagonal mass matrix adaptation).
+        target_accept: NUTS target acceptance probability.
+        max_tree_depth: NUTS maximum tree depth.
+        full_mass: adapt a dense mass matrix.
+        jit_compile: let Pyro JIT the potential (faster for long runs, slower to start).
+        init_scale: the chain starts at ``v ~ N(0, init_scale^2 I)``.
+        progress_bar: show Pyro's progress bar.
+    """
+
+    name = "nuts"
+
+    def __init__(
+        self,
+        dim: int,
+        likelihood: str | NoiseModel = "paper",
+        beta: float = 1.0,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        num_threads: int | None = 1,
+        *,
+        warmup: int = 300,
+        target_accept: float = 0.8,
+        max_tree_depth: int = 10,
+        full_mass: bool = False,
+        jit_compile: bool = False,
+        init_scale: float = 0.1,
+        progress_bar: bool = False,
+    ):
+        super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
+        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+            raise ValueError(f"warmup must be an integer >= 0, got {warmup!r}")
+        if not 0 < target_accept < 1:
+            raise ValueError(f"target_accept must be in (0, 1), got {target_accept!r}")
+        if isinstance(max_tree_depth, bool) or not isinstance(max_tree_depth, int) or max_tree_depth < 1:
+            raise ValueError(f"max_tree_depth must be a positive integer, got {max_tree_depth!r}")
+        if not init_scale > 0:
+            raise ValueError(f"init_scale must be positive, got {init_scale!r}")
+        self.warmup = warmup
+        self.target_accept = float(target_accept)
+        self.max_tree_depth = max_tree_depth
+        self.full_mass = bool(full_mass)
+        self.jit_compile = bool(jit_compile)
+        self.init_scale = float(init_scale)
+        self.progress_bar = bool(progress_bar)
+
+    def _sample(self, psi: Tensor, answers: Tensor, num_samples: int, generator: torch.Generator) -> Samples:
+        try:
+            import numpy as np
+            import pyro
+            from pyro.infer.mcmc import MCMC
+            from pyro.infer.mcmc import NUTS as PyroNUTS
+        except ImportError as err:  # pragma: no cover - pyro is a core dependency
+            raise ImportError(
+                'the NUTS sampler needs Pyro; install it with: pip install "pyro-ppl>=1.9"'
+            ) from err
+
+        spsi = psi * answers[:, None]
+
+        def potential(params: dict[str, Tensor]) -> Tensor:
+            w, log_det = ball_transform(params["v"])
+            return -(self.noise.log_lik(spsi @ w).sum() + log_det)
+
+        seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device))
+        v0 = self.init_scale * torch.randn(
+            self.dim, generator=self.device_generator(generator), device=self.device, dtype=self.dtype
+        )
+        kernel = PyroNUTS(
+            potential_fn=potential,
+            target_accept_prob=self.target_accept,
+            max_tree_depth=self.max_tree_depth,
+            full_mass=self.full_mass,
+            jit_compile=self.jit_compile,
+            ignore_jit_warnings=True,
+        )
+        mcmc = MCMC(
+            kernel,
+            num_samples=num_samples,
+            warmup_steps=self.warmup,
+            initial_params={"v": v0},
+            num_chains=1,
+            disable_progbar=not self.progress_bar,
+        )
+        devices = [self.device.index or 0] if self.device.type == "cuda" else []
+        py_state, np_state = random.getstate(), np.random.get_state()
+        try:
+            with torch.random.fork_rng(devices=devices):
+                pyro.set_rng_seed(seed)
+                mcmc.run()
+        finally:
+            random.setstate(py_state)
+            np.random.set_state(np_state)
+
+        v = mcmc.get_samples()["v"].to(self.device, self.dtype).reshape(num_samples, self.dim)
+        samples = normalise(ball_transform(v)[0])
+        pyro_diag = mcmc.diagnostics()
+        diagnostics = {
+            "acceptance_rate": float(next(iter(pyro_diag["acceptance rate"].values()))),
+            "divergences": float(sum(len(x) for x in pyro_diag["divergences"].values())),
+            "step_size": float(kernel.step_size),
+            "n_eff_v": float(pyro_diag["v"]["n_eff"].min()),
+            "num_chains": 1.0,
+            "steps": float(self.warmup + num_samples),
+            "warmup": float(self.warmup),
+            "ess": effective_sample_size(samples) if num_samples >= 2 else float("nan"),
+        }
+        if num_samples >= 4:
+            diagnostics["split_r_hat"] = r_hat(samples[None], split=True)
+        return Samples(samples, diagnostics)
