@@ -19,7 +19,19 @@ _NAMES = {
     "SimulatedUser": "torchpref.users",
     "TensorBoardCallback": "torchpref.callbacks",
 }
-_MODULES = {"envs", "objectives", "selectors", "posterior", "likelihood", "pool", "learner", "users", "optim"}
+_MODULES = {
+    "envs",
+    "objectives",
+    "selectors",
+    "posterior",
+    "likelihood",
+    "pool",
+    "learner",
+    "users",
+    "optim",
+    "behaviour",
+    "callbacks",
+}
 
 __all__ = sorted([*_NAMES, *_MODULES])
 

@@ -309,13 +309,17 @@ class ActiveLearner:
 
         samples = self.posterior().samples.to(self.device)
         objective = make_objective(self.objective_name, samples, likelihood=self.likelihood, beta=self.beta)
-        result = synthesize_query(self.task, objective, pool=self.pool, generator=self._synth_gen)
+        result = synthesize_query(
+            self.task, objective, pool=self.pool, exclude=self._excluded(), generator=self._synth_gen
+        )
         self._synthesis_info = {
             "synthesis": {
                 "value": result.value,
                 "pool_value": result.pool_value,
                 "iterations": result.iterations,
                 "status": result.status,
+                "evaluations": result.evaluations,
+                "source": result.source,
                 "seconds": result.seconds,
                 "gradient": result.gradient,
                 "starts": result.starts,
