@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from . import mujoco_util as mu
-from .base import Rollout, Task
+from .mujoco_task import MujocoTask
 from .render import frame_indices
 
 HORIZON = 420
@@ -42,7 +42,7 @@ def swimmer_asset() -> Path:
     return path
 
 
-class Swimmer(Task):
+class Swimmer(MujocoTask):
     """The paper's Swimmer at physics-step resolution (not frame-skip).
 
     Input ``z = 27``: ``[rot, rot2, rot3]`` initial angles in ``[-pi/2, pi/2]`` (qpos of
@@ -61,24 +61,17 @@ class Swimmer(Task):
     feature_names = ("final_x", "final_y", "distance")
     differentiable = False
     version = 1
+    horizon = HORIZON
+    state_width = 10  # qpos (x, y, 3 angles) then qvel
 
     def __init__(self, nthread: int = 1, chunk: int = 256):
         half = math.pi / 2
-        super().__init__(
-            [-half] * 3, [half] * 3, [-1.0] * (2 * INTERVALS), [1.0] * (2 * INTERVALS), [0.0, 0.0, 0.0]
-        )
-        for value, what in ((nthread, "nthread"), (chunk, "chunk")):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"swimmer {what} must be a positive integer, got {value!r}")
-        self.nthread, self.chunk = nthread, chunk
-        self._model: Any = None
+        bounds = ([-half] * 3, [half] * 3, [-1.0] * (2 * INTERVALS), [1.0] * (2 * INTERVALS), [0.0, 0.0, 0.0])
+        super().__init__(*bounds, nthread=nthread, chunk=chunk)
 
-    @property
-    def model(self) -> Any:
-        """The compiled ``MjModel`` (Gymnasium's asset, contacts disabled), built on first use."""
-        if self._model is None:
-            self._model = mu.load_model(swimmer_asset(), disable_contacts=True, task="the Swimmer")
-        return self._model
+    def _load_model(self) -> Any:
+        """Gymnasium's asset, contacts disabled."""
+        return mu.load_model(swimmer_asset(), disable_contacts=True, task="the Swimmer")
 
     # qpos = [slider1 (x), slider2 (y), free_body_rot, motor1_rot, motor2_rot]
     def _start_and_control(self, inputs: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -87,10 +80,6 @@ class Swimmer(Task):
         qpos[:, 2:5] = x[:, :3]
         actions = x[:, 3:].reshape(-1, INTERVALS, 2)
         return qpos, mu.piecewise_constant(actions, STEPS_PER_INTERVAL)
-
-    def _simulate(self, inputs: Tensor):
-        qpos, control = self._start_and_control(inputs)
-        return mu.rollout_states(self.model, qpos, control, nthread=self.nthread, chunk=self.chunk)
 
     @staticmethod
     def features_from_states(states: np.ndarray) -> np.ndarray:
@@ -106,21 +95,6 @@ class Swimmer(Task):
         xy = states[:, :, :2]
         steps = np.linalg.norm(np.diff(xy, axis=1), axis=2)
         return np.concatenate([xy[:, -1], steps.sum(1, keepdims=True)], axis=1)
-
-    def _features(self, inputs: Tensor) -> Tensor:
-        out = np.empty((inputs.shape[0], 3))
-        for rows, states in self._simulate(inputs):
-            out[rows] = self.features_from_states(states)
-        return torch.as_tensor(out, device=inputs.device)
-
-    def _rollout(self, inputs: Tensor) -> Rollout:
-        """States ``N x 420 x 10``: qpos (x, y, 3 angles) then qvel (float64)."""
-        n = inputs.shape[0]
-        out = np.empty((n, HORIZON, 10))
-        for rows, states in self._simulate(inputs):
-            out[rows] = states
-        lengths = torch.full((n,), HORIZON, dtype=torch.int64, device=inputs.device)
-        return Rollout(torch.as_tensor(out, device=inputs.device), lengths)
 
     def render(
         self, inputs: Tensor, max_frames: int = 60, *, height: int = 240, width: int = 320

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from . import mujoco_util as mu
-from .base import Rollout, Task
+from .mujoco_task import MujocoTask
 from .render import frame_indices
 
 HORIZON = 1000
@@ -30,7 +30,7 @@ BASKET_Y = (-0.9, -1.4)
 BASKET_Z = -0.85
 
 
-class Tosser(Task):
+class Tosser(MujocoTask):
     """The paper's Tosser.
 
     Input ``z = 9``: initial qpos ``[wr_js in [-0.2, 0.2], wr_jr in [-0.785, 0.785],
@@ -52,27 +52,16 @@ class Tosser(Task):
     feature_names = ("horizontal_range", "max_altitude", "flips", "basket_closeness")
     differentiable = False
     version = 1
+    horizon = HORIZON
+    state_width = 10  # qpos [wr_js, wr_jr, ballz, bally, ballx] then qvel
 
     def __init__(self, nthread: int = 1, chunk: int = 128):
-        super().__init__(
-            [-0.2, -0.785, -0.1, -0.1, -1.5],
-            [0.2, 0.785, 0.1, -0.07, 1.5],
-            [-1.0] * 4,
-            [1.0] * 4,
-            [0.0, 0.0, 0.0, -0.085, 0.0],
-        )
-        for value, what in ((nthread, "nthread"), (chunk, "chunk")):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"tosser {what} must be a positive integer, got {value!r}")
-        self.nthread, self.chunk = nthread, chunk
-        self._model: Any = None
+        low, high = [-0.2, -0.785, -0.1, -0.1, -1.5], [0.2, 0.785, 0.1, -0.07, 1.5]
+        nominal = [0.0, 0.0, 0.0, -0.085, 0.0]
+        super().__init__(low, high, [-1.0] * 4, [1.0] * 4, nominal, nthread=nthread, chunk=chunk)
 
-    @property
-    def model(self) -> Any:
-        """The compiled ``MjModel`` of ``assets/tosser.xml``, built on first use."""
-        if self._model is None:
-            self._model = mu.load_model(mu.ASSETS / "tosser.xml", task="the Tosser")
-        return self._model
+    def _load_model(self) -> Any:
+        return mu.load_model(mu.ASSETS / "tosser.xml", task="the Tosser")
 
     @staticmethod
     def controls(inputs: np.ndarray) -> np.ndarray:
@@ -82,11 +71,9 @@ class Tosser(Task):
         control[:, SECOND_PUSH[0] : SECOND_PUSH[1]] = inputs[:, None, 7:9]
         return control
 
-    def _simulate(self, inputs: Tensor):
+    def _start_and_control(self, inputs: Tensor) -> tuple[np.ndarray, np.ndarray]:
         x = mu.as_numpy64(inputs)
-        return mu.rollout_states(
-            self.model, x[:, :5], self.controls(x), nthread=self.nthread, chunk=self.chunk
-        )
+        return x[:, :5], self.controls(x)
 
     @staticmethod
     def features_from_states(states: np.ndarray) -> np.ndarray:
@@ -106,21 +93,6 @@ class Tosser(Task):
         closeness = np.exp(-3.0 * np.hypot(dy, z_end - BASKET_Z))
         flips = np.abs(np.diff(angle, axis=1)).sum(1) / (2 * math.pi)
         return np.stack([-y.min(1), z.max(1), flips, closeness], axis=1)
-
-    def _features(self, inputs: Tensor) -> Tensor:
-        out = np.empty((inputs.shape[0], 4))
-        for rows, states in self._simulate(inputs):
-            out[rows] = self.features_from_states(states)
-        return torch.as_tensor(out, device=inputs.device)
-
-    def _rollout(self, inputs: Tensor) -> Rollout:
-        """States ``N x 1000 x 10``: qpos ``[wr_js, wr_jr, ballz, bally, ballx]`` then qvel."""
-        n = inputs.shape[0]
-        out = np.empty((n, HORIZON, 10))
-        for rows, states in self._simulate(inputs):
-            out[rows] = states
-        lengths = torch.full((n,), HORIZON, dtype=torch.int64, device=inputs.device)
-        return Rollout(torch.as_tensor(out, device=inputs.device), lengths)
 
     def render(
         self, inputs: Tensor, max_frames: int = 60, *, height: int = 240, width: int = 320

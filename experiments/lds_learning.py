@@ -41,7 +41,7 @@ def one_run(args: tuple) -> dict:
         pool,
         method=method,
         objective=cfg["objective"],
-        batch_size=cfg["batch_size"],
+        batch_size=1 if method == "nonbatch" else cfg["batch_size"],
         num_samples=cfg["samples"],
         w_true=user.w_true,
         seed=seed,

@@ -146,3 +146,58 @@ def test_tensorboard_events_read_back(tmp_path):
     } <= tags
     assert [e.step for e in acc.Scalars("alignment/by_queries")] == [10, 20]
     assert "objective/batch" in acc.Tags()["histograms"]
+
+
+def test_nonbatch_run_records_synthesised_queries(tmp_path):
+    out = tmp_path / "nb.json"
+    args = [
+        "run",
+        "--method",
+        "nonbatch",
+        "--queries",
+        "3",
+        "--samples",
+        "100",
+        "--pool-size",
+        "300",
+        "--holdout",
+        "50",
+        "--quiet",
+        "--out",
+        str(out),
+        "--task-dim",
+        "3",
+    ]
+    assert main(args) == 0
+    batches = json.loads(out.read_text())["batches"]
+    assert [b["queries"] for b in batches] == [1, 2, 3]
+    assert batches[0]["select_seconds"] == 0.0 and batches[0]["indices"] != [-1]  # the first query is random
+    for b in batches[1:]:
+        assert b["indices"] == [-1] and len(b["inputs"][0]) == 2 and len(b["psi"][0]) == 3
+        assert b["synthesis"]["gradient"] == "autograd"
+        assert b["synthesis"]["value"] >= b["synthesis"]["pool_value"] - 1e-9
+        assert all(abs(v) <= 1 for side in b["inputs"][0] for v in side)
+
+
+def test_nonbatch_needs_batch_size_one(capsys):
+    assert main(["run", "--method", "nonbatch", "--batch-size", "10", "--quiet", "--pool-size", "100"]) == 2
+    assert "the nonbatch method asks one query at a time; got batch size 10" in capsys.readouterr().err
+
+
+def test_optimize_recovers_sign_of_w_on_lds(capsys):
+    assert main(["optimize", "--task", "lds", "--w=0.5,-0.2,0.1,-0.9"]) == 0
+    out = capsys.readouterr().out
+    assert "inputs: 1.0000,-1.0000,1.0000,-1.0000" in out and "reward 1.7000" in out
+
+
+def test_render_writes_a_side_by_side_clip(tmp_path, capsys):
+    from PIL import Image
+
+    pool_dir = tmp_path / "driver"
+    assert main(["pool", "--task", "driver", "--size", "4", "--out", str(pool_dir)]) == 0
+    clip = tmp_path / "q.gif"
+    assert main(["render", "--pool", str(pool_dir), "--query", "2", "--out", str(clip), "--frames", "5"]) == 0
+    im = Image.open(clip)
+    assert im.n_frames == 5 and im.size[0] > im.size[1]  # two panels side by side
+    assert main(["render", "--pool", str(pool_dir), "--query", "9", "--out", str(clip)]) == 2
+    assert "--query 9 is outside the pool (0 to 3)" in capsys.readouterr().err

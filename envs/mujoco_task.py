@@ -1,0 +1,70 @@
+"""The plumbing shared by MuJoCo tasks: batched rollouts through ``mujoco.rollout`` into
+features and recorded states."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import mujoco_util as mu
+from .base import Rollout, Task
+
+
+class MujocoTask(Task):
+    """A task simulated by MuJoCo. Subclasses set ``horizon`` and ``state_width`` (nq + nv),
+    and implement ``_load_model``, ``_start_and_control`` and ``features_from_states``.
+
+    Args:
+        nthread: threads for ``mujoco.rollout`` (results do not depend on it).
+        chunk: trajectories simulated per rollout call (bounds memory).
+    """
+
+    horizon: int = 0
+    state_width: int = 0
+
+    def __init__(self, *bounds, nthread: int = 1, chunk: int = 256):
+        super().__init__(*bounds)
+        for value, what in ((nthread, "nthread"), (chunk, "chunk")):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{self.name} {what} must be a positive integer, got {value!r}")
+        self.nthread, self.chunk = nthread, chunk
+        self._model: Any = None
+
+    @property
+    def model(self) -> Any:
+        """The compiled ``MjModel``, built on first use."""
+        if self._model is None:
+            self._model = self._load_model()
+        return self._model
+
+    def _load_model(self) -> Any:
+        raise NotImplementedError
+
+    def _start_and_control(self, inputs: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Initial qpos ``N x nq`` and per-step controls ``N x T x nu`` (float64)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def features_from_states(states: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _simulate(self, inputs: Tensor):
+        qpos, control = self._start_and_control(inputs)
+        return mu.rollout_states(self.model, qpos, control, nthread=self.nthread, chunk=self.chunk)
+
+    def _features(self, inputs: Tensor) -> Tensor:
+        out = np.empty((inputs.shape[0], self.feature_dim))
+        for rows, states in self._simulate(inputs):
+            out[rows] = self.features_from_states(states)
+        return torch.as_tensor(out, device=inputs.device)
+
+    def _rollout(self, inputs: Tensor) -> Rollout:
+        n = inputs.shape[0]
+        out = np.empty((n, self.horizon, self.state_width))
+        for rows, states in self._simulate(inputs):
+            out[rows] = states
+        lengths = torch.full((n,), self.horizon, dtype=torch.int64, device=inputs.device)
+        return Rollout(torch.as_tensor(out, device=inputs.device), lengths)
