@@ -135,3 +135,54 @@ def test_two_workers_give_the_same_pool(tmp_path):
     one = QueryPool.build(task, tmp_path / "w1", 120, seed=3, chunk_size=40, workers=1, progress=False)
     two = QueryPool.build(task, tmp_path / "w2", 120, seed=3, chunk_size=40, workers=2, progress=False)
     assert torch.equal(one.inputs, two.inputs) and torch.equal(one.features, two.features)
+
+
+@pytest.mark.slow
+def test_simulator_pool_is_the_same_for_one_and_two_workers_and_resumes(tmp_path):
+    pytest.importorskip("mujoco")
+    task = envs.make("swimmer")
+    one = QueryPool.build(task, tmp_path / "w1", 30, seed=1, chunk_size=10, workers=1, progress=False)
+    two = QueryPool.build(task, tmp_path / "w2", 30, seed=1, chunk_size=10, workers=2, progress=False)
+    assert torch.equal(one.features, two.features) and torch.equal(one.inputs, two.inputs)
+    (tmp_path / "w2" / "chunk_00001.safetensors").unlink()
+    resumed = QueryPool.build(task, tmp_path / "w2", 30, seed=1, chunk_size=10, workers=2, progress=False)
+    assert torch.equal(resumed.features, one.features)
+
+
+@pytest.mark.slow
+def test_a_killed_build_resumes_where_it_stopped(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    pytest.importorskip("mujoco")
+    out = tmp_path / "pool"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torchpref.cli",
+        "pool",
+        "--task",
+        "swimmer",
+        "--size",
+        "80",
+        "--seed",
+        "2",
+        "--chunk-size",
+        "10",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while not list(out.glob("chunk_*.safetensors")) and time.time() < deadline:
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    written = len(list(out.glob("chunk_*.safetensors")))
+    assert 1 <= written < 8, written
+    assert not json.loads((out / "manifest.json").read_text())["complete"]
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    resumed = QueryPool.load(out)
+    fresh = QueryPool.sample(envs.make("swimmer"), 80, seed=2, chunk_size=10)
+    assert torch.equal(resumed.features, fresh.features)
