@@ -186,3 +186,11 @@ def test_a_killed_build_resumes_where_it_stopped(tmp_path):
     resumed = QueryPool.load(out)
     fresh = QueryPool.sample(envs.make("swimmer"), 80, seed=2, chunk_size=10)
     assert torch.equal(resumed.features, fresh.features)
+
+
+def test_nan_features_are_refused():
+    inputs = torch.zeros(3, 2, 2)
+    features = torch.rand(3, 2, 2)
+    features[1, 0, 1] = float("nan")
+    with pytest.raises(ValueError, match="pool features holds 1 NaN or infinite values"):
+        QueryPool(inputs, features, {"task": "lds"})

@@ -34,6 +34,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .checks import check_finite
+
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
 DEFAULT_CHUNK = 10_000
@@ -141,6 +143,8 @@ class QueryPool:
                 f"pool features must be K x 2 x d matching inputs {tuple(inputs.shape)}, "
                 f"got {tuple(features.shape)}"
             )
+        check_finite(inputs, "pool inputs")
+        check_finite(features, "pool features")
         self.inputs, self.features, self.manifest = inputs, features, manifest
         self.psi = features[:, 0] - features[:, 1]
 
