@@ -30,16 +30,18 @@ class Objective(nn.Module):
     Args:
         samples: ``M x d`` posterior weight samples (unit length).
         beta: the model's rationality.
-        chunk: rows of psi scored at once (memory is ``chunk x M``).
+        chunk: rows of psi scored at once (memory is ``chunk x 2M``); default 128 per torch
+            thread (up to 512), which keeps each chunk in cache.
     """
 
-    def __init__(self, samples: Tensor, beta: float = 1.0, chunk: int = 256):
+    def __init__(self, samples: Tensor, beta: float = 1.0, chunk: int | None = None):
         super().__init__()
         check_matrix(samples, "samples")
         check_positive(beta, "beta")
-        check_positive(chunk, "chunk")
+        if chunk is not None:
+            check_positive(chunk, "chunk")
         self.register_buffer("samples", samples)
-        self.beta, self.chunk = float(beta), int(chunk)
+        self.beta, self.chunk = float(beta), chunk
 
     def with_samples(self, samples: Tensor) -> Objective:
         """The same objective over other samples (``M' x d``)."""
@@ -63,9 +65,14 @@ class Objective(nn.Module):
         """
         check_matrix(psi, "psi", cols=self.dim)
         psi = psi.to(self.samples)
-        Wt = (self.beta * self.samples).T.contiguous()  # beta folded in once: y = beta * psi . w
+        Wt = self._weights()
         with torch.no_grad() if not psi.requires_grad else torch.enable_grad():
-            return torch.cat([self._score(part, Wt) for part in psi.split(self.chunk)])
+            chunk = self.chunk or 128 * min(torch.get_num_threads(), 4)
+            return torch.cat([self._score(part, Wt) for part in psi.split(chunk)])
+
+    def _weights(self) -> Tensor:
+        """The ``d x M`` matrix the chunks are multiplied by: beta folded in once, y = beta psi . w."""
+        return (self.beta * self.samples).T.contiguous()
 
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
         raise NotImplementedError
@@ -89,7 +96,9 @@ class VolumeRemoval(Objective):
         chunk: rows of psi scored at once.
     """
 
-    def __init__(self, samples: Tensor, likelihood: str = "paper", beta: float = 1.0, chunk: int = 256):
+    def __init__(
+        self, samples: Tensor, likelihood: str = "paper", beta: float = 1.0, chunk: int | None = None
+    ):
         super().__init__(samples, beta=beta, chunk=chunk)
         if likelihood not in ("paper", "softmax"):
             raise ValueError(f"unknown likelihood '{likelihood}'; known: paper, softmax")
@@ -98,22 +107,22 @@ class VolumeRemoval(Objective):
     def _options(self) -> dict:
         return {"likelihood": self.likelihood}
 
+    def _weights(self) -> Tensor:
+        Wt = super()._weights()
+        # paper form: one product with [W, -W] gives y and -y for both answers at once
+        return Wt if self.likelihood == "softmax" else torch.cat([Wt, -Wt], 1)
+
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
-        M = Wt.shape[1]
-        y = psi @ Wt  # chunk x M
         if self.likelihood == "softmax":
-            p = torch.sigmoid(y).mean(-1)
+            p = torch.sigmoid(psi @ Wt).mean(-1)
             return torch.minimum(p, 1 - p)
-        if y.requires_grad:  # differentiable path for the non-batch optimiser
-            e = torch.exp(-y.abs())
-            pos = ((1 - e) * (y > 0)).sum(-1)
-            return torch.minimum(pos, (1 - e).sum(-1) - pos) / M
-        # One exp(-|y|) per element serves both terms: a term is 1 - e where y has its sign.
-        sign = torch.sign(y)
-        e = y.abs_().neg_().exp_()
-        total = M - e.sum(-1)  # sum over m of (1 - e)
-        diff = sign.sum(-1) - torch.linalg.vecdot(sign, e)  # (sum over y>0) - (sum over y<0) of (1 - e)
-        return torch.minimum(total + diff, total - diff) / (2 * M)
+        # exp(min(y, 0)) | exp(min(-y, 0)) are P(A | w) | P(B | w) under min(1, exp(.)); two
+        # in-place passes (clamp, exp). The volume removed is 1 - the larger mean.
+        M = Wt.shape[1] // 2
+        y = psi @ Wt
+        y = torch.exp(y.clamp(max=0)) if y.requires_grad else y.clamp_(max=0).exp_()
+        kept = y.view(-1, 2, M).sum(-1)
+        return 1 - kept.max(-1).values / M
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", likelihood={self.likelihood}"
@@ -130,7 +139,9 @@ class InformationGain(Objective):
         chunk: rows of psi scored at once.
     """
 
-    def __init__(self, samples: Tensor, beta: float = 1.0, chunk: int = 256, likelihood: str = "softmax"):
+    def __init__(
+        self, samples: Tensor, beta: float = 1.0, chunk: int | None = None, likelihood: str = "softmax"
+    ):
         super().__init__(samples, beta=beta, chunk=chunk)
 
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
