@@ -30,8 +30,8 @@ class Objective(nn.Module):
     Args:
         samples: ``M x d`` posterior weight samples (unit length).
         beta: the model's rationality.
-        chunk: rows of psi scored at once (memory is ``chunk x 2M``); default 128 per torch
-            thread (up to 512), which keeps each chunk in cache.
+        chunk: rows of psi scored at once (memory is ``chunk x 2M``); default about 128 000 / M
+            per torch thread (up to 4), which keeps each chunk in cache.
     """
 
     def __init__(self, samples: Tensor, beta: float = 1.0, chunk: int | None = None):
@@ -67,7 +67,8 @@ class Objective(nn.Module):
         psi = psi.to(self.samples)
         Wt = self._weights()
         with torch.no_grad() if not psi.requires_grad else torch.enable_grad():
-            chunk = self.chunk or 128 * min(torch.get_num_threads(), 4)
+            # ~128k products per chunk and thread keeps a chunk in cache
+            chunk = self.chunk or max(32, 128_000 * min(torch.get_num_threads(), 4) // self.samples.shape[0])
             return torch.cat([self._score(part, Wt) for part in psi.split(chunk)])
 
     def _weights(self) -> Tensor:
@@ -168,7 +169,7 @@ def two_stage_scores(
     objective: Objective,
     psi: Tensor,
     keep: int,
-    subset: int = 100,
+    subset: int = 150,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Approximate scoring: score all N with a random subset of the samples, keep the best
