@@ -78,7 +78,7 @@ def main() -> None:
         t_exact += time.perf_counter() - start
         start = time.perf_counter()
         approx, _ = two_stage_scores(
-            obj, pool.psi, keep=max(50 * B, K // 20), subset=150, generator=torch.Generator().manual_seed(b)
+            obj, pool.psi, keep=max(50 * B, K // 10), subset=150, generator=torch.Generator().manual_seed(b)
         )
         t_two += time.perf_counter() - start
         top_exact = set(torch.topk(exact, B).indices.tolist())

@@ -295,7 +295,7 @@ class ActiveLearner:
         objective = make_objective(self.objective_name, samples, likelihood=self.likelihood, beta=self.beta)
         if self.scoring == "two_stage":
             prefilter = self.prefilter or 20 * self.batch_size
-            keep = max(50 * prefilter, len(self.pool) // 20)  # measured: 99%+ of top-B sets exact
+            keep = max(50 * prefilter, len(self.pool) // 10)  # measured: 99%+ of top-B sets exact
             values, _ = two_stage_scores(objective, self.pool.psi, keep=keep, generator=self._scoring_gen)
         else:
             values = objective(self.pool.psi)
