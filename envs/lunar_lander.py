@@ -199,19 +199,6 @@ class LunarLander(Task):
         Returns:
             ``F x 400 x 600 x 3`` uint8 frames.
         """
-        from .render import frame_indices
+        from .render import replay_frames
 
-        inputs = torch.as_tensor(inputs).detach().cpu()
-        if inputs.dim() != 1:
-            raise ValueError(
-                f"{self.name} render takes one input of shape ({self.input_dim},), got {tuple(inputs.shape)}"
-            )
-        length = int(self.rollout(inputs[None].to(torch.float64)).lengths[0])
-        keep = set(frame_indices(length + 1, max_frames))
-        env = _make_env("rgb_array")
-        try:
-            frames: list[np.ndarray] = []
-            run_episode(env, inputs.double().numpy(), frames=frames, keep=keep)
-        finally:
-            env.close()
-        return np.stack(frames).astype(np.uint8)
+        return replay_frames(self, inputs, lambda: _make_env("rgb_array"), run_episode, max_frames)

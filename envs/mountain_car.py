@@ -155,22 +155,11 @@ class MountainCar(Task):
         Returns:
             ``F x 400 x 600 x 3`` uint8 frames.
         """
-        from .render import frame_indices
+        from .render import replay_frames
 
-        inputs = torch.as_tensor(inputs).detach().cpu()
-        if inputs.dim() != 1:
-            raise ValueError(
-                f"{self.name} render takes one input of shape ({self.input_dim},), got {tuple(inputs.shape)}"
-            )
-        length = int(self.rollout(inputs[None].to(torch.float64)).lengths[0])
-        keep = set(frame_indices(length + 1, max_frames))
-        env = _gymnasium().make(GYM_ID, render_mode="rgb_array")
-        try:
-            frames: list[np.ndarray] = []
-            run_episode(env, inputs.double().numpy(), frames=frames, keep=keep)
-        finally:
-            env.close()
-        return np.stack(frames).astype(np.uint8)
+        return replay_frames(
+            self, inputs, lambda: _gymnasium().make(GYM_ID, render_mode="rgb_array"), run_episode, max_frames
+        )
 
 
 def run_episode(env, row: np.ndarray, frames: list | None = None, keep: set[int] | None = None) -> np.ndarray:

@@ -266,3 +266,35 @@ def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = 
         rgba = np.asarray(canvas.buffer_rgba())
         frames.append(rgba[..., :3].copy())
     return np.stack(frames)
+
+
+def replay_frames(task, inputs, make_env, run_episode, max_frames: int = 60) -> np.ndarray:
+    """Frames of one Gymnasium trajectory, replayed in ``rgb_array`` mode.
+
+    Args:
+        task: the task (for its name, width and rollout length).
+        inputs: ``z`` one input.
+        make_env: ``() -> env`` creating the environment with ``render_mode="rgb_array"``.
+        run_episode: ``(env, row, frames=, keep=)`` stepping ``env`` through one input and
+            appending ``env.render()`` for the state indices in ``keep``.
+        max_frames: most frames (initial state and recorded states, evenly subsampled).
+
+    Returns:
+        ``F x H x W x 3`` uint8 frames.
+    """
+    import torch
+
+    inputs = torch.as_tensor(inputs).detach().cpu()
+    if inputs.dim() != 1:
+        raise ValueError(
+            f"{task.name} render takes one input of shape ({task.input_dim},), got {tuple(inputs.shape)}"
+        )
+    length = int(task.rollout(inputs[None].to(torch.float64)).lengths[0])
+    keep = set(frame_indices(length + 1, max_frames))
+    env = make_env()
+    try:
+        frames: list[np.ndarray] = []
+        run_episode(env, inputs.double().numpy(), frames=frames, keep=keep)
+    finally:
+        env.close()
+    return np.stack(frames).astype(np.uint8)
