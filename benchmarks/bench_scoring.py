@@ -8,7 +8,6 @@ two-stage mode's agreement with exact scoring, and one full batch iteration.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -119,7 +118,6 @@ def main() -> None:
             "of_which_sample_median_s": t_sample["median_s"],
         }
     )
-    _ = math
 
 
 if __name__ == "__main__":

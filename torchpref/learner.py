@@ -189,7 +189,6 @@ class ActiveLearner:
         self._psi: list[Tensor] = []
         self._answers: list[int] = []
         self._asked_indices = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
-        self._answered_indices = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
         # pending queries: id -> (pool index, psi, inputs)
         self._pending: dict[int, tuple[int, Tensor, Tensor]] = {}
         self._next_id = 0
@@ -355,11 +354,9 @@ class ActiveLearner:
         if unknown:
             raise ValueError(f"query ids {unknown[:5]} are not awaiting answers")
         for qid, a in zip(ids.tolist(), answers.tolist()):
-            i, p, _ = self._pending.pop(qid)
+            _, p, _ = self._pending.pop(qid)
             self._psi.append(p.to(self.device, torch.float32))
             self._answers.append(int(a))
-            if i >= 0:
-                self._answered_indices[i] = True
 
     # ---- reporting -------------------------------------------------------------------------
     def record(self, answers: Sequence[int] = ()) -> BatchRecord:
