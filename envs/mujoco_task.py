@@ -11,6 +11,7 @@ from torch import Tensor
 
 from . import mujoco_util as mu
 from .base import Rollout, Task
+from .render import frame_indices
 
 
 class MujocoTask(Task):
@@ -50,6 +51,32 @@ class MujocoTask(Task):
     @staticmethod
     def features_from_states(states: np.ndarray) -> np.ndarray:
         raise NotImplementedError
+
+    def _camera(self, path: np.ndarray) -> dict:
+        """Camera settings (``lookat``, ``distance``, ``azimuth``, ``elevation``) for a
+        trajectory's qpos ``path [T + 1, nq]``."""
+        raise NotImplementedError
+
+    def render(
+        self, inputs: Tensor, max_frames: int = 60, *, height: int = 240, width: int = 320
+    ) -> np.ndarray:
+        """Frames of one trajectory, offscreen (``MUJOCO_GL=egl`` or ``osmesa``).
+
+        Args:
+            inputs: ``z`` one input.
+            max_frames: at most this many frames, evenly spaced over the initial state and the
+                recorded states (first and last included).
+            height, width: frame size in pixels.
+
+        Returns:
+            ``F x height x width x 3`` uint8 frames, ``F <= max_frames``.
+        """
+        inputs = self.check_inputs(torch.as_tensor(inputs).reshape(1, -1))
+        qpos0, _ = self._start_and_control(inputs)
+        states = self._rollout(inputs).states[0].numpy()
+        path = np.concatenate([qpos0, states[:, : qpos0.shape[1]]])
+        picked = path[frame_indices(path.shape[0], max_frames)]
+        return mu.render_qpos(self.model, picked, self._camera(path), height=height, width=width)
 
     def _simulate(self, inputs: Tensor):
         qpos, control = self._start_and_control(inputs)

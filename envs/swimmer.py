@@ -13,12 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from torch import Tensor
 
 from . import mujoco_util as mu
 from .mujoco_task import MujocoTask
-from .render import frame_indices
 
 HORIZON = 420
 INTERVALS = 12
@@ -96,25 +94,7 @@ class Swimmer(MujocoTask):
         steps = np.linalg.norm(np.diff(xy, axis=1), axis=2)
         return np.concatenate([xy[:, -1], steps.sum(1, keepdims=True)], axis=1)
 
-    def render(
-        self, inputs: Tensor, max_frames: int = 60, *, height: int = 240, width: int = 320
-    ) -> np.ndarray:
-        """Frames of one trajectory seen from above, the camera fixed on the path's centre.
-
-        Args:
-            inputs: ``z`` one input.
-            max_frames: at most this many frames, evenly spaced over the initial state and the
-                420 recorded states (first and last included).
-            height, width: frame size in pixels.
-
-        Returns:
-            ``F x height x width x 3`` uint8 frames, ``F <= max_frames``.
-        """
-        inputs = self.check_inputs(torch.as_tensor(inputs).reshape(1, -1))
-        qpos0, _ = self._start_and_control(inputs)
-        states = self._rollout(inputs).states[0].numpy()
-        path = np.concatenate([qpos0, states[:, :5]])
-        picked = path[frame_indices(path.shape[0], max_frames)]
+    def _camera(self, path: np.ndarray) -> dict:
+        """Seen from above, fixed on the path's centre."""
         centre = path[:, :2].mean(0)
-        camera = {"lookat": [centre[0], centre[1], 0.0], "distance": 5.5, "azimuth": 90.0, "elevation": -60.0}
-        return mu.render_qpos(self.model, picked, camera, height=height, width=width)
+        return {"lookat": [centre[0], centre[1], 0.0], "distance": 5.5, "azimuth": 90.0, "elevation": -60.0}

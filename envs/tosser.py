@@ -12,12 +12,10 @@ import math
 from typing import Any
 
 import numpy as np
-import torch
 from torch import Tensor
 
 from . import mujoco_util as mu
 from .mujoco_task import MujocoTask
-from .render import frame_indices
 
 HORIZON = 1000
 FIRST_PUSH = (150, 175)  # 0-based steps [start, stop) holding the first action
@@ -94,24 +92,6 @@ class Tosser(MujocoTask):
         flips = np.abs(np.diff(angle, axis=1)).sum(1) / (2 * math.pi)
         return np.stack([-y.min(1), z.max(1), flips, closeness], axis=1)
 
-    def render(
-        self, inputs: Tensor, max_frames: int = 60, *, height: int = 240, width: int = 320
-    ) -> np.ndarray:
-        """Frames of one toss seen from the side (the hand on the right, the baskets left).
-
-        Args:
-            inputs: ``z`` one input.
-            max_frames: at most this many frames, evenly spaced over the initial state and the
-                1000 recorded states (first and last included).
-            height, width: frame size in pixels.
-
-        Returns:
-            ``F x height x width x 3`` uint8 frames, ``F <= max_frames``.
-        """
-        inputs = self.check_inputs(torch.as_tensor(inputs).reshape(1, -1))
-        qpos0 = mu.as_numpy64(inputs)[:, :5]
-        states = self._rollout(inputs).states[0].numpy()
-        path = np.concatenate([qpos0, states[:, :5]])
-        picked = path[frame_indices(path.shape[0], max_frames)]
-        camera = {"lookat": [0.0, -0.75, 0.5], "distance": 2.6, "azimuth": 180.0, "elevation": -10.0}
-        return mu.render_qpos(self.model, picked, camera, height=height, width=width)
+    def _camera(self, path: np.ndarray) -> dict:
+        """Seen from the side: the hand on the right, the baskets on the left."""
+        return {"lookat": [0.0, -0.75, 0.5], "distance": 2.6, "azimuth": 180.0, "elevation": -10.0}
