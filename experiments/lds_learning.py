@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from stats import alignment_at
 
 METHODS = ["random", "greedy", "medoids", "boundary_medoids", "successive_elimination", "dpp", "nonbatch"]
 DEFAULT_METHODS = METHODS[:-1]
@@ -66,9 +67,6 @@ def summarise(runs: list[dict], checkpoints: list[int]) -> dict:
         rows = [r for r in runs if r["method"] == method]
         entry = {}
         for n in checkpoints:
-            vals = [r["alignment"][r["queries"].index(n)] for r in rows if n in r["queries"]]
-            mean = sum(vals) / len(vals)
-            sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / max(len(vals) - 1, 1))
             # seconds spent choosing queries and sampling up to N (the user's waiting time)
             spent = [
                 sum(r["sample_seconds"][: k + 1]) + sum(r["select_seconds"][: k + 1])
@@ -76,13 +74,7 @@ def summarise(runs: list[dict], checkpoints: list[int]) -> dict:
                 for k in [r["queries"].index(n)]
                 if n in r["queries"]
             ]
-            entry[str(n)] = {
-                "mean": mean,
-                "sd": sd,
-                "se": sd / math.sqrt(len(vals)),
-                "runs": len(vals),
-                "seconds": sum(spent) / len(spent),
-            }
+            entry[str(n)] = {**alignment_at(rows, n), "seconds": sum(spent) / len(spent)}
         entry["seconds_per_run"] = sum(r["seconds"] for r in rows) / len(rows)
         table[method] = entry
     return table

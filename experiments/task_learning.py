@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from stats import alignment_at
 
 TASKS = ["driver", "mountain_car", "lunar_lander", "swimmer", "tosser", "arm"]
 TORCH_TASKS = {"driver", "mountain_car", "arm"}
@@ -105,11 +106,8 @@ def main() -> None:
             rows = [r for r in runs if r["task"] == t and r["method"] == m]
             entry = {}
             for n in (100, 200):
-                vals = [r["alignment"][r["queries"].index(n)] for r in rows if n in r["queries"]]
-                if vals:
-                    mean = sum(vals) / len(vals)
-                    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / max(len(vals) - 1, 1))
-                    entry[str(n)] = {"mean": mean, "sd": sd, "runs": len(vals)}
+                if (stats := alignment_at(rows, n)) is not None:
+                    entry[str(n)] = stats
             entry["seconds_per_run"] = sum(r["seconds"] for r in rows) / len(rows)
             summary[f"{t}/{m}"] = entry
             cells = "  ".join(
