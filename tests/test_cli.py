@@ -19,7 +19,10 @@ def test_run_end_to_end_writes_json(tmp_path, capsys):
     assert main(["run", *SMALL, "--out", str(out), "--w-true=-0.3,0.5,0.2,0.1"]) == 0
     result = json.loads(out.read_text())
     assert set(result) >= {"config", "w_true", "pool_seconds", "batches"}
-    assert result["config"]["threads"] == 1 and "torch" in result["config"]["versions"]
+    from torchpref.parallel import available_cpus
+
+    assert result["config"]["threads"] == available_cpus() and result["config"]["intra_op_threads"] == 1
+    assert "torch" in result["config"]["versions"]
     assert result["config"]["method"] == "successive_elimination" and "git" in result["config"]
     batches = result["batches"]
     assert [b["queries"] for b in batches] == [10, 20]
@@ -201,3 +204,37 @@ def test_render_writes_a_side_by_side_clip(tmp_path, capsys):
     assert im.n_frames == 5 and im.size[0] > im.size[1]  # two panels side by side
     assert main(["render", "--pool", str(pool_dir), "--query", "9", "--out", str(clip)]) == 2
     assert "--query 9 is outside the pool (0 to 3)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args,used",
+    [
+        ([], "paper"),
+        (["--objective", "information_gain"], "softmax"),
+        (["--likelihood", "softmax"], "softmax"),
+    ],
+)
+def test_the_json_records_the_likelihood_used(args, used, tmp_path):
+    # --likelihood defaults to the objective's noise model; the record names it, never None.
+    out = tmp_path / "run.json"
+    assert main(["run", *SMALL, "--out", str(out), *args]) == 0
+    assert json.loads(out.read_text())["config"]["likelihood"] == used
+
+
+def test_information_gain_with_the_paper_likelihood_is_refused(capsys):
+    assert main(["run", *SMALL, "--objective", "information_gain", "--likelihood", "paper"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        "--objective information_gain needs the softmax likelihood" in err and "--likelihood softmax" in err
+    )
+    assert err.count("\n") == 1
+
+
+def test_python_m_and_the_package_layout():
+    import torchpref.cli as cli
+
+    assert {m.NAME for m in cli.SUBCOMMANDS} == {"run", "pool", "render", "optimize"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchpref.cli", "--help"], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0 and "{run,pool,render,optimize}" in proc.stdout

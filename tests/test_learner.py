@@ -166,3 +166,55 @@ def test_bad_configuration_is_named(pool):
     lrn = learner(pool)
     with pytest.raises(ValueError, match="--queries 12 is not a multiple of --batch-size 5"):
         lrn.run(SimulatedUser(torch.ones(3)), 12)
+
+
+def test_the_likelihood_follows_the_objective_unless_given(pool):
+    # One noise model per run: the sampler and the objective share it.
+    assert learner(pool).likelihood == "paper"
+    assert learner(pool, objective="information_gain").likelihood == "softmax"
+    assert learner(pool, objective="volume_removal", likelihood="softmax").likelihood == "softmax"
+    assert learner(pool, objective="information_gain").sampler.noise.name == "softmax"
+    assert learner(pool).sampler.noise.name == "paper"
+    with pytest.raises(ValueError, match='objective "information_gain" needs likelihood="softmax"'):
+        learner(pool, objective="information_gain", likelihood="paper")
+
+
+def test_tell_refuses_ids_and_answers_of_the_wrong_type(pool):
+    lrn = learner(pool, seed=5)
+    batch = lrn.ask()
+    with pytest.raises(TypeError, match="ids must be integer query ids"):
+        lrn.tell([1.7], [1])
+    with pytest.raises(TypeError, match="ids must be integer query ids"):
+        lrn.tell(batch.ids[:2].float(), [1, -1])
+    with pytest.raises(TypeError, match="answers must be .* got booleans"):
+        lrn.tell(batch.ids[:1], True)
+    with pytest.raises(TypeError, match="answers must be .* got booleans"):
+        lrn.tell(batch.ids[:2], torch.tensor([True, False]))
+    assert lrn.num_pending == 5  # nothing was recorded
+    lrn.tell(batch.ids, [1, -1, 1, 1, -1])
+    assert lrn.num_answered == 5
+
+
+def test_ask_and_the_constructor_refuse_non_integers(pool):
+    lrn = learner(pool)
+    with pytest.raises(TypeError, match="b must be an integer, got str '3'"):
+        lrn.ask("3")
+    with pytest.raises(TypeError, match="b must be an integer"):
+        lrn.ask(2.5)
+    with pytest.raises(ValueError, match="b must be positive"):
+        lrn.ask(0)
+    with pytest.raises(TypeError, match="num_samples must be an integer, got float 2.5"):
+        learner(pool, num_samples=2.5)
+
+
+def test_holdout_and_w_true_must_be_finite(pool):
+    holdout = torch.zeros(10, 3)
+    holdout[3, 1] = math.nan
+    with pytest.raises(ValueError, match="holdout holds 1 NaN or infinite values"):
+        learner(pool, w_true=torch.ones(3), holdout=holdout)
+    with pytest.raises(ValueError, match="holdout holds 1 NaN or infinite values"):
+        learner(pool, w_true=torch.ones(3), holdout=holdout.nan_to_num(nan=math.inf))
+    with pytest.raises(ValueError, match="holdout must have 3 columns"):
+        learner(pool, w_true=torch.ones(3), holdout=torch.zeros(10, 2))
+    with pytest.raises(ValueError, match="w_true holds 1 values beyond float32's range"):
+        learner(pool, w_true=torch.tensor([1e39, 0.0, 1.0], dtype=torch.float64))

@@ -143,3 +143,45 @@ def test_objective_follows_its_samples_device():
     objective = VolumeRemoval(W).to("cpu")
     assert objective.samples.device.type == "cpu"
     assert objective(torch.zeros(2, 3, dtype=torch.float64)).dtype == torch.float32
+
+
+CASES = [("volume_removal", "paper"), ("volume_removal", "softmax"), ("information_gain", "softmax")]
+
+
+@pytest.mark.parametrize("name,likelihood", CASES)
+def test_fast_path_equals_the_differentiable_path(name, likelihood):
+    # psi up to |y| ~ 100 reaches exp overflow (inf) and underflow (0): both stay exact
+    W = unit_rows(300, 4, seed=13)
+    g = torch.Generator().manual_seed(14)
+    psi = torch.cat([torch.rand(400, 4, generator=g) * 2 - 1, torch.randn(200, 4, generator=g) * 40])
+    objective = make_objective(name, W, likelihood=likelihood, beta=1.5)
+    fast = objective(psi)
+    reference = objective(psi.clone().requires_grad_(True)).detach()
+    assert torch.isfinite(fast).all()
+    torch.testing.assert_close(fast, reference, rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("name,likelihood", CASES)
+def test_scores_are_bit_identical_for_any_worker_count(name, likelihood):
+    W = unit_rows(500, 4, seed=15)
+    psi = torch.rand(3000, 4, generator=torch.Generator().manual_seed(16)) * 2 - 1
+    one = make_objective(name, W, likelihood=likelihood, workers=1)(psi)
+    two = make_objective(name, W, likelihood=likelihood, workers=2)(psi)
+    assert torch.equal(one, two)
+    # with_samples keeps the worker count
+    assert make_objective(name, W, likelihood=likelihood, workers=2).with_samples(W[:10]).workers == 2
+
+
+def test_information_gain_refuses_the_paper_likelihood():
+    with pytest.raises(ValueError, match='defined for the softmax noise model.*likelihood="softmax"'):
+        InformationGain(unit_rows(10, 3), likelihood="paper")
+    with pytest.raises(ValueError, match="softmax noise model"):
+        make_objective("information_gain", unit_rows(10, 3), likelihood="paper")
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import torchpref.objectives
+
+    assert doctest.testmod(torchpref.objectives).failed == 0

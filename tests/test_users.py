@@ -42,3 +42,13 @@ def test_bad_users_are_named():
         SimulatedUser(torch.ones(3)).answer(torch.zeros(2, 4))
     with pytest.raises(ValueError, match="user beta must be positive"):
         SimulatedUser(torch.ones(3), beta=-1)
+
+
+def test_w_true_that_float32_cannot_hold_is_refused():
+    # 1e39 is a float64 that becomes inf in float32; normalising it would give NaN answers.
+    with pytest.raises(ValueError, match=r"w_true holds 1 values beyond float32's range \(about 3.4e38\)"):
+        SimulatedUser(torch.tensor([1e39, 1.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match="w_true holds 1 NaN or infinite values"):
+        SimulatedUser([float("inf"), 1.0])
+    with pytest.raises(ValueError, match="w_true holds 1 NaN or infinite values"):
+        SimulatedUser(torch.tensor([float("nan"), 1.0]))

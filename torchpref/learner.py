@@ -13,8 +13,18 @@ import torch
 from torch import Tensor
 
 from . import selectors
-from .checks import as_unit, check_answers, check_batch, check_positive
+from .checks import (
+    as_float32,
+    as_unit,
+    check_answers,
+    check_batch,
+    check_ids,
+    check_integer,
+    check_matrix,
+    check_positive,
+)
 from .objectives import OBJECTIVES, make_objective, two_stage_scores
+from .parallel import check_workers, single_threaded
 from .pool import QueryPool
 
 
@@ -86,6 +96,12 @@ def derive_seed(seed: int, stream: str) -> int:
     return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
+def default_likelihood(objective: str) -> str:
+    """The noise model an objective implies: ``"softmax"`` for information gain (a proper
+    distribution over the answers), the paper's ``"paper"`` otherwise."""
+    return "softmax" if objective == "information_gain" else "paper"
+
+
 def _generator(seed: int, stream: str) -> torch.Generator:
     return torch.Generator().manual_seed(derive_seed(seed, stream))
 
@@ -97,24 +113,31 @@ class ActiveLearner:
         pool: the candidate queries.
         method: a selector name (``torchpref.selectors``) or ``"nonbatch"``.
         objective: ``"volume_removal"`` or ``"information_gain"``.
-        likelihood: the model's noise model for the sampler and volume removal
-            (``"paper"`` or ``"softmax"``).
+        likelihood: the model's noise model for the sampler and the objective (``"paper"`` or
+            ``"softmax"``); None (the default) follows the objective: ``"paper"`` for volume
+            removal, ``"softmax"`` for information gain (which refuses ``"paper"``: that
+            likelihood does not sum to 1 over the answers). One noise model serves the whole run.
         beta: the model's rationality.
         batch_size: b, queries per batch.
         prefilter: B, candidates the diversity selectors look at (default 20 b).
-        num_samples: M, posterior samples per batch.
+        num_samples: M, posterior samples per batch (an integer).
         sampler: ``"adaptive_metropolis"``, ``"adaptive_metropolis_chain"`` or ``"nuts"``.
         sampler_options: extra options for the sampler.
         scoring: ``"exact"`` (default) or ``"two_stage"`` (score with a sample subset, rescore
             a shortlist exactly).
         allow_repeats: ask queries again that were answered before (the paper's code does).
         w_true: ``d`` true weights, to report alignment.
-        holdout: ``H x d`` psi of held-out pairs, to report holdout accuracy (needs ``w_true``).
+        holdout: ``H x d`` finite psi of held-out pairs, to report holdout accuracy (needs
+            ``w_true``).
         callbacks: objects with ``on_batch(record)``.
         seed: seeds every random stream of the run.
         device: where the math runs.
         task: the task (needed by ``"nonbatch"``).
         selector_options: extra options for the selector (e.g. dpp's ``gamma``).
+        workers: threads that score the pool (``None``: ``torch.get_num_threads()``). Each
+            scores row chunks with one torch intra-op thread, taking them from a shared
+            counter, and the learner's other work runs with one intra-op thread, so a batch
+            stays fast when other processes share the CPU; results do not depend on it.
     """
 
     def __init__(
@@ -122,7 +145,7 @@ class ActiveLearner:
         pool: QueryPool,
         method: str = "successive_elimination",
         objective: str = "volume_removal",
-        likelihood: str = "paper",
+        likelihood: str | None = None,
         beta: float = 1.0,
         batch_size: int = 10,
         prefilter: int | None = None,
@@ -138,6 +161,7 @@ class ActiveLearner:
         device: str | torch.device = "cpu",
         task=None,
         selector_options: dict | None = None,
+        workers: int | None = None,
     ):
         from .likelihood import NOISE_MODELS
         from .posterior import make_sampler
@@ -147,11 +171,17 @@ class ActiveLearner:
         if method != "nonbatch":
             selectors.SELECTORS.get(method)
         OBJECTIVES.get(objective)
+        likelihood = default_likelihood(objective) if likelihood is None else likelihood
         NOISE_MODELS.get(likelihood)
+        if objective == "information_gain" and likelihood == "paper":
+            raise ValueError(
+                'objective "information_gain" needs likelihood="softmax" (the paper\'s likelihood '
+                'does not sum to 1 over the answers); pass likelihood="softmax" or leave it out'
+            )
         if scoring not in ("exact", "two_stage"):
             raise ValueError(f"unknown scoring '{scoring}'; known: exact, two_stage")
         check_batch(len(self.pool), batch_size)
-        check_positive(num_samples, "num_samples")
+        check_integer(num_samples, "num_samples")
         if prefilter is not None:
             check_positive(prefilter, "prefilter")
         if method == "nonbatch":
@@ -163,6 +193,7 @@ class ActiveLearner:
         self.batch_size, self.prefilter, self.num_samples = batch_size, prefilter, int(num_samples)
         self.scoring, self.allow_repeats, self.task = scoring, allow_repeats, task
         self.selector_options = dict(selector_options or {})
+        self.workers = check_workers(workers) if workers is not None else None
         self.callbacks = list(callbacks)
         self.seed = int(seed)
         self.sampler = make_sampler(
@@ -173,14 +204,15 @@ class ActiveLearner:
             device=self.device,
             **(sampler_options or {}),
         )
-        self.w_true = (
-            None if w_true is None else as_unit(torch.as_tensor(w_true, dtype=torch.float32), "w_true")
-        )
+        self.w_true = None if w_true is None else as_unit(as_float32(w_true, "w_true"), "w_true")
         if self.w_true is not None and self.w_true.numel() != self.pool.dim:
             raise ValueError(
                 f"w_true has {self.w_true.numel()} entries but the pool's features have {self.pool.dim}"
             )
-        self.holdout = None if holdout is None else holdout.to(self.device, torch.float32)
+        self.holdout = None
+        if holdout is not None:
+            holdout = check_matrix(as_float32(holdout, "holdout"), "holdout", cols=self.pool.dim)
+            self.holdout = holdout.to(self.device)
         self._sampler_gen = _generator(seed, "sampler")
         self._selector_gen = _generator(seed, "selector")
         self._scoring_gen = _generator(seed, "scoring")
@@ -231,12 +263,17 @@ class ActiveLearner:
         return self.posterior().samples.mean(0)
 
     # ---- asking ----------------------------------------------------------------------------
+    @single_threaded
     def ask(self, b: int | None = None) -> Batch:
         """The next ``b`` queries (default the batch size); never one still awaiting its answer.
 
         The first batch of a run is random, as in the paper; later ones come from the method.
+
+        Raises:
+            TypeError: ``b`` is not an integer (e.g. ``"3"`` or ``2.5``).
+            ValueError: ``b`` is not positive, or more than the queries left in the pool.
         """
-        b = self.batch_size if b is None else b
+        b = self.batch_size if b is None else check_integer(b, "b")
         start = time.perf_counter()
         if self.method == "nonbatch" and self.num_answered + self.num_pending > 0:
             batch = self._ask_synthesised(b)
@@ -287,11 +324,14 @@ class ActiveLearner:
             chosen = values[idx]
         return self._hand_out(idx, self.pool.psi[idx], self.pool.inputs[idx], chosen)
 
+    @single_threaded
     def score(self, excluded: Tensor | None = None) -> Tensor:
         """Objective values of every pool query under the current posterior: ``K``
         (``-inf`` for excluded queries, and outside the shortlist in two-stage scoring)."""
         samples = self.posterior().samples.to(self.device)
-        objective = make_objective(self.objective_name, samples, likelihood=self.likelihood, beta=self.beta)
+        objective = make_objective(
+            self.objective_name, samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers
+        )
         if self.scoring == "two_stage":
             prefilter = self.prefilter or 20 * self.batch_size
             keep = max(50 * prefilter, len(self.pool) // 10)  # measured: 99%+ of top-B sets exact
@@ -306,7 +346,9 @@ class ActiveLearner:
         from .optim import synthesize_query
 
         samples = self.posterior().samples.to(self.device)
-        objective = make_objective(self.objective_name, samples, likelihood=self.likelihood, beta=self.beta)
+        objective = make_objective(
+            self.objective_name, samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers
+        )
         result = synthesize_query(
             self.task, objective, pool=self.pool, exclude=self._excluded(), generator=self._synth_gen
         )
@@ -344,8 +386,14 @@ class ActiveLearner:
     # ---- answers ---------------------------------------------------------------------------
     def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:
         """Record answers (+1: A preferred, -1: B) for pending query ids, in any order; part of
-        a batch may be answered now and the rest later."""
-        ids = torch.as_tensor(ids, dtype=torch.long).reshape(-1)
+        a batch may be answered now and the rest later.
+
+        Raises:
+            TypeError: ``ids`` that are not integers (``1.7``, float tensors) or ``answers``
+                that are booleans.
+            ValueError: unknown or repeated ids, or answers other than +1 / -1.
+        """
+        ids = check_ids(ids, "ids")
         answers = torch.as_tensor(answers).reshape(-1).cpu()
         check_answers(answers, ids.numel())
         if ids.unique().numel() != ids.numel():
@@ -359,6 +407,7 @@ class ActiveLearner:
             self._answers.append(int(a))
 
     # ---- reporting -------------------------------------------------------------------------
+    @single_threaded
     def record(self, answers: Sequence[int] = ()) -> BatchRecord:
         """A record of the state after the latest answers (draws the posterior if needed)."""
         samples = self.posterior()

@@ -13,39 +13,53 @@ pairs. The paper's approximate-likelihood form has no such degeneracy (it is 0 a
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .checks import check_matrix, check_positive
+from .parallel import Scratch, check_workers, map_rows
 from .registry import Registry
 
 OBJECTIVES: Registry[type[Objective]] = Registry("objective")
 
 
-class Objective(nn.Module):
-    """Base class: ``samples`` is ``M x d``; subclasses implement ``_score(psi_chunk)``.
+class Objective(nn.Module, ABC):
+    """Base class: ``samples`` is ``M x d``; subclasses implement ``_score`` (differentiable)
+    and ``_score_fast`` (in place into reusable buffers, no autograd).
+
+    Scoring without gradients runs :func:`torchpref.parallel.map_rows`: ``workers`` threads
+    with one torch intra-op thread each take row chunks from a shared counter, which stays fast
+    when other processes share the CPU. With gradients (the non-batch optimiser) the chunks
+    run in the calling thread through the differentiable path.
 
     Args:
         samples: ``M x d`` posterior weight samples (unit length).
         beta: the model's rationality.
-        chunk: rows of psi scored at once (memory is ``chunk x 2M``); default about 128 000 / M
-            per torch thread (up to 4), which keeps each chunk in cache.
+        chunk: rows of psi scored at once (memory is ``chunk x M`` per buffer); default
+            ``max(16, 262144 // M)``, which keeps a chunk's buffers in a core's cache. It fixes
+            the floating-point results; the worker count does not.
+        workers: scoring threads (``None``: ``torchpref.parallel.default_workers()``, i.e.
+            ``torch.get_num_threads()``).
     """
 
-    def __init__(self, samples: Tensor, beta: float = 1.0, chunk: int | None = None):
+    def __init__(
+        self, samples: Tensor, beta: float = 1.0, chunk: int | None = None, workers: int | None = None
+    ):
         super().__init__()
         check_matrix(samples, "samples")
         check_positive(beta, "beta")
         if chunk is not None:
             check_positive(chunk, "chunk")
+        check_workers(workers)
         self.register_buffer("samples", samples)
-        self.beta, self.chunk = float(beta), chunk
+        self.beta, self.chunk, self.workers = float(beta), chunk, workers
 
     def with_samples(self, samples: Tensor) -> Objective:
         """The same objective over other samples (``M' x d``)."""
-        return type(self)(samples, beta=self.beta, chunk=self.chunk, **self._options())
+        return type(self)(samples, beta=self.beta, chunk=self.chunk, workers=self.workers, **self._options())
 
     def _options(self) -> dict:
         return {}
@@ -65,18 +79,26 @@ class Objective(nn.Module):
         """
         check_matrix(psi, "psi", cols=self.dim)
         psi = psi.to(self.samples)
+        M = self.samples.shape[0]
+        chunk = self.chunk or max(16, 262_144 // M)
         Wt = self._weights()
-        with torch.no_grad() if not psi.requires_grad else torch.enable_grad():
-            # ~128k products per chunk and thread keeps a chunk in cache
-            chunk = self.chunk or max(32, 128_000 * min(torch.get_num_threads(), 4) // self.samples.shape[0])
+        if torch.is_grad_enabled() and (psi.requires_grad or self.samples.requires_grad):
             return torch.cat([self._score(part, Wt) for part in psi.split(chunk)])
+        with torch.no_grad():
+            return map_rows(lambda part, scratch: self._score_fast(part, Wt, scratch), psi, chunk,
+                            workers=self.workers)
 
     def _weights(self) -> Tensor:
         """The ``d x M`` matrix the chunks are multiplied by: beta folded in once, y = beta psi . w."""
         return (self.beta * self.samples).T.contiguous()
 
+    @abstractmethod
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
-        raise NotImplementedError
+        """Differentiable values of one chunk: ``psi [n, d]``, ``Wt [d, M]`` -> ``[n]``."""
+
+    @abstractmethod
+    def _score_fast(self, psi: Tensor, Wt: Tensor, scratch: Scratch) -> Tensor:
+        """The same values without autograd, computed in ``scratch`` buffers."""
 
     def extra_repr(self) -> str:
         return f"M={self.samples.shape[0]}, d={self.dim}, beta={self.beta}"
@@ -95,12 +117,22 @@ class VolumeRemoval(Objective):
         likelihood: ``"paper"`` or ``"softmax"``.
         beta: the model's rationality.
         chunk: rows of psi scored at once.
+        workers: scoring threads.
+
+    >>> W = torch.tensor([[0.6, 0.8], [-0.6, 0.8]])
+    >>> VolumeRemoval(W)(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
+    tensor([0.2256, 0.0000])
     """
 
     def __init__(
-        self, samples: Tensor, likelihood: str = "paper", beta: float = 1.0, chunk: int | None = None
+        self,
+        samples: Tensor,
+        likelihood: str = "paper",
+        beta: float = 1.0,
+        chunk: int | None = None,
+        workers: int | None = None,
     ):
-        super().__init__(samples, beta=beta, chunk=chunk)
+        super().__init__(samples, beta=beta, chunk=chunk, workers=workers)
         if likelihood not in ("paper", "softmax"):
             raise ValueError(f"unknown likelihood '{likelihood}'; known: paper, softmax")
         self.likelihood = likelihood
@@ -108,22 +140,27 @@ class VolumeRemoval(Objective):
     def _options(self) -> dict:
         return {"likelihood": self.likelihood}
 
-    def _weights(self) -> Tensor:
-        Wt = super()._weights()
-        # paper form: one product with [W, -W] gives y and -y for both answers at once
-        return Wt if self.likelihood == "softmax" else torch.cat([Wt, -Wt], 1)
-
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
-        if self.likelihood == "softmax":
-            p = torch.sigmoid(psi @ Wt).mean(-1)
-            return torch.minimum(p, 1 - p)
-        # exp(min(y, 0)) | exp(min(-y, 0)) are P(A | w) | P(B | w) under min(1, exp(.)); two
-        # in-place passes (clamp, exp). The volume removed is 1 - the larger mean.
-        M = Wt.shape[1] // 2
         y = psi @ Wt
-        y = torch.exp(y.clamp(max=0)) if y.requires_grad else y.clamp_(max=0).exp_()
-        kept = y.view(-1, 2, M).sum(-1)
-        return 1 - kept.max(-1).values / M
+        if self.likelihood == "softmax":
+            p = torch.sigmoid(y).mean(-1)
+            return torch.minimum(p, 1 - p)
+        kept_a = torch.exp(y.clamp(max=0)).mean(-1)  # P(A | w) = min(1, exp(y))
+        kept_b = torch.exp((-y).clamp(max=0)).mean(-1)
+        return 1 - torch.maximum(kept_a, kept_b)
+
+    def _score_fast(self, psi: Tensor, Wt: Tensor, scratch: Scratch) -> Tensor:
+        n, M = psi.shape[0], Wt.shape[1]
+        u = torch.matmul(psi, Wt, out=scratch.get(0, n, M, psi))
+        if self.likelihood == "softmax":
+            p = u.sigmoid_().mean(-1)
+            return torch.minimum(p, 1 - p)
+        # One exponential per (query, sample): u = exp(y) gives P(A | w) = min(u, 1) and
+        # P(B | w) = min(1/u, 1) = 1 / max(u, 1); overflow to inf and underflow to 0 stay exact.
+        u.exp_()
+        kept_a = torch.clamp(u, max=1, out=scratch.get(1, n, M, psi)).sum(-1)
+        kept_b = u.clamp_(min=1).reciprocal_().sum(-1)
+        return 1 - torch.maximum(kept_a, kept_b) / M
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", likelihood={self.likelihood}"
@@ -134,19 +171,56 @@ class InformationGain(Objective):
     """Mutual information (nats) between the answer and w under Bradley-Terry
     (Biyik et al. 2019): ``H(mean_m p_m) - mean_m H(p_m)``, ``p_m = sigmoid(beta psi . w_m)``.
 
+    It is defined for the softmax (Bradley-Terry) noise model only; a run that uses it samples
+    the posterior under the same model.
+
     Args:
         samples: ``M x d`` posterior weight samples.
         beta: the model's rationality.
         chunk: rows of psi scored at once.
+        workers: scoring threads.
+        likelihood: must be ``"softmax"`` (accepted so that every objective takes the same
+            arguments).
+
+    >>> W = torch.tensor([[0.6, 0.8], [-0.6, 0.8]])
+    >>> InformationGain(W)(torch.tensor([[3.0, 0.0], [0.0, 3.0]])).round(decimals=4)
+    tensor([0.2848, 0.0000])
     """
 
     def __init__(
-        self, samples: Tensor, beta: float = 1.0, chunk: int | None = None, likelihood: str = "softmax"
+        self,
+        samples: Tensor,
+        beta: float = 1.0,
+        chunk: int | None = None,
+        likelihood: str = "softmax",
+        workers: int | None = None,
     ):
-        super().__init__(samples, beta=beta, chunk=chunk)
+        if likelihood != "softmax":
+            raise ValueError(
+                f"information gain is defined for the softmax noise model, not '{likelihood}'; "
+                'use likelihood="softmax"'
+            )
+        super().__init__(samples, beta=beta, chunk=chunk, workers=workers)
+
+    def _weights(self) -> Tensor:
+        return super()._weights() / 2  # the fast path works with h = y / 2
+
+    def _score_fast(self, psi: Tensor, Wt: Tensor, scratch: Scratch) -> Tensor:
+        # With h = y / 2 and t = tanh(h): sigmoid(y) = (1 + t) / 2 and
+        # H(sigmoid(y)) = log 2 - log1p(|t|) + |h| - h t  (|h| |t| = h t, formed per element
+        # so that large |h| does not cancel in the sums). One tanh (an exponential and a
+        # reciprocal) and one logarithm per element.
+        n, M = psi.shape[0], Wt.shape[1]
+        h = torch.matmul(psi, Wt, out=scratch.get(0, n, M, psi))
+        t = torch.tanh(h, out=scratch.get(1, n, M, psi))
+        p_mean = (1 + t.mean(-1)) / 2
+        slack = torch.abs(h, out=scratch.get(2, n, M, psi)).addcmul_(h, t, value=-1).sum(-1)
+        log_terms = t.abs_().log1p_().sum(-1)
+        cond = math.log(2) + (slack - log_terms) / M
+        return _binary_entropy(p_mean) - cond
 
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
-        y = psi @ Wt
+        y = 2 * (psi @ Wt)
         p_mean = torch.sigmoid(y).mean(-1)
         # H(sigmoid(y)) = softplus(y) - y * sigmoid(y), stable for large |y|
         cond = (F.softplus(y) - y * torch.sigmoid(y)).mean(-1)
@@ -159,10 +233,17 @@ def _binary_entropy(p: Tensor) -> Tensor:
 
 
 def make_objective(
-    name: str, samples: Tensor, likelihood: str = "paper", beta: float = 1.0, **kw
+    name: str, samples: Tensor, likelihood: str | None = None, beta: float = 1.0, **kw
 ) -> Objective:
-    """An objective by registry name (``"volume_removal"`` or ``"information_gain"``)."""
-    return OBJECTIVES.get(name)(samples, likelihood=likelihood, beta=beta, **kw)
+    """An objective by registry name (``"volume_removal"`` or ``"information_gain"``).
+
+    ``likelihood=None`` takes the objective's own default (``"paper"`` for volume removal,
+    ``"softmax"`` for information gain).
+    """
+    cls = OBJECTIVES.get(name)
+    if likelihood is not None:
+        kw["likelihood"] = likelihood
+    return cls(samples, beta=beta, **kw)
 
 
 def two_stage_scores(

@@ -13,8 +13,35 @@ Two kinds of pool:
   ``N (N - 1) / 2`` pairs (or a seeded subsample), which makes large pools of expensive
   simulators cheap; its pairs share sides, so they are not independent.
 
-Pairs whose sides give (nearly) identical features are dropped: such a pair is uninformative
-and is a maximiser of volume removal under Bradley-Terry.
+Pairs whose sides give (nearly) identical, finite features are dropped: such a pair is
+uninformative and is a maximiser of volume removal under Bradley-Terry. Non-finite features
+are refused when the pool is built.
+
+Pool format 2 (format 1 pools still load, with structure checks only; they have no hashes):
+
+- ``manifest.json`` adds ``"format": 2``, ``"input_dim"`` (``z``, or ``null`` for a pool of
+  features alone), ``"feature_dim"`` (``d``) and ``"chunk_info"``: per chunk
+  ``{"rows": r, "sha256": h}``, where ``h`` is :func:`content_hash` of the chunk's tensors.
+  A ``pairs_from`` pool also has ``"pairs_info": {"rows": K, "sha256": h}`` and
+  ``"dropped_identical"``.
+- Each ``chunk_NNNNN.safetensors`` holds float32 ``features [r, sides, d]`` (and ``inputs
+  [r, sides, z]``; ``sides`` is 2, or 1 for a ``pairs_from`` pool's trajectories) and carries
+  in its safetensors metadata the format, pool seed, chunk number, kind, task, rows and its
+  own content hash, so a chunk verifies on its own (a resumed build relies on that).
+- A ``pairs_from`` pool stores ``pairs.safetensors``: int64 ``pairs [K, 2]``, the indices of
+  each pair's two sides in the per-trajectory table, so loading never re-draws them.
+
+The hash is a *content* hash: SHA-256 over, for each tensor in sorted key order, a short
+``name:dtype:shape;`` line and then the tensor's raw little-endian bytes. It is computed from
+the in-memory tensors just before they are saved (by the process that writes the chunk), and
+on load from the bytes of the one read of the file, without a copy. Everything else in the
+file (its header) is parsed and checked field by field, so a single flipped bit anywhere is
+refused.
+
+Builders of one pool directory take an exclusive ``fcntl.flock`` on ``.lock`` in it, so
+concurrent builds (or ``torchpref run``s filling one cache entry) wait for each other and then
+share the finished chunks; every write goes to a temporary file unique to its writer and is
+renamed into place atomically.
 """
 
 from __future__ import annotations
@@ -22,10 +49,18 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
+import math
 import os
 import platform
+import re
+import secrets
+import signal
+import struct
+import sys
+import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,12 +69,24 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_finite
+from .errors import PoolError, PoolNotFoundError
+
+try:  # POSIX only; elsewhere builds of one pool are not serialised
+    import fcntl
+except ImportError:  # pragma: no cover
+    fcntl = None  # type: ignore[assignment]
 
 MANIFEST = "manifest.json"
-FORMAT_VERSION = 1
+PAIRS_FILE = "pairs.safetensors"
+LOCK_FILE = ".lock"
+FORMAT_VERSION = 2
 DEFAULT_CHUNK = 10_000
 MIN_PSI_NORM = 1e-6
+# The cache key names the pool's numbers, which format 2 keeps identical to format 1.
+_CACHE_KEY_VERSION = 1
+_FIX = "rebuild it with the same command"
+
+log = logging.getLogger(__name__)
 
 
 def chunk_seed(seed: int, index: int, stream: str = "pool") -> int:
@@ -63,20 +110,96 @@ def simulate_chunk(task, seed: int, index: int, rows: int, sides: int = 2) -> di
     """Inputs and features of one chunk: ``rows`` entries of ``sides`` trajectories each.
 
     Returns:
-        ``{"inputs": rows x sides x z, "features": rows x sides x d}`` (float32, CPU).
+        ``{"inputs": [rows, sides, z], "features": [rows, sides, d]}`` (float32, CPU).
+
+    Raises:
+        PoolError: the task returned NaN or infinite features (naming task, chunk and row).
     """
     g = torch.Generator().manual_seed(chunk_seed(seed, index))
     inputs = task.sample_inputs(rows * sides, generator=g, dtype=torch.float32)
     features = task.features(inputs).to(torch.float32)
+    if not _all_finite(features):
+        row = int((~torch.isfinite(features).all(dim=1)).nonzero()[0, 0]) // sides
+        raise PoolError(
+            f"task '{task.name}' chunk {index} row {row} has NaN or infinite features "
+            f"(pool seed {seed}); the task must give finite features for every input in its bounds"
+        )
     return {
         "inputs": inputs.reshape(rows, sides, -1).contiguous(),
         "features": features.reshape(rows, sides, -1).contiguous(),
     }
 
 
+# ---- memory --------------------------------------------------------------------------------
+def estimate_pool_bytes(input_dim: int, feature_dim: int, size: int | None, pairs_from: int | None) -> int:
+    """Peak bytes of memory a pool needs: while it is assembled from its chunks, and loaded.
+
+    Loaded, a pool of ``K`` pairs holds float32 ``inputs [K, 2, z]``, ``features [K, 2, d]`` and
+    ``psi [K, d]``. Assembling it also holds the chunks read from disk next to their
+    concatenation (and the norm and mask of ``psi``). A ``pairs_from`` pool of ``N``
+    trajectories holds the table ``[N, z + d]`` twice, ``pairs [K, 2]`` (int64) and, when it
+    subsamples ``size`` of the ``M = N (N - 1) / 2`` pairs, the ``[2, M]`` pair indices and
+    a permutation of ``M`` (int64).
+
+    Args:
+        input_dim: ``z``, the width of one trajectory's input.
+        feature_dim: ``d``, the number of features.
+        size: ``K`` independent pairs, or with ``pairs_from`` the subsample size (None: all).
+        pairs_from: ``N`` trajectories whose pairs form the pool, or None.
+
+    Returns:
+        The estimate in bytes.
+
+    >>> estimate_pool_bytes(4, 4, 1000, None)
+    149000
+    """
+    z, d = int(input_dim), int(feature_dim)
+    if pairs_from is None:
+        k = int(size or 0)
+        sides = k * 2 * (z + d) * 4
+        return 2 * sides + k * (d * 4 + 5)  # chunks + their concatenation, psi, norm and mask
+    n = int(pairs_from)
+    m = n * (n - 1) // 2
+    k = m if size is None else int(size)
+    table = 2 * n * (z + d) * 4
+    indices = 2 * m * 8 + (m * 8 if size is not None else 0)  # triu indices, the permutation
+    expanded = k * 2 * (z + d) * 4 + k * (d * 4 + 5) + k * 2 * 8
+    return table + indices + expanded
+
+
+def available_memory_bytes() -> int:
+    """Memory this process can still use: ``MemAvailable`` (or free pages), capped by a cgroup limit."""
+    found = None
+    with contextlib.suppress(OSError, ValueError), open("/proc/meminfo") as f:
+        for line in f:
+            if line.startswith("MemAvailable:"):
+                found = int(line.split()[1]) * 1024
+                break
+    if found is None:
+        try:
+            found = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            found = 1 << 62
+    with contextlib.suppress(OSError, ValueError):
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit != "max":
+            used = int(Path("/sys/fs/cgroup/memory.current").read_text())
+            found = min(found, max(int(limit) - used, 0))
+    return int(found)
+
+
+def human_bytes(n: float) -> str:
+    """``36 TB``, ``22 GB``: bytes in decimal units, two significant figures at most."""
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.0f} {unit}" if n >= 10 or unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    raise AssertionError  # pragma: no cover
+
+
 @dataclass(frozen=True)
 class PoolPlan:
-    """What to build: the manifest minus the results, and the rows of every chunk."""
+    """What to build: the manifest minus the results; the rows of chunk ``i`` in O(1)."""
 
     spec: dict[str, Any]
     size: int | None
@@ -85,14 +208,27 @@ class PoolPlan:
     pairs_from: int | None
 
     @property
-    def rows(self) -> list[int]:
-        total = self.pairs_from if self.pairs_from is not None else self.size
-        full, rest = divmod(total, self.chunk_size)
-        return [self.chunk_size] * full + ([rest] if rest else [])
+    def total(self) -> int:
+        """Rows over all chunks: pairs, or with ``pairs_from`` trajectories."""
+        return self.pairs_from if self.pairs_from is not None else self.size
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.total // self.chunk_size)
+
+    def chunk_rows(self, index: int) -> int:
+        """Rows of chunk ``index``: ``chunk_size``, except a shorter last chunk."""
+        if not 0 <= index < self.num_chunks:
+            raise IndexError(f"chunk {index} is outside the plan's {self.num_chunks} chunks")
+        return min(self.chunk_size, self.total - index * self.chunk_size)
 
     @property
     def sides(self) -> int:
         return 1 if self.pairs_from is not None else 2
+
+    @property
+    def kind(self) -> str:
+        return "pairs_from" if self.pairs_from is not None else "independent"
 
     def manifest(self) -> dict[str, Any]:
         return {
@@ -100,12 +236,14 @@ class PoolPlan:
             "task": self.spec["task"],
             "options": self.spec["options"],
             "spec": self.spec,
-            "kind": "pairs_from" if self.pairs_from is not None else "independent",
+            "kind": self.kind,
             "size": self.size,
             "pairs_from": self.pairs_from,
             "seed": self.seed,
             "chunk_size": self.chunk_size,
-            "chunks": len(self.rows),
+            "chunks": self.num_chunks,
+            "input_dim": len(self.spec["low"]) if "low" in self.spec else None,
+            "feature_dim": len(self.spec["feature_names"]) if "feature_names" in self.spec else None,
             "versions": versions(),
         }
 
@@ -115,37 +253,110 @@ def default_chunk(task) -> int:
     return int(getattr(task, "pool_chunk", DEFAULT_CHUNK))
 
 
+def _chunk_name(index: int) -> str:
+    return f"chunk_{index:05d}.safetensors"
+
+
 def _chunk_path(directory: Path, index: int) -> Path:
-    return directory / f"chunk_{index:05d}.safetensors"
+    return directory / _chunk_name(index)
+
+
+_CHUNK_RE = re.compile(r"^chunk_(\d{5,})\.safetensors$")
 
 
 def _check_size(name: str, value: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        raise PoolError(f"{name} must be a positive integer, got {value!r}")
     return value
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """The per-trajectory table of a ``pairs_from`` pool: pair ``k`` is rows ``pairs[k]``.
+
+    Attributes:
+        features: ``[N, d]`` float32 features of each simulated trajectory.
+        inputs: ``[N, z]`` float32 inputs of each trajectory, or None for a pool of features.
+    """
+
+    features: Tensor
+    inputs: Tensor | None = None
+
+    def __len__(self) -> int:
+        return self.features.shape[0]
+
+    def to(self, device) -> Trajectories:
+        inputs = None if self.inputs is None else self.inputs.to(device)
+        return Trajectories(self.features.to(device), inputs)
+
+
+def _all_finite(x: Tensor) -> bool:
+    """Whether ``x`` holds no NaN or infinity: min and max in one pass (NaN propagates).
+
+    20 times faster than ``torch.isfinite(x).all()`` on CPU, which matters on every load.
+    """
+    if x.numel() == 0:
+        return True
+    low, high = torch.aminmax(x)
+    return bool(torch.isfinite(low) & torch.isfinite(high))
+
+
+def _check_finite(x: Tensor, name: str) -> None:
+    if not x.is_floating_point():
+        raise PoolError(f"{name} must be a floating-point tensor, got {x.dtype}")
+    if _all_finite(x):
+        return
+    bad = ~torch.isfinite(x)
+    if bool(bad.any()):
+        raise PoolError(f"{name} holds {int(bad.sum())} NaN or infinite values")
 
 
 class QueryPool:
     """K query pairs of one task, as tensors on a device.
 
     Attributes:
-        inputs: ``K x 2 x z`` each side's full input (initial state, then controls).
-        features: ``K x 2 x d`` each side's features.
-        psi: ``K x d`` feature differences ``phi(A) - phi(B)``.
+        inputs: ``[K, 2, z]`` float32 each side's full input (initial state, then controls), or
+            None for a pool made from features alone.
+        features: ``[K, 2, d]`` float32 each side's features.
+        psi: ``[K, d]`` feature differences ``phi(A) - phi(B)``.
+        pairs: ``[K, 2]`` int64 row indices of each pair's sides in ``trajectories`` (a
+            ``pairs_from`` pool), or None (an independent pool).
+        trajectories: the per-trajectory table ``pairs`` index (a ``pairs_from`` pool), or None.
         manifest: where the pool came from (task spec, seed, sizes, versions).
+
+    >>> pool = QueryPool(None, torch.zeros(3, 2, 2), {"task": "lds"})
+    >>> pool.psi.shape, pool.inputs
+    (torch.Size([3, 2]), None)
     """
 
-    def __init__(self, inputs: Tensor, features: Tensor, manifest: dict[str, Any]):
-        if inputs.dim() != 3 or inputs.shape[1] != 2:
-            raise ValueError(f"pool inputs must be K x 2 x z, got {tuple(inputs.shape)}")
-        if features.dim() != 3 or features.shape[:2] != inputs.shape[:2]:
-            raise ValueError(
-                f"pool features must be K x 2 x d matching inputs {tuple(inputs.shape)}, "
-                f"got {tuple(features.shape)}"
+    def __init__(
+        self,
+        inputs: Tensor | None,
+        features: Tensor,
+        manifest: dict[str, Any],
+        *,
+        pairs: Tensor | None = None,
+        trajectories: Trajectories | None = None,
+    ):
+        if features.dim() != 3 or features.shape[1] != 2:
+            raise PoolError(f"pool features must be K x 2 x d, got {tuple(features.shape)}")
+        if inputs is not None:
+            if inputs.dim() != 3 or inputs.shape[:2] != features.shape[:2]:
+                raise PoolError(
+                    f"pool inputs must be K x 2 x z matching features {tuple(features.shape)}, "
+                    f"got {tuple(inputs.shape)}"
+                )
+            _check_finite(inputs, "pool inputs")
+        _check_finite(features, "pool features")
+        if pairs is not None and (
+            pairs.dtype != torch.int64 or pairs.dim() != 2 or pairs.shape != (features.shape[0], 2)
+        ):
+            raise PoolError(
+                f"pool pairs must be int64 K x 2 with K = {features.shape[0]}, "
+                f"got {pairs.dtype} {tuple(pairs.shape)}"
             )
-        check_finite(inputs, "pool inputs")
-        check_finite(features, "pool features")
         self.inputs, self.features, self.manifest = inputs, features, manifest
+        self.pairs, self.trajectories = pairs, trajectories
         self.psi = features[:, 0] - features[:, 1]
 
     def __len__(self) -> int:
@@ -172,7 +383,13 @@ class QueryPool:
 
     def to(self, device) -> QueryPool:
         """The pool on ``device``."""
-        return QueryPool(self.inputs.to(device), self.features.to(device), self.manifest)
+        return QueryPool(
+            None if self.inputs is None else self.inputs.to(device),
+            self.features.to(device),
+            self.manifest,
+            pairs=None if self.pairs is None else self.pairs.to(device),
+            trajectories=None if self.trajectories is None else self.trajectories.to(device),
+        )
 
     def make_task(self):
         """A fresh task object for this pool's spec."""
@@ -201,10 +418,13 @@ class QueryPool:
             chunk_size: pairs per chunk (part of the pool's identity).
             device: where the returned tensors live.
             progress: show a progress bar.
+
+        Raises:
+            PoolError: bad sizes, a pool too large for memory, non-finite features.
         """
         plan = _plan(task, size, seed, chunk_size or default_chunk(task), None)
-        chunks = _run_chunks(plan, task, range(len(plan.rows)), progress=progress)
-        return _assemble(plan, [chunks[i] for i in range(len(plan.rows))], device)
+        chunks = _run_chunks(plan, task, range(plan.num_chunks), progress=progress)
+        return _assemble(plan, [chunks.pop(i) for i in range(plan.num_chunks)], device)
 
     @classmethod
     def build(
@@ -223,8 +443,10 @@ class QueryPool:
     ) -> QueryPool:
         """Build a pool into ``directory``, writing each chunk as it finishes.
 
-        A build that was stopped resumes where it stopped (finished chunks are kept); the
-        result is the same whatever ``workers`` or ``backend``.
+        A build that was stopped resumes where it stopped: chunk files already there are kept
+        if they verify (content hash, seed, chunk number, rows, shapes) and rebuilt if not. The
+        result is the same whatever ``workers`` or ``backend``. Concurrent builds of one
+        directory wait for each other (a lock on ``directory/.lock``) and share its chunks.
 
         Args:
             task: a ``torchpref.envs.Task``.
@@ -237,130 +459,276 @@ class QueryPool:
             backend: ``"process"`` (local processes) or ``"ray"`` (a Ray cluster).
             progress: show a progress bar.
             device: where the returned pool lives.
+
+        Raises:
+            PoolError: bad sizes, too large for memory, non-finite features, another pool or a
+                damaged manifest in ``directory``.
+
+        >>> import tempfile; from torchpref import envs
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     len(QueryPool.build(envs.make("lds", dim=2), d, 30, chunk_size=10, progress=False))
+        30
         """
         plan = _plan(task, size, seed, chunk_size or default_chunk(task), pairs_from)
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        manifest_path = directory / MANIFEST
-        manifest = plan.manifest()
-        if manifest_path.exists():
-            old = json.loads(manifest_path.read_text())
-            if _identity(old) != _identity(manifest):
-                raise ValueError(
-                    f"{directory} holds another pool ({_describe(old)}); "
-                    f"choose another directory to build {_describe(manifest)}"
-                )
-        else:
-            manifest["complete"] = False
-            _write_json(manifest_path, manifest)
-        todo = [i for i in range(len(plan.rows)) if not _chunk_path(directory, i).exists()]
-        started = time.perf_counter()
-        _run_chunks(
-            plan, task, todo, directory=directory, workers=workers, backend=backend, progress=progress
-        )
-        manifest = json.loads(manifest_path.read_text())
-        manifest["complete"] = True
-        manifest.setdefault("build_seconds", round(time.perf_counter() - started, 3))
-        _write_json(manifest_path, manifest)
-        return cls.load(directory, device=device)
+        with _pool_lock(directory, progress):
+            return _build_locked(plan, task, directory, workers, backend, progress, device)[0]
 
     # ---- disk ----------------------------------------------------------------------------
     def save(self, directory: str | os.PathLike) -> Path:
-        """Write the pool as ``manifest.json`` plus chunk files of plain tensors."""
-        from safetensors.torch import save_file
+        """Write the pool as ``manifest.json`` plus chunk files of plain tensors (format 2).
 
+        The pool is saved as independent pairs (a ``pairs_from`` pool's pairs are expanded);
+        chunk files of an earlier pool beyond the new count are removed.
+        """
+        if not isinstance(self.manifest.get("spec"), dict):
+            raise PoolError(
+                "this pool's manifest has no task spec, so it cannot be saved; add manifest['spec']"
+            )
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         manifest = dict(self.manifest, kind="independent", pairs_from=None, complete=True)
+        manifest.pop("pairs_info", None)
+        manifest.pop("dropped_identical", None)
         chunk = int(manifest.get("chunk_size") or DEFAULT_CHUNK)
         starts = range(0, len(self), chunk)
-        manifest["chunks"] = len(starts)
-        manifest["saved_rows"] = [min(chunk, len(self) - s) for s in starts]
+        seed = manifest.get("seed", 0)
+        with contextlib.suppress(FileNotFoundError):
+            (directory / MANIFEST).unlink()  # no manifest describes half-written chunks
+        infos = []
         for i, s in enumerate(starts):
-            part = {
-                "inputs": self.inputs[s : s + chunk].cpu(),
-                "features": self.features[s : s + chunk].cpu(),
-            }
-            save_file({k: v.contiguous() for k, v in part.items()}, str(_chunk_path(directory, i)))
+            part = {"features": self.features[s : s + chunk].cpu()}
+            if self.inputs is not None:
+                part["inputs"] = self.inputs[s : s + chunk].cpu()
+            infos.append(_write_chunk(directory, i, part, seed=seed, kind="saved", task=self.task_name))
+        _remove_chunks_beyond(directory, len(starts))
+        manifest.setdefault("size", len(self))
+        manifest.update(
+            format=FORMAT_VERSION,
+            seed=seed,
+            chunk_size=chunk,
+            chunks=len(starts),
+            saved_rows=[info["rows"] for info in infos],
+            chunk_info=infos,
+            input_dim=None if self.inputs is None else int(self.inputs.shape[2]),
+            feature_dim=int(self.features.shape[2]),
+        )
         _write_json(directory / MANIFEST, manifest)
         return directory
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, spec: dict | None = None, device="cpu") -> QueryPool:
-        """Read a pool directory.
+    def load(
+        cls, directory: str | os.PathLike, spec: dict | None = None, device="cpu", verify: bool = True
+    ) -> QueryPool:
+        """Read a pool directory, checking every chunk.
 
         Args:
             directory: written by ``save`` or ``build``.
             spec: if given, the task spec the pool must have been built for.
             device: where the tensors go.
+            verify: check each chunk's content hash (the only costly check; shapes, dtypes,
+                metadata and counts are always checked). Format 1 pools have no hashes.
 
         Raises:
-            FileNotFoundError: no pool there. ValueError: incomplete, or built for another spec.
+            PoolNotFoundError: no pool there. PoolError: incomplete, built for another spec, or
+                damaged (one line naming the file and what differs).
         """
-        from safetensors.torch import load_file
-
-        directory = Path(directory)
-        path = directory / MANIFEST
-        if not path.exists():
-            raise FileNotFoundError(f"no pool in {directory} (missing {MANIFEST})")
-        manifest = json.loads(path.read_text())
-        if not manifest.get("complete", True):
-            raise ValueError(f"the pool in {directory} is incomplete; run the same build again to resume it")
-        if spec is not None and _spec_identity(manifest["spec"]) != _spec_identity(spec):
-            raise ValueError(
-                f"the pool in {directory} was built for {_describe_spec(manifest['spec'])}, "
+        layout = _Layout.read(Path(directory))
+        if spec is not None and _spec_identity(layout.manifest["spec"]) != _spec_identity(spec):
+            raise PoolError(
+                f"the pool in {layout.directory} was built for {_describe_spec(layout.manifest['spec'])}, "
                 f"not for {_describe_spec(spec)}"
             )
-        chunks = [load_file(str(_chunk_path(directory, i))) for i in range(manifest["chunks"])]
-        plan = PoolPlan(
-            manifest["spec"],
-            manifest["size"],
-            manifest["seed"],
-            manifest["chunk_size"],
-            manifest.get("pairs_from"),
-        )
-        if manifest.get("kind") == "independent" and "saved_rows" in manifest:
-            inputs = torch.cat([c["inputs"] for c in chunks])
+        chunks = [layout.read_chunk(i, verify) for i in range(layout.chunks)]
+        manifest = layout.manifest
+        if layout.kind == "saved":
             features = torch.cat([c["features"] for c in chunks])
-            return cls(inputs.to(device), features.to(device), manifest)
-        return _assemble(plan, chunks, device, manifest)
+            inputs = torch.cat([c["inputs"] for c in chunks]) if layout.input_dim is not None else None
+            del chunks
+            return cls(None if inputs is None else inputs.to(device), features.to(device), manifest)
+        pairs = layout.read_pairs(verify) if layout.fmt >= 2 and layout.kind == "pairs_from" else None
+        return _assemble(layout.plan, chunks, device, manifest, pairs=pairs)
 
 
 # ---- helpers --------------------------------------------------------------------------------
 def _plan(task, size, seed, chunk_size, pairs_from) -> PoolPlan:
     _check_size("chunk size", chunk_size)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"pool seed must be a non-negative integer, got {seed!r}")
+        raise PoolError(f"pool seed must be a non-negative integer, got {seed!r}")
     if pairs_from is None:
         if size is None:
-            raise ValueError("a pool needs a size (number of pairs)")
+            raise PoolError("a pool needs a size (number of pairs)")
         _check_size("pool size", size)
     else:
         _check_size("pairs-from", pairs_from)
         if pairs_from < 2:
-            raise ValueError(f"pairs-from needs at least 2 trajectories, got {pairs_from}")
+            raise PoolError(f"pairs-from needs at least 2 trajectories, got {pairs_from}")
         most = pairs_from * (pairs_from - 1) // 2
         if size is not None:
             _check_size("pool size", size)
             if size > most:
-                raise ValueError(
+                raise PoolError(
                     f"pool size {size} exceeds the {most} pairs of {pairs_from} trajectories; "
                     "lower --size or raise --pairs-from"
                 )
+    _check_memory(task.input_dim, task.feature_dim, size, pairs_from)
     return PoolPlan(task.spec(), size, seed, chunk_size, pairs_from)
 
 
+def _check_memory(input_dim: int, feature_dim: int, size: int | None, pairs_from: int | None) -> None:
+    need = estimate_pool_bytes(input_dim, feature_dim, size, pairs_from)
+    have = available_memory_bytes()
+    if need <= have:
+        return
+    if pairs_from is None:
+        what, param = f"a pool of {size} pairs", "size"
+    else:
+        m = pairs_from * (pairs_from - 1) // 2
+        what = f"a pool of {size if size is not None else m} pairs of {pairs_from} trajectories"
+        # name size only when a smaller subsample alone would make it fit
+        fits_subsampled = estimate_pool_bytes(input_dim, feature_dim, 1, pairs_from) <= have
+        param = "size" if size is not None and fits_subsampled else "pairs_from"
+        if size is None and fits_subsampled:
+            param = "pairs_from, or give a size to subsample its pairs"
+    raise PoolError(
+        f"{what} needs about {human_bytes(need)} of memory, more than the {human_bytes(have)} "
+        f"available; lower {param}"
+    )
+
+
+def _build_locked(
+    plan: PoolPlan,
+    task,
+    directory: Path,
+    workers: int,
+    backend: str,
+    progress: bool,
+    device,
+    *,
+    replace_foreign: bool = False,
+) -> tuple[QueryPool, bool]:
+    """``QueryPool.build`` once the lock on ``directory`` is held.
+
+    Returns:
+        ``(pool, reused)``: reused when a complete pool that verifies was already there.
+    """
+    manifest_path = directory / MANIFEST
+    manifest = plan.manifest()
+    old = None
+    if manifest_path.exists() or manifest_path.is_symlink():
+        try:
+            old = _read_manifest(directory)
+            same = _identity(old) == _identity(manifest)
+        except PoolNotFoundError:
+            old = None
+        except (PoolError, KeyError, TypeError) as err:
+            if not replace_foreign:
+                raise PoolError(
+                    f"pool {directory} has a damaged {MANIFEST} ({_one_line(err)}); "
+                    f"remove {manifest_path} and run the build again (chunks that verify are kept)"
+                ) from None
+            old = None
+        else:
+            if not same and not replace_foreign:
+                raise PoolError(
+                    f"{directory} holds another pool ({_describe(old)}); "
+                    f"choose another directory to build {_describe(manifest)}"
+                )
+            old = old if same else None
+    if old is not None and old.get("complete", True) is True:
+        try:  # the usual case of a second builder: the pool is there, and verifies
+            return QueryPool.load(directory, device=device), True
+        except PoolError as err:
+            log.warning("rebuilding the damaged parts of pool %s: %s", directory, _one_line(err))
+    if manifest_path.is_dir() and not manifest_path.is_symlink():
+        manifest_path.rmdir()  # only when empty (else rmdir fails and says so)
+    manifest["complete"] = False
+    _write_json(manifest_path, manifest)
+    _remove_stale_temporaries(directory)
+    _remove_chunks_beyond(directory, plan.num_chunks)
+    layout = _Layout.for_plan(directory, manifest)
+    infos: dict[int, dict[str, Any]] = {}
+    todo = []
+    for i in range(plan.num_chunks):
+        if not _chunk_path(directory, i).exists():
+            todo.append(i)
+            continue
+        try:
+            infos[i] = layout.check_kept_chunk(i)
+        except _Damage as err:
+            log.warning("rebuilding %s of pool %s: it %s", _chunk_name(i), directory, err)
+            todo.append(i)
+    started = time.perf_counter()
+    _run_chunks(
+        plan,
+        task,
+        todo,
+        directory=directory,
+        workers=workers,
+        backend=backend,
+        progress=progress,
+        on_written=infos.__setitem__,
+    )
+    manifest["chunk_info"] = [infos[i] for i in range(plan.num_chunks)]
+    if plan.pairs_from is not None:
+        layout = _Layout.for_plan(directory, manifest)
+        chunks = [layout.read_chunk(i) for i in range(plan.num_chunks)]
+        table = torch.cat([c["features"] for c in chunks])[:, 0]
+        del chunks
+        pairs, dropped = _drop_identical(table, _pair_indices(plan))
+        metadata = _file_metadata(plan.seed, None, "pairs", plan.spec["task"])
+        manifest["pairs_info"] = _write_tensors(directory / PAIRS_FILE, {"pairs": pairs}, metadata)
+        manifest["dropped_identical"] = dropped
+    manifest["complete"] = True
+    manifest["build_seconds"] = round(time.perf_counter() - started, 3)
+    _write_json(manifest_path, manifest)
+    return QueryPool.load(directory, device=device), False
+
+
+@contextlib.contextmanager
+def _pool_lock(directory: Path, progress: bool = False) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``directory/.lock`` (not re-entrant: never nest it)."""
+    if fcntl is None:  # pragma: no cover
+        yield
+        return
+    fd = os.open(directory / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if progress:
+                print(f"waiting for another build of the pool in {directory}", file=sys.stderr)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
 def _run_chunks(
-    plan, task, todo: Iterable[int], *, directory=None, workers=1, backend="process", progress=False
+    plan,
+    task,
+    todo: Iterable[int],
+    *,
+    directory=None,
+    workers=1,
+    backend="process",
+    progress=False,
+    on_written: Callable[[int, dict[str, Any]], None] | None = None,
 ):
-    """Simulate the chunks in ``todo``; write them to ``directory`` if given, else return them."""
+    """Simulate the chunks in ``todo``; write them to ``directory`` if given, else return them.
+
+    Each written chunk's ``{"rows", "sha256"}`` goes to ``on_written``. Local worker processes
+    are terminated when this raises (an error, Ctrl-C, or SIGTERM, which becomes ``SystemExit``
+    while the workers run), and die on their own if this process is killed.
+    """
     from tqdm.auto import tqdm
 
     todo = list(todo)
     _check_size("workers", workers)
     results: dict[int, dict[str, Tensor]] = {}
     bar = tqdm(
-        total=sum(plan.rows[i] for i in todo),
+        total=sum(plan.chunk_rows(i) for i in todo),
         unit="pair" if plan.sides == 2 else "traj",
         desc=f"pool {plan.spec['task']}",
         disable=not progress,
@@ -369,38 +737,118 @@ def _run_chunks(
 
     def finish(index: int, chunk: dict[str, Tensor]) -> None:
         if directory is not None:
-            _write_chunk(directory, index, chunk)
+            info = _write_chunk(
+                directory, index, chunk, seed=plan.seed, kind=plan.kind, task=plan.spec["task"]
+            )
+            if on_written is not None:
+                on_written(index, info)
         else:
             results[index] = chunk
-        bar.update(plan.rows[index])
+        bar.update(plan.chunk_rows(index))
 
-    args = [(plan.spec["task"], plan.spec["options"], plan.seed, i, plan.rows[i], plan.sides) for i in todo]
-    if backend == "ray":
-        _run_ray(args, workers, finish)
-    elif backend != "process":
-        raise ValueError(f"unknown pool backend '{backend}'; known: process, ray")
-    elif workers == 1 or len(args) <= 1:
-        for a in args:
-            finish(a[3], simulate_chunk(task, a[2], a[3], a[4], a[5]))
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+    args = [
+        (plan.spec["task"], plan.spec["options"], plan.seed, i, plan.chunk_rows(i), plan.sides) for i in todo
+    ]
+    try:
+        if backend == "ray":
+            _run_ray(args, workers, finish)
+        elif backend != "process":
+            raise PoolError(f"unknown pool backend '{backend}'; known: process, ray")
+        elif workers == 1 or len(args) <= 1:
+            for a in args:
+                finish(a[3], simulate_chunk(task, a[2], a[3], a[4], a[5]))
+        else:
+            _run_processes(args, workers, finish)
+    finally:
+        bar.close()
+    return results
 
-        with ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init
-        ) as ex:
+
+def _run_processes(args: list[tuple], workers: int, finish: Callable[[int, dict], None]) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ex = ProcessPoolExecutor(
+        max_workers=min(workers, len(args)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
+    )
+    try:
+        with _sigterm_raises():
             futures = {ex.submit(_worker_chunk, *a): a[3] for a in args}
             for fut in as_completed(futures):
                 finish(futures[fut], fut.result())
-    bar.close()
-    return results
+    except BaseException:
+        _stop_workers(ex)
+        raise
+    ex.shutdown(wait=True)
+
+
+def _stop_workers(ex) -> None:
+    """Cancel what is queued and terminate the worker processes now (then kill stragglers)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    deadline = time.monotonic() + 5
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(max(deadline - time.monotonic(), 0))
+            if p.is_alive():
+                p.kill()
+                p.join(1)
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """Turn SIGTERM into ``SystemExit(143)`` meanwhile (main thread, default handler only)."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) not in (
+        signal.SIG_DFL,
+        None,
+    ):
+        yield
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 _WORKER_TASKS: dict[str, Any] = {}
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int | None = None) -> None:
+    """Set up a pool worker: one thread, Ctrl-C left to the parent, death with the parent."""
     torch.set_num_threads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent is not None:
+        _die_with_parent(parent)
+
+
+def _die_with_parent(parent: int) -> None:
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(1)
+
+    def watch() -> None:  # where prctl is missing, or the spawning thread is gone
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="torchpref-parent-watch", daemon=True).start()
 
 
 def _worker_chunk(
@@ -441,41 +889,636 @@ def _run_ray(args: list[tuple], workers: int, finish: Callable[[int, dict], None
             finish(pending.pop(ref), ray.get(ref))
 
 
-def _write_chunk(directory: Path, index: int, chunk: dict[str, Tensor]) -> None:
-    from safetensors.torch import save_file
+# ---- files ----------------------------------------------------------------------------------
+_DTYPES = {  # safetensors dtype code -> (name, bytes per element)
+    "F64": ("float64", 8),
+    "F32": ("float32", 4),
+    "F16": ("float16", 2),
+    "BF16": ("bfloat16", 2),
+    "I64": ("int64", 8),
+    "I32": ("int32", 4),
+    "I16": ("int16", 2),
+    "I8": ("int8", 1),
+    "U8": ("uint8", 1),
+    "BOOL": ("bool", 1),
+}
+_CODES = {torch.float32: "F32", torch.int64: "I64"}
+_TORCH = {"F32": torch.float32, "I64": torch.int64}
+_MAX_HEADER = 100_000_000
 
-    final = _chunk_path(directory, index)
-    tmp = final.with_suffix(".tmp")
-    save_file({k: v.contiguous() for k, v in chunk.items()}, str(tmp))
-    os.replace(tmp, final)  # atomic: a killed build never leaves a half-written chunk
+
+def content_hash(tensors: dict[str, Tensor]) -> str:
+    """SHA-256 of ``tensors``: for each key in sorted order, ``name:dtype:shape;`` then its bytes.
+
+    Args:
+        tensors: CPU float32 or int64 tensors by name.
+
+    Returns:
+        64 lowercase hex digits.
+
+    >>> content_hash({"x": torch.zeros(2)})[:12]
+    '1d8b39bbbac5'
+    """
+    h = hashlib.sha256()
+    for key in sorted(tensors):
+        t = tensors[key].detach().cpu().contiguous()
+        h.update(_hash_line(key, _CODES[t.dtype], tuple(t.shape)))
+        if t.numel():
+            h.update(memoryview(t.numpy()).cast("B"))
+    return h.hexdigest()
+
+
+def _hash_line(key: str, code: str, shape: tuple[int, ...]) -> bytes:
+    return f"{key}:{code}:{','.join(str(s) for s in shape)};".encode()
+
+
+def _file_metadata(seed, index: int | None, kind: str, task: str) -> dict[str, str]:
+    out = {"format": str(FORMAT_VERSION), "seed": str(seed), "kind": kind, "task": str(task)}
+    if index is not None:
+        out["chunk"] = str(index)
+    return out
+
+
+def _write_chunk(
+    directory: Path, index: int, chunk: dict[str, Tensor], *, seed, kind: str, task: str
+) -> dict:
+    """Write chunk ``index`` atomically; returns its ``{"rows", "sha256"}`` for the manifest."""
+    return _write_tensors(_chunk_path(directory, index), chunk, _file_metadata(seed, index, kind, task))
+
+
+def _write_tensors(path: Path, tensors: dict[str, Tensor], metadata: dict[str, str]) -> dict[str, Any]:
+    from safetensors.torch import save
+
+    tensors = {k: tensors[k].detach().cpu().contiguous() for k in sorted(tensors)}
+    rows = int(next(iter(tensors.values())).shape[0])
+    digest = content_hash(tensors)
+    data = save(tensors, metadata=dict(metadata, rows=str(rows), sha256=digest))
+    _write_bytes(path, data)
+    return {"rows": rows, "sha256": digest}
+
+
+def _temporary(path: Path) -> Path:
+    return path.with_name(f"{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    tmp = _temporary(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)  # atomic: a killed build never leaves a half-written file
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    _write_bytes(path, json.dumps(data, indent=2, sort_keys=True).encode())
 
 
-def _assemble(plan: PoolPlan, chunks: list[dict[str, Tensor]], device, manifest=None) -> QueryPool:
+def _remove_stale_temporaries(directory: Path) -> None:
+    """Temporary files of writers that died (only called with the pool's lock held)."""
+    for p in directory.glob("*.tmp"):
+        if p.name.startswith(("chunk_", MANIFEST, PAIRS_FILE)):
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+
+def _remove_chunks_beyond(directory: Path, count: int) -> None:
+    for name in os.listdir(directory):
+        m = _CHUNK_RE.match(name)
+        if m and int(m.group(1)) >= count:
+            with contextlib.suppress(OSError):
+                (directory / name).unlink()
+
+
+class _Damage(Exception):
+    """What is wrong with one file, worded to follow its name."""
+
+
+@dataclass
+class _SafeTensors:
+    """One safetensors file read whole: its metadata and, per tensor, dtype, shape and byte span."""
+
+    buf: bytearray
+    metadata: dict[str, str]
+    entries: dict[str, tuple[str, tuple[int, ...], int, int]]  # name -> (code, shape, start, end)
+
+    def digest(self) -> str:
+        h = hashlib.sha256()
+        view = memoryview(self.buf)
+        for key in sorted(self.entries):
+            code, shape, start, end = self.entries[key]
+            h.update(_hash_line(key, code, shape))
+            h.update(view[start:end])
+        return h.hexdigest()
+
+    def tensor(self, key: str) -> Tensor:
+        code, shape, start, end = self.entries[key]
+        if start == end:
+            return torch.empty(shape, dtype=_TORCH[code])
+        if start % _DTYPES[code][1]:  # unaligned: copy
+            return torch.frombuffer(bytes(self.buf[start:end]), dtype=_TORCH[code]).reshape(shape)
+        n = (end - start) // _DTYPES[code][1]
+        return torch.frombuffer(self.buf, dtype=_TORCH[code], count=n, offset=start).reshape(shape)
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _Damage(f"has a header naming '{k}' twice")
+        out[k] = v
+    return out
+
+
+def _read_safetensors(path: Path) -> _SafeTensors:
+    """Read and parse a safetensors file strictly; raises ``_Damage`` (never another error)."""
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            buf = bytearray(size)
+            got = f.readinto(buf)
+    except FileNotFoundError:
+        raise _Damage("is missing") from None
+    except IsADirectoryError:
+        raise _Damage("is a directory, not a file") from None
+    except OSError as err:
+        raise _Damage(f"cannot be read ({err.strerror or err})") from None
+    if got != size:
+        raise _Damage(f"changed while it was read ({got} of {size} bytes)")
+    if size == 0:
+        raise _Damage("is empty")
+    if size < 8:
+        raise _Damage(f"is truncated ({size} bytes)")
+    (n,) = struct.unpack("<Q", bytes(buf[:8]))
+    if n < 2 or n > _MAX_HEADER or 8 + n > size:
+        raise _Damage(
+            f"is truncated or not a safetensors file (its header claims {n} bytes, the file has {size})"
+        )
+    try:
+        header = json.loads(bytes(buf[8 : 8 + n]).decode("utf-8"), object_pairs_hook=_no_duplicates)
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise _Damage("has an unreadable header (not valid JSON)") from None
+    if not isinstance(header, dict):
+        raise _Damage("has a header that is not a JSON object")
+    metadata = header.pop("__metadata__", {})
+    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
+        raise _Damage("has metadata that is not a map of strings")
+    base = 8 + n
+    entries: dict[str, tuple[str, tuple[int, ...], int, int]] = {}
+    spans = []
+    for key, e in header.items():
+        if not isinstance(e, dict) or set(e) != {"dtype", "shape", "data_offsets"}:
+            raise _Damage(f"has a malformed header entry '{key}'")
+        code, shape, offsets = e["dtype"], e["shape"], e["data_offsets"]
+        if code not in _DTYPES:
+            raise _Damage(f"has tensor '{key}' of an unknown dtype {code!r}")
+        ints = isinstance(shape, list) and isinstance(offsets, list) and len(offsets) == 2
+        ints = ints and all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in shape + offsets
+        )
+        if not ints:
+            raise _Damage(f"has a malformed shape or offsets for tensor '{key}'")
+        start, end = offsets
+        if end < start or base + end > size:
+            raise _Damage(
+                f"is truncated (tensor '{key}' needs bytes up to {base + end}, the file has {size})"
+            )
+        if end - start != math.prod(shape) * _DTYPES[code][1]:
+            raise _Damage(f"has tensor '{key}' whose byte span does not match its shape {tuple(shape)}")
+        entries[key] = (code, tuple(shape), base + start, base + end)
+        spans.append((start, end))
+    spans.sort()
+    at = 0
+    for start, end in spans:
+        if start != at:
+            raise _Damage("has overlapping or gapped tensor data")
+        at = end
+    if base + at != size:
+        raise _Damage(f"has {size - base - at} bytes after its tensor data")
+    return _SafeTensors(buf, metadata, entries)
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def _read_manifest(directory: Path) -> dict[str, Any]:
+    """``manifest.json`` as a dict, or a one-line PoolError (PoolNotFoundError when absent)."""
+    path = directory / MANIFEST
+    if not path.exists() and not path.is_symlink():
+        where = "no such directory" if not directory.exists() else f"missing {MANIFEST}"
+        raise PoolNotFoundError(f"no pool in {directory} ({where})")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except IsADirectoryError:
+        raise PoolError(f"pool {directory} is damaged: {MANIFEST} is a directory; {_FIX}") from None
+    except FileNotFoundError:
+        raise PoolNotFoundError(f"no pool in {directory} ({MANIFEST} is a broken link)") from None
+    except OSError as err:
+        raise PoolError(f"pool {directory}: {MANIFEST} cannot be read ({err.strerror or err})") from None
+    except UnicodeDecodeError:
+        raise PoolError(f"pool {directory} is damaged: {MANIFEST} is not UTF-8 text; {_FIX}") from None
+    try:
+        manifest = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise PoolError(
+            f"pool {directory} is damaged: {MANIFEST} is not valid JSON "
+            f"({err.msg} at line {err.lineno}); {_FIX}"
+        ) from None
+    if not isinstance(manifest, dict):
+        raise PoolError(
+            f"pool {directory} is damaged: {MANIFEST} holds a JSON {type(manifest).__name__}, "
+            f"not an object; {_FIX}"
+        )
+    return manifest
+
+
+def _is_int(v, low: int = 0) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= low
+
+
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+
+
+@dataclass
+class _Layout:
+    """A pool directory's manifest, checked, and what every file in it must hold."""
+
+    directory: Path
+    manifest: dict[str, Any]
+    fmt: int
+    kind: str  # "independent", "pairs_from" or "saved"
+    plan: PoolPlan | None
+    rows: list[int]  # per chunk
+    hashes: list[str] | None  # per chunk, format 2
+    input_dim: int | None  # None: no inputs; -1: unknown yet (format 1 without a spec)
+    feature_dim: int  # -1: unknown yet
+
+    @property
+    def chunks(self) -> int:
+        return len(self.rows)
+
+    @property
+    def sides(self) -> int:
+        return 1 if self.kind == "pairs_from" else 2
+
+    def damaged(self, what: str) -> PoolError:
+        return PoolError(f"pool {self.directory} is damaged: {what}; {_FIX}")
+
+    # -- the manifest ---------------------------------------------------------------------
+    @classmethod
+    def read(cls, directory: Path) -> _Layout:
+        manifest = _read_manifest(directory)
+        layout = cls._check(directory, manifest)
+        if not manifest.get("complete", True):
+            raise PoolError(f"the pool in {directory} is incomplete; run the same build again to resume it")
+        layout.check_files()
+        return layout
+
+    @classmethod
+    def for_plan(cls, directory: Path, manifest: dict[str, Any]) -> _Layout:
+        """The layout of a build in progress (its manifest may lack chunk_info)."""
+        return cls._check(directory, manifest, partial=True)
+
+    @classmethod
+    def _check(cls, directory: Path, m: dict[str, Any], partial: bool = False) -> _Layout:
+        def bad(what: str) -> PoolError:
+            return PoolError(f"pool {directory} is damaged: {MANIFEST} {what}; {_FIX}")
+
+        if "format" in m and not _is_int(m["format"], 1):
+            raise bad(f"has format {m['format']!r}, not a positive integer")
+        fmt = m.get("format", 1)
+        if fmt > FORMAT_VERSION:
+            raise PoolError(
+                f"the pool in {directory} has format {fmt}, newer than this torchpref reads "
+                f"({FORMAT_VERSION}); upgrade torchpref"
+            )
+        need = ["spec", "seed", "chunk_size", "chunks", "size"]
+        if fmt >= 2:
+            need += ["kind", "feature_dim", "input_dim"] + ([] if partial else ["chunk_info"])
+        missing = [k for k in need if k not in m]
+        if missing:
+            raise bad("lacks " + ", ".join(f"'{k}'" for k in missing))
+        spec = m["spec"]
+        if (
+            not isinstance(spec, dict)
+            or not isinstance(spec.get("task"), str)
+            or not isinstance(spec.get("options", {}), dict)
+        ):
+            raise bad("has a malformed 'spec'")
+        m.setdefault("task", spec["task"])
+        m.setdefault("options", spec.get("options", {}))
+        for key, low in (("seed", 0), ("chunk_size", 1), ("chunks", 0)):
+            if not _is_int(m[key], low):
+                raise bad(f"has {key} {m[key]!r}, expected an integer of at least {low}")
+        if m["size"] is not None and not _is_int(m["size"], 1):
+            raise bad(f"has size {m['size']!r}, expected a positive integer or null")
+        pairs_from = m.get("pairs_from")
+        if pairs_from is not None and not _is_int(pairs_from, 2):
+            raise bad(f"has pairs_from {pairs_from!r}, expected an integer of at least 2 or null")
+        kind = m.get("kind", "pairs_from" if pairs_from is not None else "independent")
+        if kind not in ("independent", "pairs_from") or (kind == "pairs_from") != (pairs_from is not None):
+            raise bad(f"has kind {kind!r} with pairs_from {pairs_from!r}")
+        if not isinstance(m.get("complete", True), bool):
+            raise bad("has a 'complete' that is not true or false")
+        plan = None
+        if kind == "independent" and "saved_rows" in m:
+            kind = "saved"
+            rows = m["saved_rows"]
+            if not isinstance(rows, list) or not all(_is_int(r, 1) for r in rows):
+                raise bad("has malformed saved_rows")
+            if m["chunks"] != len(rows):
+                raise bad(f"lists {m['chunks']} chunks but saved_rows has {len(rows)}")
+        else:
+            plan = PoolPlan(spec, m["size"], m["seed"], m["chunk_size"], pairs_from)
+            if plan.total is None:
+                raise bad("has neither size nor pairs_from")
+            if m["chunks"] != plan.num_chunks:
+                what = f"pairs_from {pairs_from}" if pairs_from is not None else f"size {m['size']}"
+                raise bad(
+                    f"lists {m['chunks']} chunks, but its {what} and chunk size {m['chunk_size']} "
+                    f"make {plan.num_chunks}"
+                )
+            rows = [plan.chunk_rows(i) for i in range(plan.num_chunks)]
+        hashes = None
+        info = m.get("chunk_info")
+        if fmt >= 2 and info is not None:
+            if not isinstance(info, list) or not all(
+                isinstance(e, dict) and _is_int(e.get("rows"), 1) and isinstance(e.get("sha256"), str)
+                for e in info
+            ):
+                raise bad("has malformed chunk_info (expected [{rows, sha256}, ...])")
+            if len(info) != m["chunks"]:
+                raise bad(f"lists {m['chunks']} chunks but describes {len(info)} in chunk_info")
+            for i, (e, r) in enumerate(zip(info, rows)):
+                if e["rows"] != r:
+                    raise bad(f"says {_chunk_name(i)} has {e['rows']} rows, its sizes make {r}")
+                if not _HEX64.match(e["sha256"]):
+                    raise bad(f"has a malformed sha256 for {_chunk_name(i)}")
+            hashes = [e["sha256"] for e in info]
+        if fmt >= 2:
+            if not _is_int(m["feature_dim"], 1) or not (m["input_dim"] is None or _is_int(m["input_dim"], 1)):
+                raise bad("has a malformed input_dim or feature_dim")
+            input_dim, feature_dim = m["input_dim"], m["feature_dim"]
+            if kind != "saved" and input_dim is None:
+                raise bad("has input_dim null for a built pool")
+            if kind == "pairs_from" and not partial:
+                p, dropped = m.get("pairs_info"), m.get("dropped_identical")
+                if not (
+                    isinstance(p, dict) and _is_int(p.get("rows")) and _HEX64.match(str(p.get("sha256")))
+                ):
+                    raise bad("lacks a well-formed 'pairs_info'")
+                if not _is_int(dropped):
+                    raise bad("lacks a well-formed 'dropped_identical'")
+                drawn = m["size"] if m["size"] is not None else pairs_from * (pairs_from - 1) // 2
+                if p["rows"] + dropped != drawn:
+                    raise bad(f"lists {p['rows']} pairs and {dropped} dropped, not the {drawn} drawn")
+        else:
+            input_dim = len(spec["low"]) if isinstance(spec.get("low"), list) else -1
+            feature_dim = len(spec["feature_names"]) if isinstance(spec.get("feature_names"), list) else -1
+        names = spec.get("feature_names")
+        if feature_dim != -1 and isinstance(names, list) and len(names) != feature_dim:
+            raise bad(f"has feature_dim {feature_dim} but its spec names {len(names)} features")
+        return cls(directory, m, fmt, kind, plan, rows, hashes, input_dim, feature_dim)
+
+    def check_files(self) -> None:
+        """The chunk files present are exactly ``chunk_00000`` to the last the manifest lists."""
+        try:
+            names = os.listdir(self.directory)
+        except OSError as err:
+            raise PoolError(f"pool {self.directory} cannot be listed ({err.strerror or err})") from None
+        present = {int(mt.group(1)) for mt in map(_CHUNK_RE.match, names) if mt}
+        missing = [i for i in range(self.chunks) if i not in present]
+        if missing:
+            raise self.damaged(f"{_chunk_name(missing[0])} is missing")
+        extra = sorted(i for i in present if i >= self.chunks)
+        if extra:
+            raise self.damaged(
+                f"it holds {_chunk_name(extra[0])}, beyond the {self.chunks} chunks its {MANIFEST} lists"
+            )
+
+    # -- the chunks -----------------------------------------------------------------------
+    def _parse_chunk(self, index: int) -> _SafeTensors:
+        """Chunk ``index`` read and checked but for its hash; raises ``_Damage``."""
+        st = _read_safetensors(_chunk_path(self.directory, index))
+        if self.fmt >= 2:
+            md = st.metadata
+            seed, want_seed = md.get("seed"), str(self.manifest["seed"])
+            if seed != want_seed:
+                raise _Damage(f"has seed {seed} in its metadata, the manifest says {want_seed}")
+            if md.get("chunk") != str(index):
+                raise _Damage(f"has chunk number {md.get('chunk')} in its metadata, expected {index}")
+        keys = {"features"} if self.input_dim is None else {"features", "inputs"}
+        if set(st.entries) != keys:
+            lacking, extra = sorted(keys - set(st.entries)), sorted(set(st.entries) - keys)
+            raise _Damage(
+                f"lacks the '{lacking[0]}' tensor" if lacking else f"holds an unexpected '{extra[0]}' tensor"
+            )
+        for key in sorted(keys):
+            code, shape, _, _ = st.entries[key]
+            if code != "F32":
+                raise _Damage(f"has {key} of dtype {_DTYPES[code][0]}, expected float32")
+            dim = self.feature_dim if key == "features" else self.input_dim
+            if len(shape) == 3 and shape[0] != self.rows[index] and shape[1] == self.sides:
+                raise _Damage(f"holds {shape[0]} rows, the manifest says {self.rows[index]}")
+            if dim == -1 and len(shape) == 3:  # format 1 without a spec: the first chunk decides
+                dim = shape[2]
+                if key == "features":
+                    self.feature_dim = dim
+                else:
+                    self.input_dim = dim
+            expected = (self.rows[index], self.sides, dim)
+            if shape != expected:
+                raise _Damage(f"has {key} of shape {shape}, expected {expected}")
+        if self.fmt >= 2:
+            md = st.metadata
+            want = _file_metadata(self.manifest["seed"], index, self.kind, self.manifest["task"])
+            want.update(rows=str(self.rows[index]), sha256=md.get("sha256", "?"))
+            if md != want or not _HEX64.match(md["sha256"]):
+                diff = sorted(k for k in set(md) | set(want) if md.get(k) != want.get(k)) or ["sha256"]
+                shown = ", ".join(f"{k} {md.get(k)!r} (expected {want.get(k)!r})" for k in diff[:2])
+                raise _Damage(f"has unexpected metadata: {shown}")
+        return st
+
+    def verified(self, index: int, verify: bool = True) -> tuple[_SafeTensors, dict[str, Tensor]]:
+        """Chunk ``index`` checked (its hash too if ``verify``): the file and its tensors."""
+        name = _chunk_name(index)
+        try:
+            st = self._parse_chunk(index)
+        except _Damage as err:
+            raise self.damaged(f"{name} {err}") from None
+        if self.hashes is not None:
+            if st.metadata["sha256"] != self.hashes[index]:
+                raise self.damaged(f"{name} has another content hash in its metadata than in the manifest")
+            if verify and st.digest() != self.hashes[index]:
+                raise self.damaged(f"{name} does not match its sha256 in the manifest (its tensors changed)")
+        out = {key: st.tensor(key) for key in st.entries}
+        for key, t in out.items():
+            if not _all_finite(t):
+                row = int((~torch.isfinite(t.reshape(self.rows[index], -1)).all(1)).nonzero()[0, 0])
+                raise self.damaged(f"{name} row {row} has NaN or infinite {key}")
+        return st, out
+
+    def read_chunk(self, index: int, verify: bool = True) -> dict[str, Tensor]:
+        """Chunk ``index``'s tensors, checked: ``features [r, sides, d]`` (and ``inputs``)."""
+        return self.verified(index, verify)[1]
+
+    def check_kept_chunk(self, index: int) -> dict[str, Any]:
+        """A chunk file found by a resumed build, checked against itself; raises ``_Damage``.
+
+        Returns:
+            Its ``chunk_info`` entry ``{"rows", "sha256"}``.
+        """
+        st = self._parse_chunk(index)
+        if st.digest() != st.metadata["sha256"]:
+            raise _Damage("does not match the sha256 in its own metadata (its tensors changed)")
+        return {"rows": self.rows[index], "sha256": st.metadata["sha256"]}
+
+    def read_pairs(self, verify: bool = True) -> Tensor:
+        """``pairs [K, 2]`` (int64) of a format 2 ``pairs_from`` pool, checked."""
+        info = self.manifest["pairs_info"]
+        try:
+            st = _read_safetensors(self.directory / PAIRS_FILE)
+        except _Damage as err:
+            raise self.damaged(f"{PAIRS_FILE} {err}") from None
+        want = _file_metadata(self.manifest["seed"], None, "pairs", self.manifest["task"])
+        want.update(rows=str(info["rows"]), sha256=info["sha256"])
+        if st.metadata != want:
+            raise self.damaged(f"{PAIRS_FILE} has metadata that does not match the manifest")
+        if set(st.entries) != {"pairs"} or st.entries["pairs"][:2] != ("I64", (info["rows"], 2)):
+            raise self.damaged(f"{PAIRS_FILE} does not hold int64 pairs of shape ({info['rows']}, 2)")
+        if verify and st.digest() != info["sha256"]:
+            raise self.damaged(
+                f"{PAIRS_FILE} does not match its sha256 in the manifest (its tensors changed)"
+            )
+        pairs = st.tensor("pairs")
+        n = self.plan.total
+        if pairs.numel() and (
+            int(pairs.min()) < 0 or int(pairs.max()) >= n or bool((pairs[:, 0] == pairs[:, 1]).any())
+        ):
+            raise self.damaged(f"{PAIRS_FILE} holds indices outside 0..{n - 1} or pairs of one trajectory")
+        return pairs
+
+
+def verify_pool(directory: str | os.PathLike) -> dict[str, Any]:
+    """Check a pool directory completely without assembling it (one chunk in memory at a time).
+
+    Checks the manifest, that the chunk files present are the ones it lists, and every chunk's
+    content hash, metadata (format, seed, chunk number), rows, dtype, shapes and finiteness,
+    and a ``pairs_from`` pool's pair indices.
+
+    Args:
+        directory: a pool directory.
+
+    Returns:
+        ``{"pool", "format", "kind", "chunks", "rows", "bytes", "seconds", "hashed"}``: rows
+        over all chunks (pairs, or trajectories of a ``pairs_from`` pool), bytes of the files
+        read, and whether content hashes were checked (format 1 pools have none).
+
+    Raises:
+        PoolNotFoundError: no pool there. PoolError: incomplete or damaged (one line).
+
+    >>> import tempfile; from torchpref import envs
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     _ = QueryPool.build(envs.make("lds", dim=2), d, 30, chunk_size=10, progress=False)
+    ...     verify_pool(d)["chunks"]
+    3
+    """
+    started = time.perf_counter()
+    layout = _Layout.read(Path(directory))
+    size = 0
+    for i in range(layout.chunks):
+        st, _ = layout.verified(i)
+        size += len(st.buf)
+        del st
+    if layout.fmt >= 2 and layout.kind == "pairs_from":
+        layout.read_pairs()
+        size += (layout.directory / PAIRS_FILE).stat().st_size
+    return {
+        "pool": str(layout.directory),
+        "format": layout.fmt,
+        "kind": layout.kind,
+        "chunks": layout.chunks,
+        "rows": sum(layout.rows),
+        "bytes": size,
+        "seconds": round(time.perf_counter() - started, 4),
+        "hashed": layout.fmt >= 2,
+    }
+
+
+# ---- assembly -------------------------------------------------------------------------------
+def _pair_indices(plan: PoolPlan) -> Tensor:
+    """``[K, 2]`` int64: all pairs ``i < j`` of the plan's trajectories, or its seeded subsample."""
+    n = plan.pairs_from
+    i, j = torch.triu_indices(n, n, offset=1)
+    if plan.size is not None:
+        g = torch.Generator().manual_seed(chunk_seed(plan.seed, 0, "pairs"))
+        keep = torch.randperm(i.numel(), generator=g)[: plan.size].sort().values
+        i, j = i[keep], j[keep]
+    return torch.stack([i, j], 1)
+
+
+def _identical(psi: Tensor) -> Tensor:
+    """``[K]`` bool: rows of ``psi [K, d]`` that are finite and (nearly) zero."""
+    return torch.isfinite(psi).all(1) & (psi.norm(dim=1) <= MIN_PSI_NORM)
+
+
+def _drop_identical(table: Tensor, pairs: Tensor) -> tuple[Tensor, int]:
+    """``pairs [K, 2]`` without those whose sides' features in ``table [N, d]`` coincide."""
+    same = _identical(table[pairs[:, 0]] - table[pairs[:, 1]])
+    dropped = int(same.sum())
+    return (pairs[~same] if dropped else pairs), dropped
+
+
+def _assemble(
+    plan: PoolPlan,
+    chunks: list[dict[str, Tensor]],
+    device,
+    manifest=None,
+    *,
+    pairs: Tensor | None = None,
+) -> QueryPool:
+    """The pool from its chunks (a list this empties, to free them early).
+
+    Args:
+        plan: the pool's plan.
+        chunks: ``{"inputs": [r, sides, z], "features": [r, sides, d]}`` per chunk, in order.
+        device: where the pool goes.
+        manifest: the manifest to attach (default: the plan's).
+        pairs: stored ``[K, 2]`` pair indices of a ``pairs_from`` pool (None: draw them).
+    """
     manifest = dict(manifest or plan.manifest())
-    inputs = torch.cat([c["inputs"] for c in chunks])
+    has_inputs = all("inputs" in c for c in chunks)
+    inputs = torch.cat([c["inputs"] for c in chunks]) if has_inputs else None
     features = torch.cat([c["features"] for c in chunks])
+    chunks.clear()
     if plan.pairs_from is not None:
-        n = inputs.shape[0]
-        i, j = torch.triu_indices(n, n, offset=1)
-        if plan.size is not None:
-            g = torch.Generator().manual_seed(chunk_seed(plan.seed, 0, "pairs"))
-            keep = torch.randperm(i.numel(), generator=g)[: plan.size].sort().values
-            i, j = i[keep], j[keep]
-        inputs = torch.stack([inputs[i, 0], inputs[j, 0]], 1)
-        features = torch.stack([features[i, 0], features[j, 0]], 1)
-    psi_norm = (features[:, 0] - features[:, 1]).norm(dim=1)
-    keep = psi_norm > MIN_PSI_NORM
-    dropped = int((~keep).sum())
+        table = Trajectories(features[:, 0], None if inputs is None else inputs[:, 0])
+        if pairs is None:
+            pairs, manifest["dropped_identical"] = _drop_identical(table.features, _pair_indices(plan))
+        features = torch.stack([table.features[pairs[:, 0]], table.features[pairs[:, 1]]], 1)
+        inputs = (
+            None if inputs is None else torch.stack([table.inputs[pairs[:, 0]], table.inputs[pairs[:, 1]]], 1)
+        )
+        return QueryPool(
+            None if inputs is None else inputs.to(device),
+            features.to(device),
+            manifest,
+            pairs=pairs.to(device),
+            trajectories=table.to(device),
+        )
+    same = _identical(features[:, 0] - features[:, 1])
+    dropped = int(same.sum())
     if dropped:
-        inputs, features = inputs[keep], features[keep]
+        keep = ~same
+        inputs = None if inputs is None else inputs[keep]
+        features = features[keep]
     manifest["dropped_identical"] = dropped
-    return QueryPool(inputs.to(device), features.to(device), manifest)
+    return QueryPool(None if inputs is None else inputs.to(device), features.to(device), manifest)
 
 
 def _identity(manifest: dict) -> tuple:
@@ -523,7 +1566,7 @@ def cache_key(
     spec: dict, size: int | None, seed: int, chunk_size: int = DEFAULT_CHUNK, pairs_from: int | None = None
 ) -> str:
     """A readable, collision-safe folder name for a pool's identity."""
-    blob = json.dumps([spec, size, seed, chunk_size, FORMAT_VERSION, pairs_from], sort_keys=True).encode()
+    blob = json.dumps([spec, size, seed, chunk_size, _CACHE_KEY_VERSION, pairs_from], sort_keys=True).encode()
     kind = f"-pairs{pairs_from}" if pairs_from is not None else ""
     return f"{spec['task']}-K{size}{kind}-seed{seed}-{hashlib.sha256(blob).hexdigest()[:12]}"
 
@@ -541,23 +1584,19 @@ def cached_pool(
 ) -> tuple[QueryPool, Path, bool]:
     """Load the pool for ``(task, size, seed, pairs_from)`` from the cache, building it if missing.
 
+    Safe for concurrent callers (two ``torchpref run``s on one cache entry): they take the
+    entry's lock, so one builds and the others wait and load. A damaged entry is repaired
+    (chunks that verify are kept, a damaged manifest is replaced).
+
     Returns:
         ``(pool, directory, was_cached)``.
     """
     chunk_size = chunk_size or default_chunk(task)
+    plan = _plan(task, size, seed, chunk_size, pairs_from)
     directory = cache_dir() / cache_key(task.spec(), size, seed, chunk_size, pairs_from)
-    manifest = directory / MANIFEST
-    if manifest.exists() and json.loads(manifest.read_text()).get("complete"):
-        return QueryPool.load(directory, spec=task.spec(), device=device), directory, True
-    pool = QueryPool.build(
-        task,
-        directory,
-        size,
-        seed,
-        pairs_from=pairs_from,
-        chunk_size=chunk_size,
-        workers=workers,
-        progress=progress,
-        device=device,
-    )
-    return pool, directory, False
+    directory.mkdir(parents=True, exist_ok=True)
+    with _pool_lock(directory, progress):
+        pool, reused = _build_locked(
+            plan, task, directory, workers, "process", progress, device, replace_foreign=True
+        )
+    return pool, directory, reused

@@ -7,7 +7,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
-from .checks import as_unit, check_matrix, check_positive
+from .checks import as_float32, as_unit, check_matrix, check_positive
 from .registry import Registry
 
 USERS: Registry[type[User]] = Registry("user")
@@ -37,10 +37,14 @@ class SimulatedUser(User):
             ``"oracle"`` (always the sign of ``w . psi``; a tie answers +1).
         beta: rationality of the softmax user.
         seed: seeds the user's own generator (its noise).
+
+    Raises:
+        ValueError: a ``w_true`` that is not a vector, is all zeros, or holds NaN, infinite or
+            float32-overflowing values (e.g. ``1e39``); an unknown ``kind``; a non-positive beta.
     """
 
     def __init__(self, w_true: Tensor, kind: str = "softmax", beta: float = 1.0, seed: int | None = None):
-        w_true = torch.as_tensor(w_true, dtype=torch.float32)
+        w_true = as_float32(w_true, "w_true")
         if w_true.dim() != 1:
             raise ValueError(f"w_true must be a vector, got shape {tuple(w_true.shape)}")
         if kind not in ("softmax", "oracle"):

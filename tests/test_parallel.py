@@ -1,0 +1,80 @@
+import threading
+
+import pytest
+import torch
+
+from torchpref.parallel import Scratch, default_workers, intra_op_threads, map_rows
+
+
+def square_sum(part: torch.Tensor, scratch: Scratch) -> torch.Tensor:
+    buf = scratch.get(0, part.shape[0], part.shape[1], part)
+    return torch.mul(part, part, out=buf).sum(-1)
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_every_chunk_is_computed_once_in_order(workers):
+    x = torch.arange(1000 * 3, dtype=torch.float64).reshape(1000, 3)
+    got = map_rows(square_sum, x, chunk=7, workers=workers)
+    torch.testing.assert_close(got, (x * x).sum(-1), rtol=0, atol=0)
+
+
+def test_results_are_bit_identical_for_any_worker_count():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(5000, 50, generator=g)
+    one = map_rows(square_sum, x, chunk=64, workers=1)
+    for workers in (2, 4):
+        assert torch.equal(map_rows(square_sum, x, chunk=64, workers=workers), one)
+
+
+def test_a_worker_error_reaches_the_caller():
+    def boom(part, scratch):
+        if part[0, 0] > 500:
+            raise RuntimeError("chunk failed")
+        return part.sum(-1)
+
+    x = torch.arange(1000.0).reshape(1000, 1)
+    with pytest.raises(RuntimeError, match="chunk failed"):
+        map_rows(boom, x, chunk=10, workers=2)
+    # the pool still works afterwards
+    assert map_rows(square_sum, x, chunk=10, workers=2).shape == (1000,)
+
+
+def test_workers_run_one_intra_op_thread_and_leave_the_callers_setting_alone():
+    seen = []
+
+    def record(part, scratch):
+        seen.append(torch.get_num_threads())
+        return part.sum(-1)
+
+    with intra_op_threads(2):
+        map_rows(record, torch.zeros(100, 2), chunk=10, workers=2)
+        assert torch.get_num_threads() == 2
+        fresh = []
+        t = threading.Thread(target=lambda: fresh.append(torch.get_num_threads()))
+        t.start()
+        t.join()
+        assert fresh == [2]  # threads started later inherit the caller's setting, not the workers'
+    assert set(seen) == {1}
+    assert torch.get_num_threads() == 1  # the suite's setting, restored
+
+
+def test_default_workers_follows_torch_threads():
+    with intra_op_threads(1):
+        assert default_workers() == 1
+    with intra_op_threads(2):
+        assert 1 <= default_workers() <= 2
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
+def test_bad_worker_counts_are_named(bad):
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        map_rows(square_sum, torch.zeros(4, 2), chunk=2, workers=bad)
+
+
+def test_scratch_buffers_are_reused_across_calls():
+    scratch = Scratch()
+    like = torch.zeros(1)
+    a = scratch.get(0, 10, 20, like)
+    b = scratch.get(0, 5, 20, like)
+    assert a.data_ptr() == b.data_ptr() and b.shape == (5, 20)
+    assert scratch.get(1, 10, 20, like).data_ptr() != a.data_ptr()

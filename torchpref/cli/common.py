@@ -1,0 +1,61 @@
+"""Pieces the subcommands share: the usage error, argument types and task construction."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+from pathlib import Path
+
+RUN_DEFAULTS = {"task": "lds", "task_dim": 4, "pool_size": 50_000, "pool_seed": 0}
+
+
+class UsageError(ValueError):
+    """A command-line mistake, reported as one line."""
+
+
+def floats(text: str) -> list[float]:
+    """An argparse type: a comma-separated list of numbers."""
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a comma-separated list of numbers, got {text!r}"
+        ) from None
+
+
+def make_task(name: str, task_dim: int | None):
+    """The task ``name``, with ``task_dim`` features where its dimension is an option.
+
+    Raises:
+        UsageError: ``task_dim`` given for a task of fixed dimension.
+        ValueError: an unknown task name.
+    """
+    from torchpref import envs
+
+    envs.TASKS.get(name)
+    options = {}
+    if task_dim is not None:
+        if name not in envs.VARIABLE_DIM:
+            raise UsageError(
+                f"--task-dim applies only to tasks of variable dimension ({', '.join(envs.VARIABLE_DIM)}); "
+                f"'{name}' has a fixed feature dimension"
+            )
+        options[envs.VARIABLE_DIM[name]] = task_dim
+    elif name in envs.VARIABLE_DIM:
+        options[envs.VARIABLE_DIM[name]] = RUN_DEFAULTS["task_dim"]
+    return envs.make(name, **options)
+
+
+def git_rev() -> str | None:
+    """The short git revision of the checkout torchpref runs from, if it is one."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None

@@ -1,0 +1,346 @@
+"""``torchpref run``: learn a reward from a simulated user."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from . import preflight
+from .common import RUN_DEFAULTS, UsageError, floats, git_rev, make_task
+
+NAME = "run"
+METHODS = ["random", "greedy", "medoids", "boundary_medoids", "successive_elimination", "dpp", "nonbatch"]
+
+
+def add_parser(sub) -> None:
+    """Add ``run`` and its options to the ``subparsers`` object ``sub``."""
+    run = sub.add_parser(NAME, help="learn a reward from a simulated user")
+    run.add_argument("--task", default=None, help="task name (default lds)")
+    run.add_argument("--task-dim", type=int, default=None, help="feature dimension (LDS only; default 4)")
+    run.add_argument("--method", default="successive_elimination", help=f"one of: {', '.join(METHODS)}")
+    run.add_argument("--objective", default="volume_removal", help="volume_removal or information_gain")
+    run.add_argument(
+        "--likelihood",
+        default=None,
+        help="the model's likelihood: paper or softmax (default: paper for volume_removal, "
+        "softmax for information_gain)",
+    )
+    run.add_argument("--beta", type=float, default=1.0, help="the model's rationality")
+    run.add_argument("--queries", type=int, default=100)
+    run.add_argument("--batch-size", type=int, default=None, help="b (default 10; 1 for nonbatch)")
+    run.add_argument("--prefilter", type=int, default=None, help="B, candidates for diversity (default 20 b)")
+    run.add_argument("--scoring", default="exact", help="exact or two_stage")
+    run.add_argument("--pool-size", type=int, default=None, help="K (default 50000)")
+    run.add_argument("--pool-seed", type=int, default=None, help="pool seed (default 0)")
+    run.add_argument(
+        "--pool", default=None, help="a saved pool directory (its manifest sets task, size and seed)"
+    )
+    run.add_argument("--samples", type=int, default=1000, help="M posterior samples")
+    run.add_argument(
+        "--sampler",
+        default="adaptive_metropolis",
+        help="adaptive_metropolis, adaptive_metropolis_chain or nuts",
+    )
+    run.add_argument("--user", default="softmax", help="simulated user: softmax or oracle")
+    run.add_argument("--user-beta", type=float, default=1.0)
+    run.add_argument("--holdout", type=int, default=1000, help="held-out pairs for accuracy (0: off)")
+    run.add_argument(
+        "--w-true",
+        type=floats,
+        default=None,
+        metavar="W",
+        help="true weights, e.g. --w-true=-0.3,0.5,0.2,0.1 (default: uniform on the sphere)",
+    )
+    run.add_argument("--allow-repeats", action="store_true", help="allow asking a query again")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--device", default="cpu")
+    run.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="scoring threads, each with one torch intra-op thread (default: every CPU)",
+    )
+    run.add_argument("--logdir", default=None, help="write TensorBoard events here")
+    run.add_argument("--out", default=None, help="write the run as JSON here")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=execute)
+
+
+def _check_arguments(args, batch_size: int) -> None:
+    """Checks that need neither torch nor the task: counts, seeds, weights, output places."""
+    for name in ("queries", "samples"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name} must be positive, got {getattr(args, name)}")
+    if batch_size < 1:
+        raise UsageError(f"--batch-size must be positive, got {batch_size}")
+    if args.queries % batch_size:
+        raise UsageError(f"--queries {args.queries} is not a multiple of --batch-size {batch_size}")
+    if args.holdout < 0:
+        raise UsageError(f"--holdout must be 0 or positive, got {args.holdout}")
+    preflight.check_int(args.task_dim, "--task-dim")
+    preflight.check_int(args.prefilter, "--prefilter")
+    why = " for 64-bit random generators"
+    preflight.check_int(args.seed, "--seed", low=0, high=preflight.SEED_LIMIT, why=why)
+    preflight.check_int(args.pool_seed, "--pool-seed", low=0, high=preflight.SEED_LIMIT, why=why)
+    preflight.check_float32(args.w_true, "--w-true")
+    preflight.check_positive_float(args.beta, "--beta")
+    preflight.check_positive_float(args.user_beta, "--user-beta")
+    if args.objective == "information_gain" and args.likelihood == "paper":
+        raise UsageError(
+            "--objective information_gain needs the softmax likelihood (the paper's one does not "
+            "sum to 1 over the answers); use --likelihood softmax or leave --likelihood out"
+        )
+    if args.pool is None:
+        size = args.pool_size if args.pool_size is not None else RUN_DEFAULTS["pool_size"]
+        if size >= batch_size:
+            _check_queries_fit(args, size, f"--pool-size {size}")
+        # lower bounds (no task yet: at least one feature), so absurd sizes fail before torch loads
+        d, default = args.task_dim or 1, RUN_DEFAULTS["task_dim"]
+        needs_at = lambda z, d: _needs(args, size, z, d)  # noqa: E731
+        preflight.check_memory_by_dims(needs_at, (0, d), (0, default), args.task_dim, "this run", floor=True)
+    if args.out:
+        preflight.check_writable(args.out, "--out")
+    if args.logdir:
+        preflight.check_writable(args.logdir, "--logdir", directory=True)
+
+
+def _check_queries_fit(args, size: int, pool: str) -> None:
+    """Without repeats, a run asks each pool query at most once (the holdout is separate)."""
+    if args.allow_repeats or args.method == "nonbatch" or args.queries <= size:
+        return
+    raise UsageError(
+        f"--queries {args.queries} is more than the {size} queries the pool holds ({pool}); "
+        "lower --queries, build a bigger pool, or pass --allow-repeats"
+    )
+
+
+def _needs(args, size: int, input_dim: int, feature_dim: int, pool_flag: tuple[str, str] | None = None):
+    """Memory the run's parts need: ``flag -> (value, bytes)``."""
+    flag, value = pool_flag or ("--pool-size", str(size))
+    needs = {flag: (value, preflight.pool_bytes(input_dim, feature_dim, size))}
+    if args.holdout:
+        needs["--holdout"] = (str(args.holdout), preflight.pool_bytes(input_dim, feature_dim, args.holdout))
+    samples = preflight.samples_bytes(args.samples, feature_dim, workers(args))
+    needs["--samples"] = (str(args.samples), samples)
+    return needs
+
+
+def _check_task_memory(args, task, size: int, pool_flag: tuple[str, str] | None = None) -> None:
+    """The memory check with the task's real dimensions; names --task-dim where it is the cause."""
+    z, d = task.input_dim, task.feature_dim
+    default = RUN_DEFAULTS["task_dim"]
+    preflight.check_memory_by_dims(
+        lambda z, d: _needs(args, size, z, d, pool_flag),
+        (z, d),
+        (max(z - (d - default), 0), default),
+        args.task_dim,
+        "this run",
+    )
+
+
+def _saved_pool_task(args):
+    """The task a saved pool (``--pool DIR``) was built for, from its manifest; checks the
+    flags given with it against the manifest."""
+    from torchpref import envs
+    from torchpref.pool import MANIFEST
+
+    path = Path(args.pool) / MANIFEST
+    if not path.exists():
+        raise FileNotFoundError(f"--pool {args.pool}: no pool there (missing {MANIFEST})")
+    try:
+        m = json.loads(path.read_text())
+        name, options = m["task"], dict(m.get("options") or {})
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise UsageError(f"--pool {args.pool}: unreadable {MANIFEST} ({err})") from None
+    given = {"task": args.task, "pool_size": args.pool_size, "pool_seed": args.pool_seed}
+    saved = {"task": name, "pool_size": m.get("size"), "pool_seed": m.get("seed")}
+    for key, value in given.items():
+        if value is not None and value != saved[key]:
+            raise UsageError(
+                f"--{key.replace('_', '-')} {value} conflicts with the pool in {args.pool} "
+                f"(built with {saved[key]})"
+            )
+    if args.task_dim is not None and options.get("dim") != args.task_dim:
+        raise UsageError(
+            f"--task-dim {args.task_dim} conflicts with the pool in {args.pool} (built with {options})"
+        )
+    task = envs.make(name, **options)
+    size = m.get("size")
+    if size is None and m.get("pairs_from"):
+        size = m["pairs_from"] * (m["pairs_from"] - 1) // 2
+    return task, int(size or 0)
+
+
+def _resolve_pool(args, device):
+    """The run's pool: a saved one (``--pool``) or the cached one for task, size and seed.
+
+    Returns:
+        ``(pool, task, where, seconds)``: ``where`` says where the pool came from.
+    """
+    from torchpref.pool import QueryPool, cached_pool
+
+    if args.pool:
+        task, size = _saved_pool_task(args)
+        _check_task_memory(args, task, size, ("--pool", args.pool))
+        pool = QueryPool.load(args.pool, spec=task.spec(), device=device)
+        return pool, task, f"loaded from {args.pool}", 0.0
+    task = make_task(args.task if args.task is not None else RUN_DEFAULTS["task"], args.task_dim)
+    size = args.pool_size if args.pool_size is not None else RUN_DEFAULTS["pool_size"]
+    seed = args.pool_seed if args.pool_seed is not None else RUN_DEFAULTS["pool_seed"]
+    _check_task_memory(args, task, size)
+    start = time.perf_counter()
+    pool, directory, was_cached = cached_pool(task, size, seed, device=device, progress=not args.quiet)
+    return pool, task, f"{'cached' if was_cached else 'built'} in {directory}", time.perf_counter() - start
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` (creating its folder): the one place a run's JSON is written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def save_result(out: str, text: str) -> Path | None:
+    """Write the run to ``out``; if that fails, to the first fallback place that works.
+
+    Returns:
+        None when ``out`` was written, else the fallback path (the run is printed on stdout if
+        even the fallbacks fail, so it is never lost).
+    """
+    try:
+        write_text(out, text)
+        return None
+    except OSError as err:
+        reason = err.strerror or str(err) or type(err).__name__
+    for place in preflight.fallback_path():
+        try:
+            write_text(place, text)
+        except OSError:
+            continue
+        print(f"error: could not write --out {out} ({reason}); the run is saved in {place}", file=sys.stderr)
+        return place
+    print(
+        f"error: could not write --out {out} ({reason}) nor a fallback file; the run follows", file=sys.stderr
+    )
+    print(text)
+    return Path("-")
+
+
+def workers(args) -> int:
+    """Scoring threads: ``--threads``, or every CPU this process may use."""
+    return args.threads if args.threads is not None else preflight.cpu_count()
+
+
+def execute(args) -> int:
+    """Run the learning loop ``args`` describe; write JSON (``--out``) or print a table."""
+    if args.method not in METHODS:
+        raise UsageError(f"unknown method '{args.method}'; known: {', '.join(sorted(METHODS))}")
+    if args.threads is not None:
+        preflight.check_threads(args.threads)
+    batch_size = args.batch_size if args.batch_size is not None else (1 if args.method == "nonbatch" else 10)
+    _check_arguments(args, batch_size)
+
+    import torch
+
+    from torchpref.callbacks import ProgressCallback, TensorBoardCallback
+    from torchpref.learner import ActiveLearner, derive_seed
+    from torchpref.pool import cached_pool, versions
+    from torchpref.users import USERS, SimulatedUser, random_w_true
+
+    device = preflight.check_device(args.device)
+    torch.set_num_threads(1)  # simulation and small ops; scoring runs on `workers` threads
+    USERS.get(args.user)
+
+    pool, task, where, pool_seconds = _resolve_pool(args, device)
+    if batch_size <= len(pool):
+        _check_queries_fit(args, len(pool), where)
+    d = pool.dim
+    if args.w_true is not None:
+        if len(args.w_true) != d:
+            raise UsageError(
+                f"--w-true has {len(args.w_true)} entries but task '{task.name}' has {d} features"
+            )
+        w_true = torch.tensor(args.w_true, dtype=torch.float32)
+    else:
+        w_true = random_w_true(d, args.seed)
+    user = SimulatedUser(w_true, kind=args.user, beta=args.user_beta, seed=derive_seed(args.seed, "user"))
+    holdout = None
+    if args.holdout and w_true is not None:
+        # independent pairs, not in the pool, from their own seed (cached: simulators are slow)
+        hseed = derive_seed(pool.manifest["seed"], "holdout") % (2**31)
+        holdout = cached_pool(task, args.holdout, hseed, progress=not args.quiet)[0].psi
+    callbacks = []
+    if not args.quiet:
+        callbacks.append(ProgressCallback(args.queries, desc=f"{args.method}"))
+    if args.logdir:
+        callbacks.append(TensorBoardCallback(args.logdir, list(task.feature_names)))
+    learner = ActiveLearner(
+        pool,
+        method=args.method,
+        objective=args.objective,
+        likelihood=args.likelihood,
+        beta=args.beta,
+        batch_size=batch_size,
+        prefilter=args.prefilter,
+        num_samples=args.samples,
+        sampler=args.sampler,
+        scoring=args.scoring,
+        allow_repeats=args.allow_repeats,
+        w_true=user.w_true,
+        holdout=holdout,
+        callbacks=callbacks,
+        seed=args.seed,
+        device=device,
+        task=task,
+        workers=workers(args),
+    )
+    start = time.perf_counter()
+    records = learner.run(user, args.queries)
+    seconds = time.perf_counter() - start
+    config = {k: v for k, v in vars(args).items() if k not in ("command", "func")}
+    config.update(
+        task=task.name,
+        task_options=task.options,
+        likelihood=learner.likelihood,
+        batch_size=batch_size,
+        pool_size=len(pool),
+        pool_seed=pool.manifest["seed"],
+        pool_dir=where,
+        versions=versions(),
+        threads=workers(args),
+        intra_op_threads=torch.get_num_threads(),
+        git=git_rev(),
+    )
+    result = {
+        "config": config,
+        "w_true": user.w_true.tolist(),
+        "pool_seconds": pool_seconds,
+        "run_seconds": seconds,
+        "batches": [r.to_json() for r in records],
+    }
+    print(f"pool: {len(pool)} pairs of task '{task.name}', {where}", file=sys.stderr)
+    status = 0
+    if args.out:
+        if save_result(args.out, json.dumps(result, indent=1)) is None:
+            print(f"wrote {args.out}")
+        else:
+            status = 2
+    else:
+        print(summary_table(records))
+    print(
+        f"{args.method}: {records[-1].queries} queries in {seconds:.1f} s"
+        + (f", final alignment {records[-1].alignment:.3f}" if records[-1].alignment is not None else "")
+    )
+    return status
+
+
+def summary_table(records) -> str:
+    """One line per batch: queries, alignment, holdout accuracy and timings."""
+    rows = ["queries  alignment  holdout  sample_s  select_s"]
+    for r in records:
+        align = f"{r.alignment:9.3f}" if r.alignment is not None else "        -"
+        hold = f"{r.holdout_accuracy:7.3f}" if r.holdout_accuracy is not None else "      -"
+        rows.append(f"{r.queries:7d}  {align}  {hold}  {r.sample_seconds:8.3f}  {r.select_seconds:8.3f}")
+    return "\n".join(rows)

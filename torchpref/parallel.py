@@ -1,0 +1,213 @@
+"""Row-chunked work that stays fast when the CPU is shared.
+
+Torch's intra-op threads split every operation into one parallel region whose barrier waits
+for its slowest thread; when another process holds a core, that thread is descheduled and each
+of the thousands of small regions of a scoring pass waits for it (measured: 20 to 100 times
+slower). Here the parallelism is one level up instead: ``W`` persistent worker threads, each
+with a single intra-op thread, take row chunks from a shared counter, so a descheduled worker
+delays only the chunk it holds while the others take the rest. Each worker keeps scratch
+buffers across calls, so a call on fresh inputs allocates (and page-faults) nothing per chunk.
+
+Chunk boundaries depend only on the chunk size, never on the number of workers, so results are
+bit-identical for any ``workers``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import itertools
+import os
+import queue
+import threading
+from collections.abc import Callable, Iterator
+
+import torch
+from torch import Tensor
+
+__all__ = ["Scratch", "available_cpus", "default_workers", "intra_op_threads", "map_rows", "single_threaded"]
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def default_workers() -> int:
+    """Workers used when none are given: as many as torch would use intra-op threads
+    (``torch.get_num_threads()``, which honours ``torch.set_num_threads`` and
+    ``OMP_NUM_THREADS``), at most the CPUs this process may run on."""
+    return max(1, min(torch.get_num_threads(), available_cpus()))
+
+
+def check_workers(workers: int | None) -> int:
+    """``workers`` as a positive int (``None``: :func:`default_workers`)."""
+    if workers is None:
+        return default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    return workers
+
+
+@contextlib.contextmanager
+def intra_op_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads in this thread, then restore the setting."""
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if before != n:
+            torch.set_num_threads(before)
+
+
+def single_threaded(fn: Callable) -> Callable:
+    """Decorator: run ``fn`` with one intra-op thread in the calling thread (heavy scoring
+    inside still runs on :func:`map_rows` workers)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with intra_op_threads(1):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+class Scratch:
+    """Reusable buffers of one thread, grown on demand and kept across calls."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[tuple, Tensor] = {}
+
+    def get(self, slot: int, rows: int, cols: int, like: Tensor) -> Tensor:
+        """A ``rows x cols`` buffer with ``like``'s dtype and device (contents undefined)."""
+        key = (slot, like.dtype, like.device)
+        buf = self._buffers.get(key)
+        if buf is None or buf.numel() < rows * cols:
+            buf = torch.empty(rows * cols, dtype=like.dtype, device=like.device)
+            self._buffers[key] = buf
+        return buf[: rows * cols].view(rows, cols)
+
+
+_local = threading.local()
+
+
+def _scratch() -> Scratch:
+    if not hasattr(_local, "scratch"):
+        _local.scratch = Scratch()
+    return _local.scratch
+
+
+class _Workers:
+    """``n`` daemon threads with one intra-op thread each, fed from one job queue."""
+
+    def __init__(self, n: int):
+        self.size, self.pid = n, os.getpid()
+        self.jobs: queue.SimpleQueue = queue.SimpleQueue()
+        ready = threading.Barrier(n + 1)
+        before = torch.get_num_threads()
+        self.threads = [
+            threading.Thread(target=self._loop, args=(ready,), name=f"torchpref-worker-{i}", daemon=True)
+            for i in range(n)
+        ]
+        for t in self.threads:
+            t.start()
+        ready.wait()
+        # set_num_threads(1) in a worker also lowers the default that threads started later
+        # inherit; put the caller's setting back once every worker has its own.
+        torch.set_num_threads(before)
+
+    def _loop(self, ready: threading.Barrier) -> None:
+        torch.set_num_threads(1)
+        _local.worker = True
+        ready.wait()
+        while True:
+            job = self.jobs.get()
+            job()
+
+
+_pool: _Workers | None = None
+_pool_lock = threading.Lock()
+
+
+def _workers(n: int) -> _Workers:
+    global _pool
+    with _pool_lock:
+        if _pool is None or _pool.size < n or _pool.pid != os.getpid():
+            # a forked child has no threads; a larger request gets a larger pool (the old
+            # threads stay idle on their queue)
+            _pool = _Workers(max(n, _pool.size if _pool is not None and _pool.pid == os.getpid() else 0))
+        return _pool
+
+
+def map_rows(
+    fn: Callable[[Tensor, Scratch], Tensor],
+    x: Tensor,
+    chunk: int,
+    *,
+    workers: int | None = None,
+    dtype: torch.dtype | None = None,
+) -> Tensor:
+    """``fn`` applied to row chunks of ``x``, results concatenated.
+
+    Args:
+        fn: ``fn(x[s:e], scratch) -> [e - s]``; it may use ``scratch.get(...)`` buffers and
+            must not keep references to them.
+        x: ``N x ...`` rows.
+        chunk: rows per chunk (fixes the results; the worker count does not).
+        workers: threads that take chunks (``None``: :func:`default_workers`). CPU only; on
+            other devices, and with one worker, the calling thread runs every chunk.
+        dtype: dtype of the result (default ``x``'s).
+
+    Returns:
+        ``N`` values on ``x``'s device.
+    """
+    n = x.shape[0]
+    out = torch.empty(n, dtype=dtype or x.dtype, device=x.device)
+    starts = range(0, n, chunk)
+    workers = min(check_workers(workers), len(starts))
+    if x.device.type != "cpu":
+        for s in starts:
+            out[s : s + chunk] = fn(x[s : s + chunk], _scratch())
+        return out
+    if workers <= 1 or getattr(_local, "worker", False):
+        with intra_op_threads(1):
+            for s in starts:
+                out[s : s + chunk] = fn(x[s : s + chunk], _scratch())
+        return out
+
+    counter = itertools.count()
+    errors: list[BaseException] = []
+    done = threading.Semaphore(0)
+
+    def job() -> None:
+        try:
+            # a caller's set_num_threads can reach the workers; each job runs single-threaded
+            if torch.get_num_threads() != 1:
+                torch.set_num_threads(1)
+            scratch = _scratch()
+            while not errors:
+                s = next(counter) * chunk  # next() on a count is atomic under the GIL
+                if s >= n:
+                    break
+                out[s : s + chunk] = fn(x[s : s + chunk], scratch)
+        except BaseException as err:  # re-raised in the caller
+            errors.append(err)
+        finally:
+            done.release()
+
+    pool = _workers(workers)
+    before = torch.get_num_threads()
+    for _ in range(workers):
+        pool.jobs.put(job)
+    for _ in range(workers):
+        done.acquire()
+    # a worker's set_num_threads(1) also lowers the default of threads started later
+    torch.set_num_threads(before)
+    if errors:
+        raise errors[0]
+    return out
