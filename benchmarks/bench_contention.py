@@ -128,7 +128,7 @@ def measurements(K: int, K_batch: int, M: int, d: int, quick: bool):
     return {
         "floor": floor,
         "score_vr": vr,
-        "score_vr_repeat": lambda: (lambda: warm(psi)),
+        "score_vr_repeat": lambda: lambda: warm(psi),
         "score_ig": ig,
         "batch": batch,
         "sample": sample,

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from torchpref.cli import main, preflight
+from torchpref.resources import cpu_count
 
 SMALL = ["--pool-size", "800", "--queries", "20", "--samples", "200", "--holdout", "100", "--quiet"]
 GB = 10**9
@@ -179,7 +180,7 @@ def test_a_huge_pool_is_refused_by_the_installed_command_without_loading_torch(t
 
 
 # ---- values -----------------------------------------------------------------------------------
-CPUS = os.cpu_count() or 1
+CPUS = cpu_count()
 
 
 @pytest.mark.parametrize(

@@ -6,16 +6,16 @@ import torch
 from torchpref.parallel import Scratch, default_workers, intra_op_threads, map_rows
 
 
-def square_sum(part: torch.Tensor, scratch: Scratch) -> torch.Tensor:
+def square_sum(part: torch.Tensor, scratch: Scratch, out: torch.Tensor) -> None:
     buf = scratch.get(0, part.shape[0], part.shape[1], part)
-    return torch.mul(part, part, out=buf).sum(-1)
+    torch.sum(torch.mul(part, part, out=buf), -1, out=out[0])
 
 
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_every_chunk_is_computed_once_in_order(workers):
     x = torch.arange(1000 * 3, dtype=torch.float64).reshape(1000, 3)
     got = map_rows(square_sum, x, chunk=7, workers=workers)
-    torch.testing.assert_close(got, (x * x).sum(-1), rtol=0, atol=0)
+    torch.testing.assert_close(got, (x * x).sum(-1)[None], rtol=0, atol=0)
 
 
 def test_results_are_bit_identical_for_any_worker_count():
@@ -27,24 +27,24 @@ def test_results_are_bit_identical_for_any_worker_count():
 
 
 def test_a_worker_error_reaches_the_caller():
-    def boom(part, scratch):
+    def boom(part, scratch, out):
         if part[0, 0] > 500:
             raise RuntimeError("chunk failed")
-        return part.sum(-1)
+        torch.sum(part, -1, out=out[0])
 
     x = torch.arange(1000.0).reshape(1000, 1)
     with pytest.raises(RuntimeError, match="chunk failed"):
         map_rows(boom, x, chunk=10, workers=2)
     # the pool still works afterwards
-    assert map_rows(square_sum, x, chunk=10, workers=2).shape == (1000,)
+    assert map_rows(square_sum, x, chunk=10, workers=2).shape == (1, 1000)
 
 
 def test_workers_run_one_intra_op_thread_and_leave_the_callers_setting_alone():
     seen = []
 
-    def record(part, scratch):
+    def record(part, scratch, out):
         seen.append(torch.get_num_threads())
-        return part.sum(-1)
+        out.zero_()
 
     with intra_op_threads(2):
         map_rows(record, torch.zeros(100, 2), chunk=10, workers=2)

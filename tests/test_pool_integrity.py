@@ -283,6 +283,23 @@ def test_damaged_pools_are_refused_in_one_line(pool_dir, case):
     assert isinstance(PoolError(message), ValueError) and isinstance(PoolError(message), TorchprefError)
 
 
+@pytest.mark.parametrize("case", sorted(DAMAGE))
+def test_the_command_line_refuses_a_damaged_pool_with_one_line_and_status_2(pool_dir, case, capsys):
+    from torchpref.cli import main
+
+    DAMAGE[case][0](pool_dir)
+    for argv in (
+        ["pool", "--verify", str(pool_dir)],
+        ["run", "--pool", str(pool_dir), "--queries", "10", "--samples", "50", "--holdout", "0", "--quiet"],
+    ):
+        assert main(argv) == 2, argv
+        captured = capsys.readouterr()
+        lines = captured.err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: "), captured.err
+        assert all(f in lines[0] for f in DAMAGE[case][1]), lines[0]
+        assert "Traceback" not in captured.err + captured.out
+
+
 def test_every_flipped_bit_is_refused(tmp_path):
     # every byte of the header (length, JSON, padding) and a sample of the tensor bytes
     d = tmp_path / "p"

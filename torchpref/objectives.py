@@ -28,7 +28,7 @@ OBJECTIVES: Registry[type[Objective]] = Registry("objective")
 
 class Objective(nn.Module, ABC):
     """Base class: ``samples`` is ``M x d``; subclasses implement ``_score`` (differentiable)
-    and ``_score_fast`` (in place into reusable buffers, no autograd).
+    and ``_chunk_stats`` + ``_combine`` (sums over the samples in reusable buffers, no autograd).
 
     Scoring without gradients runs :func:`torchpref.parallel.map_rows`: ``workers`` threads
     with one torch intra-op thread each take row chunks from a shared counter, which stays fast
@@ -38,9 +38,10 @@ class Objective(nn.Module, ABC):
     Args:
         samples: ``M x d`` posterior weight samples (unit length).
         beta: the model's rationality.
-        chunk: rows of psi scored at once (memory is ``chunk x M`` per buffer); default
-            ``max(16, 262144 // M)``, which keeps a chunk's buffers in a core's cache. It fixes
-            the floating-point results; the worker count does not.
+        chunk: rows of psi scored at once; default ``max(16, 2**19 // (M * buffers))`` (the
+            objective's ``buffers`` scratch tensors of ``chunk x M`` then fill about 2 MB, a
+            core's cache here, while keeping few calls per chunk). It fixes the floating-point
+            results; the worker count does not.
         workers: scoring threads (``None``: ``torchpref.parallel.default_workers()``, i.e.
             ``torch.get_num_threads()``).
     """
@@ -80,13 +81,19 @@ class Objective(nn.Module, ABC):
         check_matrix(psi, "psi", cols=self.dim)
         psi = psi.to(self.samples)
         M = self.samples.shape[0]
-        chunk = self.chunk or max(16, 262_144 // M)
+        chunk = self.chunk or max(16, 2**19 // (M * self.num_buffers))
         Wt = self._weights()
         if torch.is_grad_enabled() and (psi.requires_grad or self.samples.requires_grad):
             return torch.cat([self._score(part, Wt) for part in psi.split(chunk)])
         with torch.no_grad():
-            return map_rows(lambda part, scratch: self._score_fast(part, Wt, scratch), psi, chunk,
-                            workers=self.workers)
+            stats = map_rows(
+                lambda part, scratch, out: self._chunk_stats(part, Wt, scratch, out),
+                psi,
+                chunk,
+                width=self.num_stats,
+                workers=self.workers,
+            )
+            return self._combine(stats, M)
 
     def _weights(self) -> Tensor:
         """The ``d x M`` matrix the chunks are multiplied by: beta folded in once, y = beta psi . w."""
@@ -96,9 +103,17 @@ class Objective(nn.Module, ABC):
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
         """Differentiable values of one chunk: ``psi [n, d]``, ``Wt [d, M]`` -> ``[n]``."""
 
+    num_stats: int = 1  # per-query statistics that ``_chunk_stats`` writes
+    num_buffers: int = 1  # ``chunk x M`` scratch buffers it uses
+
     @abstractmethod
-    def _score_fast(self, psi: Tensor, Wt: Tensor, scratch: Scratch) -> Tensor:
-        """The same values without autograd, computed in ``scratch`` buffers."""
+    def _chunk_stats(self, psi: Tensor, Wt: Tensor, scratch: Scratch, out: Tensor) -> None:
+        """Without autograd, in ``scratch`` buffers: the sums over the samples that the values
+        of one chunk need, written into ``out [num_stats, n]``."""
+
+    @abstractmethod
+    def _combine(self, stats: Tensor, M: int) -> Tensor:
+        """Values ``[N]`` from the statistics ``[num_stats, N]`` of every query."""
 
     def extra_repr(self) -> str:
         return f"M={self.samples.shape[0]}, d={self.dim}, beta={self.beta}"
@@ -149,18 +164,29 @@ class VolumeRemoval(Objective):
         kept_b = torch.exp((-y).clamp(max=0)).mean(-1)
         return 1 - torch.maximum(kept_a, kept_b)
 
-    def _score_fast(self, psi: Tensor, Wt: Tensor, scratch: Scratch) -> Tensor:
+    @property
+    def num_stats(self) -> int:
+        return 1 if self.likelihood == "softmax" else 2
+
+    num_buffers = num_stats
+
+    def _chunk_stats(self, psi: Tensor, Wt: Tensor, scratch: Scratch, out: Tensor) -> None:
         n, M = psi.shape[0], Wt.shape[1]
         u = torch.matmul(psi, Wt, out=scratch.get(0, n, M, psi))
         if self.likelihood == "softmax":
-            p = u.sigmoid_().mean(-1)
-            return torch.minimum(p, 1 - p)
+            torch.sum(u.sigmoid_(), -1, out=out[0])
+            return
         # One exponential per (query, sample): u = exp(y) gives P(A | w) = min(u, 1) and
         # P(B | w) = min(1/u, 1) = 1 / max(u, 1); overflow to inf and underflow to 0 stay exact.
         u.exp_()
-        kept_a = torch.clamp(u, max=1, out=scratch.get(1, n, M, psi)).sum(-1)
-        kept_b = u.clamp_(min=1).reciprocal_().sum(-1)
-        return 1 - torch.maximum(kept_a, kept_b) / M
+        torch.sum(torch.clamp(u, max=1, out=scratch.get(1, n, M, psi)), -1, out=out[0])
+        torch.sum(u.clamp_(min=1).reciprocal_(), -1, out=out[1])
+
+    def _combine(self, stats: Tensor, M: int) -> Tensor:
+        if self.likelihood == "softmax":
+            p = stats[0] / M
+            return torch.minimum(p, 1 - p)
+        return 1 - stats.max(0).values / M
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", likelihood={self.likelihood}"
@@ -205,7 +231,9 @@ class InformationGain(Objective):
     def _weights(self) -> Tensor:
         return super()._weights() / 2  # the fast path works with h = y / 2
 
-    def _score_fast(self, psi: Tensor, Wt: Tensor, scratch: Scratch) -> Tensor:
+    num_stats = num_buffers = 3
+
+    def _chunk_stats(self, psi: Tensor, Wt: Tensor, scratch: Scratch, out: Tensor) -> None:
         # With h = y / 2 and t = tanh(h): sigmoid(y) = (1 + t) / 2 and
         # H(sigmoid(y)) = log 2 - log1p(|t|) + |h| - h t  (|h| |t| = h t, formed per element
         # so that large |h| does not cancel in the sums). One tanh (an exponential and a
@@ -213,10 +241,13 @@ class InformationGain(Objective):
         n, M = psi.shape[0], Wt.shape[1]
         h = torch.matmul(psi, Wt, out=scratch.get(0, n, M, psi))
         t = torch.tanh(h, out=scratch.get(1, n, M, psi))
-        p_mean = (1 + t.mean(-1)) / 2
-        slack = torch.abs(h, out=scratch.get(2, n, M, psi)).addcmul_(h, t, value=-1).sum(-1)
-        log_terms = t.abs_().log1p_().sum(-1)
-        cond = math.log(2) + (slack - log_terms) / M
+        torch.sum(t, -1, out=out[0])
+        torch.sum(torch.abs(h, out=scratch.get(2, n, M, psi)).addcmul_(h, t, value=-1), -1, out=out[1])
+        torch.sum(t.abs_().log1p_(), -1, out=out[2])
+
+    def _combine(self, stats: Tensor, M: int) -> Tensor:
+        p_mean = (1 + stats[0] / M) / 2
+        cond = math.log(2) + (stats[1] - stats[2]) / M
         return _binary_entropy(p_mean) - cond
 
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:

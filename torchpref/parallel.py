@@ -25,15 +25,9 @@ from collections.abc import Callable, Iterator
 import torch
 from torch import Tensor
 
+from .resources import cpu_count as available_cpus
+
 __all__ = ["Scratch", "available_cpus", "default_workers", "intra_op_threads", "map_rows", "single_threaded"]
-
-
-def available_cpus() -> int:
-    """CPUs this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def default_workers() -> int:
@@ -145,39 +139,44 @@ def _workers(n: int) -> _Workers:
 
 
 def map_rows(
-    fn: Callable[[Tensor, Scratch], Tensor],
+    fn: Callable[[Tensor, Scratch, Tensor], None],
     x: Tensor,
     chunk: int,
     *,
+    width: int = 1,
     workers: int | None = None,
     dtype: torch.dtype | None = None,
 ) -> Tensor:
-    """``fn`` applied to row chunks of ``x``, results concatenated.
+    """Per-row statistics of ``x``, computed chunk by chunk.
 
     Args:
-        fn: ``fn(x[s:e], scratch) -> [e - s]``; it may use ``scratch.get(...)`` buffers and
-            must not keep references to them.
+        fn: ``fn(x[s:e], scratch, out[:, s:e])`` writes the ``width`` statistics of each row
+            of its chunk into the ``width x (e - s)`` view it gets (e.g. with
+            ``torch.sum(..., out=out[0])``); it may use ``scratch.get(...)`` buffers and must not
+            keep references to them. Few torch calls per chunk keep the workers from waiting
+            on each other for Python's interpreter lock.
         x: ``N x ...`` rows.
         chunk: rows per chunk (fixes the results; the worker count does not).
+        width: statistics per row.
         workers: threads that take chunks (``None``: :func:`default_workers`). CPU only; on
             other devices, and with one worker, the calling thread runs every chunk.
         dtype: dtype of the result (default ``x``'s).
 
     Returns:
-        ``N`` values on ``x``'s device.
+        ``width x N`` statistics on ``x``'s device.
     """
     n = x.shape[0]
-    out = torch.empty(n, dtype=dtype or x.dtype, device=x.device)
+    out = torch.empty(width, n, dtype=dtype or x.dtype, device=x.device)
     starts = range(0, n, chunk)
     workers = min(check_workers(workers), len(starts))
     if x.device.type != "cpu":
         for s in starts:
-            out[s : s + chunk] = fn(x[s : s + chunk], _scratch())
+            fn(x[s : s + chunk], _scratch(), out[:, s : s + chunk])
         return out
     if workers <= 1 or getattr(_local, "worker", False):
         with intra_op_threads(1):
             for s in starts:
-                out[s : s + chunk] = fn(x[s : s + chunk], _scratch())
+                fn(x[s : s + chunk], _scratch(), out[:, s : s + chunk])
         return out
 
     counter = itertools.count()
@@ -194,7 +193,7 @@ def map_rows(
                 s = next(counter) * chunk  # next() on a count is atomic under the GIL
                 if s >= n:
                     break
-                out[s : s + chunk] = fn(x[s : s + chunk], scratch)
+                fn(x[s : s + chunk], scratch, out[:, s : s + chunk])
         except BaseException as err:  # re-raised in the caller
             errors.append(err)
         finally:

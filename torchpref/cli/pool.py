@@ -140,16 +140,11 @@ def verify(directory: str) -> int:
         0 when the pool is sound; a ``PoolError`` (a ``ValueError``) propagates to ``main``,
         which prints it as one line and returns 2.
     """
-    from torchpref import pool as pool_module
+    from torchpref.pool import verify_pool
 
-    verify_pool = getattr(pool_module, "verify_pool", None)
-    if verify_pool is None:
-        raise NotImplementedError(
-            "this torchpref cannot verify pools yet (torchpref.pool.verify_pool is missing); update torchpref"
-        )
-    start = time.perf_counter()
-    report = verify_pool(directory) or {}
-    seconds = report.get("seconds", time.perf_counter() - start)
-    chunks, rows = report.get("chunks", "?"), report.get("rows", report.get("pairs", "?"))
-    print(f"pool {directory} is sound: {chunks} chunks, {rows} rows, checked in {float(seconds):.2f} s")
+    report = verify_pool(directory)
+    print(
+        f"pool {directory} is sound: {report['chunks']} chunks, {report['rows']} rows, "
+        f"checked in {report['seconds']:.2f} s"
+    )
     return 0

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
+
+from torchpref.resources import available_memory_bytes, cpu_count, estimate_pool_bytes, human_bytes
 
 from .common import UsageError
 
@@ -25,56 +26,9 @@ DEFAULT_THIN = 30  # AdaptiveMetropolis' thin: acceptance flags kept per sample 
 
 
 # ---- sizes ------------------------------------------------------------------------------------
-def human_bytes(n: float) -> str:
-    """``n`` bytes in decimal units, e.g. ``36 TB``."""
-    for unit in ("B", "KB", "MB", "GB", "TB", "PB", "EB"):
-        if n < 1000 or unit == "EB":
-            return f"{n:.0f} {unit}" if unit == "B" or n >= 10 else f"{n:.1f} {unit}"
-        n /= 1000
-    raise AssertionError("unreachable")
-
-
-def available_memory_bytes() -> int | None:
-    """Memory this machine can give a new process: ``MemAvailable`` of ``/proc/meminfo``
-    (``torchpref.pool``'s estimate where it has one); None where it cannot be read."""
-    pool = sys.modules.get("torchpref.pool")
-    if pool is not None and hasattr(pool, "available_memory_bytes"):
-        return int(pool.available_memory_bytes())
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
-    except (OSError, ValueError, AttributeError):
-        return None
-
-
 def pool_bytes(input_dim: int, feature_dim: int, size: int | None, pairs_from: int | None = None) -> int:
-    """Bytes a pool of ``size`` pairs (or all pairs of ``pairs_from`` trajectories) needs at its
-    peak: ``torchpref.pool.estimate_pool_bytes`` once that module is loaded, else the same sum
-    here (so that absurd sizes are refused before torch loads).
-
-    A pool of ``K`` pairs holds float32 ``inputs [K, 2, z]`` and ``features [K, 2, d]`` twice
-    while its chunks are concatenated, plus ``psi [K, d]`` and its mask; a ``pairs_from`` pool
-    adds the ``[N, z + d]`` trajectories (twice) and int64 pair indices.
-    """
-    pool = sys.modules.get("torchpref.pool")
-    if pool is not None and hasattr(pool, "estimate_pool_bytes"):
-        return int(pool.estimate_pool_bytes(input_dim, feature_dim, size, pairs_from))
-    z, d = int(input_dim), int(feature_dim)
-    if pairs_from is None:
-        k = int(size or 0)
-        return 2 * k * 2 * (z + d) * FLOAT + k * (d * FLOAT + 5)
-    n = int(pairs_from)
-    m = n * (n - 1) // 2
-    k = m if size is None else int(size)
-    table = 2 * n * (z + d) * FLOAT
-    indices = 2 * m * 8 + (m * 8 if size is not None else 0)
-    return table + indices + k * 2 * (z + d) * FLOAT + k * (d * FLOAT + 5) + k * 2 * 8
+    """Peak bytes of a pool of ``size`` pairs (or all pairs of ``pairs_from`` trajectories)."""
+    return estimate_pool_bytes(input_dim, feature_dim, size, pairs_from)
 
 
 def samples_bytes(num_samples: int, feature_dim: int, workers: int = 1) -> int:
@@ -174,14 +128,6 @@ def check_int(value: int | None, flag: str, *, low: int = 1, high: int | None = 
         raise UsageError(f"{flag} must be {word}, got {value}")
     if high is not None and value >= high:
         raise UsageError(f"{flag} {value} is too large (it must be below {high}{why})")
-
-
-def cpu_count() -> int:
-    """CPUs this process may run on (as ``torchpref.parallel.available_cpus``, without torch)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def check_threads(threads: int, flag: str = "--threads") -> None:

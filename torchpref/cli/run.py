@@ -144,16 +144,14 @@ def _saved_pool_task(args):
     """The task a saved pool (``--pool DIR``) was built for, from its manifest; checks the
     flags given with it against the manifest."""
     from torchpref import envs
-    from torchpref.pool import MANIFEST
+    from torchpref.errors import PoolNotFoundError
+    from torchpref.pool import read_manifest
 
-    path = Path(args.pool) / MANIFEST
-    if not path.exists():
-        raise FileNotFoundError(f"--pool {args.pool}: no pool there (missing {MANIFEST})")
     try:
-        m = json.loads(path.read_text())
-        name, options = m["task"], dict(m.get("options") or {})
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise UsageError(f"--pool {args.pool}: unreadable {MANIFEST} ({err})") from None
+        m = read_manifest(args.pool)
+    except PoolNotFoundError as err:
+        raise UsageError(f"--pool {args.pool}: no pool there ({err})") from None
+    name, options = m["task"], dict(m.get("options") or {})
     given = {"task": args.task, "pool_size": args.pool_size, "pool_seed": args.pool_seed}
     saved = {"task": name, "pool_size": m.get("size"), "pool_seed": m.get("seed")}
     for key, value in given.items():
