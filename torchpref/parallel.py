@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterator
 import torch
 from torch import Tensor
 
+from .checks import check_integer
 from .resources import cpu_count as available_cpus
 
 __all__ = ["Scratch", "available_cpus", "default_workers", "intra_op_threads", "map_rows", "single_threaded"]
@@ -41,9 +42,7 @@ def check_workers(workers: int | None) -> int:
     """``workers`` as a positive int (``None``: :func:`default_workers`)."""
     if workers is None:
         return default_workers()
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
-    return workers
+    return check_integer(workers, "workers")
 
 
 @contextlib.contextmanager
