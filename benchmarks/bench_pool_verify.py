@@ -9,7 +9,6 @@ after new answers, score every query exactly, select ten by successive eliminati
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time
@@ -18,16 +17,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import emit  # noqa: E402
-
-
-def seconds(fn, repeats: int) -> dict[str, float]:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+from common import emit, timeit  # noqa: E402
 
 
 def main() -> None:
@@ -55,7 +45,7 @@ def main() -> None:
             ("load (verify=False)", lambda: QueryPool.load(Path(tmp) / "pool", verify=False)),
             ("verify_pool alone", lambda: verify_pool(Path(tmp) / "pool")),
         ]:
-            emit({"bench": name, "K": a.K, **seconds(fn, a.repeats)})
+            emit({"bench": name, "K": a.K, **timeit(fn, a.repeats, warmup=0)})
 
     w_true = torch.tensor([0.5, -0.3, 0.7, 0.1][: a.d] + [0.2] * max(0, a.d - 4))
     user = SimulatedUser(w_true, kind="softmax", seed=0)
@@ -68,7 +58,9 @@ def main() -> None:
         batch = learner.ask()
         learner.tell(batch.ids, user.answer(batch.psi))
 
-    emit({"bench": "one whole batch", "K": a.K, "workers": available_cpus(), **seconds(one_batch, 5)})
+    emit(
+        {"bench": "one whole batch", "K": a.K, "workers": available_cpus(), **timeit(one_batch, 5, warmup=0)}
+    )
 
 
 if __name__ == "__main__":
