@@ -34,9 +34,9 @@ def problem(n: int, d: int = 4, seed: int = 0) -> tuple[torch.Tensor, torch.Tens
     return psi, answers
 
 
-def timed(sampler, psi, answers, M: int, seed: int):
+def timed(sampler, psi, answers, M: int, seed: int, init=None):
     t0 = time.perf_counter()
-    out = sampler.sample(psi, answers, M, torch.Generator().manual_seed(seed))
+    out = sampler.sample(psi, answers, M, torch.Generator().manual_seed(seed), init=init)
     return time.perf_counter() - t0, out
 
 
@@ -83,11 +83,12 @@ def main() -> None:
                     times, out = [], None
                     for rep in range(args.repeats):
                         sampler = make_sampler("adaptive_metropolis", d, lik, num_threads=None)
-                        if start == "warm":
-                            sampler.sample(
+                        init = None
+                        if start == "warm":  # the previous batch's state, ten answers ago
+                            init = sampler.sample(
                                 psi[:-10], answers[:-10], M, torch.Generator().manual_seed(1000 + rep)
-                            )
-                        t, out = timed(sampler, psi, answers, M, rep)
+                            ).state
+                        t, out = timed(sampler, psi, answers, M, rep, init=init)
                         times.append(t)
                     diff = (out.samples.mean(0) - long_mean).abs()
                     se = (long_var * (1 / out.diagnostics["ess"] + 1 / long.diagnostics["ess"])).sqrt()

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchpref.errors import MissingDependencyError
+
 from . import mujoco_util as mu
 from .base import Rollout, Task
 from .render import frame_indices
@@ -37,12 +39,14 @@ def _import_pk() -> Any:
     try:
         import pytorch_kinematics as pk
     except ImportError as err:
-        raise ImportError(f"the Arm needs pytorch-kinematics; install it with: {mu.INSTALL_HINT}") from err
+        raise MissingDependencyError(
+            f"the Arm needs pytorch-kinematics; install it with: {mu.INSTALL_HINT}"
+        ) from err
     return pk
 
 
 def interpolation_weights(horizon: int, waypoints: int, dtype=torch.float64, device=None) -> Tensor:
-    """Linear-interpolation matrix ``T x (K + 1)`` from the knots to the recorded states.
+    """Linear-interpolation matrix ``[T, K + 1]`` from the knots to the recorded states.
 
     Row ``t - 1`` holds the hat-function weights of step ``t`` at path parameter
     ``s = t K / T``; each row sums to 1.
@@ -94,10 +98,10 @@ class Arm(Task):
         """Joint configurations after each step.
 
         Args:
-            inputs: ``N x 20`` inputs (any float dtype).
+            inputs: ``[N, 20]`` inputs (any float dtype).
 
         Returns:
-            ``N x 60 x 4`` float64 joint angles on the inputs' device.
+            ``[N, 60, 4]`` float64 joint angles on the inputs' device.
         """
         x = inputs.to(torch.float64)
         knots = x.reshape(x.shape[0], WAYPOINTS + 1, len(JOINTS))
@@ -112,7 +116,7 @@ class Arm(Task):
 
     @staticmethod
     def features_from_path(tip: Tensor) -> Tensor:
-        """Features ``N x 4`` of fingertip paths ``N x T x 3`` (same dtype, differentiable)."""
+        """Features ``[N, 4]`` of fingertip paths ``[N, T, 3]`` (same dtype, differentiable)."""
         target = torch.tensor(TARGET, dtype=tip.dtype, device=tip.device)
         height = tip[:, :, 2].mean(1)
         distance = torch.linalg.vector_norm(tip[:, -1] - target, dim=1)
@@ -125,14 +129,14 @@ class Arm(Task):
         return self.features_from_path(self.fingertip(self.joint_path(inputs)))
 
     def _rollout(self, inputs: Tensor) -> Rollout:
-        """States ``N x 60 x 7``: the 4 joint angles then the fingertip position (float64)."""
+        """States ``[N, 60, 7]``: the 4 joint angles then the fingertip position (float64)."""
         q = self.joint_path(inputs)
         states = torch.cat([q, self.fingertip(q)], dim=2)
         lengths = torch.full((q.shape[0],), HORIZON, dtype=torch.int64, device=q.device)
         return Rollout(states, lengths)
 
     def link_points(self, q: Tensor) -> Tensor:
-        """Positions ``F x 6 x 3`` of the base, the four joints and the fingertip (``q``: ``F x 4``)."""
+        """Positions ``[F, 6, 3]`` of the base, the four joints and the fingertip (``q``: ``[F, 4]``)."""
         frames = self.chain(q.device).forward_kinematics(q.to(torch.float64), end_only=False)
         names = ("base", "turret", "upper_arm", "forearm", "hand", TIP)
         return torch.stack([frames[n].get_matrix()[:, :3, 3] for n in names], dim=1)
@@ -141,23 +145,25 @@ class Arm(Task):
     def render(
         self, inputs: Tensor, max_frames: int = 60, *, height: int = 320, width: int = 320
     ) -> np.ndarray:
-        """Frames of one trajectory drawn with matplotlib (Agg): the arm, the fingertip path so
-        far and the target.
+        """Frames of one trajectory drawn with matplotlib (Agg).
+
+        They show the arm, the fingertip path so far and the target.
 
         Args:
-            inputs: ``z`` one input.
+            inputs: ``[z]`` one input.
             max_frames: at most this many frames, evenly spaced over the initial configuration
                 and the 60 recorded ones (first and last included).
-            height, width: frame size in pixels.
+            height: frame height in pixels.
+            width: frame width in pixels.
 
         Returns:
-            ``F x height x width x 3`` uint8 frames, ``F <= max_frames``.
+            ``[F, height, width, 3]`` uint8 frames, ``F <= max_frames``.
         """
         try:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
         except ImportError as err:
-            raise ImportError(
+            raise MissingDependencyError(
                 'drawing the Arm needs matplotlib; install it with: pip install "torchpref[viz]"'
             ) from err
         inputs = self.check_inputs(torch.as_tensor(inputs).reshape(1, -1))

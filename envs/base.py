@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from torchpref.checks import check_finite
+from torchpref.errors import TorchprefTypeError, UnsupportedOperationError, ValidationError
 
 
 @dataclass(frozen=True)
@@ -17,9 +18,9 @@ class Rollout:
     """Recorded states of N trajectories.
 
     Attributes:
-        states: ``N x T x S`` states after each step, padded with the last state after an
+        states: ``[N, T, S]`` states after each step, padded with the last state after an
             early end.
-        lengths: ``N`` number of recorded states of each trajectory (int64).
+        lengths: ``[N]`` number of recorded states of each trajectory (int64).
     """
 
     states: Tensor
@@ -52,6 +53,7 @@ class Task(ABC):
     # ---- description -------------------------------------------------------------------
     @property
     def state_dim(self) -> int:
+        """``s``: width of the initial-state part of one input."""
         return self.state_low.numel()
 
     @property
@@ -95,7 +97,7 @@ class Task(ABC):
         dtype: torch.dtype = torch.float32,
         device=None,
     ) -> Tensor:
-        """``n x z`` inputs drawn uniformly inside the bounds (on CPU from ``generator``)."""
+        """``[n, z]`` inputs drawn uniformly inside the bounds (on CPU from ``generator``)."""
         low, high = self.bounds(torch.float64)
         u = torch.rand(n, self.input_dim, generator=generator, dtype=torch.float64)
         return (low + u * (high - low)).to(dtype=dtype, device=device)
@@ -103,9 +105,10 @@ class Task(ABC):
     def check_inputs(self, inputs: Tensor, tol: float = 1e-6) -> Tensor:
         """Raise a named error for inputs of the wrong width, non-finite, or out of bounds."""
         if not isinstance(inputs, Tensor):
-            raise TypeError(f"{self.name} inputs must be a torch.Tensor, got {type(inputs).__name__}")
+            got = type(inputs).__name__
+            raise TorchprefTypeError(f"{self.name} inputs must be a torch.Tensor, got {got}")
         if inputs.dim() != 2 or inputs.shape[1] != self.input_dim:
-            raise ValueError(
+            raise ValidationError(
                 f"{self.name} inputs must have shape (N, {self.input_dim}), got {tuple(inputs.shape)}"
             )
         check_finite(inputs, f"{self.name} inputs")
@@ -114,7 +117,7 @@ class Task(ABC):
         above = inputs > high + tol
         if bool((below | above).any()):
             column = int((below | above).any(0).nonzero()[0])
-            raise ValueError(
+            raise ValidationError(
                 f"{self.name} inputs are outside the bounds in column {column} "
                 f"(allowed [{float(low[column]):g}, {float(high[column]):g}])"
             )
@@ -125,10 +128,10 @@ class Task(ABC):
         """Features of each input.
 
         Args:
-            inputs: ``N x z`` inputs (initial-state part first, then the controls).
+            inputs: ``[N, z]`` inputs (initial-state part first, then the controls).
 
         Returns:
-            ``N x d`` features in the dtype and on the device of ``inputs``.
+            ``[N, d]`` features in the dtype and on the device of ``inputs``.
         """
         self.check_inputs(inputs)
         return self._features(inputs).to(inputs.dtype)
@@ -137,16 +140,16 @@ class Task(ABC):
     def _features(self, inputs: Tensor) -> Tensor: ...
 
     def rollout(self, inputs: Tensor) -> Rollout:
-        """Recorded states of each input's trajectory (``inputs``: ``N x z``)."""
+        """Recorded states of each input's trajectory (``inputs``: ``[N, z]``)."""
         self.check_inputs(inputs)
         return self._rollout(inputs)
 
     def _rollout(self, inputs: Tensor) -> Rollout:
-        raise NotImplementedError(f"task '{self.name}' records no states")
+        raise UnsupportedOperationError(f"task '{self.name}' records no states")
 
     def render(self, inputs: Tensor, max_frames: int = 60):
-        """Frames of one trajectory: ``F x H x W x 3`` uint8 (``inputs``: ``z``)."""
-        raise NotImplementedError(f"task '{self.name}' cannot be rendered")
+        """Frames of one trajectory: ``[F, H, W, 3]`` uint8 (``inputs``: ``z``)."""
+        raise UnsupportedOperationError(f"task '{self.name}' cannot be rendered")
 
 
 class FeatureMap(torch.nn.Module):
@@ -157,4 +160,5 @@ class FeatureMap(torch.nn.Module):
         self.task = task
 
     def forward(self, inputs: Tensor) -> Tensor:
+        """``features [N, d]`` of ``inputs [N, z]``."""
         return self.task.features(inputs)

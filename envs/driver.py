@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchpref.errors import ValidationError
+
 from .base import Rollout, Task
 
 DT = 0.1
@@ -29,11 +31,13 @@ def car_step(state: Tensor, control: Tensor, dt: float = DT, friction: float = F
     """One explicit Euler step of the car model (all derivatives from the old state).
 
     Args:
-        state: ``N x 4`` cars ``[x, y, heading, speed]``.
-        control: ``N x 2`` ``[steer, accel]``.
+        state: ``[N, 4]`` cars ``[x, y, heading, speed]``.
+        control: ``[N, 2]`` ``[steer, accel]``.
+        dt: the time step.
+        friction: the speed damping per unit time.
 
     Returns:
-        ``N x 4`` next states, same dtype and device as ``state``.
+        ``[N, 4]`` next states, same dtype and device as ``state``.
     """
     x, y, h, v = state.unbind(-1)
     steer, accel = control.unbind(-1)
@@ -74,7 +78,7 @@ class Driver(Task):
 
     # ---- simulation --------------------------------------------------------------------
     def _simulate(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        """Float64 recorded states: the robot's ``N x T x 4`` and the other car's ``T x 4``."""
+        """Float64 recorded states: the robot's ``[N, T, 4]`` and the other car's ``[T, 4]``."""
         n, device = inputs.shape[0], inputs.device
         controls = inputs.to(torch.float64).reshape(n, INTERVALS, 2)
         robot = torch.tensor(ROBOT_START, dtype=torch.float64, device=device).expand(n, 4)
@@ -103,10 +107,10 @@ class Driver(Task):
         """The four features from recorded states.
 
         Args:
-            states: ``N x T x 8`` recorded states (robot then other car).
+            states: ``[N, T, 8]`` recorded states (robot then other car).
 
         Returns:
-            ``N x 4`` features (lane, speed, heading, collision), dtype of ``states``.
+            ``[N, 4]`` features (lane, speed, heading, collision), dtype of ``states``.
         """
         return _car_features(states[..., :4], states[..., 4:])
 
@@ -115,19 +119,19 @@ class Driver(Task):
         """Frames of one trajectory seen from above, the camera following the robot car.
 
         Args:
-            inputs: ``z`` one input (10 controls).
+            inputs: ``[z]`` one input (10 controls).
             max_frames: most frames returned (the initial state and the recorded states are
                 subsampled evenly, first and last kept).
             size: ``(H, W)`` of each frame in pixels.
 
         Returns:
-            ``F x H x W x 3`` uint8 frames, ``F <= max_frames``.
+            ``[F, H, W, 3]`` uint8 frames, ``F <= max_frames``.
         """
         from .render import draw_driver
 
         inputs = torch.as_tensor(inputs).detach().cpu()
         if inputs.dim() != 1:
-            raise ValueError(
+            raise ValidationError(
                 f"driver render takes one input of shape ({self.input_dim},), got {tuple(inputs.shape)}"
             )
         states = self.rollout(inputs[None].to(torch.float64)).states[0]
@@ -137,7 +141,7 @@ class Driver(Task):
 
 
 def _car_features(robot: Tensor, other: Tensor) -> Tensor:
-    """Features from the robot's ``N x T x 4`` states and the other car's (broadcastable) ones."""
+    """Features from the robot's ``[N, T, 4]`` states and the other car's (broadcastable) ones."""
     xr, yr, hr, vr = robot.unbind(-1)
     xh, yh = other[..., 0], other[..., 1]
     centres = torch.tensor(LANE_CENTRES, dtype=robot.dtype, device=robot.device)

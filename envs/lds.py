@@ -1,9 +1,13 @@
-"""LDS: x' = A x + B u, y = C x + D u with A = B = C = 0, D = I, so the features are the
-controls themselves (the paper's simulator-free task)."""
+"""LDS: the paper's simulator-free task, whose features are the controls themselves.
+
+x' = A x + B u, y = C x + D u with A = B = C = 0 and D = I.
+"""
 
 from __future__ import annotations
 
 from torch import Tensor
+
+from torchpref.checks import check_integer
 
 from .base import Rollout, Task
 
@@ -15,8 +19,7 @@ class LDS(Task):
     differentiable = True
 
     def __init__(self, dim: int = 4):
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            raise ValueError(f"lds dim must be a positive integer, got {dim!r}")
+        check_integer(dim, "lds dim")
         super().__init__([], [], [-1.0] * dim, [1.0] * dim, dim=dim)
         self.feature_names = tuple(f"u{i}" for i in range(dim))
 

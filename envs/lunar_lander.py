@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchpref.errors import MissingDependencyError
+
 from .base import Rollout, Task
 
 GYM_ID = "LunarLanderContinuous-v3"
@@ -29,12 +31,12 @@ def _make_env(render_mode: str | None = None):
 
         return gymnasium.make(GYM_ID, render_mode=render_mode)
     except ImportError as err:
-        raise ImportError(
+        raise MissingDependencyError(
             f'LunarLander needs gymnasium with Box2D ({err}); install it with: pip install "torchpref[envs]"'
         ) from None
     except Exception as err:  # gymnasium's DependencyNotInstalled for a missing Box2D
         if type(err).__name__ == "DependencyNotInstalled":
-            raise ImportError(
+            raise MissingDependencyError(
                 f'LunarLander needs Box2D ({err}); install it with: pip install "torchpref[envs]"'
             ) from None
         raise
@@ -159,12 +161,12 @@ class LunarLander(Task):
         """The paper's six features from recorded states.
 
         Args:
-            rollout: ``states`` ``N x T x 6`` ``[angle, angular velocity, vx, vy, x, y]`` (rows
+            rollout: ``states`` ``[N, T, 6]`` ``[angle, angular velocity, vx, vy, x, y]`` (rows
                 after ``lengths`` repeat the last state) and ``lengths`` ``N``.
             horizon: ``T`` of the task, for the flight duration.
 
         Returns:
-            ``N x 6`` features in the dtype of the states: mean ``arccos(cos(angle))``,
+            ``[N, 6]`` features in the dtype of the states: mean ``arccos(cos(angle))``,
             ``exp(-0.33 |final position - (10, 3.9)|)``, ``|last angle - first angle| / 2 pi``,
             path length / 15, mean vy over the last 5 recorded states / 15, length / T.
         """
@@ -193,11 +195,11 @@ class LunarLander(Task):
         """Frames of one trajectory from Gymnasium's own ``rgb_array`` renderer (a replay).
 
         Args:
-            inputs: ``z`` one input.
+            inputs: ``[z]`` one input.
             max_frames: most frames (initial state and recorded states, evenly subsampled).
 
         Returns:
-            ``F x 400 x 600 x 3`` uint8 frames.
+            ``[F, 400, 600, 3]`` uint8 frames.
         """
         from .render import replay_frames
 

@@ -11,6 +11,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchpref.errors import MissingDependencyError, UnknownNameError
+
 from .base import Rollout, Task
 
 GYM_ID = "MountainCarContinuous-v0"
@@ -29,7 +31,7 @@ def _gymnasium():
     try:
         import gymnasium
     except ImportError:
-        raise ImportError(
+        raise MissingDependencyError(
             'MountainCar\'s gymnasium backend needs gymnasium; install it with: pip install "torchpref[envs]"'
         ) from None
     return gymnasium
@@ -39,9 +41,9 @@ def mountain_car_step(position: Tensor, velocity: Tensor, action: Tensor) -> tup
     """One step of MountainCarContinuous's dynamics in plain (smooth) arithmetic, batched.
 
     Args:
-        position: ``N`` positions.
-        velocity: ``N`` velocities.
-        action: ``N`` forces (clipped to ``[-1, 1]`` as the environment does).
+        position: ``[N]`` positions.
+        velocity: ``[N]`` velocities.
+        action: ``[N]`` forces (clipped to ``[-1, 1]`` as the environment does).
 
     Returns:
         ``(position, velocity, terminated)``, each ``N`` in the dtype of ``position``;
@@ -71,9 +73,9 @@ def gymnasium_step(
     """One step with Gymnasium's own float32 arithmetic, bit for bit, batched.
 
     Args:
-        position: ``N`` positions, float32 (float64 on the ``first`` step).
-        velocity: ``N`` velocities, same dtype.
-        push: ``N`` float32 ``clip(action, -1, 1) * power``.
+        position: ``[N]`` positions, float32 (float64 on the ``first`` step).
+        velocity: ``[N]`` velocities, same dtype.
+        push: ``[N]`` float32 ``clip(action, -1, 1) * power``.
         first: the state was just written from the inputs in float64, so Gymnasium computes
             this step in float64 (only the force term is float32) and stores the result.
 
@@ -134,10 +136,10 @@ class MountainCar(Task):
         """The three features from recorded states.
 
         Args:
-            rollout: ``states`` ``N x T x 2`` (rows after ``lengths`` repeat the last state).
+            rollout: ``states`` ``[N, T, 2]`` (rows after ``lengths`` repeat the last state).
 
         Returns:
-            ``N x 3``: max position, min position, sum of ``|dx|`` between consecutive recorded
+            ``[N, 3]``: max position, min position, sum of ``|dx|`` between consecutive recorded
             states; dtype of the states.
         """
         position = rollout.states[..., 0]
@@ -149,11 +151,11 @@ class MountainCar(Task):
         """Frames of one trajectory from Gymnasium's own ``rgb_array`` renderer (a replay).
 
         Args:
-            inputs: ``z`` one input.
+            inputs: ``[z]`` one input.
             max_frames: most frames (initial state and recorded states, evenly subsampled).
 
         Returns:
-            ``F x 400 x 600 x 3`` uint8 frames.
+            ``[F, 400, 600, 3]`` uint8 frames.
         """
         from .render import replay_frames
 
@@ -193,7 +195,7 @@ class MountainCarTorch(MountainCar):
     identities and returns the gradient of the smooth dynamics (:func:`mountain_car_step`) along
     that trajectory: the clamps (force, speed, walls) and the left-wall velocity reset pass zero
     gradient while active, and where an episode stops is a discrete event with no gradient.
-    ``features`` keeps running max / min / displacement instead of all ``N x T`` states.
+    ``features`` keeps running max / min / displacement instead of all ``[N, T]`` states.
     """
 
     differentiable = True
@@ -304,5 +306,5 @@ def make_mountain_car(backend: str = "torch") -> MountainCar:
     """
     classes = {"torch": MountainCarTorch, "gymnasium": MountainCarGym}
     if backend not in classes:
-        raise ValueError(f"unknown mountain_car backend {backend!r}; known: {', '.join(BACKENDS)}")
+        raise UnknownNameError(f"unknown mountain_car backend {backend!r}; known: {', '.join(BACKENDS)}")
     return classes[backend]()

@@ -1,5 +1,7 @@
-"""The plumbing shared by MuJoCo tasks: batched rollouts through ``mujoco.rollout`` into
-features and recorded states."""
+"""The plumbing shared by MuJoCo tasks.
+
+Batched rollouts through ``mujoco.rollout`` into features and recorded states.
+"""
 
 from __future__ import annotations
 
@@ -9,14 +11,18 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchpref.checks import check_integer
+
 from . import mujoco_util as mu
 from .base import Rollout, Task
 from .render import frame_indices
 
 
 class MujocoTask(Task):
-    """A task simulated by MuJoCo. Subclasses set ``horizon`` and ``state_width`` (nq + nv),
-    and implement ``_load_model``, ``_start_and_control`` and ``features_from_states``.
+    """A task simulated by MuJoCo.
+
+    Subclasses set ``horizon`` and ``state_width`` (nq + nv), and implement ``_load_model``,
+    ``_start_and_control`` and ``features_from_states``.
 
     Args:
         nthread: threads for ``mujoco.rollout`` (results do not depend on it).
@@ -29,8 +35,7 @@ class MujocoTask(Task):
     def __init__(self, *bounds, nthread: int = 1, chunk: int = 256):
         super().__init__(*bounds)
         for value, what in ((nthread, "nthread"), (chunk, "chunk")):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{self.name} {what} must be a positive integer, got {value!r}")
+            check_integer(value, f"{self.name} {what}")
         self.nthread, self.chunk = nthread, chunk
         self._model: Any = None
 
@@ -45,16 +50,19 @@ class MujocoTask(Task):
         raise NotImplementedError
 
     def _start_and_control(self, inputs: Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Initial qpos ``N x nq`` and per-step controls ``N x T x nu`` (float64)."""
+        """Initial qpos ``[N, nq]`` and per-step controls ``[N, T, nu]`` (float64)."""
         raise NotImplementedError
 
     @staticmethod
     def features_from_states(states: np.ndarray) -> np.ndarray:
+        """Features ``[N, d]`` from recorded states ``[N, T, state_width]`` (float64)."""
         raise NotImplementedError
 
     def _camera(self, path: np.ndarray) -> dict:
-        """Camera settings (``lookat``, ``distance``, ``azimuth``, ``elevation``) for a
-        trajectory's qpos ``path [T + 1, nq]``."""
+        """Camera settings for a trajectory's qpos ``path [T + 1, nq]``.
+
+        The keys are ``lookat``, ``distance``, ``azimuth`` and ``elevation``.
+        """
         raise NotImplementedError
 
     def render(
@@ -63,13 +71,14 @@ class MujocoTask(Task):
         """Frames of one trajectory, offscreen (``MUJOCO_GL=egl`` or ``osmesa``).
 
         Args:
-            inputs: ``z`` one input.
+            inputs: ``[z]`` one input.
             max_frames: at most this many frames, evenly spaced over the initial state and the
                 recorded states (first and last included).
-            height, width: frame size in pixels.
+            height: frame height in pixels.
+            width: frame width in pixels.
 
         Returns:
-            ``F x height x width x 3`` uint8 frames, ``F <= max_frames``.
+            ``[F, height, width, 3]`` uint8 frames, ``F <= max_frames``.
         """
         inputs = self.check_inputs(torch.as_tensor(inputs).reshape(1, -1))
         qpos0, _ = self._start_and_control(inputs)

@@ -1,5 +1,6 @@
-"""Shared MuJoCo helpers for the Swimmer and the Tosser: lazy import, batched open-loop
-rollouts through ``mujoco.rollout`` and offscreen rendering.
+"""Shared MuJoCo helpers for the Swimmer and the Tosser.
+
+Lazy import, batched open-loop rollouts through ``mujoco.rollout`` and offscreen rendering.
 
 Nothing here imports MuJoCo at module import time; :func:`import_mujoco` does, after it has
 chosen a headless OpenGL backend (``MUJOCO_GL=egl`` unless the variable is already set).
@@ -14,6 +15,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from torchpref.checks import check_integer
+from torchpref.errors import MissingDependencyError, ValidationError
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 INSTALL_HINT = 'pip install "torchpref[envs]"'
@@ -41,7 +45,7 @@ def import_mujoco(task: str = "this task") -> Any:
     try:
         import mujoco
     except ImportError as err:
-        raise ImportError(f"{task} needs MuJoCo; install it with: {INSTALL_HINT}") from err
+        raise MissingDependencyError(f"{task} needs MuJoCo; install it with: {INSTALL_HINT}") from err
     return mujoco
 
 
@@ -68,10 +72,10 @@ def initial_states(model: Any, qpos: np.ndarray) -> np.ndarray:
 
     Args:
         model: the ``MjModel``.
-        qpos: ``N x nq`` joint positions (float64); velocities, time and actuator states zero.
+        qpos: ``[N, nq]`` joint positions (float64); velocities, time and actuator states zero.
 
     Returns:
-        ``N x nstate`` float64 states for ``mujoco.rollout``.
+        ``[N, nstate]`` float64 states for ``mujoco.rollout``.
     """
     mujoco = import_mujoco()
     spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -101,23 +105,22 @@ def rollout_states(
 
     Args:
         model: the ``MjModel``.
-        qpos: ``N x nq`` initial joint positions (float64), zero initial velocities.
-        control: ``N x T x nu`` control applied during each of the T steps (float64).
+        qpos: ``[N, nq]`` initial joint positions (float64), zero initial velocities.
+        control: ``[N, T, nu]`` control applied during each of the T steps (float64).
         nthread: number of threads; 1 runs on the calling thread.
         chunk: trajectories per call, which bounds the memory of one chunk's states.
 
     Yields:
-        ``(rows, states)``: the slice of the batch and its ``n x T x (nq + nv)`` recorded
+        ``(rows, states)``: the slice of the batch and its ``[n, T, nq + nv]`` recorded
         states ``[qpos, qvel]`` after each step (float64).
     """
     mujoco = import_mujoco()
     from mujoco import rollout
 
-    if isinstance(nthread, bool) or not isinstance(nthread, int) or nthread < 1:
-        raise ValueError(f"nthread must be a positive integer, got {nthread!r}")
+    check_integer(nthread, "nthread")
     n, nq, nv = qpos.shape[0], model.nq, model.nv
     if control.shape[0] != n or control.shape[2] != model.nu:
-        raise ValueError(f"control must have shape ({n}, T, {model.nu}), got {control.shape}")
+        raise ValidationError(f"control must have shape ({n}, T, {model.nu}), got {control.shape}")
     start = _qpos_offset(model)
     datas = [mujoco.MjData(model) for _ in range(nthread)]
     with rollout.Rollout(nthread=0 if nthread == 1 else nthread) as runner:
@@ -140,13 +143,14 @@ def render_qpos(
 
     Args:
         model: the ``MjModel``.
-        qpos: ``F x nq`` joint positions, one frame each.
+        qpos: ``[F, nq]`` joint positions, one frame each.
         camera: a camera name in the model, or a free camera as a dict with ``lookat``
             (3 numbers), ``distance``, ``azimuth`` and ``elevation`` (degrees).
-        height, width: frame size in pixels (at most the model's offscreen buffer).
+        height: frame height in pixels (at most the model's offscreen buffer).
+        width: frame width in pixels (at most the model's offscreen buffer).
 
     Returns:
-        ``F x height x width x 3`` uint8 frames.
+        ``[F, height, width, 3]`` uint8 frames.
     """
     mujoco = import_mujoco()
     if isinstance(camera, str):
@@ -160,11 +164,7 @@ def render_qpos(
         cam.elevation = float(camera["elevation"])
     buffer = (int(model.vis.global_.offheight), int(model.vis.global_.offwidth))
     for value, what, most in ((height, "height", buffer[0]), (width, "width", buffer[1])):
-        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= most:
-            raise ValueError(
-                f"frame {what} must be an integer in [1, {most}] (the model's offscreen buffer), "
-                f"got {value!r}"
-            )
+        check_integer(value, f"frame {what} (at most the model's offscreen buffer)", high=most)
     data = mujoco.MjData(model)
     frames = np.empty((qpos.shape[0], height, width, 3), dtype=np.uint8)
     try:
@@ -199,11 +199,11 @@ def piecewise_constant(actions: np.ndarray, steps_per_interval: int) -> np.ndarr
     """Hold each interval's action for its steps.
 
     Args:
-        actions: ``N x I x nu`` one action per interval.
+        actions: ``[N, I, nu]`` one action per interval.
         steps_per_interval: steps each action is held.
 
     Returns:
-        ``N x (I * steps_per_interval) x nu`` per-step controls.
+        ``[N, I * steps_per_interval, nu]`` per-step controls.
     """
     return np.repeat(actions, steps_per_interval, axis=1)
 

@@ -1,6 +1,6 @@
 """Small helpers for frames: subsampling, the Driver's drawing, side-by-side clips, GIF/MP4 files.
 
-Frames are always ``F x H x W x 3`` uint8 numpy arrays. Pillow, matplotlib and imageio are
+Frames are always ``[F, H, W, 3]`` uint8 numpy arrays. Pillow, matplotlib and imageio are
 imported inside the functions that use them.
 """
 
@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torchpref.errors import MissingDependencyError, TorchprefTypeError, ValidationError
+
 CLIP_SUFFIXES = (".gif", ".mp4")
 
 
@@ -21,18 +23,18 @@ def _need(module: str, extra: str):
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise ImportError(
+        raise MissingDependencyError(
             f'{module} is needed here; install it with: pip install "torchpref[{extra}]"'
         ) from None
 
 
 def check_frames(frames, name: str = "frames") -> np.ndarray:
-    """Check that ``frames`` is ``F x H x W x 3`` uint8 with ``F >= 1`` and return it as an array."""
+    """Check that ``frames`` is ``[F, H, W, 3]`` uint8 with ``F >= 1`` and return it as an array."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or min(frames.shape[:3]) < 1:
-        raise ValueError(f"{name} must have shape (F, H, W, 3) with F, H, W >= 1, got {frames.shape}")
+        raise ValidationError(f"{name} must have shape (F, H, W, 3) with F, H, W >= 1, got {frames.shape}")
     if frames.dtype != np.uint8:
-        raise TypeError(f"{name} must be uint8, got {frames.dtype}")
+        raise TorchprefTypeError(f"{name} must be uint8, got {frames.dtype}")
     return frames
 
 
@@ -43,9 +45,10 @@ def frame_indices(num_states: int, max_frames: int) -> list[int]:
         ValueError: if either number is below 1.
     """
     if num_states < 1:
-        raise ValueError(f"there must be at least one state to render, got {num_states}")
-    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
-        raise ValueError(f"max_frames must be a positive integer, got {max_frames!r}")
+        raise ValidationError(f"there must be at least one state to render, got {num_states}")
+    from torchpref.checks import check_integer
+
+    check_integer(max_frames, "max_frames")
     if num_states <= max_frames:
         return list(range(num_states))
     if max_frames == 1:
@@ -77,8 +80,8 @@ def side_by_side(
     The shorter clip holds its last frame; clips of different heights are centred vertically.
 
     Args:
-        frames_a: ``F_a x H_a x W_a x 3`` uint8 frames of trajectory A (left).
-        frames_b: ``F_b x H_b x W_b x 3`` uint8 frames of trajectory B (right).
+        frames_a: ``[F_a, H_a, W_a, 3]`` uint8 frames of trajectory A (left).
+        frames_b: ``[F_b, H_b, W_b, 3]`` uint8 frames of trajectory B (right).
         labels: the two labels drawn in the header strip.
         gap: pixels between the clips.
         header: height in pixels of the label strip above the clips.
@@ -89,9 +92,9 @@ def side_by_side(
     """
     a, b = check_frames(frames_a, "frames_a"), check_frames(frames_b, "frames_b")
     if len(labels) != 2:
-        raise ValueError(f"side_by_side needs two labels, got {list(labels)}")
+        raise ValidationError(f"side_by_side needs two labels, got {list(labels)}")
     if gap < 0 or header < 0:
-        raise ValueError(f"gap and header must be >= 0, got gap={gap}, header={header}")
+        raise ValidationError(f"gap and header must be >= 0, got gap={gap}, header={header}")
     from PIL import Image, ImageDraw
 
     num = max(a.shape[0], b.shape[0])
@@ -133,7 +136,7 @@ def write_clip(frames, path: str | Path, fps: float = 25.0) -> Path:
     MP4 frames are padded (edge pixels) to multiples of 16 so that no codec rescales them.
 
     Args:
-        frames: ``F x H x W x 3`` uint8 frames.
+        frames: ``[F, H, W, 3]`` uint8 frames.
         path: file to write, ending in ``.gif`` or ``.mp4``; parent folders are created.
         fps: frames per second.
 
@@ -148,9 +151,9 @@ def write_clip(frames, path: str | Path, fps: float = 25.0) -> Path:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in CLIP_SUFFIXES:
-        raise ValueError(f"clip file must end in one of {', '.join(CLIP_SUFFIXES)}, got '{path.name}'")
+        raise ValidationError(f"clip file must end in one of {', '.join(CLIP_SUFFIXES)}, got '{path.name}'")
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be a positive number, got {fps!r}")
+        raise ValidationError(f"fps must be a positive number, got {fps!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".gif":
         image = _need("PIL.Image", "viz")
@@ -166,7 +169,7 @@ def write_clip(frames, path: str | Path, fps: float = 25.0) -> Path:
 
 
 def write_image(frame, path: str | Path) -> Path:
-    """Write one ``H x W x 3`` uint8 frame as an image (format from the suffix, e.g. ``.png``)."""
+    """Write one ``[H, W, 3]`` uint8 frame as an image (format from the suffix, e.g. ``.png``)."""
     frame = check_frames(np.asarray(frame)[None], "frame")[0]
     image = _need("PIL.Image", "viz")
     path = Path(path)
@@ -180,7 +183,7 @@ CAR_LENGTH, CAR_WIDTH = 0.12, 0.06
 
 
 def _car_corners(x: float, y: float, h: float) -> np.ndarray:
-    """``5 x 2`` outline of a car (a rectangle with a pointed nose) centred at ``(x, y)``."""
+    """``[5, 2]`` outline of a car (a rectangle with a pointed nose) centred at ``(x, y)``."""
     half_l, half_w = CAR_LENGTH / 2, CAR_WIDTH / 2
     local = np.array(
         [
@@ -199,13 +202,13 @@ def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = 
     """Draw the Driver scene from above with matplotlib (Agg, no display).
 
     Args:
-        path: ``(T + 1) x 8`` states ``[robot x, y, heading, speed, other x, y, heading, speed]``,
+        path: ``[T + 1, 8]`` states ``[robot x, y, heading, speed, other x, y, heading, speed]``,
             the initial state first.
         max_frames: most frames returned.
         size: ``(H, W)`` pixels of each frame.
 
     Returns:
-        ``F x H x W x 3`` uint8 frames; the camera follows the robot (orange), the other car is
+        ``[F, H, W, 3]`` uint8 frames; the camera follows the robot (orange), the other car is
         white, both leave a trail.
     """
     _need("matplotlib", "viz")
@@ -273,20 +276,20 @@ def replay_frames(task, inputs, make_env, run_episode, max_frames: int = 60) -> 
 
     Args:
         task: the task (for its name, width and rollout length).
-        inputs: ``z`` one input.
+        inputs: ``[z]`` one input.
         make_env: ``() -> env`` creating the environment with ``render_mode="rgb_array"``.
         run_episode: ``(env, row, frames=, keep=)`` stepping ``env`` through one input and
             appending ``env.render()`` for the state indices in ``keep``.
         max_frames: most frames (initial state and recorded states, evenly subsampled).
 
     Returns:
-        ``F x H x W x 3`` uint8 frames.
+        ``[F, H, W, 3]`` uint8 frames.
     """
     import torch
 
     inputs = torch.as_tensor(inputs).detach().cpu()
     if inputs.dim() != 1:
-        raise ValueError(
+        raise ValidationError(
             f"{task.name} render takes one input of shape ({task.input_dim},), got {tuple(inputs.shape)}"
         )
     length = int(task.rollout(inputs[None].to(torch.float64)).lengths[0])

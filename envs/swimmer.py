@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
+from torchpref.errors import MissingDependencyError
+
 from . import mujoco_util as mu
 from .mujoco_task import MujocoTask
 
@@ -33,7 +35,9 @@ def swimmer_asset() -> Path:
     """
     spec = importlib.util.find_spec("gymnasium")
     if spec is None or not spec.submodule_search_locations:
-        raise ImportError(f"the Swimmer needs Gymnasium's swimmer model; install it with: {mu.INSTALL_HINT}")
+        raise MissingDependencyError(
+            f"the Swimmer needs Gymnasium's swimmer model; install it with: {mu.INSTALL_HINT}"
+        )
     path = Path(next(iter(spec.submodule_search_locations))) / "envs" / "mujoco" / "assets" / "swimmer.xml"
     if not path.is_file():
         raise FileNotFoundError(f"the Swimmer model is missing from the Gymnasium install: {path}")
@@ -84,11 +88,11 @@ class Swimmer(MujocoTask):
         """Features from recorded states.
 
         Args:
-            states: ``N x T x S`` recorded states whose first two columns are the slider
+            states: ``[N, T, S]`` recorded states whose first two columns are the slider
                 positions (x, y).
 
         Returns:
-            ``N x 3`` float64 ``[final x, final y, path length]``.
+            ``[N, 3]`` float64 ``[final x, final y, path length]``.
         """
         xy = states[:, :, :2]
         steps = np.linalg.norm(np.diff(xy, axis=1), axis=2)

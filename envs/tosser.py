@@ -63,7 +63,7 @@ class Tosser(MujocoTask):
 
     @staticmethod
     def controls(inputs: np.ndarray) -> np.ndarray:
-        """Per-step controls ``N x 1000 x 2`` from inputs ``N x 9`` (float64)."""
+        """Per-step controls ``[N, 1000, 2]`` from inputs ``[N, 9]`` (float64)."""
         control = np.zeros((inputs.shape[0], HORIZON, 2))
         control[:, FIRST_PUSH[0] : FIRST_PUSH[1]] = inputs[:, None, 5:7]
         control[:, SECOND_PUSH[0] : SECOND_PUSH[1]] = inputs[:, None, 7:9]
@@ -78,11 +78,11 @@ class Tosser(MujocoTask):
         """Features from recorded states.
 
         Args:
-            states: ``N x 1000 x S`` recorded states whose first five columns are the qpos
+            states: ``[N, 1000, S]`` recorded states whose first five columns are the qpos
                 ``[wr_js, wr_jr, ballz, bally, ballx]``.
 
         Returns:
-            ``N x 4`` float64 features.
+            ``[N, 4]`` float64 features.
         """
         late = states[:, FEATURE_START:]
         z, y, angle = late[:, :, BALLZ], late[:, :, BALLY], late[:, :, BALLX]

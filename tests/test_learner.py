@@ -161,10 +161,10 @@ def test_bad_configuration_is_named(pool):
         learner(pool, w_true=torch.ones(2))
     with pytest.raises(ValueError, match="all zeros"):
         learner(pool, w_true=torch.zeros(3))
-    with pytest.raises(ValueError, match="num_samples must be positive"):
+    with pytest.raises(ValueError, match="num_samples must be a positive integer"):
         learner(pool, num_samples=0)
     lrn = learner(pool)
-    with pytest.raises(ValueError, match="--queries 12 is not a multiple of --batch-size 5"):
+    with pytest.raises(ValueError, match="num_queries 12 is not a multiple of batch_size 5"):
         lrn.run(SimulatedUser(torch.ones(3)), 12)
 
 
@@ -197,13 +197,13 @@ def test_tell_refuses_ids_and_answers_of_the_wrong_type(pool):
 
 def test_ask_and_the_constructor_refuse_non_integers(pool):
     lrn = learner(pool)
-    with pytest.raises(TypeError, match="b must be an integer, got str '3'"):
+    with pytest.raises(TypeError, match="b must be a positive integer, got str '3'"):
         lrn.ask("3")
-    with pytest.raises(TypeError, match="b must be an integer"):
+    with pytest.raises(TypeError, match="b must be a positive integer"):
         lrn.ask(2.5)
-    with pytest.raises(ValueError, match="b must be positive"):
+    with pytest.raises(ValueError, match="b must be a positive integer, got 0"):
         lrn.ask(0)
-    with pytest.raises(TypeError, match="num_samples must be an integer, got float 2.5"):
+    with pytest.raises(TypeError, match="num_samples must be a positive integer, got float 2.5"):
         learner(pool, num_samples=2.5)
 
 

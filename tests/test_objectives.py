@@ -179,9 +179,4 @@ def test_information_gain_refuses_the_paper_likelihood():
         make_objective("information_gain", unit_rows(10, 3), likelihood="paper")
 
 
-def test_docstring_examples_run():
-    import doctest
-
-    import torchpref.objectives
-
-    assert doctest.testmod(torchpref.objectives).failed == 0
+# The docstring examples run in tests/test_doctests.py.

@@ -353,9 +353,9 @@ def test_bad_inputs_are_named():
         optimal_behaviour(smooth, w3, state=torch.zeros(2, dtype=torch.float64))
     with pytest.raises(ValueError, match=r"outside the bounds \[-0.6, -0.4\]"):
         optimal_behaviour(smooth, w3, state=torch.tensor([0.3], dtype=torch.float64))
-    with pytest.raises(ValueError, match="num_starts must be an integer >= 1"):
+    with pytest.raises(ValueError, match="num_starts must be a positive integer"):
         optimal_behaviour(lds, torch.ones(4, dtype=torch.float64), num_starts=0)
-    with pytest.raises(ValueError, match="num_starts must be an integer >= 1"):
+    with pytest.raises(ValueError, match="num_starts must be a positive integer"):
         synthesize_query(lds, objective, num_starts=0)
     with pytest.raises(ValueError, match="objective has 3 features but task 'lds' has 4"):
         synthesize_query(lds, objectives(3)["vr_paper"])

@@ -48,6 +48,7 @@ def test_wheel_contains_envs_and_imports(tmp_path):
     wheel = next(tmp_path.glob("torchpref-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     assert "torchpref/envs/__init__.py" in names and "torchpref/envs/lds.py" in names
+    assert "torchpref/py.typed" in names  # PEP 561: the type hints ship
     assert not any(n.startswith("envs/") for n in names)
     target = tmp_path / "site"
     subprocess.run(

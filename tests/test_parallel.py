@@ -67,7 +67,7 @@ def test_default_workers_follows_torch_threads():
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
 def test_bad_worker_counts_are_named(bad):
-    with pytest.raises((TypeError, ValueError), match="workers must be (an integer|positive)"):
+    with pytest.raises((TypeError, ValueError), match="workers must be a positive integer"):
         map_rows(square_sum, torch.zeros(4, 2), chunk=2, workers=bad)
 
 

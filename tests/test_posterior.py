@@ -1,5 +1,5 @@
 """Posterior samplers: statistical agreement with independently computed posteriors, seeding,
-warm starts, diagnostics and input errors.
+warm starts through an explicit chain state (``init``), diagnostics and input errors.
 
 Ground truth is computed here with NumPy, independently of torchpref's noise models: for
 d = 2 a dense midpoint grid over the unit disk (uniform prior = uniform grid weights), for
@@ -18,18 +18,20 @@ import numpy as np
 import pytest
 import torch
 
+from torchpref import ActiveLearner, QueryPool, SimulatedUser, envs
 from torchpref.likelihood import make_noise_model
 from torchpref.posterior import (
     NUTS,
     SAMPLERS,
     AdaptiveMetropolis,
     AdaptiveMetropolisChain,
+    ChainState,
     Samples,
     effective_sample_size,
     make_sampler,
     r_hat,
 )
-from torchpref.posterior.nuts import ball_transform
+from torchpref.posterior.nuts import ball_inverse, ball_transform
 
 # Stated tolerances (several Monte-Carlo standard deviations, calibrated over 6-20 seeds):
 COS_TOL = 0.98  # cosine between mean directions (an angle of at most ~11 degrees)
@@ -163,8 +165,9 @@ def test_float64_option_and_noise_model_instance():
 def test_vectorised_sampler_runs_fewer_chains_for_small_m():
     psi, answers = preference_data(2, 10, seed=4)
     s = AdaptiveMetropolis(2, num_chains=100, thin=5)
-    assert s.sample(psi, answers, 1000).diagnostics["num_chains"] == 100
-    small = s.sample(psi, answers, 25)
+    big = s.sample(psi, answers, 1000)
+    assert big.diagnostics["num_chains"] == 100
+    small = s.sample(psi, answers, 25, init=big.state)
     assert small.samples.shape == (25, 2)
     assert small.diagnostics["num_chains"] == 2  # 25 // min_draws (10), at least 2
     assert small.diagnostics["steps"] == s.warm_warmup + 5 * 13
@@ -175,7 +178,7 @@ def test_thread_setting_is_restored():
     before = torch.get_num_threads()
     make_sampler("adaptive_metropolis", 2, num_threads=before + 1).sample(psi, answers, 20)
     assert torch.get_num_threads() == before
-    with pytest.raises(ValueError, match="num_threads must be a positive integer or None"):
+    with pytest.raises(ValueError, match="num_threads must be a positive integer"):
         make_sampler("adaptive_metropolis", 2, num_threads=0)
 
 
@@ -210,13 +213,18 @@ def test_warm_start_after_more_answers_stays_accurate():
     sampler = AdaptiveMetropolis(d, lik, BETA[lik])
     first = sampler.sample(psi[:15], answers[:15], 1000, torch.Generator().manual_seed(0))
     assert first.diagnostics["warm_started"] == 0.0
-    second = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1))
+    second = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1), init=first.state)
     assert second.diagnostics["warm_started"] == 1.0
     assert second.diagnostics["warmup"] == sampler.warm_warmup
     assert_matches(second.samples, ground_truth_mean_direction(psi, answers, lik, BETA[lik]), lik)
-    # Data that does not extend the previous data starts cold.
-    other = sampler.sample(psi[5:], answers[5:], 100, torch.Generator().manual_seed(2))
+    # Data that does not extend the state's data (other rows, or a changed answer) start cold.
+    other = sampler.sample(psi[5:], answers[5:], 100, torch.Generator().manual_seed(2), init=second.state)
     assert other.diagnostics["warm_started"] == 0.0
+    flipped = answers.clone()
+    flipped[3] = -flipped[3]
+    other = sampler.sample(psi, flipped, 100, torch.Generator().manual_seed(2), init=first.state)
+    assert other.diagnostics["warm_started"] == 0.0
+    assert other.diagnostics["warmup"] == sampler.warmup
 
 
 def test_warm_start_from_the_prior_keeps_a_short_warmup_when_weights_allow():
@@ -224,8 +232,8 @@ def test_warm_start_from_the_prior_keeps_a_short_warmup_when_weights_allow():
     d, lik = 3, "paper"
     psi, answers = preference_data(d, 30, seed=3)
     sampler = AdaptiveMetropolis(d, lik, BETA[lik])
-    sampler.sample(psi[:0], answers[:0], 1000, torch.Generator().manual_seed(0))
-    out = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1))
+    prior = sampler.sample(psi[:0], answers[:0], 1000, torch.Generator().manual_seed(0))
+    out = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1), init=prior.state)
     assert out.diagnostics["warm_started"] == 1.0
     assert out.diagnostics["warmup"] == sampler.warm_warmup
     assert_matches(out.samples, ground_truth_mean_direction(psi, answers, lik, BETA[lik]), lik)
@@ -236,8 +244,8 @@ def test_warm_start_into_a_narrow_posterior_warms_up_fully():
     d = 3
     psi, answers = preference_data(d, 40, seed=3, user_beta=5.0)
     sampler = AdaptiveMetropolis(d, "softmax", 5.0)
-    sampler.sample(psi[:0], answers[:0], 1000, torch.Generator().manual_seed(0))
-    out = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1))
+    prior = sampler.sample(psi[:0], answers[:0], 1000, torch.Generator().manual_seed(0))
+    out = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1), init=prior.state)
     assert out.diagnostics["warm_started"] == 1.0
     assert out.diagnostics["warmup"] == sampler.warmup
     assert_matches(out.samples, ground_truth_mean_direction(psi, answers, "softmax", 5.0), "softmax")
@@ -248,11 +256,160 @@ def test_vectorised_chains_mix(lik):
     psi, answers = preference_data(4, 50, seed=7, user_beta=1.0)
     sampler = AdaptiveMetropolis(4, lik)
     cold = sampler.sample(psi[:40], answers[:40], 1000, torch.Generator().manual_seed(0))
-    warm = sampler.sample(psi, answers, 1000, torch.Generator().manual_seed(1))
+    warm = sampler.sample(psi, answers, 1000, torch.Generator().manual_seed(1), init=cold.state)
+    assert warm.diagnostics["warm_started"] == 1.0
     for out in (cold, warm):
         assert out.diagnostics["r_hat"] < 1.05
         assert out.diagnostics["ess"] > 300
         assert 0.1 < out.diagnostics["acceptance_rate"] < 0.6
+
+
+# ---- the chain state: warm starts are explicit -----------------------------------------------
+
+WARM_CASES = [
+    ("adaptive_metropolis", {}),
+    ("adaptive_metropolis_chain", {"burn_in": 100, "thin": 5, "warm_start": True}),
+    ("nuts", {"warmup": 20, "warm_start": True}),
+]
+
+
+@pytest.mark.parametrize("name, options", WARM_CASES)
+def test_same_sampler_seed_data_and_init_give_identical_samples(name, options):
+    # The issue: a hidden warm start made the second of two identical calls differ.
+    psi, answers = preference_data(3, 15, seed=1)
+    sampler = make_sampler(name, 3, "softmax", **options)
+    first = sampler.sample(psi[:10], answers[:10], 40, torch.Generator().manual_seed(0))
+    assert first.diagnostics["warm_started"] == 0.0
+    for init, warm in ((first.state, 1.0), (None, 0.0)):
+        a = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=init)
+        b = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=init)
+        assert a.diagnostics["warm_started"] == b.diagnostics["warm_started"] == warm
+        assert torch.equal(a.samples, b.samples)
+        assert all(
+            torch.equal(x, y) for x, y in zip(a.state.to_tensors().values(), b.state.to_tensors().values())
+        )
+    cold = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5))
+    warm = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=first.state)
+    assert not torch.equal(cold.samples, warm.samples)  # the state is used
+
+
+@pytest.mark.parametrize("name, options", WARM_CASES)
+def test_every_sampler_returns_its_raw_samples_and_data_as_the_state(name, options):
+    psi, answers = preference_data(3, 12, seed=2)
+    out = make_sampler(name, 3, **options).sample(psi, answers.long(), 30, torch.Generator().manual_seed(0))
+    state = out.state
+    assert isinstance(state, ChainState)
+    assert state.samples.shape == (30, 3) and state.psi.shape == (12, 3) and state.answers.shape == (12,)
+    assert state.samples.dtype == state.psi.dtype == state.answers.dtype == torch.float32
+    assert bool((state.samples.norm(dim=1) <= 1).all())  # raw: inside the ball, not normalised
+    torch.testing.assert_close(out.samples, state.samples / state.samples.norm(dim=1, keepdim=True))
+    assert torch.equal(state.psi, psi) and torch.equal(state.answers, answers)
+
+
+def test_chain_state_round_trips_through_safetensors(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    psi, answers = preference_data(3, 20, seed=4)
+    sampler = AdaptiveMetropolis(3, "softmax", 2.0)
+    first = sampler.sample(psi[:12], answers[:12], 300, torch.Generator().manual_seed(0))
+    save_file(first.state.to_tensors(), tmp_path / "state.safetensors")
+    loaded = ChainState.from_tensors(load_file(tmp_path / "state.safetensors"))
+    direct = sampler.sample(psi, answers, 300, torch.Generator().manual_seed(1), init=first.state)
+    rebuilt = sampler.sample(psi, answers, 300, torch.Generator().manual_seed(1), init=loaded)
+    assert rebuilt.diagnostics["warm_started"] == 1.0
+    assert torch.equal(direct.samples, rebuilt.samples)
+    # A float64 copy of the state works on a float32 sampler (it is cast), and vice versa.
+    as64 = ChainState(*(t.double() for t in first.state.to_tensors().values()))
+    assert torch.equal(
+        sampler.sample(psi, answers, 300, torch.Generator().manual_seed(1), init=as64).samples, direct.samples
+    )
+
+
+def test_warm_start_false_ignores_init():
+    psi, answers = preference_data(2, 20, seed=5)
+    sampler = AdaptiveMetropolis(2, warm_start=False)
+    first = sampler.sample(psi[:10], answers[:10], 200, torch.Generator().manual_seed(0))
+    cold = sampler.sample(psi, answers, 200, torch.Generator().manual_seed(1))
+    given = sampler.sample(psi, answers, 200, torch.Generator().manual_seed(1), init=first.state)
+    assert given.diagnostics["warm_started"] == 0.0 and given.diagnostics["warmup"] == sampler.warmup
+    assert torch.equal(cold.samples, given.samples)
+    assert isinstance(given.state, ChainState)  # still returned, for a sampler that warm-starts
+    # The paper's chain and NUTS ignore init by default (their diagnostics are as before).
+    for name, options in (
+        ("adaptive_metropolis_chain", {"burn_in": 50, "thin": 2}),
+        ("nuts", {"warmup": 10}),
+    ):
+        s = make_sampler(name, 2, **options)
+        a = s.sample(psi, answers, 20, torch.Generator().manual_seed(1))
+        b = s.sample(psi, answers, 20, torch.Generator().manual_seed(1), init=a.state)
+        assert torch.equal(a.samples, b.samples) and "warm_started" not in b.diagnostics
+
+
+def test_warm_chain_starts_at_the_states_last_sample():
+    psi, answers = preference_data(2, 10, seed=6)
+    init = ChainState(torch.tensor([[0.0, 0.0], [0.3, -0.4]]), psi[:4], answers[:4])
+    chain = AdaptiveMetropolisChain(2, burn_in=0, thin=1, initial_cov=1e-12, adapt_start=10, warm_start=True)
+    out = chain.sample(psi, answers, 1, torch.Generator().manual_seed(0), init=init)
+    assert out.diagnostics["warm_started"] == 1.0
+    torch.testing.assert_close(out.state.samples[0], torch.tensor([0.3, -0.4]), atol=1e-5, rtol=0)
+    # NUTS starts at the same point through the inverse of its ball transform.
+    w = torch.tensor([[0.0, 0.0], [0.3, -0.4], [0.999, 0.0], [1.0, 0.0]], dtype=torch.float64)
+    back = ball_transform(ball_inverse(w))[0]
+    torch.testing.assert_close(back[:3], w[:3], atol=1e-12, rtol=0)
+    assert bool(torch.isfinite(ball_inverse(w)).all()) and float(back[3].norm()) < 1
+
+
+def test_bad_init_names_the_problem():
+    s = make_sampler("adaptive_metropolis", 3)
+    psi, answers = preference_data(3, 5, seed=0)
+    good = s.sample(psi, answers, 20, torch.Generator().manual_seed(0))
+    with pytest.raises(
+        TypeError, match=r"init must be a ChainState .*got Samples \(pass a Samples' \.state\)"
+    ):
+        s.sample(psi, answers, 10, init=good)
+    with pytest.raises(TypeError, match="init must be a ChainState .*got Tensor"):
+        s.sample(psi, answers, 10, init=good.samples)
+    raw, p, a = good.state.samples, good.state.psi, good.state.answers
+    with pytest.raises(ValueError, match=r"init.samples must have shape \[M, 3\] with M >= 1, got \(20, 2\)"):
+        s.sample(psi, answers, 10, init=ChainState(raw[:, :2], p, a))
+    with pytest.raises(ValueError, match=r"init.samples must have shape \[M, 3\].*got \(0, 3\)"):
+        s.sample(psi, answers, 10, init=ChainState(raw[:0], p, a))
+    with pytest.raises(ValueError, match=r"init.psi must have shape \[n, 3\], got \(5,\)"):
+        s.sample(psi, answers, 10, init=ChainState(raw, p[:, 0], a))
+    with pytest.raises(ValueError, match=r"init.answers must have shape \[n\] = \(5,\) to match init.psi"):
+        s.sample(psi, answers, 10, init=ChainState(raw, p, a[:4]))
+    nan = raw.clone()
+    nan[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="init.samples holds NaN or infinite values"):
+        s.sample(psi, answers, 10, init=ChainState(nan, p, a))
+    with pytest.raises(ValueError, match="init.samples must lie in the unit ball"):
+        s.sample(psi, answers, 10, init=ChainState(raw * 3, p, a))
+    with pytest.raises(TypeError, match="init.psi must be a real floating-point tensor"):
+        s.sample(psi, answers, 10, init=ChainState(raw, p.long(), a))
+    with pytest.raises(TypeError, match="init.samples must be a torch.Tensor, got list"):
+        s.sample(psi, answers, 10, init=ChainState(raw.tolist(), p, a))
+    with pytest.raises(ValueError, match="missing: answers, unexpected: extra"):
+        ChainState.from_tensors({"samples": raw, "psi": p, "extra": a})
+
+
+def test_learner_warm_starts_through_its_chain_state():
+    # The learner owns the state: its draws are the sampler's draws chained through init, as
+    # the hidden warm start gave before (a run's records were checked identical across the change).
+    pool = QueryPool.sample(envs.make("lds", dim=3), 200, seed=0)
+    w = torch.tensor([0.6, -0.48, 0.64])
+    lrn = ActiveLearner(pool, method="greedy", batch_size=5, num_samples=100, w_true=w, seed=4)
+    assert lrn.chain_state is None
+    records = lrn.run(SimulatedUser(w, seed=1), 15)
+    assert [r.diagnostics["warm_started"] for r in records] == [0.0, 1.0, 1.0]  # the first batch is random
+    assert lrn.chain_state is lrn.posterior().state and lrn.chain_state.psi.shape == (15, 3)
+    psi, answers = lrn.data()
+    replay = make_sampler("adaptive_metropolis", 3, "paper")
+    gen = ActiveLearner(pool, seed=4)._sampler_gen
+    state = None
+    for n, record in zip((5, 10, 15), records):
+        out = replay.sample(psi[:n], answers[:n], 100, generator=gen, init=state)
+        state = out.state
+        assert record.w_hat == out.samples.mean(0).tolist()
 
 
 def test_samplers_leave_global_rng_untouched():
@@ -290,7 +447,7 @@ def test_bad_inputs_name_the_problem():
         make_sampler("nuts", 3, "probit")
     with pytest.raises(ValueError, match="dim must be a positive integer"):
         make_sampler("adaptive_metropolis", 0)
-    with pytest.raises(ValueError, match="thin must be an integer >= 1, got 0"):
+    with pytest.raises(ValueError, match="thin must be a positive integer, got 0"):
         make_sampler("adaptive_metropolis_chain", 3, thin=0)
 
 

@@ -17,6 +17,7 @@ _NAMES = {
     "Batch": "torchpref.learner",
     "BatchRecord": "torchpref.learner",
     "SimulatedUser": "torchpref.users",
+    "Callback": "torchpref.callbacks",
     "TensorBoardCallback": "torchpref.callbacks",
 }
 _MODULES = {

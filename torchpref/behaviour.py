@@ -19,12 +19,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
 from .checks import check_finite
+from .errors import TorchprefTypeError, ValidationError
 from .optim import BoxInputs, _count, maximise_lbfgs, snap_to_bounds
+
+if TYPE_CHECKING:
+    from .envs import Task
+    from .pool import QueryPool
 
 
 @dataclass(frozen=True)
@@ -32,8 +38,8 @@ class BehaviourResult:
     """The best behaviour found for a reward.
 
     Attributes:
-        inputs: ``z`` the full input (the fixed initial state, then the controls).
-        features: ``d`` its features.
+        inputs: ``[z]`` the full input (the fixed initial state, then the controls).
+        features: ``[d]`` its features.
         reward: ``w . features``.
         method: ``"autograd_lbfgs"``, ``"pool_local_search"`` or ``"random_local_search"``.
         seconds: wall-clock time of the call.
@@ -51,14 +57,14 @@ class BehaviourModule(nn.Module):
 
     Args:
         task: a differentiable task.
-        w: ``d`` reward weights.
-        state: ``s`` the initial state.
-        init: ``S x c`` starting controls inside the bounds.
-        low: ``c`` lower control bounds.
-        high: ``c`` upper control bounds.
+        w: ``[d]`` reward weights.
+        state: ``[s]`` the initial state.
+        init: ``[S, c]`` starting controls inside the bounds.
+        low: ``[c]`` lower control bounds.
+        high: ``[c]`` upper control bounds.
     """
 
-    def __init__(self, task, w: Tensor, state: Tensor, init: Tensor, low: Tensor, high: Tensor):
+    def __init__(self, task: Task, w: Tensor, state: Tensor, init: Tensor, low: Tensor, high: Tensor):
         super().__init__()
         self.task = task
         self.register_buffer("w", w)
@@ -75,32 +81,33 @@ class BehaviourModule(nn.Module):
         return self.task.features(self.inputs(theta)) @ self.w
 
     def forward(self) -> Tensor:
+        """Rewards ``[S]`` of the current controls."""
         return self.values(self.box.theta)
 
 
 def optimal_behaviour(
-    task,
+    task: Task,
     w: Tensor,
     *,
     state: Tensor | None = None,
-    pool=None,
+    pool: QueryPool | None = None,
     num_starts: int = 16,
     pool_starts: int = 4,
     max_pool_sides: int = 256,
     generator: torch.Generator | None = None,
     max_iter: int = 100,
     dtype: torch.dtype = torch.float64,
-    device=None,
+    device: str | torch.device | None = None,
 ) -> BehaviourResult:
     """The controls that maximise the reward ``w . phi`` from a fixed initial state.
 
     Args:
         task: a ``torchpref.envs.Task``.
-        w: ``d`` reward weights (any nonzero scale; the reward is reported for this ``w``).
-        state: ``s`` initial state inside the state bounds (default ``task.nominal_state``; empty
+        w: ``[d]`` reward weights (any nonzero scale; the reward is reported for this ``w``).
+        state: ``[s]`` initial state inside the state bounds (default ``task.nominal_state``; empty
             for tasks without a state part).
-        pool: optional; anything with ``.inputs`` (``K x 2 x z``). Its sides' controls are
-            replayed from ``state``; with ``.features`` (``K x 2 x d``) the ``max_pool_sides``
+        pool: optional; anything with ``.inputs`` (``[K, 2, z]``). Its sides' controls are
+            replayed from ``state``; with ``.features`` (``[K, 2, d]``) the ``max_pool_sides``
             best sides by their stored reward are replayed, otherwise a random subset of that
             many.
         num_starts: random starts (differentiable tasks) or perturbations per round (black-box).
@@ -121,14 +128,14 @@ def optimal_behaviour(
     """
     t0 = time.perf_counter()
     if not isinstance(w, Tensor):
-        raise TypeError(f"w must be a torch.Tensor, got {type(w).__name__}")
+        raise TorchprefTypeError(f"w must be a torch.Tensor, got {type(w).__name__}")
     device = w.device if device is None else torch.device(device)
     d, s, z = task.feature_dim, task.state_dim, task.input_dim
     if w.dim() != 1 or w.shape[0] != d:
-        raise ValueError(f"w must have {d} entries for task '{task.name}', got shape {tuple(w.shape)}")
+        raise ValidationError(f"w must have {d} entries for task '{task.name}', got shape {tuple(w.shape)}")
     check_finite(w, "w")
     if not bool((w != 0).any()):
-        raise ValueError("w is all zeros; every behaviour has the same reward")
+        raise ValidationError("w is all zeros; every behaviour has the same reward")
     num_starts = _count(num_starts, 16, "num_starts", minimum=1)
     pool_starts = _count(pool_starts, 4, "pool_starts", minimum=0)
     max_pool_sides = _count(max_pool_sides, 256, "max_pool_sides", minimum=1)
@@ -180,11 +187,11 @@ def _check_state(task, state: Tensor | None, dtype, device) -> Tensor:
     if state is None:
         state = task.nominal_state
         if state.numel() != s:
-            raise ValueError(f"task '{task.name}' has no nominal state of length {s}; pass state=")
+            raise ValidationError(f"task '{task.name}' has no nominal state of length {s}; pass state=")
     if not isinstance(state, Tensor):
         state = torch.as_tensor(state, dtype=dtype)
     if state.dim() != 1 or state.shape[0] != s:
-        raise ValueError(
+        raise ValidationError(
             f"state must have {s} entries for task '{task.name}', got shape {tuple(state.shape)}"
         )
     if not state.is_floating_point():
@@ -195,7 +202,7 @@ def _check_state(task, state: Tensor | None, dtype, device) -> Tensor:
     outside = (state < low[:s] - 1e-9) | (state > high[:s] + 1e-9)
     if bool(outside.any()):
         j = int(outside.nonzero()[0])
-        raise ValueError(
+        raise ValidationError(
             f"state entry {j} is {float(state[j]):g}, outside the bounds "
             f"[{float(low[j]):g}, {float(high[j]):g}] of task '{task.name}'"
         )
@@ -203,11 +210,11 @@ def _check_state(task, state: Tensor | None, dtype, device) -> Tensor:
 
 
 def _pool_controls(pool, w: Tensor, z: int, s: int, cap: int, generator, dtype, device) -> Tensor:
-    """``n x c`` controls of up to ``cap`` pool sides (the best by stored reward, else random)."""
+    """``[n, c]`` controls of up to ``cap`` pool sides (the best by stored reward, else random)."""
     inputs = getattr(pool, "inputs", None)
     if not isinstance(inputs, Tensor) or inputs.dim() != 3 or inputs.shape[1:] != (2, z):
         shape = tuple(inputs.shape) if isinstance(inputs, Tensor) else None
-        raise ValueError(f"pool inputs must be a K x 2 x {z} tensor for this task, got {shape}")
+        raise ValidationError(f"pool inputs must be a K x 2 x {z} tensor for this task, got {shape}")
     flat = inputs.reshape(-1, z)
     if flat.shape[0] > cap:
         features = getattr(pool, "features", None)
@@ -223,7 +230,7 @@ def _pool_controls(pool, w: Tensor, z: int, s: int, cap: int, generator, dtype, 
 def _local_search(
     rewards, candidates: Tensor, low: Tensor, high: Tensor, population: int, rounds: int, generator
 ) -> Tensor:
-    """Best of ``candidates`` (``n x c``) then ``rounds`` of clipped Gaussian perturbations.
+    """Best of ``candidates`` (``[n, c]``) then ``rounds`` of clipped Gaussian perturbations.
 
     Returns:
         ``c`` the best point evaluated.

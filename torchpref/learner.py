@@ -6,13 +6,14 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from . import selectors
+from .callbacks import Callback, check_callbacks
 from .checks import (
     as_float32,
     as_unit,
@@ -23,9 +24,15 @@ from .checks import (
     check_matrix,
     check_positive,
 )
+from .errors import UnknownNameError, UnsupportedError, ValidationError
 from .objectives import OBJECTIVES, make_objective, two_stage_scores
 from .parallel import check_workers, single_threaded
 from .pool import QueryPool
+
+if TYPE_CHECKING:
+    from .envs import Task
+    from .posterior.base import Samples
+    from .users import User
 
 
 @dataclass(frozen=True)
@@ -33,11 +40,11 @@ class Batch:
     """Queries handed to a user.
 
     Attributes:
-        ids: ``b`` int64 query ids (unique within a learner; pass them back to ``tell``).
-        indices: ``b`` int64 pool indices (``-1`` for synthesised queries).
-        inputs: ``b x 2 x z`` both sides' inputs.
-        psi: ``b x d`` feature differences.
-        values: ``b`` objective values (NaN for the random first batch).
+        ids: ``[b]`` int64 query ids (unique within a learner; pass them back to ``tell``).
+        indices: ``[b]`` int64 pool indices (``-1`` for synthesised queries).
+        inputs: ``[b, 2, z]`` both sides' inputs.
+        psi: ``[b, d]`` feature differences.
+        values: ``[b]`` objective values (NaN for the random first batch).
     """
 
     ids: Tensor
@@ -57,7 +64,7 @@ class BatchRecord:
     Attributes:
         queries: queries answered so far.
         alignment: ``w_true . w_hat / |w_hat|`` (None without ``w_true``).
-        w_hat: ``d`` posterior mean of the unit samples.
+        w_hat: ``[d]`` posterior mean of the unit samples.
         diagnostics: the sampler's (acceptance rate, ESS, R-hat, ...).
         indices: pool indices of the batch (``-1`` where synthesised).
         answers: the batch's answers.
@@ -81,13 +88,10 @@ class BatchRecord:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
+        """The record as a flat JSON-able dict (the ``extra`` fields merged in)."""
         out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "extra"}
         out.update(self.extra)
         return out
-
-
-class Callback(Protocol):
-    def on_batch(self, record: BatchRecord) -> None: ...
 
 
 def derive_seed(seed: int, stream: str) -> int:
@@ -97,8 +101,11 @@ def derive_seed(seed: int, stream: str) -> int:
 
 
 def default_likelihood(objective: str) -> str:
-    """The noise model an objective implies: ``"softmax"`` for information gain (a proper
-    distribution over the answers), the paper's ``"paper"`` otherwise."""
+    """The noise model an objective implies.
+
+    ``"softmax"`` for information gain (a proper distribution over the answers), the paper's
+    ``"paper"`` otherwise.
+    """
     return "softmax" if objective == "information_gain" else "paper"
 
 
@@ -126,10 +133,11 @@ class ActiveLearner:
         scoring: ``"exact"`` (default) or ``"two_stage"`` (score with a sample subset, rescore
             a shortlist exactly).
         allow_repeats: ask queries again that were answered before (the paper's code does).
-        w_true: ``d`` true weights, to report alignment.
-        holdout: ``H x d`` finite psi of held-out pairs, to report holdout accuracy (needs
+        w_true: ``[d]`` true weights, to report alignment.
+        holdout: ``[H, d]`` finite psi of held-out pairs, to report holdout accuracy (needs
             ``w_true``).
-        callbacks: objects with ``on_batch(record)``.
+        callbacks: :class:`torchpref.callbacks.Callback` instances; ``run`` calls their
+            ``on_start``, ``on_batch`` and ``on_end`` (other objects raise ``TypeError``).
         seed: seeds every random stream of the run.
         device: where the math runs.
         task: the task (needed by ``"nonbatch"``).
@@ -138,6 +146,25 @@ class ActiveLearner:
             scores row chunks with one torch intra-op thread, taking them from a shared
             counter, and the learner's other work runs with one intra-op thread, so a batch
             stays fast when other processes share the CPU; results do not depend on it.
+
+    Example:
+        >>> import torch
+        >>> from torchpref import QueryPool, SimulatedUser, envs
+        >>> pool = QueryPool.sample(envs.make("lds", dim=2), 50, seed=0)
+        >>> w_true = torch.tensor([1.0, 0.0])
+        >>> learner = ActiveLearner(pool, batch_size=2, num_samples=50, w_true=w_true)
+        >>> records = learner.run(SimulatedUser(w_true, seed=0), 4)  # 2 batches of b = 2
+        >>> [r.queries for r in records], learner.posterior().samples.shape
+        ([2, 4], torch.Size([50, 2]))
+
+        Or drive it by hand: ``ask`` hands out a :class:`Batch`, ``tell`` takes its answers.
+
+        >>> batch = learner.ask()
+        >>> batch.psi.shape
+        torch.Size([2, 2])
+        >>> learner.tell(batch.ids, SimulatedUser(w_true, kind="oracle").answer(batch.psi))
+        >>> learner.num_answered
+        6
     """
 
     def __init__(
@@ -159,12 +186,12 @@ class ActiveLearner:
         callbacks: Sequence[Callback] = (),
         seed: int = 0,
         device: str | torch.device = "cpu",
-        task=None,
+        task: Task | None = None,
         selector_options: dict | None = None,
         workers: int | None = None,
     ):
         from .likelihood import NOISE_MODELS
-        from .posterior import make_sampler
+        from .posterior import ChainState, make_sampler
 
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
@@ -174,19 +201,21 @@ class ActiveLearner:
         likelihood = default_likelihood(objective) if likelihood is None else likelihood
         NOISE_MODELS.get(likelihood)
         if objective == "information_gain" and likelihood == "paper":
-            raise ValueError(
+            raise UnsupportedError(
                 'objective "information_gain" needs likelihood="softmax" (the paper\'s likelihood '
                 'does not sum to 1 over the answers); pass likelihood="softmax" or leave it out'
             )
         if scoring not in ("exact", "two_stage"):
-            raise ValueError(f"unknown scoring '{scoring}'; known: exact, two_stage")
+            raise UnknownNameError(f"unknown scoring '{scoring}'; known: exact, two_stage")
         check_batch(len(self.pool), batch_size)
         check_integer(num_samples, "num_samples")
         if prefilter is not None:
             check_positive(prefilter, "prefilter")
         if method == "nonbatch":
             if batch_size != 1:
-                raise ValueError(f"the nonbatch method asks one query at a time; got batch size {batch_size}")
+                raise UnsupportedError(
+                    f"the nonbatch method asks one query at a time; got batch size {batch_size}"
+                )
             if task is None:
                 task = self.pool.make_task()
         self.method, self.objective_name, self.likelihood, self.beta = method, objective, likelihood, beta
@@ -194,7 +223,7 @@ class ActiveLearner:
         self.scoring, self.allow_repeats, self.task = scoring, allow_repeats, task
         self.selector_options = dict(selector_options or {})
         self.workers = check_workers(workers) if workers is not None else None
-        self.callbacks = list(callbacks)
+        self.callbacks = check_callbacks(callbacks)
         self.seed = int(seed)
         self.sampler = make_sampler(
             sampler,
@@ -206,7 +235,7 @@ class ActiveLearner:
         )
         self.w_true = None if w_true is None else as_unit(as_float32(w_true, "w_true"), "w_true")
         if self.w_true is not None and self.w_true.numel() != self.pool.dim:
-            raise ValueError(
+            raise ValidationError(
                 f"w_true has {self.w_true.numel()} entries but the pool's features have {self.pool.dim}"
             )
         self.holdout = None
@@ -214,6 +243,9 @@ class ActiveLearner:
             holdout = check_matrix(as_float32(holdout, "holdout"), "holdout", cols=self.pool.dim)
             self.holdout = holdout.to(self.device)
         self._sampler_gen = _generator(seed, "sampler")
+        # The sampler's warm start: the last draw's Samples.state, passed as init= to the next
+        # draw. Plain tensors (ChainState.to_tensors) that save with the rest of the learner.
+        self.chain_state: ChainState | None = None
         self._selector_gen = _generator(seed, "selector")
         self._scoring_gen = _generator(seed, "scoring")
         self._synth_gen = _generator(seed, "synthesis")
@@ -232,10 +264,12 @@ class ActiveLearner:
     # ---- state -----------------------------------------------------------------------------
     @property
     def num_answered(self) -> int:
+        """``n``, the queries answered so far."""
         return len(self._answers)
 
     @property
     def num_pending(self) -> int:
+        """Queries handed out by ``ask`` and not yet answered."""
         return len(self._pending)
 
     def data(self) -> tuple[Tensor, Tensor]:
@@ -245,13 +279,22 @@ class ActiveLearner:
             return torch.zeros(0, d, device=self.device), torch.zeros(0, dtype=torch.long, device=self.device)
         return torch.stack(self._psi), torch.tensor(self._answers, dtype=torch.long, device=self.device)
 
-    def posterior(self):
-        """Posterior samples for the answers so far (``Samples``: ``M x d`` unit rows),
-        re-sampled only when answers arrived since the last draw."""
+    def posterior(self) -> Samples:
+        """Posterior samples for the answers so far (``Samples``: ``[M, d]`` unit rows).
+
+        Re-sampled only when answers arrived since the last draw. Each draw warm-starts from
+        :attr:`chain_state` (the previous draw's ``Samples.state``, passed as the sampler's
+        ``init``) and replaces it with the new state; set ``chain_state`` (e.g. to
+        ``ChainState.from_tensors(saved)``) before the next draw to rebuild a saved learner's
+        posterior, or to ``None`` for a cold start.
+        """
         if self._samples_n != self.num_answered:
             psi, answers = self.data()
             start = time.perf_counter()
-            self._samples = self.sampler.sample(psi, answers, self.num_samples, generator=self._sampler_gen)
+            self._samples = self.sampler.sample(
+                psi, answers, self.num_samples, generator=self._sampler_gen, init=self.chain_state
+            )
+            self.chain_state = self._samples.state
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
             self._sample_seconds = time.perf_counter() - start
@@ -259,7 +302,7 @@ class ActiveLearner:
         return self._samples
 
     def w_hat(self) -> Tensor:
-        """``d`` posterior mean of the unit weight samples."""
+        """``w_hat [d]``, the posterior mean of the unit weight samples."""
         return self.posterior().samples.mean(0)
 
     # ---- asking ----------------------------------------------------------------------------
@@ -304,7 +347,9 @@ class ActiveLearner:
         excluded = self._excluded()
         available = len(self.pool) - int(excluded.sum())
         if b > available:
-            raise ValueError(f"batch size b={b} is larger than the queries left in the pool ({available})")
+            raise ValidationError(
+                f"batch size b={b} is larger than the queries left in the pool ({available})"
+            )
         first = self.num_answered + self.num_pending == 0
         if first or self.method == "random":
             values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
@@ -326,8 +371,10 @@ class ActiveLearner:
 
     @single_threaded
     def score(self, excluded: Tensor | None = None) -> Tensor:
-        """Objective values of every pool query under the current posterior: ``K``
-        (``-inf`` for excluded queries, and outside the shortlist in two-stage scoring)."""
+        """Objective values ``[K]`` of every pool query under the current posterior.
+
+        ``-inf`` for excluded queries, and outside the shortlist in two-stage scoring.
+        """
         samples = self.posterior().samples.to(self.device)
         objective = make_objective(
             self.objective_name, samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers
@@ -385,8 +432,9 @@ class ActiveLearner:
 
     # ---- answers ---------------------------------------------------------------------------
     def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:
-        """Record answers (+1: A preferred, -1: B) for pending query ids, in any order; part of
-        a batch may be answered now and the rest later.
+        """Record answers (+1: A preferred, -1: B) for pending query ids.
+
+        In any order; part of a batch may be answered now and the rest later.
 
         Raises:
             TypeError: ``ids`` that are not integers (``1.7``, float tensors) or ``answers``
@@ -397,10 +445,10 @@ class ActiveLearner:
         answers = torch.as_tensor(answers).reshape(-1).cpu()
         check_answers(answers, ids.numel())
         if ids.unique().numel() != ids.numel():
-            raise ValueError("tell got the same query id twice")
+            raise ValidationError("tell got the same query id twice")
         unknown = [int(i) for i in ids if int(i) not in self._pending]
         if unknown:
-            raise ValueError(f"query ids {unknown[:5]} are not awaiting answers")
+            raise ValidationError(f"query ids {unknown[:5]} are not awaiting answers")
         for qid, a in zip(ids.tolist(), answers.tolist()):
             _, p, _ = self._pending.pop(qid)
             self._psi.append(p.to(self.device, torch.float32))
@@ -436,7 +484,7 @@ class ActiveLearner:
             extra=last,
         )
 
-    def run(self, user, num_queries: int) -> list[BatchRecord]:
+    def run(self, user: User, num_queries: int) -> list[BatchRecord]:
         """Ask ``num_queries`` queries in batches, answering each batch with ``user``.
 
         Returns:
@@ -444,10 +492,12 @@ class ActiveLearner:
         """
         check_positive(num_queries, "num_queries")
         if num_queries % self.batch_size:
-            raise ValueError(f"--queries {num_queries} is not a multiple of --batch-size {self.batch_size}")
+            raise ValidationError(
+                f"num_queries {num_queries} is not a multiple of batch_size {self.batch_size}"
+            )
         records = []
         for cb in self.callbacks:
-            getattr(cb, "on_start", lambda learner: None)(self)
+            cb.on_start(self)
         while self.num_answered < num_queries:
             batch = self.ask(self.batch_size)  # sample the posterior, score the pool, select
             answers = user.answer(batch.psi)  # the human (or a simulation) answers
@@ -456,5 +506,5 @@ class ActiveLearner:
             for cb in self.callbacks:
                 cb.on_batch(records[-1])
         for cb in self.callbacks:
-            getattr(cb, "on_end", lambda records: None)(records)
+            cb.on_end(records)
         return records

@@ -45,9 +45,9 @@ class NoiseModel(nn.Module):
         """Log-likelihood of all answers under each weight sample.
 
         Args:
-            psi: ``n x d`` feature differences of the answered queries.
-            answers: ``n`` answers in {+1, -1}.
-            W: ``M x d`` weight samples.
+            psi: ``[n, d]`` feature differences of the answered queries.
+            answers: ``[n]`` answers in {+1, -1}.
+            W: ``[M, d]`` weight samples.
 
         Returns:
             ``M`` log-likelihoods (same dtype as ``W``).
@@ -58,6 +58,7 @@ class NoiseModel(nn.Module):
         return self.log_lik(y).sum(-1)
 
     def extra_repr(self) -> str:
+        """``beta=...`` for the module's repr."""
         return f"beta={self.beta}"
 
 
@@ -68,25 +69,38 @@ class BradleyTerry(NoiseModel):
     name = "softmax"
 
     def log_lik(self, y: Tensor) -> Tensor:
+        """``log sigmoid(beta * y)``, elementwise."""
         return F.logsigmoid(self.beta * y)
 
 
 @NOISE_MODELS.register("paper")
 class PaperApproximation(NoiseModel):
-    """The paper's approximation ``min(1, exp(beta * I * w . psi))``: answers consistent with
-    w cost nothing, inconsistent ones decay exponentially."""
+    """The paper's approximation ``min(1, exp(beta * I * w . psi))``.
+
+    Answers consistent with w cost nothing, inconsistent ones decay exponentially.
+    """
 
     name = "paper"
 
     def log_lik(self, y: Tensor) -> Tensor:
+        """``min(0, beta * y)``, elementwise."""
         return -F.relu(-self.beta * y)
 
 
 def make_noise_model(name: str, beta: float = 1.0) -> NoiseModel:
-    """A noise model by registry name (``"softmax"`` or ``"paper"``)."""
+    """A noise model by registry name (``"softmax"`` or ``"paper"``).
+
+    >>> model = make_noise_model("softmax", beta=2.0)
+    >>> model, model.prob(torch.tensor([0.0, 1.0]))  # y = I * w . psi
+    (BradleyTerry(beta=2.0), tensor([0.5000, 0.8808]))
+    """
     return NOISE_MODELS.get(name)(beta=beta)
 
 
 def answer_probability(psi: Tensor, W: Tensor, beta: float = 1.0) -> Tensor:
-    """``P(I = +1 | w)`` under Bradley-Terry for every pair: ``psi [N, d]``, ``W [M, d]`` -> ``N x M``."""
+    """``P(I = +1 | w)`` under Bradley-Terry: ``psi [N, d]``, ``W [M, d]`` -> ``[N, M]``.
+
+    >>> answer_probability(torch.tensor([[1.0, 0.0]]), torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
+    tensor([[0.7311, 0.5000]])
+    """
     return torch.sigmoid(beta * psi @ W.T)

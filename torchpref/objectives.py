@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .checks import check_matrix, check_positive
+from .errors import UnknownNameError, UnsupportedError
 from .parallel import Scratch, check_workers, map_rows
 from .registry import Registry
 
@@ -27,8 +28,10 @@ OBJECTIVES: Registry[type[Objective]] = Registry("objective")
 
 
 class Objective(nn.Module, ABC):
-    """Base class: ``samples`` is ``M x d``; subclasses implement ``_score`` (differentiable)
-    and ``_chunk_stats`` + ``_combine`` (sums over the samples in reusable buffers, no autograd).
+    """Base class of the objectives: ``objective(psi [N, d]) -> values [N]``.
+
+    ``samples`` is ``[M, d]``; subclasses implement ``_score`` (differentiable) and
+    ``_chunk_stats`` + ``_combine`` (sums over the samples in reusable buffers, no autograd).
 
     Scoring without gradients runs :func:`torchpref.parallel.map_rows`: ``workers`` threads
     with one torch intra-op thread each take row chunks from a shared counter, which stays fast
@@ -36,10 +39,10 @@ class Objective(nn.Module, ABC):
     run in the calling thread through the differentiable path.
 
     Args:
-        samples: ``M x d`` posterior weight samples (unit length).
+        samples: ``[M, d]`` posterior weight samples (unit length).
         beta: the model's rationality.
         chunk: rows of psi scored at once; default ``max(16, 2**19 // (M * buffers))`` (the
-            objective's ``buffers`` scratch tensors of ``chunk x M`` then fill about 2 MB, a
+            objective's ``buffers`` scratch tensors of ``[chunk, M]`` then fill about 2 MB, a
             core's cache here, while keeping few calls per chunk). It fixes the floating-point
             results; the worker count does not.
         workers: scoring threads (``None``: ``torchpref.parallel.default_workers()``, i.e.
@@ -67,13 +70,14 @@ class Objective(nn.Module, ABC):
 
     @property
     def dim(self) -> int:
+        """``d``, the width of the samples (and of the ``psi`` it scores)."""
         return self.samples.shape[1]
 
     def forward(self, psi: Tensor) -> Tensor:
         """Objective value of each query.
 
         Args:
-            psi: ``N x d`` feature differences (any float dtype; scored in the samples' dtype).
+            psi: ``[N, d]`` feature differences (any float dtype; scored in the samples' dtype).
 
         Returns:
             ``N`` values in the samples' dtype, on the samples' device.
@@ -96,7 +100,7 @@ class Objective(nn.Module, ABC):
             return self._combine(stats, M)
 
     def _weights(self) -> Tensor:
-        """The ``d x M`` matrix the chunks are multiplied by: beta folded in once, y = beta psi . w."""
+        """The ``[d, M]`` matrix the chunks are multiplied by: beta folded in once, y = beta psi . w."""
         return (self.beta * self.samples).T.contiguous()
 
     @abstractmethod
@@ -104,18 +108,21 @@ class Objective(nn.Module, ABC):
         """Differentiable values of one chunk: ``psi [n, d]``, ``Wt [d, M]`` -> ``[n]``."""
 
     num_stats: int = 1  # per-query statistics that ``_chunk_stats`` writes
-    num_buffers: int = 1  # ``chunk x M`` scratch buffers it uses
+    num_buffers: int = 1  # ``[chunk, M]`` scratch buffers it uses
 
     @abstractmethod
     def _chunk_stats(self, psi: Tensor, Wt: Tensor, scratch: Scratch, out: Tensor) -> None:
-        """Without autograd, in ``scratch`` buffers: the sums over the samples that the values
-        of one chunk need, written into ``out [num_stats, n]``."""
+        """The sums over the samples that one chunk's values need, into ``out [num_stats, n]``.
+
+        Runs without autograd, in ``scratch`` buffers.
+        """
 
     @abstractmethod
     def _combine(self, stats: Tensor, M: int) -> Tensor:
         """Values ``[N]`` from the statistics ``[num_stats, N]`` of every query."""
 
     def extra_repr(self) -> str:
+        """``M``, ``d`` and ``beta`` for the module's repr."""
         return f"M={self.samples.shape[0]}, d={self.dim}, beta={self.beta}"
 
 
@@ -128,7 +135,7 @@ class VolumeRemoval(Objective):
     with ``"softmax"`` it is ``min(mean sigmoid(y), 1 - mean sigmoid(y))``.
 
     Args:
-        samples: ``M x d`` posterior weight samples.
+        samples: ``[M, d]`` posterior weight samples.
         likelihood: ``"paper"`` or ``"softmax"``.
         beta: the model's rationality.
         chunk: rows of psi scored at once.
@@ -149,7 +156,7 @@ class VolumeRemoval(Objective):
     ):
         super().__init__(samples, beta=beta, chunk=chunk, workers=workers)
         if likelihood not in ("paper", "softmax"):
-            raise ValueError(f"unknown likelihood '{likelihood}'; known: paper, softmax")
+            raise UnknownNameError(f"unknown likelihood '{likelihood}'; known: paper, softmax")
         self.likelihood = likelihood
 
     def _options(self) -> dict:
@@ -166,6 +173,7 @@ class VolumeRemoval(Objective):
 
     @property
     def num_stats(self) -> int:
+        """Sums per row that the chunked scoring keeps: 1 (softmax) or 2 (paper)."""
         return 1 if self.likelihood == "softmax" else 2
 
     num_buffers = num_stats
@@ -189,19 +197,21 @@ class VolumeRemoval(Objective):
         return 1 - stats.max(0).values / M
 
     def extra_repr(self) -> str:
+        """The base repr plus the likelihood."""
         return super().extra_repr() + f", likelihood={self.likelihood}"
 
 
 @OBJECTIVES.register("information_gain")
 class InformationGain(Objective):
-    """Mutual information (nats) between the answer and w under Bradley-Terry
-    (Biyik et al. 2019): ``H(mean_m p_m) - mean_m H(p_m)``, ``p_m = sigmoid(beta psi . w_m)``.
+    """Mutual information (nats) between the answer and w under Bradley-Terry.
+
+    Biyik et al. 2019: ``H(mean_m p_m) - mean_m H(p_m)``, ``p_m = sigmoid(beta psi . w_m)``.
 
     It is defined for the softmax (Bradley-Terry) noise model only; a run that uses it samples
     the posterior under the same model.
 
     Args:
-        samples: ``M x d`` posterior weight samples.
+        samples: ``[M, d]`` posterior weight samples.
         beta: the model's rationality.
         chunk: rows of psi scored at once.
         workers: scoring threads.
@@ -222,7 +232,7 @@ class InformationGain(Objective):
         workers: int | None = None,
     ):
         if likelihood != "softmax":
-            raise ValueError(
+            raise UnsupportedError(
                 f"information gain is defined for the softmax noise model, not '{likelihood}'; "
                 'use likelihood="softmax"'
             )
@@ -284,12 +294,14 @@ def two_stage_scores(
     subset: int = 150,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Approximate scoring: score all N with a random subset of the samples, keep the best
-    ``keep`` (a generous shortlist) and rescore those exactly.
+    """Approximate scoring of ``psi [N, d]`` in two stages.
+
+    Score all N with a random subset of the samples, keep the best ``keep`` (a generous
+    shortlist) and rescore those exactly.
 
     Args:
         objective: the exact objective (its samples are subsampled for stage one).
-        psi: ``N x d`` candidates.
+        psi: ``[N, d]`` candidates.
         keep: shortlist size (clamped to N).
         subset: samples used in stage one (clamped to M).
         generator: picks the subset (CPU generator).

@@ -7,7 +7,7 @@ exact gradient through autograd.
 
 Two gradient paths, one interface (:func:`synthesize_query`):
 
-- ``"autograd"`` (differentiable tasks): all ``S`` starts form one ``S x 2 x z`` parameter of a
+- ``"autograd"`` (differentiable tasks): all ``S`` starts form one ``[S, 2, z]`` parameter of a
   :class:`QueryModule`, and a batched L-BFGS (:func:`maximise_lbfgs`) runs every start as its own
   problem (own history, line search and stopping test) with one batched features call per
   evaluation, exact gradients from autograd. The box is handled
@@ -34,12 +34,18 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
 
-from .checks import check_finite
+from .checks import check_finite, check_integer
+from .errors import UnknownNameError, UnsupportedError, ValidationError
+
+if TYPE_CHECKING:
+    from .envs import Task
+    from .objectives import Objective
+    from .pool import QueryPool
 
 GRADIENTS = ("autograd", "finite_difference")
 PENALTY = 1.0  # size of the separation penalty; objective values are O(1) (VR <= 0.5, IG <= ln 2)
@@ -51,8 +57,8 @@ class SynthesisResult:
     """One synthesised query and how it was found.
 
     Attributes:
-        inputs: ``2 x z`` the query's two inputs (A, B), inside the task's bounds.
-        psi: ``d`` feature difference ``phi(A) - phi(B)``.
+        inputs: ``[2, z]`` the query's two inputs (A, B), inside the task's bounds.
+        psi: ``[d]`` feature difference ``phi(A) - phi(B)``.
         value: objective value at the result.
         pool_value: the best pool start's value (``-inf`` without a pool).
         iterations: L-BFGS iterations (of the one batched run for autograd; summed over the
@@ -105,9 +111,9 @@ class BoxInputs(nn.Module):
     """``S`` points in the box ``[low, high]^n`` through ``low + (high - low) * sigmoid(theta)``.
 
     Args:
-        init: ``S x n`` starting points inside the box.
-        low: ``n`` lower bounds.
-        high: ``n`` upper bounds.
+        init: ``[S, n]`` starting points inside the box.
+        low: ``[n]`` lower bounds.
+        high: ``[n]`` upper bounds.
         margin: starts are first moved a relative ``margin`` inside the box, where the logit is
             finite and the sigmoid's slope is not vanishingly small.
     """
@@ -124,20 +130,20 @@ class BoxInputs(nn.Module):
         return from_unit(torch.sigmoid(theta), self.low, self.high)
 
     def forward(self) -> Tensor:
-        """``S x n`` points, inside the box."""
+        """``[S, n]`` points, inside the box."""
         return self.map(self.theta)
 
 
-def query_values(task, objective, inputs: Tensor) -> tuple[Tensor, Tensor]:
+def query_values(task: Task, objective: Objective, inputs: Tensor) -> tuple[Tensor, Tensor]:
     """Objective values of ``S`` queries from one batched features call.
 
     Args:
         task: the task.
-        objective: maps ``S x d`` feature differences to ``S`` values.
-        inputs: ``S x 2 x z`` both sides' inputs.
+        objective: maps ``[S, d]`` feature differences to ``S`` values.
+        inputs: ``[S, 2, z]`` both sides' inputs.
 
     Returns:
-        ``(values [S], psi [S x d])``.
+        ``(values [S], psi [S, d])``.
     """
     S, _, z = inputs.shape
     phi = task.features(inputs.reshape(2 * S, z)).reshape(S, 2, -1)
@@ -146,8 +152,10 @@ def query_values(task, objective, inputs: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def separation_penalty(psi: Tensor, min_separation: float) -> Tensor:
-    """``PENALTY * relu(1 - |psi|^2 / min_separation^2)`` per row (``psi``: ``S x d``), smooth
-    where ``psi`` is far from zero and 0 from ``|psi| = min_separation`` on."""
+    """``PENALTY * relu(1 - |psi|^2 / min_separation^2)`` per row of ``psi [S, d]``.
+
+    Smooth where ``psi`` is far from zero, and 0 from ``|psi| = min_separation`` on.
+    """
     if min_separation <= 0:
         return psi.new_zeros(psi.shape[0])
     return PENALTY * torch.relu(1 - psi.pow(2).sum(-1) / min_separation**2)
@@ -156,19 +164,27 @@ def separation_penalty(psi: Tensor, min_separation: float) -> Tensor:
 class QueryModule(nn.Module):
     """``S`` candidate queries as one module; ``forward() -> S`` penalised objective values.
 
-    The parameter is an ``S x 2 x z`` tensor in the unconstrained space of :class:`BoxInputs`:
+    The parameter is an ``[S, 2, z]`` tensor in the unconstrained space of :class:`BoxInputs`:
     each side has its own initial state and controls.
 
     Args:
         task: the task (differentiable for gradients to flow).
-        objective: maps ``S x d`` to ``S`` values.
-        init: ``S x 2 x z`` starting queries inside the bounds.
-        low: ``z`` lower bounds of one input.
-        high: ``z`` upper bounds of one input.
+        objective: maps ``[S, d]`` to ``S`` values.
+        init: ``[S, 2, z]`` starting queries inside the bounds.
+        low: ``[z]`` lower bounds of one input.
+        high: ``[z]`` upper bounds of one input.
         min_separation: queries with ``|psi|`` below it are penalised.
     """
 
-    def __init__(self, task, objective, init: Tensor, low: Tensor, high: Tensor, min_separation: float):
+    def __init__(
+        self,
+        task: Task,
+        objective: Objective,
+        init: Tensor,
+        low: Tensor,
+        high: Tensor,
+        min_separation: float,
+    ):
         super().__init__()
         S, _, z = init.shape
         self.task, self.objective, self.z = task, objective, z
@@ -176,7 +192,7 @@ class QueryModule(nn.Module):
         self.box = BoxInputs(init.reshape(S, 2 * z), low.repeat(2), high.repeat(2))
 
     def inputs(self) -> Tensor:
-        """``S x 2 x z`` the current queries."""
+        """``[S, 2, z]`` the current queries."""
         return self.box().reshape(-1, 2, self.z)
 
     def values(self, theta: Tensor) -> Tensor:
@@ -185,6 +201,7 @@ class QueryModule(nn.Module):
         return values - separation_penalty(psi, self.min_separation)
 
     def forward(self) -> Tensor:
+        """Penalised objective values ``[S]`` of the current queries."""
         return self.values(self.box.theta)
 
 
@@ -218,7 +235,7 @@ def maximise_lbfgs(
         fn: the problem, row by row: maps any ``S' x n`` points to their ``S'`` values,
             differentiably (each row's value depends on that row only; rows that have stopped
             are left out of later calls).
-        x0: ``S x n`` starting points (unconstrained).
+        x0: ``[S, n]`` starting points (unconstrained).
         max_iter: iteration cap per row.
         history_size: curvature pairs kept per row.
         tolerance_grad: a row stops when its largest gradient entry is below this.
@@ -227,7 +244,7 @@ def maximise_lbfgs(
         max_line_search: backtracking halvings before a row is declared stuck.
 
     Returns:
-        ``S x n`` the points reached, and iterations (of the longest-running row), batched
+        ``[S, n]`` the points reached, and iterations (of the longest-running row), batched
         evaluations and status (``"converged"``, or ``"max_iter"`` when a row hit the cap).
     """
     S, n = x0.shape
@@ -311,11 +328,11 @@ def _two_loop(g: Tensor, s: Tensor, y: Tensor, rho: Tensor, valid: Tensor) -> Te
     """``H g`` by the L-BFGS two-loop recursion, batched over rows.
 
     Args:
-        g: ``S x n`` gradients.
-        s: ``S x m x n`` steps, oldest first.
-        y: ``S x m x n`` gradient changes, oldest first.
-        rho: ``S x m`` ``1 / (s . y)``.
-        valid: ``S x m`` which history entries hold a pair.
+        g: ``[S, n]`` gradients.
+        s: ``[S, m, n]`` steps, oldest first.
+        y: ``[S, m, n]`` gradient changes, oldest first.
+        rho: ``[S, m]`` ``1 / (s . y)``.
+        valid: ``[S, m]`` which history entries hold a pair.
     """
     m = s.shape[1]
     q = g.clone()
@@ -350,9 +367,9 @@ def maximise_finite_difference(
 
     Args:
         fn: maps one ``n`` point (no grad) to a scalar tensor.
-        x0: ``S x n`` starts inside the box.
-        low: ``n`` lower bounds.
-        high: ``n`` upper bounds.
+        x0: ``[S, n]`` starts inside the box.
+        low: ``[n]`` lower bounds.
+        high: ``[n]`` upper bounds.
         max_iter: iteration cap per start.
         max_evals: evaluation cap per start (finite-difference evaluations included).
         fd_step: forward-difference step as a fraction of each coordinate's range.
@@ -408,10 +425,10 @@ def maximise_finite_difference(
 
 # ---- query synthesis ---------------------------------------------------------------------
 def synthesize_query(
-    task,
-    objective,
+    task: Task,
+    objective: Objective,
     *,
-    pool=None,
+    pool: QueryPool | None = None,
     exclude: Tensor | None = None,
     num_starts: int | None = None,
     pool_starts: int | None = None,
@@ -422,7 +439,7 @@ def synthesize_query(
     max_evals: int | None = None,
     fd_step: float = 1e-6,
     dtype: torch.dtype = torch.float64,
-    device=None,
+    device: str | torch.device | None = None,
 ) -> SynthesisResult:
     """Synthesise the query that maximises ``objective`` over both sides' full inputs.
 
@@ -430,7 +447,7 @@ def synthesize_query(
         task: a ``torchpref.envs.Task``.
         objective: an objective over the current posterior samples (``psi [N, d] -> [N]``,
             e.g. ``VolumeRemoval`` in either likelihood form or ``InformationGain``).
-        pool: optional; anything with ``.inputs`` (``K x 2 x z``) and ``.psi`` (``K x d``). Its
+        pool: optional; anything with ``.inputs`` (``[K, 2, z]``) and ``.psi`` (``[K, d]``). Its
             ``pool_starts`` best queries under ``objective`` join the starts, so the result is
             never worse than the pool's best (separated) query.
         exclude: optional ``K`` bool, True for pool queries that may not be starts (e.g. those
@@ -454,7 +471,7 @@ def synthesize_query(
         device: where it runs; default the objective's samples' device (else CPU).
 
     Returns:
-        A :class:`SynthesisResult`; ``inputs`` is ``2 x z`` and ``psi`` is ``d``, both in
+        A :class:`SynthesisResult`; ``inputs`` is ``[2, z]`` and ``psi`` is ``d``, both in
         ``dtype`` on ``device``.
 
     Raises:
@@ -463,11 +480,11 @@ def synthesize_query(
     """
     t0 = time.perf_counter()
     if gradient not in ("auto", *GRADIENTS):
-        raise ValueError(f"unknown gradient '{gradient}'; known: auto, {', '.join(GRADIENTS)}")
+        raise UnknownNameError(f"unknown gradient '{gradient}'; known: auto, {', '.join(GRADIENTS)}")
     if gradient == "auto":
         gradient = "autograd" if task.differentiable else "finite_difference"
     if gradient == "autograd" and not task.differentiable:
-        raise ValueError(
+        raise UnsupportedError(
             f"task '{task.name}' is not differentiable; use gradient='finite_difference' (or 'auto')"
         )
     fd = gradient == "finite_difference"
@@ -475,9 +492,9 @@ def synthesize_query(
     pool_starts = _count(pool_starts, 1 if fd else 4, "pool_starts", minimum=0)
     max_iter = _count(max_iter, 20 if fd else 50, "max_iter", minimum=1)
     if not (isinstance(min_separation, (int, float)) and min_separation >= 0):
-        raise ValueError(f"min_separation must be a number >= 0, got {min_separation!r}")
+        raise ValidationError(f"min_separation must be a number >= 0, got {min_separation!r}")
     if not fd_step > 0:
-        raise ValueError(f"fd_step must be positive, got {fd_step!r}")
+        raise ValidationError(f"fd_step must be positive, got {fd_step!r}")
     if device is None:
         samples = getattr(objective, "samples", None)
         device = samples.device if isinstance(samples, Tensor) else torch.device("cpu")
@@ -485,7 +502,7 @@ def synthesize_query(
     d, z = task.feature_dim, task.input_dim
     obj_dim = getattr(objective, "dim", d)
     if obj_dim != d:
-        raise ValueError(f"objective has {obj_dim} features but task '{task.name}' has {d}")
+        raise ValidationError(f"objective has {obj_dim} features but task '{task.name}' has {d}")
     low, high = task.bounds(dtype, device)
 
     # Starts: random ones, then the pool's best queries for the same samples.
@@ -530,7 +547,7 @@ def synthesize_query(
         values, psi = query_values(task, objective, candidates)
     separated = psi.norm(dim=-1) >= min_separation
     if not bool(separated.any()):
-        raise ValueError(
+        raise ValidationError(
             f"every candidate query has |psi| < min_separation={min_separation:g}; the task's "
             "features barely change with its inputs, so lower min_separation"
         )
@@ -556,14 +573,14 @@ def synthesize_query(
 def _best_pool_queries(
     pool, objective, k: int, min_separation: float, d: int, z: int, dtype, device, exclude=None
 ) -> Tensor:
-    """``k' x 2 x z`` the pool queries with the highest objective values (separated ones only)."""
+    """``[k', 2, z]`` the pool queries with the highest objective values (separated ones only)."""
     inputs, psi = getattr(pool, "inputs", None), getattr(pool, "psi", None)
     if not isinstance(inputs, Tensor) or not isinstance(psi, Tensor):
-        raise ValueError("pool must have tensors .inputs (K x 2 x z) and .psi (K x d)")
+        raise ValidationError("pool must have tensors .inputs (K x 2 x z) and .psi (K x d)")
     if inputs.dim() != 3 or inputs.shape[1:] != (2, z):
-        raise ValueError(f"pool inputs must be K x 2 x {z} for this task, got {tuple(inputs.shape)}")
+        raise ValidationError(f"pool inputs must be K x 2 x {z} for this task, got {tuple(inputs.shape)}")
     if psi.shape != (inputs.shape[0], d):
-        raise ValueError(f"pool psi must be {inputs.shape[0]} x {d}, got {tuple(psi.shape)}")
+        raise ValidationError(f"pool psi must be {inputs.shape[0]} x {d}, got {tuple(psi.shape)}")
     check_finite(psi, "pool psi")
     psi = psi.to(dtype=dtype, device=device)
     with torch.no_grad():
@@ -571,7 +588,7 @@ def _best_pool_queries(
     values = torch.where(psi.norm(dim=-1) >= min_separation, values, torch.full_like(values, -math.inf))
     if exclude is not None:
         if not isinstance(exclude, Tensor) or exclude.dtype != torch.bool or exclude.shape != values.shape:
-            raise ValueError(f"exclude must be a bool tensor of shape ({values.shape[0]},)")
+            raise ValidationError(f"exclude must be a bool tensor of shape ({values.shape[0]},)")
         values = values.masked_fill(exclude.to(values.device), -math.inf)
     keep = torch.isfinite(values)
     k = min(k, int(keep.sum()))
@@ -595,9 +612,7 @@ def _count(value: int | None, default: int, name: str, minimum: int) -> int:
     """``value`` (or ``default`` when None) checked to be an integer ``>= minimum``."""
     if value is None:
         return default
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return value
+    return check_integer(value, name, low=minimum)
 
 
 def __getattr__(name: str):

@@ -2,11 +2,12 @@
 
 Torch's intra-op threads split every operation into one parallel region whose barrier waits
 for its slowest thread; when another process holds a core, that thread is descheduled and each
-of the thousands of small regions of a scoring pass waits for it (measured: 20 to 100 times
-slower). Here the parallelism is one level up instead: ``W`` persistent worker threads, each
-with a single intra-op thread, take row chunks from a shared counter, so a descheduled worker
-delays only the chunk it holds while the others take the rest. Each worker keeps scratch
-buffers across calls, so a call on fresh inputs allocates (and page-faults) nothing per chunk.
+of the thousands of small regions of a scoring pass waits for it (many times slower; the
+measurements are in ``docs/results.md``). Here the parallelism is one level up instead: ``W``
+persistent worker threads, each with a single intra-op thread, take row chunks from a shared
+counter, so a descheduled worker delays only the chunk it holds while the others take the rest.
+Each worker keeps scratch buffers across calls, so a call on fresh inputs allocates (and
+page-faults) nothing per chunk.
 
 Chunk boundaries depend only on the chunk size, never on the number of workers, so results are
 bit-identical for any ``workers``.
@@ -32,9 +33,11 @@ __all__ = ["Scratch", "available_cpus", "default_workers", "intra_op_threads", "
 
 
 def default_workers() -> int:
-    """Workers used when none are given: as many as torch would use intra-op threads
-    (``torch.get_num_threads()``, which honours ``torch.set_num_threads`` and
-    ``OMP_NUM_THREADS``), at most the CPUs this process may run on."""
+    """Workers used when none are given.
+
+    As many as torch would use intra-op threads (``torch.get_num_threads()``, which honours
+    ``torch.set_num_threads`` and ``OMP_NUM_THREADS``), at most the CPUs this process may run on.
+    """
     return max(1, min(torch.get_num_threads(), available_cpus()))
 
 
@@ -59,8 +62,10 @@ def intra_op_threads(n: int) -> Iterator[None]:
 
 
 def single_threaded(fn: Callable) -> Callable:
-    """Decorator: run ``fn`` with one intra-op thread in the calling thread (heavy scoring
-    inside still runs on :func:`map_rows` workers)."""
+    """Decorator: run ``fn`` with one intra-op thread in the calling thread.
+
+    Heavy scoring inside still runs on :func:`map_rows` workers.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -77,7 +82,7 @@ class Scratch:
         self._buffers: dict[tuple, Tensor] = {}
 
     def get(self, slot: int, rows: int, cols: int, like: Tensor) -> Tensor:
-        """A ``rows x cols`` buffer with ``like``'s dtype and device (contents undefined)."""
+        """A ``[rows, cols]`` buffer with ``like``'s dtype and device (contents undefined)."""
         key = (slot, like.dtype, like.device)
         buf = self._buffers.get(key)
         if buf is None or buf.numel() < rows * cols:
@@ -150,7 +155,7 @@ def map_rows(
 
     Args:
         fn: ``fn(x[s:e], scratch, out[:, s:e])`` writes the ``width`` statistics of each row
-            of its chunk into the ``width x (e - s)`` view it gets (e.g. with
+            of its chunk into the ``[width, e - s]`` view it gets (e.g. with
             ``torch.sum(..., out=out[0])``); it may use ``scratch.get(...)`` buffers and must not
             keep references to them. Few torch calls per chunk keep the workers from waiting
             on each other for Python's interpreter lock.
@@ -162,7 +167,12 @@ def map_rows(
         dtype: dtype of the result (default ``x``'s).
 
     Returns:
-        ``width x N`` statistics on ``x``'s device.
+        ``[width, N]`` statistics on ``x``'s device.
+
+    >>> def norms(rows, scratch, out):
+    ...     torch.linalg.vector_norm(rows, dim=1, out=out[0])
+    >>> map_rows(norms, torch.tensor([[3.0, 4.0], [1.0, 0.0], [0.0, 2.0]]), chunk=2, workers=2)
+    tensor([[5., 1., 2.]])
     """
     n = x.shape[0]
     out = torch.empty(width, n, dtype=dtype or x.dtype, device=x.device)

@@ -63,14 +63,18 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import PoolError, PoolNotFoundError
+from .checks import check_integer
+from .errors import MissingDependencyError, PoolError, PoolNotFoundError, TorchprefError
 from .resources import available_memory_bytes, estimate_pool_bytes, human_bytes
+
+if TYPE_CHECKING:
+    from .envs import Task
 
 try:  # POSIX only; elsewhere builds of one pool are not serialised
     import fcntl
@@ -107,7 +111,7 @@ def versions() -> dict[str, str]:
     return out
 
 
-def simulate_chunk(task, seed: int, index: int, rows: int, sides: int = 2) -> dict[str, Tensor]:
+def simulate_chunk(task: Task, seed: int, index: int, rows: int, sides: int = 2) -> dict[str, Tensor]:
     """Inputs and features of one chunk: ``rows`` entries of ``sides`` trajectories each.
 
     Returns:
@@ -148,6 +152,7 @@ class PoolPlan:
 
     @property
     def num_chunks(self) -> int:
+        """Chunks in the plan (the last may be shorter)."""
         return -(-self.total // self.chunk_size)
 
     def chunk_rows(self, index: int) -> int:
@@ -158,13 +163,16 @@ class PoolPlan:
 
     @property
     def sides(self) -> int:
+        """Trajectories per row: 1 for a ``pairs_from`` plan, 2 for independent pairs."""
         return 1 if self.pairs_from is not None else 2
 
     @property
     def kind(self) -> str:
+        """``"pairs_from"`` or ``"independent"``."""
         return "pairs_from" if self.pairs_from is not None else "independent"
 
     def manifest(self) -> dict[str, Any]:
+        """The plan's part of the pool manifest (before any results)."""
         return {
             "format": FORMAT_VERSION,
             "task": self.spec["task"],
@@ -182,7 +190,7 @@ class PoolPlan:
         }
 
 
-def default_chunk(task) -> int:
+def default_chunk(task: Task) -> int:
     """Pairs per chunk for ``task``: large for torch tasks, small for slow simulators."""
     return int(getattr(task, "pool_chunk", DEFAULT_CHUNK))
 
@@ -199,9 +207,10 @@ _CHUNK_RE = re.compile(r"^chunk_(\d{5,})\.safetensors$")
 
 
 def _check_size(name: str, value: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise PoolError(f"{name} must be a positive integer, got {value!r}")
-    return value
+    try:
+        return check_integer(value, name)
+    except TorchprefError as err:
+        raise PoolError(str(err)) from None
 
 
 @dataclass(frozen=True)
@@ -219,7 +228,8 @@ class Trajectories:
     def __len__(self) -> int:
         return self.features.shape[0]
 
-    def to(self, device) -> Trajectories:
+    def to(self, device: str | torch.device) -> Trajectories:
+        """The table on ``device``."""
         inputs = None if self.inputs is None else self.inputs.to(device)
         return Trajectories(self.features.to(device), inputs)
 
@@ -227,7 +237,8 @@ class Trajectories:
 def _all_finite(x: Tensor) -> bool:
     """Whether ``x`` holds no NaN or infinity: min and max in one pass (NaN propagates).
 
-    20 times faster than ``torch.isfinite(x).all()`` on CPU, which matters on every load.
+    Much faster than ``torch.isfinite(x).all()`` on CPU (``docs/results.md``), which matters on
+    every load.
     """
     if x.numel() == 0:
         return True
@@ -301,21 +312,25 @@ class QueryPool:
 
     @property
     def task_name(self) -> str:
+        """The registry name of the pool's task."""
         return self.manifest["task"]
 
     @property
     def spec(self) -> dict[str, Any]:
+        """The task spec the pool was built for (see ``Task.spec``)."""
         return self.manifest["spec"]
 
     @property
     def dim(self) -> int:
+        """``d``, the feature dimension."""
         return self.psi.shape[1]
 
     @property
     def device(self) -> torch.device:
+        """Where the pool's tensors live."""
         return self.psi.device
 
-    def to(self, device) -> QueryPool:
+    def to(self, device: str | torch.device) -> QueryPool:
         """The pool on ``device``."""
         return QueryPool(
             None if self.inputs is None else self.inputs.to(device),
@@ -325,7 +340,7 @@ class QueryPool:
             trajectories=None if self.trajectories is None else self.trajectories.to(device),
         )
 
-    def make_task(self):
+    def make_task(self) -> Task:
         """A fresh task object for this pool's spec."""
         from torchpref import envs
 
@@ -335,12 +350,12 @@ class QueryPool:
     @classmethod
     def sample(
         cls,
-        task,
+        task: Task,
         size: int,
         seed: int = 0,
         *,
         chunk_size: int | None = None,
-        device="cpu",
+        device: str | torch.device = "cpu",
         progress: bool = False,
     ) -> QueryPool:
         """Build a pool of ``size`` independent pairs in memory (one process).
@@ -355,6 +370,11 @@ class QueryPool:
 
         Raises:
             PoolError: bad sizes, a pool too large for memory, non-finite features.
+
+        >>> from torchpref import envs
+        >>> pool = QueryPool.sample(envs.make("lds", dim=2), 50, seed=0)
+        >>> pool, pool.inputs.shape, pool.psi.shape
+        (QueryPool(task='lds', K=50, d=2, device=cpu), torch.Size([50, 2, 2]), torch.Size([50, 2]))
         """
         plan = _plan(task, size, seed, chunk_size or default_chunk(task), None)
         chunks = _run_chunks(plan, task, range(plan.num_chunks), progress=progress)
@@ -363,7 +383,7 @@ class QueryPool:
     @classmethod
     def build(
         cls,
-        task,
+        task: Task,
         directory: str | os.PathLike,
         size: int | None = None,
         seed: int = 0,
@@ -373,7 +393,7 @@ class QueryPool:
         workers: int = 1,
         backend: str = "process",
         progress: bool = True,
-        device="cpu",
+        device: str | torch.device = "cpu",
     ) -> QueryPool:
         """Build a pool into ``directory``, writing each chunk as it finishes.
 
@@ -453,7 +473,11 @@ class QueryPool:
 
     @classmethod
     def load(
-        cls, directory: str | os.PathLike, spec: dict | None = None, device="cpu", verify: bool = True
+        cls,
+        directory: str | os.PathLike,
+        spec: dict | None = None,
+        device: str | torch.device = "cpu",
+        verify: bool = True,
     ) -> QueryPool:
         """Read a pool directory, checking every chunk.
 
@@ -488,23 +512,25 @@ class QueryPool:
 # ---- helpers --------------------------------------------------------------------------------
 def _plan(task, size, seed, chunk_size, pairs_from) -> PoolPlan:
     _check_size("chunk size", chunk_size)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise PoolError(f"pool seed must be a non-negative integer, got {seed!r}")
+    try:
+        check_integer(seed, "pool seed", low=0)
+    except TorchprefError as err:
+        raise PoolError(str(err)) from None
     if pairs_from is None:
         if size is None:
             raise PoolError("a pool needs a size (number of pairs)")
         _check_size("pool size", size)
     else:
-        _check_size("pairs-from", pairs_from)
+        _check_size("pairs_from", pairs_from)
         if pairs_from < 2:
-            raise PoolError(f"pairs-from needs at least 2 trajectories, got {pairs_from}")
+            raise PoolError(f"pairs_from needs at least 2 trajectories, got {pairs_from}")
         most = pairs_from * (pairs_from - 1) // 2
         if size is not None:
             _check_size("pool size", size)
             if size > most:
                 raise PoolError(
                     f"pool size {size} exceeds the {most} pairs of {pairs_from} trajectories; "
-                    "lower --size or raise --pairs-from"
+                    "lower size or raise pairs_from"
                 )
     _check_memory(task.input_dim, task.feature_dim, size, pairs_from)
     return PoolPlan(task.spec(), size, seed, chunk_size, pairs_from)
@@ -800,7 +826,7 @@ def _run_ray(args: list[tuple], workers: int, finish: Callable[[int, dict], None
     try:
         import ray
     except ImportError:
-        raise ImportError(
+        raise MissingDependencyError(
             'the ray backend needs Ray; install it with: pip install "torchpref[ray]"'
         ) from None
     if not ray.is_initialized():
@@ -1010,9 +1036,7 @@ def _read_safetensors(path: Path) -> _SafeTensors:
         if code not in _DTYPES:
             raise _Damage(f"has tensor '{key}' of an unknown dtype {code!r}")
         ints = isinstance(shape, list) and isinstance(offsets, list) and len(offsets) == 2
-        ints = ints and all(
-            isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in shape + offsets
-        )
+        ints = ints and all(_is_int(v, 0) for v in shape + offsets)
         if not ints:
             raise _Damage(f"has a malformed shape or offsets for tensor '{key}'")
         start, end = offsets
@@ -1072,7 +1096,12 @@ def _read_manifest(directory: Path) -> dict[str, Any]:
 
 
 def _is_int(v, low: int = 0) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= low
+    """Whether ``v`` (read from a file) passes :func:`~torchpref.checks.check_integer`."""
+    try:
+        check_integer(v, "value", low=low)
+    except TorchprefError:
+        return False
+    return True
 
 
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
@@ -1515,12 +1544,12 @@ def cache_key(
 
 
 def cached_pool(
-    task,
+    task: Task,
     size: int | None,
     seed: int,
     *,
     pairs_from: int | None = None,
-    device="cpu",
+    device: str | torch.device = "cpu",
     progress: bool = True,
     chunk_size: int | None = None,
     workers: int = 1,

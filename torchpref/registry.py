@@ -1,10 +1,14 @@
-"""One small registry class; each pluggable kind (tasks, noise models, samplers, objectives,
-selectors) owns one instance of it."""
+"""One small registry class.
+
+Each pluggable kind (tasks, noise models, samplers, objectives, selectors) owns one instance.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from typing import Generic, TypeVar
+
+from .errors import RegistryError, UnknownNameError
 
 T = TypeVar("T")
 
@@ -14,6 +18,17 @@ class Registry(Generic[T]):
 
     Args:
         kind: what is registered, used in error messages (e.g. ``"selector"``).
+
+    >>> shapes = Registry("shape")
+    >>> @shapes.register("square")
+    ... def square(x):
+    ...     return x * x
+    >>> shapes.get("square")(3), shapes.names(), "circle" in shapes
+    (9, ['square'], False)
+    >>> shapes.get("circle")
+    Traceback (most recent call last):
+    ...
+    torchpref.errors.UnknownNameError: unknown shape 'circle'; known: square
     """
 
     def __init__(self, kind: str):
@@ -30,18 +45,25 @@ class Registry(Generic[T]):
         return decorate
 
     def add(self, name: str, obj: T) -> None:
+        """Register ``obj`` under ``name`` (a name may be registered once)."""
         if name in self._entries:
-            raise ValueError(f"{self.kind} '{name}' is registered twice")
+            raise RegistryError(f"{self.kind} '{name}' is registered twice")
         self._entries[name] = obj
 
     def get(self, name: str) -> T:
-        """The object registered under ``name``; an unknown name lists the known ones."""
+        """The object registered under ``name``.
+
+        Raises:
+            UnknownNameError: an unknown name (a ``ValueError``), listing the known ones.
+        """
         try:
             return self._entries[name]
         except (KeyError, TypeError):
-            raise ValueError(f"unknown {self.kind} '{name}'; known: {', '.join(self.names())}") from None
+            known = ", ".join(self.names())
+            raise UnknownNameError(f"unknown {self.kind} '{name}'; known: {known}") from None
 
     def names(self) -> list[str]:
+        """The registered names, sorted."""
         return sorted(self._entries)
 
     def __contains__(self, name: object) -> bool:

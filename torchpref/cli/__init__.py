@@ -1,7 +1,9 @@
 """The ``torchpref`` command line.
 
 Thin wrappers that parse, build parts from registries and
-call the library. Errors print as one line and exit with status 2.
+call the library. A mistake a user can fix (a ``TorchprefError``, a bad argument, a missing
+file) prints as one line and exits with status 2; anything else is a bug: one line naming it and
+where it happened, exit status 1, and ``torchpref --debug ...`` shows its traceback.
 
 One module per subcommand; each defines ``add_parser(subparsers)`` (which sets ``func`` to its
 ``execute(args) -> int``), so a new subcommand is one new module listed in ``SUBCOMMANDS``.
@@ -10,40 +12,102 @@ One module per subcommand; each defines ``add_parser(subparsers)`` (which sets `
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+import traceback
+from pathlib import Path
+
+from torchpref.errors import TorchprefError
 
 from . import optimize, pool, render, run
 from .common import UsageError, make_task
 
 SUBCOMMANDS = (run, pool, render, optimize)
 
+# Exit statuses: 2 for a mistake the user can fix, 1 for a bug, 130 for Ctrl-C.
+USAGE_STATUS, BUG_STATUS, INTERRUPT_STATUS = 2, 1, 130
+# OSErrors about the paths a user gave (``--out``, ``--pool``): the user's to fix.
+PATH_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError)
+DEBUG_HELP = "on an error, show the full traceback"
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """An ``argparse`` parser whose errors raise :class:`UsageError` (one line, exit 2).
+
+    It does not print the usage and exit.
+    """
+
+    def error(self, message: str):
+        """Raise :class:`UsageError` with ``message`` and a pointer to ``--help``."""
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``torchpref`` parser with every subcommand in ``SUBCOMMANDS``."""
-    parser = argparse.ArgumentParser(prog="torchpref", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    """The ``torchpref`` parser with every subcommand in ``SUBCOMMANDS``.
+
+    ``--debug`` may come before the subcommand or after it.
+    """
+    parser = ArgumentParser(prog="torchpref", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     for module in SUBCOMMANDS:
         module.add_parser(sub)
+    for subparser in sub.choices.values():
+        # SUPPRESS: a subcommand without --debug leaves the global flag as it is
+        subparser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
     return parser
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err)
+    return text.splitlines()[0] if text.strip() else type(err).__name__
+
+
+def _where(err: BaseException) -> str:
+    """``file:line`` of the innermost frame ``err`` passed through, relative to the checkout."""
+    frames = traceback.extract_tb(err.__traceback__)
+    if not frames:
+        return "unknown place"
+    frame = frames[-1]
+    path = Path(frame.filename)
+    root = Path(__file__).resolve().parents[2]  # the folder holding torchpref/ (and envs/)
+    with contextlib.suppress(OSError, ValueError):  # outside the checkout: the full path
+        path = path.resolve().relative_to(root)
+    return f"{path}:{frame.lineno}"
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line ``argv`` (default ``sys.argv[1:]``) and return its exit status.
 
-    Errors a user can fix (``ValueError``, ``TypeError``, ``FileNotFoundError``,
-    ``ImportError``, ``NotImplementedError``) print as one ``error: ...`` line on stderr and
-    return 2.
+    A mistake a user can fix (a :class:`~torchpref.errors.TorchprefError`, a
+    :class:`UsageError` or bad argument, a missing or unreadable file) prints as one
+    ``error: ...`` line on stderr and returns 2 (with ``--debug``, after its traceback). Any
+    other exception is a bug: one ``error: internal error: ...`` line naming its type, message
+    and place, and 1; with ``--debug`` it propagates with its traceback. Ctrl-C returns 130.
     """
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv
     try:
+        args = build_parser().parse_args(argv)
+        debug = args.debug
         return args.func(args)
-    except (ValueError, TypeError, FileNotFoundError, ImportError, NotImplementedError) as err:
-        message = str(err).splitlines()[0] if str(err) else type(err).__name__
-        print(f"error: {message}", file=sys.stderr)
-        return 2
+    except (TorchprefError, *PATH_ERRORS) as err:
+        if debug:
+            traceback.print_exc()
+        print(f"error: {_first_line(err)}", file=sys.stderr)
+        return USAGE_STATUS
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
-        return 130
+        return INTERRUPT_STATUS
+    except Exception as err:
+        if debug:
+            raise
+        print(
+            f"error: internal error: {type(err).__name__}: {_first_line(err)} (in {_where(err)}); "
+            "rerun with --debug for the traceback, and please report it",
+            file=sys.stderr,
+        )
+        return BUG_STATUS
 
 
-__all__ = ["SUBCOMMANDS", "UsageError", "build_parser", "main", "make_task"]
+__all__ = ["SUBCOMMANDS", "ArgumentParser", "UsageError", "build_parser", "main", "make_task"]

@@ -6,11 +6,13 @@ import argparse
 import subprocess
 from pathlib import Path
 
+from torchpref.errors import TorchprefError
+
 RUN_DEFAULTS = {"task": "lds", "task_dim": 4, "pool_size": 50_000, "pool_seed": 0}
 
 
-class UsageError(ValueError):
-    """A command-line mistake, reported as one line."""
+class UsageError(TorchprefError, ValueError):
+    """A command-line mistake, worded in flags and reported as one line (exit status 2)."""
 
 
 def floats(text: str) -> list[float]:
@@ -28,7 +30,7 @@ def make_task(name: str, task_dim: int | None):
 
     Raises:
         UsageError: ``task_dim`` given for a task of fixed dimension.
-        ValueError: an unknown task name.
+        UnknownNameError: an unknown task name.
     """
     from torchpref import envs
 

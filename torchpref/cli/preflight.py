@@ -34,9 +34,9 @@ def pool_bytes(input_dim: int, feature_dim: int, size: int | None, pairs_from: i
 def samples_bytes(num_samples: int, feature_dim: int, workers: int = 1) -> int:
     """Bytes the sampler and the scoring need for ``M`` samples of ``d`` weights.
 
-    The sampler keeps ``ceil(M / C) x C x d`` states (stacked, reshaped and normalised: four
-    copies) and ``thin`` acceptance flags per sample; the objective holds ``M x d`` samples and
-    each scoring worker keeps three ``rows x M`` buffers (``rows = max(16, 262144 / M)``).
+    The sampler keeps ``[ceil(M / C), C, d]`` states (stacked, reshaped and normalised: four
+    copies) and ``thin`` acceptance flags per sample; the objective holds ``[M, d]`` samples and
+    each scoring worker keeps three ``[rows, M]`` buffers (``rows = max(16, 262144 / M)``).
     """
     M, d = num_samples, feature_dim
     C = min(max(M // 10, 2), DEFAULT_CHAINS)
@@ -96,8 +96,10 @@ def check_memory_by_dims(
     *,
     floor: bool = False,
 ) -> None:
-    """``check_memory`` of ``needs_at(z, d)``, naming ``--task-dim`` when the parts would fit
-    at the default dimensions but not at ``dims``.
+    """``check_memory`` of ``needs_at(z, d)``, naming ``--task-dim`` where it matters.
+
+    The error names ``--task-dim`` when the parts would fit at the default dimensions but not
+    at ``dims``.
 
     Args:
         needs_at: ``(input_dim, feature_dim) -> needs`` as ``check_memory`` takes them.
@@ -193,8 +195,10 @@ def check_device(text: str, flag: str = "--device"):
 
 # ---- files ------------------------------------------------------------------------------------
 def check_writable(path: str, flag: str, *, directory: bool = False) -> None:
-    """Create ``path``'s folder (or ``path`` itself with ``directory``) and a temporary file
-    in it, so that a run does not find out at its end that it cannot save.
+    """Check that a run can save to ``path`` before it starts.
+
+    Creates ``path``'s folder (or ``path`` itself with ``directory``) and a temporary file in
+    it, so that a run does not find out at its end that it cannot save.
 
     Raises:
         UsageError: naming ``flag`` and why the place cannot be written.
@@ -221,8 +225,11 @@ def check_writable(path: str, flag: str, *, directory: bool = False) -> None:
 
 
 def fallback_path(stamp: float | None = None) -> list[Path]:
-    """Places to save a run whose ``--out`` failed, best first: the torchpref cache, the
-    current directory, the temporary directory; each named ``torchpref-run-<time>-<pid>.json``."""
+    """Places to save a run whose ``--out`` failed, best first.
+
+    The torchpref cache, the current directory, the temporary directory; each file is named
+    ``torchpref-run-<time>-<pid>.json``.
+    """
     name = f"torchpref-run-{time.strftime('%Y%m%d-%H%M%S', time.localtime(stamp))}-{os.getpid()}.json"
     cache = os.environ.get("TORCHPREF_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "torchpref"

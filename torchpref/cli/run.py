@@ -141,8 +141,10 @@ def _check_task_memory(args, task, size: int, pool_flag: tuple[str, str] | None 
 
 
 def _saved_pool_task(args):
-    """The task a saved pool (``--pool DIR``) was built for, from its manifest; checks the
-    flags given with it against the manifest."""
+    """The task a saved pool (``--pool DIR``) was built for, from its manifest.
+
+    The flags given with ``--pool`` are checked against the manifest.
+    """
     from torchpref import envs
     from torchpref.errors import PoolNotFoundError
     from torchpref.pool import read_manifest

@@ -2,11 +2,13 @@
 
 ``make_sampler(name, dim, likelihood, beta, device=...)`` builds one by registry name:
 ``adaptive_metropolis`` (vectorised, warm-started; the default choice),
-``adaptive_metropolis_chain`` (the paper's single chain) and ``nuts`` (Pyro NUTS).
+``adaptive_metropolis_chain`` (the paper's single chain) and ``nuts`` (Pyro NUTS). Each
+``sample(psi, answers, M, generator, init=...)`` returns :class:`Samples` whose ``state``
+(a :class:`ChainState` of plain tensors) warm-starts the next call as ``init``.
 """
 
 from .adaptive_metropolis import AdaptiveMetropolis, AdaptiveMetropolisChain
-from .base import SAMPLERS, Sampler, Samples, make_sampler
+from .base import SAMPLERS, ChainState, Sampler, Samples, make_sampler
 from .diagnostics import effective_sample_size, r_hat
 from .nuts import NUTS
 
@@ -15,6 +17,7 @@ __all__ = [
     "SAMPLERS",
     "AdaptiveMetropolis",
     "AdaptiveMetropolisChain",
+    "ChainState",
     "Sampler",
     "Samples",
     "effective_sample_size",

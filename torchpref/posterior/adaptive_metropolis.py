@@ -6,9 +6,9 @@ Two forms:
   single chain (burn-in 1000, thinning 50, initial proposal covariance ``I / 10000``), with
   Haario's proposal covariance ``s_d Cov(x_0 .. x_{t-1}) + s_d eps I``, ``s_d = 2.4^2 / d``.
 - :class:`AdaptiveMetropolis` (``"adaptive_metropolis"``): ``C`` chains advanced as one
-  ``C x d`` tensor per step with no host synchronisation inside the loop; the proposal
-  covariance is pooled over the chains' states during warm-up, then frozen; repeated calls
-  warm-start from the previous call's samples.
+  ``[C, d]`` tensor per step with no host synchronisation inside the loop; the proposal
+  covariance is pooled over the chains' states during warm-up, then frozen; a call given the
+  previous call's state (``init=previous.state``) warm-starts from its samples.
 
 Both propose Gaussian random-walk moves; a proposal outside the ball has prior 0 and is
 rejected. Random numbers are drawn in blocks from a device generator seeded from the caller's
@@ -22,20 +22,20 @@ import math
 import torch
 from torch import Tensor
 
+from ..checks import check_integer
+from ..errors import ValidationError
 from ..likelihood import NoiseModel
-from .base import SAMPLERS, Sampler, Samples, normalise
+from .base import SAMPLERS, ChainState, Sampler, Samples, normalise
 from .diagnostics import effective_sample_size, r_hat
 
 
 def _check_int(value: int, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return value
+    return check_integer(value, name, low=minimum)
 
 
 def _check_float(value: float, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or math.isinf(value):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+        raise ValidationError(f"{name} must be a positive finite number, got {value!r}")
     return float(value)
 
 
@@ -55,7 +55,9 @@ class AdaptiveMetropolisChain(Sampler):
     """The paper's single adaptive Metropolis chain (its baseline; slow by design).
 
     ``M`` samples take ``burn_in + thin * M`` steps of a Python loop (``51000`` for the
-    paper's ``M = 1000``). The chain starts at a draw from the prior. For steps
+    paper's ``M = 1000``). The chain starts at a draw from the prior, as in the paper; with
+    ``warm_start=True`` and an ``init`` state drawn for the first rows of the data, it starts
+    at the state's last raw sample instead (the schedule is unchanged). For steps
     ``t <= adapt_start`` the proposal covariance is ``initial_cov``; afterwards it is
     ``s_d Cov(x_0 .. x_{t-1}) + s_d eps I`` (Haario et al. 2001, ``s_d = 2.4^2 / d``), with
     the chain's running mean and covariance updated from its whole history every
@@ -65,12 +67,22 @@ class AdaptiveMetropolisChain(Sampler):
         dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
         burn_in: steps discarded before the first kept sample.
         thin: steps between kept samples.
-        initial_cov: the first proposal covariance: a number (times ``I``) or a ``d x d``
+        initial_cov: the first proposal covariance: a number (times ``I``) or a ``[d, d]``
             positive-definite tensor.
         adapt_start: Haario's initial period ``t0`` (steps with the initial covariance).
         adapt_every: steps between proposal updates (the random numbers are drawn in blocks of
             this many steps).
         eps: Haario's regularisation ``eps``.
+        warm_start: start at the last sample of an ``init`` state; ``False`` (the paper's
+            way, the default) ignores ``init``.
+
+    The returned ``state`` holds the ``[M, d]`` kept raw samples (inside the ball) and the data.
+
+    >>> psi, answers = torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([1, 1])
+    >>> sampler = AdaptiveMetropolisChain(2, burn_in=100, thin=2)
+    >>> out = sampler.sample(psi, answers, 50, generator=torch.Generator().manual_seed(0))
+    >>> out.samples.shape, bool(torch.allclose(out.samples.norm(dim=1), torch.ones(50)))
+    (torch.Size([50, 2]), True)
     """
 
     name = "adaptive_metropolis_chain"
@@ -90,6 +102,7 @@ class AdaptiveMetropolisChain(Sampler):
         adapt_start: int = 500,
         adapt_every: int = 50,
         eps: float = 1e-6,
+        warm_start: bool = False,
     ):
         super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
         self.burn_in = _check_int(burn_in, "burn_in", 0)
@@ -97,9 +110,12 @@ class AdaptiveMetropolisChain(Sampler):
         self.adapt_start = _check_int(adapt_start, "adapt_start", 1)
         self.adapt_every = _check_int(adapt_every, "adapt_every", 1)
         self.eps = _check_float(eps, "eps")
+        self.warm_start = bool(warm_start)
         if isinstance(initial_cov, Tensor):
             if initial_cov.shape != (dim, dim):
-                raise ValueError(f"initial_cov must be {dim} x {dim}, got shape {tuple(initial_cov.shape)}")
+                raise ValidationError(
+                    f"initial_cov must be [{dim}, {dim}], got shape {tuple(initial_cov.shape)}"
+                )
             cov0 = initial_cov.to(self.device, self.dtype)
         else:
             cov0 = _check_float(initial_cov, "initial_cov") * torch.eye(
@@ -107,11 +123,18 @@ class AdaptiveMetropolisChain(Sampler):
             )
         L0, info = torch.linalg.cholesky_ex(cov0)
         if int(info) != 0:
-            raise ValueError("initial_cov must be symmetric positive definite")
+            raise ValidationError("initial_cov must be symmetric positive definite")
         self.initial_chol = L0
 
     @torch.no_grad()
-    def _sample(self, psi: Tensor, answers: Tensor, num_samples: int, generator: torch.Generator) -> Samples:
+    def _sample(
+        self,
+        psi: Tensor,
+        answers: Tensor,
+        num_samples: int,
+        generator: torch.Generator,
+        init: ChainState | None,
+    ) -> Samples:
         d, dev, dt = self.dim, self.device, self.dtype
         gen = self.device_generator(generator)
         spsi = psi * answers[:, None]  # n x d, signed: y = spsi @ w
@@ -119,7 +142,8 @@ class AdaptiveMetropolisChain(Sampler):
         s_d = 2.4**2 / d
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
 
-        x = self.uniform_ball(1, gen)[0]
+        warm = self.warm_start and init is not None
+        x = init.samples[-1].clone() if warm else self.uniform_ball(1, gen)[0]
         lp = self.log_likelihood(x[None], spsi)[0]
         L = self.initial_chol
         count, mean, m2 = 0, torch.zeros(d, device=dev, dtype=sdt), torch.zeros(d, d, device=dev, dtype=sdt)
@@ -168,12 +192,14 @@ class AdaptiveMetropolisChain(Sampler):
             "burn_in": float(self.burn_in),
             "thin": float(self.thin),
         }
-        return Samples(samples, diagnostics)
+        if self.warm_start:
+            diagnostics["warm_started"] = float(warm)
+        return Samples(samples, diagnostics, ChainState(chain, psi.clone(), answers.clone()))
 
 
 @SAMPLERS.register("adaptive_metropolis")
 class AdaptiveMetropolis(Sampler):
-    """Vectorised adaptive Metropolis: ``C`` chains as one ``C x d`` tensor.
+    """Vectorised adaptive Metropolis: ``C`` chains as one ``[C, d]`` tensor.
 
     Each call runs ``warmup`` steps (``warm_warmup`` when warm-started), adapting the proposal
     covariance every ``adapt_every`` steps to ``2.4^2 / d`` times the covariance pooled over
@@ -185,16 +211,18 @@ class AdaptiveMetropolis(Sampler):
     ``C = clamp(M // min_draws, 2, num_chains)``. No host synchronisation happens in the loop:
     acceptances are counted in tensors.
 
-    Warm starts: the sampler remembers its last unnormalised samples and data. When the next
-    call's data extends the last (same first rows, possibly more answers), the chains start
-    from ``C`` of those samples drawn (without replacement where possible) with probability
-    proportional to the likelihood of the new answers, i.e. an importance-resampled
-    approximation of the new posterior, and warm up for only ``warm_warmup`` steps (the full
-    ``warmup`` if the resampling weights' effective size is below ``C / 4``). Other data, or
-    ``warm_start=False``, start the chains from the prior.
+    Warm starts: the sampler keeps no state; each call returns ``state`` (its ``[M, d]`` raw
+    samples, inside the ball, and the data ``psi [n, d]``, ``answers [n]``). Given it back as
+    ``init`` for data that extend it (the same first ``n`` rows, possibly more answers), the
+    chains start from ``C`` of those samples drawn (without replacement where possible) with
+    probability proportional to the likelihood of the new answers, i.e. an
+    importance-resampled approximation of the new posterior, and warm up for only
+    ``warm_warmup`` steps (the full ``warmup`` if the resampling weights' effective size is
+    below ``C / 4``). ``init=None``, a state for other data, or ``warm_start=False`` (which
+    ignores ``init``) start the chains from the prior: the same samples as ``init=None``.
 
     Defaults (``C = 100``, warm-up 300 / 100, thinning 30) draw ``M = 1000`` in 600 (warm:
-    400) steps of the ``100 x d`` state; see ``benchmarks/bench_samplers.py`` for timings and
+    400) steps of the ``[100, d]`` state; see ``benchmarks/bench_samplers.py`` for timings and
     R-hat (below 1.05 at d = 4 with n = 50 and 200 answers). Diagnostics: ``acceptance_rate``
     (sampling phase), ``ess`` and ``r_hat`` over the ``C`` chains of normalised samples (where
     each chain has at least 4 draws), ``num_chains``, ``steps``, ``warmup``, ``thin``,
@@ -208,9 +236,16 @@ class AdaptiveMetropolis(Sampler):
         thin: steps between kept states of a chain.
         min_draws: the fewest samples per chain (fewer chains run for small ``M``).
         adapt_every: steps between proposal updates during warm-up.
-        warm_start: reuse the previous call's samples as starting points.
+        warm_start: start from the samples of an ``init`` state; ``False`` ignores ``init``.
         eps: covariance regularisation (times ``I``).
-        diagnostics: compute ESS and R-hat (via Pyro; about a millisecond).
+        diagnostics: compute ESS and R-hat (via Pyro).
+
+    >>> psi, answers = torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([1, 1])
+    >>> sampler, g = AdaptiveMetropolis(2), torch.Generator().manual_seed(0)
+    >>> first = sampler.sample(psi[:1], answers[:1], 200, generator=g)
+    >>> out = sampler.sample(psi, answers, 200, generator=g, init=first.state)  # warm start
+    >>> out.samples.shape, out.diagnostics["warm_started"], bool((out.samples.mean(0) > 0).all())
+    (torch.Size([200, 2]), 1.0, True)
     """
 
     name = "adaptive_metropolis"
@@ -244,35 +279,34 @@ class AdaptiveMetropolis(Sampler):
         self.warm_start = bool(warm_start)
         self.eps = _check_float(eps, "eps")
         self.diagnostics = bool(diagnostics)
-        self._last: tuple[Tensor, Tensor, Tensor] | None = None  # raw samples M x d, psi, answers
-
-    def reset(self) -> None:
-        """Forget the previous samples (the next call starts cold)."""
-        self._last = None
 
     def _starting_points(
-        self, psi: Tensor, answers: Tensor, C: int, gen: torch.Generator
+        self, psi: Tensor, answers: Tensor, C: int, gen: torch.Generator, init: ChainState | None
     ) -> tuple[Tensor, bool, int]:
-        """``C x d`` starting states, whether they are warm, and the warm-up length."""
-        last = self._last if self.warm_start else None
-        if last is not None:
-            raw, old_psi, old_answers = last
-            n_old = old_psi.shape[0]
-            if (
-                n_old <= psi.shape[0]
-                and torch.equal(psi[:n_old], old_psi)
-                and torch.equal(answers[:n_old], old_answers)
-            ):
-                new_spsi = psi[n_old:] * answers[n_old:, None]
-                weights = torch.softmax(self.log_likelihood(raw, new_spsi), 0)
-                ess = float(1.0 / weights.square().sum())
-                idx = torch.multinomial(weights, C, replacement=raw.shape[0] < C, generator=gen)
-                steps = self.warm_warmup if ess >= C / 4 else self.warmup
-                return raw[idx], True, steps
+        """``[C, d]`` starting states, whether they are warm, and the warm-up length.
+
+        ``init`` (when not ``None``) was drawn for the first ``n`` rows of ``psi`` and
+        ``answers`` (checked by :meth:`Sampler.sample`).
+        """
+        if self.warm_start and init is not None:
+            raw, n_old = init.samples, init.psi.shape[0]
+            new_spsi = psi[n_old:] * answers[n_old:, None]
+            weights = torch.softmax(self.log_likelihood(raw, new_spsi), 0)
+            ess = float(1.0 / weights.square().sum())
+            idx = torch.multinomial(weights, C, replacement=raw.shape[0] < C, generator=gen)
+            steps = self.warm_warmup if ess >= C / 4 else self.warmup
+            return raw[idx], True, steps
         return self.uniform_ball(C, gen), False, self.warmup
 
     @torch.no_grad()
-    def _sample(self, psi: Tensor, answers: Tensor, num_samples: int, generator: torch.Generator) -> Samples:
+    def _sample(
+        self,
+        psi: Tensor,
+        answers: Tensor,
+        num_samples: int,
+        generator: torch.Generator,
+        init: ChainState | None,
+    ) -> Samples:
         d, dev, dt = self.dim, self.device, self.dtype
         C = min(max(num_samples // self.min_draws, 2), self.num_chains)
         gen = self.device_generator(generator)
@@ -280,7 +314,7 @@ class AdaptiveMetropolis(Sampler):
         s_d = 2.4**2 / d
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
 
-        x, warm, warmup = self._starting_points(psi, answers, C, gen)
+        x, warm, warmup = self._starting_points(psi, answers, C, gen, init)
         lp = self.log_likelihood(x, spsi)
         per_chain = -(-num_samples // C)
         total = warmup + self.thin * per_chain
@@ -315,7 +349,7 @@ class AdaptiveMetropolis(Sampler):
 
         chains = torch.stack(kept, 1)  # C x T x d, inside the ball
         raw = chains.transpose(0, 1).reshape(-1, d)[-num_samples:]  # step-major, latest M
-        self._last = (raw, psi.clone(), answers.clone())
+        state = ChainState(raw, psi.clone(), answers.clone())
         samples = normalise(raw)
         diagnostics = {
             "acceptance_rate": float(torch.stack(accepted).to(dt).mean()),
@@ -331,4 +365,4 @@ class AdaptiveMetropolis(Sampler):
             diagnostics["r_hat"] = r_hat(unit)
         else:
             diagnostics["ess"] = float("nan")
-        return Samples(samples, diagnostics)
+        return Samples(samples, diagnostics, state)

@@ -6,6 +6,11 @@ with likelihood ``prod_i P(I_i | w)`` from a :class:`~torchpref.likelihood.Noise
 ``log p(w | data) = sum_i log_lik(I_i * w . psi_i) + const``. Chains run inside the ball;
 returned samples are normalised to unit length, as the paper's code does (only the direction
 of ``w`` matters for the answers' order).
+
+A sampler keeps no state between calls: each call returns the chain's state
+(:class:`ChainState`) with the samples, and the next call takes it back as ``init=`` to
+warm-start (as Pyro's kernels take ``initial_params``), so the same sampler, seed, data and
+``init`` always give the same samples, and a saved state rebuilds a posterior.
 """
 
 from __future__ import annotations
@@ -18,11 +23,76 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..checks import check_answers, check_matrix
+from ..checks import check_answers, check_integer, check_matrix
+from ..errors import TorchprefTypeError, UnknownNameError, ValidationError
 from ..likelihood import NoiseModel, make_noise_model
 from ..registry import Registry
 
 SAMPLERS: Registry[type[Sampler]] = Registry("sampler")
+
+
+@dataclass(frozen=True, eq=False)
+class ChainState:
+    """Where a sampler's chains ended, and the data they were drawn for: a warm start.
+
+    Plain tensors only, so a state saves without pickle (:meth:`to_tensors`, e.g. with
+    ``safetensors.torch.save_file``) and loads back (:meth:`from_tensors`).
+
+    Attributes:
+        samples: ``[M, d]`` raw chain samples (not normalised; inside the unit ball).
+        psi: ``[n, d]`` feature differences of the answered queries they were drawn for.
+        answers: ``[n]`` the answers they were drawn for, in the sampler's float dtype.
+
+    >>> state = ChainState(torch.zeros(4, 2), torch.ones(1, 2), torch.ones(1))
+    >>> sorted(state.to_tensors())
+    ['answers', 'psi', 'samples']
+    >>> ChainState.from_tensors(state.to_tensors()).samples.shape
+    torch.Size([4, 2])
+    """
+
+    samples: Tensor
+    psi: Tensor
+    answers: Tensor
+
+    KEYS = ("samples", "psi", "answers")
+
+    def to_tensors(self) -> dict[str, Tensor]:
+        """``{"samples", "psi", "answers"}`` as contiguous copies (on the state's device)."""
+        return {key: getattr(self, key).detach().contiguous().clone() for key in self.KEYS}
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, Tensor]) -> ChainState:
+        """The state saved by :meth:`to_tensors`.
+
+        Extra keys are an error, so a mixed-up file is noticed; shapes are checked when a
+        sampler takes the state as ``init``.
+        """
+        if not isinstance(tensors, dict):
+            raise TorchprefTypeError(
+                f"ChainState.from_tensors needs a dict of tensors, got {type(tensors).__name__}"
+            )
+        missing = [k for k in cls.KEYS if k not in tensors]
+        extra = sorted(set(tensors) - set(cls.KEYS))
+        if missing or extra:
+            raise ValidationError(
+                f"a chain state needs exactly the tensors {', '.join(cls.KEYS)}; "
+                f"missing: {', '.join(missing) or 'none'}, unexpected: {', '.join(map(str, extra)) or 'none'}"
+            )
+        for key in cls.KEYS:
+            if not isinstance(tensors[key], Tensor):
+                raise TorchprefTypeError(
+                    f"chain state '{key}' must be a torch.Tensor, got {type(tensors[key]).__name__}"
+                )
+        return cls(*(tensors[key] for key in cls.KEYS))
+
+    def extends_to(self, psi: Tensor, answers: Tensor) -> bool:
+        """Whether ``psi [n', d]`` and ``answers [n']`` start with this state's data.
+
+        That is, the same first ``n`` rows, exactly: whether the state may warm-start a draw
+        for them.
+        """
+        n = self.psi.shape[0]
+        return n <= psi.shape[0] and torch.equal(psi[:n], self.psi) and torch.equal(answers[:n], self.answers)
 
 
 @dataclass(frozen=True)
@@ -30,16 +100,20 @@ class Samples:
     """Posterior samples and how they were drawn.
 
     Attributes:
-        samples: ``M x d`` weight samples, unit-length rows, in the sampler's dtype and on its
+        samples: ``[M, d]`` weight samples, unit-length rows, in the sampler's dtype and on its
             device.
         diagnostics: floats; every sampler reports ``acceptance_rate``, ``ess`` (minimum over
             the d coordinates of the normalised samples), ``num_chains`` and ``steps`` (steps
             per chain, warm-up included); samplers with several chains add ``r_hat`` (maximum
             over the coordinates).
+        state: the chains' :class:`ChainState` (raw samples and the data); pass it as the next
+            call's ``init=`` to warm-start. Every sampler fills it; ``None`` only for
+            :class:`Samples` built by hand.
     """
 
     samples: Tensor
     diagnostics: dict[str, float] = field(default_factory=dict)
+    state: ChainState | None = None
 
 
 class Sampler(ABC):
@@ -55,7 +129,7 @@ class Sampler(ABC):
         num_threads: torch intra-op CPU threads while sampling (the caller's setting is
             restored afterwards); ``None`` keeps the caller's setting. The chains' tensors are
             tiny, so one thread is fastest, and it avoids OpenMP stalls when another process
-            holds the other core (seen here: 2 threads took 2-4.6 s instead of 0.05-0.1 s).
+            holds a core (timings in ``docs/results.md``).
     """
 
     name: str = ""
@@ -69,14 +143,11 @@ class Sampler(ABC):
         dtype: torch.dtype = torch.float32,
         num_threads: int | None = 1,
     ):
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-            raise ValueError(f"sampler dim must be a positive integer, got {dim!r}")
+        check_integer(dim, "sampler dim")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"sampler dtype must be a floating torch.dtype, got {dtype!r}")
-        if num_threads is not None and (
-            isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1
-        ):
-            raise ValueError(f"num_threads must be a positive integer or None, got {num_threads!r}")
+            raise TorchprefTypeError(f"sampler dtype must be a floating torch.dtype, got {dtype!r}")
+        if num_threads is not None:
+            check_integer(num_threads, "num_threads")
         self.dim = dim
         self.num_threads = num_threads
         self.noise = likelihood if isinstance(likelihood, NoiseModel) else make_noise_model(likelihood, beta)
@@ -90,48 +161,127 @@ class Sampler(ABC):
         answers: Tensor,
         num_samples: int,
         generator: torch.Generator | None = None,
+        *,
+        init: ChainState | None = None,
     ) -> Samples:
         """Draw ``num_samples`` unit-length weight samples from the posterior.
 
         Args:
-            psi: ``n x d`` float feature differences of the answered queries (``n`` may be 0,
+            psi: ``[n, d]`` float feature differences of the answered queries (``n`` may be 0,
                 giving the prior: directions uniform on the sphere).
-            answers: ``n`` answers in {+1, -1} (any numeric dtype).
+            answers: ``[n]`` answers in {+1, -1} (any numeric dtype).
             num_samples: ``M >= 1``.
             generator: a torch.Generator (CPU) for every random draw; ``None`` uses a fresh,
-                nondeterministically seeded one. The global RNG is never touched; the same seed
-                (and the same call history of this sampler) gives identical samples.
+                nondeterministically seeded one. The global RNG is never touched.
+            init: a previous call's ``Samples.state`` to warm-start from, or ``None`` for a
+                cold start from the prior. A state whose data (``psi``, ``answers``) are not the
+                first rows of this call's data is not used (a cold start); how a sampler uses a
+                state, and its ``warm_start`` option, are in its class docstring. The same
+                sampler, seed, data and ``init`` give identical samples.
 
         Returns:
-            :class:`Samples` with ``samples`` of shape ``M x d`` in the sampler's dtype, on its
-            device.
+            :class:`Samples` with ``samples`` ``[M, d]`` in the sampler's dtype, on its device,
+            and ``state`` for the next call's ``init``.
+
+        Raises:
+            TypeError: ``init`` that is not a :class:`ChainState`.
+            ValueError: ``init`` with the wrong shapes, non-finite values or samples outside
+                the unit ball.
+
+        >>> sampler = make_sampler("adaptive_metropolis", 2)
+        >>> psi, answers = torch.tensor([[1.0, 0.0]]), torch.tensor([1])
+        >>> first = sampler.sample(psi, answers, 100, torch.Generator().manual_seed(0))
+        >>> psi2, answers2 = torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([1, -1])
+        >>> a = sampler.sample(psi2, answers2, 100, torch.Generator().manual_seed(1), init=first.state)
+        >>> b = sampler.sample(psi2, answers2, 100, torch.Generator().manual_seed(1), init=first.state)
+        >>> torch.equal(a.samples, b.samples), a.diagnostics["warm_started"]
+        (True, 1.0)
         """
         if not isinstance(psi, Tensor):
-            raise TypeError(f"psi must be a torch.Tensor, got {type(psi).__name__}")
+            raise TorchprefTypeError(f"psi must be a torch.Tensor, got {type(psi).__name__}")
         check_matrix(psi, "psi", cols=self.dim)
         check_answers(answers, psi.shape[0])
-        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
-            raise ValueError(f"num_samples must be a positive integer, got {num_samples!r}")
+        check_integer(num_samples, "num_samples")
         if generator is None:
             generator = torch.Generator()
             generator.seed()
         elif not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+            raise TorchprefTypeError(
+                f"generator must be a torch.Generator or None, got {type(generator).__name__}"
+            )
         psi = psi.detach().to(self.device, self.dtype)
         answers = answers.detach().to(self.device, self.dtype)
+        init = self._check_init(init)
+        if init is not None and not init.extends_to(psi, answers):
+            init = None  # drawn for other data: a cold start
         previous = torch.get_num_threads()
         change = self.num_threads is not None and self.num_threads != previous
         if change:
             torch.set_num_threads(self.num_threads)
         try:
-            return self._sample(psi, answers, num_samples, generator)
+            return self._sample(psi, answers, num_samples, generator, init)
         finally:
             if change:
                 torch.set_num_threads(previous)
 
     @abstractmethod
-    def _sample(self, psi: Tensor, answers: Tensor, num_samples: int, generator: torch.Generator) -> Samples:
-        """``psi [n, d]`` and ``answers [n]`` are checked and already on the device, in dtype."""
+    def _sample(
+        self,
+        psi: Tensor,
+        answers: Tensor,
+        num_samples: int,
+        generator: torch.Generator,
+        init: ChainState | None,
+    ) -> Samples:
+        """Draw the samples; the arguments are checked and on the sampler's device and dtype.
+
+        ``psi [n, d]`` and ``answers [n]`` are the data; ``init`` is ``None`` or a checked
+        state whose data are the first rows of ``psi`` and ``answers``.
+        """
+
+    def _check_init(self, init: ChainState | None) -> ChainState | None:
+        """``init`` checked and moved to the sampler's device and dtype."""
+        if init is None:
+            return None
+        if not isinstance(init, ChainState):
+            hint = " (pass a Samples' .state)" if isinstance(init, Samples) else ""
+            raise TorchprefTypeError(
+                "init must be a ChainState (a previous Samples.state) or None, "
+                f"got {type(init).__name__}{hint}"
+            )
+        d = self.dim
+        for key in ChainState.KEYS:
+            if not isinstance(getattr(init, key), Tensor):
+                raise TorchprefTypeError(
+                    f"init.{key} must be a torch.Tensor, got {type(getattr(init, key)).__name__}"
+                )
+        raw, psi, answers = init.samples, init.psi, init.answers
+        if raw.dim() != 2 or raw.shape[0] < 1 or raw.shape[1] != d:
+            raise ValidationError(
+                f"init.samples must have shape [M, {d}] with M >= 1, got {tuple(raw.shape)}"
+            )
+        if psi.dim() != 2 or psi.shape[1] != d:
+            raise ValidationError(f"init.psi must have shape [n, {d}], got {tuple(psi.shape)}")
+        if answers.shape != (psi.shape[0],):
+            raise ValidationError(
+                f"init.answers must have shape [n] = ({psi.shape[0]},) to match init.psi, "
+                f"got {tuple(answers.shape)}"
+            )
+        for key in ChainState.KEYS:
+            value = getattr(init, key)
+            if not (value.is_floating_point() or key == "answers") or value.is_complex():
+                raise TorchprefTypeError(
+                    f"init.{key} must be a real floating-point tensor, got {value.dtype}"
+                )
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                raise ValidationError(f"init.{key} holds NaN or infinite values")
+        raw, psi, answers = (t.detach().to(self.device, self.dtype) for t in (raw, psi, answers))
+        if bool((raw.square().sum(-1) > 1 + 1e-5).any()):
+            raise ValidationError(
+                "init.samples must lie in the unit ball (they are the raw chain samples of a "
+                "Samples.state, not normalised samples scaled up)"
+            )
+        return ChainState(raw, psi, answers)
 
     # ---- shared helpers --------------------------------------------------------------------
 
@@ -149,7 +299,7 @@ class Sampler(ABC):
         return torch.Generator(device=self.device).manual_seed(seed)
 
     def uniform_ball(self, num: int, generator: torch.Generator) -> Tensor:
-        """``num x d`` draws from the uniform distribution on the unit ball (the prior)."""
+        """``[num, d]`` draws from the uniform distribution on the unit ball (the prior)."""
         z = torch.randn(num, self.dim, generator=generator, device=self.device, dtype=self.dtype)
         r = torch.rand(num, 1, generator=generator, device=self.device, dtype=self.dtype) ** (1.0 / self.dim)
         return z / z.norm(dim=1, keepdim=True).clamp_min(torch.finfo(self.dtype).tiny) * r
@@ -173,15 +323,20 @@ def make_sampler(
     device: str | torch.device = "cpu",
     **options: Any,
 ) -> Sampler:
-    """A sampler by registry name (``adaptive_metropolis``, ``adaptive_metropolis_chain``,
-    ``nuts``); ``options`` are the sampler class's keyword options (an unknown one is an error
-    that lists the valid ones)."""
+    """A sampler by registry name (``adaptive_metropolis``, ``adaptive_metropolis_chain``, ``nuts``).
+
+    ``options`` are the sampler class's keyword options (an unknown one is an error that lists
+    the valid ones).
+
+    >>> make_sampler("adaptive_metropolis", 3, num_chains=20).num_chains
+    20
+    """
     cls = SAMPLERS.get(name)
     params = inspect.signature(cls.__init__).parameters
     valid = [p for p in params if p not in ("self", "dim", "likelihood", "beta", "device")]
     unknown = sorted(set(options) - set(valid))
     if unknown:
-        raise ValueError(
+        raise UnknownNameError(
             f"unknown option(s) {', '.join(unknown)} for sampler '{name}'; valid: {', '.join(valid)}"
         )
     return cls(dim, likelihood, beta, device=device, **options)

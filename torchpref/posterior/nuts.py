@@ -17,8 +17,10 @@ import random
 import torch
 from torch import Tensor
 
+from ..checks import check_integer
+from ..errors import MissingDependencyError, ValidationError
 from ..likelihood import NoiseModel
-from .base import SAMPLERS, Sampler, Samples, normalise
+from .base import SAMPLERS, ChainState, Sampler, Samples, normalise
 from .diagnostics import effective_sample_size, r_hat
 
 _SMALL = 1e-2  # below this |v| the series expansions are exact to float64 precision
@@ -47,6 +49,19 @@ def ball_transform(v: Tensor) -> tuple[Tensor, Tensor]:
     return ratio[..., None] * v, log_sech2 + (d - 1) * log_ratio
 
 
+def ball_inverse(w: Tensor) -> Tensor:
+    """The ``v [..., d]`` that :func:`ball_transform` maps to ``w [..., d]`` (``|w| < 1``).
+
+    ``v = atanh(|w|) w / |w|``; points on or outside the sphere are first pulled just inside.
+    """
+    r = w.norm(dim=-1, keepdim=True)
+    inside = r.clamp_max(1 - torch.finfo(w.dtype).eps)
+    scale = torch.where(
+        r > 0, torch.atanh(inside) / r.clamp_min(torch.finfo(w.dtype).tiny), torch.ones_like(r)
+    )
+    return w * scale
+
+
 @SAMPLERS.register("nuts")
 class NUTS(Sampler):
     """Pyro NUTS (one chain) on ``v`` with ``w = tanh(|v|) v / |v|``.
@@ -54,6 +69,12 @@ class NUTS(Sampler):
     Pyro's global seeds are set inside :func:`torch.random.fork_rng` from a seed drawn from
     the caller's generator, and Python's ``random`` and NumPy's global states are restored
     afterwards, so the caller's global random states are untouched.
+
+    The chain starts at ``v ~ N(0, init_scale^2 I)``; with ``warm_start=True`` and an ``init``
+    state drawn for the first rows of the data, it starts (Pyro's ``initial_params``) at the
+    state's last raw sample mapped back to ``v`` by :func:`ball_inverse` (the warm-up is
+    unchanged). The returned ``state`` holds the ``[M, d]`` raw samples ``w`` (inside the ball)
+    and the data.
 
     Args:
         dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
@@ -64,6 +85,13 @@ class NUTS(Sampler):
         jit_compile: let Pyro JIT the potential (faster for long runs, slower to start).
         init_scale: the chain starts at ``v ~ N(0, init_scale^2 I)``.
         progress_bar: show Pyro's progress bar.
+        warm_start: start at the last sample of an ``init`` state; ``False`` (the default)
+            ignores ``init``.
+
+    >>> psi, answers = torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([1, 1])
+    >>> out = NUTS(2, warmup=30).sample(psi, answers, 30, generator=torch.Generator().manual_seed(0))
+    >>> out.samples.shape, out.state.samples.shape
+    (torch.Size([30, 2]), torch.Size([30, 2]))
     """
 
     name = "nuts"
@@ -84,16 +112,15 @@ class NUTS(Sampler):
         jit_compile: bool = False,
         init_scale: float = 0.1,
         progress_bar: bool = False,
+        warm_start: bool = False,
     ):
         super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
-        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
-            raise ValueError(f"warmup must be an integer >= 0, got {warmup!r}")
+        check_integer(warmup, "warmup", low=0)
         if not 0 < target_accept < 1:
-            raise ValueError(f"target_accept must be in (0, 1), got {target_accept!r}")
-        if isinstance(max_tree_depth, bool) or not isinstance(max_tree_depth, int) or max_tree_depth < 1:
-            raise ValueError(f"max_tree_depth must be a positive integer, got {max_tree_depth!r}")
+            raise ValidationError(f"target_accept must be in (0, 1), got {target_accept!r}")
+        check_integer(max_tree_depth, "max_tree_depth")
         if not init_scale > 0:
-            raise ValueError(f"init_scale must be positive, got {init_scale!r}")
+            raise ValidationError(f"init_scale must be positive, got {init_scale!r}")
         self.warmup = warmup
         self.target_accept = float(target_accept)
         self.max_tree_depth = max_tree_depth
@@ -101,15 +128,23 @@ class NUTS(Sampler):
         self.jit_compile = bool(jit_compile)
         self.init_scale = float(init_scale)
         self.progress_bar = bool(progress_bar)
+        self.warm_start = bool(warm_start)
 
-    def _sample(self, psi: Tensor, answers: Tensor, num_samples: int, generator: torch.Generator) -> Samples:
+    def _sample(
+        self,
+        psi: Tensor,
+        answers: Tensor,
+        num_samples: int,
+        generator: torch.Generator,
+        init: ChainState | None,
+    ) -> Samples:
         try:
             import numpy as np
             import pyro
             from pyro.infer.mcmc import MCMC
             from pyro.infer.mcmc import NUTS as PyroNUTS
         except ImportError as err:  # pragma: no cover - pyro is a core dependency
-            raise ImportError(
+            raise MissingDependencyError(
                 'the NUTS sampler needs Pyro; install it with: pip install "pyro-ppl>=1.9"'
             ) from err
 
@@ -122,7 +157,10 @@ class NUTS(Sampler):
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device))
         v0 = self.init_scale * torch.randn(
             self.dim, generator=self.device_generator(generator), device=self.device, dtype=self.dtype
-        )
+        )  # drawn even when warm, so the seed stream is the same either way
+        warm = self.warm_start and init is not None
+        if warm:
+            v0 = ball_inverse(init.samples[-1])
         kernel = PyroNUTS(
             potential_fn=potential,
             target_accept_prob=self.target_accept,
@@ -150,7 +188,8 @@ class NUTS(Sampler):
             np.random.set_state(np_state)
 
         v = mcmc.get_samples()["v"].to(self.device, self.dtype).reshape(num_samples, self.dim)
-        samples = normalise(ball_transform(v)[0])
+        raw = ball_transform(v)[0]
+        samples = normalise(raw)
         pyro_diag = mcmc.diagnostics()
         diagnostics = {
             "acceptance_rate": float(next(iter(pyro_diag["acceptance rate"].values()))),
@@ -162,6 +201,8 @@ class NUTS(Sampler):
             "warmup": float(self.warmup),
             "ess": effective_sample_size(samples) if num_samples >= 2 else float("nan"),
         }
+        if self.warm_start:
+            diagnostics["warm_started"] = float(warm)
         if num_samples >= 4:
             diagnostics["split_r_hat"] = r_hat(samples[None], split=True)
-        return Samples(samples, diagnostics)
+        return Samples(samples, diagnostics, ChainState(raw, psi.clone(), answers.clone()))

@@ -37,8 +37,8 @@ def select(
     Args:
         method: a name in :data:`SELECTORS` (an unknown name raises ``ValueError`` listing
             the known ones).
-        psi: ``K x d`` feature differences (floating, finite).
-        values: ``K`` objective values, higher is better; ``-inf`` marks excluded queries.
+        psi: ``[K, d]`` feature differences (floating, finite).
+        values: ``[K]`` objective values, higher is better; ``-inf`` marks excluded queries.
         b: batch size, ``1 <= b <=`` number of non-excluded queries.
         prefilter: shortlist size ``B >= b`` for the diversity selectors (default ``20 b``).
         generator: randomness for the selectors that use any (``random``; the support-point
@@ -47,5 +47,12 @@ def select(
 
     Returns:
         ``LongTensor [b]`` of distinct pool indices on ``psi.device``.
+
+    >>> psi = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [-1.0, 0.0]])
+    >>> values = torch.tensor([0.9, 0.8, 0.7, -float("inf")])  # the last one is excluded
+    >>> select("greedy", psi, values, 2)
+    tensor([0, 1])
+    >>> select("successive_elimination", psi, values, 2)  # drops the near-duplicate of row 0
+    tensor([0, 2])
     """
     return SELECTORS.get(method)(psi, values, b, prefilter=prefilter, generator=generator, **options)

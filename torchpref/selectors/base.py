@@ -2,7 +2,7 @@
 
 Conventions (all selectors):
 
-- ``psi`` is ``K x d`` (floating, finite); ``values`` is ``K`` (floating), higher is better.
+- ``psi`` is ``[K, d]`` (floating, finite); ``values`` is ``K`` (floating), higher is better.
   An entry of ``-inf`` in ``values`` marks an *excluded* query (already asked, or outside a
   two-stage shortlist): it is never selected. NaN or ``+inf`` in ``values`` is an error.
 - ``b`` is a positive ``int`` no larger than the number of non-excluded queries.
@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..checks import check_batch, check_matrix
+from ..checks import check_batch, check_integer, check_matrix
+from ..errors import TorchprefTypeError, TorchprefWarning, ValidationError
 from ..registry import Registry
 
 SelectorFn = Callable[..., Tensor]
@@ -39,8 +40,8 @@ def check_inputs(psi: Tensor, values: Tensor, b: int) -> int:
     """Validate a selector's inputs and return the number of non-excluded queries.
 
     Args:
-        psi: ``K x d`` floating tensor, all finite.
-        values: ``K`` floating tensor on ``psi``'s device; ``-inf`` marks an excluded query,
+        psi: ``[K, d]`` floating tensor, all finite.
+        values: ``[K]`` floating tensor on ``psi``'s device; ``-inf`` marks an excluded query,
             NaN and ``+inf`` are errors.
         b: batch size, a positive ``int``.
 
@@ -49,29 +50,29 @@ def check_inputs(psi: Tensor, values: Tensor, b: int) -> int:
     """
     check_matrix(psi, "psi")
     if not isinstance(values, Tensor):
-        raise TypeError(f"values must be a torch.Tensor, got {type(values).__name__}")
+        raise TorchprefTypeError(f"values must be a torch.Tensor, got {type(values).__name__}")
     if values.dim() != 1 or values.shape[0] != psi.shape[0]:
-        raise ValueError(
+        raise ValidationError(
             f"values must have shape ({psi.shape[0]},) to match psi {tuple(psi.shape)}, "
             f"got {tuple(values.shape)}"
         )
     if not values.is_floating_point():
-        raise TypeError(f"values must be a floating-point tensor, got {values.dtype}")
+        raise TorchprefTypeError(f"values must be a floating-point tensor, got {values.dtype}")
     if values.device != psi.device:
-        raise ValueError(f"values are on {values.device} but psi is on {psi.device}")
+        raise ValidationError(f"values are on {values.device} but psi is on {psi.device}")
     num_nan = int(torch.isnan(values).sum())
     if num_nan:
-        raise ValueError(f"values hold {num_nan} NaN entries")
+        raise ValidationError(f"values hold {num_nan} NaN entries")
     num_posinf = int(torch.isposinf(values).sum())
     if num_posinf:
-        raise ValueError(
+        raise ValidationError(
             f"values hold {num_posinf} +inf entries; only -inf is allowed (it marks excluded queries)"
         )
     K = psi.shape[0]
     check_batch(K, b)
     available = int(torch.isfinite(values).sum())
     if b > available:
-        raise ValueError(
+        raise ValidationError(
             f"batch size b={b} is larger than the pool ({available} queries; "
             f"{K - available} of the {K} are excluded as -inf)"
         )
@@ -82,10 +83,9 @@ def check_prefilter(prefilter: int | None, b: int) -> None:
     """``prefilter`` is None or an ``int`` with ``B >= b`` (an error names both numbers)."""
     if prefilter is None:
         return
-    if isinstance(prefilter, bool) or not isinstance(prefilter, int):
-        raise ValueError(f"prefilter B must be a positive integer or None, got {prefilter!r}")
+    check_integer(prefilter, "prefilter B (or None)")
     if prefilter < b:
-        raise ValueError(f"prefilter B={prefilter} is smaller than the batch size b={b}")
+        raise ValidationError(f"prefilter B={prefilter} is smaller than the batch size b={b}")
 
 
 def resolve_prefilter(prefilter: int | None, b: int, available: int) -> int:
@@ -107,7 +107,7 @@ def resolve_prefilter(prefilter: int | None, b: int, available: int) -> int:
         warnings.warn(
             f"prefilter B={prefilter} is larger than the pool ({available} non-excluded queries); "
             f"using B={available}",
-            UserWarning,
+            TorchprefWarning,
             stacklevel=3,
         )
         return available
@@ -123,7 +123,7 @@ def top_indices(values: Tensor, B: int) -> Tensor:
     values.
 
     Args:
-        values: ``K`` floating tensor.
+        values: ``[K]`` floating tensor.
         B: shortlist size, ``1 <= B <= K``.
 
     Returns:
@@ -143,8 +143,8 @@ class Shortlist:
 
     Attributes:
         index: ``LongTensor [B]`` pool indices, best first (ties: lower pool index first).
-        psi: ``B x d`` float64 copy of their feature differences.
-        values: ``B`` float64 objective values (non-increasing).
+        psi: ``[B, d]`` float64 copy of their feature differences.
+        values: ``[B]`` float64 objective values (non-increasing).
     """
 
     index: Tensor
@@ -153,6 +153,7 @@ class Shortlist:
 
     @property
     def size(self) -> int:
+        """``B``, the shortlist's length."""
         return int(self.index.shape[0])
 
 
@@ -160,8 +161,8 @@ def shortlist(psi: Tensor, values: Tensor, b: int, prefilter: int | None) -> Sho
     """Check the inputs and take the top-B shortlist (see :func:`top_indices`).
 
     Args:
-        psi: ``K x d`` feature differences.
-        values: ``K`` objective values (``-inf`` = excluded).
+        psi: ``[K, d]`` feature differences.
+        values: ``[K]`` objective values (``-inf`` = excluded).
         b: batch size.
         prefilter: ``B`` or None for ``20 b``.
 
@@ -178,10 +179,10 @@ def pairwise_distances(x: Tensor) -> Tensor:
     """Exact Euclidean distances between the rows of ``x`` (no matmul shortcut).
 
     Args:
-        x: ``B x d`` floating tensor.
+        x: ``[B, d]`` floating tensor.
 
     Returns:
-        ``B x B`` tensor in ``x``'s dtype, symmetric, with an exact zero diagonal (and exact
+        ``[B, B]`` tensor in ``x``'s dtype, symmetric, with an exact zero diagonal (and exact
         zeros between duplicate rows).
     """
     return torch.cdist(x, x, compute_mode="donot_use_mm_for_euclid_dist")

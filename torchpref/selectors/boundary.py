@@ -5,8 +5,9 @@ Which points count as "on the boundary" depends on the dimension d of psi:
 - ``d == 1``: the hull of points on a line is the segment between the smallest and the
   largest; its vertices are those two points (the lower position among equal ones).
 - ``2 <= d <= exact_max_dim`` (default 5): the exact hull vertices from
-  ``scipy.spatial.ConvexHull`` (qhull). For B = 200 this costs about 0.1 ms (d = 2 to 3),
-  0.6 ms (d = 4) and 5 ms (d = 5), but about 45 ms at d = 6 and seconds at d = 8.
+  ``scipy.spatial.ConvexHull`` (qhull). Its cost grows steeply with d: cheap up to d = 5 for
+  B = 200, an order of magnitude more at d = 6 and far more at d = 8 (timings in
+  ``docs/results.md``).
 - ``d > exact_max_dim``, or when qhull fails (fewer than d + 1 points, all points in a
   lower-dimensional flat, duplicates only, precision errors): *support points* of
   ``num_directions`` random unit directions u (plus the 2 d coordinate directions +-e_i):
@@ -17,10 +18,10 @@ Which points count as "on the boundary" depends on the dimension d of psi:
   find the vertices with large normal cones (the "pointiest", most outward ones) and can
   miss vertices whose normal cone is tiny. That is the trade-off taken on purpose: from
   d = 6 nearly every one of the B points is a vertex (about 150 of 200 uniform points at
-  d = 6), so the exact hull no longer restricts much while costing 10 to 1000 times more;
-  the support points keep the selection on the boundary, are vectorised (one
-  ``B x d @ d x D`` product and a top-2 per direction), and cost a few milliseconds (2048
-  directions find about 100 of those 150 vertices).
+  d = 6), so the exact hull no longer restricts much while costing far more; the support
+  points keep the selection on the boundary, are vectorised (one ``psi [B, d] @ U [d, D]``
+  product and a top-2 per direction, ``D`` directions), and stay cheap (2048 directions find
+  about 100 of those 150 vertices).
 
 Fallback: when fewer than b boundary points are found (e.g. d = 1, tiny shortlists, points on
 a segment), all of them are taken and the batch is filled up to b with the highest-value
@@ -34,6 +35,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..checks import check_integer
 from .base import SELECTORS, as_pool_index, pairwise_distances, shortlist
 from .clustering import DEFAULT_MAX_ITER, kmedoids
 
@@ -55,15 +57,14 @@ def support_points(points: Tensor, num_directions: int, generator: torch.Generat
     (an exposed point) of the convex hull of ``points``.
 
     Args:
-        points: ``n x d`` floating tensor, ``n >= 1``.
+        points: ``[n, d]`` floating tensor, ``n >= 1``.
         num_directions: number of random directions, ``>= 0``.
         generator: randomness for the directions.
 
     Returns:
         ``LongTensor [v]`` of distinct positions, ascending, on ``points.device``.
     """
-    if isinstance(num_directions, bool) or not isinstance(num_directions, int) or num_directions < 0:
-        raise ValueError(f"num_directions must be a non-negative integer, got {num_directions!r}")
+    check_integer(num_directions, "num_directions", low=0)
     n, d = points.shape
     device = points.device
     x = points.to(torch.float64)
@@ -98,7 +99,7 @@ def hull_vertices(
     """Positions of convex-hull vertices of ``points`` (see the module docstring for the rule).
 
     Args:
-        points: ``n x d`` floating tensor (finite).
+        points: ``[n, d]`` floating tensor (finite).
         exact_max_dim: largest d for which the exact qhull hull is computed.
         num_directions: random directions of the support-point method.
         generator: randomness for the support-point directions.
@@ -149,8 +150,8 @@ def boundary_medoid_selection(
     is all ``v`` vertices, then the best non-vertex shortlist queries up to ``b``.
 
     Args:
-        psi: ``K x d`` feature differences (floating, finite).
-        values: ``K`` objective values, higher is better; ``-inf`` entries are excluded.
+        psi: ``[K, d]`` feature differences (floating, finite).
+        values: ``[K]`` objective values, higher is better; ``-inf`` entries are excluded.
         b: batch size, ``1 <= b <=`` number of non-excluded queries.
         prefilter: ``B`` (default ``20 b``), see :mod:`torchpref.selectors.base`.
         generator: randomness for the support-point directions (only used when they are);

@@ -4,7 +4,7 @@ K-medoids here is the BUILD initialisation of PAM (Kaufman & Rousseeuw) followed
 alternating (Voronoi-iteration) updates (as in Bauckhage 2015): assign every point to its
 nearest medoid, move each medoid to the member of its cluster with the least summed distance
 to the other members, repeat until no medoid moves or ``max_iter`` rounds have run. It is
-deterministic and works on the ``n x n`` distance matrix only (loops over rounds and over
+deterministic and works on the ``[n, n]`` distance matrix only (loops over rounds and over
 the b clusters, never over points).
 """
 
@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..checks import check_integer
+from ..errors import ValidationError
 from .base import SELECTORS, as_pool_index, pairwise_distances, shortlist
 
 DEFAULT_MAX_ITER = 100
@@ -30,7 +32,7 @@ def kmedoids(distances: Tensor, k: int, *, max_iter: int = DEFAULT_MAX_ITER) -> 
     to its cluster, only if strictly better (so the loop cannot cycle).
 
     Args:
-        distances: ``n x n`` symmetric non-negative distances with a zero diagonal (any float
+        distances: ``[n, n]`` symmetric non-negative distances with a zero diagonal (any float
             dtype, any device).
         k: number of clusters, ``1 <= k <= n``.
         max_iter: cap on the alternating rounds.
@@ -43,11 +45,9 @@ def kmedoids(distances: Tensor, k: int, *, max_iter: int = DEFAULT_MAX_ITER) -> 
     """
     n = distances.shape[0]
     if distances.dim() != 2 or distances.shape[1] != n:
-        raise ValueError(f"distances must be a square n x n matrix, got shape {tuple(distances.shape)}")
-    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= n:
-        raise ValueError(f"number of clusters k={k!r} must be an integer in [1, {n}]")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
-        raise ValueError(f"max_iter must be a non-negative integer, got {max_iter!r}")
+        raise ValidationError(f"distances must be a square n x n matrix, got shape {tuple(distances.shape)}")
+    check_integer(k, "number of clusters k", high=n)
+    check_integer(max_iter, "max_iter", low=0)
     device = distances.device
     medoids = torch.empty(k, dtype=torch.long, device=device)
     is_medoid = torch.zeros(n, dtype=torch.bool, device=device)
@@ -103,8 +103,8 @@ def medoid_selection(
     are returned. Deterministic; ``generator`` is unused.
 
     Args:
-        psi: ``K x d`` feature differences (floating, finite).
-        values: ``K`` objective values, higher is better; ``-inf`` entries are excluded.
+        psi: ``[K, d]`` feature differences (floating, finite).
+        values: ``[K]`` objective values, higher is better; ``-inf`` entries are excluded.
         b: batch size, ``1 <= b <=`` number of non-excluded queries.
         prefilter: ``B`` (default ``20 b``), see :mod:`torchpref.selectors.base`.
         generator: unused.

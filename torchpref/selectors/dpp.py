@@ -30,6 +30,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..errors import ValidationError
 from .base import SELECTORS, as_pool_index, pairwise_distances, shortlist
 
 DEFAULT_MIN_QUALITY = 1e-12
@@ -40,7 +41,7 @@ def median_nn_distance(distances: Tensor) -> float:
     """Median distance of each point to its nearest other point (0-free, see module docs).
 
     Args:
-        distances: ``B x B`` distances with a zero diagonal, ``B >= 1``.
+        distances: ``[B, B]`` distances with a zero diagonal, ``B >= 1``.
 
     Returns:
         The bandwidth as a positive float.
@@ -69,14 +70,14 @@ def dpp_kernel(
     """The L-ensemble kernel ``L = diag(q) S diag(q)`` over a shortlist.
 
     Args:
-        psi: ``B x d`` feature differences.
-        values: ``B`` objective values.
+        psi: ``[B, d]`` feature differences.
+        values: ``[B]`` objective values.
         gamma: quality exponent, ``>= 0``.
         bandwidth: RBF length scale R ``> 0``; None: :func:`median_nn_distance`.
         min_quality: values are clamped at this positive number before the power.
 
     Returns:
-        ``B x B`` float64 positive semi-definite kernel on ``psi.device``.
+        ``[B, B]`` float64 positive semi-definite kernel on ``psi.device``.
     """
     distances = pairwise_distances(psi.to(torch.float64))
     if bandwidth is None:
@@ -90,7 +91,7 @@ def greedy_map(kernel: Tensor, b: int, *, tol: float = DEFAULT_TOL) -> Tensor:
     """Greedy MAP of a DPP by incremental Cholesky updates (Chen et al. 2018).
 
     Args:
-        kernel: ``B x B`` positive semi-definite matrix (float64 recommended).
+        kernel: ``[B, B]`` positive semi-definite matrix (float64 recommended).
         b: number of items, ``1 <= b <= B``.
         tol: stop the updates once the best gain ``d_j^2`` is at most ``tol * max_i L_ii``;
             the rest of the batch is then the lowest remaining positions in order.
@@ -141,8 +142,8 @@ def dpp_selection(
     ``generator`` is unused.
 
     Args:
-        psi: ``K x d`` feature differences (floating, finite).
-        values: ``K`` objective values, higher is better; ``-inf`` entries are excluded.
+        psi: ``[K, d]`` feature differences (floating, finite).
+        values: ``[K]`` objective values, higher is better; ``-inf`` entries are excluded.
         b: batch size, ``1 <= b <=`` number of non-excluded queries.
         prefilter: ``B`` (default ``20 b``), see :mod:`torchpref.selectors.base`.
         generator: unused.
@@ -169,4 +170,4 @@ def _check_number(value: float, name: str, allow_zero: bool = False) -> None:
     ok = ok and (value >= 0 if allow_zero else value > 0) and value != float("inf")
     if not ok:
         bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+        raise ValidationError(f"{name} must be a finite number {bound}, got {value!r}")

@@ -6,6 +6,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..errors import UnknownNameError
 from .base import SELECTORS, as_pool_index, pairwise_distances, shortlist
 
 
@@ -14,19 +15,19 @@ def eliminate(distances: Tensor, b: int, *, backend: str = "auto") -> Tensor:
 
     Positions are shortlist positions, ordered by value (non-increasing; equal values by
     lower pool index). Each step takes the closest remaining pair (the first minimum of the
-    masked ``B x B`` matrix in row-major order, so equal distances go to the pair with the
+    masked ``[B, B]`` matrix in row-major order, so equal distances go to the pair with the
     lower first position, then the lower second position) and drops the point with the lower
     value. Because the positions are sorted, that is always the later position of the pair:
     with equal values the one later in the shortlist (the higher pool index) goes. The dropped
     point's row and column are masked to ``+inf``; nothing is recomputed. Position 0 (the top
     query) is never the later one of a pair, so it always survives.
 
-    On the CPU the loop runs in NumPy (about 1.4 ms for B = 200, b = 10 against about 13 ms
-    for the same loop in torch ops, measured on one thread); elsewhere it is a torch loop
+    On the CPU the loop runs in NumPy (several times faster than the same loop in torch ops
+    for shortlists of a few hundred; timings in ``docs/results.md``); elsewhere it is a torch loop
     of one argmin and two fills per step, with no host synchronisation until the end.
 
     Args:
-        distances: ``B x B`` symmetric distances (a zero or any diagonal; it is ignored).
+        distances: ``[B, B]`` symmetric distances (a zero or any diagonal; it is ignored).
         b: number of points to keep, ``1 <= b <= B``.
         backend: ``"auto"`` (NumPy on the CPU, torch elsewhere), ``"numpy"`` (copies to the
             host) or ``"torch"``; all give the same result.
@@ -36,7 +37,7 @@ def eliminate(distances: Tensor, b: int, *, backend: str = "auto") -> Tensor:
     """
     B = distances.shape[0]
     if backend not in ("auto", "numpy", "torch"):
-        raise ValueError(f"unknown elimination backend {backend!r}; known: auto, numpy, torch")
+        raise UnknownNameError(f"unknown elimination backend {backend!r}; known: auto, numpy, torch")
     if backend == "numpy" or (backend == "auto" and distances.device.type == "cpu"):
         work = distances.detach().to("cpu", torch.float64).numpy().copy()
         np.fill_diagonal(work, np.inf)
@@ -79,8 +80,8 @@ def successive_elimination(
     guarantee rests on it). Deterministic; ``generator`` is unused.
 
     Args:
-        psi: ``K x d`` feature differences (floating, finite).
-        values: ``K`` objective values, higher is better; ``-inf`` entries are excluded.
+        psi: ``[K, d]`` feature differences (floating, finite).
+        values: ``[K]`` objective values, higher is better; ``-inf`` entries are excluded.
         b: batch size, ``1 <= b <=`` number of non-excluded queries.
         prefilter: ``B`` (default ``20 b``), see :mod:`torchpref.selectors.base`.
         generator: unused.

@@ -25,8 +25,8 @@ def random_selection(
     (``B >= b``) but not used.
 
     Args:
-        psi: ``K x d`` feature differences (floating, finite).
-        values: ``K`` objective values; ``-inf`` entries are never drawn.
+        psi: ``[K, d]`` feature differences (floating, finite).
+        values: ``[K]`` objective values; ``-inf`` entries are never drawn.
         b: batch size, ``1 <= b <=`` number of non-excluded queries.
         prefilter: checked, unused.
         generator: the source of randomness (the draw happens on the generator's device,
@@ -62,8 +62,8 @@ def greedy_selection(
     but not used; ``generator`` is unused.
 
     Args:
-        psi: ``K x d`` feature differences (floating, finite).
-        values: ``K`` objective values, higher is better; ``-inf`` entries are excluded.
+        psi: ``[K, d]`` feature differences (floating, finite).
+        values: ``[K]`` objective values, higher is better; ``-inf`` entries are excluded.
         b: batch size, ``1 <= b <=`` number of non-excluded queries.
         prefilter: checked, unused.
         generator: unused.
