@@ -40,7 +40,7 @@ def one_run(args: tuple) -> dict:
     )
     learner = ActiveLearner(
         pool,
-        method=method,
+        selector=method,
         objective=cfg["objective"],
         batch_size=1 if method == "nonbatch" else cfg["batch_size"],
         num_samples=cfg["samples"],

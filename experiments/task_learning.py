@@ -50,7 +50,7 @@ def one_run(args: tuple) -> dict:
     pool, task = pool_for(name, cfg)
     user = SimulatedUser(random_w_true(pool.dim, seed), kind="oracle")
     learner = ActiveLearner(
-        pool, method=method, batch_size=10, num_samples=cfg["samples"], w_true=user.w_true, seed=seed
+        pool, selector=method, batch_size=10, num_samples=cfg["samples"], w_true=user.w_true, seed=seed
     )
     start = time.perf_counter()
     records = learner.run(user, cfg["queries"])

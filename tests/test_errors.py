@@ -154,12 +154,12 @@ def test_library_messages_name_parameters_not_flags(tmp_path):
     from torchpref.pool import QueryPool
 
     pool = QueryPool.sample(envs.make("lds", dim=3), 60, seed=0)
-    learner = ActiveLearner(pool, method="random", batch_size=5, num_samples=50)
+    learner = ActiveLearner(pool, selector="random", batch_size=5, num_samples=50)
     with pytest.raises(ValidationError, match="num_queries 12 is not a multiple of batch_size 5") as info:
         learner.run(None, 12)
     assert "--" not in str(info.value)
     with pytest.raises(UnsupportedError, match="nonbatch method asks one query at a time"):
-        ActiveLearner(pool, method="nonbatch", batch_size=5)
+        ActiveLearner(pool, selector="nonbatch", batch_size=5)
     with pytest.raises(PoolError, match="lower size or raise pairs_from") as info:
         QueryPool.build(envs.make("lds", dim=3), tmp_path / "p", size=50, pairs_from=5)
     assert "--" not in str(info.value)

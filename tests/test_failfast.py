@@ -159,20 +159,17 @@ def test_pool_sizes_beyond_the_machine_are_refused(args, message, machine_22gb, 
     assert not (tmp_path / "p" / "manifest.json").exists()
 
 
-def test_a_huge_pool_is_refused_by_the_installed_command_without_loading_torch(tmp_path):
-    code = (
-        "import sys; from torchpref.cli import main; rc = main(sys.argv[1:]); "
-        "print('torch' in sys.modules); sys.exit(rc)"
-    )
-    env = dict(os.environ, TORCHPREF_CACHE=str(tmp_path))
+def test_a_huge_pool_is_refused_by_the_installed_command_before_any_work(tmp_path):
+    # The options come from the registries (so torch loads), but nothing is built or cached.
+    env = dict(os.environ, TORCHPREF_CACHE=str(tmp_path / "cache"))
     proc = subprocess.run(
-        [sys.executable, "-c", code, "run", "--pool-size", "1000000000000"],
+        [sys.executable, "-m", "torchpref.cli", "run", "--pool-size", "1000000000000"],
         capture_output=True,
         text=True,
         timeout=60,
         env=env,
     )
-    assert proc.returncode == 2 and proc.stdout.strip() == "False"
+    assert proc.returncode == 2 and not (tmp_path / "cache").exists()
     assert (
         proc.stderr.startswith("error: --pool-size 1000000000000 needs at least")
         and proc.stderr.count("\n") == 1

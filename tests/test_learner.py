@@ -18,7 +18,7 @@ def learner(pool, **kw):
 
 
 def test_first_batch_is_random_then_active(pool):
-    lrn = learner(pool, method="greedy", seed=1)
+    lrn = learner(pool, selector="greedy", seed=1)
     first = lrn.ask()
     assert torch.isnan(first.values).all()
     lrn.tell(first.ids, torch.ones(5, dtype=torch.long))
@@ -31,7 +31,7 @@ def test_first_batch_is_random_then_active(pool):
 
 
 def test_pending_queries_are_never_handed_out_twice(pool):
-    lrn = learner(pool, method="successive_elimination", seed=2)
+    lrn = learner(pool, selector="successive_elimination", seed=2)
     a = lrn.ask()
     lrn.tell(a.ids, torch.ones(5, dtype=torch.long))
     b = lrn.ask()
@@ -68,7 +68,7 @@ def test_posterior_is_resampled_only_after_new_answers(pool):
 
 def test_asked_queries_are_excluded_unless_repeats_are_allowed(pool):
     small = QueryPool.sample(envs.make("lds", dim=2), 12, seed=0)
-    lrn = learner(small, method="greedy", batch_size=4, seed=0)
+    lrn = learner(small, selector="greedy", batch_size=4, seed=0)
     seen = []
     for _ in range(3):
         batch = lrn.ask()
@@ -77,7 +77,7 @@ def test_asked_queries_are_excluded_unless_repeats_are_allowed(pool):
     assert sorted(seen) == list(range(12))
     with pytest.raises(ValueError, match="larger than the queries left in the pool"):
         lrn.ask()
-    rep = learner(small, method="greedy", batch_size=4, seed=0, allow_repeats=True)
+    rep = learner(small, selector="greedy", batch_size=4, seed=0, allow_repeats=True)
     for _ in range(4):
         batch = rep.ask()
         rep.tell(batch.ids, torch.ones(4, dtype=torch.long))
@@ -89,7 +89,7 @@ def test_same_seed_same_queries_and_numbers(pool):
 
     def go(seed):
         user = SimulatedUser(user_w, seed=11)
-        lrn = learner(pool, method="medoids", seed=seed, w_true=user.w_true)
+        lrn = learner(pool, selector="medoids", seed=seed, w_true=user.w_true)
         return lrn.run(user, 15)
 
     a, b, c = go(0), go(0), go(1)
@@ -101,7 +101,7 @@ def test_same_seed_same_queries_and_numbers(pool):
 def test_records_carry_what_the_issue_names(pool):
     user = SimulatedUser(torch.tensor([0.3, -0.5, 0.8]), kind="oracle")
     holdout = QueryPool.sample(envs.make("lds", dim=3), 200, seed=99).psi
-    lrn = learner(pool, method="dpp", w_true=user.w_true, holdout=holdout, seed=0)
+    lrn = learner(pool, selector="dpp", w_true=user.w_true, holdout=holdout, seed=0)
     records = lrn.run(user, 20)
     assert [r.queries for r in records] == [5, 10, 15, 20]
     first, last = records[0], records[-1]
@@ -121,7 +121,7 @@ def test_records_carry_what_the_issue_names(pool):
 )
 def test_every_method_learns_lds_with_an_oracle(pool, method):
     user = SimulatedUser(torch.tensor([0.6, -0.64, 0.48]), kind="oracle")
-    lrn = learner(pool, method=method, w_true=user.w_true, seed=0, batch_size=10)
+    lrn = learner(pool, selector=method, w_true=user.w_true, seed=0, batch_size=10)
     records = lrn.run(user, 40)
     assert records[-1].alignment > 0.9
 
@@ -148,7 +148,7 @@ def test_two_stage_scoring_runs(pool):
 
 def test_bad_configuration_is_named(pool):
     with pytest.raises(ValueError, match="unknown selector 'best'"):
-        learner(pool, method="best")
+        learner(pool, selector="best")
     with pytest.raises(ValueError, match="unknown objective 'entropy'"):
         learner(pool, objective="entropy")
     with pytest.raises(ValueError, match="unknown sampler 'gibbs'"):

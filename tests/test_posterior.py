@@ -397,7 +397,7 @@ def test_learner_warm_starts_through_its_chain_state():
     # the hidden warm start gave before (a run's records were checked identical across the change).
     pool = QueryPool.sample(envs.make("lds", dim=3), 200, seed=0)
     w = torch.tensor([0.6, -0.48, 0.64])
-    lrn = ActiveLearner(pool, method="greedy", batch_size=5, num_samples=100, w_true=w, seed=4)
+    lrn = ActiveLearner(pool, selector="greedy", batch_size=5, num_samples=100, w_true=w, seed=4)
     assert lrn.chain_state is None
     records = lrn.run(SimulatedUser(w, seed=1), 15)
     assert [r.diagnostics["warm_started"] for r in records] == [0.0, 1.0, 1.0]  # the first batch is random

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -24,13 +24,16 @@ from .checks import (
     check_matrix,
     check_positive,
 )
-from .errors import UnknownNameError, UnsupportedError, ValidationError
-from .objectives import OBJECTIVES, make_objective, two_stage_scores
+from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError, ValidationError
+from .likelihood import NoiseModel, make_noise_model
+from .objectives import Objective, objective_factory, objective_name, two_stage_scores
 from .parallel import check_workers, single_threaded
 from .pool import QueryPool
+from .selectors import Selector
 
 if TYPE_CHECKING:
     from .envs import Task
+    from .posterior import Sampler
     from .posterior.base import Samples
     from .users import User
 
@@ -100,13 +103,26 @@ def derive_seed(seed: int, stream: str) -> int:
     return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-def default_likelihood(objective: str) -> str:
-    """The noise model an objective implies.
+NONBATCH = "nonbatch"  # the selector value that synthesises each query instead of choosing from the pool
+SCORING = ("exact", "two_stage")
+
+
+def default_likelihood(objective: str | type[Objective] | Callable[..., Objective]) -> str:
+    """The noise model an objective implies: its class's ``default_likelihood``.
 
     ``"softmax"`` for information gain (a proper distribution over the answers), the paper's
-    ``"paper"`` otherwise.
+    ``"paper"`` for volume removal.
+
+    >>> default_likelihood("information_gain"), default_likelihood("volume_removal")
+    ('softmax', 'paper')
     """
-    return "softmax" if objective == "information_gain" else "paper"
+    cls = objective_factory(objective)[1]
+    return cls.default_likelihood if cls is not None else "paper"
+
+
+def default_batch_size(selector: object) -> int:
+    """``b`` when none is given: 1 for the non-batch method, else 10 (the paper's)."""
+    return 1 if selector == NONBATCH else 10
 
 
 def _generator(seed: int, stream: str) -> torch.Generator:
@@ -118,18 +134,28 @@ class ActiveLearner:
 
     Args:
         pool: the candidate queries.
-        method: a selector name (``torchpref.selectors``) or ``"nonbatch"``.
-        objective: ``"volume_removal"`` or ``"information_gain"``.
-        likelihood: the model's noise model for the sampler and the objective (``"paper"`` or
-            ``"softmax"``); None (the default) follows the objective: ``"paper"`` for volume
-            removal, ``"softmax"`` for information gain (which refuses ``"paper"``: that
-            likelihood does not sum to 1 over the answers). One noise model serves the whole run.
-        beta: the model's rationality.
-        batch_size: b, queries per batch.
-        prefilter: B, candidates the diversity selectors look at (default 20 b).
+        selector: how a batch is chosen: a :class:`~torchpref.selectors.Selector` (a selector
+            with its options, e.g. ``Selector("dpp", gamma=2.0)``), a selector function, a
+            registry name (``torchpref.selectors.SELECTORS``), or ``"nonbatch"`` (synthesise
+            each query by L-BFGS instead of choosing from the pool).
+        objective: what scores a query: a registry name (``"volume_removal"``,
+            ``"information_gain"``), an :class:`~torchpref.objectives.Objective` subclass, or a
+            factory such as ``functools.partial(VolumeRemoval, chunk=512)``.
+        likelihood: the noise model of the sampler and the objective: a name (``"paper"``,
+            ``"softmax"``) or a :class:`~torchpref.likelihood.NoiseModel` (with its own
+            ``beta``). None (the default) takes a given sampler object's noise model, else the
+            objective's default: ``"paper"`` for volume removal, ``"softmax"`` for information
+            gain (which refuses ``"paper"``: that likelihood does not sum to 1 over the
+            answers). One noise model serves the whole run; a combination that cannot work is
+            refused here.
+        beta: the rationality of a likelihood given by name.
+        batch_size: b, queries per batch (default 10; 1 for ``"nonbatch"``).
+        prefilter: B, candidates the diversity selectors look at (default 20 b), for a selector
+            given by name (a :class:`~torchpref.selectors.Selector` carries its own).
         num_samples: M, posterior samples per batch (an integer).
-        sampler: ``"adaptive_metropolis"``, ``"adaptive_metropolis_chain"`` or ``"nuts"``.
-        sampler_options: extra options for the sampler.
+        sampler: a :class:`~torchpref.posterior.Sampler` (its dimension, device and noise model
+            must match the run's), a sampler class, or a registry name
+            (``"adaptive_metropolis"``, ``"adaptive_metropolis_chain"``, ``"nuts"``).
         scoring: ``"exact"`` (default) or ``"two_stage"`` (score with a sample subset, rescore
             a shortlist exactly).
         allow_repeats: ask queries again that were answered before (the paper's code does).
@@ -141,7 +167,6 @@ class ActiveLearner:
         seed: seeds every random stream of the run.
         device: where the math runs.
         task: the task (needed by ``"nonbatch"``).
-        selector_options: extra options for the selector (e.g. dpp's ``gamma``).
         workers: threads that score the pool (``None``: ``torch.get_num_threads()``). Each
             scores row chunks with one torch intra-op thread, taking them from a shared
             counter, and the learner's other work runs with one intra-op thread, so a batch
@@ -170,15 +195,14 @@ class ActiveLearner:
     def __init__(
         self,
         pool: QueryPool,
-        method: str = "successive_elimination",
-        objective: str = "volume_removal",
-        likelihood: str | None = None,
+        selector: str | Selector | Callable[..., Tensor] = "successive_elimination",
+        objective: str | type[Objective] | Callable[..., Objective] = "volume_removal",
+        likelihood: str | NoiseModel | None = None,
         beta: float = 1.0,
-        batch_size: int = 10,
+        batch_size: int | None = None,
         prefilter: int | None = None,
         num_samples: int = 1000,
-        sampler: str = "adaptive_metropolis",
-        sampler_options: dict | None = None,
+        sampler: str | Sampler | type[Sampler] = "adaptive_metropolis",
         scoring: str = "exact",
         allow_repeats: bool = False,
         w_true: Tensor | None = None,
@@ -187,52 +211,35 @@ class ActiveLearner:
         seed: int = 0,
         device: str | torch.device = "cpu",
         task: Task | None = None,
-        selector_options: dict | None = None,
         workers: int | None = None,
     ):
-        from .likelihood import NOISE_MODELS
-        from .posterior import ChainState, make_sampler
+        from .posterior import ChainState
 
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
-        if method != "nonbatch":
-            selectors.SELECTORS.get(method)
-        OBJECTIVES.get(objective)
-        likelihood = default_likelihood(objective) if likelihood is None else likelihood
-        NOISE_MODELS.get(likelihood)
-        if objective == "information_gain" and likelihood == "paper":
-            raise UnsupportedError(
-                'objective "information_gain" needs likelihood="softmax" (the paper\'s likelihood '
-                'does not sum to 1 over the answers); pass likelihood="softmax" or leave it out'
-            )
-        if scoring not in ("exact", "two_stage"):
-            raise UnknownNameError(f"unknown scoring '{scoring}'; known: exact, two_stage")
+        if scoring not in SCORING:
+            raise UnknownNameError(f"unknown scoring '{scoring}'; known: {', '.join(SCORING)}")
+        batch_size = default_batch_size(selector) if batch_size is None else batch_size
         check_batch(len(self.pool), batch_size)
         check_integer(num_samples, "num_samples")
-        if prefilter is not None:
-            check_positive(prefilter, "prefilter")
-        if method == "nonbatch":
+        self.selector = self._resolve_selector(selector, prefilter)
+        self._objective, objective_class = objective_factory(objective)
+        self.objective_name = objective_name(objective_class, objective)
+        self.noise = self._resolve_noise(likelihood, beta, sampler, objective_class)
+        self.likelihood, self.beta = self.noise.name, self.noise.beta
+        self.sampler = self._resolve_sampler(sampler)
+        if self.selector is None:  # non-batch
             if batch_size != 1:
                 raise UnsupportedError(
                     f"the nonbatch method asks one query at a time; got batch size {batch_size}"
                 )
             if task is None:
                 task = self.pool.make_task()
-        self.method, self.objective_name, self.likelihood, self.beta = method, objective, likelihood, beta
-        self.batch_size, self.prefilter, self.num_samples = batch_size, prefilter, int(num_samples)
+        self.batch_size, self.num_samples = batch_size, int(num_samples)
         self.scoring, self.allow_repeats, self.task = scoring, allow_repeats, task
-        self.selector_options = dict(selector_options or {})
         self.workers = check_workers(workers) if workers is not None else None
         self.callbacks = check_callbacks(callbacks)
         self.seed = int(seed)
-        self.sampler = make_sampler(
-            sampler,
-            self.pool.dim,
-            likelihood=likelihood,
-            beta=beta,
-            device=self.device,
-            **(sampler_options or {}),
-        )
         self.w_true = None if w_true is None else as_unit(as_float32(w_true, "w_true"), "w_true")
         if self.w_true is not None and self.w_true.numel() != self.pool.dim:
             raise ValidationError(
@@ -260,6 +267,94 @@ class ActiveLearner:
         self._samples_n = -1
         self._sample_seconds = 0.0
         self._last_batch: dict[str, Any] | None = None
+
+    # ---- components ------------------------------------------------------------------------
+    @staticmethod
+    def _resolve_selector(selector, prefilter: int | None) -> Selector | None:
+        """The run's selector object (``None`` for the non-batch method)."""
+        if isinstance(selector, Selector):
+            if prefilter is not None:
+                raise UnsupportedError(
+                    f"prefilter={prefilter} given beside {selector!r}; set it on the Selector instead"
+                )
+            return selector
+        if selector == NONBATCH:
+            return None
+        if isinstance(selector, str):
+            return Selector(selector, prefilter=prefilter)
+        if callable(selector):
+            return Selector(selector, prefilter=prefilter)
+        raise TorchprefTypeError(
+            "selector must be a Selector, a selector function or a registry name, "
+            f"got {type(selector).__name__}"
+        )
+
+    @staticmethod
+    def _resolve_noise(likelihood, beta: float, sampler, objective_class) -> NoiseModel:
+        """The run's one noise model, checked against the objective."""
+        from .posterior import Sampler
+
+        if isinstance(likelihood, NoiseModel):
+            noise = likelihood
+        elif likelihood is None and isinstance(sampler, Sampler):
+            noise = sampler.noise
+        elif likelihood is None:
+            default = objective_class.default_likelihood if objective_class is not None else "paper"
+            noise = make_noise_model(default, beta)
+        elif isinstance(likelihood, str):
+            noise = make_noise_model(likelihood, beta)
+        else:
+            raise TorchprefTypeError(
+                f"likelihood must be a name, a NoiseModel or None, got {type(likelihood).__name__}"
+            )
+        supported = getattr(objective_class, "likelihoods", None)
+        if supported is not None and noise.name not in supported:
+            raise UnsupportedError(
+                f'objective "{objective_name(objective_class, objective_class)}" needs likelihood='
+                + " or ".join(f'"{n}"' for n in supported)
+                + f', not "{noise.name}"'
+                + (" (the paper's likelihood does not sum to 1 over the answers)" * (noise.name == "paper"))
+                + "; pass one of those or leave likelihood out"
+            )
+        return noise
+
+    def _resolve_sampler(self, sampler) -> Sampler:
+        """The run's sampler object, under the run's noise model, dimension and device."""
+        from .posterior import Sampler, make_sampler
+
+        d = self.pool.dim
+        if isinstance(sampler, str):
+            return make_sampler(sampler, d, likelihood=self.noise, device=self.device)
+        if isinstance(sampler, type) and issubclass(sampler, Sampler):
+            return sampler(d, self.noise, device=self.device)
+        if not isinstance(sampler, Sampler):
+            raise TorchprefTypeError(
+                f"sampler must be a Sampler, a Sampler class or a registry name, got {type(sampler).__name__}"
+            )
+        if sampler.dim != d:
+            raise ValidationError(f"the sampler has dim={sampler.dim} but the pool's features have {d}")
+        if sampler.device != self.device:
+            raise UnsupportedError(f"the sampler runs on {sampler.device} but the learner on {self.device}")
+        if type(sampler.noise) is not type(self.noise) or sampler.noise.beta != self.noise.beta:
+            raise UnsupportedError(
+                f"the sampler samples under {sampler.noise!r} but the run's likelihood is {self.noise!r}; "
+                "one noise model serves the whole run: give the same one to both, or leave likelihood out"
+            )
+        return sampler
+
+    @property
+    def selector_name(self) -> str:
+        """The selector's name (``"nonbatch"`` for the non-batch method)."""
+        return NONBATCH if self.selector is None else self.selector.name
+
+    @property
+    def prefilter(self) -> int | None:
+        """B, the selector's shortlist size (``None``: its default, 20 b)."""
+        return None if self.selector is None else self.selector.prefilter
+
+    def make_objective(self, samples: Tensor) -> Objective:
+        """The run's objective over ``samples [M, d]``."""
+        return self._objective(samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers)
 
     # ---- state -----------------------------------------------------------------------------
     @property
@@ -318,7 +413,7 @@ class ActiveLearner:
         """
         b = self.batch_size if b is None else check_integer(b, "b")
         start = time.perf_counter()
-        if self.method == "nonbatch" and self.num_answered + self.num_pending > 0:
+        if self.selector is None and self.num_answered + self.num_pending > 0:
             batch = self._ask_synthesised(b)
         else:
             batch = self._ask_pool(b)
@@ -327,7 +422,7 @@ class ActiveLearner:
             "indices": batch.indices.tolist(),
             "objective": batch.values.tolist(),
         }
-        if self.method == "nonbatch" and batch.indices[0] < 0:
+        if self.selector is None and batch.indices[0] < 0:
             self._last_batch["inputs"] = batch.inputs.tolist()
             self._last_batch["psi"] = batch.psi.tolist()
             self._last_batch.update(self._synthesis_info)
@@ -351,21 +446,13 @@ class ActiveLearner:
                 f"batch size b={b} is larger than the queries left in the pool ({available})"
             )
         first = self.num_answered + self.num_pending == 0
-        if first or self.method == "random":
+        if first or self.selector is None or self.selector.fn is selectors.SELECTORS.get("random"):
             values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
             idx = selectors.select("random", self.pool.psi, values, b, generator=self._selector_gen)
             chosen = torch.full((b,), math.nan, device=self.device)
         else:
             values = self.score(excluded)
-            idx = selectors.select(
-                self.method,
-                self.pool.psi,
-                values,
-                b,
-                prefilter=self.prefilter,
-                generator=self._selector_gen,
-                **self.selector_options,
-            )
+            idx = self.selector(self.pool.psi, values, b, generator=self._selector_gen)
             chosen = values[idx]
         return self._hand_out(idx, self.pool.psi[idx], self.pool.inputs[idx], chosen)
 
@@ -376,9 +463,7 @@ class ActiveLearner:
         ``-inf`` for excluded queries, and outside the shortlist in two-stage scoring.
         """
         samples = self.posterior().samples.to(self.device)
-        objective = make_objective(
-            self.objective_name, samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers
-        )
+        objective = self.make_objective(samples)
         if self.scoring == "two_stage":
             prefilter = self.prefilter or 20 * self.batch_size
             keep = max(50 * prefilter, len(self.pool) // 10)  # measured: 99%+ of top-B sets exact
@@ -393,9 +478,7 @@ class ActiveLearner:
         from .optim import synthesize_query
 
         samples = self.posterior().samples.to(self.device)
-        objective = make_objective(
-            self.objective_name, samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers
-        )
+        objective = self.make_objective(samples)
         result = synthesize_query(
             self.task, objective, pool=self.pool, exclude=self._excluded(), generator=self._synth_gen
         )

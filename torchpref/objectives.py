@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .checks import check_matrix, check_positive
-from .errors import UnknownNameError, UnsupportedError
+from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError
 from .parallel import Scratch, check_workers, map_rows
 from .registry import Registry
 
@@ -107,6 +108,8 @@ class Objective(nn.Module, ABC):
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
         """Differentiable values of one chunk: ``psi [n, d]``, ``Wt [d, M]`` -> ``[n]``."""
 
+    likelihoods: tuple[str, ...] = ("paper", "softmax")  # the noise models it is defined for
+    default_likelihood: str = "paper"  # the one a run uses unless told otherwise
     num_stats: int = 1  # per-query statistics that ``_chunk_stats`` writes
     num_buffers: int = 1  # ``[chunk, M]`` scratch buffers it uses
 
@@ -241,6 +244,8 @@ class InformationGain(Objective):
     def _weights(self) -> Tensor:
         return super()._weights() / 2  # the fast path works with h = y / 2
 
+    likelihoods = ("softmax",)
+    default_likelihood = "softmax"
     num_stats = num_buffers = 3
 
     def _chunk_stats(self, psi: Tensor, Wt: Tensor, scratch: Scratch, out: Tensor) -> None:
@@ -285,6 +290,57 @@ def make_objective(
     if likelihood is not None:
         kw["likelihood"] = likelihood
     return cls(samples, beta=beta, **kw)
+
+
+ObjectiveFactory = Callable[..., Objective]
+
+
+def objective_factory(
+    objective: str | type[Objective] | ObjectiveFactory,
+) -> tuple[ObjectiveFactory, type | None]:
+    """What ``ActiveLearner(objective=...)`` takes, as ``(factory, objective class)``.
+
+    Args:
+        objective: a registry name, an :class:`Objective` subclass, or a factory such as
+            ``functools.partial(VolumeRemoval, chunk=512)``; the learner calls it as
+            ``factory(samples [M, d], likelihood=..., beta=..., workers=...)`` for every batch.
+
+    Returns:
+        The factory, and the class it makes where that can be seen (``None`` for an opaque
+        callable), whose ``likelihoods`` the learner checks its noise model against.
+
+    >>> objective_factory("information_gain")[1].likelihoods
+    ('softmax',)
+    """
+    if isinstance(objective, str):
+        cls = OBJECTIVES.get(objective)
+        return cls, cls
+    if isinstance(objective, type):
+        if not issubclass(objective, Objective):
+            raise TorchprefTypeError(f"objective class {objective.__name__} is not a torchpref Objective")
+        return objective, objective
+    if isinstance(objective, Objective):
+        raise TorchprefTypeError(
+            "objective must be a name, an Objective class or a factory, not an objective built on "
+            f"samples; pass {type(objective).__name__} (the class) instead"
+        )
+    if not callable(objective):
+        raise TorchprefTypeError(
+            "objective must be a registry name, an Objective class or a factory, "
+            f"got {type(objective).__name__}"
+        )
+    inner = getattr(objective, "func", None)  # functools.partial
+    cls = inner if isinstance(inner, type) and issubclass(inner, Objective) else None
+    return objective, cls
+
+
+def objective_name(cls: type | None, objective: object) -> str:
+    """The registry name of an objective class (else its class or function name)."""
+    for name in OBJECTIVES.names():
+        if OBJECTIVES.get(name) is cls:
+            return name
+    target = cls or objective
+    return getattr(target, "__name__", type(target).__name__)
 
 
 def two_stage_scores(

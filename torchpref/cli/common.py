@@ -61,3 +61,22 @@ def git_rev() -> str | None:
         return out.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def registry_choice(names: list[str], kind: str):
+    """An argparse ``type`` that takes one of ``names`` (from a registry), else says which exist.
+
+    >>> registry_choice(["greedy", "random"], "method")("fastest")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: unknown method 'fastest'; known: greedy, random
+    """
+    known = sorted(names)
+
+    def parse(text: str) -> str:
+        if text in known:
+            return text
+        raise argparse.ArgumentTypeError(f"unknown {kind} '{text}'; known: {', '.join(known)}")
+
+    parse.__name__ = kind  # argparse names the type in its messages
+    return parse

@@ -8,42 +8,104 @@ import time
 from pathlib import Path
 
 from . import preflight
-from .common import RUN_DEFAULTS, UsageError, floats, git_rev, make_task
+from .common import RUN_DEFAULTS, UsageError, floats, git_rev, make_task, registry_choice
 
 NAME = "run"
-METHODS = ["random", "greedy", "medoids", "boundary_medoids", "successive_elimination", "dpp", "nonbatch"]
+
+
+def _learner_defaults() -> dict:
+    """``ActiveLearner``'s keyword defaults, so that the flags restate none of them."""
+    import inspect
+
+    from torchpref.learner import ActiveLearner
+
+    params = inspect.signature(ActiveLearner).parameters
+    return {name: p.default for name, p in params.items() if p.default is not inspect.Parameter.empty}
 
 
 def add_parser(sub) -> None:
-    """Add ``run`` and its options to the ``subparsers`` object ``sub``."""
+    """Add ``run`` and its options to the ``subparsers`` object ``sub``.
+
+    Choices come from the registries and defaults from ``ActiveLearner``'s signature.
+    """
+    from torchpref.envs import TASKS
+    from torchpref.learner import NONBATCH, SCORING
+    from torchpref.likelihood import NOISE_MODELS
+    from torchpref.objectives import OBJECTIVES
+    from torchpref.posterior import SAMPLERS
+    from torchpref.selectors import SELECTORS
+    from torchpref.users import USERS
+
+    learner = _learner_defaults()
     run = sub.add_parser(NAME, help="learn a reward from a simulated user")
-    run.add_argument("--task", default=None, help="task name (default lds)")
-    run.add_argument("--task-dim", type=int, default=None, help="feature dimension (LDS only; default 4)")
-    run.add_argument("--method", default="successive_elimination", help=f"one of: {', '.join(METHODS)}")
-    run.add_argument("--objective", default="volume_removal", help="volume_removal or information_gain")
+    run.add_argument(
+        "--task",
+        default=None,
+        type=registry_choice(TASKS.names(), "task"),
+        help=f"one of {', '.join(TASKS.names())} (default {RUN_DEFAULTS['task']})",
+    )
+    run.add_argument(
+        "--task-dim",
+        type=int,
+        default=None,
+        help=f"feature dimension (tasks of variable dimension; default {RUN_DEFAULTS['task_dim']})",
+    )
+    run.add_argument(
+        "--method",
+        default=learner["selector"],
+        type=registry_choice([*SELECTORS.names(), NONBATCH], "method"),
+        help=f"how a batch is chosen: {', '.join([*SELECTORS.names(), NONBATCH])} (default %(default)s)",
+    )
+    run.add_argument(
+        "--objective",
+        default=learner["objective"],
+        type=registry_choice(OBJECTIVES.names(), "objective"),
+        help=f"how a query is scored: {', '.join(OBJECTIVES.names())} (default %(default)s)",
+    )
     run.add_argument(
         "--likelihood",
         default=None,
-        help="the model's likelihood: paper or softmax (default: paper for volume_removal, "
-        "softmax for information_gain)",
+        type=registry_choice(NOISE_MODELS.names(), "likelihood"),
+        help=f"the model's noise model for sampling and scoring: {', '.join(NOISE_MODELS.names())} "
+        "(default: the objective's)",
     )
-    run.add_argument("--beta", type=float, default=1.0, help="the model's rationality")
+    run.add_argument("--beta", type=float, default=learner["beta"], help="the model's rationality")
     run.add_argument("--queries", type=int, default=100)
-    run.add_argument("--batch-size", type=int, default=None, help="b (default 10; 1 for nonbatch)")
+    run.add_argument(
+        "--batch-size", type=int, default=None, help="b (default: the learner's, 10, or 1 for nonbatch)"
+    )
     run.add_argument("--prefilter", type=int, default=None, help="B, candidates for diversity (default 20 b)")
-    run.add_argument("--scoring", default="exact", help="exact or two_stage")
-    run.add_argument("--pool-size", type=int, default=None, help="K (default 50000)")
-    run.add_argument("--pool-seed", type=int, default=None, help="pool seed (default 0)")
+    run.add_argument(
+        "--scoring",
+        default=learner["scoring"],
+        type=registry_choice(list(SCORING), "scoring"),
+        help=f"{', '.join(SCORING)} (default %(default)s)",
+    )
+    run.add_argument("--pool-size", type=int, default=None, help=f"K (default {RUN_DEFAULTS['pool_size']})")
+    run.add_argument(
+        "--pool-seed", type=int, default=None, help=f"pool seed (default {RUN_DEFAULTS['pool_seed']})"
+    )
     run.add_argument(
         "--pool", default=None, help="a saved pool directory (its manifest sets task, size and seed)"
     )
-    run.add_argument("--samples", type=int, default=1000, help="M posterior samples")
+    run.add_argument(
+        "--samples",
+        type=int,
+        default=learner["num_samples"],
+        help="M posterior samples (default %(default)s)",
+    )
     run.add_argument(
         "--sampler",
-        default="adaptive_metropolis",
-        help="adaptive_metropolis, adaptive_metropolis_chain or nuts",
+        default=learner["sampler"],
+        type=registry_choice(SAMPLERS.names(), "sampler"),
+        help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
     )
-    run.add_argument("--user", default="softmax", help="simulated user: softmax or oracle")
+    run.add_argument(
+        "--user",
+        default="softmax",
+        type=registry_choice(USERS.names(), "user"),
+        help=f"simulated user: {', '.join(USERS.names())} (default %(default)s)",
+    )
     run.add_argument("--user-beta", type=float, default=1.0)
     run.add_argument("--holdout", type=int, default=1000, help="held-out pairs for accuracy (0: off)")
     run.add_argument(
@@ -108,7 +170,9 @@ def _check_arguments(args, batch_size: int) -> None:
 
 def _check_queries_fit(args, size: int, pool: str) -> None:
     """Without repeats, a run asks each pool query at most once (the holdout is separate)."""
-    if args.allow_repeats or args.method == "nonbatch" or args.queries <= size:
+    from torchpref.learner import NONBATCH
+
+    if args.allow_repeats or args.method == NONBATCH or args.queries <= size:
         return
     raise UsageError(
         f"--queries {args.queries} is more than the {size} queries the pool holds ({pool}); "
@@ -235,11 +299,11 @@ def workers(args) -> int:
 
 def execute(args) -> int:
     """Run the learning loop ``args`` describe; write JSON (``--out``) or print a table."""
-    if args.method not in METHODS:
-        raise UsageError(f"unknown method '{args.method}'; known: {', '.join(sorted(METHODS))}")
     if args.threads is not None:
         preflight.check_threads(args.threads)
-    batch_size = args.batch_size if args.batch_size is not None else (1 if args.method == "nonbatch" else 10)
+    from torchpref.learner import default_batch_size
+
+    batch_size = args.batch_size if args.batch_size is not None else default_batch_size(args.method)
     _check_arguments(args, batch_size)
 
     import torch
@@ -278,7 +342,7 @@ def execute(args) -> int:
         callbacks.append(TensorBoardCallback(args.logdir, list(task.feature_names)))
     learner = ActiveLearner(
         pool,
-        method=args.method,
+        selector=args.method,
         objective=args.objective,
         likelihood=args.likelihood,
         beta=args.beta,

@@ -13,13 +13,78 @@ returning ``b`` distinct pool indices on ``psi.device``. ``values`` are objectiv
 
 from __future__ import annotations
 
+import inspect
+
 import torch
 from torch import Tensor
 
+from ..checks import check_integer
+from ..errors import TorchprefTypeError, UnknownNameError
 from . import boundary, clustering, dpp, elimination, greedy  # noqa: F401  (register the selectors)
-from .base import SELECTORS
+from .base import SELECTORS, SelectorFn
 
-__all__ = ["SELECTORS", "select"]
+__all__ = ["SELECTORS", "Selector", "select"]
+
+
+class Selector:
+    """A batch selector with its options, ready to call: what ``ActiveLearner(selector=...)`` takes.
+
+    Args:
+        method: a name in :data:`SELECTORS`, or a function with the selector signature
+            ``fn(psi [K, d], values [K], b, *, prefilter, generator, **options) -> [b]``.
+        prefilter: ``B``, the shortlist the diversity selectors work on (default ``20 b``).
+        **options: the selector's own keyword options (e.g. ``gamma`` for ``dpp``), checked
+            against its signature here, not at the first batch.
+
+    >>> psi = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [-1.0, 0.0]])
+    >>> values = torch.tensor([0.9, 0.8, 0.7, 0.1])
+    >>> chooser = Selector("successive_elimination", prefilter=3)
+    >>> chooser, chooser(psi, values, 2)
+    (Selector('successive_elimination', prefilter=3), tensor([0, 2]))
+    >>> Selector("dpp", sharpness=2.0)
+    Traceback (most recent call last):
+    ...
+    torchpref.errors.UnknownNameError: unknown option(s) sharpness for selector 'dpp'; valid: gamma, ...tol
+    """
+
+    def __init__(self, method: str | SelectorFn, *, prefilter: int | None = None, **options):
+        if isinstance(method, str):
+            fn, name = SELECTORS.get(method), method
+        elif callable(method):  # a registered function keeps its registry name
+            names = [n for n in SELECTORS.names() if SELECTORS.get(n) is method]
+            fn, name = method, names[0] if names else getattr(method, "__name__", type(method).__name__)
+        else:
+            raise TorchprefTypeError(
+                f"a selector is a registry name or a selector function, got {type(method).__name__}"
+            )
+        if prefilter is not None:
+            check_integer(prefilter, "prefilter")
+        params = inspect.signature(fn).parameters
+        if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+            valid = [
+                n
+                for n, p in params.items()
+                if p.kind is p.KEYWORD_ONLY and n not in ("prefilter", "generator")
+            ]
+            unknown = sorted(set(options) - set(valid))
+            if unknown:
+                raise UnknownNameError(
+                    f"unknown option(s) {', '.join(unknown)} for selector '{name}'; "
+                    f"valid: {', '.join(valid) or 'none'}"
+                )
+        self.fn, self.name, self.prefilter, self.options = fn, name, prefilter, dict(options)
+
+    def __call__(
+        self, psi: Tensor, values: Tensor, b: int, *, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """``LongTensor [b]`` of distinct indices into ``psi [K, d]``, chosen with ``values [K]``."""
+        return self.fn(psi, values, b, prefilter=self.prefilter, generator=generator, **self.options)
+
+    def __repr__(self) -> str:
+        extra = ([f"prefilter={self.prefilter}"] if self.prefilter is not None else []) + [
+            f"{k}={v!r}" for k, v in self.options.items()
+        ]
+        return f"Selector({', '.join([repr(self.name), *extra])})"
 
 
 def select(
