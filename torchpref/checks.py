@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import torch
@@ -32,10 +33,27 @@ def check_finite(x: Tensor, name: str) -> Tensor:
     return x
 
 
+def check_number(value: int | float, name: str, *, allow_zero: bool = False) -> float:
+    """``value`` as a ``float``, checked to be a finite real number (not a bool) above zero.
+
+    With ``allow_zero``, zero is allowed too.
+
+    Raises:
+        ValidationError: anything else, naming ``name``.
+    """
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (value >= 0 if allow_zero else value > 0):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValidationError(f"{name} must be a finite number {bound}, got {value!r}")
+    return float(value)
+
+
 def check_positive(value: int | float, name: str) -> None:
-    """Raise unless ``value`` is a number (not a bool) greater than zero."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        raise ValidationError(f"{name} must be positive, got {value!r}")
+    """Raise unless ``value`` is a finite number (not a bool) greater than zero."""
+    try:
+        check_number(value, name)
+    except ValidationError:
+        raise ValidationError(f"{name} must be positive, got {value!r}") from None
 
 
 def check_integer(value, name: str, low: int | None = 1, high: int | None = None) -> int:

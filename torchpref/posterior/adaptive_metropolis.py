@@ -22,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-from ..checks import check_integer
+from ..checks import check_integer, check_number
 from ..errors import ValidationError
 from ..likelihood import NoiseModel
 from .base import SAMPLERS, ChainState, Sampler, Samples, normalise
@@ -34,9 +34,7 @@ def _check_int(value: int, name: str, minimum: int) -> int:
 
 
 def _check_float(value: float, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or math.isinf(value):
-        raise ValidationError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
+    return check_number(value, name)
 
 
 def _stats_dtype(device: torch.device, dtype: torch.dtype) -> torch.dtype:

@@ -30,7 +30,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..errors import ValidationError
+from ..checks import check_number
 from .base import SELECTORS, as_pool_index, pairwise_distances, shortlist
 
 DEFAULT_MIN_QUALITY = 1e-12
@@ -165,9 +165,4 @@ def dpp_selection(
     return as_pool_index(greedy_map(kernel, b, tol=tol), short)
 
 
-def _check_number(value: float, name: str, allow_zero: bool = False) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value == value
-    ok = ok and (value >= 0 if allow_zero else value > 0) and value != float("inf")
-    if not ok:
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValidationError(f"{name} must be a finite number {bound}, got {value!r}")
+_check_number = check_number
