@@ -238,3 +238,17 @@ def test_python_m_and_the_package_layout():
         [sys.executable, "-m", "torchpref.cli", "--help"], capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 0 and "{run,pool,render,optimize}" in proc.stdout
+
+
+def test_run_with_the_sphere_prior_records_it(tmp_path):
+    out = tmp_path / "run.json"
+    assert main(["run", *SMALL, "--out", str(out), "--prior", "sphere"]) == 0
+    assert json.loads(out.read_text())["config"]["prior"] == "sphere"
+    assert main(["run", *SMALL, "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["config"]["prior"] == "ball"  # the learner's default, named
+
+
+def test_an_unknown_prior_is_one_line(capsys):
+    assert main(["run", *SMALL, "--prior", "cube"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown prior 'cube'; known: ball, sphere" in err and err.count("\n") == 1

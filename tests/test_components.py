@@ -107,3 +107,22 @@ def test_the_command_line_takes_its_choices_from_the_registries(tmp_path, monkey
     assert (
         config["method"] == defaults["selector"].default and config["sampler"] == defaults["sampler"].default
     )
+
+
+def test_the_prior_goes_to_a_sampler_given_by_name_or_class_and_must_match_an_object(pool):
+    from torchpref.posterior import NUTS
+
+    assert ActiveLearner(pool).prior == "ball"  # None: the sampler's default
+    learner = ActiveLearner(pool, prior="sphere")
+    assert learner.prior == learner.sampler.prior == "sphere"
+    assert ActiveLearner(pool, sampler=NUTS, prior="sphere").sampler.prior == "sphere"
+    given = AdaptiveMetropolis(3, PaperApproximation(), prior="sphere")
+    assert ActiveLearner(pool, sampler=given).prior == "sphere"
+    assert ActiveLearner(pool, sampler=given, prior="sphere").sampler is given
+    with pytest.raises(UnsupportedError, match='prior="ball" given beside AdaptiveMetropolis'):
+        ActiveLearner(pool, sampler=given, prior="ball")
+    with pytest.raises(UnknownNameError, match="unknown prior 'cube'; known: ball, sphere"):
+        ActiveLearner(pool, sampler=given, prior="cube")
+    # The learner's draws are the sphere sampler's draws.
+    assert records(pool, prior="sphere") == records(pool, sampler=given)
+    assert records(pool, prior="sphere") != records(pool)

@@ -480,3 +480,171 @@ def test_diagnostics_against_known_chains():
     assert 150 < effective_sample_size(x) < 300
     with pytest.raises(ValueError, match="at least 2 chains"):
         r_hat(iid[:1])
+
+
+# ---- the sphere prior: w uniform on the unit sphere, sampled as z ~ N(0, I), w = z / |z| --------
+
+
+def sphere_posterior(psi, answers, lik: str, beta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``W [N, d]`` on the unit sphere and their posterior weights ``[N]`` (summing to 1).
+
+    Under the uniform prior on the sphere. d = 2: a midpoint grid of 24000 angles, the weight of
+    ``w(theta) = (cos theta, sin theta)`` being the product of the likelihoods; d = 3:
+    importance sampling with 400k uniform sphere draws weighted by the likelihood.
+    """
+    psi, answers = psi.double().numpy(), answers.double().numpy()
+    d = psi.shape[1]
+    if d == 2:
+        theta = (np.arange(24_000) + 0.5) * 2 * np.pi / 24_000
+        W = np.stack([np.cos(theta), np.sin(theta)], 1)
+    else:
+        z = np.random.default_rng(0).standard_normal((400_000, d))
+        W = z / np.linalg.norm(z, axis=1, keepdims=True)
+    lw = _log_lik_np(W, psi, answers, lik, beta)
+    p = np.exp(lw - lw.max())
+    return W, p / p.sum()
+
+
+def sphere_mean_direction(psi, answers, lik: str, beta: float) -> np.ndarray:
+    """``E[w]`` under the sphere-prior posterior (``d``-vector)."""
+    W, p = sphere_posterior(psi, answers, lik, beta)
+    return (p[:, None] * W).sum(0)
+
+
+# Measured over seeds 0-5: the vectorised sampler's |R - R_true| <= 0.01 and cos >= 0.999; the
+# chain's <= 0.035 and NUTS' <= 0.05 (d = 3, paper). The ball posterior of the same data has an
+# R 0.3 lower (paper) and 0.03 lower (softmax), so the shared tolerances above tell them apart.
+SPHERE_CASES = [
+    ("adaptive_metropolis", "paper", 2, 2000, {}),
+    ("adaptive_metropolis", "softmax", 2, 2000, {}),
+    ("adaptive_metropolis", "paper", 3, 2000, {}),
+    ("adaptive_metropolis", "softmax", 3, 2000, {}),
+    ("adaptive_metropolis_chain", "softmax", 2, 300, {}),
+    pytest.param("adaptive_metropolis_chain", "paper", 3, 300, {}, marks=pytest.mark.slow),
+    pytest.param("nuts", "softmax", 2, 300, {"warmup": 150}, marks=pytest.mark.slow),
+    pytest.param("nuts", "paper", 3, 300, {"warmup": 150}, marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("name, lik, d, M, options", SPHERE_CASES)
+def test_sphere_sampler_matches_ground_truth_posterior(name, lik, d, M, options):
+    psi, answers = preference_data(d, 30, seed=d)
+    truth = sphere_mean_direction(psi, answers, lik, BETA[lik])
+    sampler = make_sampler(name, d, lik, BETA[lik], prior="sphere", **options)
+    out = sampler.sample(psi, answers, M, torch.Generator().manual_seed(0))
+    assert_matches(out.samples, truth, lik)
+    # The chains run on z: the samples are the normalised raw states.
+    torch.testing.assert_close(out.samples, out.state.samples / out.state.samples.norm(dim=1, keepdim=True))
+
+
+def test_the_ball_and_sphere_posteriors_differ_and_the_test_tells_them_apart():
+    # The issue's point: the ball's small |w| lowers the rationality, so its directions are
+    # more spread; the sphere test must reject the ball sampler's samples.
+    psi, answers = preference_data(2, 30, seed=2)
+    truth = sphere_mean_direction(psi, answers, "paper", 1.0)
+    ball = make_sampler("adaptive_metropolis", 2, "paper").sample(
+        psi, answers, 2000, torch.Generator().manual_seed(0)
+    )
+    with pytest.raises(AssertionError, match="spread off"):
+        assert_matches(ball.samples, truth, "paper")
+
+
+TV_TOL = 0.06  # histogram distance; measured over 10 seeds: sphere <= 0.036, ball >= 0.08
+
+
+def angle_histogram_distance(samples: torch.Tensor, psi, answers, lik: str, beta: float) -> float:
+    """Total variation between 24-bin histograms of the samples' angle and the grid posterior's."""
+    W, p = sphere_posterior(psi, answers, lik, beta)
+    truth = p.reshape(24, -1).sum(1)  # the grid's angles are ordered, 1000 per bin
+    u = samples.double().numpy()
+    theta = np.mod(np.arctan2(u[:, 1], u[:, 0]), 2 * np.pi)
+    hist = np.histogram(theta, bins=24, range=(0, 2 * np.pi))[0] / len(theta)
+    return 0.5 * float(np.abs(hist - truth).sum())
+
+
+@pytest.mark.parametrize("lik", ["paper", "softmax"])
+def test_sphere_sampler_matches_the_angle_histogram_at_d2(lik):
+    psi, answers = preference_data(2, 30, seed=2)
+    g = torch.Generator().manual_seed(0)
+    sphere = make_sampler("adaptive_metropolis", 2, lik, BETA[lik], prior="sphere").sample(
+        psi, answers, 2000, g
+    )
+    assert angle_histogram_distance(sphere.samples, psi, answers, lik, BETA[lik]) <= TV_TOL
+    g = torch.Generator().manual_seed(0)
+    ball = make_sampler("adaptive_metropolis", 2, lik, BETA[lik]).sample(psi, answers, 2000, g)
+    assert angle_histogram_distance(ball.samples, psi, answers, lik, BETA[lik]) > TV_TOL
+
+
+@pytest.mark.parametrize(
+    "name, M, options",
+    [
+        ("adaptive_metropolis", 2000, {}),
+        ("adaptive_metropolis_chain", 400, {"thin": 10}),
+        pytest.param("nuts", 300, {"warmup": 50}, marks=pytest.mark.slow),
+    ],
+)
+def test_sphere_prior_alone_is_uniform_on_the_sphere(name, M, options):
+    d = 4
+    psi, answers = torch.zeros(0, d), torch.zeros(0)
+    sampler = make_sampler(name, d, "paper", prior="sphere", **options)
+    out = sampler.sample(psi, answers, M, torch.Generator().manual_seed(1))
+    u = out.samples.double()
+    # Uniform on the sphere: E[u] = 0 (|mean| ~ 1/sqrt(ESS)) and E[u u^T] = I / d.
+    assert float(u.mean(0).norm()) < 0.12
+    second = u.T @ u / M
+    assert torch.allclose(second, torch.eye(d, dtype=torch.float64) / d, atol=0.06)
+    # The raw z are standard normal: E|z|^2 = d.
+    assert abs(float(out.state.samples.double().square().sum(1).mean()) - d) < 0.2 * d
+
+
+def test_sphere_warm_start_resamples_the_raw_z_and_stays_accurate():
+    d, lik = 3, "softmax"
+    psi, answers = preference_data(d, 30, seed=3)
+    sampler = AdaptiveMetropolis(d, lik, BETA[lik], prior="sphere")
+    first = sampler.sample(psi[:15], answers[:15], 1000, torch.Generator().manual_seed(0))
+    assert bool((first.state.samples.norm(dim=1) > 1).any())  # raw z, not inside the ball
+    second = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1), init=first.state)
+    assert second.diagnostics["warm_started"] == 1.0
+    assert second.diagnostics["warmup"] == sampler.warm_warmup
+    assert_matches(second.samples, sphere_mean_direction(psi, answers, lik, BETA[lik]), lik)
+    again = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(1), init=first.state)
+    assert torch.equal(again.samples, second.samples)
+    # A sphere state is not a ball state: the ball sampler names the problem.
+    with pytest.raises(ValueError, match="must lie in the unit ball.*prior='sphere' state"):
+        AdaptiveMetropolis(d, lik, BETA[lik]).sample(psi, answers, 10, init=first.state)
+    zero = first.state.samples.clone()
+    zero[0] = 0
+    with pytest.raises(ValueError, match="init.samples must be nonzero"):
+        sampler.sample(psi, answers, 10, init=ChainState(zero, first.state.psi, first.state.answers))
+
+
+@pytest.mark.parametrize("name, options", WARM_CASES)
+def test_sphere_samplers_are_seeded_and_warm_start_from_their_state(name, options):
+    psi, answers = preference_data(3, 15, seed=1)
+    sampler = make_sampler(name, 3, "softmax", prior="sphere", **options)
+    first = sampler.sample(psi[:10], answers[:10], 40, torch.Generator().manual_seed(0))
+    a = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=first.state)
+    b = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=first.state)
+    cold = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5))
+    assert a.diagnostics["warm_started"] == 1.0 and cold.diagnostics["warm_started"] == 0.0
+    assert torch.equal(a.samples, b.samples) and not torch.equal(a.samples, cold.samples)
+    assert torch.allclose(a.samples.norm(dim=1), torch.ones(40), atol=1e-5)
+    # The ball samplers with the same seed draw other samples (another model, another chain).
+    ball = make_sampler(name, 3, "softmax", **options).sample(
+        psi, answers, 40, torch.Generator().manual_seed(5)
+    )
+    assert not torch.equal(ball.samples, cold.samples)
+
+
+def test_bad_prior_names_are_refused():
+    from torchpref.errors import UnknownNameError
+
+    for bad in ("cube", "Sphere", None, 1):
+        with pytest.raises(UnknownNameError, match=r"unknown prior .*; known: ball, sphere"):
+            make_sampler("adaptive_metropolis", 3, prior=bad)
+    with pytest.raises(UnknownNameError, match="unknown prior 'cube'"):
+        NUTS(3, prior="cube")
+    with pytest.raises(UnknownNameError, match="unknown prior 'cube'"):
+        AdaptiveMetropolisChain(3, prior="cube")
+    assert [make_sampler(n, 3).prior for n in SAMPLERS.names()] == ["ball"] * 3
+    assert "prior='sphere'" in repr(AdaptiveMetropolis(3, prior="sphere"))

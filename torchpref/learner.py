@@ -156,6 +156,11 @@ class ActiveLearner:
         sampler: a :class:`~torchpref.posterior.Sampler` (its dimension, device and noise model
             must match the run's), a sampler class, or a registry name
             (``"adaptive_metropolis"``, ``"adaptive_metropolis_chain"``, ``"nuts"``).
+        prior: the sampler's prior over the weights, for a sampler given by name or class:
+            ``"ball"`` (uniform on the unit ball, the paper's) or ``"sphere"`` (uniform on the
+            unit sphere); ``None`` (the default) takes the sampler's default, ``"ball"``. A
+            :class:`~torchpref.posterior.Sampler` object carries its own: ``prior`` must then
+            be ``None`` or the same. The one used is :attr:`prior`.
         scoring: ``"exact"`` (default) or ``"two_stage"`` (score with a sample subset, rescore
             a shortlist exactly).
         allow_repeats: ask queries again that were answered before (the paper's code does).
@@ -203,6 +208,7 @@ class ActiveLearner:
         prefilter: int | None = None,
         num_samples: int = 1000,
         sampler: str | Sampler | type[Sampler] = "adaptive_metropolis",
+        prior: str | None = None,
         scoring: str = "exact",
         allow_repeats: bool = False,
         w_true: Tensor | None = None,
@@ -227,7 +233,7 @@ class ActiveLearner:
         self.objective_name = objective_name(objective_class, objective)
         self.noise = self._resolve_noise(likelihood, beta, sampler, objective_class)
         self.likelihood, self.beta = self.noise.name, self.noise.beta
-        self.sampler = self._resolve_sampler(sampler)
+        self.sampler = self._resolve_sampler(sampler, prior)
         if self.selector is None:  # non-batch
             if batch_size != 1:
                 raise UnsupportedError(
@@ -318,21 +324,27 @@ class ActiveLearner:
             )
         return noise
 
-    def _resolve_sampler(self, sampler) -> Sampler:
-        """The run's sampler object, under the run's noise model, dimension and device."""
+    def _resolve_sampler(self, sampler, prior: str | None) -> Sampler:
+        """The run's sampler object, under the run's noise model, dimension, device and prior."""
         from .posterior import Sampler, make_sampler
+        from .posterior.base import check_prior
 
         d = self.pool.dim
+        options = {} if prior is None else {"prior": check_prior(prior)}
         if isinstance(sampler, str):
-            return make_sampler(sampler, d, likelihood=self.noise, device=self.device)
+            return make_sampler(sampler, d, likelihood=self.noise, device=self.device, **options)
         if isinstance(sampler, type) and issubclass(sampler, Sampler):
-            return sampler(d, self.noise, device=self.device)
+            return sampler(d, self.noise, device=self.device, **options)
         if not isinstance(sampler, Sampler):
             raise TorchprefTypeError(
                 f"sampler must be a Sampler, a Sampler class or a registry name, got {type(sampler).__name__}"
             )
         if sampler.dim != d:
             raise ValidationError(f"the sampler has dim={sampler.dim} but the pool's features have {d}")
+        if prior is not None and prior != sampler.prior:
+            raise UnsupportedError(
+                f'prior="{prior}" given beside {sampler!r}; set it on the sampler instead, or leave prior out'
+            )
         if sampler.device != self.device:
             raise UnsupportedError(f"the sampler runs on {sampler.device} but the learner on {self.device}")
         if type(sampler.noise) is not type(self.noise) or sampler.noise.beta != self.noise.beta:
@@ -341,6 +353,11 @@ class ActiveLearner:
                 "one noise model serves the whole run: give the same one to both, or leave likelihood out"
             )
         return sampler
+
+    @property
+    def prior(self) -> str:
+        """The sampler's prior over the weights: ``"ball"`` or ``"sphere"``."""
+        return self.sampler.prior
 
     @property
     def selector_name(self) -> str:

@@ -29,10 +29,11 @@ def add_parser(sub) -> None:
     Choices come from the registries and defaults from ``ActiveLearner``'s signature.
     """
     from torchpref.envs import TASKS
-    from torchpref.learner import NONBATCH, SCORING
+    from torchpref.learner import NONBATCH, SCORING, default_batch_size
     from torchpref.likelihood import NOISE_MODELS
     from torchpref.objectives import OBJECTIVES
     from torchpref.posterior import SAMPLERS
+    from torchpref.posterior.base import PRIORS
     from torchpref.selectors import SELECTORS
     from torchpref.users import USERS
 
@@ -72,7 +73,11 @@ def add_parser(sub) -> None:
     run.add_argument("--beta", type=float, default=learner["beta"], help="the model's rationality")
     run.add_argument("--queries", type=int, default=100)
     run.add_argument(
-        "--batch-size", type=int, default=None, help="b (default: the learner's, 10, or 1 for nonbatch)"
+        "--batch-size",
+        type=int,
+        default=None,
+        help=f"b (default {default_batch_size(learner['selector'])}; "
+        f"{default_batch_size(NONBATCH)} for {NONBATCH})",
     )
     run.add_argument("--prefilter", type=int, default=None, help="B, candidates for diversity (default 20 b)")
     run.add_argument(
@@ -99,6 +104,13 @@ def add_parser(sub) -> None:
         default=learner["sampler"],
         type=registry_choice(SAMPLERS.names(), "sampler"),
         help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
+    )
+    run.add_argument(
+        "--prior",
+        default=learner["prior"],
+        type=registry_choice(list(PRIORS), "prior"),
+        help=f"the sampler's prior over the weights: {', '.join(PRIORS)} (uniform on the unit ball "
+        "or on the unit sphere; default: the learner's, recorded in --out)",
     )
     run.add_argument(
         "--user",
@@ -350,6 +362,7 @@ def execute(args) -> int:
         prefilter=args.prefilter,
         num_samples=args.samples,
         sampler=args.sampler,
+        prior=args.prior,
         scoring=args.scoring,
         allow_repeats=args.allow_repeats,
         w_true=user.w_true,
@@ -368,6 +381,7 @@ def execute(args) -> int:
         task=task.name,
         task_options=task.options,
         likelihood=learner.likelihood,
+        prior=learner.prior,
         batch_size=batch_size,
         pool_size=len(pool),
         pool_seed=pool.manifest["seed"],

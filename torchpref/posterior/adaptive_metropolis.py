@@ -1,4 +1,4 @@
-"""Adaptive Metropolis (Haario, Saksman & Tamminen 2001) on the unit ball.
+"""Adaptive Metropolis (Haario, Saksman & Tamminen 2001) on the unit ball or through ``z / |z|``.
 
 Two forms:
 
@@ -10,9 +10,12 @@ Two forms:
   covariance is pooled over the chains' states during warm-up, then frozen; a call given the
   previous call's state (``init=previous.state``) warm-starts from its samples.
 
-Both propose Gaussian random-walk moves; a proposal outside the ball has prior 0 and is
-rejected. Random numbers are drawn in blocks from a device generator seeded from the caller's
-generator.
+Both propose Gaussian random-walk moves. With ``prior="ball"`` a proposal outside the ball has
+prior 0 and is rejected; with ``prior="sphere"`` the chains walk in ``R^d`` on the target
+``lik(z / |z|) exp(-|z|^2 / 2)``: a symmetric move in ``R^d``, so no Hastings correction is
+needed as the covariance adapts (a walk projected back onto the sphere would need one); see
+:mod:`torchpref.posterior.base`. Random numbers are drawn in blocks from a device generator
+seeded from the caller's generator.
 """
 
 from __future__ import annotations
@@ -62,7 +65,8 @@ class AdaptiveMetropolisChain(Sampler):
     ``adapt_every`` steps (Chan's merge of block moments: O(d^2) per step, exact).
 
     Args:
-        dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
+        dim, likelihood, beta, device, dtype, num_threads, prior: see
+            :class:`~torchpref.posterior.Sampler`.
         burn_in: steps discarded before the first kept sample.
         thin: steps between kept samples.
         initial_cov: the first proposal covariance: a number (times ``I``) or a ``[d, d]``
@@ -74,7 +78,8 @@ class AdaptiveMetropolisChain(Sampler):
         warm_start: start at the last sample of an ``init`` state; ``False`` (the paper's
             way, the default) ignores ``init``.
 
-    The returned ``state`` holds the ``[M, d]`` kept raw samples (inside the ball) and the data.
+    The returned ``state`` holds the ``[M, d]`` kept raw samples (inside the ball; the raw ``z``
+    for ``prior="sphere"``, whose chain starts at ``z ~ N(0, I)``) and the data.
 
     >>> psi, answers = torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([1, 1])
     >>> sampler = AdaptiveMetropolisChain(2, burn_in=100, thin=2)
@@ -94,6 +99,7 @@ class AdaptiveMetropolisChain(Sampler):
         dtype: torch.dtype = torch.float32,
         num_threads: int | None = 1,
         *,
+        prior: str = "ball",
         burn_in: int = 1000,
         thin: int = 50,
         initial_cov: float | Tensor = 1e-4,
@@ -102,7 +108,9 @@ class AdaptiveMetropolisChain(Sampler):
         eps: float = 1e-6,
         warm_start: bool = False,
     ):
-        super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
+        super().__init__(
+            dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads, prior=prior
+        )
         self.burn_in = _check_int(burn_in, "burn_in", 0)
         self.thin = _check_int(thin, "thin", 1)
         self.adapt_start = _check_int(adapt_start, "adapt_start", 1)
@@ -140,9 +148,10 @@ class AdaptiveMetropolisChain(Sampler):
         s_d = 2.4**2 / d
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
 
+        sphere = self.prior == "sphere"
         warm = self.warm_start and init is not None
-        x = init.samples[-1].clone() if warm else self.uniform_ball(1, gen)[0]
-        lp = self.log_likelihood(x[None], spsi)[0]
+        x = init.samples[-1].clone() if warm else self.draw_prior(1, gen)[0]
+        lp = (self.log_density if sphere else self.log_likelihood)(x[None], spsi)[0]
         L = self.initial_chol
         count, mean, m2 = 0, torch.zeros(d, device=dev, dtype=sdt), torch.zeros(d, d, device=dev, dtype=sdt)
         total = self.burn_in + self.thin * num_samples
@@ -156,7 +165,11 @@ class AdaptiveMetropolisChain(Sampler):
             history = [x]  # x_t .. x_{t+B-1} (the states before each step)
             for j in range(B):
                 prop = x + inc[j]
-                lp_prop = torch.where(prop.dot(prop) <= 1, self.noise.log_lik(spsi @ prop).sum(), neg_inf)
+                if sphere:
+                    sq = prop.dot(prop)
+                    lp_prop = self.noise.log_lik(spsi @ (prop / sq.sqrt())).sum() - 0.5 * sq
+                else:
+                    lp_prop = torch.where(prop.dot(prop) <= 1, self.noise.log_lik(spsi @ prop).sum(), neg_inf)
                 acc = log_u[j] < lp_prop - lp
                 x = torch.where(acc, prop, x)
                 lp = torch.where(acc, lp_prop, lp)
@@ -179,7 +192,7 @@ class AdaptiveMetropolisChain(Sampler):
             count = new_count
             if t >= self.adapt_start and count >= 2:
                 L = _cholesky((m2 / (count - 1)).to(dt), s_d, self.eps)
-        chain = torch.stack(kept)  # M x d, inside the ball
+        chain = torch.stack(kept)  # M x d, inside the ball (or the raw z)
         samples = normalise(chain)
         acc_rate = float(torch.stack(accepted).to(dt).mean())
         diagnostics = {
@@ -210,14 +223,16 @@ class AdaptiveMetropolis(Sampler):
     acceptances are counted in tensors.
 
     Warm starts: the sampler keeps no state; each call returns ``state`` (its ``[M, d]`` raw
-    samples, inside the ball, and the data ``psi [n, d]``, ``answers [n]``). Given it back as
+    samples, inside the ball or, for ``prior="sphere"``, the raw ``z``, and the data
+    ``psi [n, d]``, ``answers [n]``). Given it back as
     ``init`` for data that extend it (the same first ``n`` rows, possibly more answers), the
     chains start from ``C`` of those samples drawn (without replacement where possible) with
     probability proportional to the likelihood of the new answers, i.e. an
     importance-resampled approximation of the new posterior, and warm up for only
     ``warm_warmup`` steps (the full ``warmup`` if the resampling weights' effective size is
     below ``C / 4``). ``init=None``, a state for other data, or ``warm_start=False`` (which
-    ignores ``init``) start the chains from the prior: the same samples as ``init=None``.
+    ignores ``init``) start the chains from the prior (uniform in the ball, or ``z ~ N(0, I)``):
+    the same samples as ``init=None``.
 
     Defaults (``C = 100``, warm-up 300 / 100, thinning 30) draw ``M = 1000`` in 600 (warm:
     400) steps of the ``[100, d]`` state; see ``benchmarks/bench_samplers.py`` for timings and
@@ -227,7 +242,8 @@ class AdaptiveMetropolis(Sampler):
     ``warm_started``.
 
     Args:
-        dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
+        dim, likelihood, beta, device, dtype, num_threads, prior: see
+            :class:`~torchpref.posterior.Sampler`.
         num_chains: ``C`` (the most chains; see ``min_draws``).
         warmup: warm-up steps from a cold start.
         warm_warmup: warm-up steps after a warm start.
@@ -257,6 +273,7 @@ class AdaptiveMetropolis(Sampler):
         dtype: torch.dtype = torch.float32,
         num_threads: int | None = 1,
         *,
+        prior: str = "ball",
         num_chains: int = 100,
         warmup: int = 300,
         warm_warmup: int = 100,
@@ -267,7 +284,9 @@ class AdaptiveMetropolis(Sampler):
         eps: float = 1e-6,
         diagnostics: bool = True,
     ):
-        super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
+        super().__init__(
+            dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads, prior=prior
+        )
         self.num_chains = _check_int(num_chains, "num_chains", 2)
         self.warmup = _check_int(warmup, "warmup", 0)
         self.warm_warmup = _check_int(warm_warmup, "warm_warmup", 0)
@@ -289,12 +308,13 @@ class AdaptiveMetropolis(Sampler):
         if self.warm_start and init is not None:
             raw, n_old = init.samples, init.psi.shape[0]
             new_spsi = psi[n_old:] * answers[n_old:, None]
-            weights = torch.softmax(self.log_likelihood(raw, new_spsi), 0)
+            directions = normalise(raw) if self.prior == "sphere" else raw
+            weights = torch.softmax(self.log_likelihood(directions, new_spsi), 0)
             ess = float(1.0 / weights.square().sum())
             idx = torch.multinomial(weights, C, replacement=raw.shape[0] < C, generator=gen)
             steps = self.warm_warmup if ess >= C / 4 else self.warmup
             return raw[idx], True, steps
-        return self.uniform_ball(C, gen), False, self.warmup
+        return self.draw_prior(C, gen), False, self.warmup
 
     @torch.no_grad()
     def _sample(
@@ -310,10 +330,9 @@ class AdaptiveMetropolis(Sampler):
         gen = self.device_generator(generator)
         spsi = psi * answers[:, None]  # n x d: y = W @ spsi.T
         s_d = 2.4**2 / d
-        neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
 
         x, warm, warmup = self._starting_points(psi, answers, C, gen, init)
-        lp = self.log_likelihood(x, spsi)
+        lp = self.log_density(x, spsi) if self.prior == "sphere" else self.log_likelihood(x, spsi)
         per_chain = -(-num_samples // C)
         total = warmup + self.thin * per_chain
         L = _cholesky(torch.cov(x.T).reshape(d, d), s_d, self.eps)
@@ -328,8 +347,7 @@ class AdaptiveMetropolis(Sampler):
             log_u = torch.rand(B, C, generator=gen, device=dev, dtype=dt).log().unbind(0)
             for j in range(B):
                 prop = x + inc[j]
-                inside = prop.square().sum(-1) <= 1
-                lp_prop = torch.where(inside, self.log_likelihood(prop, spsi), neg_inf)
+                lp_prop = self.log_density(prop, spsi)
                 acc = log_u[j] < lp_prop - lp
                 x = torch.where(acc[:, None], prop, x)
                 lp = torch.where(acc, lp_prop, lp)
@@ -345,7 +363,7 @@ class AdaptiveMetropolis(Sampler):
                 L = _cholesky(torch.cov(torch.cat(visited).T).reshape(d, d), s_d, self.eps)
                 visited = []
 
-        chains = torch.stack(kept, 1)  # C x T x d, inside the ball
+        chains = torch.stack(kept, 1)  # C x T x d, inside the ball (or the raw z)
         raw = chains.transpose(0, 1).reshape(-1, d)[-num_samples:]  # step-major, latest M
         state = ChainState(raw, psi.clone(), answers.clone())
         samples = normalise(raw)

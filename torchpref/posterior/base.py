@@ -1,11 +1,22 @@
 """The sampler interface: posterior weight samples on the unit sphere.
 
-Model: reward weights ``w`` in ``R^d`` with a uniform prior on the unit ball ``|w| <= 1``
-(log prior 0 inside, ``-inf`` outside) and answers ``I_i`` in {+1, -1} to queries ``psi_i``
-with likelihood ``prod_i P(I_i | w)`` from a :class:`~torchpref.likelihood.NoiseModel`, i.e.
-``log p(w | data) = sum_i log_lik(I_i * w . psi_i) + const``. Chains run inside the ball;
-returned samples are normalised to unit length, as the paper's code does (only the direction
-of ``w`` matters for the answers' order).
+Model: answers ``I_i`` in {+1, -1} to queries ``psi_i`` with likelihood ``prod_i P(I_i | w)``
+from a :class:`~torchpref.likelihood.NoiseModel`, and one of two priors (``prior=``):
+
+- ``"ball"`` (the paper's): ``w`` uniform on the unit ball ``|w| <= 1`` (log prior 0 inside,
+  ``-inf`` outside), i.e. ``log p(w | data) = sum_i log_lik(I_i * w . psi_i) + const``. Chains
+  run inside the ball and the samples are normalised afterwards, as the paper's code does; a
+  small ``|w|`` acts as a lower rationality, so the posterior over directions depends on it.
+- ``"sphere"``: ``w`` uniform on the unit sphere. The chains run on ``z`` in ``R^d`` with a
+  standard normal prior and the likelihood of ``w = z / |z|``, i.e.
+  ``log p(z | data) = sum_i log_lik(I_i * (z / |z|) . psi_i) - |z|^2 / 2 + const``; since
+  ``z / |z|`` of a standard normal ``z`` is uniform on the sphere, the directions are exactly
+  the posterior under the uniform prior on the sphere (the model in which a unit-length
+  ``w_true`` generates the answers), and the same random-walk and NUTS samplers apply
+  unchanged.
+
+Either way the returned samples are unit length (only the direction of ``w`` matters for the
+answers' order).
 
 A sampler keeps no state between calls: each call returns the chain's state
 (:class:`ChainState`) with the samples, and the next call takes it back as ``init=`` to
@@ -16,6 +27,7 @@ warm-start (as Pyro's kernels take ``initial_params``), so the same sampler, see
 from __future__ import annotations
 
 import inspect
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,6 +41,21 @@ from ..likelihood import NoiseModel, make_noise_model
 from ..registry import Registry
 
 SAMPLERS: Registry[type[Sampler]] = Registry("sampler")
+PRIORS = ("ball", "sphere")
+
+
+def check_prior(prior: object) -> str:
+    """``prior`` if it is one of :data:`PRIORS` (``"ball"``, ``"sphere"``).
+
+    Raises:
+        UnknownNameError: any other value.
+
+    >>> check_prior("sphere")
+    'sphere'
+    """
+    if not isinstance(prior, str) or prior not in PRIORS:
+        raise UnknownNameError(f"unknown prior {prior!r}; known: {', '.join(PRIORS)}")
+    return prior
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,7 +66,9 @@ class ChainState:
     ``safetensors.torch.save_file``) and loads back (:meth:`from_tensors`).
 
     Attributes:
-        samples: ``[M, d]`` raw chain samples (not normalised; inside the unit ball).
+        samples: ``[M, d]`` raw chain samples, not normalised: inside the unit ball for the
+            ``"ball"`` prior, the unconstrained ``z`` (any nonzero length) for ``"sphere"``. A
+            state belongs to samplers of the prior it was drawn under.
         psi: ``[n, d]`` feature differences of the answered queries they were drawn for.
         answers: ``[n]`` the answers they were drawn for, in the sampler's float dtype.
 
@@ -130,6 +159,12 @@ class Sampler(ABC):
             restored afterwards); ``None`` keeps the caller's setting. The chains' tensors are
             tiny, so one thread is fastest, and it avoids OpenMP stalls when another process
             holds a core (timings in ``docs/results.md``).
+        prior: ``"ball"`` (uniform on the unit ball, the paper's) or ``"sphere"`` (uniform on
+            the unit sphere, sampled through ``z ~ N(0, I)``, ``w = z / |z|``); see the module
+            docstring.
+
+    Raises:
+        UnknownNameError: a ``prior`` other than ``"ball"`` or ``"sphere"``.
     """
 
     name: str = ""
@@ -142,6 +177,8 @@ class Sampler(ABC):
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         num_threads: int | None = 1,
+        *,
+        prior: str = "ball",
     ):
         check_integer(dim, "sampler dim")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -149,6 +186,7 @@ class Sampler(ABC):
         if num_threads is not None:
             check_integer(num_threads, "num_threads")
         self.dim = dim
+        self.prior = check_prior(prior)
         self.num_threads = num_threads
         self.noise = likelihood if isinstance(likelihood, NoiseModel) else make_noise_model(likelihood, beta)
         self.device = torch.device(device)
@@ -185,8 +223,8 @@ class Sampler(ABC):
 
         Raises:
             TypeError: ``init`` that is not a :class:`ChainState`.
-            ValueError: ``init`` with the wrong shapes, non-finite values or samples outside
-                the unit ball.
+            ValueError: ``init`` with the wrong shapes, non-finite values, or samples outside
+                the unit ball (``"ball"`` prior) or of length 0 (``"sphere"``).
 
         >>> sampler = make_sampler("adaptive_metropolis", 2)
         >>> psi, answers = torch.tensor([[1.0, 0.0]]), torch.tensor([1])
@@ -276,10 +314,13 @@ class Sampler(ABC):
             if value.is_floating_point() and not bool(torch.isfinite(value).all()):
                 raise ValidationError(f"init.{key} holds NaN or infinite values")
         raw, psi, answers = (t.detach().to(self.device, self.dtype) for t in (raw, psi, answers))
-        if bool((raw.square().sum(-1) > 1 + 1e-5).any()):
+        if self.prior == "sphere":
+            if bool((raw.square().sum(-1) == 0).any()):
+                raise ValidationError("init.samples must be nonzero (the raw z of a sphere-prior state)")
+        elif bool((raw.square().sum(-1) > 1 + 1e-5).any()):
             raise ValidationError(
                 "init.samples must lie in the unit ball (they are the raw chain samples of a "
-                "Samples.state, not normalised samples scaled up)"
+                "Samples.state, not normalised samples scaled up, nor a prior='sphere' state)"
             )
         return ChainState(raw, psi, answers)
 
@@ -292,6 +333,24 @@ class Sampler(ABC):
         answers are +-1).
         """
         return self.noise.log_lik(W @ signed_psi.T).sum(-1)
+
+    def log_density(self, X: Tensor, signed_psi: Tensor) -> Tensor:
+        """Unnormalised log posterior of chain states ``X [C, d]`` -> ``C``, under the prior.
+
+        ``"ball"``: the log likelihood of ``X`` inside the unit ball, ``-inf`` outside.
+        ``"sphere"``: the log likelihood of ``X / |X|`` minus ``|X|^2 / 2``.
+        """
+        sq = X.square().sum(-1)
+        if self.prior == "sphere":
+            return self.log_likelihood(normalise(X), signed_psi) - 0.5 * sq
+        inside = sq <= 1
+        return torch.where(inside, self.log_likelihood(X, signed_psi), torch.full_like(sq, -math.inf))
+
+    def draw_prior(self, num: int, generator: torch.Generator) -> Tensor:
+        """``[num, d]`` chain states drawn from the prior: uniform in the ball, or ``N(0, I)``."""
+        if self.prior == "sphere":
+            return torch.randn(num, self.dim, generator=generator, device=self.device, dtype=self.dtype)
+        return self.uniform_ball(num, generator)
 
     def device_generator(self, generator: torch.Generator) -> torch.Generator:
         """A generator on the sampler's device, seeded from ``generator`` (advancing it)."""
@@ -306,7 +365,8 @@ class Sampler(ABC):
 
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(dim={self.dim}, likelihood={self.noise.name!r}, beta={self.noise.beta})"
+            f"{type(self).__name__}(dim={self.dim}, likelihood={self.noise.name!r}, beta={self.noise.beta}, "
+            f"prior={self.prior!r})"
         )
 
 
@@ -325,11 +385,13 @@ def make_sampler(
 ) -> Sampler:
     """A sampler by registry name (``adaptive_metropolis``, ``adaptive_metropolis_chain``, ``nuts``).
 
-    ``options`` are the sampler class's keyword options (an unknown one is an error that lists
-    the valid ones).
+    ``options`` are the sampler class's keyword options, ``prior="ball" | "sphere"`` among
+    them (an unknown one is an error that lists the valid ones).
 
     >>> make_sampler("adaptive_metropolis", 3, num_chains=20).num_chains
     20
+    >>> make_sampler("nuts", 3, prior="sphere").prior
+    'sphere'
     """
     cls = SAMPLERS.get(name)
     params = inspect.signature(cls.__init__).parameters

@@ -6,7 +6,9 @@ NUTS needs an unconstrained space: ``v`` in ``R^d`` maps to the open unit ball b
 
 a radial map with ``log |det dw/dv| = log sech^2(s) + (d - 1) log(tanh(s) / s)``. The
 potential is ``-(log-likelihood(w) + log |det J|)`` (the uniform prior on the ball is
-constant). Pyro is imported inside the class, so importing this module stays light.
+constant). With ``prior="sphere"`` no bijection is needed: NUTS runs on ``z`` in ``R^d``
+with the potential ``-(log-likelihood(z / |z|) - |z|^2 / 2)``. Pyro is imported inside the
+class, so importing this module stays light.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def ball_inverse(w: Tensor) -> Tensor:
 
 @SAMPLERS.register("nuts")
 class NUTS(Sampler):
-    """Pyro NUTS (one chain) on ``v`` with ``w = tanh(|v|) v / |v|``.
+    """Pyro NUTS (one chain) on ``v`` with ``w = tanh(|v|) v / |v|`` (or on ``z``, ``w = z / |z|``).
 
     Pyro's global seeds are set inside :func:`torch.random.fork_rng` from a seed drawn from
     the caller's generator, and Python's ``random`` and NumPy's global states are restored
@@ -74,10 +76,13 @@ class NUTS(Sampler):
     state drawn for the first rows of the data, it starts (Pyro's ``initial_params``) at the
     state's last raw sample mapped back to ``v`` by :func:`ball_inverse` (the warm-up is
     unchanged). The returned ``state`` holds the ``[M, d]`` raw samples ``w`` (inside the ball)
-    and the data.
+    and the data. With ``prior="sphere"`` the chain runs on ``z`` directly: it starts at
+    ``z ~ N(0, I)`` (``init_scale`` is not used) or at the state's last raw ``z``, and the
+    state holds the raw ``z``.
 
     Args:
-        dim, likelihood, beta, device, dtype, num_threads: see :class:`~torchpref.posterior.Sampler`.
+        dim, likelihood, beta, device, dtype, num_threads, prior: see
+            :class:`~torchpref.posterior.Sampler`.
         warmup: NUTS warm-up steps (step size and diagonal mass matrix adaptation).
         target_accept: NUTS target acceptance probability.
         max_tree_depth: NUTS maximum tree depth.
@@ -105,6 +110,7 @@ class NUTS(Sampler):
         dtype: torch.dtype = torch.float32,
         num_threads: int | None = 1,
         *,
+        prior: str = "ball",
         warmup: int = 300,
         target_accept: float = 0.8,
         max_tree_depth: int = 10,
@@ -114,7 +120,9 @@ class NUTS(Sampler):
         progress_bar: bool = False,
         warm_start: bool = False,
     ):
-        super().__init__(dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads)
+        super().__init__(
+            dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads, prior=prior
+        )
         check_integer(warmup, "warmup", low=0)
         if not 0 < target_accept < 1:
             raise ValidationError(f"target_accept must be in (0, 1), got {target_accept!r}")
@@ -149,8 +157,12 @@ class NUTS(Sampler):
             ) from err
 
         spsi = psi * answers[:, None]
+        sphere = self.prior == "sphere"
 
         def potential(params: dict[str, Tensor]) -> Tensor:
+            if sphere:
+                z = params["v"]
+                return -(self.log_density(z[None], spsi)[0])
             w, log_det = ball_transform(params["v"])
             return -(self.noise.log_lik(spsi @ w).sum() + log_det)
 
@@ -158,9 +170,11 @@ class NUTS(Sampler):
         v0 = self.init_scale * torch.randn(
             self.dim, generator=self.device_generator(generator), device=self.device, dtype=self.dtype
         )  # drawn even when warm, so the seed stream is the same either way
+        if sphere:
+            v0 = v0 / self.init_scale  # z ~ N(0, I), from the same draw
         warm = self.warm_start and init is not None
         if warm:
-            v0 = ball_inverse(init.samples[-1])
+            v0 = init.samples[-1].clone() if sphere else ball_inverse(init.samples[-1])
         kernel = PyroNUTS(
             potential_fn=potential,
             target_accept_prob=self.target_accept,
@@ -188,7 +202,7 @@ class NUTS(Sampler):
             np.random.set_state(np_state)
 
         v = mcmc.get_samples()["v"].to(self.device, self.dtype).reshape(num_samples, self.dim)
-        raw = ball_transform(v)[0]
+        raw = v if sphere else ball_transform(v)[0]
         samples = normalise(raw)
         pyro_diag = mcmc.diagnostics()
         diagnostics = {

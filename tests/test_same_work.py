@@ -1,0 +1,117 @@
+"""The paired-comparison harness experiments/same_work.py on a tiny setting."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def sw():
+    spec = importlib.util.spec_from_file_location("same_work", ROOT / "experiments" / "same_work.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+TINY = {
+    "env": "lds",
+    "dim": 3,
+    "pool_size": 300,
+    "pool_seed": 0,
+    "batch_size": 10,
+    "samples": 50,
+    "user": "softmax",
+    "user_beta": 1.0,
+    "checkpoints": [10, 20],
+}
+VARIANTS = {"random": {"selector": "random"}, "se": {}}
+
+
+@pytest.fixture
+def swept(sw, tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHPREF_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "runs"
+    result = sw.sweep({"T": TINY}, VARIANTS, [0, 1], out, workers=1, progress=False)
+    return sw, out, result
+
+
+def test_runs_write_json_and_resume(swept):
+    sw, out, result = swept
+    assert (result["ran"], result["existing"], result["failed"]) == (4, 0, [])
+    paths = sorted(out.glob("T/*/seed_*.json"))
+    assert [p.relative_to(out).as_posix() for p in paths] == [
+        "T/random/seed_0.json",
+        "T/random/seed_1.json",
+        "T/se/seed_0.json",
+        "T/se/seed_1.json",
+    ]
+    runs = {p: json.loads(p.read_text()) for p in paths}
+    for r in runs.values():
+        assert set(r["checkpoints"]) == {"10", "20"}
+        assert all(-1 <= a <= 1 for a in r["checkpoints"].values())
+        assert r["ess"] > 0 and r["r_hat"] > 0 and r["seconds"] > 0
+        assert (r["asked"], r["repeats"]) == (20, 0)
+    # pairing: under a seed both variants ask the same random first batch
+    for seed in (0, 1):
+        a = json.loads((out / f"T/random/seed_{seed}.json").read_text())
+        b = json.loads((out / f"T/se/seed_{seed}.json").read_text())
+        assert a["indices"][:10] == b["indices"][:10]
+        assert a["checkpoints"]["10"] == b["checkpoints"]["10"]  # same answers, same posterior
+    assert not list(out.rglob("*.tmp"))
+    mtimes = {p: p.stat().st_mtime_ns for p in paths}
+    again = sw.sweep({"T": TINY}, VARIANTS, [0, 1], out, workers=1, progress=False)
+    assert (again["ran"], again["existing"]) == (0, 4)
+    assert {p: p.stat().st_mtime_ns for p in paths} == mtimes
+    with pytest.raises(SystemExit, match="another configuration"):
+        sw.plan({"T": {**TINY, "samples": 60}}, VARIANTS, [0], out)
+
+
+def test_paired_table_and_report(swept, tmp_path):
+    sw, out, _ = swept
+    runs = sw.load_runs(out)["T"]
+    table = sw.summary(runs, [10, 20])
+    assert list(table) == ["random", "se"] and table["se"][20][2] == 2
+    diffs = sw.paired(runs, "se", [10, 20])
+    assert list(diffs) == ["random"]
+    first = diffs["random"][10]
+    assert (first["n"], first["mean"], first["p"]) == (2, 0.0, 1.0)  # identical first batches: all ties
+    assert diffs["random"][20]["n"] == 2 and 0 <= diffs["random"][20]["p"] <= 1
+    md = sw.write_report(out, tmp_path / "report", baseline="se", command="python experiments/same_work.py x")
+    text = md.read_text()
+    assert md.name == "same_work.md"
+    assert "## T" in text and "| `random` |" in text and "Paired differences against `se`" in text
+    assert "(same_work_T.png)" in text and (tmp_path / "report" / "same_work_T.png").stat().st_size > 0
+    assert "python experiments/same_work.py x" in text
+
+
+def test_prior_variants_skipped_without_prior(sw, monkeypatch):
+    monkeypatch.setattr(sw, "accepts_prior", lambda: False)
+    kept, skipped = sw.usable_variants({"se": {}, "se_sphere": {"prior": "sphere"}})
+    assert list(kept) == ["se"] and skipped == ["se_sphere"]
+    monkeypatch.setattr(sw, "accepts_prior", lambda: True)
+    assert sw.usable_variants({"se_sphere": {"prior": "sphere"}}) == ({"se_sphere": {"prior": "sphere"}}, [])
+
+
+def test_wilcoxon_helper_handles_ties(sw):
+    assert sw.wilcoxon_p([0.0, 0.0, 0.0]) == 1.0
+    assert math.isnan(sw.wilcoxon_p([]))
+    p = sw.wilcoxon_p([0.1, 0.1, -0.1, 0.0, 0.2])
+    assert 0 < p <= 1
+    assert sw.wilcoxon_p([1, 2, 3, 4, 5, 6]) == pytest.approx(2 / 64)
+
+
+def test_parse_seeds_and_variants(sw):
+    assert sw.parse_seeds("3") == [0, 1, 2]
+    assert sw.parse_seeds("3-5") == [3, 4, 5]
+    assert sw.parse_seeds("4,0") == [0, 4]
+    assert {"random", "se", "dpp", "dpp_ig", "se_sphere"} <= set(sw.VARIANTS)
+    built = sw.build_kwargs(sw.VARIANTS["dpp_bw1"])
+    assert repr(built["selector"]) == "Selector('dpp', bandwidth=1.0)"
+    assert sw.jsonable(sw.VARIANTS["dpp_bw1"]) == {"selector": "Selector('dpp', bandwidth=1.0)"}
