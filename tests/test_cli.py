@@ -209,16 +209,19 @@ def test_render_writes_a_side_by_side_clip(tmp_path, capsys):
 @pytest.mark.parametrize(
     "args,used",
     [
-        ([], "paper"),
-        (["--objective", "information_gain"], "softmax"),
-        (["--likelihood", "softmax"], "softmax"),
+        ([], ("information_gain", "softmax", False)),
+        (["--objective", "volume_removal"], ("volume_removal", "paper", False)),
+        (["--likelihood", "paper", "--allow-repeats"], ("volume_removal", "paper", True)),  # the paper's
+        (["--objective", "volume_removal", "--likelihood", "softmax"], ("volume_removal", "softmax", False)),
+        (["--no-allow-repeats"], ("information_gain", "softmax", False)),
     ],
 )
-def test_the_json_records_the_likelihood_used(args, used, tmp_path):
-    # --likelihood defaults to the objective's noise model; the record names it, never None.
+def test_the_json_records_the_objective_and_likelihood_used(args, used, tmp_path):
+    # Each follows the other unless given; the record names what ran, never None.
     out = tmp_path / "run.json"
     assert main(["run", *SMALL, "--out", str(out), *args]) == 0
-    assert json.loads(out.read_text())["config"]["likelihood"] == used
+    config = json.loads(out.read_text())["config"]
+    assert (config["objective"], config["likelihood"], config["allow_repeats"]) == used
 
 
 def test_information_gain_with_the_paper_likelihood_is_refused(capsys):

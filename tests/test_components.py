@@ -124,5 +124,5 @@ def test_the_prior_goes_to_a_sampler_given_by_name_or_class_and_must_match_an_ob
     with pytest.raises(UnknownNameError, match="unknown prior 'cube'; known: ball, sphere"):
         ActiveLearner(pool, sampler=given, prior="cube")
     # The learner's draws are the sphere sampler's draws.
-    assert records(pool, prior="sphere") == records(pool, sampler=given)
+    assert records(pool, prior="sphere", likelihood="paper") == records(pool, sampler=given)
     assert records(pool, prior="sphere") != records(pool)

@@ -168,13 +168,16 @@ def test_bad_configuration_is_named(pool):
         lrn.run(SimulatedUser(torch.ones(3)), 12)
 
 
-def test_the_likelihood_follows_the_objective_unless_given(pool):
+def test_the_objective_and_the_likelihood_follow_each_other_unless_given(pool):
     # One noise model per run: the sampler and the objective share it.
-    assert learner(pool).likelihood == "paper"
-    assert learner(pool, objective="information_gain").likelihood == "softmax"
+    default = learner(pool)
+    assert (default.objective_name, default.likelihood) == ("information_gain", "softmax")
+    assert default.sampler.noise.name == "softmax"
+    paper = learner(pool, likelihood="paper")  # the paper's configuration
+    assert (paper.objective_name, paper.sampler.noise.name) == ("volume_removal", "paper")
+    assert learner(pool, objective="volume_removal").likelihood == "paper"
     assert learner(pool, objective="volume_removal", likelihood="softmax").likelihood == "softmax"
-    assert learner(pool, objective="information_gain").sampler.noise.name == "softmax"
-    assert learner(pool).sampler.noise.name == "paper"
+    assert learner(pool, objective="information_gain").likelihood == "softmax"
     with pytest.raises(ValueError, match='objective "information_gain" needs likelihood="softmax"'):
         learner(pool, objective="information_gain", likelihood="paper")
 

@@ -403,7 +403,7 @@ def test_learner_warm_starts_through_its_chain_state():
     assert [r.diagnostics["warm_started"] for r in records] == [0.0, 1.0, 1.0]  # the first batch is random
     assert lrn.chain_state is lrn.posterior().state and lrn.chain_state.psi.shape == (15, 3)
     psi, answers = lrn.data()
-    replay = make_sampler("adaptive_metropolis", 3, "paper")
+    replay = make_sampler("adaptive_metropolis", 3, lrn.likelihood)
     gen = ActiveLearner(pool, seed=4)._sampler_gen
     state = None
     for n, record in zip((5, 10, 15), records):

@@ -107,6 +107,23 @@ NONBATCH = "nonbatch"  # the selector value that synthesises each query instead 
 SCORING = ("exact", "two_stage")
 
 
+DEFAULT_OBJECTIVE = "information_gain"  # measured best against the paper's setting: docs/results/same_work.md
+
+
+def default_objective(likelihood: str | NoiseModel | None) -> str:
+    """The objective a run uses unless given: it follows the noise model.
+
+    Information gain under Bradley-Terry learns best in the paper's setting (a noisy softmax
+    user; measured in ``docs/results/same_work.md``), so it is the default; asking for the
+    paper's likelihood gives the paper's volume removal, its exact configuration.
+
+    >>> default_objective(None), default_objective("softmax"), default_objective("paper")
+    ('information_gain', 'information_gain', 'volume_removal')
+    """
+    name = likelihood.name if isinstance(likelihood, NoiseModel) else likelihood
+    return "volume_removal" if name == "paper" else DEFAULT_OBJECTIVE
+
+
 def default_likelihood(objective: str | type[Objective] | Callable[..., Objective]) -> str:
     """The noise model an objective implies: its class's ``default_likelihood``.
 
@@ -125,6 +142,12 @@ def default_batch_size(selector: object) -> int:
     return 1 if selector == NONBATCH else 10
 
 
+def _sampler_base() -> type:
+    from .posterior import Sampler
+
+    return Sampler
+
+
 def _generator(seed: int, stream: str) -> torch.Generator:
     return torch.Generator().manual_seed(derive_seed(seed, stream))
 
@@ -140,7 +163,9 @@ class ActiveLearner:
             each query by L-BFGS instead of choosing from the pool).
         objective: what scores a query: a registry name (``"volume_removal"``,
             ``"information_gain"``), an :class:`~torchpref.objectives.Objective` subclass, or a
-            factory such as ``functools.partial(VolumeRemoval, chunk=512)``.
+            factory such as ``functools.partial(VolumeRemoval, chunk=512)``. None (the
+            default) follows the likelihood (see :func:`default_objective`): information gain,
+            or volume removal when the paper's likelihood is given.
         likelihood: the noise model of the sampler and the objective: a name (``"paper"``,
             ``"softmax"``) or a :class:`~torchpref.likelihood.NoiseModel` (with its own
             ``beta``). None (the default) takes a given sampler object's noise model, else the
@@ -201,7 +226,7 @@ class ActiveLearner:
         self,
         pool: QueryPool,
         selector: str | Selector | Callable[..., Tensor] = "successive_elimination",
-        objective: str | type[Objective] | Callable[..., Objective] = "volume_removal",
+        objective: str | type[Objective] | Callable[..., Objective] | None = None,
         likelihood: str | NoiseModel | None = None,
         beta: float = 1.0,
         batch_size: int | None = None,
@@ -229,6 +254,11 @@ class ActiveLearner:
         check_batch(len(self.pool), batch_size)
         check_integer(num_samples, "num_samples")
         self.selector = self._resolve_selector(selector, prefilter)
+        if objective is None:
+            given = (
+                sampler.noise if likelihood is None and isinstance(sampler, _sampler_base()) else likelihood
+            )
+            objective = default_objective(given)
         self._objective, objective_class = objective_factory(objective)
         self.objective_name = objective_name(objective_class, objective)
         self.noise = self._resolve_noise(likelihood, beta, sampler, objective_class)

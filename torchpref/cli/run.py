@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -29,7 +30,7 @@ def add_parser(sub) -> None:
     Choices come from the registries and defaults from ``ActiveLearner``'s signature.
     """
     from torchpref.envs import TASKS
-    from torchpref.learner import NONBATCH, SCORING, default_batch_size
+    from torchpref.learner import NONBATCH, SCORING, default_batch_size, default_objective
     from torchpref.likelihood import NOISE_MODELS
     from torchpref.objectives import OBJECTIVES
     from torchpref.posterior import SAMPLERS
@@ -61,7 +62,8 @@ def add_parser(sub) -> None:
         "--objective",
         default=learner["objective"],
         type=registry_choice(OBJECTIVES.names(), "objective"),
-        help=f"how a query is scored: {', '.join(OBJECTIVES.names())} (default %(default)s)",
+        help=f"how a query is scored: {', '.join(OBJECTIVES.names())} (default {default_objective(None)}; "
+        f"{default_objective('paper')} with --likelihood paper)",
     )
     run.add_argument(
         "--likelihood",
@@ -127,7 +129,12 @@ def add_parser(sub) -> None:
         metavar="W",
         help="true weights, e.g. --w-true=-0.3,0.5,0.2,0.1 (default: uniform on the sphere)",
     )
-    run.add_argument("--allow-repeats", action="store_true", help="allow asking a query again")
+    run.add_argument(
+        "--allow-repeats",
+        action=argparse.BooleanOptionalAction,
+        default=learner["allow_repeats"],
+        help="ask a query again that was answered before, as the paper's code does (default: %(default)s)",
+    )
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--device", default="cpu")
     run.add_argument(
@@ -380,6 +387,7 @@ def execute(args) -> int:
     config.update(
         task=task.name,
         task_options=task.options,
+        objective=learner.objective_name,
         likelihood=learner.likelihood,
         prior=learner.prior,
         batch_size=batch_size,
