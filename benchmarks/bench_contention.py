@@ -8,8 +8,8 @@ pure-Python spin loop that this script starts and stops), it times, as the learn
 - ``score_vr_repeat``: the same objective called again (warmed-up repeats);
 - ``score_ig``: exact information gain on the same pool, fresh samples;
 - ``floor``: a chunked matmul plus one in-place exp over the same K x M products;
-- ``batch``: one whole batch at K = 50 000 (sample the posterior after 10 new answers, score,
-  select ten queries by successive elimination);
+- ``batch``: one whole batch at K = 50 000 (sample the posterior after 10 new answers, score by
+  paper volume removal, select ten queries by successive elimination);
 - ``sample``: drawing M = 1000 posterior samples (vectorised adaptive Metropolis, cold
   start, 50 answers).
 
@@ -105,7 +105,9 @@ def measurements(K: int, K_batch: int, M: int, d: int, quick: bool):
         return run
 
     user = SimulatedUser(centre, kind="softmax", seed=0)
-    learner = ActiveLearner(small, batch_size=10, num_samples=M, w_true=centre, seed=0)
+    learner = ActiveLearner(
+        small, objective="volume_removal", batch_size=10, num_samples=M, w_true=centre, seed=0
+    )
     for _ in range(3):  # a posterior with some answers, and warm sampler state
         b = learner.ask()
         learner.tell(b.ids, user.answer(b.psi))

@@ -1,6 +1,7 @@
 """What full pool verification costs: loading a K = 500 000 LDS pool (d = 4) with and without
 verification, verifying it alone, and, for scale, one whole batch on it (sample the posterior
-after new answers, score every query exactly, select ten by successive elimination).
+after new answers, score every query exactly by paper volume removal, select ten by successive
+elimination).
 
     python benchmarks/bench_pool_verify.py
     python benchmarks/bench_pool_verify.py --K 50000 --repeats 3
@@ -49,7 +50,9 @@ def main() -> None:
 
     w_true = torch.tensor([0.5, -0.3, 0.7, 0.1][: a.d] + [0.2] * max(0, a.d - 4))
     user = SimulatedUser(w_true, kind="softmax", seed=0)
-    learner = ActiveLearner(pool, w_true=user.w_true, seed=0, workers=available_cpus())
+    learner = ActiveLearner(
+        pool, objective="volume_removal", w_true=user.w_true, seed=0, workers=available_cpus()
+    )
     for _ in range(3):
         batch = learner.ask()
         learner.tell(batch.ids, user.answer(batch.psi))

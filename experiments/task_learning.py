@@ -49,8 +49,14 @@ def one_run(args: tuple) -> dict:
 
     pool, task = pool_for(name, cfg)
     user = SimulatedUser(random_w_true(pool.dim, seed), kind="oracle")
-    learner = ActiveLearner(
-        pool, selector=method, batch_size=10, num_samples=cfg["samples"], w_true=user.w_true, seed=seed
+    learner = ActiveLearner(  # the paper's volume removal, as in the task-suite results
+        pool,
+        selector=method,
+        objective="volume_removal",
+        batch_size=10,
+        num_samples=cfg["samples"],
+        w_true=user.w_true,
+        seed=seed,
     )
     start = time.perf_counter()
     records = learner.run(user, cfg["queries"])
