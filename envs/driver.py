@@ -15,6 +15,7 @@ from torch import Tensor
 from torchpref.errors import ValidationError
 
 from .base import Rollout, Task
+from .render import frame_indices, need
 
 DT = 0.1
 FRICTION = 1.0
@@ -127,8 +128,6 @@ class Driver(Task):
         Returns:
             ``[F, H, W, 3]`` uint8 frames, ``F <= max_frames``.
         """
-        from .render import draw_driver
-
         inputs = torch.as_tensor(inputs).detach().cpu()
         if inputs.dim() != 1:
             raise ValidationError(
@@ -150,3 +149,94 @@ def _car_features(robot: Tensor, other: Tensor) -> Tensor:
     heading = torch.sin(hr).mean(1)
     collision = torch.exp(-(7.0 * (xr - xh) ** 2 + 3.0 * (yr - yh) ** 2)).mean(1)
     return torch.stack([lane, speed, heading, collision], dim=1)
+
+
+# ---- drawing ----------------------------------------------------------------------------
+CAR_LENGTH, CAR_WIDTH = 0.12, 0.06
+
+
+def _car_corners(x: float, y: float, h: float) -> np.ndarray:
+    """``[5, 2]`` outline of a car (a rectangle with a pointed nose) centred at ``(x, y)``."""
+    half_l, half_w = CAR_LENGTH / 2, CAR_WIDTH / 2
+    local = np.array(
+        [
+            [-half_l, -half_w],
+            [0.6 * half_l, -half_w],
+            [half_l, 0.0],
+            [0.6 * half_l, half_w],
+            [-half_l, half_w],
+        ]
+    )
+    c, s = math.cos(h), math.sin(h)
+    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+
+def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = (480, 320)) -> np.ndarray:
+    """Draw the Driver scene from above with matplotlib (Agg, no display).
+
+    Args:
+        path: ``[T + 1, 8]`` states ``[robot x, y, heading, speed, other x, y, heading, speed]``,
+            the initial state first.
+        max_frames: most frames returned.
+        size: ``(H, W)`` pixels of each frame.
+
+    Returns:
+        ``[F, H, W, 3]`` uint8 frames; the camera follows the robot (orange), the other car is
+        white, both leave a trail.
+    """
+    need("matplotlib", "viz")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon, Rectangle
+
+    path = np.asarray(path, dtype=np.float64)
+    height, width = size
+    dpi = 100
+    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_axis_off()
+    ax.set_facecolor("#4a8c3a")  # grass
+    fig.set_facecolor("#4a8c3a")
+    half_w = 0.5
+    half_h = half_w * height / width
+    ylo, yhi = path[:, [1, 5]].min() - 2 * half_h, path[:, [1, 5]].max() + 2 * half_h
+    ax.add_patch(Rectangle((FENCES[0], ylo), FENCES[1] - FENCES[0], yhi - ylo, color="#555555", zorder=0))
+    for edge in (LANE_CENTRES[0] - LANE_WIDTH / 2, LANE_CENTRES[-1] + LANE_WIDTH / 2):
+        ax.plot([edge, edge], [ylo, yhi], color="white", lw=2, zorder=1)
+    for c0, c1 in zip(LANE_CENTRES[:-1], LANE_CENTRES[1:]):
+        mid = (c0 + c1) / 2
+        ax.plot([mid, mid], [ylo, yhi], color="white", lw=1.5, ls=(0, (6, 6)), zorder=1)
+    for fence in FENCES:
+        ax.plot([fence, fence], [ylo, yhi], color="#c8c8c8", lw=4, zorder=1)
+    (trail_r,) = ax.plot([], [], color="#ff8c00", lw=2, alpha=0.8, zorder=2)
+    (trail_h,) = ax.plot([], [], color="white", lw=2, alpha=0.8, zorder=2)
+    car_r = Polygon(_car_corners(*path[0, :3]), closed=True, fc="#ff8c00", ec="black", lw=1, zorder=3)
+    car_h = Polygon(_car_corners(*path[0, 4:7]), closed=True, fc="white", ec="black", lw=1, zorder=3)
+    ax.add_patch(car_r)
+    ax.add_patch(car_h)
+    text = ax.text(
+        0.03,
+        0.97,
+        "",
+        transform=ax.transAxes,
+        va="top",
+        ha="left",
+        color="white",
+        fontsize=9,
+        bbox={"facecolor": "black", "alpha": 0.5, "pad": 2, "lw": 0},
+    )
+    frames = []
+    for i in frame_indices(path.shape[0], max_frames):
+        trail_r.set_data(path[: i + 1, 0], path[: i + 1, 1])
+        trail_h.set_data(path[: i + 1, 4], path[: i + 1, 5])
+        car_r.set_xy(_car_corners(*path[i, :3]))
+        car_h.set_xy(_car_corners(*path[i, 4:7]))
+        text.set_text(f"t = {i}  v = {path[i, 3]:.2f}")
+        cy = path[i, 1] + 0.4 * half_h
+        ax.set_xlim(-half_w, half_w)
+        ax.set_ylim(cy - half_h, cy + half_h)
+        canvas.draw()
+        rgba = np.asarray(canvas.buffer_rgba())
+        frames.append(rgba[..., :3].copy())
+    return np.stack(frames)

@@ -1,4 +1,7 @@
-"""Small helpers for frames: subsampling, the Driver's drawing, side-by-side clips, GIF/MP4 files.
+"""Small helpers for frames: subsampling, side-by-side clips, Gymnasium replays, GIF/MP4 files.
+
+A task draws its own frames (``Driver.render`` in ``driver.py``) with these helpers; this module
+imports no task.
 
 Frames are always ``[F, H, W, 3]`` uint8 numpy arrays. Pillow, matplotlib and imageio are
 imported inside the functions that use them.
@@ -17,7 +20,8 @@ from torchpref.errors import MissingDependencyError, TorchprefTypeError, Validat
 CLIP_SUFFIXES = (".gif", ".mp4")
 
 
-def _need(module: str, extra: str):
+def need(module: str, extra: str):
+    """Import ``module``, or raise an error naming the extra that installs it."""
     import importlib
 
     try:
@@ -156,14 +160,14 @@ def write_clip(frames, path: str | Path, fps: float = 25.0) -> Path:
         raise ValidationError(f"fps must be a positive number, got {fps!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".gif":
-        image = _need("PIL.Image", "viz")
+        image = need("PIL.Image", "viz")
         images = [image.fromarray(f) for f in frames]
         images[0].save(
             path, save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0
         )
     else:
-        _need("imageio_ffmpeg", "video")
-        iio = _need("imageio.v3", "video")
+        need("imageio_ffmpeg", "video")
+        iio = need("imageio.v3", "video")
         iio.imwrite(path, _pad_to(frames, 16), fps=fps, codec="libx264", macro_block_size=1)
     return path
 
@@ -171,104 +175,11 @@ def write_clip(frames, path: str | Path, fps: float = 25.0) -> Path:
 def write_image(frame, path: str | Path) -> Path:
     """Write one ``[H, W, 3]`` uint8 frame as an image (format from the suffix, e.g. ``.png``)."""
     frame = check_frames(np.asarray(frame)[None], "frame")[0]
-    image = _need("PIL.Image", "viz")
+    image = need("PIL.Image", "viz")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     image.fromarray(frame).save(path)
     return path
-
-
-# ---- the Driver's picture ----------------------------------------------------------------
-CAR_LENGTH, CAR_WIDTH = 0.12, 0.06
-
-
-def _car_corners(x: float, y: float, h: float) -> np.ndarray:
-    """``[5, 2]`` outline of a car (a rectangle with a pointed nose) centred at ``(x, y)``."""
-    half_l, half_w = CAR_LENGTH / 2, CAR_WIDTH / 2
-    local = np.array(
-        [
-            [-half_l, -half_w],
-            [0.6 * half_l, -half_w],
-            [half_l, 0.0],
-            [0.6 * half_l, half_w],
-            [-half_l, half_w],
-        ]
-    )
-    c, s = math.cos(h), math.sin(h)
-    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
-
-
-def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = (480, 320)) -> np.ndarray:
-    """Draw the Driver scene from above with matplotlib (Agg, no display).
-
-    Args:
-        path: ``[T + 1, 8]`` states ``[robot x, y, heading, speed, other x, y, heading, speed]``,
-            the initial state first.
-        max_frames: most frames returned.
-        size: ``(H, W)`` pixels of each frame.
-
-    Returns:
-        ``[F, H, W, 3]`` uint8 frames; the camera follows the robot (orange), the other car is
-        white, both leave a trail.
-    """
-    _need("matplotlib", "viz")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Polygon, Rectangle
-
-    from .driver import FENCES, LANE_CENTRES, LANE_WIDTH
-
-    path = np.asarray(path, dtype=np.float64)
-    height, width = size
-    dpi = 100
-    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0, 0, 1, 1))
-    ax.set_axis_off()
-    ax.set_facecolor("#4a8c3a")  # grass
-    fig.set_facecolor("#4a8c3a")
-    half_w = 0.5
-    half_h = half_w * height / width
-    ylo, yhi = path[:, [1, 5]].min() - 2 * half_h, path[:, [1, 5]].max() + 2 * half_h
-    ax.add_patch(Rectangle((FENCES[0], ylo), FENCES[1] - FENCES[0], yhi - ylo, color="#555555", zorder=0))
-    for edge in (LANE_CENTRES[0] - LANE_WIDTH / 2, LANE_CENTRES[-1] + LANE_WIDTH / 2):
-        ax.plot([edge, edge], [ylo, yhi], color="white", lw=2, zorder=1)
-    for c0, c1 in zip(LANE_CENTRES[:-1], LANE_CENTRES[1:]):
-        mid = (c0 + c1) / 2
-        ax.plot([mid, mid], [ylo, yhi], color="white", lw=1.5, ls=(0, (6, 6)), zorder=1)
-    for fence in FENCES:
-        ax.plot([fence, fence], [ylo, yhi], color="#c8c8c8", lw=4, zorder=1)
-    (trail_r,) = ax.plot([], [], color="#ff8c00", lw=2, alpha=0.8, zorder=2)
-    (trail_h,) = ax.plot([], [], color="white", lw=2, alpha=0.8, zorder=2)
-    car_r = Polygon(_car_corners(*path[0, :3]), closed=True, fc="#ff8c00", ec="black", lw=1, zorder=3)
-    car_h = Polygon(_car_corners(*path[0, 4:7]), closed=True, fc="white", ec="black", lw=1, zorder=3)
-    ax.add_patch(car_r)
-    ax.add_patch(car_h)
-    text = ax.text(
-        0.03,
-        0.97,
-        "",
-        transform=ax.transAxes,
-        va="top",
-        ha="left",
-        color="white",
-        fontsize=9,
-        bbox={"facecolor": "black", "alpha": 0.5, "pad": 2, "lw": 0},
-    )
-    frames = []
-    for i in frame_indices(path.shape[0], max_frames):
-        trail_r.set_data(path[: i + 1, 0], path[: i + 1, 1])
-        trail_h.set_data(path[: i + 1, 4], path[: i + 1, 5])
-        car_r.set_xy(_car_corners(*path[i, :3]))
-        car_h.set_xy(_car_corners(*path[i, 4:7]))
-        text.set_text(f"t = {i}  v = {path[i, 3]:.2f}")
-        cy = path[i, 1] + 0.4 * half_h
-        ax.set_xlim(-half_w, half_w)
-        ax.set_ylim(cy - half_h, cy + half_h)
-        canvas.draw()
-        rgba = np.asarray(canvas.buffer_rgba())
-        frames.append(rgba[..., :3].copy())
-    return np.stack(frames)
 
 
 def replay_frames(task, inputs, make_env, run_episode, max_frames: int = 60) -> np.ndarray:

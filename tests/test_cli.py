@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -255,3 +256,68 @@ def test_an_unknown_prior_is_one_line(capsys):
     assert main(["run", *SMALL, "--prior", "cube"]) == 2
     err = capsys.readouterr().err
     assert "unknown prior 'cube'; known: ball, sphere" in err and err.count("\n") == 1
+
+
+# ---- help, version, output -----------------------------------------------------------------
+def test_top_level_help_is_a_complete_description(capsys):
+    from torchpref.cli import DESCRIPTION
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert DESCRIPTION.endswith(".") and "``" not in DESCRIPTION  # a sentence, not a docstring line
+    assert DESCRIPTION in out
+    for command in ("(run)", "(pool)", "(render)", "(optimize)"):
+        assert command in DESCRIPTION
+    assert out.endswith("and their defaults.")
+
+
+def test_version_prints_the_package_version():
+    import torchpref
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchpref.cli", "--version"], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == f"torchpref {torchpref.__version__}"
+
+
+def test_run_help_shows_defaults_and_the_task_names(capsys):
+    # Every option with a default states it, whether or not its help text is written by hand.
+    from torchpref.envs import TASKS
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"one of {', '.join(TASKS.names())} (default lds)" in out
+    for flag, default in (("--queries", 100), ("--seed", 0), ("--holdout", 1000), ("--user-beta", 1.0)):
+        after_flag = out.split(f"{flag} {flag[2:].upper().replace('-', '_')} ", 1)[1]
+        assert after_flag.split(" --")[0].endswith(f"(default {default})"), (flag, after_flag[:80])
+
+
+@pytest.mark.parametrize("quiet,table", [(False, True), (True, False)])
+def test_out_prints_the_table_too_unless_quiet(tmp_path, capsys, quiet, table):
+    args = [a for a in SMALL if a != "--quiet"] + (["--quiet"] if quiet else [])
+    out = tmp_path / "run.json"
+    assert main(["run", *args, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert ("queries  alignment" in printed) is table and f"wrote {out}" in printed
+    assert json.loads(out.read_text())["batches"]
+
+
+def test_the_json_records_the_task_dim_and_the_pool_folder(tmp_path, capsys):
+    out = tmp_path / "run.json"
+    assert main(["run", *SMALL, "--out", str(out)]) == 0  # LDS with the default dimension
+    first = json.loads(out.read_text())["config"]
+    assert first["task_dim"] == 4 and first["pool_source"] == "built"
+    folder = Path(first["pool_dir"])
+    assert folder.is_absolute() and folder.is_dir() and (folder / "manifest.json").exists()
+    assert f"built in {folder}" in capsys.readouterr().err  # the words stay on stderr
+    assert main(["run", *SMALL, "--out", str(out), "--task-dim", "4"]) == 0
+    again = json.loads(out.read_text())["config"]
+    assert (again["task_dim"], again["pool_source"], again["pool_dir"]) == (4, "cached", str(folder))
+    assert main(["run", *SMALL, "--out", str(out), "--pool", str(folder)]) == 0
+    loaded = json.loads(out.read_text())["config"]
+    assert (loaded["task_dim"], loaded["pool_source"], loaded["pool_dir"]) == (4, "loaded", str(folder))
+    assert main(["run", *SMALL, "--out", str(out), "--task", "driver", "--pool-size", "200"]) == 0
+    assert json.loads(out.read_text())["config"]["task_dim"] is None  # a fixed-dimension task

@@ -333,10 +333,12 @@ def test_optimal_behaviour_on_a_black_box_task_is_pool_then_local_search():
 
 
 # ---- bad input ----------------------------------------------------------------------------
-def test_optimal_behaviour_is_also_importable_from_optim():
+def test_optimal_behaviour_asked_of_optim_names_its_module():
+    # torchpref.optim is the lower module and does not import torchpref.behaviour back.
     from torchpref import optim
 
-    assert optim.optimal_behaviour is optimal_behaviour
+    with pytest.raises(AttributeError, match="from torchpref.behaviour import optimal_behaviour"):
+        optim.optimal_behaviour  # noqa: B018
 
 
 def test_bad_inputs_are_named():

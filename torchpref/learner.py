@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -95,6 +98,13 @@ class BatchRecord:
         out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "extra"}
         out.update(self.extra)
         return out
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> BatchRecord:
+        """The record :meth:`to_json` wrote (fields it does not know go back into ``extra``)."""
+        names = [k for k in cls.__dataclass_fields__ if k != "extra"]
+        known = {k: data[k] for k in names if k in data}
+        return cls(**known, extra={k: v for k, v in data.items() if k not in names})
 
 
 def derive_seed(seed: int, stream: str) -> int:
@@ -638,3 +648,422 @@ class ActiveLearner:
         for cb in self.callbacks:
             cb.on_end(records)
         return records
+
+    # ---- saving and loading ----------------------------------------------------------------
+    def config(self) -> dict[str, Any]:
+        """The learner's configuration as JSON: what :meth:`load` rebuilds it from.
+
+        Raises:
+            UnsupportedError: a part given as an object that cannot be named (a selector
+                function or objective factory outside the registries, an unregistered sampler
+                class, a sampler option that is not a plain value).
+        """
+        return {
+            "selector": self._selector_config(),
+            "objective": self._objective_config(),
+            "likelihood": self.likelihood,
+            "beta": self.beta,
+            "sampler": self._sampler_config(),
+            "batch_size": self.batch_size,
+            "num_samples": self.num_samples,
+            "scoring": self.scoring,
+            "allow_repeats": self.allow_repeats,
+            "seed": self.seed,
+            "workers": self.workers,
+        }
+
+    def _selector_config(self) -> dict[str, Any]:
+        if self.selector is None:
+            if self.task is not None and _spec_key(self.task.spec()) != _spec_key(self.pool.spec):
+                raise UnsupportedError(
+                    "cannot save the learner: its task differs from the pool's task spec, and only "
+                    "the pool's task can be rebuilt"
+                )
+            return {"name": NONBATCH}
+        name, fn = self.selector.name, self.selector.fn
+        if name not in selectors.SELECTORS or selectors.SELECTORS.get(name) is not fn:
+            raise UnsupportedError(
+                f"cannot save the learner: its selector function {name!r} is not in the selector "
+                "registry; register it (torchpref.selectors.register_selector) or pass a registry name"
+            )
+        options = dict(self.selector.options)
+        _check_json(options, f"the options of selector {name!r}")
+        return {"name": name, "prefilter": self.selector.prefilter, "options": options}
+
+    def _objective_config(self) -> str:
+        from .objectives import OBJECTIVES
+
+        name = self.objective_name
+        if name not in OBJECTIVES or OBJECTIVES.get(name) is not self._objective:
+            raise UnsupportedError(
+                f"cannot save the learner: its objective {name!r} is a factory or class outside the "
+                "objective registry; pass a registry name (torchpref.objectives.OBJECTIVES)"
+            )
+        return name
+
+    def _sampler_config(self) -> dict[str, Any]:
+        import inspect
+
+        from .posterior import SAMPLERS
+
+        sampler, cls = self.sampler, type(self.sampler)
+        if sampler.name not in SAMPLERS or SAMPLERS.get(sampler.name) is not cls:
+            raise UnsupportedError(
+                f"cannot save the learner: its sampler class {cls.__name__} is not in the sampler registry"
+            )
+        options: dict[str, Any] = {}
+        for key, param in inspect.signature(cls.__init__).parameters.items():
+            if key in ("self", "dim", "likelihood", "beta", "device"):
+                continue
+            if key == "dtype":
+                options[key] = str(sampler.dtype).removeprefix("torch.")
+            elif key == "initial_cov":
+                default = torch.linalg.cholesky(
+                    param.default * torch.eye(sampler.dim, device=sampler.device, dtype=sampler.dtype)
+                )
+                if not torch.equal(sampler.initial_chol, default):
+                    raise UnsupportedError(
+                        f"cannot save the learner: sampler option initial_cov of {cls.__name__} is not "
+                        "its default, and only plain option values are saved"
+                    )
+            elif hasattr(sampler, key):
+                options[key] = getattr(sampler, key)
+            else:
+                raise UnsupportedError(
+                    f"cannot save the learner: sampler option {key!r} of {cls.__name__} cannot be read back"
+                )
+        _check_json(options, f"the options of sampler {sampler.name!r}")
+        return {"name": sampler.name, "options": options}
+
+    def pool_identity(self) -> dict[str, Any]:
+        """What identifies the learner's pool in a saved file: its task spec, size and psi digest."""
+        from .pool import content_hash
+
+        return {
+            "spec": self.pool.spec,
+            "size": len(self.pool),
+            "digest": content_hash({"psi": self.pool.psi.float().cpu()}),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """The learner's whole state: tensors by name, plus JSON-able ``config``, ``pool``, ``state``.
+
+        Tensors (CPU): ``answered.psi [n, d]``, ``answered.answers [n]``, ``asked [K]`` (bool),
+        ``pending.{ids, indices} [p]``, ``pending.psi [p, d]``, ``pending.inputs [p, 2, z]``,
+        ``rng.{sampler, selector, scoring, synth}`` (generator states, uint8),
+        ``chain.{samples, psi, answers}`` (the sampler's warm start, when drawn),
+        ``posterior.samples [M, d]`` (the current draw, when drawn), ``w_true [d]`` and
+        ``holdout [H, d]`` (when given). :meth:`save` writes it as one safetensors file.
+
+        Raises:
+            UnsupportedError: see :meth:`config`.
+        """
+        psi, answers = self.data()
+        d = self.pool.dim
+        z = self.pool.inputs.shape[-1] if self.pool.inputs is not None else 0
+        pending = list(self._pending.items())
+        tensors: dict[str, Tensor] = {
+            "answered.psi": psi,
+            "answered.answers": answers,
+            "asked": self._asked_indices,
+            "pending.ids": torch.tensor([q for q, _ in pending], dtype=torch.long),
+            "pending.indices": torch.tensor([v[0] for _, v in pending], dtype=torch.long),
+            "pending.psi": torch.stack([v[1] for _, v in pending]) if pending else torch.zeros(0, d),
+            "pending.inputs": torch.stack([v[2] for _, v in pending]) if pending else torch.zeros(0, 2, z),
+        }
+        for stream in _STREAMS:
+            tensors[f"rng.{stream}"] = getattr(self, f"_{stream}_gen").get_state()
+        if self.chain_state is not None:
+            tensors.update({f"chain.{k}": v for k, v in self.chain_state.to_tensors().items()})
+        drawn = self._samples is not None and self._samples_n >= 0
+        if drawn:
+            tensors["posterior.samples"] = self._samples.samples
+        if self.w_true is not None:
+            tensors["w_true"] = self.w_true
+        if self.holdout is not None:
+            tensors["holdout"] = self.holdout
+        state = {
+            "next_id": self._next_id,
+            "samples_n": self._samples_n if drawn else -1,
+            "diagnostics": {k: float(v) for k, v in self._samples.diagnostics.items()} if drawn else {},
+            "sample_seconds": self._sample_seconds,
+            "last_batch": self._last_batch,
+        }
+        out: dict[str, Any] = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
+        out.update(config=self.config(), pool=self.pool_identity(), state=state)
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take the state :meth:`state_dict` returned (for a learner of the same config and pool).
+
+        Raises:
+            PoolError: the state belongs to a pool of another task spec, size or content.
+            ValidationError: the state is of a learner configured otherwise, or malformed.
+        """
+        from .errors import PoolError
+        from .posterior import ChainState
+        from .posterior.base import Samples
+
+        saved, mine = state["pool"], self.pool_identity()
+        if _spec_key(saved["spec"]) != _spec_key(mine["spec"]) or saved["size"] != mine["size"]:
+            raise PoolError(
+                f"the saved learner was built for a pool of {_describe_pool(saved)}, "
+                f"not for this pool of {_describe_pool(mine)}"
+            )
+        if saved["digest"] != mine["digest"]:
+            raise PoolError(
+                f"the saved learner was built for another pool of {_describe_pool(saved)} "
+                f"(psi digest {saved['digest'][:12]}, this pool's {mine['digest'][:12]})"
+            )
+        ignore = ("workers",)
+        theirs = {k: v for k, v in state["config"].items() if k not in ignore}
+        ours = {k: v for k, v in self.config().items() if k not in ignore}
+        if json.dumps(theirs, sort_keys=True) != json.dumps(ours, sort_keys=True):
+            diff = sorted(k for k in theirs.keys() | ours.keys() if theirs.get(k) != ours.get(k))
+            raise ValidationError(
+                f"the saved learner is configured otherwise (differs in: {', '.join(diff)}); "
+                "rebuild it with ActiveLearner.load"
+            )
+        dev, meta = self.device, state["state"]
+        psi, answers = state["answered.psi"], state["answered.answers"]
+        self._psi = [row.to(dev, torch.float32) for row in psi]
+        self._answers = [int(a) for a in answers.tolist()]
+        self._asked_indices = state["asked"].to(dev, torch.bool).clone()
+        self._pending = {
+            int(q): (int(i), p.to(dev), x.to(dev))
+            for q, i, p, x in zip(
+                state["pending.ids"].tolist(),
+                state["pending.indices"].tolist(),
+                state["pending.psi"],
+                state["pending.inputs"],
+            )
+        }
+        self._next_id = int(meta["next_id"])
+        for stream in _STREAMS:
+            getattr(self, f"_{stream}_gen").set_state(state[f"rng.{stream}"].to(torch.uint8))
+        chain = {k: state[f"chain.{k}"] for k in ChainState.KEYS if f"chain.{k}" in state}
+        self.chain_state = (
+            ChainState.from_tensors({k: v.to(dev) for k, v in chain.items()}) if chain else None
+        )
+        if "posterior.samples" in state and meta["samples_n"] >= 0:
+            self._samples = Samples(
+                state["posterior.samples"].to(dev), dict(meta["diagnostics"]), self.chain_state
+            )
+            self._samples_n = int(meta["samples_n"])
+        else:
+            self._samples, self._samples_n = None, -1
+        self._sample_seconds = float(meta["sample_seconds"])
+        self._last_batch = meta["last_batch"]
+
+    def save(
+        self,
+        path: str | os.PathLike,
+        *,
+        user: User | None = None,
+        records: Sequence[BatchRecord] = (),
+        extra: dict[str, Any] | None = None,
+    ) -> None:
+        """Write the learner's state to ``path`` atomically: one safetensors file, no pickle.
+
+        The tensors of :meth:`state_dict` (and the user's, prefixed ``user.``) are the file's
+        tensors; its JSON (config, pool identity, counters, ``records``, ``extra``) is the
+        metadata entry ``"torchpref"``. A crash mid-write leaves the previous file intact.
+
+        Args:
+            path: the file to write (its folder is created).
+            user: a user whose state to save with it (a :class:`~torchpref.users.SimulatedUser`),
+                so that a resumed simulated run is exact.
+            records: the records of the batches so far, to hand back on loading.
+            extra: more JSON for the caller (the CLI keeps its flags here).
+
+        Raises:
+            UnsupportedError: a part that cannot be named (see :meth:`config`), or a user
+                without a ``state_dict``.
+
+        >>> import tempfile, torch
+        >>> from torchpref import QueryPool, SimulatedUser, envs
+        >>> pool = QueryPool.sample(envs.make("lds", dim=2), 50, seed=0)
+        >>> learner = ActiveLearner(pool, batch_size=2, num_samples=50)
+        >>> records = learner.run(SimulatedUser(torch.tensor([1.0, 0.0]), seed=0), 4)
+        >>> path = tempfile.mkdtemp() + "/learner.safetensors"
+        >>> learner.save(path)
+        >>> ActiveLearner.load(path, pool).num_answered
+        4
+        """
+        from safetensors.torch import save_file
+
+        state = self.state_dict()
+        tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
+        meta = {k: v for k, v in state.items() if not isinstance(v, Tensor)}
+        if user is not None:
+            if not hasattr(user, "state_dict"):
+                raise UnsupportedError(
+                    f"cannot save the user: {type(user).__name__} has no state_dict; save without user="
+                )
+            user_state = user.state_dict()
+            tensors.update({f"user.{k}": v for k, v in user_state.items() if isinstance(v, Tensor)})
+            meta["user"] = {k: v for k, v in user_state.items() if not isinstance(v, Tensor)}
+        meta["records"] = [r.to_json() for r in records]
+        meta["extra"] = extra or {}
+        meta["format"] = SAVE_FORMAT
+        text = json.dumps(meta, allow_nan=True)
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+        os.close(fd)
+        try:
+            save_file(tensors, tmp, metadata={"torchpref": text})
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, pool: QueryPool, **overrides: Any) -> ActiveLearner:
+        """The learner saved in ``path`` by :meth:`save`, over ``pool``.
+
+        Args:
+            path: a file written by :meth:`save`.
+            pool: the pool it was saved with (the same task spec and content).
+            **overrides: ``callbacks``, ``device``, ``workers`` or ``task`` for the rebuilt learner.
+
+        Raises:
+            PoolError: a pool of another spec, size or content.
+            ValidationError: not a torchpref learner file.
+        """
+        return load_checkpoint(path, pool, **overrides).learner
+
+
+SAVE_FORMAT = "torchpref.learner/1"
+_STREAMS = ("sampler", "selector", "scoring", "synth")
+
+
+def _spec_key(spec: dict) -> str:
+    return json.dumps(spec, sort_keys=True)
+
+
+def _describe_pool(identity: dict[str, Any]) -> str:
+    spec = identity["spec"]
+    opts = ", ".join(f"{k}={v}" for k, v in sorted(spec.get("options", {}).items()))
+    return f"task '{spec['task']}'" + (f" ({opts})" if opts else "") + f", K={identity['size']}"
+
+
+def _check_json(value: object, what: str) -> None:
+    try:
+        json.dumps(value, allow_nan=False)
+    except (TypeError, ValueError) as err:
+        raise UnsupportedError(f"cannot save the learner: {what} are not plain JSON values ({err})") from err
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """What a file written by :meth:`ActiveLearner.save` holds, rebuilt.
+
+    Attributes:
+        learner: the learner, in the state it was saved in.
+        user: the saved :class:`~torchpref.users.SimulatedUser` (its generator included), or None.
+        records: the saved :class:`BatchRecord` list.
+        extra: the caller's JSON given to ``save``.
+    """
+
+    learner: ActiveLearner
+    user: Any
+    records: list[BatchRecord]
+    extra: dict[str, Any]
+
+
+def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
+    """The JSON and the tensors of a file written by :meth:`ActiveLearner.save`.
+
+    Raises:
+        FileNotFoundError: no file there. ValidationError: not a torchpref learner file.
+    """
+    from safetensors import safe_open
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no saved learner at {path}")
+    try:
+        with safe_open(path, framework="pt") as f:
+            text = (f.metadata() or {}).get("torchpref")
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
+        meta = json.loads(text) if text is not None else None
+    except Exception as err:  # safetensors raises its own error types for damaged files
+        raise ValidationError(f"{path} is not a saved torchpref learner ({err})") from err
+    if not isinstance(meta, dict) or meta.get("format") != SAVE_FORMAT:
+        raise ValidationError(f"{path} is not a saved torchpref learner (no {SAVE_FORMAT} metadata)")
+    return meta, tensors
+
+
+def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) -> Checkpoint:
+    """The learner, user, records and extra JSON saved in ``path`` by :meth:`ActiveLearner.save`.
+
+    The learner is rebuilt from the saved configuration over ``pool`` (refused unless it is the
+    pool it was saved with), then takes the saved state.
+
+    Args:
+        path: a file written by :meth:`ActiveLearner.save`.
+        pool: the pool it was saved with.
+        **overrides: ``callbacks``, ``device``, ``workers`` or ``task`` for the rebuilt learner.
+    """
+    from .errors import PoolError
+    from .likelihood import make_noise_model
+    from .posterior import make_sampler
+    from .users import SimulatedUser
+
+    meta, tensors = read_checkpoint(path)
+    unknown = sorted(set(overrides) - {"callbacks", "device", "workers", "task"})
+    if unknown:
+        raise UnknownNameError(
+            f"unknown override(s) {', '.join(unknown)}; valid: callbacks, device, task, workers"
+        )
+    cfg = meta["config"]
+    saved = meta["pool"]
+    if _spec_key(saved["spec"]) != _spec_key(pool.spec) or saved["size"] != len(pool):
+        raise PoolError(
+            f"{os.fspath(path)} was saved with a pool of {_describe_pool(saved)}, not "
+            f"{_describe_pool({'spec': pool.spec, 'size': len(pool)})}"
+        )
+    device = torch.device(overrides.get("device", "cpu"))
+    noise = make_noise_model(cfg["likelihood"], cfg["beta"])
+    options = dict(cfg["sampler"]["options"])
+    if "dtype" in options:
+        options["dtype"] = getattr(torch, options["dtype"])
+    sampler = make_sampler(cfg["sampler"]["name"], pool.dim, likelihood=noise, device=device, **options)
+    sel = cfg["selector"]
+    selector = (
+        NONBATCH
+        if sel["name"] == NONBATCH
+        else Selector(sel["name"], prefilter=sel["prefilter"], **sel["options"])
+    )
+    learner = ActiveLearner(
+        pool,
+        selector=selector,
+        objective=cfg["objective"],
+        likelihood=noise,
+        batch_size=cfg["batch_size"],
+        num_samples=cfg["num_samples"],
+        sampler=sampler,
+        scoring=cfg["scoring"],
+        allow_repeats=cfg["allow_repeats"],
+        w_true=tensors.get("w_true"),
+        holdout=tensors.get("holdout"),
+        callbacks=overrides.get("callbacks", ()),
+        seed=cfg["seed"],
+        device=device,
+        task=overrides.get("task"),
+        workers=overrides.get("workers", cfg["workers"]),
+    )
+    state: dict[str, Any] = {k: v for k, v in tensors.items() if not k.startswith("user.")}
+    state.update(config=cfg, pool=saved, state=meta["state"])
+    learner.load_state_dict(state)
+    user = None
+    if "user" in meta:
+        user_state = {k[len("user.") :]: v for k, v in tensors.items() if k.startswith("user.")}
+        user = SimulatedUser.from_state_dict({**user_state, **meta["user"]})
+    records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
+    return Checkpoint(learner, user, records, dict(meta.get("extra") or {}))

@@ -616,12 +616,13 @@ def _count(value: int | None, default: int, name: str, minimum: int) -> int:
 
 
 def __getattr__(name: str):
-    # ``optimal_behaviour`` lives in torchpref.behaviour; this keeps ``from torchpref.optim import
-    # optimal_behaviour`` working without a circular import.
+    # ``optimal_behaviour`` lives in torchpref.behaviour, which builds on this module; this
+    # module does not import it back (no import circles), so the old spelling gets the way out.
     if name in ("optimal_behaviour", "BehaviourResult", "BehaviourModule"):
-        from . import behaviour
-
-        return getattr(behaviour, name)
+        raise AttributeError(
+            f"torchpref.optim has no '{name}'; it lives in torchpref.behaviour: "
+            f"from torchpref.behaviour import {name}"
+        )
     raise AttributeError(f"module 'torchpref.optim' has no attribute '{name}'")
 
 

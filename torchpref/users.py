@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -67,6 +68,44 @@ class SimulatedUser(User):
         self.generator = torch.Generator()
         if seed is not None:
             self.generator.manual_seed(int(seed))
+
+    def state_dict(self) -> dict[str, Any]:
+        """The user's state: tensors ``w_true [d]`` and ``generator`` (uint8), and ``kind``, ``beta``.
+
+        >>> user = SimulatedUser(torch.tensor([1.0, 0.0]), seed=3)
+        >>> copy = SimulatedUser.from_state_dict(user.state_dict())
+        >>> psi = torch.randn(8, 2, generator=torch.Generator().manual_seed(0))
+        >>> bool(torch.equal(user.answer(psi), copy.answer(psi)))
+        True
+        """
+        return {
+            "w_true": self.w_true.clone(),
+            "generator": self.generator.get_state(),
+            "kind": self.kind,
+            "beta": self.beta,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take the generator state :meth:`state_dict` returned, for a user of the same weights.
+
+        Raises:
+            ValidationError: the state is of a user with other weights, kind or beta.
+        """
+        same = (
+            state["kind"] == self.kind
+            and float(state["beta"]) == self.beta
+            and torch.equal(torch.as_tensor(state["w_true"], dtype=torch.float32), self.w_true)
+        )
+        if not same:
+            raise ValidationError("the saved user has other weights, kind or beta than this one")
+        self.generator.set_state(state["generator"].to(torch.uint8))
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> SimulatedUser:
+        """The user :meth:`state_dict` describes, its generator state included."""
+        user = cls(state["w_true"], kind=state["kind"], beta=state["beta"])
+        user.load_state_dict(state)
+        return user
 
     @property
     def dim(self) -> int:

@@ -17,6 +17,7 @@ import sys
 import traceback
 from pathlib import Path
 
+from torchpref import __version__
 from torchpref.errors import TorchprefError
 
 from . import optimize, pool, render, run
@@ -29,6 +30,12 @@ USAGE_STATUS, BUG_STATUS, INTERRUPT_STATUS = 2, 1, 130
 # OSErrors about the paths a user gave (``--out``, ``--pool``): the user's to fix.
 PATH_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError)
 DEBUG_HELP = "on an error, show the full traceback"
+DESCRIPTION = (
+    "Batch active preference-based learning of reward functions: learn a reward from a simulated "
+    "user (run), build or verify a query pool (pool), render a query as a clip (render), and find "
+    "the behaviour a reward prefers (optimize)."
+)
+EPILOG = "Run 'torchpref COMMAND --help' for the options of a command and their defaults."
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -47,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ``--debug`` may come before the subcommand or after it.
     """
-    parser = ArgumentParser(prog="torchpref", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="torchpref", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"torchpref {__version__}")
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     for module in SUBCOMMANDS:
@@ -55,7 +63,25 @@ def build_parser() -> argparse.ArgumentParser:
     for subparser in sub.choices.values():
         # SUPPRESS: a subcommand without --debug leaves the global flag as it is
         subparser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
+        show_defaults(subparser)
     return parser
+
+
+def show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Add ``(default X)`` to the help of each option whose help does not state its default.
+
+    Options whose default is ``None``, ``False`` or suppressed are left alone (``None`` means
+    "decided later", and the help says by what); so a new flag shows its default without
+    restating it in the help text.
+    """
+    for action in parser._actions:
+        if not action.option_strings or action.help == argparse.SUPPRESS:
+            continue
+        if any(action.default is v for v in (None, False, argparse.SUPPRESS)) or "default" in (
+            action.help or ""
+        ):
+            continue
+        action.help = f"{action.help or ''} (default %(default)s)".lstrip()
 
 
 def _first_line(err: BaseException) -> str:
@@ -110,4 +136,12 @@ def main(argv: list[str] | None = None) -> int:
         return BUG_STATUS
 
 
-__all__ = ["SUBCOMMANDS", "ArgumentParser", "UsageError", "build_parser", "main", "make_task"]
+__all__ = [
+    "SUBCOMMANDS",
+    "ArgumentParser",
+    "UsageError",
+    "build_parser",
+    "main",
+    "make_task",
+    "show_defaults",
+]

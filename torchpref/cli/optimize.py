@@ -24,7 +24,7 @@ def execute(args) -> int:
     """Optimise the behaviour for ``--w`` and print its reward, features and inputs."""
     import torch
 
-    from torchpref.optim import optimal_behaviour
+    from torchpref.behaviour import optimal_behaviour
     from torchpref.pool import QueryPool
 
     task = make_task(args.task, args.task_dim)

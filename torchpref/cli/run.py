@@ -145,8 +145,98 @@ def add_parser(sub) -> None:
     )
     run.add_argument("--logdir", default=None, help="write TensorBoard events here")
     run.add_argument("--out", default=None, help="write the run as JSON here")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument(
+        "--quiet", action="store_true", help="no progress bar; with --out, no per-batch table either"
+    )
+    run.add_argument(
+        "--save",
+        default=None,
+        metavar="FILE",
+        help="write the learner's state (answers, random streams, user) to FILE after every batch",
+    )
+    run.add_argument(
+        "--resume",
+        default=None,
+        metavar="FILE",
+        help="continue the run saved in FILE (a --save file) to the --queries total, with its flags",
+    )
     run.set_defaults(func=execute)
+    _PARSER_DEFAULTS.update({a.dest: a.default for a in run._actions if a.dest != "help"})
+
+
+_PARSER_DEFAULTS: dict = {}  # the run flags' defaults, to tell the flags given beside --resume
+# flags that a resumed run takes from its own command line; the rest come from the saved run
+RESUME_OWN = ("queries", "out", "save", "resume", "quiet", "logdir", "threads", "device")
+
+
+def _resume_arguments(args):
+    """``args`` with the saved run's flags (``--resume FILE``); a conflicting flag is an error.
+
+    Returns:
+        ``(args, meta)``: the merged flags and the saved file's JSON.
+    """
+    from torchpref.errors import TorchprefError
+    from torchpref.learner import read_checkpoint
+
+    try:
+        meta, _ = read_checkpoint(args.resume)
+    except (TorchprefError, OSError) as err:
+        raise UsageError(f"--resume {args.resume}: {err}") from None
+    saved = dict(meta.get("extra", {}).get("args") or {})
+    if not saved:
+        raise UsageError(f"--resume {args.resume}: not saved by torchpref run --save (no run flags in it)")
+    merged = argparse.Namespace(**vars(args))
+    for key, value in saved.items():
+        if key in RESUME_OWN:
+            continue
+        given = getattr(args, key, None)
+        if key in _PARSER_DEFAULTS and given != _PARSER_DEFAULTS[key] and given != value:
+            flag = "--" + key.replace("_", "-")
+            raise UsageError(
+                f"{flag} {given} conflicts with the run saved in {args.resume} ({flag} {value}); "
+                f"leave {flag} out to resume it"
+            )
+        setattr(merged, key, value)
+    if args.queries == _PARSER_DEFAULTS.get("queries"):
+        merged.queries = saved.get("queries", args.queries)
+    answered = sum(len(r["answers"]) for r in meta.get("records", []))
+    if answered > merged.queries:
+        raise UsageError(
+            f"--queries {merged.queries} is fewer than the {answered} queries the run in {args.resume} "
+            "has answered; raise --queries"
+        )
+    return merged, meta
+
+
+def _save_callback(path: str, extra: dict):
+    """A callback that saves the learner, its ``user`` and ``records`` to ``path`` after every batch."""
+    from torchpref.callbacks import Callback
+
+    class SaveState(Callback):
+        user, records = None, []
+
+        def on_start(self, learner) -> None:
+            self.learner = learner
+
+        def on_batch(self, record) -> None:
+            self.records.append(record)
+            self.learner.save(path, user=self.user, records=self.records, extra=extra)
+
+    return SaveState()
+
+
+def _load_saved_run(args, pool, device, task, callbacks, user):
+    """The learner, user and records saved in ``--resume FILE``, over ``pool``."""
+    from torchpref.errors import TorchprefError
+    from torchpref.learner import load_checkpoint
+
+    try:
+        saved = load_checkpoint(
+            args.resume, pool, device=device, task=task, workers=workers(args), callbacks=callbacks
+        )
+    except TorchprefError as err:
+        raise UsageError(f"--resume {args.resume}: {err}") from None
+    return saved.learner, saved.user if saved.user is not None else user, list(saved.records)
 
 
 def _check_arguments(args, batch_size: int) -> None:
@@ -183,6 +273,8 @@ def _check_arguments(args, batch_size: int) -> None:
         preflight.check_memory_by_dims(needs_at, (0, d), (0, default), args.task_dim, "this run", floor=True)
     if args.out:
         preflight.check_writable(args.out, "--out")
+    if args.save:
+        preflight.check_writable(args.save, "--save")
     if args.logdir:
         preflight.check_writable(args.logdir, "--logdir", directory=True)
 
@@ -260,7 +352,8 @@ def _resolve_pool(args, device):
     """The run's pool: a saved one (``--pool``) or the cached one for task, size and seed.
 
     Returns:
-        ``(pool, task, where, seconds)``: ``where`` says where the pool came from.
+        ``(pool, task, source, directory, seconds)``: ``source`` is ``"loaded"`` (``--pool``),
+        ``"cached"`` or ``"built"``, ``directory`` the pool's folder.
     """
     from torchpref.pool import QueryPool, cached_pool
 
@@ -268,14 +361,20 @@ def _resolve_pool(args, device):
         task, size = _saved_pool_task(args)
         _check_task_memory(args, task, size, ("--pool", args.pool))
         pool = QueryPool.load(args.pool, spec=task.spec(), device=device)
-        return pool, task, f"loaded from {args.pool}", 0.0
+        return pool, task, "loaded", Path(args.pool), 0.0
     task = make_task(args.task if args.task is not None else RUN_DEFAULTS["task"], args.task_dim)
     size = args.pool_size if args.pool_size is not None else RUN_DEFAULTS["pool_size"]
     seed = args.pool_seed if args.pool_seed is not None else RUN_DEFAULTS["pool_seed"]
     _check_task_memory(args, task, size)
     start = time.perf_counter()
     pool, directory, was_cached = cached_pool(task, size, seed, device=device, progress=not args.quiet)
-    return pool, task, f"{'cached' if was_cached else 'built'} in {directory}", time.perf_counter() - start
+    source = "cached" if was_cached else "built"
+    return pool, task, source, Path(directory), time.perf_counter() - start
+
+
+def _pool_place(source: str, directory: Path) -> str:
+    """Where a run's pool came from, in words: ``built in DIR``, ``cached in DIR``, ``loaded from DIR``."""
+    return f"{source} {'from' if source == 'loaded' else 'in'} {directory}"
 
 
 def write_text(path: str | Path, text: str) -> None:
@@ -322,11 +421,16 @@ def execute(args) -> int:
         preflight.check_threads(args.threads)
     from torchpref.learner import default_batch_size
 
+    saved_run = None
+    if args.resume:
+        args, saved_run = _resume_arguments(args)
+
     batch_size = args.batch_size if args.batch_size is not None else default_batch_size(args.method)
     _check_arguments(args, batch_size)
 
     import torch
 
+    from torchpref import envs
     from torchpref.callbacks import ProgressCallback, TensorBoardCallback
     from torchpref.learner import ActiveLearner, derive_seed
     from torchpref.pool import cached_pool, versions
@@ -336,7 +440,8 @@ def execute(args) -> int:
     torch.set_num_threads(1)  # simulation and small ops; scoring runs on `workers` threads
     USERS.get(args.user)
 
-    pool, task, where, pool_seconds = _resolve_pool(args, device)
+    pool, task, pool_source, pool_dir, pool_seconds = _resolve_pool(args, device)
+    where = _pool_place(pool_source, pool_dir)
     if batch_size <= len(pool):
         _check_queries_fit(args, len(pool), where)
     d = pool.dim
@@ -350,7 +455,7 @@ def execute(args) -> int:
         w_true = random_w_true(d, args.seed)
     user = SimulatedUser(w_true, kind=args.user, beta=args.user_beta, seed=derive_seed(args.seed, "user"))
     holdout = None
-    if args.holdout and w_true is not None:
+    if args.holdout and w_true is not None and saved_run is None:
         # independent pairs, not in the pool, from their own seed (cached: simulators are slow)
         hseed = derive_seed(pool.manifest["seed"], "holdout") % (2**31)
         holdout = cached_pool(task, args.holdout, hseed, progress=not args.quiet)[0].psi
@@ -359,6 +464,11 @@ def execute(args) -> int:
         callbacks.append(ProgressCallback(args.queries, desc=f"{args.method}"))
     if args.logdir:
         callbacks.append(TensorBoardCallback(args.logdir, list(task.feature_names)))
+    if args.save:
+        saver = _save_callback(
+            args.save, {"args": {k: v for k, v in vars(args).items() if k not in ("command", "func")}}
+        )
+        callbacks.append(saver)
     learner = ActiveLearner(
         pool,
         selector=args.method,
@@ -380,8 +490,13 @@ def execute(args) -> int:
         task=task,
         workers=workers(args),
     )
+    previous = []  # the batches of the run resumed from
+    if saved_run is not None:
+        learner, user, previous = _load_saved_run(args, pool, device, task, callbacks, user)
+    if args.save:
+        saver.user, saver.records = user, list(previous)
     start = time.perf_counter()
-    records = learner.run(user, args.queries)
+    records = previous + learner.run(user, args.queries)
     seconds = time.perf_counter() - start
     config = {k: v for k, v in vars(args).items() if k not in ("command", "func")}
     config.update(
@@ -393,7 +508,9 @@ def execute(args) -> int:
         batch_size=batch_size,
         pool_size=len(pool),
         pool_seed=pool.manifest["seed"],
-        pool_dir=where,
+        task_dim=task.feature_dim if task.name in envs.VARIABLE_DIM else None,
+        pool_dir=str(pool_dir.resolve()),
+        pool_source=pool_source,
         versions=versions(),
         threads=workers(args),
         intra_op_threads=torch.get_num_threads(),
@@ -408,13 +525,13 @@ def execute(args) -> int:
     }
     print(f"pool: {len(pool)} pairs of task '{task.name}', {where}", file=sys.stderr)
     status = 0
+    if not (args.out and args.quiet):  # without --out the table is the result
+        print(summary_table(records))
     if args.out:
         if save_result(args.out, json.dumps(result, indent=1)) is None:
             print(f"wrote {args.out}")
         else:
             status = 2
-    else:
-        print(summary_table(records))
     print(
         f"{args.method}: {records[-1].queries} queries in {seconds:.1f} s"
         + (f", final alignment {records[-1].alignment:.3f}" if records[-1].alignment is not None else "")
