@@ -7,14 +7,15 @@ from __future__ import annotations
 
 import importlib
 import inspect
+from collections.abc import Callable
 from typing import Any
 
-from torchpref.errors import TaskOptionError
+from torchpref.errors import TaskOptionError, TorchprefTypeError, UnknownNameError
 from torchpref.registry import Registry
 
 from .base import FeatureMap, Rollout, Task
 
-TASKS: Registry[str] = Registry("task")
+TASKS: Registry[Any] = Registry("task")  # "module:Name" inside this package, or a factory
 for _name, _entry in {
     "lds": "lds:LDS",
     "driver": "driver:Driver",
@@ -49,8 +50,12 @@ def make(name: str, **options: Any) -> Task:
     >>> task.features(task.sample_inputs(3, generator=torch.Generator().manual_seed(0))).shape
     torch.Size([3, 2])
     """
-    module, attr = TASKS.get(name).split(":")
-    factory = getattr(importlib.import_module(f"{__name__}.{module}"), attr)
+    entry = TASKS.get(name)
+    if isinstance(entry, str):
+        module, attr = entry.split(":")
+        factory = getattr(importlib.import_module(f"{__name__}.{module}"), attr)
+    else:
+        factory = entry
     try:
         signature = inspect.signature(factory)
     except (TypeError, ValueError):  # no signature to check against: let the call decide
@@ -65,4 +70,82 @@ def make(name: str, **options: Any) -> Task:
     return factory(**options)
 
 
-__all__ = ["TASKS", "VARIABLE_DIM", "FeatureMap", "Rollout", "Task", "make"]
+def register(name: str, factory: Callable[..., Task]) -> None:
+    """Register ``factory`` (``(**options) -> Task``) as task ``name``, for :func:`make`.
+
+    Raises:
+        RegistryError: ``name`` is registered already.
+        TorchprefTypeError: ``factory`` is not callable.
+
+    >>> register("tutorial_lds", lambda: make("lds", dim=3))
+    >>> make("tutorial_lds").feature_dim
+    3
+    """
+    if not callable(factory):
+        raise TorchprefTypeError(f"task factory for '{name}' must be callable, got {type(factory).__name__}")
+    TASKS.add(name, factory)
+
+
+def is_import_path(name: str) -> bool:
+    """Whether ``name`` is a ``module:Name`` import path rather than a registry name."""
+    return ":" in name
+
+
+def load_task(path: str) -> Task:
+    """Import the factory at ``path`` (``"mypkg.tasks:make_pendulum"``), call it, return its task.
+
+    The task is renamed ``path``, so pools built with it name the path in their manifest (and
+    the CLI asks for ``--task path`` to load them: a data file never makes torchpref import
+    code; only a user naming the path does).
+
+    Raises:
+        UnknownNameError: the module or the name cannot be imported (a ``ValueError``).
+        TorchprefTypeError: the object is not callable or does not return a ``Task``.
+
+    >>> load_task("torchpref.envs.lds:LDS").name
+    'torchpref.envs.lds:LDS'
+    """
+    module, _, attr = path.partition(":")
+    if not module or not attr:
+        raise UnknownNameError(f"task path {path!r} must look like 'package.module:factory'")
+    try:
+        obj = importlib.import_module(module)
+    except ModuleNotFoundError as err:
+        raise UnknownNameError(
+            f"cannot import module '{module}' of task '{path}' ({err}); is it on PYTHONPATH?"
+        ) from err
+    try:
+        for part in attr.split("."):
+            obj = getattr(obj, part)
+    except AttributeError:
+        raise UnknownNameError(f"module '{module}' has no '{attr}' (task '{path}')") from None
+    if not callable(obj):
+        got = type(obj).__name__
+        raise TorchprefTypeError(f"task '{path}' must name a callable returning a Task, got {got}")
+    task = obj()
+    if not isinstance(task, Task):
+        raise TorchprefTypeError(f"task '{path}' returned {type(task).__name__}, not a torchpref.envs.Task")
+    task.name = path
+    return task
+
+
+def __getattr__(name: str):
+    if name == "GymnasiumTask":  # lazy, so that importing torchpref.envs imports no simulator
+        from .gymnasium_task import GymnasiumTask
+
+        return GymnasiumTask
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = [
+    "TASKS",
+    "VARIABLE_DIM",
+    "FeatureMap",
+    "GymnasiumTask",
+    "Rollout",
+    "Task",
+    "is_import_path",
+    "load_task",
+    "make",
+    "register",
+]

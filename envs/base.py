@@ -21,10 +21,13 @@ class Rollout:
         states: ``[N, T, S]`` states after each step, padded with the last state after an
             early end.
         lengths: ``[N]`` number of recorded states of each trajectory (int64).
+        actions: ``[N, T, a]`` action of each step, zero after an early end; ``None`` for tasks
+            that record no actions.
     """
 
     states: Tensor
     lengths: Tensor
+    actions: Tensor | None = None
 
 
 class Task(ABC):

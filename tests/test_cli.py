@@ -321,3 +321,62 @@ def test_the_json_records_the_task_dim_and_the_pool_folder(tmp_path, capsys):
     assert (loaded["task_dim"], loaded["pool_source"], loaded["pool_dir"]) == (4, "loaded", str(folder))
     assert main(["run", *SMALL, "--out", str(out), "--task", "driver", "--pool-size", "200"]) == 0
     assert json.loads(out.read_text())["config"]["task_dim"] is None  # a fixed-dimension task
+
+
+def test_run_accepts_pairs_from(tmp_path):
+    out = tmp_path / "run.json"
+    args = ["run", "--pairs-from", "40", "--queries", "20", "--samples", "200", "--holdout", "0", "--quiet"]
+    assert main([*args, "--out", str(out)]) == 0
+    config = json.loads(out.read_text())["config"]
+    assert config["pool_size"] == 40 * 39 // 2 and config["pairs_from"] == 40
+
+
+def test_run_announces_a_long_pool_build_and_the_faster_routes(monkeypatch, capsys):
+    # A slow simulator, faked: the estimate is extrapolated from a timed small chunk.
+    import torchpref.pool
+
+    monkeypatch.setattr(torchpref.pool, "estimate_build_seconds", lambda *a, **k: 1200.0)
+    assert (
+        main(
+            ["run", "--pool-size", "800", "--queries", "10", "--samples", "100", "--holdout", "50", "--quiet"]
+        )
+        == 0
+    )
+    err = capsys.readouterr().err
+    pool_note, holdout_note = [line for line in err.splitlines() if line.startswith("note: building")]
+    assert (
+        "about 20 min" in pool_note
+        and "torchpref pool --task lds" in pool_note
+        and "--pairs-from" in pool_note
+    )
+    assert "holdout" in holdout_note and "--holdout 0 skips it" in holdout_note
+
+
+def test_a_short_build_is_not_announced(capsys):
+    assert main(["run", *SMALL]) == 0
+    assert "note: building" not in capsys.readouterr().err
+
+
+def test_the_estimate_times_a_small_chunk_of_a_slow_task(monkeypatch):
+    from torchpref import envs
+    from torchpref.pool import estimate_build_seconds
+
+    task = envs.make("lds", dim=2)
+    features = task.features
+
+    def slow(inputs):
+        import time
+
+        time.sleep(0.001 * inputs.shape[0])  # 1 ms a trajectory
+        return features(inputs)
+
+    monkeypatch.setattr(task, "features", slow)
+    assert 1.5 < estimate_build_seconds(task, 1000) < 4  # 2000 trajectories at 1 ms
+
+
+def test_the_holdout_progress_bar_is_labelled(capsys):
+    from torchpref import envs
+    from torchpref.pool import cached_pool
+
+    cached_pool(envs.make("lds", dim=2), 50, 1, progress=True, desc="holdout")
+    assert "holdout" in capsys.readouterr().err

@@ -180,3 +180,21 @@ def test_information_gain_refuses_the_paper_likelihood():
 
 
 # The docstring examples run in tests/test_doctests.py.
+
+
+@pytest.mark.parametrize("beta", [20.0, 50.0, 1e4])
+def test_information_gain_stays_finite_when_every_sample_agrees(beta):
+    # Samples around e1 all prefer A for psi = 3 e1: p = 1 exactly in float32, and the entropy
+    # of a certain answer is 0 (a clamp to 1 - 1e-12 rounds to 1 and gave 0 * log 0 = NaN).
+    g = torch.Generator().manual_seed(17)
+    W = torch.nn.functional.normalize(
+        torch.tensor([1.0, 0.0, 0.0]) + 0.1 * torch.randn(200, 3, generator=g), dim=1
+    )
+    psi = torch.cat(
+        [torch.tensor([[3.0, 0.0, 0.0], [-3.0, 0.0, 0.0]]), torch.rand(20, 3, generator=g) * 4 - 2]
+    )
+    for grad in (False, True):
+        p = psi.clone().requires_grad_(grad)
+        values = InformationGain(W, beta=beta)(p)
+        assert torch.isfinite(values).all() and (values >= -1e-6).all()
+        assert values[:2].abs().max() < 1e-5  # a certain answer carries no information

@@ -280,7 +280,7 @@ class ActiveLearner:
                     f"the nonbatch method asks one query at a time; got batch size {batch_size}"
                 )
             if task is None:
-                task = self.pool.make_task()
+                task = self.pool.make_task("synthesise queries (the nonbatch method)")
         self.batch_size, self.num_samples = batch_size, int(num_samples)
         self.scoring, self.allow_repeats, self.task = scoring, allow_repeats, task
         self.workers = check_workers(workers) if workers is not None else None
@@ -511,7 +511,10 @@ class ActiveLearner:
             values = self.score(excluded)
             idx = self.selector(self.pool.psi, values, b, generator=self._selector_gen)
             chosen = values[idx]
-        return self._hand_out(idx, self.pool.psi[idx], self.pool.inputs[idx], chosen)
+        # a pool of features alone has no inputs: its queries carry `[b, 2, 0]`
+        pool_inputs = self.pool.inputs
+        inputs = pool_inputs[idx] if pool_inputs is not None else self.pool.psi.new_zeros(len(idx), 2, 0)
+        return self._hand_out(idx, self.pool.psi[idx], inputs, chosen)
 
     @single_threaded
     def score(self, excluded: Tensor | None = None) -> Tensor:

@@ -274,8 +274,10 @@ class InformationGain(Objective):
 
 
 def _binary_entropy(p: Tensor) -> Tensor:
-    p = p.clamp(1e-12, 1 - 1e-12)
-    return -(p * p.log() + (1 - p) * (1 - p).log())
+    # xlogy(0, 0) = 0: a clamp to 1 - 1e-12 rounds to 1 in float32 and gave 0 * log 0 = NaN
+    p = p.clamp(0, 1)
+    q = 1 - p
+    return -(torch.special.xlogy(p, p) + torch.special.xlogy(q, q))
 
 
 def make_objective(

@@ -28,12 +28,19 @@ def floats(text: str) -> list[float]:
 def make_task(name: str, task_dim: int | None):
     """The task ``name``, with ``task_dim`` features where its dimension is an option.
 
+    ``name`` is a registry name or a ``module:factory`` import path (Gymnasium's convention),
+    imported here because the user named it with ``--task``.
+
     Raises:
         UsageError: ``task_dim`` given for a task of fixed dimension.
-        UnknownNameError: an unknown task name.
+        UnknownNameError: an unknown task name, or a path that does not import.
     """
     from torchpref import envs
 
+    if envs.is_import_path(name):
+        if task_dim is not None:
+            raise UsageError(f"--task-dim applies to registered tasks only; '{name}' sets its own features")
+        return envs.load_task(name)
     envs.TASKS.get(name)
     options = {}
     if task_dim is not None:
@@ -46,6 +53,30 @@ def make_task(name: str, task_dim: int | None):
     elif name in envs.VARIABLE_DIM:
         options[envs.VARIABLE_DIM[name]] = RUN_DEFAULTS["task_dim"]
     return envs.make(name, **options)
+
+
+def task_choice(names: list[str]):
+    """An argparse ``type`` for ``--task``: a registry name in ``names`` or a ``module:factory`` path.
+
+    >>> task_choice(["lds"])("mypkg.tasks:make_pendulum")
+    'mypkg.tasks:make_pendulum'
+    >>> task_choice(["lds"])("lunar_volcano")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: unknown task 'lunar_volcano'; known: lds (or give a module:factory path)
+    """
+    known = registry_choice(names, "task")
+
+    def parse(text: str) -> str:
+        if ":" in text:
+            return text
+        try:
+            return known(text)
+        except argparse.ArgumentTypeError as err:
+            raise argparse.ArgumentTypeError(f"{err} (or give a module:factory path)") from None
+
+    parse.__name__ = "task"
+    return parse
 
 
 def git_rev() -> str | None:

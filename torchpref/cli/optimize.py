@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import floats, make_task
+from .common import UsageError, floats, make_task
 
 NAME = "optimize"
 
@@ -28,6 +28,15 @@ def execute(args) -> int:
     from torchpref.pool import QueryPool
 
     task = make_task(args.task, args.task_dim)
+    if args.pool:
+        from torchpref.pool import no_task_message, read_manifest
+
+        manifest = read_manifest(args.pool)
+        if manifest.get("task") is None:
+            raise UsageError(
+                f"--pool {args.pool}: "
+                + no_task_message(manifest, "seed the search for a behaviour of a task")
+            )
     pool = QueryPool.load(args.pool, spec=task.spec()) if args.pool else None
     state = None if args.state is None else torch.tensor(args.state, dtype=torch.float64)
     result = optimal_behaviour(

@@ -34,6 +34,14 @@ def add_parser(sub) -> None:
         metavar="DIR",
         help="check the pool in DIR on its own (manifest, chunks, tensors) instead of building",
     )
+    p.add_argument(
+        "--from-file",
+        default=None,
+        metavar="FILE",
+        help="make the pool from features computed elsewhere: FILE.npz (phi_a, phi_b [K, d]; or psi; "
+        "or phi [N, d] with pairs [K, 2]; optional inputs, ids) or FILE.csv (columns a_0.., b_0.., "
+        "optional id); the pool has no task",
+    )
     p.set_defaults(func=execute)
 
 
@@ -41,6 +49,8 @@ def execute(args) -> int:
     """Build the pool ``args`` describe (or verify ``--verify DIR``) and print a summary."""
     if args.verify is not None:
         return verify(args.verify)
+    if args.from_file is not None:
+        return from_file(args)
     for flag in ("task", "out"):
         if getattr(args, flag) is None:
             raise UsageError(f"--{flag} is required to build a pool (or pass --verify DIR to check one)")
@@ -131,6 +141,49 @@ def _check_build_memory(args, task) -> None:
         args.task_dim,
         "this pool",
     )
+
+
+def from_file(args) -> int:
+    """Write the pool of the features in ``--from-file FILE`` to ``--out``, verified."""
+    if args.out is None:
+        raise UsageError("--out is required with --from-file (the pool directory to write)")
+    for flag in ("task", "task_dim", "size", "pairs_from", "chunk_size"):
+        if getattr(args, flag) is not None:
+            raise UsageError(
+                f"--{flag.replace('_', '-')} does not apply to --from-file (the file sets the pool)"
+            )
+    preflight.check_writable(args.out, "--out", directory=True)
+
+    from pathlib import Path
+
+    from torchpref.errors import PoolError
+    from torchpref.pool import MANIFEST, QueryPool, read_feature_file, verify_pool
+
+    if (Path(args.out) / MANIFEST).exists():
+        raise UsageError(f"--out {args.out} already holds a pool; choose another directory")
+    start = time.perf_counter()
+    arrays = read_feature_file(args.from_file)
+    try:
+        pool = QueryPool.from_features(**arrays, meta={"source": f"file {Path(args.from_file).name}"})
+    except PoolError as err:
+        raise PoolError(f"{args.from_file}: {err}") from None
+    pool.save(args.out)
+    report = verify_pool(args.out)
+    print(
+        json.dumps(
+            {
+                "pool": args.out,
+                "task": None,
+                "source": pool.manifest["source"],
+                "pairs": len(pool),
+                "dropped_identical": pool.manifest["dropped_identical"],
+                "feature_dim": pool.dim,
+                "kind": report["kind"],
+                "seconds": round(time.perf_counter() - start, 3),
+            }
+        )
+    )
+    return 0
 
 
 def verify(directory: str) -> int:

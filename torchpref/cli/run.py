@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from . import preflight
-from .common import RUN_DEFAULTS, UsageError, floats, git_rev, make_task, registry_choice
+from .common import RUN_DEFAULTS, UsageError, floats, git_rev, make_task, registry_choice, task_choice
 
 NAME = "run"
 
@@ -43,8 +43,9 @@ def add_parser(sub) -> None:
     run.add_argument(
         "--task",
         default=None,
-        type=registry_choice(TASKS.names(), "task"),
-        help=f"one of {', '.join(TASKS.names())} (default {RUN_DEFAULTS['task']})",
+        type=task_choice(TASKS.names()),
+        help=f"one of {', '.join(TASKS.names())} (default {RUN_DEFAULTS['task']}), "
+        "or a module:factory path returning a task (see docs/own_task.md)",
     )
     run.add_argument(
         "--task-dim",
@@ -94,6 +95,14 @@ def add_parser(sub) -> None:
     )
     run.add_argument(
         "--pool", default=None, help="a saved pool directory (its manifest sets task, size and seed)"
+    )
+    run.add_argument(
+        "--pairs-from",
+        type=int,
+        default=None,
+        metavar="N",
+        help="build the pool from all pairs of N simulated trajectories (with --pool-size: a subsample); "
+        "far fewer simulations for slow tasks",
     )
     run.add_argument(
         "--samples",
@@ -252,6 +261,12 @@ def _check_arguments(args, batch_size: int) -> None:
         raise UsageError(f"--holdout must be 0 or positive, got {args.holdout}")
     preflight.check_int(args.task_dim, "--task-dim")
     preflight.check_int(args.prefilter, "--prefilter")
+    preflight.check_int(getattr(args, "pairs_from", None), "--pairs-from")
+    if getattr(args, "pairs_from", None) is not None:
+        if args.pool is not None:
+            raise UsageError("--pairs-from builds a pool; it does not apply to --pool DIR (a saved pool)")
+        if args.pairs_from < 2:
+            raise UsageError(f"--pairs-from needs at least 2 trajectories, got {args.pairs_from}")
     why = " for 64-bit random generators"
     preflight.check_int(args.seed, "--seed", low=0, high=preflight.SEED_LIMIT, why=why)
     preflight.check_int(args.pool_seed, "--pool-seed", low=0, high=preflight.SEED_LIMIT, why=why)
@@ -264,7 +279,7 @@ def _check_arguments(args, batch_size: int) -> None:
             "sum to 1 over the answers); use --likelihood softmax or leave --likelihood out"
         )
     if args.pool is None:
-        size = args.pool_size if args.pool_size is not None else RUN_DEFAULTS["pool_size"]
+        size = _pool_size(args)
         if size >= batch_size:
             _check_queries_fit(args, size, f"--pool-size {size}")
         # lower bounds (no task yet: at least one feature), so absurd sizes fail before torch loads
@@ -337,11 +352,23 @@ def _saved_pool_task(args):
                 f"--{key.replace('_', '-')} {value} conflicts with the pool in {args.pool} "
                 f"(built with {saved[key]})"
             )
+    if name is None:  # features computed elsewhere: no task
+        if args.task_dim is not None:
+            raise UsageError(f"--task-dim does not apply to the pool in {args.pool} (it has no task)")
+        return None, int(m.get("size") or 0)
     if args.task_dim is not None and options.get("dim") != args.task_dim:
         raise UsageError(
             f"--task-dim {args.task_dim} conflicts with the pool in {args.pool} (built with {options})"
         )
-    task = envs.make(name, **options)
+    if envs.is_import_path(name):  # the manifest names code: import it only when the user does
+        if args.task is None:
+            raise UsageError(
+                f"the pool in {args.pool} was built for the task '{name}', imported from code; "
+                f"pass --task {name} to load it (a pool's manifest never makes torchpref import code)"
+            )
+        task = make_task(name, args.task_dim)
+    else:
+        task = envs.make(name, **options)
     size = m.get("size")
     if size is None and m.get("pairs_from"):
         size = m["pairs_from"] * (m["pairs_from"] - 1) // 2
@@ -359,17 +386,88 @@ def _resolve_pool(args, device):
 
     if args.pool:
         task, size = _saved_pool_task(args)
-        _check_task_memory(args, task, size, ("--pool", args.pool))
-        pool = QueryPool.load(args.pool, spec=task.spec(), device=device)
+        if task is not None:
+            _check_task_memory(args, task, size, ("--pool", args.pool))
+        pool = QueryPool.load(args.pool, spec=None if task is None else task.spec(), device=device)
         return pool, task, "loaded", Path(args.pool), 0.0
     task = make_task(args.task if args.task is not None else RUN_DEFAULTS["task"], args.task_dim)
-    size = args.pool_size if args.pool_size is not None else RUN_DEFAULTS["pool_size"]
+    pairs_from = getattr(args, "pairs_from", None)
+    size = args.pool_size if pairs_from is not None else _pool_size(args)
     seed = args.pool_seed if args.pool_seed is not None else RUN_DEFAULTS["pool_seed"]
-    _check_task_memory(args, task, size)
+    _check_task_memory(args, task, _pool_size(args))
+    warn_slow_build(task, size, seed, pairs_from=pairs_from, what="the pool", faster=True)
     start = time.perf_counter()
-    pool, directory, was_cached = cached_pool(task, size, seed, device=device, progress=not args.quiet)
+    pool, directory, was_cached = cached_pool(
+        task, size, seed, pairs_from=pairs_from, device=device, progress=not args.quiet
+    )
     source = "cached" if was_cached else "built"
     return pool, task, source, Path(directory), time.perf_counter() - start
+
+
+def _pool_size(args) -> int:
+    """The pool's K: ``--pool-size``, all pairs of ``--pairs-from N``, or the default."""
+    if args.pool_size is not None:
+        return args.pool_size
+    n = getattr(args, "pairs_from", None)
+    return n * (n - 1) // 2 if n is not None else RUN_DEFAULTS["pool_size"]
+
+
+SLOW_BUILD_SECONDS = 30.0  # a build estimated longer than this is announced with the faster routes
+
+
+def warn_slow_build(
+    task, size, seed, *, pairs_from=None, what="the pool", faster=False, limit=None
+) -> float | None:
+    """Print to stderr how long building a pool will take, if it is not cached and takes long.
+
+    The time is extrapolated from a few simulated trajectories (``estimate_build_seconds``).
+
+    Returns:
+        The estimate in seconds, or None when the pool is cached.
+    """
+    from torchpref.pool import cache_entry, estimate_build_seconds
+
+    directory, complete = cache_entry(task, size, seed, pairs_from=pairs_from)
+    if complete:
+        return None
+    seconds = estimate_build_seconds(task, size, pairs_from=pairs_from, seed=seed)
+    if seconds <= (SLOW_BUILD_SECONDS if limit is None else limit):
+        return seconds
+    count = f"all pairs of {pairs_from} trajectories" if pairs_from is not None else f"{size} pairs"
+    note = f"note: building {what} ({count} of task '{task.name}') will take about {_duration(seconds)}, once"
+    if faster:
+        dim = f" --task-dim {task.feature_dim}" if task.name in _variable_dim() else ""
+        if pairs_from is not None:
+            sizes = f" --pairs-from {pairs_from}" + (f" --size {size}" if size is not None else "")
+            other = ""
+        else:
+            n = max(2, int((2 * size) ** 0.5) + 1)  # N (N - 1) / 2 >= K
+            sizes = f" --size {size}"
+            other = (
+                f", or pass --pairs-from {n} (all pairs of {n} trajectories: {n} simulations, not {2 * size})"
+            )
+        note += (
+            f"; faster: build it ahead with `torchpref pool --task {task.name}{dim}{sizes} --out DIR "
+            f"--workers N` and pass --pool DIR{other}"
+        )
+    else:
+        note += f" (cached in {directory}); --holdout 0 skips it"
+    print(note, file=sys.stderr)
+    return seconds
+
+
+def _variable_dim():
+    from torchpref import envs
+
+    return envs.VARIABLE_DIM
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def _pool_place(source: str, directory: Path) -> str:
@@ -432,8 +530,8 @@ def execute(args) -> int:
 
     from torchpref import envs
     from torchpref.callbacks import ProgressCallback, TensorBoardCallback
-    from torchpref.learner import ActiveLearner, derive_seed
-    from torchpref.pool import cached_pool, versions
+    from torchpref.learner import NONBATCH, ActiveLearner, derive_seed
+    from torchpref.pool import cached_pool, no_task_message, versions
     from torchpref.users import USERS, SimulatedUser, random_w_true
 
     device = preflight.check_device(args.device)
@@ -445,25 +543,34 @@ def execute(args) -> int:
     if batch_size <= len(pool):
         _check_queries_fit(args, len(pool), where)
     d = pool.dim
+    if task is None and args.method == NONBATCH:
+        raise UsageError(no_task_message(pool.manifest, "synthesise queries (--method nonbatch)"))
     if args.w_true is not None:
         if len(args.w_true) != d:
-            raise UsageError(
-                f"--w-true has {len(args.w_true)} entries but task '{task.name}' has {d} features"
-            )
+            owner = f"task '{task.name}'" if task is not None else f"the pool in {args.pool}"
+            raise UsageError(f"--w-true has {len(args.w_true)} entries but {owner} has {d} features")
         w_true = torch.tensor(args.w_true, dtype=torch.float32)
     else:
         w_true = random_w_true(d, args.seed)
     user = SimulatedUser(w_true, kind=args.user, beta=args.user_beta, seed=derive_seed(args.seed, "user"))
     holdout = None
-    if args.holdout and w_true is not None and saved_run is None:
+    if args.holdout and w_true is not None and saved_run is None and task is None:
+        print(
+            f"note: no holdout accuracy: the pool in {args.pool} has no task to simulate held-out pairs",
+            file=sys.stderr,
+        )
+    elif args.holdout and w_true is not None and saved_run is None:
         # independent pairs, not in the pool, from their own seed (cached: simulators are slow)
         hseed = derive_seed(pool.manifest["seed"], "holdout") % (2**31)
-        holdout = cached_pool(task, args.holdout, hseed, progress=not args.quiet)[0].psi
+        warn_slow_build(task, args.holdout, hseed, what="the holdout", limit=5.0)
+        holdout = cached_pool(task, args.holdout, hseed, progress=not args.quiet, desc="holdout")[0].psi
     callbacks = []
     if not args.quiet:
         callbacks.append(ProgressCallback(args.queries, desc=f"{args.method}"))
     if args.logdir:
-        callbacks.append(TensorBoardCallback(args.logdir, list(task.feature_names)))
+        callbacks.append(
+            TensorBoardCallback(args.logdir, list(task.feature_names if task else pool.spec["feature_names"]))
+        )
     if args.save:
         saver = _save_callback(
             args.save, {"args": {k: v for k, v in vars(args).items() if k not in ("command", "func")}}
@@ -500,15 +607,16 @@ def execute(args) -> int:
     seconds = time.perf_counter() - start
     config = {k: v for k, v in vars(args).items() if k not in ("command", "func")}
     config.update(
-        task=task.name,
-        task_options=task.options,
+        task=None if task is None else task.name,
+        task_options=None if task is None else task.options,
+        pool_source_description=pool.manifest.get("source"),
         objective=learner.objective_name,
         likelihood=learner.likelihood,
         prior=learner.prior,
         batch_size=batch_size,
         pool_size=len(pool),
         pool_seed=pool.manifest["seed"],
-        task_dim=task.feature_dim if task.name in envs.VARIABLE_DIM else None,
+        task_dim=task.feature_dim if task is not None and task.name in envs.VARIABLE_DIM else None,
         pool_dir=str(pool_dir.resolve()),
         pool_source=pool_source,
         versions=versions(),
@@ -523,7 +631,8 @@ def execute(args) -> int:
         "run_seconds": seconds,
         "batches": [r.to_json() for r in records],
     }
-    print(f"pool: {len(pool)} pairs of task '{task.name}', {where}", file=sys.stderr)
+    what = f"task '{task.name}'" if task is not None else pool.manifest.get("source")
+    print(f"pool: {len(pool)} pairs of {what}, {where}", file=sys.stderr)
     status = 0
     if not (args.out and args.quiet):  # without --out the table is the result
         print(summary_table(records))
