@@ -23,10 +23,24 @@ def check_matrix(x: Tensor, name: str, cols: int | None = None) -> Tensor:
     return x
 
 
+def all_finite(x: Tensor) -> bool:
+    """Whether ``x`` holds no NaN or infinity: min and max in one pass (NaN propagates).
+
+    Much faster than ``torch.isfinite(x).all()`` on CPU (``docs/results.md``), which matters
+    for pools and candidate sets of hundreds of thousands of rows.
+    """
+    if x.numel() == 0:
+        return True
+    low, high = torch.aminmax(x)
+    return bool(torch.isfinite(low) & torch.isfinite(high))
+
+
 def check_finite(x: Tensor, name: str) -> Tensor:
     """Raise if ``x`` holds NaN or infinite values (counting them)."""
     if not x.is_floating_point():
         raise TorchprefTypeError(f"{name} must be a floating-point tensor, got {x.dtype}")
+    if all_finite(x):
+        return x
     bad = ~torch.isfinite(x)
     if bool(bad.any()):
         raise ValidationError(f"{name} holds {int(bad.sum())} NaN or infinite values")

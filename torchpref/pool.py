@@ -69,7 +69,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_integer
+from .checks import all_finite, check_finite, check_integer
 from .errors import MissingDependencyError, PoolError, PoolNotFoundError, TorchprefError, UnsupportedError
 from .resources import available_memory_bytes, estimate_pool_bytes, human_bytes
 
@@ -123,7 +123,7 @@ def simulate_chunk(task: Task, seed: int, index: int, rows: int, sides: int = 2)
     g = torch.Generator().manual_seed(chunk_seed(seed, index))
     inputs = task.sample_inputs(rows * sides, generator=g, dtype=torch.float32)
     features = task.features(inputs).to(torch.float32)
-    if not _all_finite(features):
+    if not all_finite(features):
         row = int((~torch.isfinite(features).all(dim=1)).nonzero()[0, 0]) // sides
         raise PoolError(
             f"task '{task.name}' chunk {index} row {row} has NaN or infinite features "
@@ -234,26 +234,12 @@ class Trajectories:
         return Trajectories(self.features.to(device), inputs)
 
 
-def _all_finite(x: Tensor) -> bool:
-    """Whether ``x`` holds no NaN or infinity: min and max in one pass (NaN propagates).
-
-    Much faster than ``torch.isfinite(x).all()`` on CPU (``docs/results.md``), which matters on
-    every load.
-    """
-    if x.numel() == 0:
-        return True
-    low, high = torch.aminmax(x)
-    return bool(torch.isfinite(low) & torch.isfinite(high))
-
-
 def _check_finite(x: Tensor, name: str) -> None:
-    if not x.is_floating_point():
-        raise PoolError(f"{name} must be a floating-point tensor, got {x.dtype}")
-    if _all_finite(x):
-        return
-    bad = ~torch.isfinite(x)
-    if bool(bad.any()):
-        raise PoolError(f"{name} holds {int(bad.sum())} NaN or infinite values")
+    """:func:`torchpref.checks.check_finite`, raising a :class:`PoolError`."""
+    try:
+        check_finite(x, name)
+    except TorchprefError as err:
+        raise PoolError(str(err)) from None
 
 
 class QueryPool:
@@ -824,7 +810,7 @@ def _as_float32(x, name: str) -> Tensor:
 
 
 def _check_rows_finite(x: Tensor, name: str) -> None:
-    if not _all_finite(x):
+    if not all_finite(x):
         row = int((~torch.isfinite(x.reshape(x.shape[0], -1)).all(1)).nonzero()[0, 0])
         raise PoolError(f"{name} row {row} holds NaN or infinity")
 
@@ -862,7 +848,7 @@ def _pair_matrix(pairs, n: int) -> Tensor:
         t = torch.from_numpy(np.ascontiguousarray(arr))
     if t.dim() != 2 or t.shape[1] != 2 or t.shape[0] == 0:
         raise PoolError(f"pairs must be [K, 2] with K >= 1, got shape {tuple(t.shape)}")
-    if t.is_floating_point() and (not _all_finite(t) or bool((t != t.round()).any())):
+    if t.is_floating_point() and (not all_finite(t) or bool((t != t.round()).any())):
         row = int((~torch.isfinite(t) | (t != t.round())).any(1).nonzero()[0, 0])
         raise PoolError(f"pairs row {row} holds a value that is not an integer")
     t = t.to(torch.int64)
@@ -1722,7 +1708,7 @@ class _Layout:
                 raise self.damaged(f"{name} does not match its sha256 in the manifest (its tensors changed)")
         out = {key: st.tensor(key) for key in st.entries}
         for key, t in out.items():
-            if not _all_finite(t):
+            if not all_finite(t):
                 row = int((~torch.isfinite(t.reshape(self.rows[index], -1)).all(1)).nonzero()[0, 0])
                 raise self.damaged(f"{name} row {row} has NaN or infinite {key}")
         return st, out
