@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -31,13 +31,13 @@ from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError, Vali
 from .likelihood import NoiseModel, make_noise_model
 from .objectives import Objective, objective_factory, objective_name, two_stage_scores
 from .parallel import check_workers, single_threaded
-from .pool import QueryPool
+from .pool import QueryPool, _describe_spec, _spec_identity, _write_bytes
+from .posterior import SAMPLERS, ChainState, Sampler, make_sampler
+from .posterior.base import Samples, check_prior
 from .selectors import Selector
 
 if TYPE_CHECKING:
     from .envs import Task
-    from .posterior import Sampler
-    from .posterior.base import Samples
     from .users import User
 
 
@@ -152,12 +152,6 @@ def default_batch_size(selector: object) -> int:
     return 1 if selector == NONBATCH else 10
 
 
-def _sampler_base() -> type:
-    from .posterior import Sampler
-
-    return Sampler
-
-
 def _generator(seed: int, stream: str) -> torch.Generator:
     return torch.Generator().manual_seed(derive_seed(seed, stream))
 
@@ -254,8 +248,6 @@ class ActiveLearner:
         task: Task | None = None,
         workers: int | None = None,
     ):
-        from .posterior import ChainState
-
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
         if scoring not in SCORING:
@@ -265,13 +257,11 @@ class ActiveLearner:
         check_integer(num_samples, "num_samples")
         self.selector = self._resolve_selector(selector, prefilter)
         if objective is None:
-            given = (
-                sampler.noise if likelihood is None and isinstance(sampler, _sampler_base()) else likelihood
-            )
+            given = sampler.noise if likelihood is None and isinstance(sampler, Sampler) else likelihood
             objective = default_objective(given)
         self._objective, objective_class = objective_factory(objective)
         self.objective_name = objective_name(objective_class, objective)
-        self.noise = self._resolve_noise(likelihood, beta, sampler, objective_class)
+        self.noise = self._resolve_noise(likelihood, beta, sampler, objective, objective_class)
         self.likelihood, self.beta = self.noise.name, self.noise.beta
         self.sampler = self._resolve_sampler(sampler, prior)
         if self.selector is None:  # non-batch
@@ -326,9 +316,7 @@ class ActiveLearner:
             return selector
         if selector == NONBATCH:
             return None
-        if isinstance(selector, str):
-            return Selector(selector, prefilter=prefilter)
-        if callable(selector):
+        if isinstance(selector, str) or callable(selector):
             return Selector(selector, prefilter=prefilter)
         raise TorchprefTypeError(
             "selector must be a Selector, a selector function or a registry name, "
@@ -336,17 +324,14 @@ class ActiveLearner:
         )
 
     @staticmethod
-    def _resolve_noise(likelihood, beta: float, sampler, objective_class) -> NoiseModel:
+    def _resolve_noise(likelihood, beta: float, sampler, objective, objective_class) -> NoiseModel:
         """The run's one noise model, checked against the objective."""
-        from .posterior import Sampler
-
         if isinstance(likelihood, NoiseModel):
             noise = likelihood
         elif likelihood is None and isinstance(sampler, Sampler):
             noise = sampler.noise
         elif likelihood is None:
-            default = objective_class.default_likelihood if objective_class is not None else "paper"
-            noise = make_noise_model(default, beta)
+            noise = make_noise_model(default_likelihood(objective), beta)
         elif isinstance(likelihood, str):
             noise = make_noise_model(likelihood, beta)
         else:
@@ -366,9 +351,6 @@ class ActiveLearner:
 
     def _resolve_sampler(self, sampler, prior: str | None) -> Sampler:
         """The run's sampler object, under the run's noise model, dimension, device and prior."""
-        from .posterior import Sampler, make_sampler
-        from .posterior.base import check_prior
-
         d = self.pool.dim
         options = {} if prior is None else {"prior": check_prior(prior)}
         if isinstance(sampler, str):
@@ -677,7 +659,7 @@ class ActiveLearner:
 
     def _selector_config(self) -> dict[str, Any]:
         if self.selector is None:
-            if self.task is not None and _spec_key(self.task.spec()) != _spec_key(self.pool.spec):
+            if self.task is not None and _spec_identity(self.task.spec()) != _spec_identity(self.pool.spec):
                 raise UnsupportedError(
                     "cannot save the learner: its task differs from the pool's task spec, and only "
                     "the pool's task can be rebuilt"
@@ -706,8 +688,6 @@ class ActiveLearner:
 
     def _sampler_config(self) -> dict[str, Any]:
         import inspect
-
-        from .posterior import SAMPLERS
 
         sampler, cls = self.sampler, type(self.sampler)
         if sampler.name not in SAMPLERS or SAMPLERS.get(sampler.name) is not cls:
@@ -804,11 +784,9 @@ class ActiveLearner:
             ValidationError: the state is of a learner configured otherwise, or malformed.
         """
         from .errors import PoolError
-        from .posterior import ChainState
-        from .posterior.base import Samples
 
         saved, mine = state["pool"], self.pool_identity()
-        if _spec_key(saved["spec"]) != _spec_key(mine["spec"]) or saved["size"] != mine["size"]:
+        if _spec_identity(saved["spec"]) != _spec_identity(mine["spec"]) or saved["size"] != mine["size"]:
             raise PoolError(
                 f"the saved learner was built for a pool of {_describe_pool(saved)}, "
                 f"not for this pool of {_describe_pool(mine)}"
@@ -893,7 +871,7 @@ class ActiveLearner:
         >>> ActiveLearner.load(path, pool).num_answered
         4
         """
-        from safetensors.torch import save_file
+        from safetensors.torch import save
 
         state = self.state_dict()
         tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
@@ -909,21 +887,12 @@ class ActiveLearner:
         meta["records"] = [r.to_json() for r in records]
         meta["extra"] = extra or {}
         meta["format"] = SAVE_FORMAT
-        text = json.dumps(meta, allow_nan=True)
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-        os.close(fd)
-        try:
-            save_file(tensors, tmp, metadata={"torchpref": text})
-            with open(tmp, "rb+") as f:
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.contiguous() for k, v in tensors.items()}
+        _write_bytes(
+            path, save(tensors, metadata={"torchpref": json.dumps(meta, allow_nan=True)}), fsync=True
+        )
 
     @classmethod
     def load(cls, path: str | os.PathLike, pool: QueryPool, **overrides: Any) -> ActiveLearner:
@@ -945,14 +914,8 @@ SAVE_FORMAT = "torchpref.learner/1"
 _STREAMS = ("sampler", "selector", "scoring", "synth")
 
 
-def _spec_key(spec: dict) -> str:
-    return json.dumps(spec, sort_keys=True)
-
-
 def _describe_pool(identity: dict[str, Any]) -> str:
-    spec = identity["spec"]
-    opts = ", ".join(f"{k}={v}" for k, v in sorted(spec.get("options", {}).items()))
-    return f"task '{spec['task']}'" + (f" ({opts})" if opts else "") + f", K={identity['size']}"
+    return f"{_describe_spec(identity['spec'])}, K={identity['size']}"
 
 
 def _check_json(value: object, what: str) -> None:
@@ -1014,8 +977,6 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
         **overrides: ``callbacks``, ``device``, ``workers`` or ``task`` for the rebuilt learner.
     """
     from .errors import PoolError
-    from .likelihood import make_noise_model
-    from .posterior import make_sampler
     from .users import SimulatedUser
 
     meta, tensors = read_checkpoint(path)
@@ -1026,7 +987,7 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
         )
     cfg = meta["config"]
     saved = meta["pool"]
-    if _spec_key(saved["spec"]) != _spec_key(pool.spec) or saved["size"] != len(pool):
+    if _spec_identity(saved["spec"]) != _spec_identity(pool.spec) or saved["size"] != len(pool):
         raise PoolError(
             f"{os.fspath(path)} was saved with a pool of {_describe_pool(saved)}, not "
             f"{_describe_pool({'spec': pool.spec, 'size': len(pool)})}"

@@ -1308,11 +1308,19 @@ def _temporary(path: Path) -> Path:
     return path.with_name(f"{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
+def _write_bytes(path: Path, data: bytes, *, fsync: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically, through a temporary file unique to this writer.
+
+    With ``fsync`` the bytes reach the disk before the rename, so a crash of the machine, not
+    only of the process, leaves either the old file or the new one.
+    """
     tmp = _temporary(path)
     try:
         with open(tmp, "wb") as f:
             f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)  # atomic: a killed build never leaves a half-written file
     except BaseException:
         with contextlib.suppress(OSError):
