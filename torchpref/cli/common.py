@@ -65,10 +65,12 @@ def task_choice(names: list[str]):
     ...
     argparse.ArgumentTypeError: unknown task 'lunar_volcano'; known: lds (or give a module:factory path)
     """
+    from torchpref.envs import is_import_path
+
     known = registry_choice(names, "task")
 
     def parse(text: str) -> str:
-        if ":" in text:
+        if is_import_path(text):
             return text
         try:
             return known(text)
