@@ -178,12 +178,9 @@ def map_rows(
     out = torch.empty(width, n, dtype=dtype or x.dtype, device=x.device)
     starts = range(0, n, chunk)
     workers = min(check_workers(workers), len(starts))
-    if x.device.type != "cpu":
-        for s in starts:
-            fn(x[s : s + chunk], _scratch(), out[:, s : s + chunk])
-        return out
-    if workers <= 1 or getattr(_local, "worker", False):
-        with intra_op_threads(1):
+    on_cpu = x.device.type == "cpu"
+    if not on_cpu or workers <= 1 or getattr(_local, "worker", False):
+        with intra_op_threads(1) if on_cpu else contextlib.nullcontext():
             for s in starts:
                 fn(x[s : s + chunk], _scratch(), out[:, s : s + chunk])
         return out
