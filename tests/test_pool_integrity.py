@@ -572,7 +572,8 @@ def test_workers_die_with_their_parent(tmp_path, sig):
     try:
         os.kill(proc.pid, sig)
         rc = proc.wait(timeout=20)
-        assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 128 + signal.SIGTERM)
+        expected = -signal.SIGKILL if sig == signal.SIGKILL else 128 + signal.SIGTERM
+        assert rc == expected, proc.stderr.read().decode()[-2000:]  # the traceback, if any
         deadline = time.time() + 10
         while any(_alive(w) for w in workers) and time.time() < deadline:
             time.sleep(0.05)
