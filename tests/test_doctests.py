@@ -27,6 +27,8 @@ MIN_EXAMPLES = {
     "torchpref.posterior.adaptive_metropolis": 2,
     "torchpref.posterior.nuts": 1,
     "torchpref.posterior.diagnostics": 0,
+    "torchpref.study.store": 1,  # outcome_of
+    "torchpref.study.clips": 6,
 }
 
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE

@@ -49,8 +49,8 @@ def test_beta_sharpens_bradley_terry():
 
 
 def test_registry_and_errors():
-    assert NOISE_MODELS.names() == ["paper", "softmax"]
-    with pytest.raises(ValueError, match="unknown likelihood 'logit'; known: paper, softmax"):
+    assert NOISE_MODELS.names() == ["paper", "softmax", "weak"]
+    with pytest.raises(ValueError, match="unknown likelihood 'logit'; known: paper, softmax, weak"):
         make_noise_model("logit")
     with pytest.raises(ValueError, match="beta must be positive"):
         BradleyTerry(beta=0)

@@ -69,6 +69,10 @@ class PoolNotFoundError(PoolError, FileNotFoundError):
     """No pool in a directory (no ``manifest.json``)."""
 
 
+class StudyError(TorchprefError, ValueError):
+    """A study folder or database that cannot be used: missing, damaged, or of another version."""
+
+
 class TorchprefWarning(UserWarning):
     """Base class of the warnings torchpref issues (e.g. a prefilter larger than the pool)."""
 

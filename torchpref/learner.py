@@ -129,6 +129,9 @@ def default_objective(likelihood: str | NoiseModel | None) -> str:
 
     >>> default_objective(None), default_objective("softmax"), default_objective("paper")
     ('information_gain', 'information_gain', 'volume_removal')
+    >>> default_objective("weak")  # volume removal has no form for tie answers
+    'information_gain'
+
     """
     name = likelihood.name if isinstance(likelihood, NoiseModel) else likelihood
     return "volume_removal" if name == "paper" else DEFAULT_OBJECTIVE
@@ -171,13 +174,19 @@ class ActiveLearner:
             default) follows the likelihood (see :func:`default_objective`): information gain,
             or volume removal when the paper's likelihood is given.
         likelihood: the noise model of the sampler and the objective: a name (``"paper"``,
-            ``"softmax"``) or a :class:`~torchpref.likelihood.NoiseModel` (with its own
-            ``beta``). None (the default) takes a given sampler object's noise model, else the
-            objective's default: ``"paper"`` for volume removal, ``"softmax"`` for information
-            gain (which refuses ``"paper"``: that likelihood does not sum to 1 over the
-            answers). One noise model serves the whole run; a combination that cannot work is
-            refused here.
+            ``"softmax"``, ``"weak"``) or a :class:`~torchpref.likelihood.NoiseModel` (with its
+            own ``beta``, and ``delta`` for a
+            :class:`~torchpref.likelihood.WeakPreference`). None (the default) takes a given
+            sampler object's noise model, else the objective's default: ``"paper"`` for volume
+            removal, ``"softmax"`` for information gain (which refuses ``"paper"``: that
+            likelihood does not sum to 1 over the answers). ``"weak"`` admits tie answers
+            (``0``, "about the same") and goes with information gain over three outcomes
+            (volume removal has no form for ties). One noise model serves the whole run; a
+            combination that cannot work is refused here.
         beta: the rationality of a likelihood given by name.
+        delta: the tie threshold of ``likelihood="weak"`` given by name (``> 0``; ``None``:
+            the model's default, 1.0); refused beside any other likelihood or a
+            :class:`~torchpref.likelihood.NoiseModel` object (which carries its own).
         batch_size: b, queries per batch (default 10; 1 for ``"nonbatch"``).
         prefilter: B, candidates the diversity selectors look at (default 20 b), for a selector
             given by name (a :class:`~torchpref.selectors.Selector` carries its own).
@@ -233,6 +242,7 @@ class ActiveLearner:
         objective: str | type[Objective] | Callable[..., Objective] | None = None,
         likelihood: str | NoiseModel | None = None,
         beta: float = 1.0,
+        delta: float | None = None,
         batch_size: int | None = None,
         prefilter: int | None = None,
         num_samples: int = 1000,
@@ -261,7 +271,7 @@ class ActiveLearner:
             objective = default_objective(given)
         self._objective, objective_class = objective_factory(objective)
         self.objective_name = objective_name(objective_class, objective)
-        self.noise = self._resolve_noise(likelihood, beta, sampler, objective, objective_class)
+        self.noise = self._resolve_noise(likelihood, beta, delta, sampler, objective, objective_class)
         self.likelihood, self.beta = self.noise.name, self.noise.beta
         self.sampler = self._resolve_sampler(sampler, prior)
         if self.selector is None:  # non-batch
@@ -324,8 +334,16 @@ class ActiveLearner:
         )
 
     @staticmethod
-    def _resolve_noise(likelihood, beta: float, sampler, objective, objective_class) -> NoiseModel:
+    def _resolve_noise(
+        likelihood, beta: float, delta: float | None, sampler, objective, objective_class
+    ) -> NoiseModel:
         """The run's one noise model, checked against the objective."""
+        if delta is not None and likelihood != "weak":
+            if isinstance(likelihood, NoiseModel):
+                where = "given beside a NoiseModel object; set it there (WeakPreference(delta=...))"
+            else:
+                where = f'given beside likelihood={likelihood!r}; pass likelihood="weak" with it'
+            raise UnsupportedError(f'delta={delta!r} is the tie threshold of likelihood="weak", {where}')
         if isinstance(likelihood, NoiseModel):
             noise = likelihood
         elif likelihood is None and isinstance(sampler, Sampler):
@@ -333,7 +351,7 @@ class ActiveLearner:
         elif likelihood is None:
             noise = make_noise_model(default_likelihood(objective), beta)
         elif isinstance(likelihood, str):
-            noise = make_noise_model(likelihood, beta)
+            noise = make_noise_model(likelihood, beta, **({} if delta is None else {"delta": delta}))
         else:
             raise TorchprefTypeError(
                 f"likelihood must be a name, a NoiseModel or None, got {type(likelihood).__name__}"
@@ -345,6 +363,10 @@ class ActiveLearner:
                 + " or ".join(f'"{n}"' for n in supported)
                 + f', not "{noise.name}"'
                 + (" (the paper's likelihood does not sum to 1 over the answers)" * (noise.name == "paper"))
+                + (
+                    " (it has no form for tie answers; use objective information_gain with them)"
+                    * noise.supports_ties
+                )
                 + "; pass one of those or leave likelihood out"
             )
         return noise
@@ -369,7 +391,11 @@ class ActiveLearner:
             )
         if sampler.device != self.device:
             raise UnsupportedError(f"the sampler runs on {sampler.device} but the learner on {self.device}")
-        if type(sampler.noise) is not type(self.noise) or sampler.noise.beta != self.noise.beta:
+        if (
+            type(sampler.noise) is not type(self.noise)
+            or sampler.noise.beta != self.noise.beta
+            or sampler.noise.options() != self.noise.options()
+        ):
             raise UnsupportedError(
                 f"the sampler samples under {sampler.noise!r} but the run's likelihood is {self.noise!r}; "
                 "one noise model serves the whole run: give the same one to both, or leave likelihood out"
@@ -392,8 +418,14 @@ class ActiveLearner:
         return None if self.selector is None else self.selector.prefilter
 
     def make_objective(self, samples: Tensor) -> Objective:
-        """The run's objective over ``samples [M, d]``."""
-        return self._objective(samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers)
+        """The run's objective over ``samples [M, d]``.
+
+        The factory gets ``likelihood``, ``beta`` and ``workers``, plus the noise model's own
+        options (``delta`` for ``"weak"``).
+        """
+        return self._objective(
+            samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers, **self.noise.options()
+        )
 
     # ---- state -----------------------------------------------------------------------------
     @property
@@ -405,6 +437,11 @@ class ActiveLearner:
     def num_pending(self) -> int:
         """Queries handed out by ``ask`` and not yet answered."""
         return len(self._pending)
+
+    @property
+    def pending_ids(self) -> list[int]:
+        """The ids of the queries handed out by ``ask`` and not yet answered, in order."""
+        return list(self._pending)
 
     def data(self) -> tuple[Tensor, Tensor]:
         """Answered queries: ``psi [n, d]`` (float32) and ``answers [n]`` (int64)."""
@@ -557,18 +594,20 @@ class ActiveLearner:
 
     # ---- answers ---------------------------------------------------------------------------
     def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:
-        """Record answers (+1: A preferred, -1: B) for pending query ids.
+        """Record answers (+1: A preferred, -1: B, 0: about the same) for pending query ids.
 
-        In any order; part of a batch may be answered now and the rest later.
+        In any order; part of a batch may be answered now and the rest later. Ties (``0``) only
+        for a noise model that has them (``likelihood="weak"``).
 
         Raises:
             TypeError: ``ids`` that are not integers (``1.7``, float tensors) or ``answers``
                 that are booleans.
-            ValueError: unknown or repeated ids, or answers other than +1 / -1.
+            ValueError: unknown or repeated ids, or answers other than +1 / -1 (and 0 under
+                ``"weak"``).
         """
         ids = check_ids(ids, "ids")
         answers = torch.as_tensor(answers).reshape(-1).cpu()
-        check_answers(answers, ids.numel())
+        self.noise.check_answers(answers, ids.numel())
         if ids.unique().numel() != ids.numel():
             raise ValidationError("tell got the same query id twice")
         unknown = [int(i) for i in ids if int(i) not in self._pending]
@@ -648,6 +687,7 @@ class ActiveLearner:
             "objective": self._objective_config(),
             "likelihood": self.likelihood,
             "beta": self.beta,
+            **({"likelihood_options": self.noise.options()} if self.noise.options() else {}),
             "sampler": self._sampler_config(),
             "batch_size": self.batch_size,
             "num_samples": self.num_samples,
@@ -807,6 +847,7 @@ class ActiveLearner:
             )
         dev, meta = self.device, state["state"]
         psi, answers = state["answered.psi"], state["answered.answers"]
+        check_answers(answers, psi.shape[0], allow_ties=self.noise.supports_ties)
         self._psi = [row.to(dev, torch.float32) for row in psi]
         self._answers = [int(a) for a in answers.tolist()]
         self._asked_indices = state["asked"].to(dev, torch.bool).clone()
@@ -993,7 +1034,7 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
             f"{_describe_pool({'spec': pool.spec, 'size': len(pool)})}"
         )
     device = torch.device(overrides.get("device", "cpu"))
-    noise = make_noise_model(cfg["likelihood"], cfg["beta"])
+    noise = make_noise_model(cfg["likelihood"], cfg["beta"], **cfg.get("likelihood_options", {}))
     options = dict(cfg["sampler"]["options"])
     if "dtype" in options:
         options["dtype"] = getattr(torch, options["dtype"])

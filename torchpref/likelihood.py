@@ -4,16 +4,27 @@ With ``y = I * w . psi`` (``I = +1`` when A is preferred, ``-1`` for B):
 
 - ``softmax`` (Bradley-Terry): ``P(I | w) = sigmoid(beta * y)``;
 - ``paper`` (the paper's sampling approximation): ``P(I | w) = min(1, exp(beta * y))``,
-  i.e. ``log P = -relu(-beta * y)``.
+  i.e. ``log P = -relu(-beta * y)``;
+- ``weak`` (Biyik et al. 2019, "Asking Easy Questions"): answers ``+1``, ``-1`` or ``0``
+  ("about the same"). With ``Delta = beta * w . psi`` and a threshold ``delta > 0``:
+  ``P(+1) = sigmoid(Delta - delta)``, ``P(-1) = sigmoid(-Delta - delta)`` and
+  ``P(0) = 1 - P(+1) - P(-1)``.
+
+Every model gives the strict answers' ``log_lik(y)``; only a model whose ``supports_ties`` is
+true gives the ties' ``log_lik_tie(u)`` (``u = w . psi``) and accepts ``0`` in ``log_prob``.
 """
 
 from __future__ import annotations
+
+import inspect
+import math
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .checks import check_answers, check_matrix, check_positive
+from .errors import UnsupportedError, ValidationError
 from .registry import Registry
 
 NOISE_MODELS: Registry[type[NoiseModel]] = Registry("likelihood")
@@ -22,11 +33,14 @@ NOISE_MODELS: Registry[type[NoiseModel]] = Registry("likelihood")
 class NoiseModel(nn.Module):
     """Base class: subclasses implement ``log_lik(y)`` elementwise, numerically safe.
 
+    A model with ties (``supports_ties = True``) also implements ``log_lik_tie(u)``.
+
     Args:
         beta: rationality; larger is less noisy.
     """
 
     name = ""
+    supports_ties = False  # whether answers may be 0 ("about the same")
 
     def __init__(self, beta: float = 1.0):
         super().__init__()
@@ -37,25 +51,67 @@ class NoiseModel(nn.Module):
         """``log P(I | w)`` for ``y = I * w . psi`` of any shape (same shape out)."""
         raise NotImplementedError
 
+    def log_lik_tie(self, u: Tensor) -> Tensor:
+        """``log P(0 | w)`` for ``u = w . psi`` of any shape (same shape out); symmetric in ``u``.
+
+        Raises:
+            UnsupportedError: the model has no tie answers (only ``"weak"`` has).
+        """
+        raise UnsupportedError(
+            f'the "{self.name}" noise model has no tie answers (0, "about the same"); '
+            'use likelihood "weak" for them'
+        )
+
     def prob(self, y: Tensor) -> Tensor:
         """``P(I | w)`` for ``y = I * w . psi``."""
         return self.log_lik(y).exp()
+
+    def options(self) -> dict[str, float]:
+        """The model's constructor options besides ``beta`` (``{}``; ``{"delta": ...}`` for weak)."""
+        return {}
+
+    def check_answers(self, answers: Tensor, n: int) -> Tensor:
+        """``answers [n]`` checked for this model: ``+1`` / ``-1``, and ``0`` where ties are supported.
+
+        Raises:
+            ValidationError: other values, a wrong shape, or ties for a model without them.
+            TorchprefTypeError: not a tensor, or booleans.
+        """
+        if (
+            not self.supports_ties
+            and isinstance(answers, Tensor)
+            and answers.dtype != torch.bool
+            and answers.dim() == 1
+            and bool((answers == 0).any())
+        ):
+            raise ValidationError(
+                f'answers must be in (-1, 1) for the "{self.name}" noise model, got '
+                f'{int((answers == 0).sum())} tie(s) (0, "about the same"); ties need likelihood "weak"'
+            )
+        return check_answers(answers, n, allow_ties=self.supports_ties)
 
     def log_prob(self, psi: Tensor, answers: Tensor, W: Tensor) -> Tensor:
         """Log-likelihood of all answers under each weight sample.
 
         Args:
             psi: ``[n, d]`` feature differences of the answered queries.
-            answers: ``[n]`` answers in {+1, -1}.
+            answers: ``[n]`` answers in {+1, -1}, or {+1, -1, 0} for a model with ties.
             W: ``[M, d]`` weight samples.
 
         Returns:
             ``M`` log-likelihoods (same dtype as ``W``).
+
+        Raises:
+            ValidationError: answers outside those values (``0`` for a model without ties).
         """
         check_matrix(psi, "psi")
-        check_answers(answers, psi.shape[0])
-        y = (W @ psi.to(W.dtype).T) * answers.to(W.dtype)
-        return self.log_lik(y).sum(-1)
+        self.check_answers(answers, psi.shape[0])
+        u = W @ psi.to(W.dtype).T  # M x n
+        a = answers.to(W.dtype)
+        strict = self.log_lik(u * a)
+        if not self.supports_ties:
+            return strict.sum(-1)
+        return torch.where(a == 0, self.log_lik_tie(u), strict).sum(-1)
 
     def extra_repr(self) -> str:
         """``beta=...`` for the module's repr."""
@@ -87,14 +143,101 @@ class PaperApproximation(NoiseModel):
         return -F.relu(-self.beta * y)
 
 
-def make_noise_model(name: str, beta: float = 1.0) -> NoiseModel:
-    """A noise model by registry name (``"softmax"`` or ``"paper"``).
+@NOISE_MODELS.register("weak")
+class WeakPreference(NoiseModel):
+    """Weak preferences with "about the same" answers (Biyik et al. 2019, "Asking Easy Questions").
+
+    With ``Delta = beta * w . psi`` and the threshold ``delta``: ``P(+1) = sigmoid(Delta - delta)``,
+    ``P(-1) = sigmoid(-Delta - delta)``, ``P(0) = 1 - P(+1) - P(-1)``; a larger ``delta``
+    widens the band of queries answered "about the same".
+
+    Args:
+        beta: rationality; larger is less noisy.
+        delta: the tie threshold, ``> 0``.
+
+    >>> model = WeakPreference(beta=1.0, delta=1.0)
+    >>> model.log_probs(torch.tensor([0.0, 2.0])).exp()  # u = w . psi -> [P(+1), P(-1), P(0)]
+    tensor([[0.2689, 0.2689, 0.4621],
+            [0.7311, 0.0474, 0.2215]])
+    """
+
+    name = "weak"
+    supports_ties = True
+
+    def __init__(self, beta: float = 1.0, delta: float = 1.0):
+        super().__init__(beta)
+        check_positive(delta, "delta")
+        self.delta = float(delta)
+
+    def log_lik(self, y: Tensor) -> Tensor:
+        """``log sigmoid(beta * y - delta)`` for strict answers, ``y = I * w . psi``, elementwise."""
+        return F.logsigmoid(self.beta * y - self.delta)
+
+    def log_lik_tie(self, u: Tensor) -> Tensor:
+        """``log P(0 | w)`` for ``u = w . psi``, elementwise; finite for any finite ``u``.
+
+        See :func:`weak_log_tie`.
+        """
+        return weak_log_tie(self.beta * u, self.delta)
+
+    def log_probs(self, u: Tensor) -> Tensor:
+        """``[..., 3]`` log-probabilities of ``(+1, -1, 0)`` for ``u = w . psi`` of shape ``[...]``."""
+        return weak_log_probs(self.beta * u, self.delta)
+
+    def options(self) -> dict[str, float]:
+        """``{"delta": delta}``."""
+        return {"delta": self.delta}
+
+    def extra_repr(self) -> str:
+        """``beta=..., delta=...`` for the module's repr."""
+        return f"beta={self.beta}, delta={self.delta}"
+
+
+def weak_log_tie(Delta: Tensor, delta: float) -> Tensor:
+    """``log P(0)`` of the weak model for ``Delta = beta * w . psi`` of any shape (same shape out).
+
+    With ``a = |Delta|``: ``P(0) = sigmoid(delta - a) - sigmoid(-delta - a)``, i.e.
+    ``log P(0) = (delta - a) + logsigmoid(a - delta) + logsigmoid(a + delta)
+    + log(-expm1(-2 delta))``: no cancellation for large ``a`` or small ``delta``, finite for
+    any finite ``Delta`` and ``delta > 0``.
+
+    >>> weak_log_tie(torch.tensor([0.0, 1e4]), 1e-6)
+    tensor([   -14.5087, -10013.1221])
+    """
+    a = Delta.abs()
+    return (delta - a) + F.logsigmoid(a - delta) + F.logsigmoid(a + delta) + math.log(-math.expm1(-2 * delta))
+
+
+def weak_log_probs(Delta: Tensor, delta: float) -> Tensor:
+    """``[..., 3]`` log-probabilities of the answers ``(+1, -1, 0)`` for ``Delta [...]`` (``beta * w . psi``).
+
+    ``log sigmoid(Delta - delta)``, ``log sigmoid(-Delta - delta)`` and :func:`weak_log_tie`.
+    """
+    return torch.stack(
+        [F.logsigmoid(Delta - delta), F.logsigmoid(-Delta - delta), weak_log_tie(Delta, delta)], -1
+    )
+
+
+def make_noise_model(name: str, beta: float = 1.0, **options: float) -> NoiseModel:
+    """A noise model by registry name (``"softmax"``, ``"paper"`` or ``"weak"``).
+
+    ``options`` are the model's own (``delta`` for ``"weak"``); one it does not take is an error.
 
     >>> model = make_noise_model("softmax", beta=2.0)
     >>> model, model.prob(torch.tensor([0.0, 1.0]))  # y = I * w . psi
     (BradleyTerry(beta=2.0), tensor([0.5000, 0.8808]))
+    >>> make_noise_model("weak", delta=0.5)
+    WeakPreference(beta=1.0, delta=0.5)
     """
-    return NOISE_MODELS.get(name)(beta=beta)
+    cls = NOISE_MODELS.get(name)
+    valid = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "beta")]
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise UnsupportedError(
+            f"unknown option(s) {', '.join(unknown)} for likelihood '{name}'; "
+            f"valid: {', '.join(valid) or 'none besides beta'}"
+        )
+    return cls(beta=beta, **options)
 
 
 def answer_probability(psi: Tensor, W: Tensor, beta: float = 1.0) -> Tensor:

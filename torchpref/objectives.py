@@ -8,6 +8,9 @@ paper's code reports M times these).
 Volume removal under Bradley-Terry reaches its maximum 0.5 at any query whose answer is
 balanced, including ``psi = 0`` (A and B identical); pools therefore exclude near-identical
 pairs. The paper's approximate-likelihood form has no such degeneracy (it is 0 at psi = 0).
+
+Information gain also takes the weak-preference model (``"weak"``: answers +1, -1 and 0,
+"about the same"), over the three outcomes; volume removal has no form for tie answers.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from torch import Tensor, nn
 
 from .checks import check_matrix, check_positive
 from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError
+from .likelihood import weak_log_probs
 from .parallel import Scratch, check_workers, map_rows
 from .registry import Registry
 
@@ -158,6 +162,11 @@ class VolumeRemoval(Objective):
         workers: int | None = None,
     ):
         super().__init__(samples, beta=beta, chunk=chunk, workers=workers)
+        if likelihood == "weak":
+            raise UnsupportedError(
+                'volume removal has no form for tie answers (likelihood "weak"); '
+                "use objective information_gain with it"
+            )
         if likelihood not in ("paper", "softmax"):
             raise UnknownNameError(f"unknown likelihood '{likelihood}'; known: paper, softmax")
         self.likelihood = likelihood
@@ -206,24 +215,34 @@ class VolumeRemoval(Objective):
 
 @OBJECTIVES.register("information_gain")
 class InformationGain(Objective):
-    """Mutual information (nats) between the answer and w under Bradley-Terry.
+    """Mutual information (nats) between the answer and w.
 
-    Biyik et al. 2019: ``H(mean_m p_m) - mean_m H(p_m)``, ``p_m = sigmoid(beta psi . w_m)``.
+    Biyik et al. 2019: ``H(mean_m p_m) - mean_m H(p_m)``, where ``p_m`` is the distribution of
+    the answer under sample ``w_m``: ``sigmoid(beta psi . w_m)`` over (A, B) for the softmax
+    (Bradley-Terry) noise model, or, for ``likelihood="weak"``, the three outcomes
+    ``(P(A), P(B), P(about the same))`` of :class:`~torchpref.likelihood.WeakPreference` with
+    ``Delta = beta psi . w_m`` and threshold ``delta``.
 
-    It is defined for the softmax (Bradley-Terry) noise model only; a run that uses it samples
-    the posterior under the same model.
+    It is defined for those two noise models; a run that uses it samples the posterior under
+    the same model.
 
     Args:
         samples: ``[M, d]`` posterior weight samples.
         beta: the model's rationality.
         chunk: rows of psi scored at once.
+        likelihood: ``"softmax"`` (the default) or ``"weak"``.
         workers: scoring threads.
-        likelihood: must be ``"softmax"`` (accepted so that every objective takes the same
-            arguments).
+        delta: the weak model's tie threshold (``> 0``; default 1.0); only with ``"weak"``.
+
+    Raises:
+        UnsupportedError: another likelihood, or ``delta`` without ``"weak"``.
 
     >>> W = torch.tensor([[0.6, 0.8], [-0.6, 0.8]])
     >>> InformationGain(W)(torch.tensor([[3.0, 0.0], [0.0, 3.0]])).round(decimals=4)
     tensor([0.2848, 0.0000])
+    >>> weak = InformationGain(W, likelihood="weak", delta=1.0)  # three outcomes
+    >>> weak(torch.tensor([[3.0, 0.0], [1.0, 1.0]])).round(decimals=4)
+    tensor([0.3157, 0.0479])
     """
 
     def __init__(
@@ -233,22 +252,48 @@ class InformationGain(Objective):
         chunk: int | None = None,
         likelihood: str = "softmax",
         workers: int | None = None,
+        delta: float | None = None,
     ):
-        if likelihood != "softmax":
+        if likelihood not in self.likelihoods:
             raise UnsupportedError(
-                f"information gain is defined for the softmax noise model, not '{likelihood}'; "
-                'use likelihood="softmax"'
+                'information gain is defined for the softmax noise model (and "weak", for answers '
+                f'with ties), not {likelihood!r}; use likelihood="softmax" (or "weak")'
             )
+        if delta is not None and likelihood != "weak":
+            raise UnsupportedError(f'delta is the tie threshold of likelihood "weak", not of "{likelihood}"')
         super().__init__(samples, beta=beta, chunk=chunk, workers=workers)
+        self.likelihood = likelihood
+        self.delta = None
+        if likelihood == "weak":
+            delta = 1.0 if delta is None else delta
+            check_positive(delta, "delta")
+            self.delta = float(delta)
+
+    def _options(self) -> dict:
+        options: dict = {"likelihood": self.likelihood}
+        if self.delta is not None:
+            options["delta"] = self.delta
+        return options
 
     def _weights(self) -> Tensor:
+        if self.likelihood == "weak":
+            return super()._weights()  # y = beta psi . w
         return super()._weights() / 2  # the fast path works with h = y / 2
 
-    likelihoods = ("softmax",)
+    likelihoods = ("softmax", "weak")
     default_likelihood = "softmax"
     num_stats = num_buffers = 3
 
     def _chunk_stats(self, psi: Tensor, Wt: Tensor, scratch: Scratch, out: Tensor) -> None:
+        if self.likelihood == "weak":
+            # sum_m P_m(A), sum_m P_m(B) and sum_m H(p_m) over the three outcomes
+            y = torch.matmul(psi, Wt, out=scratch.get(0, psi.shape[0], Wt.shape[1], psi))
+            log_p = weak_log_probs(y, self.delta)  # n x M x 3
+            p = log_p.exp()
+            torch.sum(p[..., 0], -1, out=out[0])
+            torch.sum(p[..., 1], -1, out=out[1])
+            torch.sum(-(p * log_p).sum(-1), -1, out=out[2])
+            return
         # With h = y / 2 and t = tanh(h): sigmoid(y) = (1 + t) / 2 and
         # H(sigmoid(y)) = log 2 - log1p(|t|) + |h| - h t  (|h| |t| = h t, formed per element
         # so that large |h| does not cancel in the sums). One tanh (an exponential and a
@@ -261,16 +306,30 @@ class InformationGain(Objective):
         torch.sum(t.abs_().log1p_(), -1, out=out[2])
 
     def _combine(self, stats: Tensor, M: int) -> Tensor:
+        if self.likelihood == "weak":
+            a, b = stats[0] / M, stats[1] / M
+            mean = torch.stack([a, b, (1 - a - b).clamp_min(0)], -1).clamp(0, 1)
+            return -torch.special.xlogy(mean, mean).sum(-1) - stats[2] / M
         p_mean = (1 + stats[0] / M) / 2
         cond = math.log(2) + (stats[1] - stats[2]) / M
         return _binary_entropy(p_mean) - cond
 
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
+        if self.likelihood == "weak":
+            log_p = weak_log_probs(psi @ Wt, self.delta)  # n x M x 3
+            p = log_p.exp()
+            mean = p.mean(1)
+            return -torch.special.xlogy(mean, mean).sum(-1) + (p * log_p).sum(-1).mean(-1)
         y = 2 * (psi @ Wt)
         p_mean = torch.sigmoid(y).mean(-1)
         # H(sigmoid(y)) = softplus(y) - y * sigmoid(y), stable for large |y|
         cond = (F.softplus(y) - y * torch.sigmoid(y)).mean(-1)
         return _binary_entropy(p_mean) - cond
+
+    def extra_repr(self) -> str:
+        """The base repr, plus the likelihood and delta for ``"weak"``."""
+        weak = f", likelihood=weak, delta={self.delta}" if self.likelihood == "weak" else ""
+        return super().extra_repr() + weak
 
 
 def _binary_entropy(p: Tensor) -> Tensor:
@@ -305,14 +364,15 @@ def objective_factory(
     Args:
         objective: a registry name, an :class:`Objective` subclass, or a factory such as
             ``functools.partial(VolumeRemoval, chunk=512)``; the learner calls it as
-            ``factory(samples [M, d], likelihood=..., beta=..., workers=...)`` for every batch.
+            ``factory(samples [M, d], likelihood=..., beta=..., workers=...)`` for every batch
+            (plus the noise model's own options, ``delta=...`` for ``"weak"``).
 
     Returns:
         The factory, and the class it makes where that can be seen (``None`` for an opaque
         callable), whose ``likelihoods`` the learner checks its noise model against.
 
     >>> objective_factory("information_gain")[1].likelihoods
-    ('softmax',)
+    ('softmax', 'weak')
     """
     if isinstance(objective, str):
         cls = OBJECTIVES.get(objective)

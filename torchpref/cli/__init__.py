@@ -20,10 +20,10 @@ from pathlib import Path
 from torchpref import __version__
 from torchpref.errors import TorchprefError
 
-from . import optimize, pool, render, run
+from . import optimize, pool, render, run, study
 from .common import UsageError, make_task
 
-SUBCOMMANDS = (run, pool, render, optimize)
+SUBCOMMANDS = (run, pool, render, optimize, study)
 
 # Exit statuses: 2 for a mistake the user can fix, 1 for a bug, 130 for Ctrl-C.
 USAGE_STATUS, BUG_STATUS, INTERRUPT_STATUS = 2, 1, 130

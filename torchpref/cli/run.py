@@ -74,6 +74,18 @@ def add_parser(sub) -> None:
         "(default: the objective's)",
     )
     run.add_argument("--beta", type=float, default=learner["beta"], help="the model's rationality")
+    run.add_argument(
+        "--weak",
+        action="store_true",
+        help='weak preferences: the simulated user may answer "about the same" (0); implies '
+        "--likelihood weak with information gain",
+    )
+    run.add_argument(
+        "--delta",
+        type=float,
+        default=1.0,
+        help="the tie threshold of --weak, for the model and the simulated user (default %(default)s)",
+    )
     run.add_argument("--queries", type=int, default=100)
     run.add_argument(
         "--batch-size",
@@ -278,6 +290,7 @@ def _check_arguments(args, batch_size: int) -> None:
             "--objective information_gain needs the softmax likelihood (the paper's one does not "
             "sum to 1 over the answers); use --likelihood softmax or leave --likelihood out"
         )
+    _check_weak(args)
     if args.pool is None:
         size = _pool_size(args)
         if size >= batch_size:
@@ -292,6 +305,40 @@ def _check_arguments(args, batch_size: int) -> None:
         preflight.check_writable(args.save, "--save")
     if args.logdir:
         preflight.check_writable(args.logdir, "--logdir", directory=True)
+
+
+def _check_weak(args) -> None:
+    """``--weak`` and ``--delta`` against the other flags; sets the likelihood ``--weak`` implies."""
+    from torchpref.learner import NONBATCH
+
+    weak = getattr(args, "weak", False)
+    delta = getattr(args, "delta", 1.0)
+    preflight.check_positive_float(delta, "--delta")
+    if weak:
+        if args.likelihood not in (None, "weak"):
+            raise UsageError(
+                f"--weak answers need the weak likelihood, not --likelihood {args.likelihood}; "
+                "leave --likelihood out"
+            )
+        if args.objective == "volume_removal":
+            raise UsageError(
+                "--weak does not work with --objective volume_removal (it has no form for tie answers); "
+                "use --objective information_gain or leave --objective out"
+            )
+        if args.method == NONBATCH:
+            raise UsageError(f"--weak does not work with --method {NONBATCH}; choose a batch method")
+        if args.user not in ("softmax", "weak"):
+            raise UsageError(f"--weak simulates a weak-preference user; leave --user {args.user} out")
+        args.likelihood, args.user = "weak", "weak"
+    elif args.user == "weak":
+        raise UsageError("--user weak answers 'about the same' (0), which needs --weak; add --weak")
+    elif args.likelihood == "weak" and args.objective == "volume_removal":
+        raise UsageError(
+            "--likelihood weak does not work with --objective volume_removal (it has no form for tie "
+            "answers); use --objective information_gain or leave --objective out"
+        )
+    if delta != 1.0 and args.likelihood != "weak":
+        raise UsageError("--delta is the tie threshold of --weak; add --weak (or --likelihood weak)")
 
 
 def _check_queries_fit(args, size: int, pool: str) -> None:
@@ -552,7 +599,13 @@ def execute(args) -> int:
         w_true = torch.tensor(args.w_true, dtype=torch.float32)
     else:
         w_true = random_w_true(d, args.seed)
-    user = SimulatedUser(w_true, kind=args.user, beta=args.user_beta, seed=derive_seed(args.seed, "user"))
+    user = SimulatedUser(
+        w_true,
+        kind=args.user,
+        beta=args.user_beta,
+        seed=derive_seed(args.seed, "user"),
+        delta=args.delta if args.user == "weak" else None,
+    )
     holdout = None
     if args.holdout and w_true is not None and saved_run is None and task is None:
         print(
@@ -582,6 +635,7 @@ def execute(args) -> int:
         objective=args.objective,
         likelihood=args.likelihood,
         beta=args.beta,
+        delta=args.delta if args.likelihood == "weak" else None,
         batch_size=batch_size,
         prefilter=args.prefilter,
         num_samples=args.samples,

@@ -10,12 +10,13 @@ Two forms:
   covariance is pooled over the chains' states during warm-up, then frozen; a call given the
   previous call's state (``init=previous.state``) warm-starts from its samples.
 
-Both propose Gaussian random-walk moves. With ``prior="ball"`` a proposal outside the ball has
-prior 0 and is rejected; with ``prior="sphere"`` the chains walk in ``R^d`` on the target
-``lik(z / |z|) exp(-|z|^2 / 2)``: a symmetric move in ``R^d``, so no Hastings correction is
-needed as the covariance adapts (a walk projected back onto the sphere would need one); see
-:mod:`torchpref.posterior.base`. Random numbers are drawn in blocks from a device generator
-seeded from the caller's generator.
+Both propose Gaussian random-walk moves (tie answers, ``0`` under the ``"weak"`` noise model,
+enter the target through :meth:`~torchpref.posterior.Sampler.split_data`). With
+``prior="ball"`` a proposal outside the ball has prior 0 and is rejected; with
+``prior="sphere"`` the chains walk in ``R^d`` on the target ``lik(z / |z|) exp(-|z|^2 / 2)``:
+a symmetric move in ``R^d``, so no Hastings correction is needed as the covariance adapts (a
+walk projected back onto the sphere would need one); see :mod:`torchpref.posterior.base`.
+Random numbers are drawn in blocks from a device generator seeded from the caller's generator.
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ class AdaptiveMetropolisChain(Sampler):
     ) -> Samples:
         d, dev, dt = self.dim, self.device, self.dtype
         gen = self.device_generator(generator)
-        spsi = psi * answers[:, None]  # n x d, signed: y = spsi @ w
+        spsi, tpsi = self.split_data(psi, answers)  # signed strict rows (y = spsi @ w), tie rows
+        ties = tpsi is not None and tpsi.shape[0] > 0
         sdt = _stats_dtype(dev, dt)
         s_d = 2.4**2 / d
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
@@ -151,7 +153,7 @@ class AdaptiveMetropolisChain(Sampler):
         sphere = self.prior == "sphere"
         warm = self.warm_start and init is not None
         x = init.samples[-1].clone() if warm else self.draw_prior(1, gen)[0]
-        lp = (self.log_density if sphere else self.log_likelihood)(x[None], spsi)[0]
+        lp = (self.log_density if sphere else self.log_likelihood)(x[None], spsi, tpsi)[0]
         L = self.initial_chol
         count, mean, m2 = 0, torch.zeros(d, device=dev, dtype=sdt), torch.zeros(d, d, device=dev, dtype=sdt)
         total = self.burn_in + self.thin * num_samples
@@ -167,9 +169,16 @@ class AdaptiveMetropolisChain(Sampler):
                 prop = x + inc[j]
                 if sphere:
                     sq = prop.dot(prop)
-                    lp_prop = self.noise.log_lik(spsi @ (prop / sq.sqrt())).sum() - 0.5 * sq
+                    w = prop / sq.sqrt()
+                    ll = self.noise.log_lik(spsi @ w).sum()
+                    if ties:
+                        ll = ll + self.noise.log_lik_tie(tpsi @ w).sum()
+                    lp_prop = ll - 0.5 * sq
                 else:
-                    lp_prop = torch.where(prop.dot(prop) <= 1, self.noise.log_lik(spsi @ prop).sum(), neg_inf)
+                    ll = self.noise.log_lik(spsi @ prop).sum()
+                    if ties:
+                        ll = ll + self.noise.log_lik_tie(tpsi @ prop).sum()
+                    lp_prop = torch.where(prop.dot(prop) <= 1, ll, neg_inf)
                 acc = log_u[j] < lp_prop - lp
                 x = torch.where(acc, prop, x)
                 lp = torch.where(acc, lp_prop, lp)
@@ -307,9 +316,9 @@ class AdaptiveMetropolis(Sampler):
         """
         if self.warm_start and init is not None:
             raw, n_old = init.samples, init.psi.shape[0]
-            new_spsi = psi[n_old:] * answers[n_old:, None]
+            new_spsi, new_tpsi = self.split_data(psi[n_old:], answers[n_old:])
             directions = normalise(raw) if self.prior == "sphere" else raw
-            weights = torch.softmax(self.log_likelihood(directions, new_spsi), 0)
+            weights = torch.softmax(self.log_likelihood(directions, new_spsi, new_tpsi), 0)
             ess = float(1.0 / weights.square().sum())
             idx = torch.multinomial(weights, C, replacement=raw.shape[0] < C, generator=gen)
             steps = self.warm_warmup if ess >= C / 4 else self.warmup
@@ -328,11 +337,11 @@ class AdaptiveMetropolis(Sampler):
         d, dev, dt = self.dim, self.device, self.dtype
         C = min(max(num_samples // self.min_draws, 2), self.num_chains)
         gen = self.device_generator(generator)
-        spsi = psi * answers[:, None]  # n x d: y = W @ spsi.T
+        spsi, tpsi = self.split_data(psi, answers)  # signed strict rows (y = W @ spsi.T), tie rows
         s_d = 2.4**2 / d
 
         x, warm, warmup = self._starting_points(psi, answers, C, gen, init)
-        lp = self.log_density(x, spsi) if self.prior == "sphere" else self.log_likelihood(x, spsi)
+        lp = self.log_density(x, spsi, tpsi) if self.prior == "sphere" else self.log_likelihood(x, spsi, tpsi)
         per_chain = -(-num_samples // C)
         total = warmup + self.thin * per_chain
         L = _cholesky(torch.cov(x.T).reshape(d, d), s_d, self.eps)
@@ -347,7 +356,7 @@ class AdaptiveMetropolis(Sampler):
             log_u = torch.rand(B, C, generator=gen, device=dev, dtype=dt).log().unbind(0)
             for j in range(B):
                 prop = x + inc[j]
-                lp_prop = self.log_density(prop, spsi)
+                lp_prop = self.log_density(prop, spsi, tpsi)
                 acc = log_u[j] < lp_prop - lp
                 x = torch.where(acc[:, None], prop, x)
                 lp = torch.where(acc, lp_prop, lp)

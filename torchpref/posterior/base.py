@@ -18,6 +18,11 @@ from a :class:`~torchpref.likelihood.NoiseModel`, and one of two priors (``prior
 Either way the returned samples are unit length (only the direction of ``w`` matters for the
 answers' order).
 
+Tie answers (``I_i = 0``, "about the same"), where the noise model supports them (``"weak"``),
+contribute ``log_lik_tie(w . psi_i)`` instead: the samplers split the data once per call into
+the signed strict rows ``I_i psi_i`` and the tie rows ``psi_i`` (:meth:`Sampler.split_data`), and
+every step evaluates both as matrix products over all chains, with no loop over the answers.
+
 A sampler keeps no state between calls: each call returns the chain's state
 (:class:`ChainState`) with the samples, and the next call takes it back as ``init=`` to
 warm-start (as Pyro's kernels take ``initial_params``), so the same sampler, seed, data and
@@ -35,7 +40,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..checks import check_answers, check_integer, check_matrix
+from ..checks import check_integer, check_matrix
 from ..errors import TorchprefTypeError, UnknownNameError, ValidationError
 from ..likelihood import NoiseModel, make_noise_model
 from ..registry import Registry
@@ -70,7 +75,8 @@ class ChainState:
             ``"ball"`` prior, the unconstrained ``z`` (any nonzero length) for ``"sphere"``. A
             state belongs to samplers of the prior it was drawn under.
         psi: ``[n, d]`` feature differences of the answered queries they were drawn for.
-        answers: ``[n]`` the answers they were drawn for, in the sampler's float dtype.
+        answers: ``[n]`` the answers they were drawn for, in the sampler's float dtype
+            (``+1``, ``-1``, and ``0`` for ties under a noise model with them).
 
     >>> state = ChainState(torch.zeros(4, 2), torch.ones(1, 2), torch.ones(1))
     >>> sorted(state.to_tensors())
@@ -150,8 +156,9 @@ class Sampler(ABC):
 
     Args:
         dim: feature dimension ``d``.
-        likelihood: a noise-model name (``"paper"``, ``"softmax"``) or a
-            :class:`~torchpref.likelihood.NoiseModel` (whose own ``beta`` is then used).
+        likelihood: a noise-model name (``"paper"``, ``"softmax"``, ``"weak"``) or a
+            :class:`~torchpref.likelihood.NoiseModel` (whose own ``beta`` is then used; a
+            ``WeakPreference`` object to set ``delta``).
         beta: rationality of the named noise model.
         device: where the chains run and the samples live.
         dtype: floating dtype of the chain math and of the returned samples.
@@ -238,7 +245,7 @@ class Sampler(ABC):
         if not isinstance(psi, Tensor):
             raise TorchprefTypeError(f"psi must be a torch.Tensor, got {type(psi).__name__}")
         check_matrix(psi, "psi", cols=self.dim)
-        check_answers(answers, psi.shape[0])
+        self.noise.check_answers(answers, psi.shape[0])
         check_integer(num_samples, "num_samples")
         if generator is None:
             generator = torch.Generator()
@@ -326,25 +333,55 @@ class Sampler(ABC):
 
     # ---- shared helpers --------------------------------------------------------------------
 
-    def log_likelihood(self, W: Tensor, signed_psi: Tensor) -> Tensor:
-        """``sum_i log_lik(w . (I_i psi_i))`` for every row of ``W [C, d]`` -> ``C``.
+    def split_data(self, psi: Tensor, answers: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The data as the chains use them: signed strict rows and tie rows.
 
-        ``signed_psi [n, d]`` holds ``I_i * psi_i`` (exactly ``(W @ psi.T) * answers`` since
-        answers are +-1).
+        Args:
+            psi: ``[n, d]`` feature differences.
+            answers: ``[n]`` answers (float or integer), ``0`` for ties.
+
+        Returns:
+            ``signed_psi [n_s, d]`` (``I_i * psi_i`` of the strict answers) and ``tie_psi
+            [n_t, d]`` (``psi_i`` of the ties), or ``None`` for the ties when the noise model
+            has none (then ``signed_psi`` is exactly ``psi * answers[:, None]``).
+
+        >>> s = make_sampler("adaptive_metropolis", 2, likelihood="weak")
+        >>> psi, answers = torch.tensor([[1.0, 2.0], [0.0, 1.0], [1.0, 1.0]]), torch.tensor([-1.0, 0.0, 1.0])
+        >>> [rows.tolist() for rows in s.split_data(psi, answers)]
+        [[[-1.0, -2.0], [1.0, 1.0]], [[0.0, 1.0]]]
         """
-        return self.noise.log_lik(W @ signed_psi.T).sum(-1)
+        if not self.noise.supports_ties:
+            return psi * answers[:, None].to(psi.dtype), None
+        tie = answers == 0
+        strict = ~tie
+        return psi[strict] * answers[strict, None].to(psi.dtype), psi[tie]
 
-    def log_density(self, X: Tensor, signed_psi: Tensor) -> Tensor:
+    def log_likelihood(self, W: Tensor, signed_psi: Tensor, tie_psi: Tensor | None = None) -> Tensor:
+        """``sum_i log_lik(w . (I_i psi_i)) + sum_j log_lik_tie(w . psi_j)`` per row of ``W [C, d]`` -> ``C``.
+
+        ``signed_psi [n_s, d]`` holds ``I_i * psi_i`` of the strict answers (exactly
+        ``(W @ psi.T) * answers`` since they are +-1); ``tie_psi [n_t, d]`` (or ``None``) the
+        ``psi_j`` answered "about the same" (see :meth:`split_data`).
+        """
+        ll = self.noise.log_lik(W @ signed_psi.T).sum(-1)
+        if tie_psi is not None and tie_psi.shape[0]:
+            ll = ll + self.noise.log_lik_tie(W @ tie_psi.T).sum(-1)
+        return ll
+
+    def log_density(self, X: Tensor, signed_psi: Tensor, tie_psi: Tensor | None = None) -> Tensor:
         """Unnormalised log posterior of chain states ``X [C, d]`` -> ``C``, under the prior.
 
         ``"ball"``: the log likelihood of ``X`` inside the unit ball, ``-inf`` outside.
-        ``"sphere"``: the log likelihood of ``X / |X|`` minus ``|X|^2 / 2``.
+        ``"sphere"``: the log likelihood of ``X / |X|`` minus ``|X|^2 / 2``. ``signed_psi`` and
+        ``tie_psi`` as in :meth:`log_likelihood`.
         """
         sq = X.square().sum(-1)
         if self.prior == "sphere":
-            return self.log_likelihood(normalise(X), signed_psi) - 0.5 * sq
+            return self.log_likelihood(normalise(X), signed_psi, tie_psi) - 0.5 * sq
         inside = sq <= 1
-        return torch.where(inside, self.log_likelihood(X, signed_psi), torch.full_like(sq, -math.inf))
+        return torch.where(
+            inside, self.log_likelihood(X, signed_psi, tie_psi), torch.full_like(sq, -math.inf)
+        )
 
     def draw_prior(self, num: int, generator: torch.Generator) -> Tensor:
         """``[num, d]`` chain states drawn from the prior: uniform in the ball, or ``N(0, I)``."""

@@ -6,9 +6,10 @@ NUTS needs an unconstrained space: ``v`` in ``R^d`` maps to the open unit ball b
 
 a radial map with ``log |det dw/dv| = log sech^2(s) + (d - 1) log(tanh(s) / s)``. The
 potential is ``-(log-likelihood(w) + log |det J|)`` (the uniform prior on the ball is
-constant). With ``prior="sphere"`` no bijection is needed: NUTS runs on ``z`` in ``R^d``
-with the potential ``-(log-likelihood(z / |z|) - |z|^2 / 2)``. Pyro is imported inside the
-class, so importing this module stays light.
+constant; tie answers add ``log_lik_tie(w . psi)`` to the log-likelihood). With
+``prior="sphere"`` no bijection is needed: NUTS runs on ``z`` in ``R^d`` with the potential
+``-(log-likelihood(z / |z|) - |z|^2 / 2)``. Pyro is imported inside the class, so importing
+this module stays light.
 """
 
 from __future__ import annotations
@@ -156,15 +157,19 @@ class NUTS(Sampler):
                 'the NUTS sampler needs Pyro; install it with: pip install "pyro-ppl>=1.9"'
             ) from err
 
-        spsi = psi * answers[:, None]
+        spsi, tpsi = self.split_data(psi, answers)  # signed strict rows, tie rows
+        ties = tpsi is not None and tpsi.shape[0] > 0
         sphere = self.prior == "sphere"
 
         def potential(params: dict[str, Tensor]) -> Tensor:
             if sphere:
                 z = params["v"]
-                return -(self.log_density(z[None], spsi)[0])
+                return -(self.log_density(z[None], spsi, tpsi)[0])
             w, log_det = ball_transform(params["v"])
-            return -(self.noise.log_lik(spsi @ w).sum() + log_det)
+            ll = self.noise.log_lik(spsi @ w).sum()
+            if ties:
+                ll = ll + self.noise.log_lik_tie(tpsi @ w).sum()
+            return -(ll + log_det)
 
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device))
         v0 = self.init_scale * torch.randn(

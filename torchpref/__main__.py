@@ -1,0 +1,7 @@
+"""``python -m torchpref``: the command line."""
+
+import sys
+
+from torchpref.cli import main
+
+sys.exit(main())

@@ -1,0 +1,200 @@
+"""``torchpref study``: run a preference study with people, in a browser or a terminal."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .common import UsageError, registry_choice
+
+NAME = "study"
+
+
+def add_parser(sub) -> None:
+    """Add ``study`` and its subcommands to the ``subparsers`` object ``sub``."""
+    from torchpref.learner import NONBATCH
+    from torchpref.likelihood import NOISE_MODELS
+    from torchpref.objectives import OBJECTIVES
+    from torchpref.posterior import SAMPLERS
+    from torchpref.posterior.base import PRIORS
+    from torchpref.selectors import SELECTORS
+
+    from .run import _learner_defaults
+
+    learner = _learner_defaults()
+    study = sub.add_parser(NAME, help="run a preference study with people (browser or terminal)")
+    commands = study.add_subparsers(dest="study_command", required=True, parser_class=type(study))
+
+    create = commands.add_parser("create", help="make a study folder from a pool: config, clips, database")
+    create.add_argument("dir", help="the study folder to create")
+    create.add_argument("--task", required=True, help="the pool's task (checked against the pool)")
+    create.add_argument("--pool", required=True, help="a pool folder (best built with --pairs-from N)")
+    create.add_argument(
+        "--method",
+        default=learner["selector"],
+        type=registry_choice([*SELECTORS.names(), NONBATCH], "method"),
+        help=f"batch method: {', '.join(SELECTORS.names())} (default %(default)s)",
+    )
+    create.add_argument(
+        "--queries", type=int, default=20, help="N, queries per participant (default %(default)s)"
+    )
+    create.add_argument("--batch-size", type=int, default=5, help="b (default %(default)s)")
+    create.add_argument(
+        "--weak",
+        action="store_true",
+        help='allow "about the same" answers (the tie noise model with information gain)',
+    )
+    create.add_argument("--delta", type=float, default=1.0, help="the tie model's threshold (with --weak)")
+    create.add_argument("--seed", type=int, default=0, help="participant n learns with seed + n - 1")
+    create.add_argument(
+        "--objective", default=None, type=registry_choice(OBJECTIVES.names(), "objective"),
+        help=f"{', '.join(OBJECTIVES.names())} (default: the learner's)",
+    )  # fmt: skip
+    create.add_argument(
+        "--likelihood", default=None, type=registry_choice(NOISE_MODELS.names(), "likelihood"),
+        help=f"{', '.join(NOISE_MODELS.names())} (default: the objective's)",
+    )  # fmt: skip
+    create.add_argument("--beta", type=float, default=learner["beta"], help="the model's rationality")
+    create.add_argument("--samples", type=int, default=learner["num_samples"], help="M posterior samples")
+    create.add_argument("--prefilter", type=int, default=None, help="B, candidates for diversity")
+    create.add_argument(
+        "--sampler", default=learner["sampler"], type=registry_choice(SAMPLERS.names(), "sampler"),
+        help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
+    )  # fmt: skip
+    create.add_argument("--prior", default=None, type=registry_choice(list(PRIORS), "prior"))
+    create.add_argument("--frames", type=int, default=60, help="at most this many frames per clip")
+    create.add_argument("--fps", type=int, default=15, help="clip frame rate")
+    create.add_argument(
+        "--no-clips",
+        action="store_true",
+        help="no video (the page then has nothing to show; for simulations)",
+    )
+    create.add_argument("--public-url", default="http://127.0.0.1:8000", help="the base of participant links")
+    create.add_argument(
+        "--workers", type=int, default=None, help="clip-rendering processes (default: every CPU)"
+    )
+    create.add_argument("--quiet", action="store_true", help="no progress bar")
+    create.set_defaults(func=execute_create)
+
+    add = commands.add_parser("add-participant", help="a new participant: prints {participant, token, url}")
+    add.add_argument("dir")
+    add.add_argument("--name", default=None, help="a label for you (participants never see it)")
+    add.add_argument("--public-url", default=None, help="the base of the link (default: the study's)")
+    add.set_defaults(func=execute_add)
+
+    serve = commands.add_parser("serve", help="serve the study to participants' browsers")
+    serve.add_argument("dir")
+    serve.add_argument(
+        "--host", default="127.0.0.1", help="the address to bind (default %(default)s: this machine only)"
+    )
+    serve.add_argument("--port", type=int, default=8000, help="0 picks a free port (default %(default)s)")
+    serve.add_argument("--device", default="cpu", help="where the learners compute")
+    serve.set_defaults(func=execute_serve)
+
+    status = commands.add_parser("status", help="each participant's progress, as JSON")
+    status.add_argument("dir")
+    status.set_defaults(func=execute_status)
+
+    revoke = commands.add_parser("revoke", help="revoke a participant's link (their answers are kept)")
+    revoke.add_argument("dir")
+    revoke.add_argument("participant", help="the id add-participant printed")
+    revoke.set_defaults(func=execute_revoke)
+
+    export = commands.add_parser("export", help="every answer as JSON or CSV")
+    export.add_argument("dir")
+    export.add_argument("--out", required=True, help="answers.json or answers.csv")
+    export.set_defaults(func=execute_export)
+
+    terminal = commands.add_parser("terminal", help="answer a study's queries at this keyboard")
+    terminal.add_argument("dir")
+    terminal.add_argument("--participant", default=None, help="a participant id (default: a new one)")
+    terminal.add_argument(
+        "--no-open", action="store_true", help="print the clips' paths; do not open a viewer"
+    )
+    terminal.set_defaults(func=execute_terminal)
+
+
+def _open(directory: str):
+    from torchpref.study import Study
+
+    return Study(directory)
+
+
+def execute_create(args) -> int:
+    """Create the study folder ``args.dir`` and print its admin token."""
+    from torchpref.pool import QueryPool, versions
+    from torchpref.study import Study, StudyConfig, pool_identity
+
+    pool = QueryPool.load(args.pool)
+    if pool.task_name != args.task:
+        raise UsageError(
+            f"--task {args.task} conflicts with the pool in {args.pool} (task '{pool.task_name}')"
+        )
+    config = StudyConfig(
+        task=args.task,
+        pool=str(Path(args.pool).resolve()),
+        pool_identity=pool_identity(pool),
+        method=args.method,
+        queries=args.queries,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        weak=args.weak,
+        delta=args.delta,
+        objective=args.objective,
+        likelihood=args.likelihood,
+        beta=args.beta,
+        samples=args.samples,
+        prefilter=args.prefilter,
+        sampler=args.sampler,
+        prior=args.prior,
+        clips=not args.no_clips,
+        frames=args.frames,
+        fps=args.fps,
+        public_url=args.public_url,
+        versions=versions(),
+    )
+    study, admin = Study.create(args.dir, config, workers=args.workers, progress=not args.quiet)
+    print(json.dumps({"study": str(study.directory), "admin_token": admin}))
+    return 0
+
+
+def execute_add(args) -> int:
+    """Add a participant and print one JSON line."""
+    print(json.dumps(_open(args.dir).add_participant(args.name, args.public_url)))
+    return 0
+
+
+def execute_serve(args) -> int:
+    """Serve until interrupted."""
+    from torchpref.study.server import serve
+
+    serve(args.dir, host=args.host, port=args.port, device=args.device)
+    return 0
+
+
+def execute_status(args) -> int:
+    """Print the study's status as JSON."""
+    print(json.dumps(_open(args.dir).status(), indent=1))
+    return 0
+
+
+def execute_revoke(args) -> int:
+    """Revoke a participant's token."""
+    if not _open(args.dir).store.revoke(args.participant):
+        raise UsageError(f"no participant {args.participant!r} in {args.dir} (see torchpref study status)")
+    print(f"revoked {args.participant}")
+    return 0
+
+
+def execute_export(args) -> int:
+    """Write every answer to ``--out``."""
+    n = _open(args.dir).export(args.out)
+    print(f"wrote {n} answers to {args.out}")
+    return 0
+
+
+def execute_terminal(args) -> int:
+    """Answer the study's queries at this keyboard."""
+    from torchpref.study.terminal import run_terminal
+
+    return run_terminal(args.dir, participant=args.participant, open_clips=not args.no_open)

@@ -1,0 +1,135 @@
+"""A study's configuration: fixed when the study is created, stored in its database."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..checks import check_integer, check_positive
+from ..errors import StudyError, UnsupportedError, ValidationError
+
+ANSWERS = ("left", "right")
+SAME = "same"
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything that decides which queries a participant sees.
+
+    Attributes:
+        task: the pool's task name (a registry name or a ``module:factory`` path).
+        pool: absolute path of the pool folder.
+        pool_identity: the pool's spec and size, checked whenever the study opens it.
+        method: the batch selector's registry name (``nonbatch`` has no pool clips: refused).
+        queries: N, the queries each participant answers.
+        batch_size: b, the queries asked per batch (the last batch may be smaller).
+        seed: the study seed; participant ``n`` (1, 2, ...) learns with seed ``seed + n - 1``.
+        weak: "about the same" answers are allowed (the tie noise model with information gain).
+        delta: the tie model's threshold (used when ``weak``).
+        objective, likelihood, beta, samples, prefilter, sampler, prior: the learner's options
+            (``None``: the learner's default).
+        clips: whether trajectories have video clips (a task that cannot render has none).
+        frames, fps: at most ``frames`` frames per clip, played at ``fps``.
+        public_url: the base of participant links (``http://127.0.0.1:8000`` by default).
+    """
+
+    task: str
+    pool: str
+    pool_identity: dict[str, Any]
+    method: str = "successive_elimination"
+    queries: int = 20
+    batch_size: int = 5
+    seed: int = 0
+    weak: bool = False
+    delta: float = 1.0
+    objective: str | None = None
+    likelihood: str | None = None
+    beta: float = 1.0
+    samples: int = 1000
+    prefilter: int | None = None
+    sampler: str = "adaptive_metropolis"
+    prior: str | None = None
+    clips: bool = True
+    frames: int = 60
+    fps: int = 15
+    public_url: str = "http://127.0.0.1:8000"
+    versions: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self):
+        from ..learner import NONBATCH
+
+        if self.method == NONBATCH:
+            raise UnsupportedError(
+                f"a study cannot use the '{NONBATCH}' method: its queries are synthesised, so they "
+                "have no pre-rendered clips; choose a batch method"
+            )
+        check_integer(self.queries, "queries")
+        check_positive(self.queries, "queries")
+        check_integer(self.batch_size, "batch_size")
+        check_positive(self.batch_size, "batch_size")
+        check_positive(self.frames, "frames")
+        check_positive(self.fps, "fps")
+        check_positive(self.delta, "delta")
+        if self.weak:
+            if self.likelihood not in (None, "weak"):
+                raise UnsupportedError(
+                    f"weak answers need the tie noise model, not likelihood '{self.likelihood}' "
+                    '(neither the paper\'s min(1, exp) form nor softmax has an "about the same" answer)'
+                )
+            if self.objective not in (None, "information_gain"):
+                raise UnsupportedError(
+                    f"weak answers need information gain over three outcomes, not objective "
+                    f"'{self.objective}' (volume removal has no tie form)"
+                )
+        elif self.likelihood == "weak":
+            raise ValidationError(
+                "likelihood 'weak' is the model of \"about the same\" answers: create with weak"
+            )
+        if not self.public_url.startswith(("http://", "https://")):
+            raise ValidationError(f"public_url must start with http:// or https://, got {self.public_url!r}")
+
+    @property
+    def answers(self) -> tuple[str, ...]:
+        """The answers a participant may give: ``left``, ``right`` (and ``same`` when weak)."""
+        return (*ANSWERS, SAME) if self.weak else ANSWERS
+
+    def participant_seed(self, number: int) -> int:
+        """The learner seed of participant ``number`` (1-based): ``seed + number - 1``."""
+        return self.seed + number - 1
+
+    def learner_options(self) -> dict[str, Any]:
+        """Keyword arguments for :class:`~torchpref.ActiveLearner` (all but pool, seed, device)."""
+        likelihood = "weak" if self.weak else self.likelihood
+        objective = "information_gain" if self.weak else self.objective
+        options: dict[str, Any] = dict(
+            selector=self.method,
+            likelihood=likelihood,
+            beta=self.beta,
+            batch_size=self.batch_size,
+            prefilter=self.prefilter,
+            num_samples=self.samples,
+            sampler=self.sampler,
+        )
+        if objective is not None:
+            options["objective"] = objective
+        if self.prior is not None:
+            options["prior"] = self.prior
+        if self.weak:
+            options["delta"] = self.delta
+        return options
+
+    def to_json(self) -> str:
+        """The configuration as JSON text."""
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> StudyConfig:
+        """The configuration :meth:`to_json` wrote."""
+        try:
+            data = json.loads(text)
+            names = {f.name for f in dataclasses.fields(cls)}
+            return cls(**{k: v for k, v in data.items() if k in names})
+        except (TypeError, json.JSONDecodeError) as err:
+            raise StudyError(f"the study's stored configuration is unreadable ({err})") from err

@@ -1,0 +1,216 @@
+"""Compute participants' next batches off the request path.
+
+One worker thread takes every participant whose batch is due at that moment (a batch is due
+when all the participant's queries are answered and fewer than N were asked) and, for each,
+tells the learner the new answers, asks the next batch, renders any clips it lacks and stores
+the queries together with the learner's checkpoint in one transaction. The request handlers
+only look at the database and say ``preparing`` meanwhile.
+
+A learner is kept in memory between batches; after a restart it is rebuilt from its latest
+checkpoint, which is checked against the answer log, and the answers after it are replayed.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import traceback
+
+from ..errors import StudyError
+from .store import Participant, Query, StaleBatch
+from .study import Study, learner_checkpoint, left_side
+
+
+class Scheduler:
+    """The study's batch worker.
+
+    Args:
+        study: the open study.
+    """
+
+    def __init__(self, study: Study):
+        self.study = study
+        self.learners: dict[str, object] = {}
+        self._due: set[str] = set()
+        self._busy: set[str] = set()
+        self._failed: dict[str, str] = {}
+        self._cond = threading.Condition()
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self.batch_seconds = 0.5  # running estimate, for retry_after_ms
+
+    # ---- control ---------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the worker and queue every participant whose batch is already due."""
+        self._thread = threading.Thread(target=self._run, name="torchpref-scheduler", daemon=True)
+        self._thread.start()
+        for p in self.study.store.participants():
+            if not p.revoked:
+                self.request(p.id)
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop after the batch in progress."""
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def request(self, pid: str) -> bool:
+        """Queue ``pid`` if their batch is due; True when it is due or being computed."""
+        with self._cond:
+            if pid in self._busy or pid in self._due:
+                return True
+        if not self.is_due(pid):
+            return False
+        with self._cond:
+            self._due.add(pid)
+            self._cond.notify_all()
+        return True
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Wait until no batch is due or being computed; False on timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._due or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return True
+
+    def retry_after_ms(self) -> int:
+        """A polling interval for a participant whose batch is being computed."""
+        with self._cond:
+            waiting = len(self._due) + len(self._busy)
+        return int(min(5_000, max(200, 1000 * self.batch_seconds * max(1, waiting) / 2)))
+
+    def failure(self, pid: str) -> str | None:
+        """The error of the last failed attempt at ``pid``'s batch, if it failed."""
+        return self._failed.get(pid)
+
+    def is_due(self, pid: str) -> bool:
+        """All the participant's queries answered, and fewer than N asked or the last answers untold.
+
+        After the last answer the learner takes it too, so its final state is kept.
+        """
+        store = self.study.store
+        answered, asked = store.counts(pid)
+        if answered != asked:
+            return False
+        if asked < self.study.config.queries:
+            return True
+        told = store.read("SELECT MAX(answered) FROM checkpoints WHERE participant = ?", (pid,))[0][0]
+        return (told or 0) < answered
+
+    # ---- the worker ------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._due and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                due = sorted(self._due)
+                self._due.clear()
+                self._busy.update(due)
+            for pid in due:
+                start = time.perf_counter()
+                try:
+                    self.advance(pid)
+                    self._failed.pop(pid, None)
+                except Exception as err:  # keep serving everyone else; the next request retries
+                    self._failed[pid] = f"{type(err).__name__}: {err}"
+                    self.learners.pop(pid, None)
+                    print(f"torchpref study: the next batch of {pid} failed:", file=sys.stderr)
+                    traceback.print_exc()
+                finally:
+                    with self._cond:
+                        self._busy.discard(pid)
+                        self._cond.notify_all()
+                elapsed = time.perf_counter() - start
+                self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * elapsed
+
+    def advance(self, pid: str) -> list[Query]:
+        """Compute and store ``pid``'s next batch (nothing when it is not due).
+
+        Returns:
+            The queries handed out.
+        """
+        store, config = self.study.store, self.study.config
+        participant = store.participant(pid)
+        if participant is None or participant.revoked:
+            return []
+        queries = store.queries(pid)
+        if any(q.answer is None for q in queries):
+            return []
+        learner = self._learner(participant, queries)
+        untold = [q for q in queries if q.seq >= learner.num_answered]
+        if untold:
+            learner.tell([q.learner_id for q in untold], [q.outcome for q in untold])
+        batch_no = queries[-1].batch + 1 if queries else 0
+        b = min(config.batch_size, config.queries - len(queries))
+        if b <= 0:
+            store.put_checkpoint(pid, batch_no, learner_checkpoint(learner))
+            self.learners.pop(pid, None)
+            return []
+        batch = learner.ask(b)
+        indices = batch.indices.tolist()
+        if config.clips:
+            self._ensure_clips(indices)
+        rows = [
+            {
+                "learner_id": qid,
+                "pool_index": index,
+                "left_side": left_side(config.seed, participant.number, len(queries) + i),
+            }
+            for i, (qid, index) in enumerate(zip(batch.ids.tolist(), indices))
+        ]
+        try:
+            added = store.add_batch(pid, batch_no, rows, learner_checkpoint(learner), expected=len(queries))
+        except StaleBatch:
+            self.learners.pop(pid, None)  # the next attempt rebuilds the learner from the database
+            return []
+        self.learners[pid] = learner
+        return added
+
+    def _learner(self, participant: Participant, queries: list[Query]):
+        learner = self.learners.get(participant.id)
+        if learner is not None and learner.num_answered + learner.num_pending == len(queries):
+            return learner  # else another process moved on: rebuild from the database
+        saved = self.study.store.latest_checkpoint(participant.id)
+        if saved is None:
+            if queries:
+                raise StudyError(f"participant {participant.id} has queries but no learner checkpoint")
+            return self.study.make_learner(participant)
+        batch, answered, meta, tensors = saved
+        learner = self.study.restore_learner(participant, meta, tensors)
+        # the checkpoint must agree with the log: it knows the answers before its batch and
+        # waits for exactly the queries of its batch
+        told = [q for q in queries if q.seq < learner.num_answered]
+        pending = sorted(q.learner_id for q in queries if q.seq >= learner.num_answered)
+        if (
+            learner.num_answered != answered
+            or any(q.batch >= batch for q in told)
+            or sorted(learner.pending_ids) != pending
+        ):
+            raise StudyError(
+                f"the learner checkpoint of {participant.id} (batch {batch}) disagrees with the answer log"
+            )
+        return learner
+
+    def _ensure_clips(self, indices: list[int]) -> None:
+        """Render the clips of these pool queries that have none yet (pools of independent pairs)."""
+        from .clips import render_clips
+
+        study = self.study
+        needed = sorted({t for i in indices for t in study.trajectories(i) if study.store.clip_of(t) is None})
+        if not needed:
+            return
+        inputs = study.pool.inputs.reshape(-1, study.pool.inputs.shape[-1])[needed]
+        ids = render_clips(
+            study.task, inputs, study.clip_store(),
+            max_frames=study.config.frames, fps=study.config.fps, workers=1, progress=False,
+        )  # fmt: skip
+        study.store.set_clips(dict(zip(needed, ids)))

@@ -1,0 +1,281 @@
+"""The study's HTTP server: a Starlette app of JSON routes, the page and the clips; no math.
+
+Routes (the participant's token in ``Authorization: Bearer`` or the link's ``?token=``):
+
+- ``GET /``: the page (plain HTML and JavaScript from ``static/``);
+- ``GET /api/query``: the current query ``{"query", "left", "right", "answered", "total",
+  "answers"}``, ``{"preparing": true, "retry_after_ms"}`` while the next batch is computed,
+  or ``{"done": true}``;
+- ``POST /api/answer`` ``{"query": id, "answer": "left" | "right" | "same"}``: 200
+  ``{"stored": true, "duplicate": ...}`` once the answer is committed; 409 for a different
+  answer to an answered query; 404 for a query that is not the participant's;
+- ``GET /clips/{id}.webm``: a clip by content hash, with HTTP range requests;
+- ``GET /api/admin/status`` and ``GET /api/admin/export``: need the admin token.
+
+Handlers are plain functions, which Starlette runs in its thread pool, so a commit's fsync
+never blocks the event loop; batches are computed by the :class:`Scheduler`'s thread.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import sys
+from pathlib import Path
+
+from ..errors import MissingDependencyError, StudyError
+from .store import AnswerConflict, Revoked, UnknownQuery
+from .study import Study
+
+STATIC = Path(__file__).parent / "static"
+MAX_BODY = 4096  # bytes of a POST body
+_CLIP_RE = re.compile(r"^[0-9a-f]{64}$")
+_QUERY_RE = re.compile(r"^q[0-9a-f]{16}$")
+SECURITY_HEADERS = {
+    "Content-Security-Policy": (
+        "default-src 'none'; script-src 'self'; style-src 'self'; media-src 'self'; img-src 'self'; "
+        "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+    ),
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+    "X-Frame-Options": "DENY",
+}
+
+
+def _starlette():
+    try:
+        import starlette  # noqa: F401
+    except ImportError as err:
+        raise MissingDependencyError(
+            'the study server needs Starlette and uvicorn; install them with: pip install "torchpref[study]"'
+        ) from err
+
+
+def create_app(study: Study, scheduler=None):
+    """The ASGI app serving ``study`` (its scheduler started and stopped with the app).
+
+    Args:
+        study: the open study.
+        scheduler: the batch worker (default: a new :class:`~torchpref.study.scheduler.Scheduler`).
+    """
+    _starlette()
+    from contextlib import asynccontextmanager
+
+    from starlette.applications import Starlette
+    from starlette.requests import Request
+    from starlette.responses import FileResponse, JSONResponse, Response
+    from starlette.routing import Route
+
+    from .scheduler import Scheduler
+
+    scheduler = scheduler if scheduler is not None else Scheduler(study)
+    store, config = study.store, study.config
+    clips = study.clip_store()
+
+    def error(status: int, message: str) -> JSONResponse:
+        return JSONResponse({"error": message}, status_code=status, headers={"Cache-Control": "no-store"})
+
+    def ok(body: dict) -> JSONResponse:
+        return JSONResponse(body, headers={"Cache-Control": "no-store"})
+
+    def token_of(request: Request) -> str | None:
+        header = request.headers.get("authorization", "")
+        if header.lower().startswith("bearer "):
+            return header[7:].strip()
+        return request.query_params.get("token")
+
+    def participant_of(request: Request):
+        """The participant, or the error response to send."""
+        token = token_of(request)
+        if not token or len(token) > 200:
+            return None, error(401, "missing token: open the link you were given")
+        participant = store.participant_by_token(token)
+        if participant is None:
+            return None, error(401, "unknown token: open the link you were given")
+        if participant.revoked:
+            return None, error(403, "this link was revoked by the study's organisers")
+        return participant, None
+
+    def clip_url(trajectory: int) -> str | None:
+        clip = store.clip_of(trajectory)
+        return None if clip is None else f"/clips/{clip}.webm"
+
+    def describe(query, answered: int) -> dict:
+        a, b = study.trajectories(query.pool_index)
+        left, right = (a, b) if query.left_side == 0 else (b, a)
+        return {
+            "query": query.id,
+            "left": clip_url(left) if config.clips else None,
+            "right": clip_url(right) if config.clips else None,
+            "answered": answered,
+            "total": config.queries,
+            "answers": list(config.answers),
+        }
+
+    def get_query(request: Request) -> Response:
+        participant, err = participant_of(request)
+        if err is not None:
+            return err
+        query = store.current_query(participant.id)
+        answered, _ = store.counts(participant.id)
+        if query is not None:
+            return ok(describe(query, answered))
+        if answered >= config.queries:
+            return ok({"done": True, "answered": answered, "total": config.queries})
+        scheduler.request(participant.id)
+        body = {"preparing": True, "retry_after_ms": scheduler.retry_after_ms(), "answered": answered,
+                "total": config.queries}  # fmt: skip
+        failure = scheduler.failure(participant.id)
+        if failure is not None:
+            body["problem"] = "the next queries could not be prepared yet; retrying"
+        return ok(body)
+
+    async def post_answer(request: Request) -> Response:
+        participant, err = participant_of(request)
+        if err is not None:
+            return err
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
+            return error(413, f"the request body is larger than {MAX_BODY} bytes")
+        body = b""
+        async for part in request.stream():
+            body += part
+            if len(body) > MAX_BODY:
+                return error(413, f"the request body is larger than {MAX_BODY} bytes")
+        try:
+            data = json.loads(body)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return error(400, 'the body must be JSON: {"query": id, "answer": "left" | "right" | "same"}')
+        if not isinstance(data, dict) or set(data) - {"query", "answer", "client"}:
+            return error(400, 'the body must be an object with "query" and "answer"')
+        query_id, answer = data.get("query"), data.get("answer")
+        if not isinstance(query_id, str) or not _QUERY_RE.match(query_id):
+            return error(404, "unknown query")
+        if answer not in config.answers:
+            return error(422, f"answer must be one of {', '.join(config.answers)}")
+        from starlette.concurrency import run_in_threadpool
+
+        try:
+            stored = await run_in_threadpool(store.record_answer, participant.id, query_id, answer)
+        except UnknownQuery:
+            return error(404, "unknown query")
+        except AnswerConflict as conflict:
+            return error(409, str(conflict))
+        except Revoked:
+            return error(403, "this link was revoked by the study's organisers")
+        if not stored.duplicate:
+            await run_in_threadpool(scheduler.request, participant.id)  # due when the batch is complete
+        return ok(
+            {
+                "stored": True,
+                "duplicate": stored.duplicate,
+                "query": query_id,
+                "answer": stored.query.answer,
+                "answered": stored.answered,
+                "total": config.queries,
+                "done": stored.answered >= config.queries,
+            }
+        )
+
+    def get_clip(request: Request) -> Response:
+        clip = request.path_params["clip"]
+        if not _CLIP_RE.match(clip) or not store.has_clip(clip):
+            return error(404, "no such clip")
+        try:
+            path = clips.path(clip)
+        except KeyError:
+            return error(404, "no such clip")
+        return FileResponse(
+            path, media_type="video/webm", headers={"Cache-Control": "private, max-age=31536000, immutable"}
+        )
+
+    def admin(request: Request) -> Response | None:
+        token = token_of(request)
+        if not token or not study.check_admin(token):
+            return error(401, "this needs the study's admin token")
+        return None
+
+    def get_status(request: Request) -> Response:
+        return admin(request) or ok(study.status())
+
+    def get_export(request: Request) -> Response:
+        denied = admin(request)
+        if denied is not None:
+            return denied
+        from ..pool import versions
+
+        return ok({"config": json.loads(config.to_json()), "seed": config.seed, "versions": versions(),
+                   "answers": study.answer_rows()})  # fmt: skip
+
+    def static(name: str, media_type: str):
+        def handler(request: Request) -> Response:
+            return FileResponse(STATIC / name, media_type=media_type, headers={"Cache-Control": "no-cache"})
+
+        return handler
+
+    @asynccontextmanager
+    async def lifespan(app):
+        scheduler.start()
+        try:
+            yield
+        finally:
+            scheduler.stop()
+
+    app = Starlette(
+        routes=[
+            Route("/", static("index.html", "text/html; charset=utf-8")),
+            Route("/favicon.ico", lambda request: Response(status_code=204)),
+            Route("/static/app.js", static("app.js", "text/javascript; charset=utf-8")),
+            Route("/static/style.css", static("style.css", "text/css; charset=utf-8")),
+            Route("/api/query", get_query),
+            Route("/api/answer", post_answer, methods=["POST"]),
+            Route("/clips/{clip}.webm", get_clip),
+            Route("/api/admin/status", get_status),
+            Route("/api/admin/export", get_export),
+        ],
+        lifespan=lifespan,
+    )
+
+    async def with_headers(scope, receive, send):
+        async def send_with_headers(message):
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                present = {k.lower() for k, _ in headers}
+                for k, v in SECURITY_HEADERS.items():
+                    if k.lower().encode() not in present:
+                        headers.append((k.lower().encode(), v.encode()))
+                message = dict(message, headers=headers)
+            await send(message)
+
+        await app(scope, receive, send_with_headers if scope["type"] == "http" else send)
+
+    with_headers.scheduler = scheduler  # type: ignore[attr-defined]
+    return with_headers
+
+
+def serve(directory: str | Path, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu") -> None:
+    """Serve the study in ``directory`` until interrupted (Ctrl-C or SIGTERM).
+
+    Prints ``serving <study> on http://host:port`` once the socket listens (``port=0`` picks a
+    free port and prints it).
+    """
+    _starlette()
+    import uvicorn
+
+    study = Study(directory, device=device)
+    study.pool  # noqa: B018 (load and verify the pool before the first participant arrives)
+    app = create_app(study)
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as err:
+        raise StudyError(f"cannot listen on {host}:{port} ({err.strerror}); choose another --port") from err
+    sock.listen(512)
+    bound = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on"))
+    print(f"serving {directory} on http://{host}:{bound}", flush=True)
+    print(f"  participants: torchpref study add-participant {directory}", file=sys.stderr, flush=True)
+    server.run(sockets=[sock])

@@ -1,0 +1,496 @@
+"""The study database: SQLite, where the answer log is the truth.
+
+Every connection runs in WAL mode with ``synchronous=FULL`` (a per-connection setting, so it
+is set on each) and a busy timeout; transactions are explicit (``isolation_level=None`` and
+``BEGIN IMMEDIATE``), so SQLite lets one writer in at a time and every answer is committed,
+and on disk, before the server replies. WAL needs a local filesystem: do not put a study on
+a network share.
+
+Tables (schema version :data:`SCHEMA_VERSION`):
+
+- ``meta``: the schema version, the configuration (JSON) and the admin token's hash;
+- ``participants``: id, number, name, the token's SHA-256, seed, revocation time;
+- ``trajectories``: each pool trajectory's clip id (the SHA-256 of its WebM file);
+- ``queries``: every query handed out, with its opaque id, the participant, its place in the
+  participant's sequence, the pool index, which side was shown left and when it was shown;
+- ``answers``: append-only (triggers refuse updates and deletes), one per query;
+- ``checkpoints``: each participant's learner state after each batch was chosen.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import secrets
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..errors import StudyError
+
+SCHEMA_VERSION = 2
+BUSY_TIMEOUT_MS = 30_000
+DATABASE = "study.sqlite"
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE participants (
+    id TEXT PRIMARY KEY,
+    number INTEGER NOT NULL UNIQUE,
+    name TEXT,
+    token_hash TEXT NOT NULL UNIQUE,
+    seed INTEGER NOT NULL,
+    created_at REAL NOT NULL,
+    revoked_at REAL
+);
+CREATE TABLE trajectories (id INTEGER PRIMARY KEY, clip TEXT);
+CREATE TABLE queries (
+    id TEXT PRIMARY KEY,
+    participant TEXT NOT NULL REFERENCES participants(id),
+    seq INTEGER NOT NULL,
+    batch INTEGER NOT NULL,
+    learner_id INTEGER NOT NULL,
+    pool_index INTEGER NOT NULL,
+    left_side INTEGER NOT NULL CHECK (left_side IN (0, 1)),
+    created_at REAL NOT NULL,
+    shown_at REAL,
+    UNIQUE (participant, seq)
+);
+CREATE TABLE answers (
+    query TEXT PRIMARY KEY REFERENCES queries(id),
+    participant TEXT NOT NULL REFERENCES participants(id),
+    answer TEXT NOT NULL CHECK (answer IN ('left', 'right', 'same')),
+    outcome INTEGER NOT NULL CHECK (outcome IN (-1, 0, 1)),
+    answered_at REAL NOT NULL
+);
+CREATE INDEX answers_by_participant ON answers (participant);
+CREATE TRIGGER answers_append_only_update BEFORE UPDATE ON answers
+    BEGIN SELECT RAISE(ABORT, 'answers are append-only'); END;
+CREATE TRIGGER answers_append_only_delete BEFORE DELETE ON answers
+    BEGIN SELECT RAISE(ABORT, 'answers are append-only'); END;
+CREATE TABLE checkpoints (
+    participant TEXT NOT NULL REFERENCES participants(id),
+    batch INTEGER NOT NULL,
+    answered INTEGER NOT NULL,
+    meta TEXT NOT NULL,
+    tensors BLOB NOT NULL,
+    created_at REAL NOT NULL,
+    PRIMARY KEY (participant, batch)
+);
+"""
+
+# Each entry upgrades a database from the version it is keyed by to the next one.
+MIGRATIONS: dict[int, tuple[str, ...]] = {
+    # version 2 records when each query was first shown, for answer times
+    1: ("ALTER TABLE queries ADD COLUMN shown_at REAL",),
+}
+
+
+def hash_token(token: str) -> str:
+    """The SHA-256 hex digest under which a token is stored (tokens themselves never are)."""
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def new_token() -> str:
+    """A fresh secret token: 256 bits from :mod:`secrets`, URL-safe."""
+    return secrets.token_urlsafe(32)
+
+
+@dataclass(frozen=True)
+class Participant:
+    """A row of ``participants``."""
+
+    id: str
+    number: int
+    name: str | None
+    seed: int
+    created_at: float
+    revoked_at: float | None
+
+    @property
+    def revoked(self) -> bool:
+        """Whether the participant's token was revoked."""
+        return self.revoked_at is not None
+
+
+@dataclass(frozen=True)
+class Query:
+    """A row of ``queries`` with its answer, if any."""
+
+    id: str
+    participant: str
+    seq: int
+    batch: int
+    learner_id: int
+    pool_index: int
+    left_side: int
+    created_at: float
+    shown_at: float | None
+    answer: str | None = None
+    outcome: int | None = None
+    answered_at: float | None = None
+
+
+@dataclass(frozen=True)
+class Stored:
+    """What recording an answer did: ``duplicate`` when the same answer was already stored."""
+
+    query: Query
+    duplicate: bool
+    answered: int
+
+
+class AnswerConflict(StudyError):
+    """A different answer to a query that is already answered (the first answer is kept)."""
+
+
+class StaleBatch(StudyError):
+    """A batch chosen for a participant whose queries changed meanwhile (nothing is stored)."""
+
+
+class Revoked(StudyError, PermissionError):
+    """An answer from a participant whose token was revoked (nothing is stored)."""
+
+
+class UnknownQuery(StudyError, KeyError):
+    """A query id that this participant was never given."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "unknown query"
+
+
+_QUERY_COLUMNS = (
+    "q.id, q.participant, q.seq, q.batch, q.learner_id, q.pool_index, q.left_side, q.created_at, "
+    "q.shown_at, a.answer, a.outcome, a.answered_at"
+)
+
+
+def outcome_of(answer: str, left_side: int) -> int:
+    """The answer in the pool's orientation: ``+1`` for A, ``-1`` for B, ``0`` for the same.
+
+    ``left_side`` is 0 when A was shown on the left, 1 when B was.
+
+    >>> outcome_of("left", 0), outcome_of("left", 1), outcome_of("same", 1)
+    (1, -1, 0)
+    """
+    if answer == "same":
+        return 0
+    a_chosen = (answer == "left") == (left_side == 0)
+    return 1 if a_chosen else -1
+
+
+class Store:
+    """The study database at ``path``; one SQLite connection per thread.
+
+    Args:
+        path: the database file (``DIR/study.sqlite``).
+        create: make a new database (refused if one exists); otherwise open an existing one and
+            migrate it to :data:`SCHEMA_VERSION`.
+    """
+
+    def __init__(self, path: str | Path, create: bool = False):
+        self.path = Path(path)
+        if create and self.path.exists():
+            raise StudyError(f"a study database already exists at {self.path}")
+        if not create and not self.path.is_file():
+            raise StudyError(f"no study at {self.path.parent} (no {self.path.name}); create one first")
+        self._local = threading.local()
+        if create:
+            version = f"INSERT INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');"
+            self.connection().executescript("BEGIN IMMEDIATE;" + _SCHEMA + version + "COMMIT;")
+        else:
+            self._migrate()
+
+    # ---- connections and transactions ---------------------------------------------------
+    def connection(self) -> sqlite3.Connection:
+        """This thread's connection (WAL, ``synchronous=FULL``, busy timeout, foreign keys)."""
+        db = getattr(self._local, "db", None)
+        if db is None:
+            db = sqlite3.connect(self.path, isolation_level=None, timeout=BUSY_TIMEOUT_MS / 1000)
+            db.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            mode = db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if mode.lower() != "wal":
+                raise StudyError(f"{self.path}: SQLite refused WAL mode ({mode}); use a local filesystem")
+            db.execute("PRAGMA synchronous = FULL")
+            db.execute("PRAGMA foreign_keys = ON")
+            self._local.db = db
+        return db
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on an exception)."""
+        db = self.connection()
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            yield db
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
+        db.execute("COMMIT")
+
+    def read(self, sql: str, params: tuple = ()) -> list[tuple]:
+        """Rows of one read-only statement (its own snapshot)."""
+        return self.connection().execute(sql, params).fetchall()
+
+    def close(self) -> None:
+        """Close this thread's connection."""
+        db = getattr(self._local, "db", None)
+        if db is not None:
+            db.close()
+            self._local.db = None
+
+    def _migrate(self) -> None:
+        try:
+            with self.transaction() as db:
+                row = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+                version = int(row[0]) if row else 0
+                if version > SCHEMA_VERSION:
+                    raise StudyError(
+                        f"{self.path} was written by a newer torchpref (schema {version}; this one "
+                        f"reads up to {SCHEMA_VERSION}); upgrade torchpref"
+                    )
+                if version < 1:
+                    raise StudyError(f"{self.path} is not a torchpref study database")
+                while version < SCHEMA_VERSION:
+                    for statement in MIGRATIONS[version]:
+                        db.execute(statement)
+                    version += 1
+                db.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
+        except sqlite3.DatabaseError as err:
+            raise StudyError(f"{self.path} is not a readable study database ({err})") from err
+
+    # ---- meta ------------------------------------------------------------------------------
+    def schema_version(self) -> int:
+        """The database's schema version."""
+        return int(self.read("SELECT value FROM meta WHERE key = 'schema_version'")[0][0])
+
+    def get_meta(self, key: str) -> str | None:
+        """A ``meta`` value, or None."""
+        rows = self.read("SELECT value FROM meta WHERE key = ?", (key,))
+        return rows[0][0] if rows else None
+
+    def set_meta(self, db: sqlite3.Connection, key: str, value: str) -> None:
+        """Set a ``meta`` value inside the transaction ``db``."""
+        db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    # ---- participants ----------------------------------------------------------------------
+    def add_participant(self, name: str | None, seed_of) -> tuple[Participant, str]:
+        """A new participant and their token (only its hash is stored).
+
+        Args:
+            name: a label for the researcher (never shown to others).
+            seed_of: ``number -> seed`` for the participant's learner.
+        """
+        token = new_token()
+        with self.transaction() as db:
+            number = db.execute("SELECT COALESCE(MAX(number), 0) + 1 FROM participants").fetchone()[0]
+            pid = f"p{number}-{secrets.token_hex(4)}"
+            now = time.time()
+            seed = int(seed_of(number))
+            db.execute(
+                "INSERT INTO participants VALUES (?, ?, ?, ?, ?, ?, NULL)",
+                (pid, number, name, hash_token(token), seed, now),
+            )
+        return Participant(pid, number, name, seed, now, None), token
+
+    def participants(self) -> list[Participant]:
+        """Every participant, in the order they were added."""
+        rows = self.read(
+            "SELECT id, number, name, seed, created_at, revoked_at FROM participants ORDER BY number"
+        )
+        return [Participant(*row) for row in rows]
+
+    def participant(self, pid: str) -> Participant | None:
+        """The participant with id ``pid``, or None."""
+        rows = self.read(
+            "SELECT id, number, name, seed, created_at, revoked_at FROM participants WHERE id = ?", (pid,)
+        )
+        return Participant(*rows[0]) if rows else None
+
+    def participant_by_token(self, token: str) -> Participant | None:
+        """The participant whose token this is, or None."""
+        rows = self.read(
+            "SELECT id, number, name, seed, created_at, revoked_at FROM participants WHERE token_hash = ?",
+            (hash_token(token),),
+        )
+        return Participant(*rows[0]) if rows else None
+
+    def revoke(self, pid: str) -> bool:
+        """Revoke a participant's token; False when there is no such participant."""
+        with self.transaction() as db:
+            cur = db.execute(
+                "UPDATE participants SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ?",
+                (time.time(), pid),
+            )
+            return cur.rowcount == 1
+
+    # ---- clips -----------------------------------------------------------------------------
+    def set_clips(self, clips: dict[int, str]) -> None:
+        """Record the clip id of each trajectory id."""
+        with self.transaction() as db:
+            db.executemany("INSERT OR REPLACE INTO trajectories VALUES (?, ?)", list(clips.items()))
+
+    def clip_of(self, trajectory: int) -> str | None:
+        """The clip id of a trajectory, or None when it has none yet."""
+        rows = self.read("SELECT clip FROM trajectories WHERE id = ?", (int(trajectory),))
+        return rows[0][0] if rows else None
+
+    def has_clip(self, clip: str) -> bool:
+        """Whether ``clip`` is the clip id of some trajectory of this study."""
+        return bool(self.read("SELECT 1 FROM trajectories WHERE clip = ? LIMIT 1", (clip,)))
+
+    # ---- queries and answers ---------------------------------------------------------------
+    def queries(self, pid: str | None = None) -> list[Query]:
+        """Every query (of participant ``pid``), with answers, in order."""
+        where, params = ("WHERE q.participant = ?", (pid,)) if pid is not None else ("", ())
+        rows = self.read(
+            f"SELECT {_QUERY_COLUMNS} FROM queries q LEFT JOIN answers a ON a.query = q.id {where} "
+            "ORDER BY q.participant, q.seq",
+            params,
+        )
+        return [Query(*row) for row in rows]
+
+    def current_query(self, pid: str, mark_shown: bool = True) -> Query | None:
+        """The participant's first unanswered query (marked shown), or None when there is none."""
+        rows = self.read(
+            f"SELECT {_QUERY_COLUMNS} FROM queries q LEFT JOIN answers a ON a.query = q.id "
+            "WHERE q.participant = ? AND a.query IS NULL ORDER BY q.seq LIMIT 1",
+            (pid,),
+        )
+        if not rows:
+            return None
+        query = Query(*rows[0])
+        if mark_shown and query.shown_at is None:
+            with self.transaction() as db:
+                db.execute(
+                    "UPDATE queries SET shown_at = ? WHERE id = ? AND shown_at IS NULL",
+                    (time.time(), query.id),
+                )
+        return query
+
+    def counts(self, pid: str) -> tuple[int, int]:
+        """``(answered, asked)``: the participant's answers and queries so far."""
+        row = self.read(
+            "SELECT (SELECT COUNT(*) FROM answers WHERE participant = ?), "
+            "(SELECT COUNT(*) FROM queries WHERE participant = ?)",
+            (pid, pid),
+        )[0]
+        return int(row[0]), int(row[1])
+
+    def record_answer(self, pid: str, query_id: str, answer: str) -> Stored:
+        """Store an answer in one transaction, committed before this returns.
+
+        The same answer again is a duplicate (nothing new stored); a different one raises
+        :class:`AnswerConflict`; a query of someone else (or none) raises :class:`UnknownQuery`.
+        """
+        with self.transaction() as db:
+            rows = db.execute(
+                f"SELECT {_QUERY_COLUMNS} FROM queries q LEFT JOIN answers a ON a.query = q.id "
+                "WHERE q.id = ? AND q.participant = ?",
+                (query_id, pid),
+            ).fetchall()
+            if not rows:
+                raise UnknownQuery(f"unknown query {query_id!r}")
+            revoked = db.execute("SELECT revoked_at FROM participants WHERE id = ?", (pid,)).fetchone()[0]
+            if revoked is not None:
+                raise Revoked(f"participant {pid} was revoked; the answer is not stored")
+            query = Query(*rows[0])
+            duplicate = query.answer is not None
+            if duplicate and query.answer != answer:
+                raise AnswerConflict(
+                    f"query {query_id} was already answered '{query.answer}'; the first answer is kept"
+                )
+            if not duplicate:
+                now = time.time()
+                outcome = outcome_of(answer, query.left_side)
+                db.execute(
+                    "INSERT INTO answers VALUES (?, ?, ?, ?, ?)", (query_id, pid, answer, outcome, now)
+                )
+                query = Query(*rows[0][:9], answer, outcome, now)
+            answered = db.execute("SELECT COUNT(*) FROM answers WHERE participant = ?", (pid,)).fetchone()[0]
+        return Stored(query, duplicate, int(answered))
+
+    def add_batch(
+        self,
+        pid: str,
+        batch: int,
+        rows: list[dict[str, Any]],
+        checkpoint: tuple[int, str, bytes],
+        expected: int,
+    ) -> list[Query]:
+        """Hand out a batch: its queries and the learner's checkpoint, in one transaction.
+
+        Args:
+            pid: the participant.
+            batch: the batch number (0 for the first).
+            rows: per query ``learner_id``, ``pool_index``, ``left_side``.
+            checkpoint: ``(answered, meta JSON, tensors)`` of the learner after choosing it.
+            expected: the participant's number of queries (all answered) the batch follows.
+
+        Raises:
+            StaleBatch: the participant's queries changed meanwhile (another process, such as a
+                terminal session beside the server, handed out a batch first); nothing is stored.
+        """
+        now = time.time()
+        with self.transaction() as db:
+            start = db.execute("SELECT COUNT(*) FROM queries WHERE participant = ?", (pid,)).fetchone()[0]
+            answered = db.execute("SELECT COUNT(*) FROM answers WHERE participant = ?", (pid,)).fetchone()[0]
+            if start != expected or answered != start:
+                raise StaleBatch(
+                    f"participant {pid} now has {start} queries ({answered} answered), not the {expected} "
+                    "this batch was chosen after; another process handed out their next batch"
+                )
+            out = []
+            for i, row in enumerate(rows):
+                query = Query(
+                    f"q{secrets.token_hex(8)}", pid, start + i, batch, int(row["learner_id"]),
+                    int(row["pool_index"]), int(row["left_side"]), now, None,
+                )  # fmt: skip
+                db.execute("INSERT INTO queries VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", _query_row(query))
+                out.append(query)
+            self._put_checkpoint(db, pid, batch, checkpoint, now)
+        return out
+
+    def put_checkpoint(self, pid: str, batch: int, checkpoint: tuple[int, str, bytes]) -> None:
+        """Store a learner checkpoint on its own (the final one, after the last answer)."""
+        with self.transaction() as db:
+            self._put_checkpoint(db, pid, batch, checkpoint, time.time())
+
+    @staticmethod
+    def _put_checkpoint(db, pid: str, batch: int, checkpoint: tuple[int, str, bytes], now: float) -> None:
+        answered, meta, tensors = checkpoint
+        db.execute(
+            "INSERT OR REPLACE INTO checkpoints VALUES (?, ?, ?, ?, ?, ?)",
+            (pid, batch, answered, meta, sqlite3.Binary(tensors), now),
+        )
+
+    def latest_checkpoint(self, pid: str) -> tuple[int, int, str, bytes] | None:
+        """``(batch, answered, meta JSON, tensors)`` of the participant's latest checkpoint."""
+        rows = self.read(
+            "SELECT batch, answered, meta, tensors FROM checkpoints WHERE participant = ? "
+            "ORDER BY batch DESC LIMIT 1",
+            (pid,),
+        )
+        return (int(rows[0][0]), int(rows[0][1]), rows[0][2], bytes(rows[0][3])) if rows else None
+
+    def integrity_check(self) -> str:
+        """``PRAGMA integrity_check``'s verdict (``"ok"`` for a sound database)."""
+        return self.read("PRAGMA integrity_check")[0][0]
+
+
+def _query_row(q: Query) -> tuple:
+    return (
+        q.id,
+        q.participant,
+        q.seq,
+        q.batch,
+        q.learner_id,
+        q.pool_index,
+        q.left_side,
+        q.created_at,
+        q.shown_at,
+    )

@@ -1,0 +1,334 @@
+"""A study folder: its database, its clips, its pool and each participant's learner.
+
+``DIR/study.sqlite`` holds the configuration, the participants, every query handed out and
+every answer; ``DIR/clips/`` holds the WebM clips by content hash. The pool stays where it was
+built and is checked against the identity recorded at creation whenever the study opens it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..errors import StudyError, ValidationError
+from .config import StudyConfig
+from .store import DATABASE, Participant, Query, Store, hash_token, new_token
+
+CLIPS = "clips"
+
+
+def learner_checkpoint(learner) -> tuple[int, str, bytes]:
+    """``(answered, meta JSON, safetensors bytes)`` of a learner's :meth:`state_dict`."""
+    from safetensors.torch import save
+
+    state = learner.state_dict()
+    tensors = {k: v.contiguous() for k, v in state.items() if isinstance(v, torch.Tensor)}
+    meta = {k: v for k, v in state.items() if not isinstance(v, torch.Tensor)}
+    return learner.num_answered, json.dumps(meta, allow_nan=True), save(tensors)
+
+
+def left_side(seed: int, participant: int, seq: int) -> int:
+    """Which side is shown on the left (0: A, 1: B), drawn per query from the study seed.
+
+    The draw depends only on the seed and the query's place, so a restart shows the same.
+    """
+    return random.Random(f"{seed}/{participant}/{seq}").randrange(2)
+
+
+class Study:
+    """An existing study folder.
+
+    Args:
+        directory: the folder ``torchpref study create`` made.
+        device: where participants' learners compute.
+
+    Raises:
+        StudyError: no study there, one whose creation did not finish, or a pool that changed.
+    """
+
+    def __init__(self, directory: str | Path, device: str | torch.device = "cpu"):
+        self.directory = Path(directory)
+        self.store = Store(self.directory / DATABASE)
+        if self.store.get_meta("complete") != "1":
+            raise StudyError(
+                f"the study in {self.directory} was not fully created (interrupted?); "
+                "delete it and create it again"
+            )
+        self.config = StudyConfig.from_json(self.store.get_meta("config") or "{}")
+        self.device = torch.device(device)
+        self._pool = None
+        self._task = None
+
+    # ---- creation --------------------------------------------------------------------------
+    @classmethod
+    def create(
+        cls, directory: str | Path, config: StudyConfig, *, workers: int | None = None, progress: bool = True
+    ) -> tuple[Study, str]:
+        """Make a study folder: check the configuration, render the clips, write the database.
+
+        Returns:
+            The study and its admin token (shown once; only its hash is stored).
+
+        Raises:
+            StudyError: a study already exists in ``directory``.
+            ValidationError, UnsupportedError, PoolError: a configuration that cannot run.
+        """
+        directory = Path(directory)
+        if (directory / DATABASE).exists():
+            raise StudyError(f"{directory} already holds a study; choose another folder")
+        pool = _load_pool(config.pool, None)
+        _check_fits(config, pool)
+        _make_learner(config, pool, config.seed, "cpu")  # refuses an impossible combination now
+        task = _pool_task(config, pool)
+        directory.mkdir(parents=True, exist_ok=True)
+        store = Store(directory / DATABASE, create=True)
+        admin = new_token()
+        with store.transaction() as db:
+            store.set_meta(db, "config", config.to_json())
+            store.set_meta(db, "admin_token_hash", hash_token(admin))
+            store.set_meta(db, "created_at", repr(time.time()))
+        if config.clips and pool.pairs is not None:
+            from .clips import ClipStore, render_clips, trajectory_inputs
+
+            ids = render_clips(
+                task, trajectory_inputs(pool), ClipStore(directory / CLIPS),
+                max_frames=config.frames, fps=config.fps, workers=workers, progress=progress,
+            )  # fmt: skip
+            store.set_clips(dict(enumerate(ids)))
+        with store.transaction() as db:
+            store.set_meta(db, "complete", "1")
+        store.close()
+        return cls(directory), admin
+
+    # ---- parts -----------------------------------------------------------------------------
+    @property
+    def pool(self):
+        """The study's pool (loaded and verified once)."""
+        if self._pool is None:
+            self._pool = _load_pool(self.config.pool, self.config.pool_identity)
+        return self._pool
+
+    @property
+    def task(self):
+        """The pool's task (to render clips on demand), or None without clips."""
+        if self._task is None and self.config.clips:
+            self._task = _pool_task(self.config, self.pool)
+        return self._task
+
+    def clip_store(self):
+        """The clip folder."""
+        from .clips import ClipStore
+
+        return ClipStore(self.directory / CLIPS)
+
+    def make_learner(self, participant: Participant):
+        """A fresh learner for ``participant`` (seeded with their seed)."""
+        return _make_learner(self.config, self.pool, participant.seed, self.device)
+
+    def restore_learner(self, participant: Participant, meta: str, tensors: bytes):
+        """The learner of a checkpoint :func:`learner_checkpoint` wrote."""
+        from safetensors.torch import load
+
+        learner = self.make_learner(participant)
+        state: dict[str, Any] = json.loads(meta)
+        state.update(load(tensors))
+        learner.load_state_dict(state)
+        return learner
+
+    def trajectories(self, pool_index: int) -> tuple[int, int]:
+        """The trajectory ids of both sides of a pool query (clips are kept per trajectory)."""
+        from .clips import pair_trajectories
+
+        return pair_trajectories(self.pool, pool_index)
+
+    # ---- participants ----------------------------------------------------------------------
+    def add_participant(self, name: str | None = None, public_url: str | None = None) -> dict[str, str]:
+        """A new participant: ``{"participant": id, "token": token, "url": link}``."""
+        if name is not None and (not isinstance(name, str) or len(name) > 200):
+            raise ValidationError("a participant name must be a string of at most 200 characters")
+        participant, token = self.store.add_participant(name, self.config.participant_seed)
+        base = (public_url or self.config.public_url).rstrip("/")
+        return {"participant": participant.id, "token": token, "url": f"{base}/?token={token}"}
+
+    def check_admin(self, token: str) -> bool:
+        """Whether ``token`` is the study's admin token."""
+        return hash_token(token) == self.store.get_meta("admin_token_hash")
+
+    def status(self) -> dict[str, Any]:
+        """Per participant: answered, asked, total, revoked, last answer time."""
+        total = self.config.queries
+        rows = []
+        for p in self.store.participants():
+            answered, asked = self.store.counts(p.id)
+            last = self.store.read("SELECT MAX(answered_at) FROM answers WHERE participant = ?", (p.id,))[0][
+                0
+            ]
+            rows.append(
+                {
+                    "participant": p.id,
+                    "name": p.name,
+                    "seed": p.seed,
+                    "answered": answered,
+                    "asked": asked,
+                    "total": total,
+                    "done": answered >= total,
+                    "revoked": p.revoked,
+                    "last_answer_at": last,
+                }
+            )
+        return {
+            "study": str(self.directory),
+            "schema_version": self.store.schema_version(),
+            "task": self.config.task,
+            "method": self.config.method,
+            "queries": total,
+            "batch_size": self.config.batch_size,
+            "weak": self.config.weak,
+            "participants": rows,
+            "answers": sum(r["answered"] for r in rows),
+        }
+
+    # ---- export ----------------------------------------------------------------------------
+    def answer_rows(self) -> list[dict[str, Any]]:
+        """Every answer with its query, pool index, trajectories, side shown left and features."""
+        pool = self.pool
+        names = _feature_names(self.config, pool)
+        out = []
+        for q in self.store.queries():
+            if q.answer is None:
+                continue
+            traj_a, traj_b = self.trajectories(q.pool_index)
+            fa, fb = pool.features[q.pool_index].tolist()
+            out.append(
+                {
+                    "participant": q.participant,
+                    "query": q.id,
+                    "answer": q.answer,
+                    "outcome": q.outcome,
+                    "preferred": {1: "A", -1: "B", 0: "same"}[q.outcome],
+                    "pool_index": q.pool_index,
+                    "trajectory_a": traj_a,
+                    "trajectory_b": traj_b,
+                    "left": "A" if q.left_side == 0 else "B",
+                    "seq": q.seq,
+                    "batch": q.batch,
+                    "features_a": dict(zip(names, fa)),
+                    "features_b": dict(zip(names, fb)),
+                    "asked_at": q.created_at,
+                    "shown_at": q.shown_at,
+                    "answered_at": q.answered_at,
+                }
+            )
+        return out
+
+    def export(self, out: str | Path) -> int:
+        """Write every answer to ``out`` (``.json``: ``{"config", "answers"}``; ``.csv``: one row each).
+
+        Returns:
+            The number of answers written.
+        """
+        from ..pool import versions
+
+        out = Path(out)
+        rows = self.answer_rows()
+        if out.suffix.lower() == ".csv":
+            _write_csv(out, rows)
+        elif out.suffix.lower() == ".json":
+            doc = {
+                "config": json.loads(self.config.to_json()),
+                "seed": self.config.seed,
+                "versions": versions(),
+                "participants": self.status()["participants"],
+                "answers": rows,
+            }
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(doc, indent=1))
+        else:
+            raise ValidationError(f"export writes .json or .csv, not {out.name!r}")
+        return len(rows)
+
+
+def _write_csv(out: Path, rows: list[dict[str, Any]]) -> None:
+    flat = []
+    for row in rows:
+        r = {k: v for k, v in row.items() if not isinstance(v, dict)}
+        for side in ("a", "b"):
+            r.update({f"{side}_{k}": v for k, v in row[f"features_{side}"].items()})
+        flat.append(r)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    columns = list(flat[0]) if flat else ["participant", "query", "answer"]
+    with out.open("w", newline="") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        writer.writerows(flat)
+
+
+def _feature_names(config: StudyConfig, pool) -> list[str]:
+    names = (pool.spec or {}).get("feature_names") if pool.has_task else None
+    return list(names) if names else [f"f{i}" for i in range(pool.dim)]
+
+
+def _load_pool(path: str, identity: dict[str, Any] | None):
+    from ..pool import QueryPool, _spec_identity
+
+    pool = QueryPool.load(path)
+    if identity is not None and (
+        _spec_identity(identity["spec"]) != _spec_identity(pool.spec) or identity["size"] != len(pool)
+    ):
+        raise StudyError(
+            f"the pool in {path} is not the one this study was created with (another task spec or size); "
+            "restore the original pool"
+        )
+    return pool
+
+
+def pool_identity(pool) -> dict[str, Any]:
+    """What a study records of its pool: the task spec and the size."""
+    return {"spec": pool.spec, "size": len(pool)}
+
+
+def _check_fits(config: StudyConfig, pool) -> None:
+    if pool.inputs is None and config.clips:
+        raise ValidationError(
+            f"the pool in {config.pool} holds features only, so its queries cannot be shown as clips"
+        )
+    if config.batch_size > len(pool):
+        raise ValidationError(
+            f"batch size {config.batch_size} is larger than the pool ({len(pool)} queries); lower it"
+        )
+    if config.queries > len(pool):
+        raise ValidationError(
+            f"{config.queries} queries per participant is more than the pool holds ({len(pool)}); "
+            "lower the number of queries or build a bigger pool"
+        )
+    if pool.task_name != config.task:
+        raise ValidationError(
+            f"task '{config.task}' conflicts with the pool in {config.pool} (task '{pool.task_name}')"
+        )
+
+
+def _pool_task(config: StudyConfig, pool):
+    from .. import envs
+
+    if not pool.has_task:
+        raise ValidationError(
+            f"the pool in {config.pool} has no task, so its trajectories cannot be rendered"
+        )
+    if envs.is_import_path(pool.task_name):
+        return envs.load_task(pool.task_name)
+    return pool.make_task("render clips")
+
+
+def _make_learner(config: StudyConfig, pool, seed: int, device):
+    from ..learner import ActiveLearner
+
+    return ActiveLearner(pool, seed=seed, device=device, **config.learner_options())
+
+
+__all__ = ["Query", "Study", "StudyConfig", "learner_checkpoint", "left_side", "pool_identity"]
