@@ -485,3 +485,38 @@ def test_a_weak_study_takes_about_the_same(tmp_path, driver_pool):
     assert outcomes.count(0) == 2  # "same" is stored as 0 in the pool's orientation
     learner = Scheduler(study)._learner(study.store.participants()[0], study.store.queries(p["participant"]))
     assert learner.data()[1].tolist() == outcomes and learner.noise.supports_ties
+
+
+# ---- the command line ------------------------------------------------------------------------
+
+
+def test_the_study_commands(tmp_path, driver_pool, capsys):
+    from torchpref.cli import main
+
+    d = str(tmp_path / "cli")
+    base = ["study", "create", d, "--task", "driver", "--pool", str(driver_pool), "--queries", "4"]
+    assert main([*base, "--method", "nonbatch"]) == 2
+    assert "nonbatch" in capsys.readouterr().err
+    assert main([*base, "--task", "lds"]) == 2
+    assert "conflicts with the pool" in capsys.readouterr().err
+    assert main([*base, "--batch-size", "2", "--frames", "3", "--quiet", "--samples", "100"]) == 0
+    created = json.loads(capsys.readouterr().out)
+    assert len(created["admin_token"]) >= 22
+    assert main(["study", "add-participant", d, "--name", "ann", "--public-url", "https://x.org/s"]) == 0
+    line = capsys.readouterr().out
+    link = json.loads(line)
+    assert line.count("\n") == 1 and set(link) == {"participant", "token", "url"}
+    assert link["url"] == f"https://x.org/s/?token={link['token']}"
+    assert main(["study", "status", d]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert [(p["participant"], p["answered"], p["total"]) for p in status["participants"]] == [
+        (link["participant"], 0, 4)
+    ]
+    assert main(["study", "revoke", d, "p9-nobody"]) == 2
+    assert "no participant" in capsys.readouterr().err
+    assert main(["study", "revoke", d, link["participant"]]) == 0
+    capsys.readouterr()
+    assert main(["study", "export", d, "--out", str(tmp_path / "a.json")]) == 0
+    assert json.loads((tmp_path / "a.json").read_text())["answers"] == []
+    assert main(["study", "status", str(tmp_path / "none")]) == 2
+    assert "no study" in capsys.readouterr().err

@@ -1,0 +1,55 @@
+"""The study server survives SIGKILLs: benchmarks/study_crash.py with 10 kills, small sizes."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytest.importorskip("starlette")
+pytest.importorskip("uvicorn")
+
+
+@pytest.fixture(scope="module")
+def crash():
+    name = "study_crash_harness"
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "study_crash.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        sys.modules.pop(name, None)
+
+
+def test_answer_is_deterministic(crash):
+    assert crash.answer_for("q0123456789abcdef") == crash.answer_for("q0123456789abcdef")
+    assert {crash.answer_for(f"q{i:016x}") for i in range(16)} == {"left", "right"}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_ten_kills_lose_nothing(crash, tmp_path):
+    queries, batch_size = 10, 3
+    study = crash.make_study(tmp_path, queries, batch_size, samples=100, seed=0)
+    harness = crash.Harness(study, tmp_path, queries, batch_size, seed=0, post_fraction=0.5)
+    try:
+        summary = harness.run(participants=2, kills=10)
+    finally:
+        harness.stopping.set()
+        harness.server.kill()  # never leave a server behind
+    assert harness.server.proc is None
+    assert summary["problems"] == []
+    assert summary["ok"]
+    assert summary["kills"] == 10 and summary["restarts"] == 10
+    assert summary["answers_lost"] == 0 and summary["duplicates"] == 0
+    assert summary["conflicts"] == 0 and summary["batch_failures"] == 0
+    assert summary["integrity_check"] == "ok"
+    assert summary["answers_acknowledged"] > 0
+    # every acknowledged answer (and a settled pending one) is in the database
+    assert summary["answers_in_db"] == summary["answers_acknowledged"]
