@@ -131,16 +131,30 @@ INSERT INTO answers VALUES ('q0000000000000001', 'p1-aa', 'left', -1, 3.0);
 """
 
 
-def test_a_database_of_the_previous_schema_is_migrated(tmp_path):
+# Version 2, the previous schema: version 1 plus when each query was shown.
+SCHEMA_V2 = (
+    SCHEMA_V1.replace(
+        "created_at REAL NOT NULL,\n    UNIQUE (participant, seq));",
+        "created_at REAL NOT NULL, shown_at REAL,\n    UNIQUE (participant, seq));",
+    )
+    .replace("VALUES ('schema_version', '1')", "VALUES ('schema_version', '2')")
+    .replace("5, 1, 2.0);", "5, 1, 2.0, 2.5);")
+)
+
+
+@pytest.mark.parametrize("version, schema", [(1, SCHEMA_V1), (2, SCHEMA_V2)])
+def test_a_database_of_a_previous_schema_is_migrated(tmp_path, version, schema):
+    assert f"'schema_version', '{version}'" in schema and (version == 1) == ("shown_at" not in schema)
     path = tmp_path / "study.sqlite"
     db = sqlite3.connect(path)
-    db.executescript(SCHEMA_V1)
+    db.executescript(schema)
     db.close()
     store = Store(path)
-    assert store.schema_version() == SCHEMA_VERSION == 2
+    assert store.schema_version() == SCHEMA_VERSION == 3
     (query,) = store.queries()
     assert (query.pool_index, query.left_side, query.answer, query.outcome) == (5, 1, "left", -1)
-    assert query.shown_at is None  # the column version 2 added
+    assert query.shown_at == (None if version == 1 else 2.5)  # the column version 2 added
+    assert query.repeat_of is None  # the column version 3 added
     assert store.current_query("p1-aa") is None
 
 
@@ -520,3 +534,29 @@ def test_the_study_commands(tmp_path, driver_pool, capsys):
     assert json.loads((tmp_path / "a.json").read_text())["answers"] == []
     assert main(["study", "status", str(tmp_path / "none")]) == 2
     assert "no study" in capsys.readouterr().err
+
+
+def test_planted_repeats_measure_consistency_without_reaching_the_learner(tmp_path, driver_pool):
+    config = make_config(driver_pool, queries=9, batch_size=3, repeats=5)
+    assert (config.num_batches, config.planted_repeats, config.total) == (3, 2, 11)
+    study, _ = Study.create(tmp_path / "r", config, progress=False)
+    p = study.add_participant()
+    with TestClient(create_app(study)) as client:
+        seen = answer_all(client, p["token"], choose=lambda q: "left")
+    assert len(seen) == 11 and {q["total"] for q in seen} == {11}
+    queries = study.store.queries(p["participant"])
+    repeats = [q for q in queries if q.repeat_of is not None]
+    by_id = {q.id: q for q in queries}
+    assert [q.batch for q in repeats] == [1, 2] and all(q.learner_id == -1 for q in repeats)
+    for r in repeats:
+        original = by_id[r.repeat_of]
+        assert (r.pool_index, r.left_side) == (original.pool_index, 1 - original.left_side)
+        assert original.seq < r.seq and original.repeat_of is None
+        # the same click on swapped sides is the opposite preference: inconsistent, as recorded
+        assert r.outcome == -original.outcome
+    learner = Scheduler(study)._learner(
+        study.store.participants()[0], [q for q in queries if q.repeat_of is None]
+    )
+    assert learner.num_answered == 9  # the learner never saw the repeats
+    rows = {r["query"]: r for r in study.answer_rows()}
+    assert {rows[r.id]["repeat_of"] for r in repeats} == {r.repeat_of for r in repeats}

@@ -62,6 +62,12 @@ def add_parser(sub) -> None:
         help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
     )  # fmt: skip
     create.add_argument("--prior", default=None, type=registry_choice(list(PRIORS), "prior"))
+    create.add_argument(
+        "--repeats",
+        type=int,
+        default=0,
+        help="queries asked again with sides swapped, to measure consistency (one per batch after the first)",
+    )
     create.add_argument("--frames", type=int, default=60, help="at most this many frames per clip")
     create.add_argument("--fps", type=int, default=15, help="clip frame rate")
     create.add_argument(
@@ -148,6 +154,7 @@ def execute_create(args) -> int:
         sampler=args.sampler,
         prior=args.prior,
         clips=not args.no_clips,
+        repeats=args.repeats,
         frames=args.frames,
         fps=args.fps,
         public_url=args.public_url,

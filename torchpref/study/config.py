@@ -31,6 +31,8 @@ class StudyConfig:
         objective, likelihood, beta, samples, prefilter, sampler, prior: the learner's options
             (``None``: the learner's default).
         clips: whether trajectories have video clips (a task that cannot render has none).
+        repeats: queries asked a second time (sides swapped) to measure each participant's
+            consistency, one per batch after the first; they are not told to the learner.
         frames, fps: at most ``frames`` frames per clip, played at ``fps``.
         public_url: the base of participant links (``http://127.0.0.1:8000`` by default).
     """
@@ -52,6 +54,7 @@ class StudyConfig:
     sampler: str = "adaptive_metropolis"
     prior: str | None = None
     clips: bool = True
+    repeats: int = 0
     frames: int = 60
     fps: int = 15
     public_url: str = "http://127.0.0.1:8000"
@@ -69,6 +72,7 @@ class StudyConfig:
         check_positive(self.queries, "queries")
         check_integer(self.batch_size, "batch_size")
         check_positive(self.batch_size, "batch_size")
+        check_integer(self.repeats, "repeats", low=0)
         check_positive(self.frames, "frames")
         check_positive(self.fps, "fps")
         check_positive(self.delta, "delta")
@@ -94,6 +98,21 @@ class StudyConfig:
     def answers(self) -> tuple[str, ...]:
         """The answers a participant may give: ``left``, ``right`` (and ``same`` when weak)."""
         return (*ANSWERS, SAME) if self.weak else ANSWERS
+
+    @property
+    def num_batches(self) -> int:
+        """Batches of learning queries per participant: ``ceil(queries / batch_size)``."""
+        return -(-self.queries // self.batch_size)
+
+    @property
+    def planted_repeats(self) -> int:
+        """Repeats actually planted: one per batch after the first, at most ``repeats``."""
+        return min(self.repeats, self.num_batches - 1)
+
+    @property
+    def total(self) -> int:
+        """Queries each participant answers: the learning queries plus the planted repeats."""
+        return self.queries + self.planted_repeats
 
     def participant_seed(self, number: int) -> int:
         """The learner seed of participant ``number`` (1-based): ``seed + number - 1``."""

@@ -12,6 +12,7 @@ checkpoint, which is checked against the answer log, and the answers after it ar
 
 from __future__ import annotations
 
+import random
 import sys
 import threading
 import time
@@ -99,10 +100,13 @@ class Scheduler:
         answered, asked = store.counts(pid)
         if answered != asked:
             return False
-        if asked < self.study.config.queries:
+        learning = store.read(
+            "SELECT COUNT(*) FROM queries WHERE participant = ? AND repeat_of IS NULL", (pid,)
+        )[0][0]
+        if learning < self.study.config.queries:
             return True
         told = store.read("SELECT MAX(answered) FROM checkpoints WHERE participant = ?", (pid,))[0][0]
-        return (told or 0) < answered
+        return (told or 0) < learning
 
     # ---- the worker ------------------------------------------------------------------------
     def _run(self) -> None:
@@ -112,25 +116,24 @@ class Scheduler:
                     self._cond.wait()
                 if self._stop:
                     return
-                due = sorted(self._due)
+                due = sorted(self._due)  # everyone due now is computed together
                 self._due.clear()
                 self._busy.update(due)
-            for pid in due:
-                start = time.perf_counter()
-                try:
-                    self.advance(pid)
-                    self._failed.pop(pid, None)
-                except Exception as err:  # keep serving everyone else; the next request retries
-                    self._failed[pid] = f"{type(err).__name__}: {err}"
+            start = time.perf_counter()
+            try:
+                self.advance_many(due)
+            except Exception:  # a bug, not one participant's problem: log it, retry on request
+                print("torchpref study: computing the next batches failed:", file=sys.stderr)
+                traceback.print_exc()
+                for pid in due:
+                    self._failed[pid] = "internal error"
                     self.learners.pop(pid, None)
-                    print(f"torchpref study: the next batch of {pid} failed:", file=sys.stderr)
-                    traceback.print_exc()
-                finally:
-                    with self._cond:
-                        self._busy.discard(pid)
-                        self._cond.notify_all()
-                elapsed = time.perf_counter() - start
-                self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * elapsed
+            finally:
+                with self._cond:
+                    self._busy.difference_update(due)
+                    self._cond.notify_all()
+            elapsed = time.perf_counter() - start
+            self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * elapsed
 
     def advance(self, pid: str) -> list[Query]:
         """Compute and store ``pid``'s next batch (nothing when it is not due).
@@ -138,62 +141,145 @@ class Scheduler:
         Returns:
             The queries handed out.
         """
+        return self.advance_many([pid], errors="raise").get(pid, [])
+
+    def advance_many(self, pids: list[str], errors: str = "log") -> dict[str, list[Query]]:
+        """Compute and store the next batches of every due participant in ``pids``, together.
+
+        Each participant's learner takes the answers it has not seen; then the batches of all
+        of them are chosen in one call (posteriors sampled and the pool scored as batched
+        tensors), and each is stored with its learner's checkpoint in its own transaction.
+        With ``errors="log"`` (the server's way) a participant whose step fails is logged and
+        left for the next request to retry; ``errors="raise"`` raises it.
+
+        Returns:
+            The queries handed out, by participant (those with none are left out).
+        """
+        from ..population import ask_together
+
+        ready = []  # (participant, learner, learning queries, all queries, b)
+        for pid in pids:
+            try:
+                step = self._prepare(pid)
+            except Exception as err:
+                self._fail(pid, err, errors)
+                continue
+            if step is not None:
+                ready.append(step)
+        out: dict[str, list[Query]] = {}
+        if not ready:
+            return out
+        batches = ask_together([r[1] for r in ready], [r[4] for r in ready])
+        for (participant, learner, learning, queries, _), batch in zip(ready, batches):
+            try:
+                added = self._store_batch(participant, learner, learning, queries, batch)
+            except Exception as err:
+                self._fail(participant.id, err, errors)
+                continue
+            self._failed.pop(participant.id, None)
+            if added:
+                out[participant.id] = added
+        return out
+
+    def _fail(self, pid: str, err: Exception, errors: str) -> None:
+        self._failed[pid] = f"{type(err).__name__}: {err}"
+        self.learners.pop(pid, None)
+        if errors == "raise":
+            raise err
+        print(f"torchpref study: the next batch of {pid} failed:", file=sys.stderr)
+        traceback.print_exception(err)
+
+    def _prepare(self, pid: str):
+        """The participant's learner, told every answer, and the size of the batch it owes.
+
+        Returns None when nothing is due; stores the final checkpoint when the study is over.
+        """
         store, config = self.study.store, self.study.config
         participant = store.participant(pid)
         if participant is None or participant.revoked:
-            return []
+            return None
         queries = store.queries(pid)
         if any(q.answer is None for q in queries):
-            return []
-        learner = self._learner(participant, queries)
-        untold = [q for q in queries if q.seq >= learner.num_answered]
+            return None
+        learning = [q for q in queries if q.repeat_of is None]
+        learner = self._learner(participant, learning)
+        untold = learning[learner.num_answered :]
         if untold:
             learner.tell([q.learner_id for q in untold], [q.outcome for q in untold])
-        batch_no = queries[-1].batch + 1 if queries else 0
-        b = min(config.batch_size, config.queries - len(queries))
+        b = min(config.batch_size, config.queries - len(learning))
         if b <= 0:
-            store.put_checkpoint(pid, batch_no, learner_checkpoint(learner))
+            if untold:
+                batch_no = queries[-1].batch + 1 if queries else 0
+                store.put_checkpoint(pid, batch_no, learner_checkpoint(learner))
             self.learners.pop(pid, None)
-            return []
-        batch = learner.ask(b)
-        indices = batch.indices.tolist()
-        if config.clips:
-            self._ensure_clips(indices)
+            return None
+        return participant, learner, learning, queries, b
+
+    def _store_batch(self, participant: Participant, learner, learning, queries, batch) -> list[Query]:
+        config = self.study.config
+        batch_no = queries[-1].batch + 1 if queries else 0
         rows = [
-            {
-                "learner_id": qid,
-                "pool_index": index,
-                "left_side": left_side(config.seed, participant.number, len(queries) + i),
-            }
-            for i, (qid, index) in enumerate(zip(batch.ids.tolist(), indices))
+            {"learner_id": q, "pool_index": i} for q, i in zip(batch.ids.tolist(), batch.indices.tolist())
         ]
+        repeat = self._repeat(participant, learning, queries, batch_no)
+        if repeat is not None:
+            rows.insert(repeat[0], repeat[1])
+        for i, row in enumerate(rows):
+            row.setdefault("left_side", left_side(config.seed, participant.number, len(queries) + i))
+        if config.clips:
+            self._ensure_clips([row["pool_index"] for row in rows])
         try:
-            added = store.add_batch(pid, batch_no, rows, learner_checkpoint(learner), expected=len(queries))
+            added = self.study.store.add_batch(
+                participant.id, batch_no, rows, learner_checkpoint(learner), expected=len(queries)
+            )
         except StaleBatch:
-            self.learners.pop(pid, None)  # the next attempt rebuilds the learner from the database
+            self.learners.pop(participant.id, None)  # the next attempt rebuilds it from the database
             return []
-        self.learners[pid] = learner
+        self.learners[participant.id] = learner
         return added
 
-    def _learner(self, participant: Participant, queries: list[Query]):
+    def _repeat(self, participant: Participant, learning, queries, batch_no: int):
+        """``(position, row)`` of the repeat planted in this batch, or None.
+
+        Batches 1 .. ``planted_repeats`` get one each: an answered learning query not repeated
+        yet, shown with its sides swapped, at a position drawn from the study seed.
+        """
+        config = self.study.config
+        if not 1 <= batch_no <= config.planted_repeats:
+            return None
+        repeated = {q.repeat_of for q in queries if q.repeat_of is not None}
+        candidates = [q for q in learning if q.answer is not None and q.id not in repeated]
+        if not candidates:
+            return None
+        rng = random.Random(f"{config.seed}/{participant.number}/repeat/{batch_no}")
+        original = rng.choice(candidates)
+        row = {
+            "learner_id": -1,
+            "pool_index": original.pool_index,
+            "left_side": 1 - original.left_side,
+            "repeat_of": original.id,
+        }
+        return rng.randrange(config.batch_size + 1), row
+
+    def _learner(self, participant: Participant, learning: list[Query]):
+        """The participant's learner, from memory or rebuilt from its checkpoint and the log."""
         learner = self.learners.get(participant.id)
-        if learner is not None and learner.num_answered + learner.num_pending == len(queries):
+        if learner is not None and learner.num_answered + learner.num_pending == len(learning):
             return learner  # else another process moved on: rebuild from the database
         saved = self.study.store.latest_checkpoint(participant.id)
         if saved is None:
-            if queries:
+            if learning:
                 raise StudyError(f"participant {participant.id} has queries but no learner checkpoint")
             return self.study.make_learner(participant)
         batch, answered, meta, tensors = saved
         learner = self.study.restore_learner(participant, meta, tensors)
         # the checkpoint must agree with the log: it knows the answers before its batch and
-        # waits for exactly the queries of its batch
-        told = [q for q in queries if q.seq < learner.num_answered]
-        pending = sorted(q.learner_id for q in queries if q.seq >= learner.num_answered)
+        # waits for exactly the learning queries of its batch
+        told, pending = learning[: learner.num_answered], learning[learner.num_answered :]
         if (
             learner.num_answered != answered
             or any(q.batch >= batch for q in told)
-            or sorted(learner.pending_ids) != pending
+            or sorted(learner.pending_ids) != sorted(q.learner_id for q in pending)
         ):
             raise StudyError(
                 f"the learner checkpoint of {participant.id} (batch {batch}) disagrees with the answer log"

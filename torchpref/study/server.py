@@ -109,7 +109,7 @@ def create_app(study: Study, scheduler=None):
             "left": clip_url(left) if config.clips else None,
             "right": clip_url(right) if config.clips else None,
             "answered": answered,
-            "total": config.queries,
+            "total": config.total,
             "answers": list(config.answers),
         }
 
@@ -121,11 +121,11 @@ def create_app(study: Study, scheduler=None):
         answered, _ = store.counts(participant.id)
         if query is not None:
             return ok(describe(query, answered))
-        if answered >= config.queries:
-            return ok({"done": True, "answered": answered, "total": config.queries})
+        if answered >= config.total:
+            return ok({"done": True, "answered": answered, "total": config.total})
         scheduler.request(participant.id)
         body = {"preparing": True, "retry_after_ms": scheduler.retry_after_ms(), "answered": answered,
-                "total": config.queries}  # fmt: skip
+                "total": config.total}  # fmt: skip
         failure = scheduler.failure(participant.id)
         if failure is not None:
             body["problem"] = "the next queries could not be prepared yet; retrying"
@@ -173,8 +173,8 @@ def create_app(study: Study, scheduler=None):
                 "query": query_id,
                 "answer": stored.query.answer,
                 "answered": stored.answered,
-                "total": config.queries,
-                "done": stored.answered >= config.queries,
+                "total": config.total,
+                "done": stored.answered >= config.total,
             }
         )
 

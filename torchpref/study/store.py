@@ -12,7 +12,8 @@ Tables (schema version :data:`SCHEMA_VERSION`):
 - ``participants``: id, number, name, the token's SHA-256, seed, revocation time;
 - ``trajectories``: each pool trajectory's clip id (the SHA-256 of its WebM file);
 - ``queries``: every query handed out, with its opaque id, the participant, its place in the
-  participant's sequence, the pool index, which side was shown left and when it was shown;
+  participant's sequence, the pool index, which side was shown left, when it was shown, and
+  for a planted repeat the query it repeats (``learner_id`` -1: never told to the learner);
 - ``answers``: append-only (triggers refuse updates and deletes), one per query;
 - ``checkpoints``: each participant's learner state after each batch was chosen.
 """
@@ -32,7 +33,7 @@ from typing import Any
 
 from ..errors import StudyError
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 BUSY_TIMEOUT_MS = 30_000
 DATABASE = "study.sqlite"
 
@@ -58,6 +59,7 @@ CREATE TABLE queries (
     left_side INTEGER NOT NULL CHECK (left_side IN (0, 1)),
     created_at REAL NOT NULL,
     shown_at REAL,
+    repeat_of TEXT REFERENCES queries(id),
     UNIQUE (participant, seq)
 );
 CREATE TABLE answers (
@@ -87,6 +89,8 @@ CREATE TABLE checkpoints (
 MIGRATIONS: dict[int, tuple[str, ...]] = {
     # version 2 records when each query was first shown, for answer times
     1: ("ALTER TABLE queries ADD COLUMN shown_at REAL",),
+    # version 3 plants repeated queries, to measure consistency
+    2: ("ALTER TABLE queries ADD COLUMN repeat_of TEXT REFERENCES queries(id)",),
 }
 
 
@@ -130,6 +134,7 @@ class Query:
     left_side: int
     created_at: float
     shown_at: float | None
+    repeat_of: str | None = None
     answer: str | None = None
     outcome: int | None = None
     answered_at: float | None = None
@@ -165,7 +170,7 @@ class UnknownQuery(StudyError, KeyError):
 
 _QUERY_COLUMNS = (
     "q.id, q.participant, q.seq, q.batch, q.learner_id, q.pool_index, q.left_side, q.created_at, "
-    "q.shown_at, a.answer, a.outcome, a.answered_at"
+    "q.shown_at, q.repeat_of, a.answer, a.outcome, a.answered_at"
 )
 
 
@@ -410,7 +415,7 @@ class Store:
                 db.execute(
                     "INSERT INTO answers VALUES (?, ?, ?, ?, ?)", (query_id, pid, answer, outcome, now)
                 )
-                query = Query(*rows[0][:9], answer, outcome, now)
+                query = Query(*rows[0][:10], answer, outcome, now)
             answered = db.execute("SELECT COUNT(*) FROM answers WHERE participant = ?", (pid,)).fetchone()[0]
         return Stored(query, duplicate, int(answered))
 
@@ -427,7 +432,8 @@ class Store:
         Args:
             pid: the participant.
             batch: the batch number (0 for the first).
-            rows: per query ``learner_id``, ``pool_index``, ``left_side``.
+            rows: per query ``learner_id``, ``pool_index``, ``left_side`` and optionally
+                ``repeat_of`` (a planted repeat, with ``learner_id`` -1).
             checkpoint: ``(answered, meta JSON, tensors)`` of the learner after choosing it.
             expected: the participant's number of queries (all answered) the batch follows.
 
@@ -448,9 +454,13 @@ class Store:
             for i, row in enumerate(rows):
                 query = Query(
                     f"q{secrets.token_hex(8)}", pid, start + i, batch, int(row["learner_id"]),
-                    int(row["pool_index"]), int(row["left_side"]), now, None,
+                    int(row["pool_index"]), int(row["left_side"]), now, None, row.get("repeat_of"),
                 )  # fmt: skip
-                db.execute("INSERT INTO queries VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", _query_row(query))
+                db.execute(
+                    "INSERT INTO queries (id, participant, seq, batch, learner_id, pool_index, left_side, "
+                    "created_at, shown_at, repeat_of) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    _query_row(query),
+                )
                 out.append(query)
             self._put_checkpoint(db, pid, batch, checkpoint, now)
         return out
@@ -493,4 +503,5 @@ def _query_row(q: Query) -> tuple:
         q.left_side,
         q.created_at,
         q.shown_at,
+        q.repeat_of,
     )

@@ -162,7 +162,7 @@ class Study:
 
     def status(self) -> dict[str, Any]:
         """Per participant: answered, asked, total, revoked, last answer time."""
-        total = self.config.queries
+        total = self.config.total
         rows = []
         for p in self.store.participants():
             answered, asked = self.store.counts(p.id)
@@ -217,6 +217,7 @@ class Study:
                     "trajectory_b": traj_b,
                     "left": "A" if q.left_side == 0 else "B",
                     "seq": q.seq,
+                    "repeat_of": q.repeat_of,
                     "batch": q.batch,
                     "features_a": dict(zip(names, fa)),
                     "features_b": dict(zip(names, fb)),

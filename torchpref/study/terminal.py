@@ -80,7 +80,7 @@ class _Session:
         self.study, self.pid, self.directory = study, pid, directory
         self.open_clips, self.input_fn, self.output = open_clips, input_fn, output
         self.store, self.config = study.store, study.config
-        self.total = self.config.queries
+        self.total = self.config.total
 
     def say(self, text: str = "") -> None:
         print(text, file=self.output, flush=True)
