@@ -29,7 +29,7 @@ from .checks import (
 )
 from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError, ValidationError
 from .likelihood import NoiseModel, make_noise_model
-from .objectives import Objective, objective_factory, objective_name, two_stage_scores
+from .objectives import Objective, objective_factory, objective_name
 from .parallel import check_workers, single_threaded
 from .pool import QueryPool, _describe_spec, _spec_identity, _write_bytes
 from .posterior import SAMPLERS, ChainState, Sampler, make_sampler
@@ -459,18 +459,30 @@ class ActiveLearner:
         ``ChainState.from_tensors(saved)``) before the next draw to rebuild a saved learner's
         posterior, or to ``None`` for a cold start.
         """
-        if self._samples_n != self.num_answered:
+        if self.posterior_stale:
             psi, answers = self.data()
             start = time.perf_counter()
-            self._samples = self.sampler.sample(
+            samples = self.sampler.sample(
                 psi, answers, self.num_samples, generator=self._sampler_gen, init=self.chain_state
             )
-            self.chain_state = self._samples.state
             if self.device.type == "cuda":
                 torch.cuda.synchronize(self.device)
-            self._sample_seconds = time.perf_counter() - start
-            self._samples_n = self.num_answered
+            self.set_posterior(samples, time.perf_counter() - start)
         return self._samples
+
+    @property
+    def posterior_stale(self) -> bool:
+        """Whether answers arrived since the last posterior draw (the next needs a new one)."""
+        return self._samples_n != self.num_answered
+
+    def set_posterior(self, samples: Samples, seconds: float) -> None:
+        """Take a posterior drawn elsewhere for the answers so far (as :meth:`posterior` would).
+
+        :func:`torchpref.population.ask_together` draws many learners' posteriors at once and
+        hands each its own; ``samples.state`` becomes the next draw's warm start.
+        """
+        self._samples, self.chain_state = samples, samples.state
+        self._sample_seconds, self._samples_n = float(seconds), self.num_answered
 
     def w_hat(self) -> Tensor:
         """``w_hat [d]``, the posterior mean of the unit weight samples."""
@@ -488,21 +500,25 @@ class ActiveLearner:
             ValueError: ``b`` is not positive, or more than the queries left in the pool.
         """
         b = self.batch_size if b is None else check_integer(b, "b")
-        start = time.perf_counter()
         if self.selector is None and self.num_answered + self.num_pending > 0:
+            start = time.perf_counter()
             batch = self._ask_synthesised(b)
-        else:
-            batch = self._ask_pool(b)
-        self._last_batch = {
-            "select_seconds": time.perf_counter() - start if batch.values.isfinite().any() else 0.0,
-            "indices": batch.indices.tolist(),
-            "objective": batch.values.tolist(),
-        }
-        if self.selector is None and batch.indices[0] < 0:
+            self.note_batch(batch, time.perf_counter() - start)
             self._last_batch["inputs"] = batch.inputs.tolist()
             self._last_batch["psi"] = batch.psi.tolist()
             self._last_batch.update(self._synthesis_info)
-        return batch
+            return batch
+        from .population import ask_together
+
+        return ask_together([self], [b])[0]  # the single learner is the population of one
+
+    def note_batch(self, batch: Batch, seconds: float) -> None:
+        """Record the batch just handed out (for :meth:`record`): its indices, values, time."""
+        self._last_batch = {
+            "select_seconds": seconds if batch.values.isfinite().any() else 0.0,
+            "indices": batch.indices.tolist(),
+            "objective": batch.values.tolist(),
+        }
 
     def _excluded(self) -> Tensor:
         return self._asked_indices if not self.allow_repeats else self._pending_mask()
@@ -514,20 +530,33 @@ class ActiveLearner:
             mask[torch.tensor(idx, device=self.device)] = True
         return mask
 
-    def _ask_pool(self, b: int) -> Batch:
+    def excluded_for(self, b: int) -> Tensor:
+        """``[K]`` bool: the pool queries a batch of ``b`` may not take (asked, or pending).
+
+        Raises:
+            ValidationError: fewer than ``b`` queries are left.
+        """
         excluded = self._excluded()
         available = len(self.pool) - int(excluded.sum())
         if b > available:
             raise ValidationError(
                 f"batch size b={b} is larger than the queries left in the pool ({available})"
             )
+        return excluded
+
+    @property
+    def asks_at_random(self) -> bool:
+        """Whether the next pool batch is random (the first batch, or the random method)."""
         first = self.num_answered + self.num_pending == 0
-        if first or self.selector is None or self.selector.fn is selectors.SELECTORS.get("random"):
+        return first or self.selector is None or self.selector.fn is selectors.SELECTORS.get("random")
+
+    def choose(self, values: Tensor | None, excluded: Tensor, b: int) -> Batch:
+        """Select ``b`` pool queries from ``values [K]`` (None: at random) and hand them out."""
+        if values is None:
             values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
             idx = selectors.select("random", self.pool.psi, values, b, generator=self._selector_gen)
             chosen = torch.full((b,), math.nan, device=self.device)
         else:
-            values = self.score(excluded)
             idx = self.selector(self.pool.psi, values, b, generator=self._selector_gen)
             chosen = values[idx]
         # a pool of features alone has no inputs: its queries carry `[b, 2, 0]`
@@ -541,17 +570,16 @@ class ActiveLearner:
 
         ``-inf`` for excluded queries, and outside the shortlist in two-stage scoring.
         """
-        samples = self.posterior().samples.to(self.device)
-        objective = self.make_objective(samples)
-        if self.scoring == "two_stage":
-            prefilter = self.prefilter or 20 * self.batch_size
-            keep = max(50 * prefilter, len(self.pool) // 10)  # measured: 99%+ of top-B sets exact
-            values, _ = two_stage_scores(objective, self.pool.psi, keep=keep, generator=self._scoring_gen)
-        else:
-            values = objective(self.pool.psi)
-        if excluded is not None:
-            values = values.masked_fill(excluded, -math.inf)
-        return values
+        from .population import score_together
+
+        self.posterior()
+        return score_together([self], [excluded])[0]
+
+    @property
+    def two_stage_keep(self) -> int:
+        """The shortlist of two-stage scoring: ``max(50 B, K / 10)`` (B the prefilter)."""
+        prefilter = self.prefilter or 20 * self.batch_size
+        return max(50 * prefilter, len(self.pool) // 10)  # measured: 99%+ of top-B sets exact
 
     def _ask_synthesised(self, b: int) -> Batch:
         from .optim import synthesize_query

@@ -5,6 +5,11 @@ Each objective is an ``nn.Module`` holding the samples ``W [M, d]`` as a buffer,
 N so that large pools score in bounded memory. Values are means over the M samples (the
 paper's code reports M times these).
 
+A population (a study serving P participants) scores one shared pool together: with samples
+``W [P, M, d]`` (participant p's posterior is ``W[p]``), ``forward(psi [N, d]) -> [P, N]``, and
+row ``p`` equals the objective over ``W[p]`` alone, bit for bit; ``[M, d]`` is the ``P = 1``
+case returned as ``[N]``.
+
 Volume removal under Bradley-Terry reaches its maximum 0.5 at any query whose answer is
 balanced, including ``psi = 0`` (A and B identical); pools therefore exclude near-identical
 pairs. The paper's approximate-likelihood form has no such degeneracy (it is 0 at psi = 0).
@@ -17,34 +22,36 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .checks import check_matrix, check_positive
-from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError
+from .checks import check_finite, check_matrix, check_positive
+from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError, ValidationError
 from .likelihood import weak_log_probs
-from .parallel import Scratch, check_workers, map_rows
+from .parallel import Scratch, check_workers, map_rows_batched
 from .registry import Registry
 
 OBJECTIVES: Registry[type[Objective]] = Registry("objective")
 
 
 class Objective(nn.Module, ABC):
-    """Base class of the objectives: ``objective(psi [N, d]) -> values [N]``.
+    """Base class of the objectives: ``objective(psi [N, d]) -> values [N]`` (or ``[P, N]``).
 
-    ``samples`` is ``[M, d]``; subclasses implement ``_score`` (differentiable) and
-    ``_chunk_stats`` + ``_combine`` (sums over the samples in reusable buffers, no autograd).
+    ``samples`` is ``[M, d]``, or ``[P, M, d]`` for P participants scored together;
+    subclasses implement ``_score`` (differentiable) and ``_chunk_stats`` + ``_combine`` (sums
+    over one participant's samples in reusable buffers, no autograd).
 
-    Scoring without gradients runs :func:`torchpref.parallel.map_rows`: ``workers`` threads
-    with one torch intra-op thread each take row chunks from a shared counter, which stays fast
-    when other processes share the CPU. With gradients (the non-batch optimiser) the chunks
-    run in the calling thread through the differentiable path.
+    Scoring without gradients runs :func:`torchpref.parallel.map_rows_batched`: ``workers``
+    threads with one torch intra-op thread each take (participant, row chunk) items from a
+    shared counter, which stays fast when other processes share the CPU. With gradients (the
+    non-batch optimiser) the chunks run in the calling thread through the differentiable path.
 
     Args:
-        samples: ``[M, d]`` posterior weight samples (unit length).
+        samples: ``[M, d]`` posterior weight samples (unit length), or ``[P, M, d]``: M samples
+            of each of P participants.
         beta: the model's rationality.
         chunk: rows of psi scored at once; default ``max(16, 2**19 // (M * buffers))`` (the
             objective's ``buffers`` scratch tensors of ``[chunk, M]`` then fill about 2 MB, a
@@ -58,7 +65,7 @@ class Objective(nn.Module, ABC):
         self, samples: Tensor, beta: float = 1.0, chunk: int | None = None, workers: int | None = None
     ):
         super().__init__()
-        check_matrix(samples, "samples")
+        _check_samples(samples)
         check_positive(beta, "beta")
         if chunk is not None:
             check_positive(chunk, "chunk")
@@ -67,7 +74,7 @@ class Objective(nn.Module, ABC):
         self.beta, self.chunk, self.workers = float(beta), chunk, workers
 
     def with_samples(self, samples: Tensor) -> Objective:
-        """The same objective over other samples (``M' x d``)."""
+        """The same objective over other samples (``[M', d]`` or ``[P', M', d]``)."""
         return type(self)(samples, beta=self.beta, chunk=self.chunk, workers=self.workers, **self._options())
 
     def _options(self) -> dict:
@@ -76,37 +83,76 @@ class Objective(nn.Module, ABC):
     @property
     def dim(self) -> int:
         """``d``, the width of the samples (and of the ``psi`` it scores)."""
-        return self.samples.shape[1]
+        return self.samples.shape[-1]
+
+    @property
+    def batched(self) -> bool:
+        """Whether the samples are ``[P, M, d]`` (scores ``[P, N]``) rather than ``[M, d]``."""
+        return self.samples.dim() == 3
+
+    @property
+    def num_participants(self) -> int:
+        """``P``: 1 for ``[M, d]`` samples."""
+        return self.samples.shape[0] if self.batched else 1
+
+    @property
+    def num_samples(self) -> int:
+        """``M``, the samples per participant."""
+        return self.samples.shape[-2]
+
+    def _population(self) -> Tensor:
+        """The samples as ``[P, M, d]`` (a view; ``P = 1`` for ``[M, d]``)."""
+        return self.samples if self.batched else self.samples.unsqueeze(0)
+
+    def _chunk_size(self) -> int:
+        return self.chunk or max(16, 2**19 // (self.num_samples * self.num_buffers))
 
     def forward(self, psi: Tensor) -> Tensor:
-        """Objective value of each query.
+        """Objective value of each query, for each participant.
 
         Args:
-            psi: ``[N, d]`` feature differences (any float dtype; scored in the samples' dtype).
+            psi: ``[N, d]`` feature differences (any float dtype; scored in the samples' dtype),
+                one pool shared by every participant.
 
         Returns:
-            ``N`` values in the samples' dtype, on the samples' device.
+            ``[N]`` values for ``[M, d]`` samples, ``[P, N]`` for ``[P, M, d]`` (row p: the
+            objective over ``samples[p]`` alone, bit-identical to scoring it separately), in the
+            samples' dtype, on the samples' device.
         """
-        check_matrix(psi, "psi", cols=self.dim)
-        psi = psi.to(self.samples)
-        M = self.samples.shape[0]
-        chunk = self.chunk or max(16, 2**19 // (M * self.num_buffers))
-        Wt = self._weights()
-        if torch.is_grad_enabled() and (psi.requires_grad or self.samples.requires_grad):
-            return torch.cat([self._score(part, Wt) for part in psi.split(chunk)])
+        psi = _check_psi(psi, self.samples).to(self.samples)  # one copy, shared
+        values = self._score_groups([psi] * self.num_participants)
+        return values if self.batched else values[0]
+
+    def _score_groups(self, psis: list[Tensor]) -> Tensor:
+        """``[P, n]`` values of ``psis[p] [n, d]`` under participant p's samples (n shared)."""
+        psis = [psi.to(self.samples) for psi in psis]
+        M, chunk = self.num_samples, self._chunk_size()
+        # one fresh ``[d, M]`` matrix per participant: the same tensor a single objective builds
+        Wts = [self._weights(W) for W in self._population()]
+        if torch.is_grad_enabled() and (any(p.requires_grad for p in psis) or self.samples.requires_grad):
+            return torch.stack(
+                [
+                    torch.cat([self._score(part, Wt) for part in psi.split(chunk)])
+                    for psi, Wt in zip(psis, Wts)
+                ]
+            )
         with torch.no_grad():
-            stats = map_rows(
-                lambda part, scratch, out: self._chunk_stats(part, Wt, scratch, out),
-                psi,
+            stats = map_rows_batched(
+                lambda p, part, scratch, out: self._chunk_stats(part, Wts[p], scratch, out),
+                psis,
                 chunk,
                 width=self.num_stats,
                 workers=self.workers,
             )
-            return self._combine(stats, M)
+            # combined one participant at a time: the exact kernels a single objective runs
+            return torch.stack([self._combine(part, M) for part in stats])
 
-    def _weights(self) -> Tensor:
-        """The ``[d, M]`` matrix the chunks are multiplied by: beta folded in once, y = beta psi . w."""
-        return (self.beta * self.samples).T.contiguous()
+    def _weights(self, samples: Tensor) -> Tensor:
+        """The ``[d, M]`` matrix the chunks of ``samples [M, d]`` are multiplied by.
+
+        Beta folded in once: y = beta psi . w.
+        """
+        return (self.beta * samples).T.contiguous()
 
     @abstractmethod
     def _score(self, psi: Tensor, Wt: Tensor) -> Tensor:
@@ -129,8 +175,38 @@ class Objective(nn.Module, ABC):
         """Values ``[N]`` from the statistics ``[num_stats, N]`` of every query."""
 
     def extra_repr(self) -> str:
-        """``M``, ``d`` and ``beta`` for the module's repr."""
-        return f"M={self.samples.shape[0]}, d={self.dim}, beta={self.beta}"
+        """``M``, ``d`` and ``beta`` (and ``P`` when batched) for the module's repr."""
+        population = f"P={self.num_participants}, " if self.batched else ""
+        return f"{population}M={self.num_samples}, d={self.dim}, beta={self.beta}"
+
+
+def _check_samples(samples: Tensor) -> Tensor:
+    """Check that ``samples`` is a finite float ``[M, d]`` or ``[P, M, d]`` tensor, none empty."""
+    if not isinstance(samples, Tensor):
+        raise TorchprefTypeError(f"samples must be a torch.Tensor, got {type(samples).__name__}")
+    if samples.dim() not in (2, 3):
+        raise ValidationError(
+            "samples must be 2-D [M, d] (one posterior) or 3-D [P, M, d] (P participants), "
+            f"got shape {tuple(samples.shape)}"
+        )
+    if 0 in samples.shape:
+        raise ValidationError(f"samples must not be empty, got shape {tuple(samples.shape)}")
+    return check_finite(samples, "samples")
+
+
+def _check_psi(psi: Tensor, samples: Tensor) -> Tensor:
+    """Check that ``psi`` is a finite ``[N, d]`` pool matching the samples' width ``d``."""
+    if isinstance(psi, Tensor) and psi.dim() == 2 and psi.shape[1] != samples.shape[-1]:
+        layout = "[P, M, d]" if samples.dim() == 3 else "[M, d]"
+        raise ValidationError(
+            f"psi must have {samples.shape[-1]} columns (d, the width of the samples "
+            f"{tuple(samples.shape)} read as {layout}); got psi of shape {tuple(psi.shape)}"
+        )
+    if isinstance(psi, Tensor) and psi.dim() != 2:
+        raise ValidationError(
+            f"psi must be 2-D [N, d], one pool shared by every participant; got shape {tuple(psi.shape)}"
+        )
+    return check_matrix(psi, "psi", cols=samples.shape[-1])
 
 
 @OBJECTIVES.register("volume_removal")
@@ -142,7 +218,8 @@ class VolumeRemoval(Objective):
     with ``"softmax"`` it is ``min(mean sigmoid(y), 1 - mean sigmoid(y))``.
 
     Args:
-        samples: ``[M, d]`` posterior weight samples.
+        samples: ``[M, d]`` posterior weight samples, or ``[P, M, d]`` for P participants
+            (scores ``[P, N]``).
         likelihood: ``"paper"`` or ``"softmax"``.
         beta: the model's rationality.
         chunk: rows of psi scored at once.
@@ -227,7 +304,8 @@ class InformationGain(Objective):
     the same model.
 
     Args:
-        samples: ``[M, d]`` posterior weight samples.
+        samples: ``[M, d]`` posterior weight samples, or ``[P, M, d]`` for P participants
+            (scores ``[P, N]``).
         beta: the model's rationality.
         chunk: rows of psi scored at once.
         likelihood: ``"softmax"`` (the default) or ``"weak"``.
@@ -240,6 +318,10 @@ class InformationGain(Objective):
     >>> W = torch.tensor([[0.6, 0.8], [-0.6, 0.8]])
     >>> InformationGain(W)(torch.tensor([[3.0, 0.0], [0.0, 3.0]])).round(decimals=4)
     tensor([0.2848, 0.0000])
+    >>> P2 = torch.stack([W, W.flip(-1)])  # [P, M, d]: two participants, one shared pool
+    >>> InformationGain(P2)(torch.tensor([[3.0, 0.0], [0.0, 3.0]])).round(decimals=4)
+    tensor([[0.2848, 0.0000],
+            [0.0000, 0.2848]])
     >>> weak = InformationGain(W, likelihood="weak", delta=1.0)  # three outcomes
     >>> weak(torch.tensor([[3.0, 0.0], [1.0, 1.0]])).round(decimals=4)
     tensor([0.3157, 0.0479])
@@ -275,10 +357,10 @@ class InformationGain(Objective):
             options["delta"] = self.delta
         return options
 
-    def _weights(self) -> Tensor:
+    def _weights(self, samples: Tensor) -> Tensor:
         if self.likelihood == "weak":
-            return super()._weights()  # y = beta psi . w
-        return super()._weights() / 2  # the fast path works with h = y / 2
+            return super()._weights(samples)  # y = beta psi . w
+        return super()._weights(samples) / 2  # the fast path works with h = y / 2
 
     likelihoods = ("softmax", "weak")
     default_likelihood = "softmax"
@@ -410,30 +492,62 @@ def two_stage_scores(
     psi: Tensor,
     keep: int,
     subset: int = 150,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Approximate scoring of ``psi [N, d]`` in two stages.
 
     Score all N with a random subset of the samples, keep the best ``keep`` (a generous
-    shortlist) and rescore those exactly.
+    shortlist) and rescore those exactly. A batched objective (samples ``[P, M, d]``) gives each
+    participant its own subset and shortlist: participant p's rows equal this function on the
+    single objective over ``samples[p]`` with participant p's generator.
 
     Args:
         objective: the exact objective (its samples are subsampled for stage one).
-        psi: ``[N, d]`` candidates.
+        psi: ``[N, d]`` candidates, shared by every participant.
         keep: shortlist size (clamped to N).
         subset: samples used in stage one (clamped to M).
-        generator: picks the subset (CPU generator).
+        generator: picks the subsets (CPU generators): one generator, or one per participant
+            (a list of P). One generator for P participants draws their subsets in turn.
 
     Returns:
-        ``(values, index)``: ``values [N]`` exact on the shortlist and ``-inf`` elsewhere,
-        and the shortlist ``index [keep]``.
+        ``(values, index)``: ``values [N]`` exact on the shortlist and ``-inf`` elsewhere, and
+        the shortlist ``index [keep]``; ``[P, N]`` and ``[P, keep]`` for a batched objective.
+
+    >>> W = F.normalize(torch.randn(2, 40, 3), dim=-1)  # 2 participants, 40 samples each
+    >>> gens = [torch.Generator().manual_seed(p) for p in range(2)]
+    >>> psi = torch.randn(30, 3)
+    >>> values, index = two_stage_scores(InformationGain(W), psi, keep=5, subset=10, generator=gens)
+    >>> values.shape, index.shape
+    (torch.Size([2, 30]), torch.Size([2, 5]))
     """
-    M = objective.samples.shape[0]
+    P, M = objective.num_participants, objective.num_samples
+    _check_psi(psi, objective.samples)
+    generators = _participant_generators(generator, P)
     subset = min(int(subset), M)
     keep = min(int(keep), psi.shape[0])
-    pick = torch.randperm(M, generator=generator)[:subset].to(objective.samples.device)
-    coarse = objective.with_samples(objective.samples[pick])(psi)
-    index = torch.topk(coarse, keep).indices
+    population = objective._population()
+    picks = [torch.randperm(M, generator=g)[:subset].to(population.device) for g in generators]
+    sub = torch.stack([W[pick] for W, pick in zip(population, picks)])
+    coarse = objective.with_samples(sub if objective.batched else sub[0])(psi)
+    coarse = coarse if objective.batched else coarse.unsqueeze(0)
+    index = torch.stack([torch.topk(row, keep).indices for row in coarse])
     values = torch.full_like(coarse, -math.inf)
-    values[index] = objective(psi[index])
-    return values, index
+    exact = objective._score_groups([psi[rows] for rows in index])
+    for row, rows, part in zip(values, index, exact):
+        row[rows] = part
+    return (values, index) if objective.batched else (values[0], index[0])
+
+
+def _participant_generators(
+    generator: torch.Generator | Sequence[torch.Generator] | None, P: int
+) -> list[torch.Generator | None]:
+    """One generator per participant: a list of P as given, else the one generator P times."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return [generator] * P
+    generators = list(generator)
+    if len(generators) != P or not all(isinstance(g, torch.Generator) for g in generators):
+        raise ValidationError(
+            f"generator must be one torch.Generator or a list of one per participant ({P}); "
+            f"got {len(generators)} items of types {sorted({type(g).__name__ for g in generators})}"
+        )
+    return generators

@@ -21,15 +21,24 @@ import itertools
 import os
 import queue
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 from torch import Tensor
 
 from .checks import check_integer
+from .errors import ValidationError
 from .resources import cpu_count as available_cpus
 
-__all__ = ["Scratch", "available_cpus", "default_workers", "intra_op_threads", "map_rows", "single_threaded"]
+__all__ = [
+    "Scratch",
+    "available_cpus",
+    "default_workers",
+    "intra_op_threads",
+    "map_rows",
+    "map_rows_batched",
+    "single_threaded",
+]
 
 
 def default_workers() -> int:
@@ -174,15 +183,76 @@ def map_rows(
     >>> map_rows(norms, torch.tensor([[3.0, 4.0], [1.0, 0.0], [0.0, 2.0]]), chunk=2, workers=2)
     tensor([[5., 1., 2.]])
     """
-    n = x.shape[0]
-    out = torch.empty(width, n, dtype=dtype or x.dtype, device=x.device)
-    starts = range(0, n, chunk)
-    workers = min(check_workers(workers), len(starts))
-    on_cpu = x.device.type == "cpu"
+    return map_rows_batched(
+        lambda _, rows, scratch, out: fn(rows, scratch, out),
+        [x],
+        chunk,
+        width=width,
+        workers=workers,
+        dtype=dtype,
+    )[0]
+
+
+def map_rows_batched(
+    fn: Callable[[int, Tensor, Scratch, Tensor], None],
+    xs: Sequence[Tensor],
+    chunk: int,
+    *,
+    width: int = 1,
+    workers: int | None = None,
+    dtype: torch.dtype | None = None,
+) -> Tensor:
+    """Per-row statistics of ``G`` groups of ``N`` rows, as ``G x (row chunks)`` work items.
+
+    :func:`map_rows` is the ``G = 1`` case. The workers take ``(group, chunk)`` items from one
+    shared counter (group-major), so many small groups keep every worker busy; each item's
+    chunk boundaries are those :func:`map_rows` would use on that group alone, so a group's
+    statistics are bit-identical to its own :func:`map_rows` call, for any ``workers``.
+
+    Args:
+        fn: ``fn(g, xs[g][s:e], scratch, out[g, :, s:e])``, as in :func:`map_rows` plus the
+            group index ``g``.
+        xs: ``G`` tensors of ``N x ...`` rows (the same tensor may repeat: ``[psi] * G`` scores
+            one shared pool per group), or one ``G x N x ...`` tensor.
+        chunk: rows per chunk.
+        width: statistics per row.
+        workers: threads that take items (``None``: :func:`default_workers`).
+        dtype: dtype of the result (default ``xs[0]``'s).
+
+    Returns:
+        ``[G, width, N]`` statistics on ``xs[0]``'s device.
+
+    >>> def norms(g, rows, scratch, out):
+    ...     torch.linalg.vector_norm(rows, dim=1, out=out[0])
+    >>> map_rows_batched(norms, [torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 2.0]])], chunk=1)
+    tensor([[[5.]],
+    <BLANKLINE>
+            [[2.]]])
+    """
+    xs = list(xs)
+    if not xs:
+        raise ValidationError("map_rows_batched needs at least one group of rows (xs is empty)")
+    n, device = xs[0].shape[0], xs[0].device
+    if any(x.shape[0] != n or x.device != device for x in xs):
+        raise ValidationError(
+            "every group needs the same number of rows on one device; got "
+            f"{[(tuple(x.shape), str(x.device)) for x in xs]}"
+        )
+    out = torch.empty(len(xs), width, n, dtype=dtype or xs[0].dtype, device=device)
+    per_group = -(-n // chunk)  # chunks of one group
+    items = len(xs) * per_group
+
+    def item(i: int, scratch: Scratch) -> None:
+        g, s = divmod(i, per_group)
+        s *= chunk
+        fn(g, xs[g][s : s + chunk], scratch, out[g, :, s : s + chunk])
+
+    workers = min(check_workers(workers), items)
+    on_cpu = device.type == "cpu"
     if not on_cpu or workers <= 1 or getattr(_local, "worker", False):
         with intra_op_threads(1) if on_cpu else contextlib.nullcontext():
-            for s in starts:
-                fn(x[s : s + chunk], _scratch(), out[:, s : s + chunk])
+            for i in range(items):
+                item(i, _scratch())
         return out
 
     counter = itertools.count()
@@ -196,10 +266,10 @@ def map_rows(
                 torch.set_num_threads(1)
             scratch = _scratch()
             while not errors:
-                s = next(counter) * chunk  # next() on a count is atomic under the GIL
-                if s >= n:
+                i = next(counter)  # next() on a count is atomic under the GIL
+                if i >= items:
                     break
-                fn(x[s : s + chunk], scratch, out[:, s : s + chunk])
+                item(i, scratch)
         except BaseException as err:  # re-raised in the caller
             errors.append(err)
         finally:

@@ -322,7 +322,9 @@ class QueryPool:
         return self.psi.device
 
     def to(self, device: str | torch.device) -> QueryPool:
-        """The pool on ``device``."""
+        """The pool on ``device`` (this pool itself when it is there already)."""
+        if torch.device(device) == self.device:
+            return self
         return QueryPool(
             None if self.inputs is None else self.inputs.to(device),
             self.features.to(device),

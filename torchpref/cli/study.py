@@ -111,6 +111,19 @@ def add_parser(sub) -> None:
     export.add_argument("--out", required=True, help="answers.json or answers.csv")
     export.set_defaults(func=execute_export)
 
+    report = commands.add_parser("report", help="figures and a Markdown page of what the answers say")
+    report.add_argument("dir")
+    report.add_argument("--out", required=True, help="the folder to write report.md and its figures to")
+    report.add_argument(
+        "--truth", default=None, help="a JSON file {participant id or name: [w...]} of known true weights"
+    )
+    report.add_argument(
+        "--behaviour", default="pool", choices=["pool", "optimize"],
+        help="pool: the best pool trajectory under w_hat; optimize: optimised controls (default %(default)s)",
+    )  # fmt: skip
+    report.add_argument("--frames", type=int, default=60, help="at most this many frames per behaviour clip")
+    report.set_defaults(func=execute_report)
+
     terminal = commands.add_parser("terminal", help="answer a study's queries at this keyboard")
     terminal.add_argument("dir")
     terminal.add_argument("--participant", default=None, help="a participant id (default: a new one)")
@@ -205,3 +218,24 @@ def execute_terminal(args) -> int:
     from torchpref.study.terminal import run_terminal
 
     return run_terminal(args.dir, participant=args.participant, open_clips=not args.no_open)
+
+
+def execute_report(args) -> int:
+    """Write the study's report to ``--out`` and print the path of its ``report.md``."""
+    from torchpref.study.report import write_report
+
+    truth = None
+    if args.truth is not None:
+        try:
+            truth = json.loads(Path(args.truth).read_text())
+        except FileNotFoundError:
+            raise UsageError(f"--truth {args.truth}: no such file") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise UsageError(f"--truth {args.truth} is not JSON ({err})") from None
+        if not isinstance(truth, dict):
+            raise UsageError(f"--truth {args.truth} must hold an object {{participant id or name: [w...]}}")
+    if args.frames < 1:
+        raise UsageError(f"--frames must be at least 1, got {args.frames}")
+    path = write_report(_open(args.dir), args.out, truth, behaviour=args.behaviour, max_frames=args.frames)
+    print(path)
+    return 0

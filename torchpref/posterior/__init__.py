@@ -4,11 +4,13 @@
 ``adaptive_metropolis`` (vectorised, warm-started; the default choice),
 ``adaptive_metropolis_chain`` (the paper's single chain) and ``nuts`` (Pyro NUTS). Each
 ``sample(psi, answers, M, generator, init=...)`` returns :class:`Samples` whose ``state``
-(a :class:`ChainState` of plain tensors) warm-starts the next call as ``init``.
+(a :class:`ChainState` of plain tensors) warm-starts the next call as ``init``;
+``sample_many(data, M, generators, inits)`` draws for ``P`` participants at once (batched for
+``adaptive_metropolis``) and :func:`stack_samples` stacks them to ``[P, M, d]``.
 """
 
 from .adaptive_metropolis import AdaptiveMetropolis, AdaptiveMetropolisChain
-from .base import SAMPLERS, ChainState, Sampler, Samples, make_sampler
+from .base import SAMPLERS, ChainState, Sampler, Samples, make_sampler, stack_samples
 from .diagnostics import effective_sample_size, r_hat
 from .nuts import NUTS
 
@@ -23,4 +25,5 @@ __all__ = [
     "effective_sample_size",
     "make_sampler",
     "r_hat",
+    "stack_samples",
 ]

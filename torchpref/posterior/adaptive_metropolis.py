@@ -30,7 +30,7 @@ from ..checks import check_integer, check_number
 from ..errors import ValidationError
 from ..likelihood import NoiseModel
 from .base import SAMPLERS, ChainState, Sampler, Samples, normalise
-from .diagnostics import effective_sample_size, r_hat
+from .diagnostics import effective_sample_size, effective_sample_sizes, r_hats
 
 
 def _check_int(value: int, name: str, minimum: int) -> int:
@@ -47,8 +47,8 @@ def _stats_dtype(device: torch.device, dtype: torch.dtype) -> torch.dtype:
 
 
 def _cholesky(cov: Tensor, scale: float, eps: float) -> Tensor:
-    """Lower Cholesky factor of ``scale * (cov + eps I)``, without a host sync."""
-    eye = torch.eye(cov.shape[0], dtype=cov.dtype, device=cov.device)
+    """Lower Cholesky factor of ``scale * (cov + eps I)`` (``cov [..., d, d]``), without a host sync."""
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
     return torch.linalg.cholesky_ex(scale * (cov + eps * eye)).L
 
 
@@ -250,6 +250,20 @@ class AdaptiveMetropolis(Sampler):
     each chain has at least 4 draws), ``num_chains``, ``steps``, ``warmup``, ``thin``,
     ``warm_started``.
 
+    Many participants: :meth:`~torchpref.posterior.Sampler.sample_many` runs ``P``
+    participants' chains as one ``[P, C, d]`` state (their answers zero-padded to
+    ``[P, n_pad, d]`` with masks, one proposal factor ``[P, d, d]`` and one acceptance count
+    per participant); a single :meth:`sample` is its ``P = 1`` case, the same code.
+    Participants are grouped by warm-up length (a warm start's ``warm_warmup`` or the full
+    ``warmup``; ``C`` and the sampling phase depend only on the shared ``M``), and each group
+    runs as one batch with one block schedule. Each participant's random numbers come from
+    its own generator, drawn per block with the calls and shapes of a single draw, and the
+    step's arithmetic does not depend on the batch, so participant ``p`` gets bitwise the
+    samples of ``sample(psi_p, answers_p, M, generator=g_p, init=init_p)`` (on the CPU with
+    one thread; see :func:`_log_lik`). ESS and R-hat are computed for all participants in one
+    Pyro call per group (about 2.5 ms per participant at ``M = 1000``, under a tenth of the
+    sampling; ``diagnostics=False`` skips them).
+
     Args:
         dim, likelihood, beta, device, dtype, num_threads, prior: see
             :class:`~torchpref.posterior.Sampler`.
@@ -325,7 +339,6 @@ class AdaptiveMetropolis(Sampler):
             return raw[idx], True, steps
         return self.draw_prior(C, gen), False, self.warmup
 
-    @torch.no_grad()
     def _sample(
         self,
         psi: Tensor,
@@ -334,31 +347,119 @@ class AdaptiveMetropolis(Sampler):
         generator: torch.Generator,
         init: ChainState | None,
     ) -> Samples:
-        d, dev, dt = self.dim, self.device, self.dtype
-        C = min(max(num_samples // self.min_draws, 2), self.num_chains)
-        gen = self.device_generator(generator)
-        spsi, tpsi = self.split_data(psi, answers)  # signed strict rows (y = W @ spsi.T), tie rows
-        s_d = 2.4**2 / d
+        return self._sample_many([(psi, answers)], num_samples, [generator], [init])[0]
 
-        x, warm, warmup = self._starting_points(psi, answers, C, gen, init)
-        lp = self.log_density(x, spsi, tpsi) if self.prior == "sphere" else self.log_likelihood(x, spsi, tpsi)
+    @torch.no_grad()
+    def _sample_many(
+        self,
+        data: list[tuple[Tensor, Tensor]],
+        num_samples: int,
+        generators: list[torch.Generator],
+        inits: list[ChainState | None],
+    ) -> list[Samples]:
+        """All participants' chains as ``[P, C, d]``, one batch per warm-up length.
+
+        Each participant seeds its device generator and picks its starting points exactly as
+        a single draw does; participants with the same warm-up length share a block schedule
+        and run as one batch (:meth:`_run_chains`).
+        """
+        d, dt = self.dim, self.dtype
+        C = min(max(num_samples // self.min_draws, 2), self.num_chains)
         per_chain = -(-num_samples // C)
+        starts = []  # (device generator, [C, d] starting states, warm, warm-up length)
+        for (psi, answers), generator, init in zip(data, generators, inits, strict=True):
+            gen = self.device_generator(generator)
+            starts.append((gen, *self._starting_points(psi, answers, C, gen, init)))
+        results: list[Samples | None] = [None] * len(data)
+        for warmup in sorted({start[3] for start in starts}):
+            group = [p for p, start in enumerate(starts) if start[3] == warmup]
+            x = torch.stack([starts[p][1] for p in group])
+            chains, accepted = self._run_chains(
+                [data[p] for p in group], x, [starts[p][0] for p in group], warmup, per_chain
+            )  # [G, C, T, d] raw, [G] accepted moves of the sampling phase
+            steps = accepted.new_tensor(C * self.thin * per_chain)
+            rates = (accepted.to(torch.float64) / steps).tolist()
+            ess = r = [float("nan")] * len(group)
+            if self.diagnostics and per_chain >= 4:
+                unit = normalise(chains)
+                ess, r = effective_sample_sizes(unit).tolist(), r_hats(unit).tolist()
+            for j, p in enumerate(group):
+                psi, answers = data[p]
+                raw = chains[j].transpose(0, 1).reshape(-1, d)[-num_samples:]  # step-major, latest M
+                diagnostics = {
+                    "acceptance_rate": rates[j],
+                    "num_chains": float(C),
+                    "steps": float(warmup + self.thin * per_chain),
+                    "warmup": float(warmup),
+                    "thin": float(self.thin),
+                    "warm_started": float(starts[p][2]),
+                    "ess": ess[j],
+                }
+                if self.diagnostics and per_chain >= 4:
+                    diagnostics["r_hat"] = r[j]
+                state = ChainState(raw, psi.clone(), answers.clone())
+                results[p] = Samples(normalise(raw).to(dt), diagnostics, state)
+        return [out for out in results if out is not None]
+
+    def _run_chains(
+        self,
+        data: list[tuple[Tensor, Tensor]],
+        x: Tensor,
+        gens: list[torch.Generator],
+        warmup: int,
+        per_chain: int,
+    ) -> tuple[Tensor, Tensor]:
+        """Warm up and sample ``G`` participants' chains together, from ``x [G, C, d]``.
+
+        Per block, each participant's increments ``[B, C, d]`` and uniforms ``[B, C]`` come
+        from its own generator (the same calls as for ``G = 1``) and are stacked; each step
+        is then one batch of elementwise tensor operations, in which every participant's
+        numbers are computed exactly as they would be alone (see :func:`_log_lik`), so a
+        participant's chains do not depend on who else is in the batch.
+
+        Returns:
+            ``[G, C, T, d]`` kept raw states (``T = per_chain``) and ``[G]`` accepted moves
+            in the sampling phase (int64).
+        """
+        G, C, d = x.shape
+        dev, dt = self.device, self.dtype
+        s_d = 2.4**2 / d
+        rows, strict, tie = _pad_rows([self.split_rows(psi, answers) for psi, answers in data], d)
+        sphere = self.prior == "sphere"
+        neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
+
+        def log_target(X: Tensor, first: bool = False) -> Tensor:  # [G, C, d] -> [G, C]
+            sq = X.square().sum(-1)
+            if sphere:
+                W = X / sq.sqrt().clamp_min(torch.finfo(dt).tiny)[..., None]
+                return _log_lik(self.noise, W, rows, strict, tie) - 0.5 * sq
+            ll = _log_lik(self.noise, X, rows, strict, tie)
+            return ll if first else torch.where(sq <= 1, ll, neg_inf)
+
+        def proposal(states: Tensor) -> Tensor:  # [G, N, d] -> [G, d, d] lower Cholesky
+            covs = torch.stack([torch.cov(chain.T).reshape(d, d) for chain in states])
+            return _cholesky(covs, s_d, self.eps)
+
+        lp = log_target(x, first=True)
         total = warmup + self.thin * per_chain
-        L = _cholesky(torch.cov(x.T).reshape(d, d), s_d, self.eps)
+        Lt = proposal(x).transpose(-1, -2)  # [G, d, d]: increments are z @ L.T
         visited: list[Tensor] = []  # states since the last adaptation (warm-up only)
         kept: list[Tensor] = []
-        accepted: list[Tensor] = []
+        accepted: list[Tensor] = []  # [G, C] per sampling step
         t = 0
         while t < total:
             # Blocks end at every adaptation point and at the end of warm-up.
             B = min(self.adapt_every, warmup - t) if t < warmup else min(256, total - t)
-            inc = (torch.randn(B, C, d, generator=gen, device=dev, dtype=dt) @ L.T).unbind(0)
-            log_u = torch.rand(B, C, generator=gen, device=dev, dtype=dt).log().unbind(0)
+            z = torch.stack([torch.randn(B, C, d, generator=g, device=dev, dtype=dt) for g in gens], 1)
+            inc = _matvec(z, Lt[None, :, None])  # [B, G, C, d]
+            log_u = torch.stack(
+                [torch.rand(B, C, generator=g, device=dev, dtype=dt).log() for g in gens], 1
+            )  # [B, G, C]
             for j in range(B):
                 prop = x + inc[j]
-                lp_prop = self.log_density(prop, spsi, tpsi)
+                lp_prop = log_target(prop)
                 acc = log_u[j] < lp_prop - lp
-                x = torch.where(acc[:, None], prop, x)
+                x = torch.where(acc[..., None], prop, x)
                 lp = torch.where(acc, lp_prop, lp)
                 step = t + j + 1
                 if step > warmup:
@@ -369,25 +470,83 @@ class AdaptiveMetropolis(Sampler):
                     visited.append(x)
             t += B
             if t <= warmup:
-                L = _cholesky(torch.cov(torch.cat(visited).T).reshape(d, d), s_d, self.eps)
+                Lt = proposal(torch.cat(visited, 1)).transpose(-1, -2)
                 visited = []
+        # [G, C, T, d] inside the ball (or the raw z); accepted moves per participant
+        return torch.stack(kept, 2), torch.stack(accepted).sum((0, 2))
 
-        chains = torch.stack(kept, 1)  # C x T x d, inside the ball (or the raw z)
-        raw = chains.transpose(0, 1).reshape(-1, d)[-num_samples:]  # step-major, latest M
-        state = ChainState(raw, psi.clone(), answers.clone())
-        samples = normalise(raw)
-        diagnostics = {
-            "acceptance_rate": float(torch.stack(accepted).to(dt).mean()),
-            "num_chains": float(C),
-            "steps": float(total),
-            "warmup": float(warmup),
-            "thin": float(self.thin),
-            "warm_started": float(warm),
-        }
-        if self.diagnostics and per_chain >= 4:
-            unit = normalise(chains)
-            diagnostics["ess"] = effective_sample_size(unit)
-            diagnostics["r_hat"] = r_hat(unit)
-        else:
-            diagnostics["ess"] = float("nan")
-        return Samples(samples, diagnostics, state)
+    def split_rows(self, psi: Tensor, answers: Tensor) -> tuple[Tensor, Tensor]:
+        """``[n, d]`` rows ``I_i psi_i`` (strict answers) or ``psi_i`` (ties), and ``[n]`` tie flags.
+
+        The data in their order, one row per answer, for :func:`_log_lik`.
+        """
+        tie = answers == 0 if self.noise.supports_ties else torch.zeros_like(answers, dtype=torch.bool)
+        signs = torch.where(tie, torch.ones_like(answers), answers)
+        return psi * signs[:, None], tie
+
+
+_CHUNK = 64  # answers per summed chunk; a multiple of every CPU vector width
+
+
+def _pad_rows(
+    data: list[tuple[Tensor, Tensor]], d: int
+) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+    """``G`` participants' rows zero-padded to ``[G, n_pad, d]``, with ``[G, n_pad]`` masks.
+
+    ``n_pad = 64 * 2^k``, the smallest such at least every ``n_p``: the padded rows cost
+    at most twice the work of the longest participant's. Returns the rows, the strict
+    answers' mask and the ties' mask (``None`` without ties); all ``None`` when no
+    participant has an answer (the prior).
+    """
+    n_max = max(rows.shape[0] for rows, _ in data)
+    if n_max == 0:
+        return None, None, None
+    n_pad = _CHUNK * (1 << (-(-n_max // _CHUNK) - 1).bit_length())
+    ref = data[0][0]
+    rows = ref.new_zeros(len(data), n_pad, d)
+    strict = torch.zeros(len(data), n_pad, dtype=torch.bool, device=ref.device)
+    tie = torch.zeros_like(strict)
+    for p, (r, t) in enumerate(data):
+        n = r.shape[0]
+        rows[p, :n] = r
+        strict[p, :n] = ~t
+        tie[p, :n] = t
+    # [G, 1, n_pad] masks, broadcasting over the chains
+    return rows, strict[:, None], (tie[:, None] if bool(tie.any()) else None)
+
+
+def _matvec(z: Tensor, Lt: Tensor) -> Tensor:
+    """``z @ Lt`` over the last dimension (``z [..., d]``, ``Lt [..., d, d]``), summed in order."""
+    out = z[..., 0, None] * Lt[..., 0, :]
+    for k in range(1, z.shape[-1]):
+        out = out + z[..., k, None] * Lt[..., k, :]
+    return out
+
+
+def _log_lik(
+    noise: NoiseModel, W: Tensor, rows: Tensor | None, strict: Tensor | None, tie: Tensor | None
+) -> Tensor:
+    """Log likelihood of ``W [G, C, d]`` -> ``[G, C]`` under each participant's padded rows.
+
+    ``rows [G, n_pad, d]`` (signed strict rows and tie rows, zeros after participant ``g``'s
+    ``n_g``); padded rows contribute exactly 0. The numbers are meant not to depend on the
+    padding or on the other participants: the noise model is applied to ``[G, C, n_pad]``
+    (a multiple of 64 elements per participant, so the CPU kernels' vector paths cover
+    every element, never a scalar tail), the sum over answers adds chunks of 64 in a fixed
+    pairwise tree that padding only feeds zeros, and the dot products are one batched
+    matrix product whose column count is a multiple of 64 (the BLAS computes each of them
+    the same way whatever the batch and padding: checked bitwise on MKL / AVX-512, one
+    thread, in ``tests/test_posterior_population.py``; another BLAS, several threads or a
+    GPU may round differently, and then the chains agree in distribution, not bitwise).
+    """
+    if rows is None:
+        return W.new_zeros(W.shape[:-1])
+    y = W @ rows.transpose(-1, -2)  # [G, C, n_pad]
+    ll = torch.where(strict, noise.log_lik(y), 0.0)
+    if tie is not None:
+        ll = torch.where(tie, noise.log_lik_tie(y), ll)
+    ll = ll.reshape(*ll.shape[:-1], -1, _CHUNK).sum(-1)  # [G, C, n_pad / 64]
+    while ll.shape[-1] > 1:
+        half = ll.shape[-1] // 2
+        ll = ll[..., :half] + ll[..., half:]
+    return ll[..., 0]

@@ -34,6 +34,8 @@ from __future__ import annotations
 import inspect
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,7 +43,7 @@ import torch
 from torch import Tensor
 
 from ..checks import check_integer, check_matrix
-from ..errors import TorchprefTypeError, UnknownNameError, ValidationError
+from ..errors import TorchprefError, TorchprefTypeError, UnknownNameError, ValidationError
 from ..likelihood import NoiseModel, make_noise_model
 from ..registry import Registry
 
@@ -242,11 +244,117 @@ class Sampler(ABC):
         >>> torch.equal(a.samples, b.samples), a.diagnostics["warm_started"]
         (True, 1.0)
         """
+        check_integer(num_samples, "num_samples")
+        psi, answers, generator, init = self._prepare(psi, answers, generator, init)
+        with self._threads():
+            return self._sample(psi, answers, num_samples, generator, init)
+
+    def sample_many(
+        self,
+        data: Sequence[tuple[Tensor, Tensor]],
+        num_samples: int,
+        generators: Sequence[torch.Generator],
+        inits: Sequence[ChainState | None] | None = None,
+    ) -> list[Samples]:
+        """Draw ``num_samples`` posterior samples for each of ``P`` participants.
+
+        Participant ``p`` gets exactly what ``sample(psi_p, answers_p, num_samples,
+        generator=generators[p], init=inits[p])`` gives (see each sampler for how exactly:
+        :class:`~torchpref.posterior.AdaptiveMetropolis` runs all participants as one batch,
+        bitwise equal on the CPU with one thread). This default calls the sampler's single
+        draw once per participant, in order (what :class:`~torchpref.posterior.NUTS` and
+        :class:`~torchpref.posterior.AdaptiveMetropolisChain` use). Every input is checked
+        before any sampling starts.
+
+        Args:
+            data: ``P`` pairs ``(psi [n_p, d], answers [n_p])`` of answered queries, as for
+                :meth:`sample`; ``n_p`` may differ between participants and may be 0 (ties
+                ``0`` where the noise model accepts them).
+            num_samples: ``M >= 1``, shared by all participants.
+            generators: ``P`` distinct torch.Generators (CPU), participant ``p``'s random
+                numbers come from ``generators[p]`` only (``None`` entries: fresh,
+                nondeterministically seeded ones).
+            inits: ``None`` (cold starts) or ``P`` entries, each a previous ``Samples.state``
+                of that participant or ``None``.
+
+        Returns:
+            ``P`` :class:`Samples` in the order of ``data``, each ``[M, d]`` with its own
+            ``state``; :func:`stack_samples` turns them into one ``[P, M, d]`` tensor.
+
+        Raises:
+            TypeError: ``data``, ``generators`` or ``inits`` that are not sequences, or an
+                entry of the wrong type.
+            ValueError: sequences of different lengths, a generator shared by two
+                participants, or a participant's input that :meth:`sample` rejects (the
+                message names the participant).
+
+        >>> sampler = make_sampler("adaptive_metropolis", 2)
+        >>> data = [(torch.tensor([[1.0, 0.0]]), torch.tensor([1])), (torch.zeros(0, 2), torch.zeros(0))]
+        >>> gens = [torch.Generator().manual_seed(p) for p in range(2)]
+        >>> stack_samples(sampler.sample_many(data, 100, gens)).shape
+        torch.Size([2, 100, 2])
+        """
+        check_integer(num_samples, "num_samples")
+        data = _as_sequence(data, "data", "(psi, answers) pairs")
+        generators = _as_sequence(generators, "generators", "torch.Generators")
+        if inits is None:
+            inits = [None] * len(data)
+        inits = _as_sequence(inits, "inits", "ChainStates or None")
+        if not len(data) == len(generators) == len(inits):
+            raise ValidationError(
+                f"sample_many needs one generator and one init per participant: got {len(data)} data "
+                f"pairs, {len(generators)} generators and {len(inits)} inits"
+            )
+        owner: dict[int, int] = {}
+        for p, generator in enumerate(generators):
+            if generator is not None and owner.setdefault(id(generator), p) != p:
+                raise ValidationError(
+                    f"participants {owner[id(generator)]} and {p} share one generator; give each "
+                    "participant its own (e.g. torch.Generator().manual_seed(seed + p))"
+                )
+        prepared = []
+        for p, (pair, generator, init) in enumerate(zip(data, generators, inits, strict=True)):
+            try:
+                if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+                    raise TorchprefTypeError(
+                        f"data entries must be (psi, answers) pairs, got {type(pair).__name__}"
+                    )
+                prepared.append(self._prepare(pair[0], pair[1], generator, init))
+            except TorchprefError as err:
+                raise type(err)(f"participant {p}: {err}") from err
+        if not prepared:
+            return []
+        psis, answers, gens, states = (list(column) for column in zip(*prepared, strict=True))
+        with self._threads():
+            return self._sample_many(list(zip(psis, answers, strict=True)), num_samples, gens, states)
+
+    def _sample_many(
+        self,
+        data: list[tuple[Tensor, Tensor]],
+        num_samples: int,
+        generators: list[torch.Generator],
+        inits: list[ChainState | None],
+    ) -> list[Samples]:
+        """Draw for ``P >= 1`` participants, the arguments checked as for :meth:`_sample`.
+
+        The default: :meth:`_sample` per participant, in order.
+        """
+        return [
+            self._sample(psi, answers, num_samples, generator, init)
+            for (psi, answers), generator, init in zip(data, generators, inits, strict=True)
+        ]
+
+    def _prepare(
+        self, psi: Tensor, answers: Tensor, generator: torch.Generator | None, init: ChainState | None
+    ) -> tuple[Tensor, Tensor, torch.Generator, ChainState | None]:
+        """One participant's arguments checked, on the sampler's device and dtype.
+
+        A fresh generator for ``None``; ``init`` set to ``None`` when drawn for other data.
+        """
         if not isinstance(psi, Tensor):
             raise TorchprefTypeError(f"psi must be a torch.Tensor, got {type(psi).__name__}")
         check_matrix(psi, "psi", cols=self.dim)
         self.noise.check_answers(answers, psi.shape[0])
-        check_integer(num_samples, "num_samples")
         if generator is None:
             generator = torch.Generator()
             generator.seed()
@@ -259,12 +367,17 @@ class Sampler(ABC):
         init = self._check_init(init)
         if init is not None and not init.extends_to(psi, answers):
             init = None  # drawn for other data: a cold start
+        return psi, answers, generator, init
+
+    @contextmanager
+    def _threads(self) -> Iterator[None]:
+        """Run the block with ``num_threads`` torch threads, restoring the caller's after."""
         previous = torch.get_num_threads()
         change = self.num_threads is not None and self.num_threads != previous
         if change:
             torch.set_num_threads(self.num_threads)
         try:
-            return self._sample(psi, answers, num_samples, generator, init)
+            yield
         finally:
             if change:
                 torch.set_num_threads(previous)
@@ -410,6 +523,33 @@ class Sampler(ABC):
 def normalise(W: Tensor) -> Tensor:
     """Rows of ``W [..., d]`` scaled to unit length."""
     return W / W.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(W.dtype).tiny)
+
+
+def stack_samples(samples: Sequence[Samples]) -> Tensor:
+    """The ``[P, M, d]`` stack of ``P`` participants' samples (e.g. from :meth:`Sampler.sample_many`).
+
+    Raises:
+        ValidationError: no samples, or samples of different shapes.
+
+    >>> stack_samples([Samples(torch.ones(3, 2)), Samples(torch.zeros(3, 2))]).shape
+    torch.Size([2, 3, 2])
+    """
+    shapes = {tuple(s.samples.shape) for s in samples}
+    if len(shapes) != 1:
+        raise ValidationError(
+            "stack_samples needs at least one Samples, all of one shape [M, d]; got shapes "
+            f"{sorted(shapes) or 'none'}"
+        )
+    return torch.stack([s.samples for s in samples])
+
+
+def _as_sequence(value: object, name: str, what: str) -> list[Any]:
+    """``value`` as a list, if it is a sequence (not a tensor or a string)."""
+    if isinstance(value, (Tensor, str, bytes)) or not isinstance(value, Sequence):
+        raise TorchprefTypeError(
+            f"{name} must be a sequence of {what}, one per participant, got {type(value).__name__}"
+        )
+    return list(value)
 
 
 def make_sampler(

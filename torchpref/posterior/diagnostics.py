@@ -70,3 +70,43 @@ def r_hat(chains: Tensor, split: bool = False) -> float:
     stats = _pyro_stats()
     fn = stats.split_gelman_rubin if split else stats.gelman_rubin
     return float(fn(x, chain_dim=0, sample_dim=1).max())
+
+
+def _as_batches(chains: Tensor, name: str) -> Tensor:
+    if not isinstance(chains, Tensor):
+        raise TorchprefTypeError(f"{name} must be a torch.Tensor, got {type(chains).__name__}")
+    if chains.dim() != 4:
+        raise ValidationError(f"{name} must be [P, C, T, d], got shape {tuple(chains.shape)}")
+    return chains.detach().to("cpu", torch.float64)
+
+
+def effective_sample_sizes(chains: Tensor) -> Tensor:
+    """:func:`effective_sample_size` of each of ``P`` participants' chains, in one call.
+
+    Args:
+        chains: ``[P, C, T, d]`` draws (``C`` chains of ``T`` draws per participant).
+
+    Returns:
+        ``[P]`` float64 (CPU): the minimum over the d coordinates; ``nan`` when ``T < 2``.
+    """
+    x = _as_batches(chains, "chains")
+    if x.shape[2] < 2:
+        return torch.full(x.shape[:1], float("nan"), dtype=torch.float64)
+    return _pyro_stats().effective_sample_size(x, chain_dim=1, sample_dim=2).amin(-1)
+
+
+def r_hats(chains: Tensor) -> Tensor:
+    """:func:`r_hat` (not split) of each of ``P`` participants' chains, in one call.
+
+    Args:
+        chains: ``[P, C, T, d]`` draws, ``C >= 2`` and ``T >= 2``.
+
+    Returns:
+        ``[P]`` float64 (CPU): the maximum over the d coordinates.
+    """
+    x = _as_batches(chains, "chains")
+    if x.shape[1] < 2 or x.shape[2] < 2:
+        raise ValidationError(
+            f"r_hat needs at least 2 chains of at least 2 draws, got {x.shape[1]} chains of {x.shape[2]}"
+        )
+    return _pyro_stats().gelman_rubin(x, chain_dim=1, sample_dim=2).amax(-1)

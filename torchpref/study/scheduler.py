@@ -39,7 +39,7 @@ class Scheduler:
         self._cond = threading.Condition()
         self._stop = False
         self._thread: threading.Thread | None = None
-        self.batch_seconds = 0.5  # running estimate, for retry_after_ms
+        self.batch_seconds = 0.2  # a round's running time (all due batches together), for retry_after_ms
 
     # ---- control ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -82,10 +82,13 @@ class Scheduler:
         return True
 
     def retry_after_ms(self) -> int:
-        """A polling interval for a participant whose batch is being computed."""
-        with self._cond:
-            waiting = len(self._due) + len(self._busy)
-        return int(min(5_000, max(200, 1000 * self.batch_seconds * max(1, waiting) / 2)))
+        """A polling interval for a participant whose batch is being computed.
+
+        Everyone due is computed in the next round together, so a participant waits for at
+        most the round in progress and their own: poll at half a recent round's time, between
+        0.1 and 1 s.
+        """
+        return int(min(1_000, max(100, 1000 * self.batch_seconds / 2)))
 
     def failure(self, pid: str) -> str | None:
         """The error of the last failed attempt at ``pid``'s batch, if it failed."""

@@ -267,7 +267,9 @@ def serve(directory: str | Path, host: str = "127.0.0.1", port: int = 8000, devi
     study.pool  # noqa: B018 (load and verify the pool before the first participant arrives)
     app = create_app(study)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # IPPROTO_TCP, so that asyncio sets TCP_NODELAY on each connection (else Nagle's algorithm
+    # and delayed ACKs add about 40 ms to a reply on a kept-alive connection)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))

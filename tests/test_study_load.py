@@ -1,0 +1,52 @@
+"""The study server under load: benchmarks/study_load.py with 3 fast participants, a tiny study."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytest.importorskip("starlette")
+pytest.importorskip("uvicorn")
+
+
+@pytest.fixture(scope="module")
+def load():
+    name = "study_load_harness"
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "study_load.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        sys.modules.pop(name, None)
+
+
+def test_percentile_is_nearest_rank(load):
+    assert load.percentile([], 50) is None
+    assert load.percentile([3.0, 1.0, 2.0], 50) == 2.0
+    assert load.percentile([float(i) for i in range(1, 101)], 99) == 99.0
+    assert load.figures([1.0, 2.0])["max"] == 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_three_fast_participants_lose_nothing(load, tmp_path):
+    pool = load.make_pool(tmp_path, trajectories=8, size=None, seed=0)
+    r = load.run_config(tmp_path, pool, participants=3, mode="fast", queries=6, batch_size=3, samples=100,
+                        seed=0, duration_s=60, retry_fraction=0.34, reload_fraction=0.34)  # fmt: skip
+    assert r["problems"] == [] and r["ok"]
+    assert r["participants_done"] == 3 and not r["truncated_by_duration"]
+    assert r["answers_acknowledged"] == 3 * 6 == r["answers_in_db"]
+    assert r["answers_lost"] == 0 and r["duplicates_stored"] == 0
+    assert r["errors"] == 0 and r["batch_failures"] == 0
+    assert r["reloads"] >= 1 and r["reloads_same_query"] == r["reloads"]
+    assert r["duplicate_posts"] >= 3 and r["duplicate_acks_ok"] == r["duplicate_posts"]
+    assert r["post_answer_ms"]["n"] == 18
+    assert r["next_query_ready_ms"]["after_batch"]["n"] == 3  # one boundary (after 3 of 6) each
+    assert r["server_cpu_s"] is not None and r["server_cpu_s"] > 0

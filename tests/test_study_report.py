@@ -1,0 +1,207 @@
+"""The study report: figures, the Markdown page, consistency on planted repeats, the CLI, the experiment."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from torchpref import QueryPool, SimulatedUser, envs  # noqa: E402
+from torchpref.cli import main  # noqa: E402
+from torchpref.errors import StudyError, ValidationError  # noqa: E402
+from torchpref.study import Study, StudyConfig, pool_identity  # noqa: E402
+from torchpref.study.report import consistency_counts, participant_results, write_report  # noqa: E402
+from torchpref.study.scheduler import Scheduler  # noqa: E402
+from torchpref.study.store import Query  # noqa: E402
+from torchpref.users import random_w_true  # noqa: E402
+
+EXPERIMENT = Path(__file__).resolve().parents[1] / "experiments" / "population_study.py"
+
+
+def load_experiment():
+    spec = importlib.util.spec_from_file_location("population_study", EXPERIMENT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def pool_dir(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("pool") / "driver"
+    QueryPool.build(envs.make("driver"), directory, pairs_from=8, seed=0, progress=False)
+    return directory
+
+
+def new_study(root: Path, pool_dir: Path) -> Study:
+    pool = QueryPool.load(pool_dir)
+    config = StudyConfig(
+        task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=6, batch_size=3,
+        samples=100, clips=False, repeats=1, beta=5.0, frames=5,
+    )  # fmt: skip
+    return Study.create(root, config, progress=False)[0]
+
+
+@pytest.fixture(scope="module")
+def answered(tmp_path_factory, pool_dir):
+    """A finished study: three simulated participants; ``(study, truth by name)``."""
+    study = new_study(tmp_path_factory.mktemp("study") / "s", pool_dir)
+    users, truth = {}, {}
+    for k in (1, 2, 3):
+        pid = study.add_participant(f"sim-{k:02d}")["participant"]
+        users[pid] = SimulatedUser(random_w_true(4, seed=k), kind="oracle")
+        truth[f"sim-{k:02d}"] = users[pid].w_true.tolist()
+    load_experiment().simulate(study, users)
+    return study, truth
+
+
+def test_report_page_embeds_every_figure_and_tables_the_alignment(answered, tmp_path):
+    study, truth = answered
+    page = write_report(study, tmp_path / "report", truth, max_frames=5)
+    text = page.read_text()
+    linked = set(re.findall(r"\]\(([^)]+)\)", text))
+    pngs = {p.name for p in page.parent.glob("*.png")}
+    assert pngs <= linked  # every figure is on the page ...
+    assert all((page.parent / name).is_file() for name in linked)  # ... and every link resolves
+    assert {"weights.png", "spread.png", "cosine.png", "alignment.png", "consistency.png"} <= pngs
+    assert "behaviour_p01.gif" in linked
+    doc = json.loads((page.parent / "report.json").read_text())
+    for row in doc["participants"]:
+        w_hat, w_true = row["w_hat"], truth[row["name"]]
+        assert row["alignment"] == pytest.approx(sum(a * b for a, b in zip(w_hat, w_true)), abs=1e-5)
+        assert row["answered"] == 6 and row["repeats"] == 1
+        assert f"| {row['name']} |" in text and f"{row['alignment']:.3f}" in text
+    header = text.splitlines()[text.splitlines().index("## Participants") + 2]
+    assert header.startswith("| participant |") and "| alignment |" in header
+
+
+def test_truth_by_id_equals_truth_by_name(answered):
+    study, truth = answered
+    ids = {p.name: p.id for p in study.store.participants()}
+    by_id = participant_results(study, {ids["sim-02"]: truth["sim-02"]})
+    by_name = participant_results(study, {"sim-02": truth["sim-02"]})
+    assert [r.alignment for r in by_id] == [r.alignment for r in by_name]
+    assert by_name[0].alignment is None and by_name[1].alignment is not None
+
+
+def test_a_repeat_answered_with_the_same_side_is_inconsistent(tmp_path, pool_dir):
+    # The repeat shows its pool query with the sides swapped: clicking "left" both times picks
+    # the other trajectory the second time, so it must count as inconsistent.
+    study = new_study(tmp_path / "s", pool_dir)
+    always_left = study.add_participant("always-left")["participant"]
+    truthful = study.add_participant("truthful")["participant"]
+    user = SimulatedUser(random_w_true(4, seed=5), kind="oracle")
+    experiment = load_experiment()
+    scheduler = Scheduler(study)
+    while True:
+        scheduler.advance_many([always_left, truthful], errors="raise")
+        asked = 0
+        while (q := study.store.current_query(always_left)) is not None:
+            study.store.record_answer(always_left, q.id, "left")
+            asked += 1
+        while (q := study.store.current_query(truthful)) is not None:
+            preferred = int(user.answer(study.pool.psi[q.pool_index][None])[0])
+            study.store.record_answer(truthful, q.id, experiment.answer_side(preferred, q.left_side))
+            asked += 1
+        if not asked:
+            break
+    results = {r.name: r for r in participant_results(study)}
+    assert (results["always-left"].repeats, results["always-left"].consistent) == (1, 0)
+    assert (results["truthful"].repeats, results["truthful"].consistent) == (1, 1)
+    assert results["truthful"].consistency == 1.0
+
+
+def test_same_answers_are_consistent_only_with_same():
+    def query(qid, outcome, repeat_of=None):
+        return Query(qid, "p", 0, 0, -1 if repeat_of else 0, 0, 0, 0.0, 0.0, repeat_of, "x", outcome, 1.0)
+
+    queries = [
+        query("a", 0), query("a2", 0, "a"),     # same, same: consistent
+        query("b", 0), query("b2", 1, "b"),     # same, then A: not
+        query("c", -1), query("c2", -1, "c"),   # B both times: consistent
+        query("d", 1), query("d2", -1, "d"),    # A, then B: not
+    ]  # fmt: skip
+    assert consistency_counts(queries) == (4, 2)
+
+
+def test_cli_report_and_clean_truth_errors(answered, tmp_path, capsys):
+    study, truth = answered
+    good = tmp_path / "truth.json"
+    good.write_text(json.dumps(truth))
+    out = tmp_path / "cli"
+    assert (
+        main(
+            [
+                "study",
+                "report",
+                str(study.directory),
+                "--out",
+                str(out),
+                "--truth",
+                str(good),
+                "--frames",
+                "4",
+            ]
+        )
+        == 0
+    )
+    assert capsys.readouterr().out.strip() == str(out / "report.md")
+    assert (out / "report.md").is_file()
+
+    cases = {
+        "short": ({"sim-01": [1.0, 0.0]}, "has 2 weights but the pool's features have d = 4"),
+        "unknown": ({"nobody": [1.0, 0.0, 0.0, 0.0]}, "'nobody', who is not in the study"),
+        "zero": ({"sim-01": [0, 0, 0, 0]}, "not all zero"),
+    }
+    for name, (content, message) in cases.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(content))
+        assert main(["study", "report", str(study.directory), "--out", str(out), "--truth", str(path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
+    (tmp_path / "bad.json").write_text("{not json")
+    assert (
+        main(
+            [
+                "study",
+                "report",
+                str(study.directory),
+                "--out",
+                str(out),
+                "--truth",
+                str(tmp_path / "bad.json"),
+            ]
+        )
+        == 2
+    )
+    assert "is not JSON" in capsys.readouterr().err
+    assert (
+        main(["study", "report", str(study.directory), "--out", str(out), "--truth", str(tmp_path / "no")])
+        == 2
+    )
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_a_study_without_answers_is_a_clear_error(tmp_path, pool_dir, capsys):
+    study = new_study(tmp_path / "s", pool_dir)
+    study.add_participant("P01")
+    with pytest.raises(StudyError, match="has answered yet"):
+        write_report(study, tmp_path / "r")
+    assert main(["study", "report", str(study.directory), "--out", str(tmp_path / "r")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    with pytest.raises(ValidationError, match="unknown behaviour"):
+        write_report(study, tmp_path / "r", behaviour="dance")
+
+
+def test_population_experiment_quick_mode(tmp_path, capsys):
+    assert load_experiment().main(["--quick", "--task", "driver", "--out", str(tmp_path)]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    rows = [line for line in lines if "participant" in line]
+    assert [r["participant"] for r in rows] == ["sim-01", "sim-02", "sim-03"]
+    assert all(-1.0 <= r["alignment"] <= 1.0 for r in rows)
+    assert lines[-1]["summary"]["participants"] == 3
+    assert (tmp_path / "report" / "report.md").is_file() and (tmp_path / "truth.json").is_file()
