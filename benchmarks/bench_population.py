@@ -10,6 +10,8 @@ for the new answers, scoring the whole pool and selecting b queries:
 - ``one_by_one``: ``learner.ask()`` for each, on an identical copy of the population (same
   seeds, same answers). For large P only the first ``--one-by-one-max`` learners are timed
   and the rate is theirs (``one_by_one_timed`` says how many);
+- (one small warm-up population is asked first, so that neither figure pays the process's
+  first-call costs);
 - ``floor``: the exponential-throughput floor measured in the same run: one
   ``matmul`` + in-place ``tanh`` (information gain's one transcendental per element) over a
   ``[chunk, M]`` block, repeated to cover K x M, on the same threads; its batches per second
@@ -88,6 +90,7 @@ def main(argv=None) -> int:
     args.device = torch.device(args.device)
     pool = QueryPool.sample(envs.make("lds", dim=4), args.pool_size, seed=0).to(args.device)
     floor = floor_seconds(pool, args.samples, args.device)
+    ask_together(population(pool, 2, args))  # warm-up: thread pools and first-call costs, outside the timings
     rows = []
     for P in [int(x) for x in args.participants.split(",")]:
         learners = population(pool, P, args)
