@@ -8,6 +8,7 @@ Never imported by the core math; TensorBoard and tqdm load only when their callb
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -87,7 +88,9 @@ class TensorBoardCallback(Callback):
     Scalars: ``alignment/by_queries`` (step = queries answered), ``alignment/by_milliseconds``
     (step = milliseconds of wall time since the start), ``holdout/accuracy``,
     ``time/sample_seconds``, ``time/select_seconds``, ``w_hat/<feature>``, ``diagnostics/<name>``,
-    ``objective/mean`` and ``objective/max`` of the chosen batch; histogram ``objective/batch``.
+    ``objective/mean`` and ``objective/max`` of the chosen batch; histogram ``objective/batch``;
+    and every entry of ``record.extra["scalars"]`` under its own name (learned features:
+    ``features/train_loss``, ``features/val_accuracy``, ``features/spearman``).
     """
 
     def __init__(self, logdir: str | Path, feature_names: list[str] | None = None):
@@ -125,6 +128,9 @@ class TensorBoardCallback(Callback):
             w.add_scalar(f"w_hat/{name}", value, step, walltime=now)
         for name, value in record.diagnostics.items():
             w.add_scalar(f"diagnostics/{name}", value, step, walltime=now)
+        for name, value in record.extra.get("scalars", {}).items():  # e.g. features/train_loss
+            if value is not None and math.isfinite(value):
+                w.add_scalar(name, value, step, walltime=now)
         values = torch.tensor(record.objective, dtype=torch.float32)
         values = values[values.isfinite()]
         if values.numel():

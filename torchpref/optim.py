@@ -366,7 +366,7 @@ def maximise_finite_difference(
     evaluation and keeps the best point it evaluated.
 
     Args:
-        fn: maps one ``n`` point (no grad) to a scalar tensor.
+        fn (Callable[[Tensor], Tensor]): maps one ``n`` point (no grad) to a scalar tensor.
         x0: ``[S, n]`` starts inside the box.
         low: ``[n]`` lower bounds.
         high: ``[n]`` upper bounds.

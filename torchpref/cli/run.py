@@ -157,6 +157,20 @@ def add_parser(sub) -> None:
         help="ask a query again that was answered before, as the paper's code does (default: %(default)s)",
     )
     run.add_argument("--seed", type=int, default=0)
+    from torchpref.features import FEATURE_NETS
+
+    run.add_argument(
+        "--features",
+        choices=["task", "learned"],
+        default="task",
+        help="the learner's features: the task's hand-crafted ones, or learned from the answers",
+    )
+    run.add_argument("--ensemble", type=int, default=3, help="E, learned feature maps (--features learned)")
+    run.add_argument("--feature-net", choices=FEATURE_NETS.names(), default="mlp", help="learned feature net")
+    run.add_argument("--feature-dim", type=int, default=4, help="d of each learned feature map")
+    run.add_argument(
+        "--pretrain", action="store_true", help="self-supervised pre-training of the learned features"
+    )
     run.add_argument("--device", default="cpu")
     run.add_argument(
         "--threads",
@@ -629,28 +643,31 @@ def execute(args) -> int:
             args.save, {"args": {k: v for k, v in vars(args).items() if k not in ("command", "func")}}
         )
         callbacks.append(saver)
-    learner = ActiveLearner(
-        pool,
-        selector=args.method,
-        objective=args.objective,
-        likelihood=args.likelihood,
-        beta=args.beta,
-        delta=args.delta if args.likelihood == "weak" else None,
-        batch_size=batch_size,
-        prefilter=args.prefilter,
-        num_samples=args.samples,
-        sampler=args.sampler,
-        prior=args.prior,
-        scoring=args.scoring,
-        allow_repeats=args.allow_repeats,
-        w_true=user.w_true,
-        holdout=holdout,
-        callbacks=callbacks,
-        seed=args.seed,
-        device=device,
-        task=task,
-        workers=workers(args),
-    )
+    if args.features == "learned":
+        learner = _learned_learner(args, pool, task, user, batch_size, callbacks, device)
+    else:
+        learner = ActiveLearner(
+            pool,
+            selector=args.method,
+            objective=args.objective,
+            likelihood=args.likelihood,
+            beta=args.beta,
+            delta=args.delta if args.likelihood == "weak" else None,
+            batch_size=batch_size,
+            prefilter=args.prefilter,
+            num_samples=args.samples,
+            sampler=args.sampler,
+            prior=args.prior,
+            scoring=args.scoring,
+            allow_repeats=args.allow_repeats,
+            w_true=user.w_true,
+            holdout=holdout,
+            callbacks=callbacks,
+            seed=args.seed,
+            device=device,
+            task=task,
+            workers=workers(args),
+        )
     previous = []  # the batches of the run resumed from
     if saved_run is not None:
         learner, user, previous = _load_saved_run(args, pool, device, task, callbacks, user)
@@ -700,6 +717,49 @@ def execute(args) -> int:
         + (f", final alignment {records[-1].alignment:.3f}" if records[-1].alignment is not None else "")
     )
     return status
+
+
+def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
+    """The :class:`~torchpref.features.NeuralActiveLearner` of ``--features learned``."""
+    from torchpref.features import HeldOut, NeuralActiveLearner
+    from torchpref.learner import NONBATCH, derive_seed
+
+    if args.method == NONBATCH:
+        raise UsageError("--features learned chooses from the pool; --method nonbatch is not supported")
+    if args.save or args.resume:
+        raise UsageError("--features learned runs cannot be saved or resumed yet; leave out --save/--resume")
+    if task is None:
+        raise UsageError("--features learned re-simulates trajectories; give a pool built from a task")
+    for flag, value in (("--ensemble", args.ensemble), ("--feature-dim", args.feature_dim)):
+        if value < 1:
+            raise UsageError(f"{flag} must be at least 1, got {value}")
+    holdout = None
+    if args.holdout:
+        holdout = HeldOut.sample(task, args.holdout, derive_seed(pool.manifest["seed"], "holdout") % (2**31))
+    return NeuralActiveLearner(
+        pool,
+        task,
+        net=args.feature_net,
+        feature_dim=args.feature_dim,
+        ensemble=args.ensemble,
+        pretrain=args.pretrain,
+        selector=args.method,
+        objective=args.objective,
+        likelihood=args.likelihood,
+        beta=args.beta,
+        batch_size=batch_size,
+        prefilter=args.prefilter,
+        num_samples=args.samples,
+        sampler=args.sampler,
+        prior=args.prior,
+        allow_repeats=args.allow_repeats,
+        w_true=user.w_true,
+        holdout=holdout,
+        callbacks=callbacks,
+        seed=args.seed,
+        device=device,
+        workers=workers(args),
+    )
 
 
 def summary_table(records) -> str:

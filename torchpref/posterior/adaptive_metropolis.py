@@ -65,9 +65,10 @@ class AdaptiveMetropolisChain(Sampler):
     the chain's running mean and covariance updated from its whole history every
     ``adapt_every`` steps (Chan's merge of block moments: O(d^2) per step, exact).
 
+    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads`` and ``prior`` are
+    those of :class:`~torchpref.posterior.Sampler`.
+
     Args:
-        dim, likelihood, beta, device, dtype, num_threads, prior: see
-            :class:`~torchpref.posterior.Sampler`.
         burn_in: steps discarded before the first kept sample.
         thin: steps between kept samples.
         initial_cov: the first proposal covariance: a number (times ``I``) or a ``[d, d]``
@@ -264,9 +265,10 @@ class AdaptiveMetropolis(Sampler):
     Pyro call per group (about 2.5 ms per participant at ``M = 1000``, under a tenth of the
     sampling; ``diagnostics=False`` skips them).
 
+    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads`` and ``prior`` are
+    those of :class:`~torchpref.posterior.Sampler`.
+
     Args:
-        dim, likelihood, beta, device, dtype, num_threads, prior: see
-            :class:`~torchpref.posterior.Sampler`.
         num_chains: ``C`` (the most chains; see ``min_draws``).
         warmup: warm-up steps from a cold start.
         warm_warmup: warm-up steps after a warm start.

@@ -81,9 +81,10 @@ class NUTS(Sampler):
     ``z ~ N(0, I)`` (``init_scale`` is not used) or at the state's last raw ``z``, and the
     state holds the raw ``z``.
 
+    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads`` and ``prior`` are
+    those of :class:`~torchpref.posterior.Sampler`.
+
     Args:
-        dim, likelihood, beta, device, dtype, num_threads, prior: see
-            :class:`~torchpref.posterior.Sampler`.
         warmup: NUTS warm-up steps (step size and diagonal mass matrix adaptation).
         target_accept: NUTS target acceptance probability.
         max_tree_depth: NUTS maximum tree depth.

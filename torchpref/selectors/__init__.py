@@ -33,7 +33,7 @@ class Selector:
         method: a name in :data:`SELECTORS`, or a function with the selector signature
             ``fn(psi [K, d], values [K], b, *, prefilter, generator, **options) -> [b]``.
         prefilter: ``B``, the shortlist the diversity selectors work on (default ``20 b``).
-        **options: the selector's own keyword options (e.g. ``gamma`` for ``dpp``), checked
+        **options (Any): the selector's own keyword options (e.g. ``gamma`` for ``dpp``), checked
             against its signature here, not at the first batch.
 
     >>> psi = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [-1.0, 0.0]])
@@ -108,7 +108,7 @@ def select(
         prefilter: shortlist size ``B >= b`` for the diversity selectors (default ``20 b``).
         generator: randomness for the selectors that use any (``random``; the support-point
             directions of ``boundary_medoids`` in d >= 6).
-        **options: the selector's own keyword options (e.g. ``gamma`` for ``dpp``).
+        **options (Any): the selector's own keyword options (e.g. ``gamma`` for ``dpp``).
 
     Returns:
         ``LongTensor [b]`` of distinct pool indices on ``psi.device``.

@@ -288,7 +288,7 @@ class Store:
 
         Args:
             name: a label for the researcher (never shown to others).
-            seed_of: ``number -> seed`` for the participant's learner.
+            seed_of (Callable[[int], int]): ``number -> seed`` for the participant's learner.
         """
         token = new_token()
         with self.transaction() as db:

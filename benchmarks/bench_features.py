@@ -1,0 +1,92 @@
+"""One learned-features update on Driver: train E members, re-embed the pool, sample, score, select.
+
+    python benchmarks/bench_features.py [--ensemble 5] [--trajectories 50000] [--answers 100]
+
+Prints one JSON line: seconds of each stage and of the whole update, with the torch threads.
+Goal: under 10 s at E = 5 and 50 000 pool trajectories on this CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(__file__))
+from common import emit  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ensemble", type=int, default=5)
+    parser.add_argument("--trajectories", type=int, default=50_000, help="pool trajectories (and pairs)")
+    parser.add_argument("--answers", type=int, default=100, help="answered queries before the update")
+    parser.add_argument("--samples", type=int, default=1000)
+    parser.add_argument("--selector", default="successive_elimination")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    from torchpref import SimulatedUser, envs
+    from torchpref.features import NeuralActiveLearner
+    from torchpref.pool import QueryPool, Trajectories
+    from torchpref.users import random_w_true
+
+    task = envs.make("driver")
+    n = args.trajectories
+    g = torch.Generator().manual_seed(0)
+    inputs = task.sample_inputs(n, generator=g)
+    phi = task.features(inputs).float()
+    pairs = torch.stack([torch.arange(n), torch.randperm(n, generator=g)], 1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    pool = QueryPool(
+        inputs[pairs], phi[pairs], {"task": "driver", "options": {}, "seed": 0},
+        pairs=pairs, trajectories=Trajectories(phi, inputs),
+    )  # fmt: skip
+    w = random_w_true(4, 0)
+    learner = NeuralActiveLearner(
+        pool, task, ensemble=args.ensemble, batch_size=10, num_samples=args.samples,
+        selector=args.selector, seed=0, device=args.device,
+    )  # fmt: skip
+    user = SimulatedUser(w, beta=10.0, seed=0)
+    batch = learner.ask(args.answers)  # the random first batch
+    learner.tell(batch.ids, user.answer(batch.psi))
+    start = time.perf_counter()
+    learner.update()
+    t_update = time.perf_counter() - start
+    t0 = time.perf_counter()
+    values = learner.score()
+    t_score = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    learner.selector(learner.psi, values, 10, generator=torch.Generator().manual_seed(0))
+    t_select = time.perf_counter() - t0
+    total = time.perf_counter() - start
+    emit(
+        {
+            "bench": "features_update",
+            "device": args.device,
+            "ensemble": args.ensemble,
+            "pool_trajectories": len(learner.source),
+            "pool_pairs": len(pool),
+            "answers": learner.num_answered,
+            "samples": args.samples,
+            "selector": args.selector,
+            **{k: round(v, 3) for k, v in learner._timings.items()},
+            "score_seconds": round(t_score, 3),
+            "select_seconds": round(t_select, 3),
+            "update_seconds": round(t_update, 3),
+            "total_seconds": round(total, 3),
+            "goal_seconds": 10.0,
+            "interop_threads": torch.get_num_interop_threads(),
+            "cpus": os.cpu_count(),
+        }
+    )
+
+
+if __name__ == "__main__":
+    main()

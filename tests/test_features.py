@@ -1,0 +1,241 @@
+"""Feature maps over raw trajectories: hand-crafted ones, learned ones, and the learner using them."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchpref import QueryPool, SimulatedUser, envs
+from torchpref.errors import UnknownNameError, UnsupportedError
+from torchpref.features import (
+    HeldOut,
+    MLPFeatures,
+    NeuralActiveLearner,
+    Normaliser,
+    RawTrajectories,
+    TaskFeatures,
+    TrajectorySource,
+    make_feature_net,
+    simulate_raw,
+)
+from torchpref.features.training import Member, TrainConfig, embed, train_member
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHPREF_CACHE", str(tmp_path / "cache"))
+
+
+TASKS = [("driver", {}), ("lds", {"dim": 3}), ("mountain_car", {"backend": "torch"})]
+if importlib.util.find_spec("pytorch_kinematics") is not None:
+    TASKS.append(("arm", {}))
+
+
+@pytest.mark.parametrize(("name", "options"), TASKS)
+def test_task_features_equal_the_tasks_features_on_its_rollouts(name, options):
+    task = envs.make(name, **options)
+    inputs = task.sample_inputs(16, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    rollout = task.rollout(inputs)
+    fmap = TaskFeatures(task)
+    assert not list(fmap.parameters())  # hand-crafted: parameter-free
+    got = fmap(rollout.states, rollout.actions, rollout.lengths)
+    torch.testing.assert_close(got, task.features(inputs), rtol=1e-6, atol=1e-7)
+
+
+def test_driver_reference_values_through_the_module():
+    task = envs.make("driver")
+    x = torch.zeros(1, 10, dtype=torch.float64)
+    got = TaskFeatures(task)(task.rollout(x).states)
+    torch.testing.assert_close(
+        got[0], torch.tensor([1.0, 0.870384, 1.0, 0.183128], dtype=torch.float64), atol=1e-6, rtol=0
+    )
+
+
+def test_unknown_feature_net_and_task_name_the_known_ones():
+    with pytest.raises(UnknownNameError, match="known: conv, mlp"):
+        make_feature_net("gru", 4, 2)
+    task = envs.make("lds", dim=2)
+    task.name = "mystery"
+    with pytest.raises(UnsupportedError, match="driver"):
+        TaskFeatures(task)
+
+
+@pytest.mark.parametrize("net", ["mlp", "conv"])
+def test_learned_maps_respect_lengths(net):
+    # steps after a trajectory's length must not change its features
+    fmap = make_feature_net(net, 3, 2)
+    s = torch.randn(2, 12, 3, generator=torch.Generator().manual_seed(0))
+    lengths = torch.tensor([12, 5])
+    other = s.clone()
+    other[1, 5:] = 100.0
+    if net == "mlp":
+        torch.testing.assert_close(fmap(s, lengths=lengths), fmap(other, lengths=lengths))
+    else:  # padding steps are masked to zero before the convolution
+        torch.testing.assert_close(fmap(s, lengths=lengths)[1], fmap(other, lengths=lengths)[1])
+
+
+def test_normaliser_is_fixed_buffers():
+    x = torch.randn(50, 7, 3) * 4 + 2
+    norm = Normaliser.fit(x)
+    assert {n for n, _ in norm.named_buffers()} == {"mean", "std"} and not list(norm.parameters())
+    z = norm(x)
+    torch.testing.assert_close(z.mean((0, 1)), torch.zeros(3), atol=1e-4, rtol=0)
+
+
+def toy(n: int, seed: int):
+    """Trajectories [n, 10, 2] whose true reward is the mean over time of channel 0."""
+    g = torch.Generator().manual_seed(seed)
+    states = torch.rand(n, 10, 2, generator=g) * 2 - 1
+    return states, states[..., 0].mean(1)
+
+
+class ToySource(TrajectorySource):
+    def __init__(self, states):
+        raw = RawTrajectories.from_rollout(states, torch.full((states.shape[0],), states.shape[1]))
+        super().__init__(None, torch.zeros(0, 2, dtype=torch.long), raw=raw)
+
+
+def test_training_drives_the_loss_near_zero_on_a_separable_problem():
+    states, reward = toy(200, 0)
+    source = ToySource(states)
+    pairs = torch.arange(200).reshape(100, 2)
+    answers = torch.where(reward[pairs[:, 0]] >= reward[pairs[:, 1]], 1, -1)
+    torch.manual_seed(0)
+    member = Member(MLPFeatures(2, 2, normaliser=Normaliser.fit(states)))
+    config = TrainConfig(epochs=1500, lr=3e-2, weight_decay=0.0, holdout=0.0, bootstrap=False, patience=1500)
+    stats = train_member(member, source, pairs, answers, config, torch.Generator().manual_seed(0))
+    assert stats["loss"] < 0.05
+
+
+def test_the_ensemble_disagrees_more_far_from_the_answered_data():
+    states, reward = toy(200, 1)
+    source = ToySource(states)
+    pairs = torch.arange(200).reshape(100, 2)
+    answers = torch.where(reward[pairs[:, 0]] >= reward[pairs[:, 1]], 1, -1)
+    norm = Normaliser.fit(states)
+    near, _ = toy(100, 2)
+    far = near * 6.0
+    near_r, far_r = [], []
+    for e in range(5):
+        torch.manual_seed(e)
+        m = Member(MLPFeatures(2, 2, normaliser=norm))
+        train_member(m, source, pairs, answers, TrainConfig(holdout=0.0), torch.Generator().manual_seed(e))
+        with torch.no_grad():
+            scale = m.reward(states).std()  # put members on one scale; queries are differences
+            near_r.append((m.reward(near[0::2]) - m.reward(near[1::2])) / scale)
+            far_r.append((m.reward(far[0::2]) - m.reward(far[1::2])) / scale)
+    spread = lambda r: torch.stack(r).std(0).mean()  # noqa: E731
+    assert spread(far_r) > 1.4 * spread(near_r)  # measured 1.7x with these seeds
+
+
+def test_raw_trajectories_store_the_other_car_once_and_rebuild_the_states():
+    task = envs.make("driver")
+    inputs = task.sample_inputs(30, generator=torch.Generator().manual_seed(0))
+    raw = simulate_raw(task, inputs, chunk=7)
+    assert raw.varying.shape == (30, 50, 4) and raw.constant.shape == (50, 4)  # the other car, once
+    states, actions, lengths = raw.take(torch.arange(30))
+    torch.testing.assert_close(states, task.rollout(inputs).states.float())
+    assert actions is None and lengths.tolist() == [50] * 30
+
+
+def small_pool(task, n=300):
+    return QueryPool.sample(task, n, seed=0)
+
+
+def test_re_embedding_does_not_depend_on_the_chunk_size():
+    task = envs.make("driver")
+    pool = small_pool(task, 100)
+    source = TrajectorySource.from_pool(pool, task)
+    net = MLPFeatures(8, 3)
+    torch.testing.assert_close(embed(net, source, chunk=7), embed(net, source, chunk=1000))
+    stored = TrajectorySource(None, source.pairs, raw=simulate_raw(task, source.inputs))
+    torch.testing.assert_close(embed(net, stored, chunk=13), embed(net, source, chunk=1000))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_re_embedding_on_cuda_equals_cpu():
+    task = envs.make("driver")
+    source = TrajectorySource.from_pool(small_pool(task, 100), task)
+    net = MLPFeatures(8, 3)
+    gpu = embed(net.cuda(), source, device="cuda", chunk=33)
+    assert gpu.device.type == "cuda"
+    torch.testing.assert_close(gpu.cpu(), embed(net.cpu(), source, chunk=1000), rtol=1e-4, atol=1e-5)
+
+
+def run_learner(seed: int, **options):
+    task = envs.make("driver")
+    pool = small_pool(task)
+    w = torch.tensor([0.5, -0.5, 0.5, -0.5])
+    learner = NeuralActiveLearner(
+        pool, task, ensemble=2, batch_size=5, num_samples=50, w_true=w, seed=seed,
+        holdout=HeldOut.sample(task, 50, seed=9), **options,
+    )  # fmt: skip
+    records = learner.run(SimulatedUser(w, beta=10.0, seed=seed), 15)
+    return learner, records
+
+
+def test_seeded_runs_repeat_and_records_carry_the_learning_scalars():
+    a, ra = run_learner(3)
+    b, rb = run_learner(3)
+    assert [r.indices for r in ra] == [r.indices for r in rb]
+    torch.testing.assert_close(a.psi, b.psi)
+    scalars = ra[-1].extra["scalars"]
+    assert {"features/train_loss", "features/val_accuracy", "features/spearman"} <= set(scalars)
+    assert 0.0 <= ra[-1].holdout_accuracy <= 1.0
+    assert a.psi.shape == (300, 2 * 4) and a.samples.shape == (2, 50, 4)
+    json.dumps([r.to_json() for r in ra])
+
+
+def test_dpp_conv_and_pretraining_run():
+    learner, records = run_learner(0, selector="dpp", net="conv", pretrain=True, feature_dim=3)
+    assert learner.pretrain_loss is not None and len(records) == 3
+
+
+def test_the_cli_learns_features(tmp_path, capsys):
+    from torchpref.cli import main
+
+    out = tmp_path / "run.json"
+    args = ["run", "--task", "lds", "--pool-size", "200", "--queries", "20", "--batch-size", "10"]
+    args += [
+        "--samples",
+        "50",
+        "--holdout",
+        "50",
+        "--quiet",
+        "--out",
+        str(out),
+        "--logdir",
+        str(tmp_path / "tb"),
+    ]
+    args += [
+        "--features",
+        "learned",
+        "--ensemble",
+        "2",
+        "--feature-net",
+        "mlp",
+        "--feature-dim",
+        "2",
+        "--pretrain",
+    ]
+    assert main(args) == 0
+    result = json.loads(out.read_text())
+    assert result["config"]["features"] == "learned" and len(result["batches"]) == 2
+    assert "features/train_loss" in result["batches"][-1]["scalars"]
+    assert main([*args[:-9], "--features", "learned", "--ensemble", "0"]) == 2
+
+
+def test_the_quick_experiment_runs(tmp_path):
+    sys.path.insert(0, str(ROOT / "experiments"))
+    try:
+        import neural_features
+    finally:
+        sys.path.pop(0)
+    result = neural_features.main(["--quick", "--out", str(tmp_path)])
+    assert set(result["summary"]) == {"active_se", "active_dpp", "random", "ceiling"}
+    assert (tmp_path / "accuracy.png").stat().st_size > 0 and (tmp_path / "table.md").exists()

@@ -1,0 +1,430 @@
+"""Active preference learning with learned features: ``r(xi) = w . f_theta(xi)``.
+
+:class:`NeuralActiveLearner` has :class:`~torchpref.ActiveLearner`'s ``ask`` / ``tell`` /
+``run`` / ``record`` API. After each batch of answers it
+
+1. trains each of E ensemble members (a feature map plus a reward head; different
+   initialisations, bootstrap resamples of the answers, early stopping on a held-out split;
+   warm-started from the previous batch's parameters),
+2. re-embeds the pool's trajectories with every member (chunked, on the learner's device):
+   member e's learned ``psi_e [K, d]`` is ``f_e(A) - f_e(B)`` scaled by ``|w_e| / beta``, where
+   ``w_e`` is its fitted head, so a unit-length weight with the run's rationality reproduces
+   the fitted reward (the unit-ball prior then means the same rationality as with
+   hand-crafted features: "beta fitted"),
+3. draws M posterior samples per member in that member's space with the core sampler's
+   ``sample_many`` (members play the role of participants),
+4. scores the pool for each member with its own samples over its own ``psi_e`` and averages
+   the E value vectors (the members' spaces are not aligned, so samples cannot be pooled
+   across members; averaging values is the ensemble's expected objective),
+5. runs the core selector unchanged on the members' concatenated ``psi [K, E d]`` (distances in
+   it are sums of the members' distances) and the averaged values.
+
+Batches hand out the pool's own ``psi`` (its task features, which a simulated user answers
+with); the learned ``psi`` drive the choice only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor
+
+from torchpref import selectors
+from torchpref.callbacks import Callback, check_callbacks
+from torchpref.checks import as_float32, as_unit, check_batch, check_ids, check_integer, check_positive
+from torchpref.errors import ValidationError
+from torchpref.learner import (
+    ActiveLearner,
+    Batch,
+    BatchRecord,
+    default_batch_size,
+    default_objective,
+    derive_seed,
+)
+from torchpref.objectives import objective_factory, objective_name
+from torchpref.posterior import make_sampler
+
+from .maps import FEATURE_NETS, Normaliser, make_feature_net, step_mask
+from .training import Member, TrainConfig, embed_many, train_member
+from .training import pretrain as pretrain_net
+from .trajectories import RawTrajectories, TrajectorySource
+
+if TYPE_CHECKING:
+    from torchpref.envs import Task
+    from torchpref.pool import QueryPool
+    from torchpref.users import User
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Held-out pairs (not in the pool) to measure the learned reward on.
+
+    Attributes:
+        source: their trajectories; pair ``h`` is rows ``(2 h, 2 h + 1)``.
+        psi: ``[H, d]`` the pairs' true feature differences (the task's features).
+        phi: ``[2 H, d]`` each trajectory's true features (for rank correlation).
+    """
+
+    source: TrajectorySource
+    psi: Tensor
+    phi: Tensor
+
+    @classmethod
+    def sample(cls, task: Task, size: int, seed: int, chunk: int = 8192) -> HeldOut:
+        """``size`` independent pairs of ``task`` drawn from ``seed``."""
+        g = torch.Generator().manual_seed(int(seed))
+        inputs = task.sample_inputs(2 * size, generator=g)
+        phi = task.features(inputs).float()
+        pairs = torch.arange(2 * size).reshape(size, 2)
+        return cls(TrajectorySource(inputs, pairs, task, chunk=chunk), phi[0::2] - phi[1::2], phi)
+
+
+def _seeded_member(net_name, in_dim, dim, normaliser, options, seed) -> Member:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return Member(make_feature_net(net_name, in_dim, dim, normaliser=normaliser, **options))
+
+
+def spearman(a: Tensor, b: Tensor) -> float:
+    """Spearman rank correlation of two ``[n]`` vectors (no tie correction)."""
+    ra = a.argsort().argsort().double()
+    rb = b.argsort().argsort().double()
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    return float((ra @ rb) / (ra.norm() * rb.norm()).clamp_min(1e-12))
+
+
+class NeuralActiveLearner:
+    """Batch active preference learning in a learned feature space.
+
+    Args:
+        pool: the candidate queries (its ``psi`` are what batches hand to users).
+        task: the pool's task (re-simulates trajectories; default ``pool.make_task()``).
+        net: learned feature net, a :data:`~torchpref.features.FEATURE_NETS` name (``"mlp"``,
+            ``"conv"``).
+        feature_dim: ``d``, learned features per member.
+        ensemble: E, members.
+        pretrain: self-supervised pre-training of each member on the pool's trajectories.
+        net_options: options of the net (``hidden``, ``layers``, ...).
+        train: :class:`~torchpref.features.training.TrainConfig`.
+        trajectories: ``"auto"`` (the pool's stored table if any, else re-simulate),
+            ``"stored"`` or ``"simulate"``.
+        selector, objective, likelihood, beta, batch_size, prefilter, num_samples, sampler,
+            prior, allow_repeats, callbacks, seed, device, workers: as for
+            :class:`~torchpref.ActiveLearner`.
+        w_true: ``[d_task]`` true weights over the pool's features (for the Spearman figure).
+        holdout: a :class:`HeldOut` set, for held-out accuracy and rank correlation.
+        chunk: trajectories embedded at once.
+
+    >>> from torchpref import QueryPool, SimulatedUser, envs
+    >>> task = envs.make("lds", dim=2)
+    >>> pool = QueryPool.sample(task, 60, seed=0)
+    >>> learner = NeuralActiveLearner(pool, task, ensemble=2, feature_dim=2, batch_size=5, num_samples=50)
+    >>> records = learner.run(SimulatedUser(torch.tensor([1.0, 0.0]), seed=0), 10)
+    >>> [r.queries for r in records], learner.psi.shape
+    ([5, 10], torch.Size([60, 4]))
+    """
+
+    def __init__(
+        self,
+        pool: QueryPool,
+        task: Task | None = None,
+        *,
+        net: str = "mlp",
+        feature_dim: int = 4,
+        ensemble: int = 3,
+        pretrain: bool = False,
+        net_options: dict[str, Any] | None = None,
+        train: TrainConfig | None = None,
+        trajectories: str = "auto",
+        selector="successive_elimination",
+        objective=None,
+        likelihood=None,
+        beta: float = 1.0,
+        batch_size: int | None = None,
+        prefilter: int | None = None,
+        num_samples: int = 1000,
+        sampler: str = "adaptive_metropolis",
+        prior: str | None = None,
+        allow_repeats: bool = False,
+        w_true: Tensor | None = None,
+        holdout: HeldOut | None = None,
+        callbacks: Sequence[Callback] = (),
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        workers: int | None = None,
+        chunk: int = 8192,
+    ):
+        self.device = torch.device(device)
+        self.pool = pool.to(self.device)
+        FEATURE_NETS.get(net)
+        check_integer(feature_dim, "feature_dim")
+        check_integer(ensemble, "ensemble")
+        check_integer(num_samples, "num_samples")
+        self.batch_size = default_batch_size(selector) if batch_size is None else batch_size
+        check_batch(len(self.pool), self.batch_size)
+        self.selector = ActiveLearner._resolve_selector(selector, prefilter)
+        if self.selector is None:
+            raise ValidationError(
+                "learned features choose from the pool; the nonbatch method is not supported"
+            )
+        objective = default_objective(likelihood) if objective is None else objective
+        self._objective, objective_class = objective_factory(objective)
+        self.objective_name = objective_name(objective_class, objective)
+        self.noise = ActiveLearner._resolve_noise(likelihood, beta, None, sampler, objective, objective_class)
+        self.likelihood, self.beta = self.noise.name, self.noise.beta
+        options = {} if prior is None else {"prior": prior}
+        self.sampler = make_sampler(
+            sampler, feature_dim, likelihood=self.noise, device=self.device, **options
+        )
+        self.net_name, self.feature_dim, self.ensemble = net, int(feature_dim), int(ensemble)
+        self.num_samples, self.allow_repeats, self.workers = int(num_samples), allow_repeats, workers
+        self.train_config, self.chunk, self.seed = train or TrainConfig(), int(chunk), int(seed)
+        self.callbacks = check_callbacks(callbacks)
+        self.w_true = None if w_true is None else as_unit(as_float32(w_true, "w_true"), "w_true")
+        self.holdout = holdout
+        self.source = TrajectorySource.from_pool(self.pool, task, trajectories, chunk)
+        self.task = self.source.task
+        # fixed input statistics from (up to 4096 of) the pool's trajectories
+        g = torch.Generator().manual_seed(derive_seed(seed, "features/normaliser"))
+        rows = torch.randperm(len(self.source), generator=g)[:4096]
+        states, actions, lengths = self.source.take(rows, self.device)
+        x = states if actions is None else torch.cat([states, actions], -1)
+        normaliser = Normaliser.fit(x, step_mask(lengths, x.shape[1], x.shape[0], x.device))
+        self.in_dim = x.shape[-1]
+        self.members = [
+            _seeded_member(
+                net,
+                self.in_dim,
+                feature_dim,
+                normaliser,
+                net_options or {},
+                derive_seed(seed, f"features/init/{e}"),
+            ).to(self.device)
+            for e in range(ensemble)
+        ]
+        self.pretrain_loss = None
+        if pretrain:
+            losses = []
+            for e, m in enumerate(self.members):
+                pg = torch.Generator().manual_seed(derive_seed(seed, f"features/pretrain/{e}"))
+                losses.append(pretrain_net(m.net, self.source, pg, device=self.device))
+            self.pretrain_loss = sum(losses) / len(losses)
+        self._train_gens = [
+            torch.Generator().manual_seed(derive_seed(seed, f"features/train/{e}")) for e in range(ensemble)
+        ]
+        self._sampler_gens = [
+            torch.Generator().manual_seed(derive_seed(seed, f"sampler/{e}")) for e in range(ensemble)
+        ]
+        self._selector_gen = torch.Generator().manual_seed(derive_seed(seed, "selector"))
+        self._indices: list[int] = []
+        self._answers: list[int] = []
+        self._asked = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
+        self._pending: dict[int, int] = {}
+        self._next_id = 0
+        self._state_n = -1  # answers the learned psi and samples are for
+        self.psi_members: Tensor | None = None  # [E, K, d] learned psi, scaled
+        self.samples: Tensor | None = None  # [E, M, d]
+        self.train_stats: list[dict[str, float]] = []
+        self._timings: dict[str, float] = {}
+        self._last: dict[str, Any] = {"indices": [], "objective": [], "select_seconds": 0.0}
+
+    # ---- state -------------------------------------------------------------------------
+    @property
+    def prior(self) -> str:
+        """The sampler's prior over the weights: ``"ball"`` or ``"sphere"``."""
+        return self.sampler.prior
+
+    @property
+    def selector_name(self) -> str:
+        """The selector's name."""
+        return self.selector.name
+
+    @property
+    def num_answered(self) -> int:
+        """``n``, the queries answered so far."""
+        return len(self._answers)
+
+    @property
+    def psi(self) -> Tensor:
+        """``[K, E d]`` the members' learned psi side by side (what the selector sees)."""
+        self.update()
+        return self.psi_members.permute(1, 0, 2).reshape(len(self.pool), -1)
+
+    def data(self) -> tuple[Tensor, Tensor]:
+        """Answered queries: pool indices ``[n]`` and answers ``[n]`` (int64)."""
+        return torch.tensor(self._indices, dtype=torch.long), torch.tensor(self._answers, dtype=torch.long)
+
+    # ---- learning ----------------------------------------------------------------------
+    def update(self) -> None:
+        """Train the members on the answers so far, re-embed the pool and draw the posteriors."""
+        if self._state_n == self.num_answered:
+            return
+        t0 = time.perf_counter()
+        idx, answers = self.data()
+        pairs = self.source.pairs[idx.to(self.source.pairs.device)].cpu()
+        self.train_stats = []
+        if self.num_answered:
+            # the answered trajectories, simulated (or read) once for all members
+            rows, inverse = torch.unique(pairs.reshape(-1), return_inverse=True)
+            answered = TrajectorySource(None, pairs, raw=RawTrajectories.from_rollout(*self._take(rows)))
+            local = inverse.reshape(-1, 2)
+            for m, g in zip(self.members, self._train_gens):
+                self.train_stats.append(
+                    train_member(m, answered, local, answers, self.train_config, g, self.device)
+                )
+        t1 = time.perf_counter()
+        all_pairs = self.source.pairs.to(self.device)
+        f = embed_many([m.net for m in self.members], self.source, self.device, self.chunk)  # [E, N, d]
+        scale = torch.stack([m.head.weight.detach().norm().clamp_min(1e-3) for m in self.members]) / self.beta
+        self.psi_members = (f[:, all_pairs[:, 0]] - f[:, all_pairs[:, 1]]) * scale[:, None, None]
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        t2 = time.perf_counter()
+        dev_idx = idx.to(self.device)
+        data = [(p[dev_idx], answers.to(self.device)) for p in self.psi_members]
+        drawn = self.sampler.sample_many(data, self.num_samples, generators=self._sampler_gens)
+        self.samples = torch.stack([s.samples.to(self.device) for s in drawn])
+        self.diagnostics = {
+            k: float(sum(float(s.diagnostics[k]) for s in drawn) / len(drawn)) for k in drawn[0].diagnostics
+        }
+        t3 = time.perf_counter()
+        self._timings = {"train_seconds": t1 - t0, "embed_seconds": t2 - t1, "sample_seconds": t3 - t2}
+        self._state_n = self.num_answered
+
+    def _take(self, rows: Tensor):
+        states, actions, lengths = self.source.take(rows, self.device)
+        return states, lengths, actions
+
+    def score(self) -> Tensor:
+        """``[K]`` objective values, each member's own samples over its own psi, averaged."""
+        self.update()
+        values = []
+        for psi, samples in zip(self.psi_members, self.samples):
+            objective = self._objective(
+                samples,
+                likelihood=self.likelihood,
+                beta=self.beta,
+                workers=self.workers,
+                **self.noise.options(),
+            )
+            values.append(objective(psi))
+        return torch.stack(values).mean(0)
+
+    def reward(self, source: TrajectorySource) -> Tensor:
+        """``[N]`` learned reward of ``source``'s trajectories (members' posterior-mean rewards, averaged)."""
+        self.update()
+        f = embed_many([m.net for m in self.members], source, self.device, self.chunk)  # [E, N, d]
+        scale = torch.stack([m.head.weight.detach().norm().clamp_min(1e-3) for m in self.members]) / self.beta
+        w_hat = self.samples.mean(1).to(f)  # [E, d]
+        return (torch.einsum("end,ed->en", f, w_hat) * scale[:, None]).mean(0)
+
+    # ---- asking ------------------------------------------------------------------------
+    def ask(self, b: int | None = None) -> Batch:
+        """The next ``b`` queries (the first batch at random, as in the paper)."""
+        b = self.batch_size if b is None else check_integer(b, "b")
+        start = time.perf_counter()
+        excluded = self._asked.clone() if not self.allow_repeats else torch.zeros_like(self._asked)
+        for i in self._pending.values():
+            excluded[i] = True
+        left = len(self.pool) - int(excluded.sum())
+        if b > left:
+            raise ValidationError(f"batch size b={b} is larger than the queries left in the pool ({left})")
+        first = self.num_answered + len(self._pending) == 0
+        if first or self.selector.fn is selectors.SELECTORS.get("random"):
+            values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
+            idx = selectors.select("random", self.pool.psi, values, b, generator=self._selector_gen)
+            chosen = torch.full((b,), math.nan, device=self.device)
+        else:
+            values = self.score().masked_fill(excluded, -math.inf)
+            idx = self.selector(self.psi, values, b, generator=self._selector_gen)
+            chosen = values[idx]
+        ids = torch.arange(self._next_id, self._next_id + b, dtype=torch.long)
+        self._next_id += b
+        for qid, i in zip(ids.tolist(), idx.tolist()):
+            self._pending[qid] = i
+        self._asked[idx] = True
+        inputs = self.pool.inputs[idx] if self.pool.inputs is not None else self.pool.psi.new_zeros(b, 2, 0)
+        seconds = time.perf_counter() - start
+        self._last = {
+            "indices": idx.tolist(),
+            "objective": chosen.tolist(),
+            "select_seconds": 0.0 if first else seconds,
+        }
+        return Batch(ids, idx, inputs, self.pool.psi[idx], chosen)
+
+    def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:
+        """Record answers (+1: A preferred, -1: B) for pending query ids."""
+        ids = check_ids(ids, "ids")
+        answers = torch.as_tensor(answers).reshape(-1).cpu()
+        self.noise.check_answers(answers, ids.numel())
+        unknown = [int(i) for i in ids if int(i) not in self._pending]
+        if unknown or ids.unique().numel() != ids.numel():
+            raise ValidationError(f"query ids {unknown[:5]} are not awaiting answers (or repeated)")
+        for qid, a in zip(ids.tolist(), answers.tolist()):
+            self._indices.append(self._pending.pop(qid))
+            self._answers.append(int(a))
+
+    # ---- reporting ---------------------------------------------------------------------
+    def evaluate(self) -> dict[str, float]:
+        """Held-out accuracy and Spearman rank correlation of the learned reward (needs ``holdout``)."""
+        if self.holdout is None:
+            return {}
+        r = self.reward(self.holdout.source).cpu()
+        guess = r[0::2] - r[1::2] >= 0
+        out: dict[str, float] = {}
+        if self.w_true is not None:
+            truth = self.holdout.psi @ self.w_true >= 0
+            out["holdout_accuracy"] = float((guess == truth).float().mean())
+            out["spearman"] = spearman(r.double(), (self.holdout.phi @ self.w_true).double())
+        return out
+
+    def record(self, answers: Sequence[int] = ()) -> BatchRecord:
+        """A record of the state after the latest answers (trains and samples if needed)."""
+        self.update()
+        stats = self.train_stats
+        mean = lambda k: float(sum(s[k] for s in stats) / len(stats)) if stats else math.nan  # noqa: E731
+        scalars = {"features/train_loss": mean("loss"), "features/val_accuracy": mean("val_accuracy")}
+        scores = self.evaluate()
+        if "spearman" in scores:
+            scalars["features/spearman"] = scores["spearman"]
+        scalars.update({f"time/{k}": v for k, v in self._timings.items()})
+        w_hat = self.samples[0].mean(0).float().cpu()
+        return BatchRecord(
+            queries=self.num_answered,
+            alignment=None,
+            w_hat=w_hat.tolist(),
+            diagnostics=self.diagnostics,
+            indices=self._last["indices"],
+            answers=[int(a) for a in answers],
+            objective=self._last["objective"],
+            sample_seconds=self._timings.get("sample_seconds", 0.0),
+            select_seconds=self._last["select_seconds"],
+            holdout_accuracy=scores.get("holdout_accuracy"),
+            extra={"scalars": scalars, "train": stats},
+        )
+
+    def run(self, user: User, num_queries: int) -> list[BatchRecord]:
+        """Ask ``num_queries`` queries in batches, answering each with ``user`` (as ``ActiveLearner.run``)."""
+        check_positive(num_queries, "num_queries")
+        if num_queries % self.batch_size:
+            raise ValidationError(
+                f"num_queries {num_queries} is not a multiple of batch_size {self.batch_size}"
+            )
+        for cb in self.callbacks:
+            cb.on_start(self)
+        records = []
+        while self.num_answered < num_queries:
+            batch = self.ask(self.batch_size)
+            answers = user.answer(batch.psi)
+            self.tell(batch.ids, answers)
+            records.append(self.record(answers.tolist()))
+            for cb in self.callbacks:
+                cb.on_batch(records[-1])
+        for cb in self.callbacks:
+            cb.on_end(records)
+        return records

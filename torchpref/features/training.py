@@ -1,0 +1,216 @@
+"""Training learned feature maps from preference answers (Bradley-Terry) and self-supervision.
+
+One ensemble member is a feature map ``f_theta`` plus a linear head ``w``: the reward of a
+trajectory is ``r(xi) = w . f_theta(xi)`` and an answer ``I`` to a pair ``(A, B)`` has
+``P(I) = sigmoid(I (r(A) - r(B)))``. Members differ by initialisation and by a bootstrap
+resample of the answers; each stops early on its own held-out split of them.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .maps import LearnedFeatures, step_mask
+from .trajectories import TrajectorySource
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a member is fitted to the answers.
+
+    Attributes:
+        epochs: most full-batch Adam steps per update.
+        lr: Adam's learning rate.
+        weight_decay: L2 penalty on all parameters (keeps ``|w|`` finite on separable answers).
+        holdout: share of the answers held out for early stopping (none below 5 answers).
+        patience: steps without a better held-out loss before stopping.
+        bootstrap: resample the training answers with replacement (per member).
+    """
+
+    epochs: int = 200
+    lr: float = 1e-2
+    weight_decay: float = 1e-3
+    holdout: float = 0.2
+    patience: int = 25
+    bootstrap: bool = True
+
+
+class Member(nn.Module):
+    """A feature map and its reward head: ``r(xi) = w . f(xi)``.
+
+    Args:
+        net: the learned :class:`~torchpref.features.maps.LearnedFeatures`.
+    """
+
+    def __init__(self, net: LearnedFeatures):
+        super().__init__()
+        self.net = net
+        self.head = nn.Linear(net.feature_dim, 1, bias=False)
+
+    def reward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
+        """``[N]`` rewards of the trajectories."""
+        return self.head(self.net(states, actions, lengths))[:, 0]
+
+
+def bradley_terry_loss(diff: Tensor, answers: Tensor) -> Tensor:
+    """Mean ``-log sigmoid(I (r(A) - r(B)))`` over the non-tie answers (``diff``, ``answers``: ``[n]``)."""
+    keep = answers != 0
+    if not bool(keep.any()):
+        return diff.sum() * 0.0
+    return F.softplus(-answers[keep].to(diff) * diff[keep]).mean()
+
+
+def split_answers(n: int, config: TrainConfig, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """Train and held-out answer indices: a random split, then a bootstrap of the train part."""
+    order = torch.randperm(n, generator=generator)
+    held = int(math.floor(config.holdout * n)) if n >= 5 else 0
+    val, train = order[:held], order[held:]
+    if config.bootstrap and train.numel() > 1:
+        train = train[torch.randint(train.numel(), (train.numel(),), generator=generator)]
+    return train, val
+
+
+def train_member(
+    member: Member,
+    source: TrajectorySource,
+    pairs: Tensor,
+    answers: Tensor,
+    config: TrainConfig,
+    generator: torch.Generator,
+    device=None,
+) -> dict[str, float]:
+    """Fit ``member`` (warm: from its current parameters) to answered pairs.
+
+    Args:
+        member: the member to train in place.
+        source: the pool's trajectories.
+        pairs: ``[n, 2]`` int64 trajectory rows of the answered queries (A, B).
+        answers: ``[n]`` +1 (A preferred) / -1 (B).
+        config: the fitting options.
+        generator: the member's split and bootstrap stream (CPU).
+        device: where the trajectories are put (that of the member).
+
+    Returns:
+        ``{"loss", "val_loss", "val_accuracy", "epochs"}`` at the kept (best held-out) step;
+        ``val_*`` are NaN without a held-out split.
+    """
+    n = answers.numel()
+    train, val = split_answers(n, config, generator)
+    rows, inverse = torch.unique(pairs.cpu().reshape(-1), return_inverse=True)
+    inverse = inverse.reshape(-1, 2)
+    states, actions, lengths = source.take(rows, device)
+    y = answers.cpu().to(torch.float32)
+    dev = states.device
+    ia, ib, yt = inverse[train, 0].to(dev), inverse[train, 1].to(dev), y[train].to(dev)
+    va, vb, yv = inverse[val, 0].to(dev), inverse[val, 1].to(dev), y[val].to(dev)
+    opt = torch.optim.Adam(member.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    best, best_state, since, stats = math.inf, None, 0, {}
+    member.train()
+    for epoch in range(config.epochs):
+        # one forward per step: the held-out score is that of the parameters before the step
+        r = member.reward(states, actions, lengths)
+        loss = bradley_terry_loss(r[ia] - r[ib], yt)
+        with torch.no_grad():
+            if val.numel():
+                dv = r[va] - r[vb]
+                score = float(bradley_terry_loss(dv, yv))
+                acc = float(((dv >= 0).float() * 2 - 1 == yv).float().mean())
+            else:
+                score, acc = float(loss.detach()), math.nan
+        if score < best - 1e-6:
+            best, since = score, 0
+            best_state = copy.deepcopy(member.state_dict())
+            stats = {"loss": float(loss.detach()), "val_loss": score if val.numel() else math.nan,
+                     "val_accuracy": acc, "epochs": float(epoch)}  # fmt: skip
+        else:
+            since += 1
+            if since >= config.patience:
+                break
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    if best_state is not None:
+        member.load_state_dict(best_state)
+    member.eval()
+    return stats
+
+
+def pretrain(
+    net: LearnedFeatures,
+    source: TrajectorySource,
+    generator: torch.Generator,
+    rows: int = 2048,
+    epochs: int = 200,
+    lr: float = 1e-2,
+    device=None,
+) -> float:
+    """Self-supervised pre-training on unlabelled trajectories: predict simple statistics.
+
+    A linear decoder of ``f(xi)`` predicts the mean and the standard deviation over time of each
+    normalised input channel and its final value, so the features start out summarising the
+    trajectory. Trains ``net`` in place on ``rows`` random trajectories of ``source``.
+
+    Returns:
+        The final mean squared error.
+    """
+    pick = torch.randperm(len(source), generator=generator)[:rows]
+    states, actions, lengths = source.take(pick, device)
+    with torch.no_grad():
+        x, mask = net._prepare(states, actions, lengths)
+        m = mask[..., None]
+        count = m.sum(1).clamp_min(1.0)
+        mean = (x * m).sum(1) / count
+        std = (((x - mean[:, None]) ** 2 * m).sum(1) / count).sqrt()
+        last = x[torch.arange(x.shape[0], device=x.device), (lengths.to(x.device) - 1).clamp_min(0)]
+        target = torch.cat([mean, std, last], -1)
+        target = (target - target.mean(0)) / target.std(0).clamp_min(1e-6)
+    decoder = nn.Linear(net.feature_dim, target.shape[1]).to(x.device)
+    opt = torch.optim.Adam([*net.parameters(), *decoder.parameters()], lr=lr)
+    loss = torch.zeros(())
+    for _ in range(epochs):
+        loss = F.mse_loss(decoder(net(states, actions, lengths)), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(loss.detach())
+
+
+@torch.no_grad()
+def embed_many(
+    nets: list[nn.Module], source: TrajectorySource, device=None, chunk: int | None = None
+) -> Tensor:
+    """``[E, N, d]`` features of ``source`` under each of E nets, in one pass over the chunks.
+
+    Each chunk of trajectories is simulated (or read) once and fed to every net.
+    """
+    for net in nets:
+        net.eval()
+    parts = [torch.stack([net(*batch).float() for net in nets]) for _, batch in source.chunks(device, chunk)]
+    return torch.cat(parts, 1)
+
+
+@torch.no_grad()
+def embed(net: nn.Module, source: TrajectorySource, device=None, chunk: int | None = None) -> Tensor:
+    """``[N, d]`` float32 features of all of ``source``'s trajectories, chunk by chunk on ``device``."""
+    net.eval()
+    parts = [net(*batch).float() for _, batch in source.chunks(device, chunk)]
+    return torch.cat(parts)
+
+
+__all__ = [
+    "Member",
+    "TrainConfig",
+    "bradley_terry_loss",
+    "embed",
+    "embed_many",
+    "pretrain",
+    "split_answers",
+    "step_mask",
+    "train_member",
+]
