@@ -237,11 +237,12 @@ def test_information_gain_with_the_paper_likelihood_is_refused(capsys):
 def test_python_m_and_the_package_layout():
     import torchpref.cli as cli
 
-    assert {m.NAME for m in cli.SUBCOMMANDS} == {"run", "pool", "render", "optimize", "study"}
+    names = {"run", "pool", "render", "optimize", "study", "reproduce", "plot"}
+    assert {m.NAME for m in cli.SUBCOMMANDS} == names
     proc = subprocess.run(
         [sys.executable, "-m", "torchpref.cli", "--help"], capture_output=True, text=True, timeout=60
     )
-    assert proc.returncode == 0 and "{run,pool,render,optimize,study}" in proc.stdout
+    assert proc.returncode == 0 and "{run,pool,render,optimize,study,reproduce,plot}" in proc.stdout
 
 
 def test_run_with_the_sphere_prior_records_it(tmp_path):

@@ -20,10 +20,10 @@ from pathlib import Path
 from torchpref import __version__
 from torchpref.errors import TorchprefError
 
-from . import optimize, pool, render, run, study
+from . import optimize, plot, pool, render, reproduce, run, study
 from .common import UsageError, make_task
 
-SUBCOMMANDS = (run, pool, render, optimize, study)
+SUBCOMMANDS = (run, pool, render, optimize, study, reproduce, plot)
 
 # Exit statuses: 2 for a mistake the user can fix, 1 for a bug, 130 for Ctrl-C.
 USAGE_STATUS, BUG_STATUS, INTERRUPT_STATUS = 2, 1, 130
@@ -32,8 +32,9 @@ PATH_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirect
 DEBUG_HELP = "on an error, show the full traceback"
 DESCRIPTION = (
     "Batch active preference-based learning of reward functions: learn a reward from a simulated "
-    "user (run), build or verify a query pool (pool), render a query as a clip (render), and find "
-    "the behaviour a reward prefers (optimize)."
+    "user (run), build or verify a query pool (pool), render a query as a clip (render), find "
+    "the behaviour a reward prefers (optimize), run user studies (study), reproduce the paper's "
+    "results (reproduce) and plot runs' learning curves (plot)."
 )
 EPILOG = "Run 'torchpref COMMAND --help' for the options of a command and their defaults."
 
