@@ -280,4 +280,12 @@ def serve(directory: str | Path, host: str = "127.0.0.1", port: int = 8000, devi
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on"))
     print(f"serving {directory} on http://{host}:{bound}", flush=True)
     print(f"  participants: torchpref study add-participant {directory}", file=sys.stderr, flush=True)
+    link_base = study.config.public_url.rstrip("/")
+    if link_base.startswith(("http://127.0.0.1", "http://localhost")) and not link_base.endswith(f":{bound}"):
+        print(
+            f"  note: participant links start with the study's public URL {link_base}; for this server "
+            f"add participants with --public-url http://{host}:{bound}",
+            file=sys.stderr,
+            flush=True,
+        )
     server.run(sockets=[sock])
