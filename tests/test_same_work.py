@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from .conftest import script_module
 
 
 @pytest.fixture(scope="module")
 def sw():
-    spec = importlib.util.spec_from_file_location("same_work", ROOT / "experiments" / "same_work.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    with script_module("experiments/same_work.py", "same_work") as module:
+        yield module
 
 
 TINY = {

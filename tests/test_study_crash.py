@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from .conftest import script_module
 
 pytest.importorskip("starlette")
 pytest.importorskip("uvicorn")
@@ -16,15 +12,8 @@ pytest.importorskip("uvicorn")
 
 @pytest.fixture(scope="module")
 def crash():
-    name = "study_crash_harness"
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "study_crash.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up
-    try:
-        spec.loader.exec_module(module)
+    with script_module("benchmarks/study_crash.py", "study_crash_harness") as module:
         yield module
-    finally:
-        sys.modules.pop(name, None)
 
 
 def test_answer_is_deterministic(crash):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 from pathlib import Path
@@ -20,14 +19,12 @@ from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.store import Query  # noqa: E402
 from torchpref.users import random_w_true  # noqa: E402
 
-EXPERIMENT = Path(__file__).resolve().parents[1] / "experiments" / "population_study.py"
+from .conftest import script_module  # noqa: E402
 
 
 def load_experiment():
-    spec = importlib.util.spec_from_file_location("population_study", EXPERIMENT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    with script_module("experiments/population_study.py", "population_study") as module:
+        return module
 
 
 @pytest.fixture(scope="module")
