@@ -648,25 +648,11 @@ def execute(args) -> int:
     else:
         learner = ActiveLearner(
             pool,
-            selector=args.method,
-            objective=args.objective,
-            likelihood=args.likelihood,
-            beta=args.beta,
+            **_learner_options(args, user, batch_size, callbacks, device),
             delta=args.delta if args.likelihood == "weak" else None,
-            batch_size=batch_size,
-            prefilter=args.prefilter,
-            num_samples=args.samples,
-            sampler=args.sampler,
-            prior=args.prior,
             scoring=args.scoring,
-            allow_repeats=args.allow_repeats,
-            w_true=user.w_true,
             holdout=holdout,
-            callbacks=callbacks,
-            seed=args.seed,
-            device=device,
             task=task,
-            workers=workers(args),
         )
     previous = []  # the batches of the run resumed from
     if saved_run is not None:
@@ -743,6 +729,14 @@ def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
         feature_dim=args.feature_dim,
         ensemble=args.ensemble,
         pretrain=args.pretrain,
+        holdout=holdout,
+        **_learner_options(args, user, batch_size, callbacks, device),
+    )
+
+
+def _learner_options(args, user, batch_size, callbacks, device) -> dict:
+    """The learner keywords that both learners of ``run`` take from the flags."""
+    return dict(
         selector=args.method,
         objective=args.objective,
         likelihood=args.likelihood,
@@ -754,7 +748,6 @@ def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
         prior=args.prior,
         allow_repeats=args.allow_repeats,
         w_true=user.w_true,
-        holdout=holdout,
         callbacks=callbacks,
         seed=args.seed,
         device=device,
