@@ -377,6 +377,17 @@ class Store:
                 )
         return query
 
+    def progress(self) -> list[tuple[Participant, int, int, float | None]]:
+        """Every participant with their answers, queries and last answer time, in one snapshot."""
+        rows = self.read(
+            "SELECT p.id, p.number, p.name, p.seed, p.created_at, p.revoked_at, "
+            "(SELECT COUNT(*) FROM answers a WHERE a.participant = p.id), "
+            "(SELECT COUNT(*) FROM queries q WHERE q.participant = p.id), "
+            "(SELECT MAX(answered_at) FROM answers a WHERE a.participant = p.id) "
+            "FROM participants p ORDER BY p.number"
+        )
+        return [(Participant(*row[:6]), int(row[6]), int(row[7]), row[8]) for row in rows]
+
     def counts(self, pid: str) -> tuple[int, int]:
         """``(answered, asked)``: the participant's answers and queries so far."""
         row = self.read(

@@ -164,11 +164,7 @@ class Study:
         """Per participant: answered, asked, total, revoked, last answer time."""
         total = self.config.total
         rows = []
-        for p in self.store.participants():
-            answered, asked = self.store.counts(p.id)
-            last = self.store.read("SELECT MAX(answered_at) FROM answers WHERE participant = ?", (p.id,))[0][
-                0
-            ]
+        for p, answered, asked, last in self.store.progress():
             rows.append(
                 {
                     "participant": p.id,
