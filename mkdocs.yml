@@ -76,7 +76,9 @@ nav:
       - Your own task: own_task.md
       - Your own data: own_data.md
   - Studies: studies.md
-  - Learned features: features.md
+  - Learned features:
+      - Learned features: features.md
+      - Trajectories in pools: pool_trajectories.md
   - CLI reference: cli.md
   - API reference:
       - reference/index.md

@@ -30,6 +30,15 @@ Pool format 2 (format 1 pools still load, with structure checks only; they have 
   own content hash, so a chunk verifies on its own (a resumed build relies on that).
 - A ``pairs_from`` pool stores ``pairs.safetensors``: int64 ``pairs [K, 2]``, the indices of
   each pair's two sides in the per-trajectory table, so loading never re-draws them.
+- A pool built with ``trajectories=True`` (``torchpref pool --trajectories``) has
+  ``"trajectories": true`` and ``"trajectory_shape": {"steps": T, "state_dim": s,
+  "action_dim": a or null}`` in its manifest, and each chunk also holds its rollouts
+  (:class:`~torchpref.features.RawTrajectories` split by chunk): float32 ``states_varying
+  [r, sides, T, v]``, ``states_constant [T, c]`` (the state columns equal in every trajectory of
+  the chunk, stored once), int64 ``states_columns [s]`` (where each state column is), int64
+  ``lengths [r, sides]`` and, where the task records actions, float32 ``actions [r, sides, T,
+  a]``. They are covered by the chunk's content hash like the features. A ``pairs_from`` pool
+  keeps them per trajectory (its ``N`` rows), not per pair. Without the flag the chunks hold none.
 
 The hash is a *content* hash: SHA-256 over, for each tensor in sorted key order, a short
 ``name:dtype:shape;`` line and then the tensor's raw little-endian bytes. It is computed from
@@ -70,11 +79,19 @@ import torch
 from torch import Tensor
 
 from .checks import all_finite, check_finite, check_integer
-from .errors import MissingDependencyError, PoolError, PoolNotFoundError, TorchprefError, UnsupportedError
+from .errors import (
+    MissingDependencyError,
+    PoolError,
+    PoolNotFoundError,
+    TorchprefError,
+    UnsupportedError,
+    UnsupportedOperationError,
+)
 from .resources import available_memory_bytes, estimate_pool_bytes, human_bytes
 
 if TYPE_CHECKING:
     from .envs import Task
+    from .features.trajectories import RawTrajectories
 
 try:  # POSIX only; elsewhere builds of one pool are not serialised
     import fcntl
@@ -90,6 +107,8 @@ MIN_PSI_NORM = 1e-6
 # The cache key names the pool's numbers, which format 2 keeps identical to format 1.
 _CACHE_KEY_VERSION = 1
 _FIX = "rebuild it with the same command"
+# chunk tensors of recorded trajectories (``trajectories=True``); "actions" only where recorded
+TRAJECTORY_KEYS = ("states_varying", "states_constant", "states_columns", "lengths")
 
 log = logging.getLogger(__name__)
 
@@ -111,14 +130,26 @@ def versions() -> dict[str, str]:
     return out
 
 
-def simulate_chunk(task: Task, seed: int, index: int, rows: int, sides: int = 2) -> dict[str, Tensor]:
+def simulate_chunk(
+    task: Task, seed: int, index: int, rows: int, sides: int = 2, trajectories: bool = False
+) -> dict[str, Tensor]:
     """Inputs and features of one chunk: ``rows`` entries of ``sides`` trajectories each.
 
+    Args:
+        task: the task to simulate.
+        seed: the pool seed.
+        index: the chunk number (with ``seed``, it seeds the chunk's inputs).
+        rows: entries in the chunk.
+        sides: trajectories per entry (2 for pairs, 1 for a ``pairs_from`` table).
+        trajectories: also record ``task.rollout(inputs)`` (see :func:`record_trajectories`).
+
     Returns:
-        ``{"inputs": [rows, sides, z], "features": [rows, sides, d]}`` (float32, CPU).
+        ``{"inputs": [rows, sides, z], "features": [rows, sides, d]}`` (float32, CPU), with
+        ``trajectories`` also the :data:`TRAJECTORY_KEYS` tensors (and ``actions``).
 
     Raises:
         PoolError: the task returned NaN or infinite features (naming task, chunk and row).
+        UnsupportedError: ``trajectories`` for a task that records no states.
     """
     g = torch.Generator().manual_seed(chunk_seed(seed, index))
     inputs = task.sample_inputs(rows * sides, generator=g, dtype=torch.float32)
@@ -129,9 +160,150 @@ def simulate_chunk(task: Task, seed: int, index: int, rows: int, sides: int = 2)
             f"task '{task.name}' chunk {index} row {row} has NaN or infinite features "
             f"(pool seed {seed}); the task must give finite features for every input in its bounds"
         )
-    return {
+    out = {
         "inputs": inputs.reshape(rows, sides, -1).contiguous(),
         "features": features.reshape(rows, sides, -1).contiguous(),
+    }
+    if trajectories:
+        out.update(record_trajectories(task, inputs, rows, sides))
+    return out
+
+
+def trajectory_bytes(task: Task) -> int:
+    """Bytes one stored trajectory of ``task`` takes, from one rollout: ``T x (s + a) x 4 + 8``.
+
+    An upper bound: state columns that every trajectory shares are stored once per pool, not per
+    trajectory (Driver's other car), so its stored rows are smaller.
+
+    Raises:
+        UnsupportedError: the task records no states.
+
+    >>> from torchpref import envs
+    >>> trajectory_bytes(envs.make("driver"))  # 50 steps of 8 state columns, and a length
+    1608
+    """
+    from torchpref.envs import Task as Base
+
+    if getattr(type(task), "_rollout", Base._rollout) is Base._rollout:
+        raise UnsupportedError(_no_states(task))
+    inputs = task.sample_inputs(1, generator=torch.Generator().manual_seed(0), dtype=torch.float32)
+    try:
+        r = task.rollout(inputs)
+    except UnsupportedOperationError:
+        raise UnsupportedError(_no_states(task)) from None
+    width = r.states.shape[1] * (r.states.shape[2] + (0 if r.actions is None else r.actions.shape[2]))
+    return 4 * width + 8
+
+
+def _no_states(task: Task) -> str:
+    return f"task '{task.name}' records no states (no rollout), so its pool cannot store trajectories"
+
+
+def record_trajectories(task: Task, inputs: Tensor, rows: int, sides: int) -> dict[str, Tensor]:
+    """The rollouts of ``inputs [rows * sides, z]`` as chunk tensors (float32 and int64, CPU).
+
+    Returns:
+        ``states_varying [rows, sides, T, v]``, ``states_constant [T, c]``, ``states_columns
+        [s]``, ``lengths [rows, sides]`` and, where the task records them, ``actions [rows,
+        sides, T, a]`` (see :class:`~torchpref.features.RawTrajectories`).
+
+    Raises:
+        UnsupportedError: the task records no states. PoolError: non-finite states.
+
+    >>> from torchpref import envs
+    >>> task = envs.make("driver")
+    >>> out = record_trajectories(task, task.sample_inputs(6, dtype=torch.float32), 3, 2)
+    >>> out["states_varying"].shape, out["states_constant"].shape, out["lengths"].shape
+    (torch.Size([3, 2, 50, 4]), torch.Size([50, 4]), torch.Size([3, 2]))
+    """
+    from .features.trajectories import RawTrajectories
+
+    try:
+        r = task.rollout(inputs)
+    except UnsupportedOperationError:
+        raise UnsupportedError(_no_states(task)) from None
+    actions = None if r.actions is None else r.actions.detach().cpu()
+    raw = RawTrajectories.from_rollout(r.states.detach().cpu(), r.lengths.cpu(), actions)
+    for name, t in (("states", raw.varying), ("states", raw.constant), ("actions", raw.actions)):
+        if t is not None and not all_finite(t):
+            raise PoolError(f"task '{task.name}' recorded NaN or infinite {name}")
+    steps = raw.varying.shape[1]
+    out = {
+        "states_varying": raw.varying.reshape(rows, sides, steps, -1).contiguous(),
+        "states_constant": raw.constant.contiguous(),
+        "states_columns": raw.columns.contiguous(),
+        "lengths": raw.lengths.reshape(rows, sides).contiguous(),
+    }
+    if raw.actions is not None:
+        out["actions"] = raw.actions.reshape(rows, sides, steps, -1).contiguous()
+    return out
+
+
+def _raw_from_chunks(chunks: list[dict[str, Tensor]]) -> RawTrajectories | None:
+    """The chunks' trajectories as one table (rows in chunk order, then side), or None.
+
+    A state column is kept once in ``constant`` only if every chunk found it constant with the
+    same values; elsewhere it is folded into ``varying``.
+    """
+    if not chunks or "states_varying" not in chunks[0]:
+        return None
+    from .features.trajectories import RawTrajectories
+
+    def full_index(c: dict[str, Tensor]) -> Tensor:  # [s]: column j in cat([varying, constant])
+        cols = c["states_columns"]
+        return torch.where(cols >= 0, cols, c["states_varying"].shape[-1] - 1 - cols)
+
+    def constant_values(c: dict[str, Tensor]) -> Tensor:  # [T, s]: meaningful where cols < 0
+        cols, const = c["states_columns"], c["states_constant"]
+        if const.shape[1] == 0:
+            return torch.zeros(const.shape[0], cols.numel())
+        return const[:, (-1 - cols).clamp(min=0)]
+
+    first = chunks[0]
+    values = constant_values(first)
+    keep = first["states_columns"] < 0
+    for c in chunks[1:]:
+        keep &= (c["states_columns"] < 0) & (constant_values(c) == values).all(0)
+    vary_idx, const_idx = (~keep).nonzero().flatten(), keep.nonzero().flatten()
+    parts = []
+    for c in chunks:
+        v = c["states_varying"]
+        full = torch.cat([v, c["states_constant"].expand(*v.shape[:2], -1, -1)], -1)
+        parts.append(full[..., full_index(c)[vary_idx]].flatten(0, 1))
+    columns = torch.empty(keep.numel(), dtype=torch.int64)
+    columns[vary_idx] = torch.arange(vary_idx.numel())
+    columns[const_idx] = -1 - torch.arange(const_idx.numel())
+    actions = torch.cat([c["actions"].flatten(0, 1) for c in chunks]) if "actions" in first else None
+    return RawTrajectories(
+        torch.cat(parts),
+        values[:, const_idx].contiguous(),
+        columns,
+        torch.cat([c["lengths"].flatten() for c in chunks]),
+        actions,
+    )
+
+
+def _raw_chunk(raw: RawTrajectories, rows: Tensor, sides: int) -> dict[str, Tensor]:
+    """Chunk tensors of ``raw``'s ``rows [r * sides]`` (CPU), as :func:`record_trajectories` gives."""
+    rows = rows.to(raw.varying.device)
+    r, steps = rows.numel() // sides, raw.varying.shape[1]
+    out = {
+        "states_varying": raw.varying[rows].reshape(r, sides, steps, -1).cpu(),
+        "states_constant": raw.constant.cpu(),
+        "states_columns": raw.columns.cpu(),
+        "lengths": raw.lengths[rows].reshape(r, sides).cpu(),
+    }
+    if raw.actions is not None:
+        out["actions"] = raw.actions[rows].reshape(r, sides, steps, -1).cpu()
+    return out
+
+
+def _trajectory_shape(raw: RawTrajectories) -> dict[str, int | None]:
+    """``{"steps": T, "state_dim": s, "action_dim": a or None}`` of a table, for the manifest."""
+    return {
+        "steps": int(raw.varying.shape[1]),
+        "state_dim": raw.state_dim,
+        "action_dim": None if raw.actions is None else int(raw.actions.shape[2]),
     }
 
 
@@ -144,6 +316,7 @@ class PoolPlan:
     seed: int
     chunk_size: int
     pairs_from: int | None
+    trajectories: bool = False
 
     @property
     def total(self) -> int:
@@ -186,6 +359,7 @@ class PoolPlan:
             "chunks": self.num_chunks,
             "input_dim": len(self.spec["low"]) if "low" in self.spec else None,
             "feature_dim": len(self.spec["feature_names"]) if "feature_names" in self.spec else None,
+            "trajectories": self.trajectories,
             "versions": versions(),
         }
 
@@ -253,6 +427,10 @@ class QueryPool:
         pairs: ``[K, 2]`` int64 row indices of each pair's sides in ``trajectories`` (a
             ``pairs_from`` pool), or None (an independent pool).
         trajectories: the per-trajectory table ``pairs`` index (a ``pairs_from`` pool), or None.
+        raw_trajectories: the recorded rollouts of the pool's trajectories
+            (:class:`~torchpref.features.RawTrajectories`, float32 states ``[N, T, s]``), or None
+            when the pool stores none: ``N = 2 K`` for an independent pool (pair ``k`` is rows
+            ``2k, 2k + 1``), the ``N`` rows of ``trajectories`` for a ``pairs_from`` pool.
         manifest: where the pool came from (task spec, seed, sizes, versions).
 
     >>> pool = QueryPool(None, torch.zeros(3, 2, 2), {"task": "lds"})
@@ -268,6 +446,7 @@ class QueryPool:
         *,
         pairs: Tensor | None = None,
         trajectories: Trajectories | None = None,
+        raw_trajectories: RawTrajectories | None = None,
     ):
         if features.dim() != 3 or features.shape[1] != 2:
             raise PoolError(f"pool features must be K x 2 x d, got {tuple(features.shape)}")
@@ -286,8 +465,17 @@ class QueryPool:
                 f"pool pairs must be int64 K x 2 with K = {features.shape[0]}, "
                 f"got {pairs.dtype} {tuple(pairs.shape)}"
             )
+        if raw_trajectories is not None:
+            per_trajectory = pairs is not None and trajectories is not None
+            n = len(trajectories) if per_trajectory else 2 * features.shape[0]
+            if len(raw_trajectories) != n:
+                what = "its trajectories" if per_trajectory else "2 K, the sides of its K pairs"
+                raise PoolError(
+                    f"pool raw_trajectories has {len(raw_trajectories)} rows, expected {n} ({what})"
+                )
         self.inputs, self.features, self.manifest = inputs, features, manifest
         self.pairs, self.trajectories = pairs, trajectories
+        self.raw_trajectories = raw_trajectories
         self.psi = features[:, 0] - features[:, 1]
 
     def __len__(self) -> int:
@@ -331,6 +519,7 @@ class QueryPool:
             self.manifest,
             pairs=None if self.pairs is None else self.pairs.to(device),
             trajectories=None if self.trajectories is None else self.trajectories.to(device),
+            raw_trajectories=None if self.raw_trajectories is None else self.raw_trajectories.to(device),
         )
 
     def make_task(self, purpose: str = "simulate new behaviour") -> Task:
@@ -359,6 +548,7 @@ class QueryPool:
         chunk_size: int | None = None,
         device: str | torch.device = "cpu",
         progress: bool = False,
+        trajectories: bool = False,
     ) -> QueryPool:
         """Build a pool of ``size`` independent pairs in memory (one process).
 
@@ -369,16 +559,18 @@ class QueryPool:
             chunk_size: pairs per chunk (part of the pool's identity).
             device: where the returned tensors live.
             progress: show a progress bar.
+            trajectories: also record each side's rollout in ``raw_trajectories`` (``2 K`` rows).
 
         Raises:
             PoolError: bad sizes, a pool too large for memory, non-finite features.
+            UnsupportedError: ``trajectories`` for a task that records no states.
 
         >>> from torchpref import envs
         >>> pool = QueryPool.sample(envs.make("lds", dim=2), 50, seed=0)
         >>> pool, pool.inputs.shape, pool.psi.shape
         (QueryPool(task='lds', K=50, d=2, device=cpu), torch.Size([50, 2, 2]), torch.Size([50, 2]))
         """
-        plan = _plan(task, size, seed, chunk_size or default_chunk(task), None)
+        plan = _plan(task, size, seed, chunk_size or default_chunk(task), None, trajectories)
         chunks = _run_chunks(plan, task, range(plan.num_chunks), progress=progress)
         return _assemble(plan, [chunks.pop(i) for i in range(plan.num_chunks)], device)
 
@@ -396,6 +588,7 @@ class QueryPool:
         backend: str = "process",
         progress: bool = True,
         device: str | torch.device = "cpu",
+        trajectories: bool = False,
     ) -> QueryPool:
         """Build a pool into ``directory``, writing each chunk as it finishes.
 
@@ -415,17 +608,20 @@ class QueryPool:
             backend: ``"process"`` (local processes) or ``"ray"`` (a Ray cluster).
             progress: show a progress bar.
             device: where the returned pool lives.
+            trajectories: also store each trajectory's rollout in the chunks (loaded as
+                ``raw_trajectories``); chunks of an earlier build without them are rebuilt.
 
         Raises:
             PoolError: bad sizes, too large for memory, non-finite features, another pool or a
                 damaged manifest in ``directory``.
+            UnsupportedError: ``trajectories`` for a task that records no states.
 
         >>> import tempfile; from torchpref import envs
         >>> with tempfile.TemporaryDirectory() as d:
         ...     len(QueryPool.build(envs.make("lds", dim=2), d, 30, chunk_size=10, progress=False))
         30
         """
-        plan = _plan(task, size, seed, chunk_size or default_chunk(task), pairs_from)
+        plan = _plan(task, size, seed, chunk_size or default_chunk(task), pairs_from, trajectories)
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         with _pool_lock(directory, progress):
@@ -435,8 +631,8 @@ class QueryPool:
     def save(self, directory: str | os.PathLike) -> Path:
         """Write the pool as ``manifest.json`` plus chunk files of plain tensors (format 2).
 
-        The pool is saved as independent pairs (a ``pairs_from`` pool's pairs are expanded);
-        chunk files of an earlier pool beyond the new count are removed.
+        The pool is saved as independent pairs (a ``pairs_from`` pool's pairs are expanded, its
+        ``raw_trajectories`` too); chunk files of an earlier pool beyond the new count are removed.
         """
         if not isinstance(self.manifest.get("spec"), dict):
             raise PoolError(
@@ -449,6 +645,13 @@ class QueryPool:
         manifest = dict(self.manifest, kind="independent", pairs_from=None, complete=True)
         manifest.pop("pairs_info", None)
         manifest.pop("dropped_identical", None)
+        manifest.pop("trajectory_shape", None)
+        raw = self.raw_trajectories
+        order = None
+        if raw is not None:  # row 2k + j of the saved table is side j of pair k
+            order = self.pairs.reshape(-1) if self.pairs is not None else torch.arange(2 * len(self))
+            manifest["trajectory_shape"] = _trajectory_shape(raw)
+        manifest["trajectories"] = raw is not None
         chunk = int(manifest.get("chunk_size") or DEFAULT_CHUNK)
         starts = range(0, len(self), chunk)
         seed = manifest.get("seed", 0)
@@ -459,6 +662,8 @@ class QueryPool:
             part = {"features": self.features[s : s + chunk].cpu()}
             if self.inputs is not None:
                 part["inputs"] = self.inputs[s : s + chunk].cpu()
+            if raw is not None:
+                part.update(_raw_chunk(raw, order[2 * s : 2 * (s + chunk)], 2))
             infos.append(_write_chunk(directory, i, part, seed=seed, kind="saved", task=self.task_name))
         _remove_chunks_beyond(directory, len(starts))
         manifest.setdefault("size", len(self))
@@ -507,8 +712,14 @@ class QueryPool:
         if layout.kind == "saved":
             features = torch.cat([c["features"] for c in chunks])
             inputs = torch.cat([c["inputs"] for c in chunks]) if layout.input_dim is not None else None
+            raw = _raw_from_chunks(chunks)
             del chunks
-            return cls(None if inputs is None else inputs.to(device), features.to(device), manifest)
+            return cls(
+                None if inputs is None else inputs.to(device),
+                features.to(device),
+                manifest,
+                raw_trajectories=None if raw is None else raw.to(device),
+            )
         pairs = layout.read_pairs(verify) if layout.fmt >= 2 and layout.kind == "pairs_from" else None
         return _assemble(layout.plan, chunks, device, manifest, pairs=pairs)
 
@@ -896,8 +1107,9 @@ def _save_feature_pairs(pool: QueryPool, directory: Path) -> Path:
     return directory
 
 
-def _plan(task, size, seed, chunk_size, pairs_from) -> PoolPlan:
+def _plan(task, size, seed, chunk_size, pairs_from, trajectories: bool = False) -> PoolPlan:
     _check_size("chunk size", chunk_size)
+    per_trajectory = trajectory_bytes(task) if trajectories else 0
     try:
         check_integer(seed, "pool seed", low=0)
     except TorchprefError as err:
@@ -918,22 +1130,27 @@ def _plan(task, size, seed, chunk_size, pairs_from) -> PoolPlan:
                     f"pool size {size} exceeds the {most} pairs of {pairs_from} trajectories; "
                     "lower size or raise pairs_from"
                 )
-    _check_memory(task.input_dim, task.feature_dim, size, pairs_from)
-    return PoolPlan(task.spec(), size, seed, chunk_size, pairs_from)
+    _check_memory(task.input_dim, task.feature_dim, size, pairs_from, per_trajectory)
+    return PoolPlan(task.spec(), size, seed, chunk_size, pairs_from, bool(trajectories))
 
 
-def _check_memory(input_dim: int, feature_dim: int, size: int | None, pairs_from: int | None) -> None:
-    need = estimate_pool_bytes(input_dim, feature_dim, size, pairs_from)
+def _check_memory(
+    input_dim: int, feature_dim: int, size: int | None, pairs_from: int | None, per_trajectory: int = 0
+) -> None:
+    """Refuse a pool larger than the memory available (``per_trajectory``: stored trajectory bytes)."""
+    stored = per_trajectory * (pairs_from if pairs_from is not None else 2 * size)
+    need = estimate_pool_bytes(input_dim, feature_dim, size, pairs_from) + stored
     have = available_memory_bytes()
     if need <= have:
         return
+    with_them = " with trajectories" if per_trajectory else ""
     if pairs_from is None:
-        what, param = f"a pool of {size} pairs", "size"
+        what, param = f"a pool of {size} pairs{with_them}", "size"
     else:
         m = pairs_from * (pairs_from - 1) // 2
-        what = f"a pool of {size if size is not None else m} pairs of {pairs_from} trajectories"
+        what = f"a pool of {size if size is not None else m} pairs of {pairs_from} trajectories{with_them}"
         # name size only when a smaller subsample alone would make it fit
-        fits_subsampled = estimate_pool_bytes(input_dim, feature_dim, 1, pairs_from) <= have
+        fits_subsampled = estimate_pool_bytes(input_dim, feature_dim, 1, pairs_from) + stored <= have
         param = "size" if size is not None and fits_subsampled else "pairs_from"
         if size is None and fits_subsampled:
             param = "pairs_from, or give a size to subsample its pairs"
@@ -983,7 +1200,8 @@ def _build_locked(
                     f"choose another directory to build {_describe(manifest)}"
                 )
             old = old if same else None
-    if old is not None and old.get("complete", True) is True:
+    enough = old is not None and (old.get("trajectories") is True or not plan.trajectories)
+    if enough and old.get("complete", True) is True:
         try:  # the usual case of a second builder: the pool is there, and verifies
             return QueryPool.load(directory, device=device), True
         except PoolError as err:
@@ -1019,6 +1237,8 @@ def _build_locked(
         desc=desc,
     )
     manifest["chunk_info"] = [infos[i] for i in range(plan.num_chunks)]
+    if plan.trajectories:
+        manifest["trajectory_shape"] = _chunk_trajectory_shape(_chunk_path(directory, 0))
     if plan.pairs_from is not None:
         layout = _Layout.for_plan(directory, manifest)
         chunks = [layout.read_chunk(i) for i in range(plan.num_chunks)]
@@ -1032,6 +1252,17 @@ def _build_locked(
     manifest["build_seconds"] = round(time.perf_counter() - started, 3)
     _write_json(manifest_path, manifest)
     return QueryPool.load(directory, device=device), False
+
+
+def _chunk_trajectory_shape(path: Path) -> dict[str, int | None]:
+    """``trajectory_shape`` read from a chunk file's header (its tensors are checked on load)."""
+    try:
+        entries = _read_safetensors(path).entries
+        steps, state_dim = entries["states_varying"][1][2], entries["states_columns"][1][0]
+    except (_Damage, KeyError, IndexError):
+        raise PoolError(f"{path} holds no well-formed trajectories; {_FIX}") from None
+    action_dim = entries["actions"][1][3] if "actions" in entries else None
+    return {"steps": steps, "state_dim": state_dim, "action_dim": action_dim}
 
 
 @contextlib.contextmanager
@@ -1096,7 +1327,9 @@ def _run_chunks(
         bar.update(plan.chunk_rows(index))
 
     args = [
-        (plan.spec["task"], plan.spec["options"], plan.seed, i, plan.chunk_rows(i), plan.sides) for i in todo
+        (plan.spec["task"], plan.spec["options"], plan.seed, i, plan.chunk_rows(i), plan.sides)
+        + (plan.trajectories,)
+        for i in todo
     ]
     try:
         if backend == "ray":
@@ -1105,7 +1338,7 @@ def _run_chunks(
             raise PoolError(f"unknown pool backend '{backend}'; known: process, ray")
         elif workers == 1 or len(args) <= 1:
             for a in args:
-                finish(a[3], simulate_chunk(task, a[2], a[3], a[4], a[5]))
+                finish(a[3], simulate_chunk(task, *a[2:]))
         else:
             _run_processes(args, workers, finish)
     finally:
@@ -1201,14 +1434,14 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _worker_chunk(
-    name: str, options: dict, seed: int, index: int, rows: int, sides: int
+    name: str, options: dict, seed: int, index: int, rows: int, sides: int, trajectories: bool = False
 ) -> dict[str, Tensor]:
     key = json.dumps([name, options], sort_keys=True)
     if key not in _WORKER_TASKS:
         from torchpref import envs
 
         _WORKER_TASKS[key] = envs.make(name, **options)
-    return simulate_chunk(_WORKER_TASKS[key], seed, index, rows, sides)
+    return simulate_chunk(_WORKER_TASKS[key], seed, index, rows, sides, trajectories)
 
 
 def _run_ray(args: list[tuple], workers: int, finish: Callable[[int, dict], None]) -> None:
@@ -1299,7 +1532,7 @@ def _write_tensors(path: Path, tensors: dict[str, Tensor], metadata: dict[str, s
     from safetensors.torch import save
 
     tensors = {k: tensors[k].detach().cpu().contiguous() for k in sorted(tensors)}
-    rows = int(next(iter(tensors.values())).shape[0])
+    rows = int(tensors.get("features", next(iter(tensors.values()))).shape[0])
     digest = content_hash(tensors)
     data = save(tensors, metadata=dict(metadata, rows=str(rows), sha256=digest))
     _write_bytes(path, data)
@@ -1517,6 +1750,8 @@ class _Layout:
     hashes: list[str] | None  # per chunk, format 2
     input_dim: int | None  # None: no inputs; -1: unknown yet (format 1 without a spec)
     feature_dim: int  # -1: unknown yet
+    trajectories: bool = False  # the chunks hold recorded trajectories
+    trajectory_shape: dict[str, Any] | None = None  # None while a build is in progress
 
     @property
     def chunks(self) -> int:
@@ -1594,7 +1829,8 @@ class _Layout:
             if m["chunks"] != len(rows):
                 raise bad(f"lists {m['chunks']} chunks but saved_rows has {len(rows)}")
         else:
-            plan = PoolPlan(spec, m["size"], m["seed"], m["chunk_size"], pairs_from)
+            traj = m.get("trajectories") is True
+            plan = PoolPlan(spec, m["size"], m["seed"], m["chunk_size"], pairs_from, traj)
             if plan.total is None:
                 raise bad("has neither size nor pairs_from")
             if m["chunks"] != plan.num_chunks:
@@ -1643,7 +1879,21 @@ class _Layout:
         names = spec.get("feature_names")
         if feature_dim != -1 and isinstance(names, list) and len(names) != feature_dim:
             raise bad(f"has feature_dim {feature_dim} but its spec names {len(names)} features")
-        return cls(directory, m, fmt, kind, plan, rows, hashes, input_dim, feature_dim)
+        trajectories, shape = m.get("trajectories", False), m.get("trajectory_shape")
+        if not isinstance(trajectories, bool) or (trajectories and fmt < 2):
+            raise bad(f"has trajectories {trajectories!r}, expected true or false (format 2)")
+        if trajectories and (shape is not None or not partial):
+            a = shape.get("action_dim", "?") if isinstance(shape, dict) else "?"
+            if not (
+                isinstance(shape, dict)
+                and set(shape) == {"steps", "state_dim", "action_dim"}
+                and _is_int(shape["steps"], 1)
+                and _is_int(shape["state_dim"], 1)
+                and (a is None or _is_int(a, 1))
+            ):
+                raise bad("lacks a well-formed 'trajectory_shape' ({steps, state_dim, action_dim})")
+        shape = shape if trajectories else None
+        return cls(directory, m, fmt, kind, plan, rows, hashes, input_dim, feature_dim, trajectories, shape)
 
     def check_files(self) -> None:
         """The chunk files present are exactly ``chunk_00000`` to the last the manifest lists."""
@@ -1673,12 +1923,25 @@ class _Layout:
             if md.get("chunk") != str(index):
                 raise _Damage(f"has chunk number {md.get('chunk')} in its metadata, expected {index}")
         keys = {"features"} if self.input_dim is None else {"features", "inputs"}
+        if self.trajectories != ("states_varying" in st.entries):
+            raise _Damage(
+                "holds no trajectories (it was built without them)"
+                if self.trajectories
+                else "holds trajectories, but the manifest lists none"
+            )
+        if self.trajectories:
+            keys |= set(TRAJECTORY_KEYS)
+            shape = self.trajectory_shape
+            if shape is None:  # a build in progress: the chunk decides whether it has actions
+                keys |= {"actions"} & set(st.entries)
+            elif shape["action_dim"] is not None:
+                keys.add("actions")
         if set(st.entries) != keys:
             lacking, extra = sorted(keys - set(st.entries)), sorted(set(st.entries) - keys)
             raise _Damage(
                 f"lacks the '{lacking[0]}' tensor" if lacking else f"holds an unexpected '{extra[0]}' tensor"
             )
-        for key in sorted(keys):
+        for key in sorted(keys & {"features", "inputs"}):
             code, shape, _, _ = st.entries[key]
             if code != "F32":
                 raise _Damage(f"has {key} of dtype {_DTYPES[code][0]}, expected float32")
@@ -1694,6 +1957,8 @@ class _Layout:
             expected = (self.rows[index], self.sides, dim)
             if shape != expected:
                 raise _Damage(f"has {key} of shape {shape}, expected {expected}")
+        if self.trajectories:
+            self._check_trajectory_entries(st, index)
         if self.fmt >= 2:
             md = st.metadata
             want = _file_metadata(self.manifest["seed"], index, self.kind, self.manifest["task"])
@@ -1703,6 +1968,35 @@ class _Layout:
                 shown = ", ".join(f"{k} {md.get(k)!r} (expected {want.get(k)!r})" for k in diff[:2])
                 raise _Damage(f"has unexpected metadata: {shown}")
         return st
+
+    def _check_trajectory_entries(self, st: _SafeTensors, index: int) -> None:
+        """Dtypes and shapes of a chunk's trajectory tensors; raises ``_Damage``."""
+        e = {k: st.entries[k][:2] for k in (*TRAJECTORY_KEYS, "actions") if k in st.entries}
+        varying, columns = e["states_varying"][1], e["states_columns"][1]
+        if len(varying) != 4 or len(columns) != 1:
+            raise _Damage(f"has states_varying of shape {varying}, expected (rows, sides, steps, columns)")
+        steps, v, s = varying[2], varying[3], columns[0]
+        r, sides = self.rows[index], self.sides
+        want = {
+            "states_varying": ("F32", (r, sides, steps, v)),
+            "states_constant": ("F32", (steps, s - v)),
+            "states_columns": ("I64", (s,)),
+            "lengths": ("I64", (r, sides)),
+        }
+        if "actions" in e:
+            a = e["actions"][1][-1] if e["actions"][1] else 0
+            want["actions"] = ("F32", (r, sides, steps, a))
+        for key, (code, shape) in want.items():
+            if e[key] != (code, shape):
+                raise _Damage(
+                    f"has {key} of dtype {_DTYPES[e[key][0]][0]} and shape {e[key][1]}, "
+                    f"expected {_DTYPES[code][0]} {shape}"
+                )
+        if self.trajectory_shape is not None:
+            a_dim = want["actions"][1][3] if "actions" in want else None
+            got = {"steps": steps, "state_dim": s, "action_dim": a_dim}
+            if got != self.trajectory_shape:
+                raise _Damage(f"holds trajectories of shape {got}, the manifest says {self.trajectory_shape}")
 
     def verified(self, index: int, verify: bool = True) -> tuple[_SafeTensors, dict[str, Tensor]]:
         """Chunk ``index`` checked (its hash too if ``verify``): the file and its tensors."""
@@ -1719,8 +2013,18 @@ class _Layout:
         out = {key: st.tensor(key) for key in st.entries}
         for key, t in out.items():
             if not all_finite(t):
+                if t.dim() < 3:  # states_constant: one table for the chunk
+                    raise self.damaged(f"{name} has NaN or infinite {key}")
                 row = int((~torch.isfinite(t.reshape(self.rows[index], -1)).all(1)).nonzero()[0, 0])
                 raise self.damaged(f"{name} row {row} has NaN or infinite {key}")
+        if "states_columns" in out:
+            cols, v = out["states_columns"], out["states_varying"].shape[-1]
+            where = torch.where(cols >= 0, cols, v - 1 - cols).sort().values
+            steps = out["states_varying"].shape[2]
+            if not torch.equal(where, torch.arange(cols.numel())):
+                raise self.damaged(f"{name} has states_columns that do not map each state column once")
+            if bool(((out["lengths"] < 0) | (out["lengths"] > steps)).any()):
+                raise self.damaged(f"{name} has lengths outside 0..{steps}")
         return st, out
 
     def read_chunk(self, index: int, verify: bool = True) -> dict[str, Tensor]:
@@ -1784,9 +2088,11 @@ def verify_pool(directory: str | os.PathLike) -> dict[str, Any]:
         directory: a pool directory.
 
     Returns:
-        ``{"pool", "format", "kind", "chunks", "rows", "bytes", "seconds", "hashed"}``: rows
-        over all chunks (pairs, or trajectories of a ``pairs_from`` pool), bytes of the files
-        read, and whether content hashes were checked (format 1 pools have none).
+        ``{"pool", "format", "kind", "chunks", "rows", "bytes", "seconds", "hashed",
+        "trajectories", "trajectory_bytes"}``: rows over all chunks (pairs, or trajectories of a
+        ``pairs_from`` pool), bytes of the files read, whether content hashes were checked
+        (format 1 pools have none), whether the pool stores raw trajectories and the bytes of
+        their tensors.
 
     Raises:
         PoolNotFoundError: no pool there. PoolError: incomplete or damaged (one line).
@@ -1799,10 +2105,11 @@ def verify_pool(directory: str | os.PathLike) -> dict[str, Any]:
     """
     started = time.perf_counter()
     layout = _Layout.read(Path(directory))
-    size = 0
+    size = traj_bytes = 0
     for i in range(layout.chunks):
         st, _ = layout.verified(i)
         size += len(st.buf)
+        traj_bytes += sum(e[3] - e[2] for k, e in st.entries.items() if k in (*TRAJECTORY_KEYS, "actions"))
         del st
     if layout.fmt >= 2 and layout.kind == "pairs_from":
         layout.read_pairs()
@@ -1816,6 +2123,8 @@ def verify_pool(directory: str | os.PathLike) -> dict[str, Any]:
         "bytes": size,
         "seconds": round(time.perf_counter() - started, 4),
         "hashed": layout.fmt >= 2,
+        "trajectories": layout.trajectories,
+        "trajectory_bytes": traj_bytes,
     }
 
 
@@ -1855,7 +2164,8 @@ def _assemble(
 
     Args:
         plan: the pool's plan.
-        chunks: ``{"inputs": [r, sides, z], "features": [r, sides, d]}`` per chunk, in order.
+        chunks: ``{"inputs": [r, sides, z], "features": [r, sides, d]}`` per chunk, in order
+            (and the :data:`TRAJECTORY_KEYS` tensors of a pool with trajectories).
         device: where the pool goes.
         manifest: the manifest to attach (default: the plan's).
         pairs: stored ``[K, 2]`` pair indices of a ``pairs_from`` pool (None: draw them).
@@ -1864,7 +2174,10 @@ def _assemble(
     has_inputs = all("inputs" in c for c in chunks)
     inputs = torch.cat([c["inputs"] for c in chunks]) if has_inputs else None
     features = torch.cat([c["features"] for c in chunks])
+    raw = _raw_from_chunks(chunks)
     chunks.clear()
+    if raw is not None:
+        manifest["trajectory_shape"] = _trajectory_shape(raw)
     if plan.pairs_from is not None:
         table = Trajectories(features[:, 0], None if inputs is None else inputs[:, 0])
         if pairs is None:
@@ -1879,6 +2192,7 @@ def _assemble(
             manifest,
             pairs=pairs.to(device),
             trajectories=table.to(device),
+            raw_trajectories=None if raw is None else raw.to(device),
         )
     same = _identical(features[:, 0] - features[:, 1])
     dropped = int(same.sum())
@@ -1886,8 +2200,15 @@ def _assemble(
         keep = ~same
         inputs = None if inputs is None else inputs[keep]
         features = features[keep]
+        if raw is not None:  # a dropped pair drops its two rows
+            raw = raw.select(keep.repeat_interleave(2).nonzero().flatten())
     manifest["dropped_identical"] = dropped
-    return QueryPool(None if inputs is None else inputs.to(device), features.to(device), manifest)
+    return QueryPool(
+        None if inputs is None else inputs.to(device),
+        features.to(device),
+        manifest,
+        raw_trajectories=None if raw is None else raw.to(device),
+    )
 
 
 def _identity(manifest: dict) -> tuple:
@@ -1953,18 +2274,20 @@ def cached_pool(
     chunk_size: int | None = None,
     workers: int = 1,
     desc: str | None = None,
+    trajectories: bool = False,
 ) -> tuple[QueryPool, Path, bool]:
     """Load the pool for ``(task, size, seed, pairs_from)`` from the cache, building it if missing.
 
     Safe for concurrent callers (two ``torchpref run``s on one cache entry): they take the
     entry's lock, so one builds and the others wait and load. A damaged entry is repaired
-    (chunks that verify are kept, a damaged manifest is replaced).
+    (chunks that verify are kept, a damaged manifest is replaced). With ``trajectories`` an
+    entry stored without them is rebuilt with them (an entry with them serves either way).
 
     Returns:
         ``(pool, directory, was_cached)``.
     """
     chunk_size = chunk_size or default_chunk(task)
-    plan = _plan(task, size, seed, chunk_size, pairs_from)
+    plan = _plan(task, size, seed, chunk_size, pairs_from, trajectories)
     directory = cache_dir() / cache_key(task.spec(), size, seed, chunk_size, pairs_from)
     directory.mkdir(parents=True, exist_ok=True)
     with _pool_lock(directory, progress):

@@ -1,4 +1,7 @@
-"""``torchpref pool``: build a query pool on disk, or verify one (``--verify DIR``)."""
+"""``torchpref pool``: build a query pool on disk, or verify one (``--verify DIR``).
+
+``--trajectories`` also stores each trajectory's recorded states (and actions) in the pool.
+"""
 
 from __future__ import annotations
 
@@ -29,6 +32,13 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--backend", default="process", help="process (local) or ray")
     p.add_argument(
+        "--trajectories",
+        action="store_true",
+        help="also store each trajectory's recorded states (and actions) in the pool, for learned "
+        "features; worth it for simulators (lunar_lander, swimmer, tosser), the torch tasks are "
+        "re-simulated when nothing is stored",
+    )
+    p.add_argument(
         "--verify",
         default=None,
         metavar="DIR",
@@ -47,6 +57,9 @@ def add_parser(sub) -> None:
 
 def execute(args) -> int:
     """Build the pool ``args`` describe (or verify ``--verify DIR``) and print a summary."""
+    if args.trajectories and (args.verify is not None or args.from_file is not None):
+        flag = "--verify" if args.verify is not None else "--from-file"
+        raise UsageError(f"--trajectories applies to building a pool from a task, not to {flag}")
     if args.verify is not None:
         return verify(args.verify)
     if args.from_file is not None:
@@ -74,8 +87,10 @@ def execute(args) -> int:
         workers=args.workers,
         backend=args.backend,
         progress=True,
+        trajectories=args.trajectories,
     )
     seconds = time.perf_counter() - start
+    raw = pool.raw_trajectories
     print(
         json.dumps(
             {
@@ -86,6 +101,8 @@ def execute(args) -> int:
                 "kind": pool.manifest["kind"],
                 "workers": args.workers,
                 "backend": args.backend,
+                "trajectories": raw is not None,
+                "trajectory_bytes": 0 if raw is None else raw.nbytes,
             }
         )
     )
@@ -194,10 +211,14 @@ def verify(directory: str) -> int:
         which prints it as one line and returns 2.
     """
     from torchpref.pool import verify_pool
+    from torchpref.resources import human_bytes
 
     report = verify_pool(directory)
+    stored = ""  # a pool without trajectories keeps the line it always had
+    if report["trajectories"]:
+        stored = f", trajectories stored ({human_bytes(report['trajectory_bytes'])})"
     print(
-        f"pool {directory} is sound: {report['chunks']} chunks, {report['rows']} rows, "
+        f"pool {directory} is sound: {report['chunks']} chunks, {report['rows']} rows{stored}, "
         f"checked in {report['seconds']:.2f} s"
     )
     return 0

@@ -98,6 +98,12 @@ class RawTrajectories:
         actions = None if self.actions is None else self.actions[rows_here].to(device)
         return states, actions, self.lengths[rows_here].to(device)
 
+    def select(self, rows: Tensor) -> RawTrajectories:
+        """The table of ``rows [n]`` (int64 indices) only, in that order."""
+        rows = rows.to(self.varying.device)
+        actions = None if self.actions is None else self.actions[rows]
+        return RawTrajectories(self.varying[rows], self.constant, self.columns, self.lengths[rows], actions)
+
     def to_tensors(self) -> dict[str, Tensor]:
         """The table as named CPU tensors (for safetensors)."""
         out = {
@@ -174,8 +180,12 @@ class TrajectorySource:
     def from_pool(cls, pool: QueryPool, task: Task | None = None, store: str = "auto", chunk: int = 8192):
         """The pool's trajectory table (``store``: ``"auto"``, ``"stored"`` or ``"simulate"``).
 
-        ``"auto"`` uses the pool's stored table when it has one, else re-simulates with
-        ``task`` (default ``pool.make_task()``).
+        ``"auto"`` uses the pool's stored table (``pool.raw_trajectories``) when it has one,
+        else re-simulates with ``task`` (default ``pool.make_task()``).
+
+        Raises:
+            UnsupportedError: ``"stored"`` for a pool that stores no trajectories.
+            ValidationError: an unknown ``store``.
         """
         if pool.pairs is not None and pool.trajectories is not None:
             inputs, pairs = pool.trajectories.inputs, pool.pairs
@@ -183,7 +193,7 @@ class TrajectorySource:
             k = len(pool)
             inputs = None if pool.inputs is None else pool.inputs.reshape(2 * k, -1)
             pairs = torch.arange(2 * k, device=pool.device).reshape(k, 2)
-        raw = getattr(pool, "raw_trajectories", None)
+        raw = pool.raw_trajectories
         if store == "simulate":
             raw = None
         elif store == "stored" and raw is None:
