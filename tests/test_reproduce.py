@@ -1,7 +1,16 @@
 """`torchpref reproduce` and `torchpref plot`: every experiment's quick mode, resume, configs, Ray."""
 
+import contextlib
 import json
+import os
 import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
 import pytest
 
@@ -111,7 +120,8 @@ def test_query_times_quick_writes_table_1_beside_the_paper(tmp_path):
 
 @pytest.mark.slow
 def test_same_work_quick_regenerates_its_report(tmp_path):
-    result = reproduce("same-work", quick=True, out=tmp_path, workers=1, progress=False)
+    # two workers: the worker processes must be able to import the experiment's functions
+    result = reproduce("same-work", quick=True, out=tmp_path, workers=2, progress=False)
     assert result["failed"] == []
     folder = tmp_path / "same-work"
     md = (folder / "same_work.md").read_text()
@@ -190,3 +200,104 @@ def test_the_ray_backend_gives_the_same_runs_as_processes(tmp_path):
         a, b = (json.loads((tmp_path / d / run.path).read_text()) for d in ("processes", "ray"))
         strip = lambda r: [{k: v for k, v in x.items() if "seconds" not in k} for x in r["batches"]]  # noqa: E731
         assert strip(a) == strip(b) and a["reproduce"]["command"] == b["reproduce"]["command"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _session_members(sid: int) -> list[int]:
+    """The processes in session ``sid`` (the head's own session: what it started)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid:  # after the command: state, ppid, pgrp, session
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.fixture
+def ray_head():
+    """A Ray head started by ``ray start --head`` in its own session and temp dir.
+
+    Yields its address, its ``ray start --block`` process and its temp dir.
+
+    Stopped by signalling that session only: ``ray stop`` would stop every Ray of this user.
+    """
+    pytest.importorskip("ray")
+    exe = Path(sys.executable).with_name("ray")
+    if not exe.exists() or not sys.platform.startswith("linux"):
+        pytest.skip("needs the ray command next to python, on Linux")
+    temp = tempfile.mkdtemp(prefix="tpray", dir="/tmp")  # short: Ray's socket paths have a limit
+    port = _free_port()
+    ports = {p: _free_port() for p in ("ray-client-server", "dashboard", "dashboard-agent-listen")}
+    log = os.path.join(temp, "start.log")
+    with open(log, "w") as out:  # the head keeps its own copy of the file
+        head = subprocess.Popen(
+            [str(exe), "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
+             "--num-cpus=1", "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}",
+             "--object-store-memory=100000000", *(f"--{p}-port={n}" for p, n in ports.items())],
+            env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),  # with this module's TORCHPREF_CACHE
+            stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while not os.path.exists(os.path.join(temp, "ray_current_cluster")):
+            if head.poll() is not None or time.monotonic() > deadline:
+                pytest.fail("ray start --head did not come up:\n" + Path(log).read_text()[-3000:])
+            time.sleep(0.2)
+        yield f"127.0.0.1:{port}", head, Path(temp)
+    finally:
+        head.send_signal(signal.SIGTERM)  # --block: it stops what it started
+        try:
+            head.wait(30)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait()
+        for pid in _session_members(head.pid):  # anything left of that cluster
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_the_ray_backend_runs_on_a_cluster_at_an_address(tmp_path, ray_head, monkeypatch):
+    import ray
+
+    from torchpref.reproduce import prebuild_pools, sweep
+
+    address, head, temp = ray_head
+    config = tmp_path / "tiny.toml"
+    text = config_path("batch-size").read_text()
+    config.write_text(text.replace('keep = ["b1", "b5", "b10", "b20"]', 'keep = ["b5"]'))
+    exp = load_config(config, quick=True)
+    runs = plan_runs(exp, seeds=1)
+    prebuild_pools(exp, progress=False)  # into the module's cache, which the cluster shares
+    local = sweep(runs, tmp_path / "processes", workers=1, progress=False)
+    monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
+    assert not ray.is_initialized()
+    try:
+        remote = sweep(runs, tmp_path / "ray", workers=1, backend="ray", address=address, progress=False)
+        assert not ray.is_initialized()  # the sweep closed its connection...
+    finally:
+        ray.shutdown()
+    assert head.poll() is None  # ...and left the cluster it joined running
+    with socket.create_connection(("127.0.0.1", int(address.rsplit(":", 1)[1])), timeout=5):
+        pass  # its GCS still answers
+    logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]
+    assert any(":task_name:_safe_run" in text for text in logs)  # the runs ran on that cluster
+    assert local["failed"] == remote["failed"] == [] and local["ran"] == remote["ran"] == len(runs) == 1
+    for run in runs:
+        a, b = (json.loads((tmp_path / d / run.path).read_text()) for d in ("processes", "ray"))
+        strip = lambda r: [{k: v for k, v in x.items() if "seconds" not in k} for x in r["batches"]]  # noqa: E731
+        assert strip(a) == strip(b) and a["reproduce"]["command"] == b["reproduce"]["command"]
+        for r in (a, b):
+            del r["batches"], r["reproduce"], r["config"]["out"]  # out: each run's own temporary file
+        assert {k: v for k, v in a.items() if "seconds" not in k} == {
+            k: v for k, v in b.items() if "seconds" not in k
+        }

@@ -357,7 +357,9 @@ def load_config(name_or_path: str | os.PathLike, *, quick: bool = False) -> Expe
         if str(name_or_path) not in EXPERIMENTS:
             raise ConfigError(f"unknown experiment '{name_or_path}'; known: {', '.join(EXPERIMENTS)}")
         path = config_path(str(name_or_path))
-    name = path.stem.replace("_", "-")
+    # a results folder's own config.toml is named after its folder, so its runs land beside it
+    stem = path.parent.name if path.stem == "config" and path.parent.name else path.stem
+    name = stem.replace("_", "-")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
@@ -1040,19 +1042,23 @@ def report(exp: Experiment, runs: list[RunSpec], out: str | os.PathLike, command
 
 
 def same_work_module():
-    """``experiments/same_work.py`` as a module (its functions run the same-work experiment)."""
-    import importlib.util
+    """``experiments/same_work.py`` as the module ``same_work`` (its functions run the experiment).
 
-    name = "torchpref_experiments_same_work"
-    if name in sys.modules:
-        return sys.modules[name]
-    path = ROOT / "experiments" / "same_work.py"
+    It is imported by name with ``experiments/`` on ``sys.path`` (appended, so it shadows
+    nothing), so that the worker processes of its sweep, which start with this process's
+    ``sys.path``, can import the functions they are sent.
+    """
+    import importlib
+
+    folder = ROOT / "experiments"
+    path = folder / "same_work.py"
     if not path.exists():
         raise ConfigError(f"the same-work experiment needs {path}, which this installation lacks")
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
+    if str(folder) not in sys.path:
+        sys.path.append(str(folder))
+    module = importlib.import_module("same_work")
+    if Path(module.__file__).resolve() != path.resolve():
+        raise ConfigError(f"another module named same_work ({module.__file__}) hides {path}")
     return module
 
 

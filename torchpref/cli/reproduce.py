@@ -31,7 +31,13 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="results", help="the results folder")
     p.add_argument("--workers", type=int, default=1, help="runs at once (processes or Ray tasks)")
     p.add_argument("--backend", default="process", choices=("process", "ray"), help="where runs execute")
-    p.add_argument("--address", default=None, help="a Ray cluster's address (default: a local Ray)")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="with --backend ray: join the running Ray cluster whose head is at this address "
+        "(HOST:PORT, as `ray start --head` prints) and run there; it is left running "
+        "(default: start a local Ray of --workers CPUs and stop it after)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--report-only",
