@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from torchpref import QueryPool, SimulatedUser, envs
-from torchpref.errors import UnknownNameError, UnsupportedError
+from torchpref.errors import UnknownNameError, UnsupportedError, ValidationError
 from torchpref.features import (
     HeldOut,
     MLPFeatures,
@@ -157,6 +157,18 @@ def test_re_embedding_does_not_depend_on_the_chunk_size():
     torch.testing.assert_close(embed(net, stored, chunk=13), embed(net, source, chunk=1000))
 
 
+def test_net_calls_split_into_rows_that_stay_in_cache(monkeypatch):
+    from torchpref.features import training
+
+    task = envs.make("driver")
+    source = TrajectorySource.from_pool(small_pool(task, 100), task)
+    nets = [MLPFeatures(8, 3), MLPFeatures(8, 3)]
+    whole = training.embed_many(nets, source, chunk=1000)
+    monkeypatch.setattr(training, "NET_ROWS", 16)
+    torch.testing.assert_close(training.embed_many(nets, source, chunk=1000), whole)
+    torch.testing.assert_close(whole[1], embed(nets[1], source, chunk=1000))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_re_embedding_on_cuda_equals_cpu():
     task = envs.make("driver")
@@ -189,6 +201,40 @@ def test_seeded_runs_repeat_and_records_carry_the_learning_scalars():
     assert 0.0 <= ra[-1].holdout_accuracy <= 1.0
     assert a.psi.shape == (300, 2 * 4) and a.samples.shape == (2, 50, 4)
     json.dumps([r.to_json() for r in ra])
+
+
+def test_active_learner_with_learned_features_is_the_neural_learner():
+    from torchpref import ActiveLearner
+    from torchpref.features import Learned
+
+    task = envs.make("driver")
+    w = torch.tensor([0.5, -0.5, 0.5, -0.5])
+    learner = ActiveLearner(
+        small_pool(task), features=Learned(ensemble=2), task=task, batch_size=5, num_samples=50,
+        w_true=w, seed=3, holdout=HeldOut.sample(task, 50, seed=9),
+    )  # fmt: skip
+    assert isinstance(learner, NeuralActiveLearner) and learner.ensemble == 2
+    records = learner.run(SimulatedUser(w, beta=10.0, seed=3), 15)
+    direct, direct_records = run_learner(3)
+    assert [r.indices for r in records] == [r.indices for r in direct_records]
+    torch.testing.assert_close(learner.psi, direct.psi)
+    assert isinstance(ActiveLearner(small_pool(task), features="task"), ActiveLearner)
+
+
+@pytest.mark.parametrize(
+    ("options", "error", "message"),
+    [
+        ({"features": "neural"}, UnknownNameError, "known: learned, task"),
+        ({"features": 3}, ValidationError, "features must be"),
+        ({"features": "learned", "scoring": "two_stage"}, UnsupportedError, "score exactly"),
+        ({"features": "learned", "holdout": torch.zeros(3, 4)}, UnsupportedError, "HeldOut"),
+    ],
+)
+def test_bad_feature_options_are_named(options, error, message):
+    from torchpref import ActiveLearner
+
+    with pytest.raises(error, match=message):
+        ActiveLearner(small_pool(envs.make("driver")), **options)
 
 
 def test_dpp_conv_and_pretraining_run():

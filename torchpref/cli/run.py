@@ -707,8 +707,8 @@ def execute(args) -> int:
 
 def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
     """The :class:`~torchpref.features.NeuralActiveLearner` of ``--features learned``."""
-    from torchpref.features import HeldOut, NeuralActiveLearner
-    from torchpref.learner import NONBATCH, derive_seed
+    from torchpref.features import HeldOut, Learned
+    from torchpref.learner import NONBATCH, ActiveLearner, derive_seed
 
     if args.method == NONBATCH:
         raise UsageError("--features learned chooses from the pool; --method nonbatch is not supported")
@@ -722,13 +722,13 @@ def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
     holdout = None
     if args.holdout:
         holdout = HeldOut.sample(task, args.holdout, derive_seed(pool.manifest["seed"], "holdout") % (2**31))
-    return NeuralActiveLearner(
+    features = Learned(
+        net=args.feature_net, feature_dim=args.feature_dim, ensemble=args.ensemble, pretrain=args.pretrain
+    )
+    return ActiveLearner(
         pool,
-        task,
-        net=args.feature_net,
-        feature_dim=args.feature_dim,
-        ensemble=args.ensemble,
-        pretrain=args.pretrain,
+        features=features,
+        task=task,
         holdout=holdout,
         **_learner_options(args, user, batch_size, callbacks, device),
     )

@@ -2,7 +2,8 @@
 
 ``FeatureMap.forward(states [N, T, s], actions [N, T, a] | None, lengths [N] | None) -> [N, d]``.
 Learned maps (:data:`FEATURE_NETS`: ``"mlp"``, ``"conv"``) are trained from preference answers
-by :class:`NeuralActiveLearner` (in :mod:`torchpref.features.learner`, loaded lazily).
+by :class:`NeuralActiveLearner` (in :mod:`torchpref.features.learner`, loaded lazily), which
+``ActiveLearner(pool, features=Learned(...))`` gives.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from .maps import (
     TaskFeatures,
     make_feature_net,
 )
+from .spec import Learned
 from .trajectories import RawTrajectories, TrajectorySource, simulate_raw
 
 _LAZY = {"NeuralActiveLearner", "HeldOut", "spearman"}
@@ -37,6 +39,7 @@ __all__ = [
     "ConvFeatures",
     "FeatureMap",
     "HeldOut",
+    "Learned",
     "LearnedFeatures",
     "MLPFeatures",
     "NeuralActiveLearner",

@@ -38,13 +38,14 @@ from torchpref import selectors
 from torchpref.callbacks import Callback, check_callbacks
 from torchpref.checks import as_float32, as_unit, check_batch, check_ids, check_integer, check_positive
 from torchpref.errors import ValidationError
-from torchpref.learner import (
-    ActiveLearner,
+from torchpref.loop import (
     Batch,
     BatchRecord,
     default_batch_size,
     default_objective,
     derive_seed,
+    resolve_noise,
+    resolve_selector,
 )
 from torchpref.objectives import objective_factory, objective_name
 from torchpref.posterior import make_sampler
@@ -101,6 +102,12 @@ def spearman(a: Tensor, b: Tensor) -> float:
 class NeuralActiveLearner:
     """Batch active preference learning in a learned feature space.
 
+    ``ActiveLearner(pool, features=Learned(...))`` makes one. The options that are not about
+    the features (``selector``, ``objective``, ``likelihood``, ``beta``, ``delta``,
+    ``batch_size``, ``prefilter``, ``num_samples``, ``sampler``, ``prior``,
+    ``allow_repeats``, ``callbacks``, ``seed``, ``device``, ``workers``) mean what they mean
+    for :class:`~torchpref.ActiveLearner`, and apply in every member's learned space.
+
     Args:
         pool: the candidate queries (its ``psi`` are what batches hand to users).
         task: the pool's task (re-simulates trajectories; default ``pool.make_task()``).
@@ -113,9 +120,6 @@ class NeuralActiveLearner:
         train: :class:`~torchpref.features.training.TrainConfig`.
         trajectories: ``"auto"`` (the pool's stored table if any, else re-simulate),
             ``"stored"`` or ``"simulate"``.
-        selector, objective, likelihood, beta, batch_size, prefilter, num_samples, sampler,
-            prior, allow_repeats, callbacks, seed, device, workers: as for
-            :class:`~torchpref.ActiveLearner`.
         w_true: ``[d_task]`` true weights over the pool's features (for the Spearman figure).
         holdout: a :class:`HeldOut` set, for held-out accuracy and rank correlation.
         chunk: trajectories embedded at once.
@@ -145,6 +149,7 @@ class NeuralActiveLearner:
         objective=None,
         likelihood=None,
         beta: float = 1.0,
+        delta: float | None = None,
         batch_size: int | None = None,
         prefilter: int | None = None,
         num_samples: int = 1000,
@@ -167,7 +172,7 @@ class NeuralActiveLearner:
         check_integer(num_samples, "num_samples")
         self.batch_size = default_batch_size(selector) if batch_size is None else batch_size
         check_batch(len(self.pool), self.batch_size)
-        self.selector = ActiveLearner._resolve_selector(selector, prefilter)
+        self.selector = resolve_selector(selector, prefilter)
         if self.selector is None:
             raise ValidationError(
                 "learned features choose from the pool; the nonbatch method is not supported"
@@ -175,7 +180,7 @@ class NeuralActiveLearner:
         objective = default_objective(likelihood) if objective is None else objective
         self._objective, objective_class = objective_factory(objective)
         self.objective_name = objective_name(objective_class, objective)
-        self.noise = ActiveLearner._resolve_noise(likelihood, beta, None, sampler, objective, objective_class)
+        self.noise = resolve_noise(likelihood, beta, delta, sampler, objective, objective_class)
         self.likelihood, self.beta = self.noise.name, self.noise.beta
         options = {} if prior is None else {"prior": prior}
         self.sampler = make_sampler(
@@ -280,7 +285,7 @@ class NeuralActiveLearner:
         t1 = time.perf_counter()
         all_pairs = self.source.pairs.to(self.device)
         f = embed_many([m.net for m in self.members], self.source, self.device, self.chunk)  # [E, N, d]
-        scale = torch.stack([m.head.weight.detach().norm().clamp_min(1e-3) for m in self.members]) / self.beta
+        scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
         self.psi_members = (f[:, all_pairs[:, 0]] - f[:, all_pairs[:, 1]]) * scale[:, None, None]
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -319,7 +324,7 @@ class NeuralActiveLearner:
         """``[N]`` learned reward of ``source``'s trajectories (members' posterior-mean rewards, averaged)."""
         self.update()
         f = embed_many([m.net for m in self.members], source, self.device, self.chunk)  # [E, N, d]
-        scale = torch.stack([m.head.weight.detach().norm().clamp_min(1e-3) for m in self.members]) / self.beta
+        scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
         w_hat = self.samples.mean(1).to(f)  # [E, d]
         return (torch.einsum("end,ed->en", f, w_hat) * scale[:, None]).mean(0)
 

@@ -1,0 +1,191 @@
+"""What both learners share: the records of a batch, the seeds of a run, the option defaults.
+
+:class:`~torchpref.ActiveLearner` (the task's features) and
+:class:`~torchpref.features.NeuralActiveLearner` (learned features) hand out the same
+:class:`Batch` and emit the same :class:`BatchRecord`, derive their random streams with
+:func:`derive_seed`, and resolve their selector and noise model the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from torch import Tensor
+
+from .errors import TorchprefTypeError, UnsupportedError
+from .likelihood import NoiseModel, make_noise_model
+from .objectives import Objective, objective_factory, objective_name
+from .posterior import Sampler
+from .selectors import Selector
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Queries handed to a user.
+
+    Attributes:
+        ids: ``[b]`` int64 query ids (unique within a learner; pass them back to ``tell``).
+        indices: ``[b]`` int64 pool indices (``-1`` for synthesised queries).
+        inputs: ``[b, 2, z]`` both sides' inputs.
+        psi: ``[b, d]`` feature differences.
+        values: ``[b]`` objective values (NaN for the random first batch).
+    """
+
+    ids: Tensor
+    indices: Tensor
+    inputs: Tensor
+    psi: Tensor
+    values: Tensor
+
+    def __len__(self) -> int:
+        return self.ids.numel()
+
+
+@dataclass(frozen=True)
+class BatchRecord:
+    """What happened in one batch, emitted to callbacks after its answers.
+
+    Attributes:
+        queries: queries answered so far.
+        alignment: ``w_true . w_hat / |w_hat|`` (None without ``w_true``).
+        w_hat: ``[d]`` posterior mean of the unit samples.
+        diagnostics: the sampler's (acceptance rate, ESS, R-hat, ...).
+        indices: pool indices of the batch (``-1`` where synthesised).
+        answers: the batch's answers.
+        objective: objective values of the chosen queries (NaN for a random batch).
+        sample_seconds: seconds to draw the posterior after this batch's answers.
+        select_seconds: seconds to score and select this batch (0 for the random first batch).
+        holdout_accuracy: share of held-out pairs whose true answer ``w_hat`` predicts.
+        extra: method-specific fields (e.g. synthesised inputs and psi).
+    """
+
+    queries: int
+    alignment: float | None
+    w_hat: list[float]
+    diagnostics: dict[str, float]
+    indices: list[int]
+    answers: list[int]
+    objective: list[float]
+    sample_seconds: float
+    select_seconds: float
+    holdout_accuracy: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """The record as a flat JSON-able dict (the ``extra`` fields merged in)."""
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "extra"}
+        out.update(self.extra)
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> BatchRecord:
+        """The record :meth:`to_json` wrote (fields it does not know go back into ``extra``)."""
+        names = [k for k in cls.__dataclass_fields__ if k != "extra"]
+        known = {k: data[k] for k in names if k in data}
+        return cls(**known, extra={k: v for k, v in data.items() if k not in names})
+
+
+def derive_seed(seed: int, stream: str) -> int:
+    """A seed for one named random stream of a run (sampler, selector, ...)."""
+    words = [int(seed), *stream.encode()]
+    return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+NONBATCH = "nonbatch"  # the selector value that synthesises each query instead of choosing from the pool
+SCORING = ("exact", "two_stage")
+
+
+DEFAULT_OBJECTIVE = "information_gain"  # measured best against the paper's setting: docs/results/same_work.md
+
+
+def default_objective(likelihood: str | NoiseModel | None) -> str:
+    """The objective a run uses unless given: it follows the noise model.
+
+    Information gain under Bradley-Terry learns best in the paper's setting (a noisy softmax
+    user; measured in ``docs/results/same_work.md``), so it is the default; asking for the
+    paper's likelihood gives the paper's volume removal, its exact configuration.
+
+    >>> default_objective(None), default_objective("softmax"), default_objective("paper")
+    ('information_gain', 'information_gain', 'volume_removal')
+    >>> default_objective("weak")  # volume removal has no form for tie answers
+    'information_gain'
+
+    """
+    name = likelihood.name if isinstance(likelihood, NoiseModel) else likelihood
+    return "volume_removal" if name == "paper" else DEFAULT_OBJECTIVE
+
+
+def default_likelihood(objective: str | type[Objective] | Callable[..., Objective]) -> str:
+    """The noise model an objective implies: its class's ``default_likelihood``.
+
+    ``"softmax"`` for information gain (a proper distribution over the answers), the paper's
+    ``"paper"`` for volume removal.
+
+    >>> default_likelihood("information_gain"), default_likelihood("volume_removal")
+    ('softmax', 'paper')
+    """
+    cls = objective_factory(objective)[1]
+    return cls.default_likelihood if cls is not None else "paper"
+
+
+def default_batch_size(selector: object) -> int:
+    """``b`` when none is given: 1 for the non-batch method, else 10 (the paper's)."""
+    return 1 if selector == NONBATCH else 10
+
+
+def resolve_selector(selector, prefilter: int | None) -> Selector | None:
+    """The run's selector object (``None`` for the non-batch method)."""
+    if isinstance(selector, Selector):
+        if prefilter is not None:
+            raise UnsupportedError(
+                f"prefilter={prefilter} given beside {selector!r}; set it on the Selector instead"
+            )
+        return selector
+    if selector == NONBATCH:
+        return None
+    if isinstance(selector, str) or callable(selector):
+        return Selector(selector, prefilter=prefilter)
+    raise TorchprefTypeError(
+        f"selector must be a Selector, a selector function or a registry name, got {type(selector).__name__}"
+    )
+
+
+def resolve_noise(
+    likelihood, beta: float, delta: float | None, sampler, objective, objective_class
+) -> NoiseModel:
+    """The run's one noise model, checked against the objective."""
+    if delta is not None and likelihood != "weak":
+        if isinstance(likelihood, NoiseModel):
+            where = "given beside a NoiseModel object; set it there (WeakPreference(delta=...))"
+        else:
+            where = f'given beside likelihood={likelihood!r}; pass likelihood="weak" with it'
+        raise UnsupportedError(f'delta={delta!r} is the tie threshold of likelihood="weak", {where}')
+    if isinstance(likelihood, NoiseModel):
+        noise = likelihood
+    elif likelihood is None and isinstance(sampler, Sampler):
+        noise = sampler.noise
+    elif likelihood is None:
+        noise = make_noise_model(default_likelihood(objective), beta)
+    elif isinstance(likelihood, str):
+        noise = make_noise_model(likelihood, beta, **({} if delta is None else {"delta": delta}))
+    else:
+        raise TorchprefTypeError(
+            f"likelihood must be a name, a NoiseModel or None, got {type(likelihood).__name__}"
+        )
+    supported = getattr(objective_class, "likelihoods", None)
+    if supported is not None and noise.name not in supported:
+        raise UnsupportedError(
+            f'objective "{objective_name(objective_class, objective_class)}" needs likelihood='
+            + " or ".join(f'"{n}"' for n in supported)
+            + f', not "{noise.name}"'
+            + (" (the paper's likelihood does not sum to 1 over the answers)" * (noise.name == "paper"))
+            + (
+                " (it has no form for tie answers; use objective information_gain with them)"
+                * noise.supports_ties
+            )
+            + "; pass one of those or leave likelihood out"
+        )
+    return noise
