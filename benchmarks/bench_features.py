@@ -1,9 +1,18 @@
 """One learned-features update on Driver: train E members, re-embed the pool, sample, score, select.
 
-    python benchmarks/bench_features.py [--ensemble 5] [--trajectories 50000] [--answers 100]
+    python benchmarks/bench_features.py [--ensemble 5] [--trajectories 50000] [--answers 100] [--busy 1]
 
-Prints one JSON line: seconds of each stage and of the whole update, with the torch threads.
-Goal: under 10 s at E = 5 and 50 000 pool trajectories on this CPU.
+Two updates are timed, as a run makes them:
+
+- ``first``: the update after ``--answers`` answers arrive at once (members trained from
+  their initialisation: the slowest case);
+- ``next``: the update after the next batch of 10 answers (members warm-started from the
+  previous fit), which is what a person waits for between batches.
+
+Each prints one JSON line: seconds of each stage and of the whole update (train, embed,
+sample, score, select), with the torch threads and the number of busy competing processes
+(``--busy``: pure-Python spin loops this script starts, so the CPU is shared as on a
+workstation doing other work). Goal: under 10 s at E = 5 and 50 000 pool trajectories.
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ import time
 import torch
 
 sys.path.insert(0, os.path.dirname(__file__))
+from bench_contention import competitors  # noqa: E402
 from common import emit  # noqa: E402
 
 
@@ -28,6 +38,7 @@ def main() -> None:
     parser.add_argument("--selector", default="successive_elimination")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--busy", type=int, default=0, help="competing busy processes")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -56,36 +67,44 @@ def main() -> None:
     user = SimulatedUser(w, beta=10.0, seed=0)
     batch = learner.ask(args.answers)  # the random first batch
     learner.tell(batch.ids, user.answer(batch.psi))
-    start = time.perf_counter()
-    learner.update()
-    t_update = time.perf_counter() - start
-    t0 = time.perf_counter()
-    values = learner.score()
-    t_score = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    learner.selector(learner.psi, values, 10, generator=torch.Generator().manual_seed(0))
-    t_select = time.perf_counter() - t0
-    total = time.perf_counter() - start
-    emit(
-        {
-            "bench": "features_update",
-            "device": args.device,
-            "ensemble": args.ensemble,
-            "pool_trajectories": len(learner.source),
-            "pool_pairs": len(pool),
-            "answers": learner.num_answered,
-            "samples": args.samples,
-            "selector": args.selector,
-            **{k: round(v, 3) for k, v in learner._timings.items()},
-            "score_seconds": round(t_score, 3),
-            "select_seconds": round(t_select, 3),
-            "update_seconds": round(t_update, 3),
-            "total_seconds": round(total, 3),
-            "goal_seconds": 10.0,
-            "interop_threads": torch.get_num_interop_threads(),
-            "cpus": os.cpu_count(),
-        }
-    )
+    with competitors(args.busy):
+        for stage in ("first", "next"):
+            start = time.perf_counter()
+            learner.update()
+            t_update = time.perf_counter() - start
+            t0 = time.perf_counter()
+            values = learner.score()
+            t_score = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            idx = learner.selector(learner.psi, values, 10, generator=torch.Generator().manual_seed(0))
+            t_select = time.perf_counter() - t0
+            total = time.perf_counter() - start
+            emit(
+                {
+                    "bench": "features_update",
+                    "update": stage,
+                    "device": args.device,
+                    "busy_processes": args.busy,
+                    "ensemble": args.ensemble,
+                    "pool_trajectories": len(learner.source),
+                    "pool_pairs": len(pool),
+                    "answers": learner.num_answered,
+                    "samples": args.samples,
+                    "selector": args.selector,
+                    **{k: round(v, 3) for k, v in learner._timings.items()},
+                    "score_seconds": round(t_score, 3),
+                    "select_seconds": round(t_select, 3),
+                    "update_seconds": round(t_update, 3),
+                    "total_seconds": round(total, 3),
+                    "goal_seconds": 10.0,
+                    "interop_threads": torch.get_num_interop_threads(),
+                    "cpus": os.cpu_count(),
+                }
+            )
+            if stage == "first":  # the next batch: ten of the chosen queries, answered
+                batch = learner.ask(10)
+                learner.tell(batch.ids, user.answer(batch.psi))
+    del idx
 
 
 if __name__ == "__main__":

@@ -10,6 +10,9 @@ Held-out accuracy is over independent pairs that are not in the pool.
 
     python experiments/neural_features.py --out docs/results/neural_features   # full (slow)
     python experiments/neural_features.py --quick --out /tmp/nf                # seconds
+
+Each run is kept as ``<out>/runs/<method>/seed_<s>.json`` when it finishes; running the same
+command again reads the finished runs back and runs only the missing ones.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import json
 import math
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 FULL = {
@@ -36,6 +39,10 @@ METHODS = {  # name -> (learner, selector)
     "random": ("learned", "random"),
     "ceiling": ("task", "successive_elimination"),
 }
+
+# a run's variant may also change how members are fitted and the net's size
+TRAIN_KEYS = ("epochs", "lr", "weight_decay", "holdout", "patience", "bootstrap")
+NET_KEYS = ("hidden", "layers")
 
 
 def _pool(cfg: dict):
@@ -55,6 +62,7 @@ def one_run(job: tuple) -> dict:
     torch.set_num_threads(1)
     from torchpref import ActiveLearner, SimulatedUser
     from torchpref.features import HeldOut, NeuralActiveLearner
+    from torchpref.features.training import TrainConfig
     from torchpref.users import random_w_true
 
     task, pool = _pool(cfg)
@@ -70,9 +78,13 @@ def one_run(job: tuple) -> dict:
     if kind == "task":
         learner = ActiveLearner(pool, holdout=holdout.psi, **common)
     else:
+        train = TrainConfig(**{k: v for k, v in variant.items() if k in TRAIN_KEYS})
+        net_options = {k: v for k, v in variant.items() if k in NET_KEYS}
         learner = NeuralActiveLearner(
-            pool, task, ensemble=variant.get("ensemble", cfg["ensemble"]), feature_dim=4,
-            pretrain=variant.get("pretrain", False), holdout=holdout, **common,
+            pool, task, ensemble=variant.get("ensemble", cfg["ensemble"]),
+            feature_dim=variant.get("feature_dim", 4), net=variant.get("net", "mlp"),
+            pretrain=variant.get("pretrain", False), holdout=holdout, train=train,
+            net_options=net_options, **common,
         )  # fmt: skip
     records = learner.run(user, cfg["queries"])
     return {
@@ -84,6 +96,49 @@ def one_run(job: tuple) -> dict:
         "spearman": [r.extra.get("scalars", {}).get("features/spearman") for r in records],
         "seconds": time.perf_counter() - start,
     }
+
+
+def run_path(folder: Path, job: tuple) -> Path:
+    """Where one run's JSON is kept: ``<method>[_<variant>]/seed_<s>.json`` under ``folder``."""
+    method, seed, _, variant = job
+    tag = "_".join([method, *(f"{k}{v}" for k, v in sorted(variant.items()))])
+    return folder / tag / f"seed_{seed}.json"
+
+
+def run_all(jobs: list[tuple], folder: Path, workers: int) -> list[dict]:
+    """Every job's run, in job order: finished ones read back (same config), the rest run and kept.
+
+    Each run is written as it finishes, so a sweep that was stopped resumes where it stopped.
+    """
+    results: dict[int, dict] = {}
+    todo = []
+    for i, job in enumerate(jobs):
+        path = run_path(folder, job)
+        if path.exists():
+            data = json.loads(path.read_text())
+            if data.get("config") == job[2]:
+                results[i] = data
+                continue
+        todo.append(i)
+
+    def keep(i: int, run: dict) -> None:
+        path = run_path(folder, jobs[i])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(dict(run, config=jobs[i][2])))
+        tmp.replace(path)
+        results[i] = run
+        print(f"{path.parent.name} seed {jobs[i][1]}: {run['seconds']:.0f} s", file=sys.stderr, flush=True)
+
+    if workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(workers) as ex:
+            futures = {ex.submit(one_run, jobs[i]): i for i in todo}
+            for future in as_completed(futures):
+                keep(futures[future], future.result())
+    else:
+        for i in todo:
+            keep(i, one_run(jobs[i]))
+    return [{k: v for k, v in results[i].items() if k != "config"} for i in range(len(jobs))]
 
 
 def summarise(runs: list[dict], key: str) -> dict:
@@ -110,11 +165,15 @@ def plot(summary: dict, path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from torchpref.reproduce import OKABE_ITO
+
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    for method, s in summary.items():
+    for i, (method, s) in enumerate(summary.items()):
         q, m, se = s["queries"], s["mean"], s["se"]
-        ax.plot(q, m, label=method, ls="--" if method == "ceiling" else "-")
-        ax.fill_between(q, [a - b for a, b in zip(m, se)], [a + b for a, b in zip(m, se)], alpha=0.2)
+        colour = OKABE_ITO[i % len(OKABE_ITO)]
+        ax.plot(q, m, label=method, color=colour, ls="--" if method == "ceiling" else "-")
+        lo, hi = [a - b for a, b in zip(m, se)], [a + b for a, b in zip(m, se)]
+        ax.fill_between(q, lo, hi, color=colour, alpha=0.2)
     ax.set_xlabel("queries answered (N)")
     ax.set_ylabel("held-out preference accuracy")
     ax.set_title(title)
@@ -134,6 +193,29 @@ def table(summary: dict, every: int = 50) -> str:
         cells = [f"{summary[m]['mean'][i]:.3f} ± {summary[m]['se'][i]:.3f}" for m in methods]
         lines.append(f"| {qs[i]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def paired_lines(runs: list[dict], first: int = 50) -> list[str]:
+    """How active querying compares with random, seed by seed, and the gap to the ceiling."""
+    by = {(r["method"], r["seed"]): dict(zip(r["queries"], r["accuracy"])) for r in runs if not r["variant"]}
+    seeds = sorted({s for _, s in by})
+    lines = []
+    for active in ("active_se", "active_dpp"):
+        if not all((m, s) in by for m in (active, "random") for s in seeds):
+            continue
+        qs = [q for q in by[(active, seeds[0])] if q >= first]
+        diffs = {q: sum(by[(active, s)][q] - by[("random", s)][q] for s in seeds) / len(seeds) for q in qs}
+        above = sum(d > 0 for d in diffs.values())
+        lines.append(
+            f"- {active} against random, mean paired difference over seeds: above at {above} of the "
+            f"{len(qs)} values of N from {first} on; at N = 50, 100, 300: "
+            + ", ".join(f"{diffs[q]:+.3f}" for q in (50, 100, 300) if q in diffs)
+        )
+        if all(("ceiling", s) in by for s in seeds) and qs:
+            last = qs[-1]
+            gap = sum(by[("ceiling", s)][last] - by[(active, s)][last] for s in seeds) / len(seeds)
+            lines.append(f"- ceiling minus {active} at N = {last}: {gap:.3f}")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -157,11 +239,8 @@ def main(argv: list[str] | None = None) -> dict:
         jobs += [("active_se", s, cfg, {"pretrain": True}) for s in range(cfg["seeds"])]
         jobs += [("active_se", s, cfg, {"ensemble": 1}) for s in range(cfg["seeds"])]
     start = time.perf_counter()
-    if args.workers > 1:
-        with ProcessPoolExecutor(args.workers) as ex:
-            runs = list(ex.map(one_run, jobs))
-    else:
-        runs = [one_run(j) for j in jobs]
+    out = Path(args.out)
+    runs = run_all(jobs, out / "runs", args.workers)
     main_runs = [r for r in runs if not r["variant"]]
     summary = summarise(main_runs, "accuracy")
     ablations = {}
@@ -169,8 +248,6 @@ def main(argv: list[str] | None = None) -> dict:
         rows = [dict(r, method=name) for r in runs if r["variant"] == variant]
         if rows:
             ablations[name] = summarise(rows, "accuracy")[name]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     result = {
         "config": cfg,
         "methods": {m: METHODS[m] for m in args.methods},
@@ -188,6 +265,8 @@ def main(argv: list[str] | None = None) -> dict:
         + f"Command: `python experiments/neural_features.py {command}`; "
         + f"config: {json.dumps(cfg)}\n\n"
         + text
+        + "\n\n"
+        + "\n".join(paired_lines(runs))
         + "\n"
     )
     print(text)

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .maps import LearnedFeatures, step_mask
-from .trajectories import TrajectorySource
+from .trajectories import TrajectoryBatch, TrajectorySource
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,7 @@ class TrainConfig:
         holdout: share of the answers held out for early stopping (none below 5 answers).
         patience: steps without a better held-out loss before stopping.
         bootstrap: resample the training answers with replacement (per member).
+        scale_lr: Adam's learning rate of the head's log-length (:class:`Member`).
     """
 
     epochs: int = 200
@@ -39,10 +40,15 @@ class TrainConfig:
     holdout: float = 0.2
     patience: int = 25
     bootstrap: bool = True
+    scale_lr: float = 0.1
 
 
 class Member(nn.Module):
-    """A feature map and its reward head: ``r(xi) = w . f(xi)``.
+    """A feature map and its reward head: ``r(xi) = w . f(xi)`` with ``w = exp(log_scale) v``.
+
+    The head's length is a separate parameter in log space (trained at a higher rate, without
+    weight decay): answers of a rational user need ``|w|`` in the tens when the features
+    vary by tenths, which small Adam steps on ``v`` alone take thousands of steps to reach.
 
     Args:
         net: the learned :class:`~torchpref.features.maps.LearnedFeatures`.
@@ -52,10 +58,16 @@ class Member(nn.Module):
         super().__init__()
         self.net = net
         self.head = nn.Linear(net.feature_dim, 1, bias=False)
+        self.log_scale = nn.Parameter(torch.zeros(()))
+
+    @property
+    def weight(self) -> Tensor:
+        """``[d]`` the head's weights ``w`` (scale included), detached."""
+        return (self.log_scale.exp() * self.head.weight[0]).detach()
 
     def reward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
-        """``[N]`` rewards of the trajectories."""
-        return self.head(self.net(states, actions, lengths))[:, 0]
+        """``[N]`` float32 rewards of the trajectories ``states [N, T, s]``."""
+        return self.log_scale.exp() * self.head(self.net(states, actions, lengths))[:, 0]
 
 
 def bradley_terry_loss(diff: Tensor, answers: Tensor) -> Tensor:
@@ -83,7 +95,7 @@ def train_member(
     answers: Tensor,
     config: TrainConfig,
     generator: torch.Generator,
-    device=None,
+    device: str | torch.device | None = None,
 ) -> dict[str, float]:
     """Fit ``member`` (warm: from its current parameters) to answered pairs.
 
@@ -109,7 +121,14 @@ def train_member(
     dev = states.device
     ia, ib, yt = inverse[train, 0].to(dev), inverse[train, 1].to(dev), y[train].to(dev)
     va, vb, yv = inverse[val, 0].to(dev), inverse[val, 1].to(dev), y[val].to(dev)
-    opt = torch.optim.Adam(member.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    rest = [p for name, p in member.named_parameters() if name != "log_scale"]
+    opt = torch.optim.Adam(
+        [
+            {"params": rest, "weight_decay": config.weight_decay},
+            {"params": [member.log_scale], "lr": config.scale_lr, "weight_decay": 0.0},
+        ],
+        lr=config.lr,
+    )
     best, best_state, since, stats = math.inf, None, 0, {}
     member.train()
     for epoch in range(config.epochs):
@@ -148,7 +167,7 @@ def pretrain(
     rows: int = 2048,
     epochs: int = 200,
     lr: float = 1e-2,
-    device=None,
+    device: str | torch.device | None = None,
 ) -> float:
     """Self-supervised pre-training on unlabelled trajectories: predict simple statistics.
 
@@ -181,17 +200,34 @@ def pretrain(
     return float(loss.detach())
 
 
+# Trajectories per net call: small enough that the per-step activations ([rows x T, hidden])
+# stay in the CPU's cache, which makes the forward two to three times faster than 8192 rows.
+NET_ROWS = 1024
+
+
+def _forward(net: nn.Module, batch: TrajectoryBatch) -> Tensor:
+    states, actions, lengths = batch
+    if states.device.type != "cpu" or states.shape[0] <= NET_ROWS:
+        return net(states, actions, lengths).float()
+    parts = [
+        net(states[i : i + NET_ROWS], None if actions is None else actions[i : i + NET_ROWS],
+            lengths[i : i + NET_ROWS]).float()
+        for i in range(0, states.shape[0], NET_ROWS)
+    ]  # fmt: skip
+    return torch.cat(parts)
+
+
 @torch.no_grad()
 def embed_many(
     nets: list[nn.Module], source: TrajectorySource, device=None, chunk: int | None = None
 ) -> Tensor:
-    """``[E, N, d]`` features of ``source`` under each of E nets, in one pass over the chunks.
+    """``[E, N, d]`` float32 features of ``source`` under each of E nets, in one pass over the chunks.
 
     Each chunk of trajectories is simulated (or read) once and fed to every net.
     """
     for net in nets:
         net.eval()
-    parts = [torch.stack([net(*batch).float() for net in nets]) for _, batch in source.chunks(device, chunk)]
+    parts = [torch.stack([_forward(net, batch) for net in nets]) for _, batch in source.chunks(device, chunk)]
     return torch.cat(parts, 1)
 
 
@@ -199,7 +235,7 @@ def embed_many(
 def embed(net: nn.Module, source: TrajectorySource, device=None, chunk: int | None = None) -> Tensor:
     """``[N, d]`` float32 features of all of ``source``'s trajectories, chunk by chunk on ``device``."""
     net.eval()
-    parts = [net(*batch).float() for _, batch in source.chunks(device, chunk)]
+    parts = [_forward(net, batch) for _, batch in source.chunks(device, chunk)]
     return torch.cat(parts)
 
 
