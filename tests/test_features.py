@@ -242,6 +242,18 @@ def test_dpp_conv_and_pretraining_run():
     assert learner.pretrain_loss is not None and len(records) == 3
 
 
+def test_the_cli_stores_a_black_box_simulators_trajectories_with_the_pool(tmp_path, capsys):
+    pytest.importorskip("Box2D")
+    from torchpref.cli import main
+    from torchpref.pool import cached_pool
+
+    args = ["run", "--task", "lunar_lander", "--pairs-from", "20", "--pool-size", "60", "--queries", "20"]
+    args += ["--samples", "50", "--holdout", "0", "--quiet", "--features", "learned", "--ensemble", "2"]
+    assert main(args) == 0
+    pool, _, cached = cached_pool(envs.make("lunar_lander"), 60, 0, pairs_from=20, progress=False)
+    assert cached and pool.raw_trajectories is not None and len(pool.raw_trajectories) == 20
+
+
 def test_the_cli_learns_features(tmp_path, capsys):
     from torchpref.cli import main
 

@@ -458,8 +458,11 @@ def _resolve_pool(args, device):
     _check_task_memory(args, task, _pool_size(args))
     warn_slow_build(task, size, seed, pairs_from=pairs_from, what="the pool", faster=True)
     start = time.perf_counter()
+    # learned features read raw trajectories: a black-box simulator's are stored with the pool,
+    # a differentiable task's are re-simulated when needed (docs/pool_trajectories.md)
+    store = getattr(args, "features", "task") == "learned" and not task.differentiable
     pool, directory, was_cached = cached_pool(
-        task, size, seed, pairs_from=pairs_from, device=device, progress=not args.quiet
+        task, size, seed, pairs_from=pairs_from, device=device, progress=not args.quiet, trajectories=store
     )
     source = "cached" if was_cached else "built"
     return pool, task, source, Path(directory), time.perf_counter() - start
