@@ -69,6 +69,9 @@ def _dpp_bandwidth(bandwidth: float):
 
 
 IG = {"objective": "information_gain", "likelihood": "softmax"}
+# The paper's configuration, named explicitly: the learner's own defaults are information gain
+# under softmax, so a variant that left them out would silently be IG.
+PAPER = {"objective": "volume_removal", "likelihood": "paper"}
 SPHERE = {"prior": "sphere"}
 REPEATS = {"allow_repeats": True}
 
@@ -79,24 +82,24 @@ REPEATS = {"allow_repeats": True}
 # distance is about 3.4 in both): bandwidth 1 is a fixed, moderately wider kernel, bandwidth 3
 # about the shortlist's typical pairwise distance (strong diversity).
 VARIANTS: dict[str, dict[str, Any]] = {
-    "random": {"selector": "random"},
+    "random": {"selector": "random", **PAPER},
     "random_softmax": {"selector": "random", "likelihood": "softmax"},
     "random_softmax_sphere": {"selector": "random", "likelihood": "softmax", **SPHERE},
-    "se": {},
-    "se_repeats": {**REPEATS},
-    "se_sphere": {**SPHERE},
-    "se_sphere_repeats": {**SPHERE, **REPEATS},
+    "se": {**PAPER},
+    "se_repeats": {**PAPER, **REPEATS},
+    "se_sphere": {**PAPER, **SPHERE},
+    "se_sphere_repeats": {**PAPER, **SPHERE, **REPEATS},
     "se_softmax_ig": {**IG},
     "se_softmax_ig_sphere": {**IG, **SPHERE},
     "se_softmax_ig_repeats": {**IG, **REPEATS},
-    "dpp": {"selector": "dpp"},
-    "dpp_repeats": {"selector": "dpp", **REPEATS},
+    "dpp": {"selector": "dpp", **PAPER},
+    "dpp_repeats": {"selector": "dpp", **PAPER, **REPEATS},
     "dpp_ig": {"selector": "dpp", **IG},
     "dpp_ig_repeats": {"selector": "dpp", **IG, **REPEATS},
     "dpp_ig_sphere": {"selector": "dpp", **IG, **SPHERE},
     "dpp_ig_sphere_repeats": {"selector": "dpp", **IG, **SPHERE, **REPEATS},
-    "dpp_bw1": {"selector": ("selector", "dpp", {"bandwidth": 1.0})},
-    "dpp_bw3": {"selector": ("selector", "dpp", {"bandwidth": 3.0})},
+    "dpp_bw1": {"selector": ("selector", "dpp", {"bandwidth": 1.0}), **PAPER},
+    "dpp_bw3": {"selector": ("selector", "dpp", {"bandwidth": 3.0}), **PAPER},
 }
 
 # Measured earlier with the peers' code: 10 seeds, the same pools and w_true, not paired with ours.

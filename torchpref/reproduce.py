@@ -1137,7 +1137,8 @@ def reproduce(
         if report_only:
             sw = same_work_module()
             folder = Path(out) / exp.name
-            md = sw.write_report(folder / "runs", folder, baseline=exp.same_work.get("baseline", "se"))
+            baseline = exp.same_work.get("baseline", "se")
+            md = sw.write_report(folder / "runs", folder, baseline=baseline, command=command)
             return {"ran": 0, "existing": 0, "failed": [], "report": md}
         if backend != "process":
             print("note: same-work runs through experiments/same_work.py's process pool", file=sys.stderr)

@@ -60,6 +60,8 @@ def execute(args) -> int:
     argv = [args.name, *(["--quick"] if args.quick else [])]
     if args.seeds is not None:
         argv += ["--seeds", str(args.seeds)]
+    if args.out != "results":  # where the runs are is part of rerunning them in place
+        argv += ["--out", str(args.out)]
     result = reproduce(
         args.name,
         quick=args.quick,
