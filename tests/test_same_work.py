@@ -110,4 +110,7 @@ def test_parse_seeds_and_variants(sw):
     assert {"random", "se", "dpp", "dpp_ig", "se_sphere"} <= set(sw.VARIANTS)
     built = sw.build_kwargs(sw.VARIANTS["dpp_bw1"])
     assert repr(built["selector"]) == "Selector('dpp', bandwidth=1.0)"
-    assert sw.jsonable(sw.VARIANTS["dpp_bw1"]) == {"selector": "Selector('dpp', bandwidth=1.0)"}
+    paper = {"objective": "volume_removal", "likelihood": "paper"}
+    assert sw.jsonable(sw.VARIANTS["dpp_bw1"]) == {"selector": "Selector('dpp', bandwidth=1.0)", **paper}
+    # the paper's variants name its configuration: the learner's defaults are information gain
+    assert sw.VARIANTS["se"] == paper and sw.VARIANTS["random"] == {"selector": "random", **paper}
