@@ -254,6 +254,31 @@ def test_the_cli_stores_a_black_box_simulators_trajectories_with_the_pool(tmp_pa
     assert cached and pool.raw_trajectories is not None and len(pool.raw_trajectories) == 20
 
 
+def test_a_saved_learned_run_resumes_exactly(tmp_path, capsys):
+    from torchpref.cli import main
+
+    base = ["run", "--task", "driver", "--pool-size", "200", "--batch-size", "10", "--samples", "50"]
+    base += ["--holdout", "40", "--quiet", "--features", "learned", "--ensemble", "2", "--pretrain"]
+    assert main([*base, "--queries", "30", "--out", str(tmp_path / "straight.json")]) == 0
+    saved = str(tmp_path / "run.safetensors")
+    assert main([*base, "--queries", "10", "--save", saved]) == 0
+    assert (
+        main(
+            ["run", "--resume", saved, "--queries", "30", "--quiet", "--out", str(tmp_path / "resumed.json")]
+        )
+        == 0
+    )
+    straight, resumed = (
+        json.loads((tmp_path / f).read_text())["batches"] for f in ("straight.json", "resumed.json")
+    )
+    assert [b["indices"] for b in resumed] == [b["indices"] for b in straight]
+    assert [b["holdout_accuracy"] for b in resumed] == [b["holdout_accuracy"] for b in straight]
+    learner, user, records = NeuralActiveLearner.resume(saved, small_pool(envs.make("driver"), 200))
+    assert learner.num_answered == 10 and user is not None and len(records) == 1
+    with pytest.raises(ValidationError, match="another pool"):
+        NeuralActiveLearner.resume(saved, QueryPool.sample(envs.make("driver"), 200, seed=1))
+
+
 def test_the_cli_learns_features(tmp_path, capsys):
     from torchpref.cli import main
 

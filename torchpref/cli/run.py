@@ -215,7 +215,14 @@ def _resume_arguments(args):
 
     try:
         meta, _ = read_checkpoint(args.resume)
-    except (TorchprefError, OSError) as err:
+    except TorchprefError:  # perhaps a learned-features run
+        from torchpref.features.learner import NeuralActiveLearner
+
+        try:
+            meta, _ = NeuralActiveLearner.read(args.resume)
+        except (TorchprefError, OSError) as err:
+            raise UsageError(f"--resume {args.resume}: {err}") from None
+    except OSError as err:
         raise UsageError(f"--resume {args.resume}: {err}") from None
     saved = dict(meta.get("extra", {}).get("args") or {})
     if not saved:
@@ -265,6 +272,17 @@ def _load_saved_run(args, pool, device, task, callbacks, user):
     from torchpref.errors import TorchprefError
     from torchpref.learner import load_checkpoint
 
+    if args.features == "learned":
+        from torchpref.features.learner import NeuralActiveLearner
+
+        try:
+            learner, saved_user, records = NeuralActiveLearner.resume(
+                args.resume, pool, task, device=device, workers=workers(args), callbacks=callbacks,
+                holdout=_learned_holdout(args, pool, task),
+            )  # fmt: skip
+        except TorchprefError as err:
+            raise UsageError(f"--resume {args.resume}: {err}") from None
+        return learner, saved_user if saved_user is not None else user, records
     try:
         saved = load_checkpoint(
             args.resume, pool, device=device, task=task, workers=workers(args), callbacks=callbacks
@@ -710,21 +728,17 @@ def execute(args) -> int:
 
 def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
     """The :class:`~torchpref.features.NeuralActiveLearner` of ``--features learned``."""
-    from torchpref.features import HeldOut, Learned
-    from torchpref.learner import NONBATCH, ActiveLearner, derive_seed
+    from torchpref.features import Learned
+    from torchpref.learner import NONBATCH, ActiveLearner
 
     if args.method == NONBATCH:
         raise UsageError("--features learned chooses from the pool; --method nonbatch is not supported")
-    if args.save or args.resume:
-        raise UsageError("--features learned runs cannot be saved or resumed yet; leave out --save/--resume")
     if task is None:
         raise UsageError("--features learned re-simulates trajectories; give a pool built from a task")
     for flag, value in (("--ensemble", args.ensemble), ("--feature-dim", args.feature_dim)):
         if value < 1:
             raise UsageError(f"{flag} must be at least 1, got {value}")
-    holdout = None
-    if args.holdout:
-        holdout = HeldOut.sample(task, args.holdout, derive_seed(pool.manifest["seed"], "holdout") % (2**31))
+    holdout = _learned_holdout(args, pool, task)
     features = Learned(
         net=args.feature_net, feature_dim=args.feature_dim, ensemble=args.ensemble, pretrain=args.pretrain
     )
@@ -735,6 +749,16 @@ def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
         holdout=holdout,
         **_learner_options(args, user, batch_size, callbacks, device),
     )
+
+
+def _learned_holdout(args, pool, task):
+    """``--holdout`` independent pairs of trajectories for a learned-features run (or None)."""
+    from torchpref.features import HeldOut
+    from torchpref.learner import derive_seed
+
+    if not args.holdout or task is None:
+        return None
+    return HeldOut.sample(task, args.holdout, derive_seed(pool.manifest["seed"], "holdout") % (2**31))
 
 
 def _learner_options(args, user, batch_size, callbacks, device) -> dict:

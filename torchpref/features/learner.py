@@ -25,10 +25,14 @@ with); the learned ``psi`` drive the choice only.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -83,6 +87,9 @@ class HeldOut:
         phi = task.features(inputs).float()
         pairs = torch.arange(2 * size).reshape(size, 2)
         return cls(TrajectorySource(inputs, pairs, task, chunk=chunk), phi[0::2] - phi[1::2], phi)
+
+
+SAVE_FORMAT = "torchpref.neural_learner/1"
 
 
 def _seeded_member(net_name, in_dim, dim, normaliser, options, seed) -> Member:
@@ -187,6 +194,15 @@ class NeuralActiveLearner:
             sampler, feature_dim, likelihood=self.noise, device=self.device, **options
         )
         self.net_name, self.feature_dim, self.ensemble = net, int(feature_dim), int(ensemble)
+        # what save() writes and load() rebuilds from (checked to be plain JSON when saving)
+        self._options = {
+            "net": net, "feature_dim": int(feature_dim), "ensemble": int(ensemble), "pretrain": pretrain,
+            "net_options": net_options or {}, "train": dataclasses.asdict(train or TrainConfig()),
+            "trajectories": trajectories, "selector": selector, "objective": objective,
+            "likelihood": likelihood, "beta": beta, "delta": delta, "batch_size": self.batch_size,
+            "prefilter": prefilter, "num_samples": int(num_samples), "sampler": sampler, "prior": prior,
+            "allow_repeats": allow_repeats, "seed": int(seed), "chunk": int(chunk),
+        }  # fmt: skip
         self.num_samples, self.allow_repeats, self.workers = int(num_samples), allow_repeats, workers
         self.train_config, self.chunk, self.seed = train or TrainConfig(), int(chunk), int(seed)
         self.callbacks = check_callbacks(callbacks)
@@ -412,6 +428,204 @@ class NeuralActiveLearner:
             holdout_accuracy=scores.get("holdout_accuracy"),
             extra={"scalars": scalars, "train": stats},
         )
+
+    # ---- saving ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """The learner's whole state: CPU tensors by name, plus JSON-able ``options`` and ``state``.
+
+        Tensors: ``member.{e}.{name}`` (each member's parameters and buffers),
+        ``rng.{train,sampler}.{e}`` and ``rng.selector`` (generator states, uint8),
+        ``answered.{indices,answers} [n]``, ``asked [K]`` (bool), ``pending.{ids,indices} [p]``,
+        ``psi_members [E, K, d]``, ``samples [E, M, d]`` (when drawn) and ``w_true``; so a
+        loaded learner continues exactly where this one stands, without retraining.
+
+        Raises:
+            UnsupportedError: an option given as an object (a selector, objective or sampler
+                that is not a registry name) cannot be saved.
+        """
+        from torchpref.errors import UnsupportedError
+
+        try:
+            json.dumps(self._options)
+        except TypeError:
+            raise UnsupportedError(
+                "cannot save the learner: give its selector, objective and sampler as registry names"
+            ) from None
+        pending = list(self._pending.items())
+        tensors: dict[str, Tensor] = {
+            "answered.indices": torch.tensor(self._indices, dtype=torch.long),
+            "answered.answers": torch.tensor(self._answers, dtype=torch.long),
+            "asked": self._asked,
+            "pending.ids": torch.tensor([q for q, _ in pending], dtype=torch.long),
+            "pending.indices": torch.tensor([i for _, i in pending], dtype=torch.long),
+            "rng.selector": self._selector_gen.get_state(),
+        }
+        for e, m in enumerate(self.members):
+            tensors.update({f"member.{e}.{k}": v for k, v in m.state_dict().items()})
+            tensors[f"rng.train.{e}"] = self._train_gens[e].get_state()
+            tensors[f"rng.sampler.{e}"] = self._sampler_gens[e].get_state()
+        drawn = self._state_n >= 0 and self.psi_members is not None
+        if drawn:
+            tensors["psi_members"], tensors["samples"] = self.psi_members, self.samples
+        if self.w_true is not None:
+            tensors["w_true"] = self.w_true
+        state = {
+            "next_id": self._next_id,
+            "state_n": self._state_n if drawn else -1,
+            "diagnostics": getattr(self, "diagnostics", {}) if drawn else {},
+            "train_stats": self.train_stats,
+            "timings": self._timings,
+            "last": self._last,
+            "pretrain_loss": self.pretrain_loss,
+            "pool_size": len(self.pool),
+            "pool_digest": self._pool_digest(),
+        }
+        out: dict[str, Any] = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
+        out.update(options=dict(self._options), state=state)
+        return out
+
+    def _pool_digest(self) -> str:
+        from torchpref.pool import content_hash
+
+        return content_hash({"psi": self.pool.psi.float().cpu()})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take the state :meth:`state_dict` returned, for a learner built with the same options.
+
+        Raises:
+            ValidationError: a state of a learner with other options or another pool size.
+        """
+        if json.dumps(state["options"], sort_keys=True) != json.dumps(
+            {**self._options, "pretrain": state["options"].get("pretrain")}, sort_keys=True
+        ):
+            raise ValidationError("the saved learner was built with other options; rebuild it with load()")
+        meta, dev = state["state"], self.device
+        if meta["pool_size"] != len(self.pool):
+            raise ValidationError(
+                f"the saved learner had a pool of {meta['pool_size']} queries, not {len(self.pool)}"
+            )
+        if meta["pool_digest"] != self._pool_digest():
+            raise ValidationError("the saved learner was built for another pool (its psi differ)")
+        for e, m in enumerate(self.members):
+            prefix = f"member.{e}."
+            m.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
+            self._train_gens[e].set_state(state[f"rng.train.{e}"])
+            self._sampler_gens[e].set_state(state[f"rng.sampler.{e}"])
+        self._selector_gen.set_state(state["rng.selector"])
+        self._indices = [int(i) for i in state["answered.indices"].tolist()]
+        self._answers = [int(a) for a in state["answered.answers"].tolist()]
+        self._asked = state["asked"].to(dev, torch.bool).clone()
+        self._pending = dict(zip(state["pending.ids"].tolist(), state["pending.indices"].tolist()))
+        self._next_id = int(meta["next_id"])
+        self._state_n = int(meta["state_n"])
+        if self._state_n >= 0:
+            self.psi_members, self.samples = state["psi_members"].to(dev), state["samples"].to(dev)
+            self.diagnostics = dict(meta["diagnostics"])
+        self.train_stats, self._timings, self._last = meta["train_stats"], meta["timings"], meta["last"]
+        self.pretrain_loss = meta["pretrain_loss"]
+
+    def save(
+        self,
+        path: str | os.PathLike,
+        *,
+        user: User | None = None,
+        records: Sequence[BatchRecord] = (),
+        extra: dict[str, Any] | None = None,
+    ) -> None:
+        """Write the learner's state to ``path`` atomically, as one safetensors file (no pickle).
+
+        Args:
+            path: the file to write (its folder is created).
+            user: a simulated user whose state to save with it, so that a resumed run is exact.
+            records: the records so far (:meth:`resume` hands them back).
+            extra: more JSON for the caller (the CLI keeps its flags here).
+        """
+        from safetensors.torch import save
+
+        from torchpref.errors import UnsupportedError
+        from torchpref.pool import _write_bytes
+
+        state = self.state_dict()
+        tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
+        meta = {"format": SAVE_FORMAT, "options": state["options"], "state": state["state"]}
+        if user is not None:
+            if not hasattr(user, "state_dict"):
+                raise UnsupportedError(f"cannot save the user: {type(user).__name__} has no state_dict")
+            user_state = user.state_dict()
+            tensors.update({f"user.{k}": v for k, v in user_state.items() if isinstance(v, Tensor)})
+            meta["user"] = {k: v for k, v in user_state.items() if not isinstance(v, Tensor)}
+        meta["records"] = [r.to_json() for r in records]
+        meta["extra"] = extra or {}
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.contiguous() for k, v in tensors.items()}
+        data = save(tensors, metadata={"torchpref": json.dumps(meta, allow_nan=True)})
+        _write_bytes(path, data, fsync=True)
+
+    @staticmethod
+    def read(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
+        """The JSON and tensors of a file :meth:`save` wrote.
+
+        Raises:
+            FileNotFoundError: no file there. ValidationError: not a saved learned-features learner.
+        """
+        from safetensors import safe_open
+
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"no saved learner at {path}")
+        try:
+            with safe_open(os.fspath(path), framework="pt") as f:
+                meta = json.loads((f.metadata() or {}).get("torchpref", "null"))
+                tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
+        except Exception as err:  # safetensors raises its own error types for damaged files
+            raise ValidationError(f"{path} is not a saved torchpref learner ({err})") from err
+        if not isinstance(meta, dict) or meta.get("format") != SAVE_FORMAT:
+            raise ValidationError(
+                f"{path} is not a saved learned-features learner (no {SAVE_FORMAT} metadata)"
+            )
+        return meta, tensors
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        pool: QueryPool,
+        task: Task | None = None,
+        **overrides: Any,
+    ) -> NeuralActiveLearner:
+        """The learner :meth:`save` wrote to ``path``, over ``pool``, continuing where it stood.
+
+        Args:
+            path: the saved file.
+            pool: the pool it was saved with.
+            task: the pool's task (default ``pool.make_task()``).
+            **overrides: ``w_true`` is restored; ``holdout``, ``callbacks``, ``device`` and
+                ``workers`` may be given again.
+        """
+        meta, tensors = cls.read(path)
+        options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
+        options["train"] = TrainConfig(**options["train"])
+        if "w_true" in tensors and "w_true" not in overrides:
+            overrides["w_true"] = tensors["w_true"]
+        learner = cls(pool, task, **options, **overrides)
+        learner._options["pretrain"] = meta["options"]["pretrain"]
+        learner.load_state_dict({**tensors, "options": meta["options"], "state": meta["state"]})
+        return learner
+
+    @classmethod
+    def resume(
+        cls, path: str | os.PathLike, pool: QueryPool, task: Task | None = None, **overrides: Any
+    ) -> tuple[NeuralActiveLearner, User | None, list[BatchRecord]]:
+        """The learner, the simulated user (None if none was saved) and the records in ``path``."""
+        from torchpref.users import SimulatedUser
+
+        meta, tensors = cls.read(path)
+        learner = cls.load(path, pool, task, **overrides)
+        user = None
+        if "user" in meta:
+            user_state = {k[len("user.") :]: v for k, v in tensors.items() if k.startswith("user.")}
+            user = SimulatedUser.from_state_dict({**user_state, **meta["user"]})
+        return learner, user, [BatchRecord.from_json(r) for r in meta.get("records", [])]
 
     def run(self, user: User, num_queries: int) -> list[BatchRecord]:
         """Ask ``num_queries`` queries in batches, answering each with ``user`` (as ``ActiveLearner.run``)."""

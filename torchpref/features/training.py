@@ -189,7 +189,9 @@ def pretrain(
         last = x[torch.arange(x.shape[0], device=x.device), (lengths.to(x.device) - 1).clamp_min(0)]
         target = torch.cat([mean, std, last], -1)
         target = (target - target.mean(0)) / target.std(0).clamp_min(1e-6)
-    decoder = nn.Linear(net.feature_dim, target.shape[1]).to(x.device)
+    with torch.random.fork_rng(devices=[]):  # the decoder's initialisation from `generator` too
+        torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
+        decoder = nn.Linear(net.feature_dim, target.shape[1]).to(x.device)
     opt = torch.optim.Adam([*net.parameters(), *decoder.parameters()], lr=lr)
     loss = torch.zeros(())
     for _ in range(epochs):
