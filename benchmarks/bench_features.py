@@ -39,7 +39,10 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--busy", type=int, default=0, help="competing busy processes")
+    parser.add_argument("--quick", action="store_true", help="a small pool and ensemble (seconds)")
     args = parser.parse_args()
+    if args.quick:
+        args.ensemble, args.trajectories, args.answers, args.samples = 2, 2000, 20, 100
     if args.threads:
         torch.set_num_threads(args.threads)
 

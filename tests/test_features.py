@@ -322,3 +322,16 @@ def test_the_quick_experiment_runs(tmp_path):
     result = neural_features.main(["--quick", "--out", str(tmp_path)])
     assert set(result["summary"]) == {"active_se", "active_dpp", "random", "ceiling"}
     assert (tmp_path / "accuracy.png").stat().st_size > 0 and (tmp_path / "table.md").exists()
+    # a second run reads the finished runs back instead of repeating them
+    again = neural_features.main(["--quick", "--out", str(tmp_path)])
+    assert [r["accuracy"] for r in again["runs"]] == [r["accuracy"] for r in result["runs"]]
+
+
+def test_the_offline_fit_experiment_runs(capsys):
+    from .conftest import script_module
+
+    with script_module("experiments/neural_features_fit.py", "neural_features_fit") as module:
+        out = module.main(["--answers", "60", "--holdout", "60", "--quick"])
+    assert set(out) >= {"preferences", "task_features", "regression"}
+    assert 0.0 <= out["regression"]["holdout_accuracy"] <= 1.0
+    assert out["task_features"]["holdout_accuracy"] > 0.8  # a linear fit over the true features
