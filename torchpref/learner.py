@@ -9,7 +9,6 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -38,12 +37,15 @@ from .loop import (
     default_batch_size,
     default_objective,
     derive_seed,
+    read_learner_file,
     resolve_noise,
     resolve_selector,
+    saved_user,
+    write_learner_file,
 )
 from .objectives import Objective, objective_factory, objective_name
 from .parallel import check_workers, single_threaded
-from .pool import QueryPool, _describe_spec, _spec_identity, _write_bytes
+from .pool import QueryPool, _describe_spec, _spec_identity
 from .posterior import SAMPLERS, ChainState, Sampler, make_sampler
 from .posterior.base import Samples, check_prior
 from .selectors import Selector
@@ -814,28 +816,10 @@ class ActiveLearner:
         >>> ActiveLearner.load(path, pool).num_answered
         4
         """
-        from safetensors.torch import save
-
         state = self.state_dict()
         tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
         meta = {k: v for k, v in state.items() if not isinstance(v, Tensor)}
-        if user is not None:
-            if not hasattr(user, "state_dict"):
-                raise UnsupportedError(
-                    f"cannot save the user: {type(user).__name__} has no state_dict; save without user="
-                )
-            user_state = user.state_dict()
-            tensors.update({f"user.{k}": v for k, v in user_state.items() if isinstance(v, Tensor)})
-            meta["user"] = {k: v for k, v in user_state.items() if not isinstance(v, Tensor)}
-        meta["records"] = [r.to_json() for r in records]
-        meta["extra"] = extra or {}
-        meta["format"] = SAVE_FORMAT
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.contiguous() for k, v in tensors.items()}
-        _write_bytes(
-            path, save(tensors, metadata={"torchpref": json.dumps(meta, allow_nan=True)}), fsync=True
-        )
+        write_learner_file(path, tensors, meta, SAVE_FORMAT, user=user, records=records, extra=extra)
 
     @classmethod
     def load(cls, path: str | os.PathLike, pool: QueryPool, **overrides: Any) -> ActiveLearner:
@@ -897,21 +881,7 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, 
     Raises:
         FileNotFoundError: no file there. ValidationError: not a torchpref learner file.
     """
-    from safetensors import safe_open
-
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no saved learner at {path}")
-    try:
-        with safe_open(path, framework="pt") as f:
-            text = (f.metadata() or {}).get("torchpref")
-            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
-        meta = json.loads(text) if text is not None else None
-    except Exception as err:  # safetensors raises its own error types for damaged files
-        raise ValidationError(f"{path} is not a saved torchpref learner ({err})") from err
-    if not isinstance(meta, dict) or meta.get("format") != SAVE_FORMAT:
-        raise ValidationError(f"{path} is not a saved torchpref learner (no {SAVE_FORMAT} metadata)")
-    return meta, tensors
+    return read_learner_file(path, SAVE_FORMAT, "torchpref learner")
 
 
 def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) -> Checkpoint:
@@ -926,7 +896,6 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
         **overrides: ``callbacks``, ``device``, ``workers`` or ``task`` for the rebuilt learner.
     """
     from .errors import PoolError
-    from .users import SimulatedUser
 
     meta, tensors = read_checkpoint(path)
     unknown = sorted(set(overrides) - {"callbacks", "device", "workers", "task"})
@@ -974,9 +943,5 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
     state: dict[str, Any] = {k: v for k, v in tensors.items() if not k.startswith("user.")}
     state.update(config=cfg, pool=saved, state=meta["state"])
     learner.load_state_dict(state)
-    user = None
-    if "user" in meta:
-        user_state = {k[len("user.") :]: v for k, v in tensors.items() if k.startswith("user.")}
-        user = SimulatedUser.from_state_dict({**user_state, **meta["user"]})
     records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
-    return Checkpoint(learner, user, records, dict(meta.get("extra") or {}))
+    return Checkpoint(learner, saved_user(meta, tensors), records, dict(meta.get("extra") or {}))

@@ -8,14 +8,17 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from torch import Tensor
 
-from .errors import TorchprefTypeError, UnsupportedError
+from .errors import TorchprefTypeError, UnsupportedError, ValidationError
 from .likelihood import NoiseModel, make_noise_model
 from .objectives import Objective, objective_factory, objective_name
 from .posterior import Sampler
@@ -189,3 +192,81 @@ def resolve_noise(
             + "; pass one of those or leave likelihood out"
         )
     return noise
+
+
+# ---- saved learner files ----------------------------------------------------------------------
+def write_learner_file(
+    path: str | os.PathLike,
+    tensors: dict[str, Tensor],
+    meta: dict[str, Any],
+    fmt: str,
+    *,
+    user: Any = None,
+    records: Sequence[BatchRecord] = (),
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Write a learner's ``tensors`` and JSON ``meta`` to ``path`` atomically: one safetensors file.
+
+    The user's state (a simulated user's ``state_dict``) goes in as ``user.*`` tensors and the
+    ``"user"`` entry, ``records`` and ``extra`` into the JSON, which is the metadata entry
+    ``"torchpref"`` with ``"format": fmt``. A crash mid-write leaves the previous file intact.
+
+    Raises:
+        UnsupportedError: a user without a ``state_dict``.
+    """
+    from safetensors.torch import save
+
+    from .pool import _write_bytes
+
+    tensors, meta = dict(tensors), dict(meta)
+    if user is not None:
+        if not hasattr(user, "state_dict"):
+            raise UnsupportedError(
+                f"cannot save the user: {type(user).__name__} has no state_dict; save without user="
+            )
+        user_state = user.state_dict()
+        tensors.update({f"user.{k}": v for k, v in user_state.items() if isinstance(v, Tensor)})
+        meta["user"] = {k: v for k, v in user_state.items() if not isinstance(v, Tensor)}
+    meta["records"] = [r.to_json() for r in records]
+    meta["extra"] = extra or {}
+    meta["format"] = fmt
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.contiguous() for k, v in tensors.items()}
+    data = save(tensors, metadata={"torchpref": json.dumps(meta, allow_nan=True)})
+    _write_bytes(path, data, fsync=True)
+
+
+def read_learner_file(
+    path: str | os.PathLike, fmt: str, what: str
+) -> tuple[dict[str, Any], dict[str, Tensor]]:
+    """The JSON and the tensors of a file :func:`write_learner_file` wrote with format ``fmt``.
+
+    Raises:
+        FileNotFoundError: no file there. ValidationError: not such a file (``what`` names it).
+    """
+    from safetensors import safe_open
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no saved learner at {path}")
+    try:
+        with safe_open(path, framework="pt") as f:
+            text = (f.metadata() or {}).get("torchpref")
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
+        meta = json.loads(text) if text is not None else None
+    except Exception as err:  # safetensors raises its own error types for damaged files
+        raise ValidationError(f"{path} is not a saved torchpref learner ({err})") from err
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise ValidationError(f"{path} is not a saved {what} (no {fmt} metadata)")
+    return meta, tensors
+
+
+def saved_user(meta: dict[str, Any], tensors: dict[str, Tensor]):
+    """The simulated user saved with a learner file, or None if none was."""
+    if "user" not in meta:
+        return None
+    from .users import SimulatedUser
+
+    user_state = {k[len("user.") :]: v for k, v in tensors.items() if k.startswith("user.")}
+    return SimulatedUser.from_state_dict({**user_state, **meta["user"]})

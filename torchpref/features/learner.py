@@ -32,7 +32,6 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -48,8 +47,11 @@ from torchpref.loop import (
     default_batch_size,
     default_objective,
     derive_seed,
+    read_learner_file,
     resolve_noise,
     resolve_selector,
+    saved_user,
+    write_learner_file,
 )
 from torchpref.objectives import objective_factory, objective_name
 from torchpref.posterior import make_sampler
@@ -540,27 +542,10 @@ class NeuralActiveLearner:
             records: the records so far (:meth:`resume` hands them back).
             extra: more JSON for the caller (the CLI keeps its flags here).
         """
-        from safetensors.torch import save
-
-        from torchpref.errors import UnsupportedError
-        from torchpref.pool import _write_bytes
-
         state = self.state_dict()
         tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
-        meta = {"format": SAVE_FORMAT, "options": state["options"], "state": state["state"]}
-        if user is not None:
-            if not hasattr(user, "state_dict"):
-                raise UnsupportedError(f"cannot save the user: {type(user).__name__} has no state_dict")
-            user_state = user.state_dict()
-            tensors.update({f"user.{k}": v for k, v in user_state.items() if isinstance(v, Tensor)})
-            meta["user"] = {k: v for k, v in user_state.items() if not isinstance(v, Tensor)}
-        meta["records"] = [r.to_json() for r in records]
-        meta["extra"] = extra or {}
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.contiguous() for k, v in tensors.items()}
-        data = save(tensors, metadata={"torchpref": json.dumps(meta, allow_nan=True)})
-        _write_bytes(path, data, fsync=True)
+        meta = {"options": state["options"], "state": state["state"]}
+        write_learner_file(path, tensors, meta, SAVE_FORMAT, user=user, records=records, extra=extra)
 
     @staticmethod
     def read(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
@@ -569,21 +554,7 @@ class NeuralActiveLearner:
         Raises:
             FileNotFoundError: no file there. ValidationError: not a saved learned-features learner.
         """
-        from safetensors import safe_open
-
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"no saved learner at {path}")
-        try:
-            with safe_open(os.fspath(path), framework="pt") as f:
-                meta = json.loads((f.metadata() or {}).get("torchpref", "null"))
-                tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
-        except Exception as err:  # safetensors raises its own error types for damaged files
-            raise ValidationError(f"{path} is not a saved torchpref learner ({err})") from err
-        if not isinstance(meta, dict) or meta.get("format") != SAVE_FORMAT:
-            raise ValidationError(
-                f"{path} is not a saved learned-features learner (no {SAVE_FORMAT} metadata)"
-            )
-        return meta, tensors
+        return read_learner_file(path, SAVE_FORMAT, "learned-features learner")
 
     @classmethod
     def load(
@@ -602,6 +573,13 @@ class NeuralActiveLearner:
             **overrides: ``w_true`` is restored; ``holdout``, ``callbacks``, ``device`` and
                 ``workers`` may be given again.
         """
+        return cls.resume(path, pool, task, **overrides)[0]
+
+    @classmethod
+    def resume(
+        cls, path: str | os.PathLike, pool: QueryPool, task: Task | None = None, **overrides: Any
+    ) -> tuple[NeuralActiveLearner, User | None, list[BatchRecord]]:
+        """The learner (as :meth:`load`), the simulated user (None if none was saved) and the records."""
         meta, tensors = cls.read(path)
         options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
         options["train"] = TrainConfig(**options["train"])
@@ -610,22 +588,8 @@ class NeuralActiveLearner:
         learner = cls(pool, task, **options, **overrides)
         learner._options["pretrain"] = meta["options"]["pretrain"]
         learner.load_state_dict({**tensors, "options": meta["options"], "state": meta["state"]})
-        return learner
-
-    @classmethod
-    def resume(
-        cls, path: str | os.PathLike, pool: QueryPool, task: Task | None = None, **overrides: Any
-    ) -> tuple[NeuralActiveLearner, User | None, list[BatchRecord]]:
-        """The learner, the simulated user (None if none was saved) and the records in ``path``."""
-        from torchpref.users import SimulatedUser
-
-        meta, tensors = cls.read(path)
-        learner = cls.load(path, pool, task, **overrides)
-        user = None
-        if "user" in meta:
-            user_state = {k[len("user.") :]: v for k, v in tensors.items() if k.startswith("user.")}
-            user = SimulatedUser.from_state_dict({**user_state, **meta["user"]})
-        return learner, user, [BatchRecord.from_json(r) for r in meta.get("records", [])]
+        records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
+        return learner, saved_user(meta, tensors), records
 
     def run(self, user: User, num_queries: int) -> list[BatchRecord]:
         """Ask ``num_queries`` queries in batches, answering each with ``user`` (as ``ActiveLearner.run``)."""
