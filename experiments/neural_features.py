@@ -122,11 +122,10 @@ def run_all(jobs: list[tuple], folder: Path, workers: int) -> list[dict]:
         todo.append(i)
 
     def keep(i: int, run: dict) -> None:
+        from torchpref.reproduce import write_json_atomic
+
         path = run_path(folder, jobs[i])
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(dict(run, config=jobs[i][2])))
-        tmp.replace(path)
+        write_json_atomic(path, dict(run, config=jobs[i][2]))
         results[i] = run
         print(f"{path.parent.name} seed {jobs[i][1]}: {run['seconds']:.0f} s", file=sys.stderr, flush=True)
 
