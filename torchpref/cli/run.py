@@ -664,7 +664,10 @@ def execute(args) -> int:
             args.save, {"args": {k: v for k, v in vars(args).items() if k not in ("command", "func")}}
         )
         callbacks.append(saver)
-    if args.features == "learned":
+    previous = []  # the batches of the run resumed from
+    if saved_run is not None:  # the saved learner, built once (not a fresh one first)
+        learner, user, previous = _load_saved_run(args, pool, device, task, callbacks, user)
+    elif args.features == "learned":
         learner = _learned_learner(args, pool, task, user, batch_size, callbacks, device)
     else:
         learner = ActiveLearner(
@@ -675,9 +678,6 @@ def execute(args) -> int:
             holdout=holdout,
             task=task,
         )
-    previous = []  # the batches of the run resumed from
-    if saved_run is not None:
-        learner, user, previous = _load_saved_run(args, pool, device, task, callbacks, user)
     if args.save:
         saver.user, saver.records = user, list(previous)
     start = time.perf_counter()
