@@ -18,6 +18,7 @@ command again reads the finished runs back and runs only the missing ones.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -40,8 +41,7 @@ METHODS = {  # name -> (learner, selector)
     "ceiling": ("task", "successive_elimination"),
 }
 
-# a run's variant may also change how members are fitted and the net's size
-TRAIN_KEYS = ("epochs", "lr", "weight_decay", "holdout", "patience", "bootstrap")
+# a run's variant may also change how members are fitted (any TrainConfig field) and the net's size
 NET_KEYS = ("hidden", "layers")
 
 
@@ -78,7 +78,8 @@ def one_run(job: tuple) -> dict:
     if kind == "task":
         learner = ActiveLearner(pool, holdout=holdout.psi, **common)
     else:
-        train = TrainConfig(**{k: v for k, v in variant.items() if k in TRAIN_KEYS})
+        fitting = {f.name for f in dataclasses.fields(TrainConfig)}
+        train = TrainConfig(**{k: v for k, v in variant.items() if k in fitting})
         net_options = {k: v for k, v in variant.items() if k in NET_KEYS}
         learner = NeuralActiveLearner(
             pool, task, ensemble=variant.get("ensemble", cfg["ensemble"]),
