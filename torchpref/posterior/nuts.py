@@ -43,7 +43,10 @@ def ball_transform(v: Tensor) -> tuple[Tensor, Tensor]:
     small = s2 < _SMALL**2
     s = torch.where(small, torch.ones_like(s2), s2).sqrt()  # the "double where": no NaN gradients
     # tanh(s)/s and its log; log sech^2(s) = 2 log 2 - 2 s - 2 softplus(-2 s).
-    ratio = torch.where(small, 1 - s2 / 3 + 2 * s2.square() / 15, torch.tanh(s) / s)
+    # tanh saturates to 1 in float32 from |v| ~ 9, and v / |v| can round to a norm just above 1:
+    # a few ulps of margin keep w inside the ball as the docstring says
+    inside = torch.tanh(s).clamp_max(1 - 8 * torch.finfo(v.dtype).eps)
+    ratio = torch.where(small, 1 - s2 / 3 + 2 * s2.square() / 15, inside / s)
     e = torch.exp(-2 * s)
     log_ratio_big = torch.log1p(-e) - torch.log1p(e) - torch.log(s)
     log_ratio = torch.where(small, -s2 / 3 + 7 * s2.square() / 90, log_ratio_big)
