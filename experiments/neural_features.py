@@ -225,6 +225,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--seeds", type=int, default=None)
     parser.add_argument("--queries", type=int, default=None, help="N, the last number of queries")
+    parser.add_argument("--ensemble", type=int, default=None, help="E, members of the learned runs")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--ablations", action="store_true", help="also pre-training and ensemble 1 vs 3")
     args = parser.parse_args(argv)
@@ -233,6 +234,8 @@ def main(argv: list[str] | None = None) -> dict:
         cfg["seeds"] = args.seeds
     if args.queries is not None:
         cfg["queries"] = args.queries
+    if args.ensemble is not None:
+        cfg["ensemble"] = args.ensemble
     _pool(cfg)  # build (or load) the cached pool once, before the workers
     jobs = [(m, s, cfg, {}) for m in args.methods for s in range(cfg["seeds"])]
     if args.ablations:

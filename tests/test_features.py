@@ -21,7 +21,14 @@ from torchpref.features import (
     make_feature_net,
     simulate_raw,
 )
-from torchpref.features.training import Member, TrainConfig, embed, train_member
+from torchpref.features.training import (
+    Member,
+    TrainConfig,
+    bradley_terry_loss,
+    embed,
+    extend_roles,
+    train_member,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -110,6 +117,37 @@ def test_training_drives_the_loss_near_zero_on_a_separable_problem():
     config = TrainConfig(epochs=1500, lr=3e-2, weight_decay=0.0, holdout=0.0, bootstrap=False, patience=1500)
     stats = train_member(member, source, pairs, answers, config, torch.Generator().manual_seed(0))
     assert stats["loss"] < 0.05
+
+
+def test_bootstrap_weights_count_answers_like_repeating_them():
+    diff, answers = torch.tensor([0.5, -1.0, 2.0]), torch.tensor([1, 1, -1])
+    weighted = bradley_terry_loss(diff, answers, torch.tensor([2.0, 0.0, 1.0]))
+    repeated = bradley_terry_loss(diff[[0, 0, 2]], answers[[0, 0, 2]])
+    torch.testing.assert_close(weighted, repeated)
+
+
+def test_answer_roles_are_drawn_once_and_kept_as_answers_arrive():
+    config = TrainConfig(holdout=0.3)
+    g = torch.Generator().manual_seed(0)
+    held, weight = extend_roles(None, 40, config, g)
+    assert held.dtype == torch.bool and held.shape == weight.shape == (40,)
+    assert 0 < int(held.sum()) < 40 and set(weight.unique().tolist()) >= {0.0, 1.0, 2.0}  # Poisson(1)
+    held2, weight2 = extend_roles((held, weight), 60, config, g)
+    assert torch.equal(held2[:40], held) and torch.equal(weight2[:40], weight)  # the old ones stay
+    before = g.get_state()
+    assert torch.equal(extend_roles((held, weight), 40, config, g)[0], held)
+    assert torch.equal(g.get_state(), before)  # no new answers: nothing drawn
+    assert torch.equal(extend_roles(None, 10, TrainConfig(bootstrap=False), g)[1], torch.ones(10))
+
+
+def test_a_warm_started_member_is_never_scored_on_answers_it_trained_on():
+    learner, _ = run_learner(3)
+    for held, weight in learner._roles:
+        assert held.numel() == learner.num_answered == weight.numel()
+    first = [(h.clone(), w.clone()) for h, w in learner._roles]
+    learner.run(SimulatedUser(torch.tensor([1.0, 0.0, 0.0, 0.0]), beta=10.0, seed=3), 25)
+    for (h0, w0), (h1, w1) in zip(first, learner._roles):
+        assert torch.equal(h1[: h0.numel()], h0) and torch.equal(w1[: w0.numel()], w0)
 
 
 def test_the_ensemble_disagrees_more_far_from_the_answered_data():
@@ -331,7 +369,10 @@ def test_the_offline_fit_experiment_runs(capsys):
     from .conftest import script_module
 
     with script_module("experiments/neural_features_fit.py", "neural_features_fit") as module:
-        out = module.main(["--answers", "60", "--holdout", "60", "--quick"])
-    assert set(out) >= {"preferences", "task_features", "regression"}
-    assert 0.0 <= out["regression"]["holdout_accuracy"] <= 1.0
-    assert out["task_features"]["holdout_accuracy"] > 0.8  # a linear fit over the true features
+        out = module.main(["--quick"])
+    assert set(out) >= {"capacity", "answers", "variants"}
+    assert 0.0 <= out["capacity"]["holdout_accuracy"] <= 1.0 and out["capacity"]["r2"] <= 1.0
+    assert set(out["answers"]) == {"20", "40"}
+    for row in out["answers"].values():
+        assert all(0.0 <= row[k]["mean"] <= 1.0 for k in ("learned", "task_features"))
+    assert {"default", "no bootstrap"} < set(out["variants"])

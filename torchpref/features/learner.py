@@ -57,7 +57,7 @@ from torchpref.objectives import objective_factory, objective_name
 from torchpref.posterior import make_sampler
 
 from .maps import FEATURE_NETS, Normaliser, make_feature_net, step_mask
-from .training import Member, TrainConfig, embed_many, train_member
+from .training import Member, TrainConfig, embed_many, extend_roles, train_member
 from .training import pretrain as pretrain_net
 from .trajectories import RawTrajectories, TrajectorySource
 
@@ -240,6 +240,8 @@ class NeuralActiveLearner:
         self._train_gens = [
             torch.Generator().manual_seed(derive_seed(seed, f"features/train/{e}")) for e in range(ensemble)
         ]
+        # each member's fixed held-out answers and bootstrap weights, grown as answers arrive
+        self._roles: list[tuple[Tensor, Tensor] | None] = [None] * ensemble
         self._sampler_gens = [
             torch.Generator().manual_seed(derive_seed(seed, f"sampler/{e}")) for e in range(ensemble)
         ]
@@ -296,9 +298,12 @@ class NeuralActiveLearner:
             rows, inverse = torch.unique(pairs.reshape(-1), return_inverse=True)
             answered = TrajectorySource(None, pairs, raw=RawTrajectories.from_rollout(*self._take(rows)))
             local = inverse.reshape(-1, 2)
-            for m, g in zip(self.members, self._train_gens):
+            for e, (m, g) in enumerate(zip(self.members, self._train_gens)):
+                self._roles[e] = extend_roles(self._roles[e], answers.numel(), self.train_config, g)
                 self.train_stats.append(
-                    train_member(m, answered, local, answers, self.train_config, g, self.device)
+                    train_member(
+                        m, answered, local, answers, self.train_config, g, self.device, self._roles[e]
+                    )
                 )
         t1 = time.perf_counter()
         all_pairs = self.source.pairs.to(self.device)
@@ -326,16 +331,10 @@ class NeuralActiveLearner:
     def score(self) -> Tensor:
         """``[K]`` objective values, each member's own samples over its own psi, averaged."""
         self.update()
-        values = []
-        for psi, samples in zip(self.psi_members, self.samples):
-            objective = self._objective(
-                samples,
-                likelihood=self.likelihood,
-                beta=self.beta,
-                workers=self.workers,
-                **self.noise.options(),
-            )
-            values.append(objective(psi))
+        options = dict(
+            likelihood=self.likelihood, beta=self.beta, workers=self.workers, **self.noise.options()
+        )
+        values = [self._objective(s, **options)(psi) for psi, s in zip(self.psi_members, self.samples)]
         return torch.stack(values).mean(0)
 
     def reward(self, source: TrajectorySource) -> Tensor:
@@ -437,6 +436,7 @@ class NeuralActiveLearner:
 
         Tensors: ``member.{e}.{name}`` (each member's parameters and buffers),
         ``rng.{train,sampler}.{e}`` and ``rng.selector`` (generator states, uint8),
+        ``roles.{e}.{held,weight} [n]`` (each member's fixed held-out answers and bootstrap weights),
         ``answered.{indices,answers} [n]``, ``asked [K]`` (bool), ``pending.{ids,indices} [p]``,
         ``psi_members [E, K, d]``, ``samples [E, M, d]`` (when drawn) and ``w_true``; so a
         loaded learner continues exactly where this one stands, without retraining.
@@ -465,6 +465,8 @@ class NeuralActiveLearner:
         for e, m in enumerate(self.members):
             tensors.update({f"member.{e}.{k}": v for k, v in m.state_dict().items()})
             tensors[f"rng.train.{e}"] = self._train_gens[e].get_state()
+            if self._roles[e] is not None:
+                tensors[f"roles.{e}.held"], tensors[f"roles.{e}.weight"] = self._roles[e]
             tensors[f"rng.sampler.{e}"] = self._sampler_gens[e].get_state()
         drawn = self._state_n >= 0 and self.psi_members is not None
         if drawn:
@@ -512,6 +514,10 @@ class NeuralActiveLearner:
             prefix = f"member.{e}."
             m.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
             self._train_gens[e].set_state(state[f"rng.train.{e}"])
+            held = state.get(f"roles.{e}.held")
+            self._roles[e] = (
+                None if held is None else (held.bool().clone(), state[f"roles.{e}.weight"].clone())
+            )
             self._sampler_gens[e].set_state(state[f"rng.sampler.{e}"])
         self._selector_gen.set_state(state["rng.selector"])
         self._indices = [int(i) for i in state["answered.indices"].tolist()]

@@ -70,12 +70,24 @@ class Member(nn.Module):
         return self.log_scale.exp() * self.head(self.net(states, actions, lengths))[:, 0]
 
 
-def bradley_terry_loss(diff: Tensor, answers: Tensor) -> Tensor:
-    """Mean ``-log sigmoid(I (r(A) - r(B)))`` over the non-tie answers (``diff``, ``answers``: ``[n]``)."""
+def bradley_terry_loss(diff: Tensor, answers: Tensor, weights: Tensor | None = None) -> Tensor:
+    """Mean ``-log sigmoid(I (r(A) - r(B)))`` over the non-tie answers.
+
+    Args:
+        diff: ``[n]`` reward differences ``r(A) - r(B)``.
+        answers: ``[n]`` +1 / -1 (0: a tie, left out).
+        weights: ``[n]`` float answer weights (a bootstrap's counts), or None (all 1).
+    """
     keep = answers != 0
+    if weights is not None:
+        keep = keep & (weights > 0)
     if not bool(keep.any()):
         return diff.sum() * 0.0
-    return F.softplus(-answers[keep].to(diff) * diff[keep]).mean()
+    losses = F.softplus(-answers[keep].to(diff) * diff[keep])
+    if weights is None:
+        return losses.mean()
+    w = weights[keep].to(diff)
+    return (losses * w).sum() / w.sum()
 
 
 def split_answers(n: int, config: TrainConfig, generator: torch.Generator) -> tuple[Tensor, Tensor]:
@@ -88,6 +100,46 @@ def split_answers(n: int, config: TrainConfig, generator: torch.Generator) -> tu
     return train, val
 
 
+def extend_roles(
+    roles: tuple[Tensor, Tensor] | None, n: int, config: TrainConfig, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
+    """Each answer's fixed role for one member, drawn once when the answer arrives.
+
+    An answer is held out for early stopping with probability ``config.holdout``; a training
+    answer's weight is a Poisson(1) bootstrap count (1 without ``config.bootstrap``). Keeping the
+    roles fixed matters for warm starts: a fresh split each update would score a member on
+    answers it was trained on before, and early stopping would keep its old parameters.
+
+    Args:
+        roles: ``(held [m] bool, weight [m] float32)`` of the first ``m <= n`` answers, or None.
+        n: answers now.
+        config: the fitting options.
+        generator: the member's stream (CPU); only the ``n - m`` new answers draw from it.
+
+    Returns:
+        ``(held [n] bool, weight [n] float32)``.
+    """
+    held, weight = roles if roles is not None else (torch.zeros(0, dtype=torch.bool), torch.zeros(0))
+    new = n - held.numel()
+    if new > 0:
+        held = torch.cat([held, torch.rand(new, generator=generator) < config.holdout])
+        counts = torch.poisson(torch.ones(new), generator=generator) if config.bootstrap else torch.ones(new)
+        weight = torch.cat([weight, counts])
+    return held[:n], weight[:n]
+
+
+def _role_indices(held: Tensor, weight: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Train indices, their weights and held-out indices; no held-out split below 5 answers."""
+    n = held.numel()
+    if n < 5 or bool(held.all()):
+        held = torch.zeros_like(held)
+    train = (~held).nonzero().reshape(-1)
+    w = weight[train]
+    if not bool((w > 0).any()):
+        w = torch.ones_like(w)
+    return train, w, held.nonzero().reshape(-1)
+
+
 def train_member(
     member: Member,
     source: TrajectorySource,
@@ -96,6 +148,7 @@ def train_member(
     config: TrainConfig,
     generator: torch.Generator,
     device: str | torch.device | None = None,
+    roles: tuple[Tensor, Tensor] | None = None,
 ) -> dict[str, float]:
     """Fit ``member`` (warm: from its current parameters) to answered pairs.
 
@@ -105,15 +158,21 @@ def train_member(
         pairs: ``[n, 2]`` int64 trajectory rows of the answered queries (A, B).
         answers: ``[n]`` +1 (A preferred) / -1 (B).
         config: the fitting options.
-        generator: the member's split and bootstrap stream (CPU).
+        generator: the member's split and bootstrap stream (CPU), used without ``roles``.
         device: where the trajectories are put (that of the member).
+        roles: ``(held [n] bool, weight [n] float32)`` from :func:`extend_roles`: fixed
+            held-out answers and bootstrap weights; None: a fresh :func:`split_answers` draw.
 
     Returns:
         ``{"loss", "val_loss", "val_accuracy", "epochs"}`` at the kept (best held-out) step;
         ``val_*`` are NaN without a held-out split.
     """
     n = answers.numel()
-    train, val = split_answers(n, config, generator)
+    if roles is None:
+        train, val = split_answers(n, config, generator)
+        weights = torch.ones(train.numel())
+    else:
+        train, weights, val = _role_indices(*roles)
     rows, inverse = torch.unique(pairs.cpu().reshape(-1), return_inverse=True)
     inverse = inverse.reshape(-1, 2)
     states, actions, lengths = source.take(rows, device)
@@ -121,6 +180,7 @@ def train_member(
     dev = states.device
     ia, ib, yt = inverse[train, 0].to(dev), inverse[train, 1].to(dev), y[train].to(dev)
     va, vb, yv = inverse[val, 0].to(dev), inverse[val, 1].to(dev), y[val].to(dev)
+    wt = weights.to(dev)
     rest = [p for name, p in member.named_parameters() if name != "log_scale"]
     opt = torch.optim.Adam(
         [
@@ -134,7 +194,7 @@ def train_member(
     for epoch in range(config.epochs):
         # one forward per step: the held-out score is that of the parameters before the step
         r = member.reward(states, actions, lengths)
-        loss = bradley_terry_loss(r[ia] - r[ib], yt)
+        loss = bradley_terry_loss(r[ia] - r[ib], yt, wt)
         with torch.no_grad():
             if val.numel():
                 dv = r[va] - r[vb]
@@ -247,6 +307,7 @@ __all__ = [
     "bradley_terry_loss",
     "embed",
     "embed_many",
+    "extend_roles",
     "pretrain",
     "split_answers",
     "step_mask",
