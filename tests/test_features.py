@@ -241,6 +241,13 @@ def test_seeded_runs_repeat_and_records_carry_the_learning_scalars():
     json.dumps([r.to_json() for r in ra])
 
 
+def test_members_train_and_embed_the_same_on_any_number_of_workers():
+    a, ra = run_learner(4, workers=1)
+    b, rb = run_learner(4, workers=2)
+    assert [r.indices for r in ra] == [r.indices for r in rb]
+    assert torch.equal(a.psi, b.psi) and torch.equal(a.samples, b.samples)
+
+
 def test_active_learner_with_learned_features_is_the_neural_learner():
     from torchpref import ActiveLearner
     from torchpref.features import Learned

@@ -3,7 +3,7 @@ import threading
 import pytest
 import torch
 
-from torchpref.parallel import Scratch, default_workers, intra_op_threads, map_rows
+from torchpref.parallel import Scratch, default_workers, intra_op_threads, map_rows, run_tasks
 
 
 def square_sum(part: torch.Tensor, scratch: Scratch, out: torch.Tensor) -> None:
@@ -78,3 +78,44 @@ def test_scratch_buffers_are_reused_across_calls():
     b = scratch.get(0, 5, 20, like)
     assert a.data_ptr() == b.data_ptr() and b.shape == (5, 20)
     assert scratch.get(1, 10, 20, like).data_ptr() != a.data_ptr()
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_run_tasks_returns_results_in_order_each_single_threaded(workers):
+    def task(i):
+        return i, torch.get_num_threads(), threading.current_thread().name
+
+    with intra_op_threads(2):
+        got = run_tasks([lambda i=i: task(i) for i in range(7)], workers=workers)
+    assert [r[0] for r in got] == list(range(7))
+    assert {r[1] for r in got} == {1}
+    if workers == 1:  # no workers: the calling thread runs them
+        assert {r[2] for r in got} == {threading.current_thread().name}
+    assert run_tasks([], workers=2) == []
+
+
+def test_run_tasks_re_raises_a_tasks_error_and_stays_usable():
+    def boom():
+        raise ValueError("task failed")
+
+    with pytest.raises(ValueError, match="task failed"):
+        run_tasks([lambda: 1, boom, lambda: 3], workers=2)
+    assert run_tasks([lambda: 1, lambda: 2], workers=2) == [1, 2]
+
+
+def test_training_like_tasks_give_the_same_numbers_for_any_worker_count():
+    def fit(seed):
+        g = torch.Generator().manual_seed(seed)
+        x, w = torch.randn(300, 20, generator=g), torch.zeros(20, requires_grad=True)
+        y = x @ torch.randn(20, generator=g)
+        opt = torch.optim.Adam([w], lr=0.05)
+        for _ in range(50):
+            loss = ((x @ w - y) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return w.detach()
+
+    one = run_tasks([lambda s=s: fit(s) for s in range(4)], workers=1)
+    two = run_tasks([lambda s=s: fit(s) for s in range(4)], workers=2)
+    assert all(torch.equal(a, b) for a, b in zip(one, two))

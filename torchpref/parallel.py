@@ -37,6 +37,7 @@ __all__ = [
     "intra_op_threads",
     "map_rows",
     "map_rows_batched",
+    "run_tasks",
     "single_threaded",
 ]
 
@@ -247,13 +248,18 @@ def map_rows_batched(
         s *= chunk
         fn(g, xs[g][s : s + chunk], scratch, out[g, :, s : s + chunk])
 
+    _run_items(item, items, workers, device.type == "cpu")
+    return out
+
+
+def _run_items(item: Callable[[int, Scratch], None], items: int, workers: int | None, on_cpu: bool) -> None:
+    """``item(i, scratch)`` for ``i < items``, taken from one shared counter by the workers."""
     workers = min(check_workers(workers), items)
-    on_cpu = device.type == "cpu"
     if not on_cpu or workers <= 1 or getattr(_local, "worker", False):
         with intra_op_threads(1) if on_cpu else contextlib.nullcontext():
             for i in range(items):
                 item(i, _scratch())
-        return out
+        return
 
     counter = itertools.count()
     errors: list[BaseException] = []
@@ -285,4 +291,36 @@ def map_rows_batched(
     torch.set_num_threads(before)
     if errors:
         raise errors[0]
-    return out
+
+
+def run_tasks(
+    tasks: Sequence[Callable[[], object]], workers: int | None = None, device: str | torch.device = "cpu"
+) -> list:
+    """Run independent callables on the worker threads, each with one intra-op thread.
+
+    For a few medium-sized jobs (training the members of an ensemble, say) that would otherwise
+    run one after another with torch's intra-op threads, whose barriers stall when another
+    process holds a core. Each task runs single-threaded whatever the worker count, so results
+    do not depend on ``workers``.
+
+    Args:
+        tasks: callables without arguments; they must not share mutable state.
+        workers: threads (``None``: :func:`default_workers`); with one, inside a worker, or
+            for a ``device`` other than the CPU, the calling thread runs them in order.
+        device: where the tasks compute.
+
+    Returns:
+        The tasks' results, in order. The first exception a task raised is re-raised.
+
+    >>> run_tasks([lambda: 1 + 1, lambda: torch.ones(2).sum().item()], workers=2)
+    [2, 2.0]
+    """
+    tasks = list(tasks)
+    results: list = [None] * len(tasks)
+
+    def item(i: int, scratch: Scratch) -> None:
+        results[i] = tasks[i]()
+
+    if tasks:
+        _run_items(item, len(tasks), workers, torch.device(device).type == "cpu")
+    return results

@@ -26,6 +26,7 @@ with); the learned ``psi`` drive the choice only.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -54,6 +55,7 @@ from torchpref.loop import (
     write_learner_file,
 )
 from torchpref.objectives import objective_factory, objective_name
+from torchpref.parallel import run_tasks
 from torchpref.posterior import make_sampler
 
 from .maps import FEATURE_NETS, Normaliser, make_feature_net, step_mask
@@ -298,16 +300,24 @@ class NeuralActiveLearner:
             rows, inverse = torch.unique(pairs.reshape(-1), return_inverse=True)
             answered = TrajectorySource(None, pairs, raw=RawTrajectories.from_rollout(*self._take(rows)))
             local = inverse.reshape(-1, 2)
-            for e, (m, g) in enumerate(zip(self.members, self._train_gens)):
+            for e, g in enumerate(self._train_gens):
                 self._roles[e] = extend_roles(self._roles[e], answers.numel(), self.train_config, g)
-                self.train_stats.append(
-                    train_member(
-                        m, answered, local, answers, self.train_config, g, self.device, self._roles[e]
+            # members train side by side on the worker threads, each single-threaded
+            self.train_stats = run_tasks(
+                [
+                    functools.partial(
+                        train_member, m, answered, local, answers, self.train_config, g, self.device, roles
                     )
-                )
+                    for m, g, roles in zip(self.members, self._train_gens, self._roles)
+                ],
+                self.workers,
+                self.device,
+            )
         t1 = time.perf_counter()
         all_pairs = self.source.pairs.to(self.device)
-        f = embed_many([m.net for m in self.members], self.source, self.device, self.chunk)  # [E, N, d]
+        f = embed_many(
+            [m.net for m in self.members], self.source, self.device, self.chunk, self.workers
+        )  # [E, N, d]
         scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
         self.psi_members = (f[:, all_pairs[:, 0]] - f[:, all_pairs[:, 1]]) * scale[:, None, None]
         if self.device.type == "cuda":
@@ -340,7 +350,8 @@ class NeuralActiveLearner:
     def reward(self, source: TrajectorySource) -> Tensor:
         """``[N]`` learned reward of ``source``'s trajectories (members' posterior-mean rewards, averaged)."""
         self.update()
-        f = embed_many([m.net for m in self.members], source, self.device, self.chunk)  # [E, N, d]
+        nets = [m.net for m in self.members]
+        f = embed_many(nets, source, self.device, self.chunk, self.workers)  # [E, N, d]
         scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
         w_hat = self.samples.mean(1).to(f)  # [E, d]
         return (torch.einsum("end,ed->en", f, w_hat) * scale[:, None]).mean(0)

@@ -9,12 +9,15 @@ resample of the answers; each stops early on its own held-out split of them.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from torchpref.parallel import run_tasks
 
 from .maps import LearnedFeatures, step_mask
 from .trajectories import TrajectoryBatch, TrajectorySource
@@ -281,16 +284,37 @@ def _forward(net: nn.Module, batch: TrajectoryBatch) -> Tensor:
 
 @torch.no_grad()
 def embed_many(
-    nets: list[nn.Module], source: TrajectorySource, device=None, chunk: int | None = None
+    nets: list[nn.Module],
+    source: TrajectorySource,
+    device=None,
+    chunk: int | None = None,
+    workers: int | None = None,
 ) -> Tensor:
     """``[E, N, d]`` float32 features of ``source`` under each of E nets, in one pass over the chunks.
 
-    Each chunk of trajectories is simulated (or read) once and fed to every net.
+    Each chunk of trajectories is simulated (or read) once and fed to every net; on the CPU the
+    nets run side by side on ``workers`` threads (:func:`torchpref.parallel.run_tasks`).
     """
     for net in nets:
         net.eval()
-    parts = [torch.stack([_forward(net, batch) for net in nets]) for _, batch in source.chunks(device, chunk)]
+    parts = []
+    for _, batch in source.chunks(device, chunk):
+        n = batch[0].shape[0]
+        step = NET_ROWS if batch[0].device.type == "cpu" else max(n, 1)
+        starts = range(0, n, step)
+        tasks = [functools.partial(_embed_rows, net, batch, i, step) for net in nets for i in starts]
+        done = run_tasks(tasks, workers, batch[0].device)
+        k = len(starts)
+        parts.append(torch.stack([torch.cat(done[e * k : (e + 1) * k]) for e in range(len(nets))]))
     return torch.cat(parts, 1)
+
+
+def _embed_rows(net: nn.Module, batch: TrajectoryBatch, start: int, rows: int) -> Tensor:
+    """``[rows, d]`` features of the batch's trajectories ``start : start + rows``."""
+    states, actions, lengths = batch
+    part = slice(start, start + rows)
+    with torch.no_grad():  # grad mode is per thread: a worker's is on
+        return net(states[part], None if actions is None else actions[part], lengths[part]).float()
 
 
 @torch.no_grad()
