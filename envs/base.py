@@ -150,6 +150,25 @@ class Task(ABC):
     def _rollout(self, inputs: Tensor) -> Rollout:
         raise UnsupportedOperationError(f"task '{self.name}' records no states")
 
+    def features_and_rollout(self, inputs: Tensor) -> tuple[Tensor, Rollout]:
+        """Features and recorded states together: what :meth:`features` and :meth:`rollout` give.
+
+        Tasks that get their features from a simulation run it once for both (the black-box
+        simulators); the others compute the two separately.
+
+        Args:
+            inputs: ``[N, z]`` inputs.
+
+        Returns:
+            ``[N, d]`` features in the dtype of ``inputs``, and the :class:`Rollout`.
+        """
+        self.check_inputs(inputs)
+        features, rollout = self._features_and_rollout(inputs)
+        return features.to(inputs.dtype), rollout
+
+    def _features_and_rollout(self, inputs: Tensor) -> tuple[Tensor, Rollout]:
+        return self._features(inputs), self._rollout(inputs)
+
     def render(self, inputs: Tensor, max_frames: int = 60):
         """Frames of one trajectory: ``[F, H, W, 3]`` uint8 (``inputs``: ``z``)."""
         raise UnsupportedOperationError(f"task '{self.name}' cannot be rendered")

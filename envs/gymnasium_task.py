@@ -277,7 +277,13 @@ class GymnasiumTask(Task):
         )
 
     def _features(self, inputs: Tensor) -> Tensor:
+        return self._features_of(self._rollout(inputs), inputs)
+
+    def _features_and_rollout(self, inputs: Tensor) -> tuple[Tensor, Rollout]:
         r = self._rollout(inputs)
+        return self._features_of(r, inputs), r
+
+    def _features_of(self, r: Rollout, inputs: Tensor) -> Tensor:
         states, actions, lengths = r.states.cpu(), r.actions.cpu(), r.lengths.cpu()
         if self._takes_lengths:
             out = self.feature_fn(states, actions, lengths)

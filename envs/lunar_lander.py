@@ -156,6 +156,11 @@ class LunarLander(Task):
     def _features(self, inputs: Tensor) -> Tensor:
         return self.features_from_states(self._rollout_float64(inputs), self.horizon)
 
+    def _features_and_rollout(self, inputs: Tensor) -> tuple[Tensor, Rollout]:
+        out = self._rollout_float64(inputs)
+        features = self.features_from_states(out, self.horizon)
+        return features, Rollout(out.states.to(inputs.dtype), out.lengths)
+
     @staticmethod
     def features_from_states(rollout: Rollout, horizon: int = HORIZON) -> Tensor:
         """The paper's six features from recorded states.

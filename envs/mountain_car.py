@@ -288,6 +288,10 @@ class MountainCarGym(MountainCar):
             torch.from_numpy(states).to(inputs.device), torch.from_numpy(lengths).to(inputs.device)
         )
 
+    def _features_and_rollout(self, inputs: Tensor) -> tuple[Tensor, Rollout]:
+        out = self._rollout_float64(inputs)
+        return self.features_from_states(out), Rollout(out.states.to(inputs.dtype), out.lengths)
+
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_env"] = None  # environments are rebuilt in each process

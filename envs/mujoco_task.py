@@ -98,9 +98,16 @@ class MujocoTask(Task):
         return torch.as_tensor(out, device=inputs.device)
 
     def _rollout(self, inputs: Tensor) -> Rollout:
+        return self._features_and_rollout(inputs, features=False)[1]
+
+    def _features_and_rollout(self, inputs: Tensor, features: bool = True) -> tuple[Tensor, Rollout]:
         n = inputs.shape[0]
         out = np.empty((n, self.horizon, self.state_width))
+        phi = np.empty((n, self.feature_dim))
         for rows, states in self._simulate(inputs):
             out[rows] = states
+            if features:
+                phi[rows] = self.features_from_states(states)
         lengths = torch.full((n,), self.horizon, dtype=torch.int64, device=inputs.device)
-        return Rollout(torch.as_tensor(out, device=inputs.device), lengths)
+        rollout = Rollout(torch.as_tensor(out, device=inputs.device), lengths)
+        return torch.as_tensor(phi, device=inputs.device), rollout

@@ -261,3 +261,36 @@ def test_the_memory_check_counts_the_trajectories(tmp_path, monkeypatch):
         PoolError, match=r"^a pool of 10000 pairs with trajectories needs about .*; lower size$"
     ):
         QueryPool.build(task, tmp_path / "p", 10_000, trajectories=True, progress=False)
+
+
+BLACK_BOX = [
+    ("lunar_lander", {}),
+    ("mountain_car", {"backend": "gymnasium"}),
+    ("swimmer", {}),
+    ("tosser", {}),
+]
+
+
+@pytest.mark.parametrize(("name", "options"), [*BLACK_BOX, ("driver", {})])
+def test_features_and_rollout_equal_the_two_separate_calls(name, options):
+    task = envs.make(name, **options)
+    x = task.sample_inputs(3, generator=torch.Generator().manual_seed(0), dtype=torch.float32)
+    features, rollout = task.features_and_rollout(x)
+    fresh = task.rollout(x)
+    assert torch.equal(features, task.features(x)) and features.dtype == torch.float32
+    assert torch.equal(rollout.states, fresh.states) and torch.equal(rollout.lengths, fresh.lengths)
+    assert (rollout.actions is None) == (fresh.actions is None)
+
+
+@pytest.mark.parametrize(("name", "options"), BLACK_BOX)
+def test_a_chunk_with_trajectories_simulates_once_with_the_same_features(name, options, monkeypatch):
+    task = envs.make(name, **options)
+    method = "_simulate" if hasattr(task, "_simulate") else "_rollout_float64"
+    inner, calls = getattr(task, method), []
+    monkeypatch.setattr(task, method, lambda *a, **k: calls.append(1) or inner(*a, **k))
+    plain = simulate_chunk(task, 0, 0, 2)
+    calls.clear()
+    stored = simulate_chunk(task, 0, 0, 2, trajectories=True)
+    assert len(calls) == 1  # one simulation gives the features and the stored states
+    assert torch.equal(stored["features"], plain["features"])
+    assert stored["states_varying"].shape[:2] == (2, 2)

@@ -90,7 +90,7 @@ from .errors import (
 from .resources import available_memory_bytes, estimate_pool_bytes, human_bytes
 
 if TYPE_CHECKING:
-    from .envs import Task
+    from .envs import Rollout, Task
     from .features.trajectories import RawTrajectories
 
 try:  # POSIX only; elsewhere builds of one pool are not serialised
@@ -153,7 +153,15 @@ def simulate_chunk(
     """
     g = torch.Generator().manual_seed(chunk_seed(seed, index))
     inputs = task.sample_inputs(rows * sides, generator=g, dtype=torch.float32)
-    features = task.features(inputs).to(torch.float32)
+    rollout = None
+    if trajectories:  # one simulation for both, where the task can
+        try:
+            features, rollout = task.features_and_rollout(inputs)
+        except UnsupportedOperationError:
+            raise UnsupportedError(_no_states(task)) from None
+    else:
+        features = task.features(inputs)
+    features = features.to(torch.float32)
     if not all_finite(features):
         row = int((~torch.isfinite(features).all(dim=1)).nonzero()[0, 0]) // sides
         raise PoolError(
@@ -165,7 +173,7 @@ def simulate_chunk(
         "features": features.reshape(rows, sides, -1).contiguous(),
     }
     if trajectories:
-        out.update(record_trajectories(task, inputs, rows, sides))
+        out.update(record_trajectories(task, inputs, rows, sides, rollout))
     return out
 
 
@@ -199,8 +207,12 @@ def _no_states(task: Task) -> str:
     return f"task '{task.name}' records no states (no rollout), so its pool cannot store trajectories"
 
 
-def record_trajectories(task: Task, inputs: Tensor, rows: int, sides: int) -> dict[str, Tensor]:
+def record_trajectories(
+    task: Task, inputs: Tensor, rows: int, sides: int, rollout: Rollout | None = None
+) -> dict[str, Tensor]:
     """The rollouts of ``inputs [rows * sides, z]`` as chunk tensors (float32 and int64, CPU).
+
+    ``rollout``: the inputs' rollout when the caller already has it (else it is simulated here).
 
     Returns:
         ``states_varying [rows, sides, T, v]``, ``states_constant [T, c]``, ``states_columns
@@ -219,7 +231,7 @@ def record_trajectories(task: Task, inputs: Tensor, rows: int, sides: int) -> di
     from .features.trajectories import RawTrajectories
 
     try:
-        r = task.rollout(inputs)
+        r = task.rollout(inputs) if rollout is None else rollout
     except UnsupportedOperationError:
         raise UnsupportedError(_no_states(task)) from None
     actions = None if r.actions is None else r.actions.detach().cpu()
