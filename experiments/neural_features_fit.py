@@ -8,7 +8,8 @@ of ``experiments/neural_features.py``), with noisy answers from the same softmax
   trajectories by full-batch L-BFGS; its R^2 and pair accuracy say what the network can
   represent when data are no limit;
 - ``answers``: an ensemble of 3 members trained by the learner's own code on N noisy answers,
-  for growing N, next to the same code with the task's features in place of the network;
+  for growing N, next to the same code with the task's features in place of the network; also
+  scored on the wider half of the held-out pairs (true reward gap at least the median);
 - ``variants``: at ``--variants-at`` answers, the network's size, regularisation, fitting
   options and ensemble size, and a random-feature (kernel) logistic regression over the same
   per-step inputs.
@@ -74,14 +75,20 @@ class Data:
         p = torch.sigmoid(beta * (self.phi[pairs[:, 0]] - self.phi[pairs[:, 1]]) @ w)
         return pairs, torch.where(torch.rand(n, generator=g) < p, 1, -1)
 
-    def accuracy(self, reward: torch.Tensor, w: torch.Tensor) -> float:
-        """Share of held-out pairs that ``reward [2 P]`` orders as the true reward does."""
-        truth = (self.held_phi[0::2] - self.held_phi[1::2]) @ w >= 0
-        return float(((reward[0::2] - reward[1::2] >= 0) == truth).float().mean())
+    def accuracy(self, reward: torch.Tensor, w: torch.Tensor, wide: bool = False) -> float:
+        """Share of held-out pairs that ``reward [2 P]`` orders as the true reward does.
+
+        ``wide``: only the half of the pairs whose true reward gap is at least the median gap.
+        """
+        gap = (self.held_phi[0::2] - self.held_phi[1::2]) @ w
+        right = (reward[0::2] - reward[1::2] >= 0) == (gap >= 0)
+        if wide:
+            right = right[gap.abs() >= gap.abs().median()]
+        return float(right.float().mean())
 
 
-def ensemble_accuracy(data: Data, n: int, w, seed: int, variant: str, task_features: bool = False) -> float:
-    """Held-out accuracy of an ensemble trained by the learner's code on ``n`` noisy answers."""
+def ensemble_reward(data: Data, n: int, w, seed: int, variant: str, task_features: bool = False):
+    """``[2 P]`` held-out rewards of an ensemble trained by the learner's code on ``n`` noisy answers."""
     from torchpref.features.maps import MLPFeatures, TaskFeatures
     from torchpref.features.training import Member, TrainConfig, extend_roles, train_member
 
@@ -102,7 +109,12 @@ def ensemble_accuracy(data: Data, n: int, w, seed: int, variant: str, task_featu
         with torch.no_grad():
             r = member.reward(data.held_states, None, data.held_lengths).float()
         total += r / r.std().clamp_min(1e-12)  # members on one scale before averaging
-    return data.accuracy(total, w)
+    return total
+
+
+def ensemble_accuracy(data: Data, n: int, w, seed: int, variant: str, task_features: bool = False) -> float:
+    """Held-out accuracy of :func:`ensemble_reward`."""
+    return data.accuracy(ensemble_reward(data, n, w, seed, variant, task_features), w)
 
 
 def kernel_accuracy(
@@ -198,10 +210,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     out["answers"] = {}
     for n in args.answers:
-        row = {
-            "learned": _mean([ensemble_accuracy(data, n, ws[s], s, "default") for s in seeds]),
-            "task_features": _mean([ensemble_accuracy(data, n, ws[s], s, "default", True) for s in seeds]),
-        }
+        row = {}
+        for name, task_features in (("learned", False), ("task_features", True)):
+            rewards = {s: ensemble_reward(data, n, ws[s], s, "default", task_features) for s in seeds}
+            row[name] = _mean([data.accuracy(rewards[s], ws[s]) for s in seeds])
+            row[f"{name}_wide_pairs"] = _mean([data.accuracy(rewards[s], ws[s], wide=True) for s in seeds])
         out["answers"][str(n)] = row
         print(n, "answers:", {k: round(v["mean"], 3) for k, v in row.items()}, flush=True)
 

@@ -381,5 +381,6 @@ def test_the_offline_fit_experiment_runs(capsys):
     assert 0.0 <= out["capacity"]["holdout_accuracy"] <= 1.0 and out["capacity"]["r2"] <= 1.0
     assert set(out["answers"]) == {"20", "40"}
     for row in out["answers"].values():
-        assert all(0.0 <= row[k]["mean"] <= 1.0 for k in ("learned", "task_features"))
+        keys = ("learned", "task_features", "learned_wide_pairs", "task_features_wide_pairs")
+        assert all(0.0 <= row[k]["mean"] <= 1.0 for k in keys)
     assert {"default", "no bootstrap"} < set(out["variants"])
