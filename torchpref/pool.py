@@ -141,7 +141,7 @@ def simulate_chunk(
         index: the chunk number (with ``seed``, it seeds the chunk's inputs).
         rows: entries in the chunk.
         sides: trajectories per entry (2 for pairs, 1 for a ``pairs_from`` table).
-        trajectories: also record ``task.rollout(inputs)`` (see :func:`record_trajectories`).
+        trajectories: also record the inputs' rollout (see :func:`record_trajectories`).
 
     Returns:
         ``{"inputs": [rows, sides, z], "features": [rows, sides, d]}`` (float32, CPU), with
@@ -173,7 +173,7 @@ def simulate_chunk(
         "features": features.reshape(rows, sides, -1).contiguous(),
     }
     if trajectories:
-        out.update(record_trajectories(task, inputs, rows, sides, rollout))
+        out.update(record_trajectories(task, rollout, rows, sides))
     return out
 
 
@@ -207,12 +207,8 @@ def _no_states(task: Task) -> str:
     return f"task '{task.name}' records no states (no rollout), so its pool cannot store trajectories"
 
 
-def record_trajectories(
-    task: Task, inputs: Tensor, rows: int, sides: int, rollout: Rollout | None = None
-) -> dict[str, Tensor]:
-    """The rollouts of ``inputs [rows * sides, z]`` as chunk tensors (float32 and int64, CPU).
-
-    ``rollout``: the inputs' rollout when the caller already has it (else it is simulated here).
+def record_trajectories(task: Task, rollout: Rollout, rows: int, sides: int) -> dict[str, Tensor]:
+    """``task``'s rollout of ``rows * sides`` trajectories as chunk tensors (float32 and int64, CPU).
 
     Returns:
         ``states_varying [rows, sides, T, v]``, ``states_constant [T, c]``, ``states_columns
@@ -220,22 +216,18 @@ def record_trajectories(
         sides, T, a]`` (see :class:`~torchpref.features.RawTrajectories`).
 
     Raises:
-        UnsupportedError: the task records no states. PoolError: non-finite states.
+        PoolError: non-finite states.
 
     >>> from torchpref import envs
     >>> task = envs.make("driver")
-    >>> out = record_trajectories(task, task.sample_inputs(6, dtype=torch.float32), 3, 2)
+    >>> out = record_trajectories(task, task.rollout(task.sample_inputs(6, dtype=torch.float32)), 3, 2)
     >>> out["states_varying"].shape, out["states_constant"].shape, out["lengths"].shape
     (torch.Size([3, 2, 50, 4]), torch.Size([50, 4]), torch.Size([3, 2]))
     """
     from .features.trajectories import RawTrajectories
 
-    try:
-        r = task.rollout(inputs) if rollout is None else rollout
-    except UnsupportedOperationError:
-        raise UnsupportedError(_no_states(task)) from None
-    actions = None if r.actions is None else r.actions.detach().cpu()
-    raw = RawTrajectories.from_rollout(r.states.detach().cpu(), r.lengths.cpu(), actions)
+    actions = None if rollout.actions is None else rollout.actions.detach().cpu()
+    raw = RawTrajectories.from_rollout(rollout.states.detach().cpu(), rollout.lengths.cpu(), actions)
     for name, t in (("states", raw.varying), ("states", raw.constant), ("actions", raw.actions)):
         if t is not None and not all_finite(t):
             raise PoolError(f"task '{task.name}' recorded NaN or infinite {name}")
