@@ -270,18 +270,6 @@ def pretrain(
 NET_ROWS = 1024
 
 
-def _forward(net: nn.Module, batch: TrajectoryBatch) -> Tensor:
-    states, actions, lengths = batch
-    if states.device.type != "cpu" or states.shape[0] <= NET_ROWS:
-        return net(states, actions, lengths).float()
-    parts = [
-        net(states[i : i + NET_ROWS], None if actions is None else actions[i : i + NET_ROWS],
-            lengths[i : i + NET_ROWS]).float()
-        for i in range(0, states.shape[0], NET_ROWS)
-    ]  # fmt: skip
-    return torch.cat(parts)
-
-
 @torch.no_grad()
 def embed_many(
     nets: list[nn.Module],
@@ -317,12 +305,15 @@ def _embed_rows(net: nn.Module, batch: TrajectoryBatch, start: int, rows: int) -
         return net(states[part], None if actions is None else actions[part], lengths[part]).float()
 
 
-@torch.no_grad()
-def embed(net: nn.Module, source: TrajectorySource, device=None, chunk: int | None = None) -> Tensor:
+def embed(
+    net: nn.Module,
+    source: TrajectorySource,
+    device=None,
+    chunk: int | None = None,
+    workers: int | None = None,
+) -> Tensor:
     """``[N, d]`` float32 features of all of ``source``'s trajectories, chunk by chunk on ``device``."""
-    net.eval()
-    parts = [_forward(net, batch) for _, batch in source.chunks(device, chunk)]
-    return torch.cat(parts)
+    return embed_many([net], source, device, chunk, workers)[0]
 
 
 __all__ = [
