@@ -93,16 +93,6 @@ def bradley_terry_loss(diff: Tensor, answers: Tensor, weights: Tensor | None = N
     return (losses * w).sum() / w.sum()
 
 
-def split_answers(n: int, config: TrainConfig, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-    """Train and held-out answer indices: a random split, then a bootstrap of the train part."""
-    order = torch.randperm(n, generator=generator)
-    held = int(math.floor(config.holdout * n)) if n >= 5 else 0
-    val, train = order[:held], order[held:]
-    if config.bootstrap and train.numel() > 1:
-        train = train[torch.randint(train.numel(), (train.numel(),), generator=generator)]
-    return train, val
-
-
 def extend_roles(
     roles: tuple[Tensor, Tensor] | None, n: int, config: TrainConfig, generator: torch.Generator
 ) -> tuple[Tensor, Tensor]:
@@ -164,18 +154,15 @@ def train_member(
         generator: the member's split and bootstrap stream (CPU), used without ``roles``.
         device: where the trajectories are put (that of the member).
         roles: ``(held [n] bool, weight [n] float32)`` from :func:`extend_roles`: fixed
-            held-out answers and bootstrap weights; None: a fresh :func:`split_answers` draw.
+            held-out answers and bootstrap weights; None: a fresh draw of them from ``generator``.
 
     Returns:
         ``{"loss", "val_loss", "val_accuracy", "epochs"}`` at the kept (best held-out) step;
         ``val_*`` are NaN without a held-out split.
     """
-    n = answers.numel()
     if roles is None:
-        train, val = split_answers(n, config, generator)
-        weights = torch.ones(train.numel())
-    else:
-        train, weights, val = _role_indices(*roles)
+        roles = extend_roles(None, answers.numel(), config, generator)
+    train, weights, val = _role_indices(*roles)
     rows, inverse = torch.unique(pairs.cpu().reshape(-1), return_inverse=True)
     inverse = inverse.reshape(-1, 2)
     states, actions, lengths = source.take(rows, device)
@@ -324,7 +311,6 @@ __all__ = [
     "embed_many",
     "extend_roles",
     "pretrain",
-    "split_answers",
     "step_mask",
     "train_member",
 ]
