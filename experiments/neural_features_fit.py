@@ -176,8 +176,9 @@ def capacity(data: Data, w, iterations: int, rows: int = 2000) -> dict:
 
 
 def _mean(values: list[float]) -> dict:
-    m = sum(values) / len(values)
-    se = (sum((v - m) ** 2 for v in values) / max(len(values) - 1, 1) / len(values)) ** 0.5
+    from torchpref.reproduce import mean_se
+
+    m, se, _ = mean_se(values)
     return {"mean": m, "se": se, "seeds": values}
 
 
@@ -221,7 +222,10 @@ def main(argv: list[str] | None = None) -> dict:
     n = args.variants_at
     out["variants"] = {"answers": n}
     for name in VARIANTS if not args.quick else ["default", "no bootstrap"]:
-        out["variants"][name] = _mean([ensemble_accuracy(data, n, ws[s], s, name) for s in seeds])
+        if name == "default" and str(n) in out["answers"]:  # the same fits as that answers row
+            out["variants"][name] = out["answers"][str(n)]["learned"]
+        else:
+            out["variants"][name] = _mean([ensemble_accuracy(data, n, ws[s], s, name) for s in seeds])
         print(name, round(out["variants"][name]["mean"], 3), flush=True)
     for bandwidth, penalty in [(2.0, 0.1), (4.0, 0.1), (4.0, 1.0)]:
         name = f"kernel, bandwidth {bandwidth:g}, penalty {penalty:g}"
