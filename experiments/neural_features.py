@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -143,19 +142,19 @@ def run_all(jobs: list[tuple], folder: Path, workers: int) -> list[dict]:
 
 def summarise(runs: list[dict], key: str) -> dict:
     """Per method: queries, mean and standard error of ``key`` over seeds."""
+    from torchpref.reproduce import mean_se
+
     out = {}
     for method in dict.fromkeys(r["method"] for r in runs):
         rows = [r for r in runs if r["method"] == method]
-        n = len(rows)
         qs = rows[0]["queries"]
-        means, ses = [], []
-        for i in range(len(qs)):
-            xs = [r[key][i] for r in rows]
-            m = sum(xs) / n
-            sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (n - 1)) if n > 1 else 0.0
-            means.append(m)
-            ses.append(sd / math.sqrt(n))
-        out[method] = {"queries": qs, "mean": means, "se": ses, "seeds": n}
+        stats = [mean_se(r[key][i] for r in rows) for i in range(len(qs))]
+        out[method] = {
+            "queries": qs,
+            "mean": [m for m, _, _ in stats],
+            "se": [se for _, se, _ in stats],
+            "seeds": len(rows),
+        }
     return out
 
 
