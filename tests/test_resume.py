@@ -9,13 +9,14 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 import torch
 
 from torchpref import QueryPool, SimulatedUser, envs
 from torchpref.cli import main
-from torchpref.errors import PoolError, UnsupportedError
+from torchpref.errors import PoolError, UnsupportedError, ValidationError
 from torchpref.learner import ActiveLearner, load_checkpoint, read_checkpoint
 from torchpref.objectives import VolumeRemoval
 
@@ -149,3 +150,148 @@ def make_pool_like_cli() -> QueryPool:
     from torchpref.pool import cached_pool
 
     return cached_pool(envs.make("lds"), 500, 0, progress=False)[0]
+
+
+# ---- damaged files -------------------------------------------------------------------------------
+OLD_FILE = Path(__file__).parent / "data" / "learner_without_digests.safetensors"
+
+
+def old_file_pool() -> QueryPool:
+    """The pool the old-format fixture was saved with (tests/data, written before content digests)."""
+    return QueryPool.sample(envs.make("lds", dim=4), 60, seed=0)
+
+
+def flip_tensor_byte(path, name: str) -> None:
+    """Flip one bit in the middle of tensor ``name``'s bytes in the safetensors file ``path``."""
+    data = bytearray(Path(path).read_bytes())
+    size = int.from_bytes(data[:8], "little")
+    start, end = json.loads(data[8 : 8 + size])[name]["data_offsets"]
+    assert end > start, f"{name} is empty"
+    data[8 + size + (start + end) // 2] ^= 0x10
+    Path(path).write_bytes(bytes(data))
+
+
+def rewrite_metadata(src, dst, edit, digests: bool = False) -> None:
+    """Copy a learner file with its JSON edited (the digests dropped unless ``digests``)."""
+    from safetensors import safe_open
+    from safetensors.torch import save
+
+    with safe_open(src, framework="pt") as f:
+        entries = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    meta = json.loads(entries["torchpref"])
+    edit(meta)
+    entries["torchpref"] = json.dumps(meta)
+    if not digests:
+        entries.pop("torchpref.sha256", None)
+    Path(dst).write_bytes(save(tensors, metadata=entries))
+
+
+@pytest.fixture(scope="module")
+def saved_learner(tmp_path_factory):
+    pool = make_pool()
+    learner = make_learner(pool)
+    learner.run(SimulatedUser(torch.tensor(W_TRUE), seed=3), 10)
+    path = tmp_path_factory.mktemp("saved") / "learner.safetensors"
+    learner.save(path)
+    return pool, path
+
+
+@pytest.mark.parametrize(
+    "name", ["posterior.samples", "answered.psi", "chain.psi", "chain.answers", "w_true", "rng.sampler"]
+)
+def test_a_bit_flip_in_any_tensor_is_refused_naming_it(saved_learner, tmp_path, name):
+    pool, path = saved_learner
+    damaged = tmp_path / "damaged.safetensors"
+    damaged.write_bytes(path.read_bytes())
+    flip_tensor_byte(damaged, name)
+    with pytest.raises(ValidationError, match=f"damaged: tensor '{name}' does not match its SHA-256"):
+        ActiveLearner.load(damaged, pool)
+    assert ActiveLearner.load(path, pool).num_answered == 10  # the undamaged file still loads
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda m: m.update(format="torchpref.neural_learner/1"),
+        lambda m: m.update(state={}),
+        lambda m: m["config"].update(beta=int(m["config"]["beta"])),
+        lambda m: m["config"].update(batch_size=7),
+    ],
+)
+def test_an_edit_of_the_metadata_is_refused(saved_learner, tmp_path, edit):
+    pool, path = saved_learner
+    damaged = tmp_path / "damaged.safetensors"
+    rewrite_metadata(path, damaged, edit, digests=True)
+    with pytest.raises(ValidationError, match="damaged: its JSON metadata does not match its SHA-256"):
+        ActiveLearner.load(damaged, pool)
+
+
+def test_resume_refuses_a_damaged_file_in_one_line(tmp_path, capsys):
+    save = tmp_path / "run.safetensors"
+    assert main(["run", *SMALL_RUN[:-1], "20", "--quiet", "--save", str(save)]) == 0
+    flip_tensor_byte(save, "posterior.samples")
+    capsys.readouterr()
+    assert main(["run", "--resume", str(save), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "tensor 'posterior.samples' does not match its SHA-256" in err
+
+
+def test_an_old_file_without_digests_loads_with_a_warning():
+    from torchpref.errors import TorchprefWarning
+
+    with pytest.warns(TorchprefWarning, match="no content digests"):
+        learner = ActiveLearner.load(OLD_FILE, old_file_pool())
+    assert learner.num_answered == 10
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: m.update(format="torchpref.learnr/1"), "its format is 'torchpref.learnr/1'"),
+        (lambda m: m.update(state={}), "is malformed: no entry 'next_id'"),
+        (lambda m: m["config"].update(beta=int(m["config"]["beta"])), r"differs in: beta\)"),
+    ],
+)
+def test_an_old_file_edited_is_refused_naming_the_edit(tmp_path, edit, message):
+    from torchpref.errors import TorchprefWarning
+
+    damaged = tmp_path / "old.safetensors"
+    rewrite_metadata(OLD_FILE, damaged, edit)
+    with pytest.warns(TorchprefWarning), pytest.raises(ValidationError, match=message):
+        ActiveLearner.load(damaged, old_file_pool())
+
+
+def test_answered_psi_must_be_rows_the_learner_asked(tmp_path):
+    # an old file has no digests, so only the pool can tell that a row was damaged
+    from torchpref.errors import TorchprefWarning
+
+    damaged = tmp_path / "old.safetensors"
+    damaged.write_bytes(OLD_FILE.read_bytes())
+    flip_tensor_byte(damaged, "answered.psi")
+    refused = pytest.raises(ValidationError, match=r"answered.psi row \d+ is not a row of the pool")
+    with pytest.warns(TorchprefWarning), refused:
+        ActiveLearner.load(damaged, old_file_pool())
+
+
+def test_a_damaged_learned_features_file_is_refused(tmp_path):
+    from torchpref.features import NeuralActiveLearner
+
+    task = envs.make("driver")
+    pool = QueryPool.sample(task, 60, seed=0)
+    learner = NeuralActiveLearner(pool, task, ensemble=2, batch_size=5, num_samples=20, seed=0)
+    learner.run(SimulatedUser(torch.tensor([0.5, -0.5, 0.5, -0.5]), seed=0), 5)
+    path = tmp_path / "neural.safetensors"
+    learner.save(path)
+    assert NeuralActiveLearner.load(path, pool, task).num_answered == 5
+    name = next(k for k in read_learner_tensors(path) if k.startswith("member.0."))
+    flip_tensor_byte(path, name)
+    with pytest.raises(ValidationError, match=f"tensor '{name}' does not match"):
+        NeuralActiveLearner.load(path, pool, task)
+
+
+def read_learner_tensors(path) -> list[str]:
+    from safetensors import safe_open
+
+    with safe_open(path, framework="pt") as f:
+        return [k for k in f.keys() if f.get_slice(k).get_shape()]  # noqa: SIM118 (non-empty ones)

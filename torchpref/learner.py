@@ -744,7 +744,8 @@ class ActiveLearner:
         theirs = {k: v for k, v in state["config"].items() if k not in ignore}
         ours = {k: v for k, v in self.config().items() if k not in ignore}
         if json.dumps(theirs, sort_keys=True) != json.dumps(ours, sort_keys=True):
-            diff = sorted(k for k in theirs.keys() | ours.keys() if theirs.get(k) != ours.get(k))
+            keys = theirs.keys() | ours.keys()
+            diff = sorted(k for k in keys if _json(theirs.get(k)) != _json(ours.get(k)))
             raise ValidationError(
                 f"the saved learner is configured otherwise (differs in: {', '.join(diff)}); "
                 "rebuild it with ActiveLearner.load"
@@ -752,6 +753,8 @@ class ActiveLearner:
         dev, meta = self.device, state["state"]
         psi, answers = state["answered.psi"], state["answered.answers"]
         check_answers(answers, psi.shape[0], allow_ties=self.noise.supports_ties)
+        if self.selector is not None:  # pool queries: each answered psi is a row the learner asked
+            _check_pool_rows(psi, self.pool.psi[state["asked"].to(self.pool.psi.device, torch.bool)])
         self._psi = [row.to(dev, torch.float32) for row in psi]
         self._answers = [int(a) for a in answers.tolist()]
         self._asked_indices = state["asked"].to(dev, torch.bool).clone()
@@ -845,6 +848,27 @@ _STREAMS = ("sampler", "selector", "scoring", "synth")
 # parameters, not the dispatching ``__new__``'s ``*args, **kwargs``.
 _init = inspect.signature(ActiveLearner.__init__)
 ActiveLearner.__signature__ = _init.replace(parameters=list(_init.parameters.values())[1:])
+
+
+def _json(value: object) -> str:
+    return json.dumps(value, sort_keys=True)  # 1 and 1.0 differ here, as in the saved file
+
+
+def _check_pool_rows(psi: Tensor, asked: Tensor) -> None:
+    """Refuse a saved ``answered.psi [n, d]`` with a row that is none of the ``asked [k, d]`` pool rows."""
+    if psi.shape[0] == 0:
+        return
+    asked = asked.detach().cpu().float()
+    if asked.shape[0] and psi.shape[-1] == asked.shape[-1]:
+        found = (psi.detach().cpu().float()[:, None, :] == asked[None]).all(-1).any(-1)
+    else:
+        found = torch.zeros(psi.shape[0], dtype=torch.bool)
+    if not bool(found.all()):
+        row = int((~found).nonzero()[0])
+        raise ValidationError(
+            f"the saved learner's answered.psi row {row} is not a row of the pool it asked "
+            "(a damaged file, or a learner of another pool)"
+        )
 
 
 def _describe_pool(identity: dict[str, Any]) -> str:
@@ -942,6 +966,10 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
     )
     state: dict[str, Any] = {k: v for k, v in tensors.items() if not k.startswith("user.")}
     state.update(config=cfg, pool=saved, state=meta["state"])
-    learner.load_state_dict(state)
+    try:
+        learner.load_state_dict(state)
+    except (KeyError, TypeError, AttributeError, IndexError, RuntimeError) as err:
+        what = f"no entry {err}" if isinstance(err, KeyError) else str(err)
+        raise ValidationError(f"{os.fspath(path)} is malformed: {what}") from err
     records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
     return Checkpoint(learner, saved_user(meta, tensors), records, dict(meta.get("extra") or {}))

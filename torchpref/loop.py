@@ -10,15 +10,17 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from torch import Tensor
 
-from .errors import TorchprefTypeError, UnsupportedError, ValidationError
+from .errors import TorchprefTypeError, TorchprefWarning, UnsupportedError, ValidationError
 from .likelihood import NoiseModel, make_noise_model
 from .objectives import Objective, objective_factory, objective_name
 from .posterior import Sampler
@@ -62,6 +64,8 @@ class BatchRecord:
         sample_seconds: seconds to draw the posterior after this batch's answers.
         select_seconds: seconds to score and select this batch (0 for the random first batch).
         holdout_accuracy: share of held-out pairs whose true answer ``w_hat`` predicts.
+        beta_mean: the posterior mean of the person's rationality, where it is inferred.
+        beta_interval: its central 90% posterior interval ``[5%, 95%]``, where it is inferred.
         extra: method-specific fields (e.g. synthesised inputs and psi).
     """
 
@@ -75,6 +79,8 @@ class BatchRecord:
     sample_seconds: float
     select_seconds: float
     holdout_accuracy: float | None = None
+    beta_mean: float | None = None
+    beta_interval: list[float] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -233,8 +239,81 @@ def write_learner_file(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.contiguous() for k, v in tensors.items()}
-    data = save(tensors, metadata={"torchpref": json.dumps(meta, allow_nan=True)})
+    text = json.dumps(meta, allow_nan=True)
+    digests = json.dumps(content_digests(tensors, json.loads(text)), sort_keys=True)
+    data = save(tensors, metadata={"torchpref": text, DIGESTS_KEY: digests})
     _write_bytes(path, data, fsync=True)
+
+
+DIGESTS_KEY = "torchpref.sha256"  # the safetensors metadata entry of a learner file's content digests
+
+
+def tensor_digest(name: str, t: Tensor) -> str:
+    """SHA-256 of one tensor: ``name:dtype:shape;`` then its bytes (any dtype, CPU or not).
+
+    >>> import torch
+    >>> tensor_digest("x", torch.zeros(2))[:12] == tensor_digest("x", torch.zeros(2))[:12]
+    True
+    """
+    import hashlib
+
+    t = t.detach().cpu().contiguous()
+    h = hashlib.sha256(f"{name}:{str(t.dtype).removeprefix('torch.')}:{list(t.shape)};".encode())
+    if t.numel():
+        h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()).cast("B"))
+    return h.hexdigest()
+
+
+def canonical_json(value: Any) -> bytes:
+    """``value`` as canonical JSON bytes: sorted keys, no spaces (what a digest is taken of)."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=True).encode()
+
+
+def content_digests(tensors: dict[str, Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+    """The digests that make a learner file or checkpoint self-checking.
+
+    Every tensor by name (:func:`tensor_digest`), the JSON metadata (SHA-256 of its
+    :func:`canonical_json`) and the whole (a digest over the sorted names, their digests and
+    the metadata's), so that a new tensor or key a learner adds is covered without a change here.
+
+    Args:
+        tensors: the file's tensors by name (any dtype and shape).
+        meta: its JSON-able metadata, as read back (JSON objects' keys are strings).
+
+    Returns:
+        ``{"tensors": {name: hex}, "meta": hex, "all": hex}``.
+    """
+    import hashlib
+
+    per = {k: tensor_digest(k, tensors[k]) for k in sorted(tensors)}
+    meta_digest = hashlib.sha256(canonical_json(meta)).hexdigest()
+    whole = hashlib.sha256(canonical_json({"tensors": per, "meta": meta_digest})).hexdigest()
+    return {"tensors": per, "meta": meta_digest, "all": whole}
+
+
+def check_digests(digests: Any, tensors: dict[str, Tensor], meta: dict[str, Any], where: str) -> None:
+    """Refuse ``tensors`` and ``meta`` unless they match the ``digests`` written with them.
+
+    Raises:
+        ValidationError: one line naming what differs (a tensor by name, a missing or extra
+            tensor, the metadata, or the digests themselves).
+    """
+    if not isinstance(digests, dict) or not isinstance(digests.get("tensors"), dict):
+        raise ValidationError(f"{where} is damaged: its content digests are unreadable")
+    written = digests["tensors"]
+    missing = sorted(set(written) - set(tensors))
+    extra = sorted(set(tensors) - set(written))
+    if missing or extra:
+        what = f"tensor {missing[0]!r} is missing" if missing else f"tensor {extra[0]!r} is not its own"
+        raise ValidationError(f"{where} is damaged: {what}")
+    for name in sorted(tensors):
+        if tensor_digest(name, tensors[name]) != written[name]:
+            raise ValidationError(f"{where} is damaged: tensor {name!r} does not match its SHA-256")
+    mine = content_digests(tensors, meta)
+    if mine["meta"] != digests.get("meta"):
+        raise ValidationError(f"{where} is damaged: its JSON metadata does not match its SHA-256")
+    if mine["all"] != digests.get("all"):
+        raise ValidationError(f"{where} is damaged: its content digests do not match each other")
 
 
 def read_learner_file(
@@ -252,13 +331,32 @@ def read_learner_file(
         raise FileNotFoundError(f"no saved learner at {path}")
     try:
         with safe_open(path, framework="pt") as f:
-            text = (f.metadata() or {}).get("torchpref")
+            entries = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
-        meta = json.loads(text) if text is not None else None
     except Exception as err:  # safetensors raises its own error types for damaged files
-        raise ValidationError(f"{path} is not a saved torchpref learner ({err})") from err
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        raise ValidationError(f"{path} is not a saved {what} (no {fmt} metadata)")
+        raise ValidationError(
+            f"{path} is damaged or not a saved torchpref learner (unreadable safetensors: {err})"
+        ) from err
+    text, digests = entries.get("torchpref"), entries.get(DIGESTS_KEY)
+    try:
+        meta = json.loads(text) if text is not None else None
+        digests = json.loads(digests) if digests is not None else None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValidationError(f"{path} is damaged: its JSON metadata is unreadable ({err})") from err
+    if not isinstance(meta, dict):
+        raise ValidationError(f"{path} is not a saved {what} (no torchpref metadata)")
+    if digests is None:
+        warnings.warn(
+            f"{path} has no content digests (saved by an older torchpref), so damage cannot be "
+            "detected; save it again to add them",
+            TorchprefWarning,
+            stacklevel=3,
+        )
+    else:
+        check_digests(digests, tensors, meta, path)
+    found = meta.get("format")
+    if found != fmt:
+        raise ValidationError(f"{path} is not a saved {what}: its format is {found!r}, not {fmt!r}")
     return meta, tensors
 
 

@@ -96,6 +96,22 @@ class HeldOut:
 SAVE_FORMAT = "torchpref.neural_learner/1"
 
 
+def _check_answered_indices(tensors: dict[str, Tensor], size: int) -> None:
+    """Refuse saved ``answered.indices [n]`` outside the pool of ``size`` or not marked asked."""
+    idx, asked = tensors["answered.indices"].long(), tensors["asked"].bool()
+    if asked.shape != (size,):
+        raise ValidationError(f"the saved learner's asked mask has shape {list(asked.shape)}, not [{size}]")
+    bad = (idx < 0) | (idx >= size)
+    if not bool(bad.any()):
+        bad = ~asked[idx]
+    if bool(bad.any()):
+        row = int(bad.nonzero()[0])
+        raise ValidationError(
+            f"the saved learner's answered.indices entry {row} is not a query of the pool it asked "
+            "(a damaged file, or a learner of another pool)"
+        )
+
+
 def _seeded_member(net_name, in_dim, dim, normaliser, options, seed) -> Member:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -598,13 +614,18 @@ class NeuralActiveLearner:
     ) -> tuple[NeuralActiveLearner, User | None, list[BatchRecord]]:
         """The learner (as :meth:`load`), the simulated user (None if none was saved) and the records."""
         meta, tensors = cls.read(path)
-        options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
-        options["train"] = TrainConfig(**options["train"])
-        if "w_true" in tensors and "w_true" not in overrides:
-            overrides["w_true"] = tensors["w_true"]
-        learner = cls(pool, task, **options, **overrides)
-        learner._options["pretrain"] = meta["options"]["pretrain"]
-        learner.load_state_dict({**tensors, "options": meta["options"], "state": meta["state"]})
+        try:
+            options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
+            options["train"] = TrainConfig(**options["train"])
+            _check_answered_indices(tensors, len(pool))
+            if "w_true" in tensors and "w_true" not in overrides:
+                overrides["w_true"] = tensors["w_true"]
+            learner = cls(pool, task, **options, **overrides)
+            learner._options["pretrain"] = meta["options"]["pretrain"]
+            learner.load_state_dict({**tensors, "options": meta["options"], "state": meta["state"]})
+        except (KeyError, TypeError, AttributeError, IndexError, RuntimeError) as err:
+            what = f"no entry {err}" if isinstance(err, KeyError) else str(err)
+            raise ValidationError(f"{os.fspath(path)} is malformed: {what}") from err
         records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
         return learner, saved_user(meta, tensors), records
 
