@@ -285,12 +285,32 @@ def _run_items(item: Callable[[int, Scratch], None], items: int, workers: int | 
     before = torch.get_num_threads()
     for _ in range(workers):
         pool.jobs.put(job)
-    for _ in range(workers):
-        done.acquire()
+    finished = 0
+    try:
+        for _ in range(workers):
+            done.acquire()
+            finished += 1
+    except BaseException as err:  # Ctrl-C (KeyboardInterrupt) while the workers compute
+        # Stop them taking new items and wait until each has left native code: a daemon thread
+        # still inside torch when the interpreter exits is killed mid-call and aborts the process
+        # ("terminate called without an active exception").
+        errors.append(err)
+        _drain(done, workers - finished)
+        raise
     # a worker's set_num_threads(1) also lowers the default of threads started later
     torch.set_num_threads(before)
     if errors:
         raise errors[0]
+
+
+def _drain(done: threading.Semaphore, count: int) -> None:
+    """Acquire ``done`` ``count`` times; a further Ctrl-C while waiting is ignored (one chunk)."""
+    while count:
+        try:
+            done.acquire()
+            count -= 1
+        except KeyboardInterrupt:
+            continue
 
 
 def run_tasks(

@@ -664,6 +664,8 @@ def execute(args) -> int:
             args.save, {"args": {k: v for k, v in vars(args).items() if k not in ("command", "func")}}
         )
         callbacks.append(saver)
+    collected = _collector()  # the batches so far, written if the run is interrupted
+    callbacks.append(collected)
     previous = []  # the batches of the run resumed from
     if saved_run is not None:  # the saved learner, built once (not a fresh one first)
         learner, user, previous = _load_saved_run(args, pool, device, task, callbacks, user)
@@ -681,7 +683,11 @@ def execute(args) -> int:
     if args.save:
         saver.user, saver.records = user, list(previous)
     start = time.perf_counter()
-    records = previous + learner.run(user, args.queries)
+    try:
+        records = previous + learner.run(user, args.queries)
+    except KeyboardInterrupt:  # Ctrl-C: keep the batches done so far, then exit with 130
+        _write_interrupted(args, previous + collected.records, time.perf_counter() - start)
+        raise
     seconds = time.perf_counter() - start
     config = {k: v for k, v in vars(args).items() if k not in ("command", "func")}
     config.update(
@@ -724,6 +730,47 @@ def execute(args) -> int:
         + (f", final alignment {records[-1].alignment:.3f}" if records[-1].alignment is not None else "")
     )
     return status
+
+
+def _collector():
+    """A callback that keeps every batch record, for the partial run of an interrupted ``run``."""
+    from torchpref.callbacks import Callback
+
+    class Collect(Callback):
+        def __init__(self):
+            self.records = []
+
+        def on_batch(self, record) -> None:
+            self.records.append(record)
+
+    return Collect()
+
+
+def _write_interrupted(args, records, seconds: float) -> None:
+    """Write the batches done before Ctrl-C as a run JSON (``--out``, else a fallback file)."""
+    config = {k: v for k, v in vars(args).items() if k not in ("command", "func")}
+    result = {"config": config, "interrupted": True, "run_seconds": seconds,
+              "batches": [r.to_json() for r in records]}  # fmt: skip
+    done = f"{records[-1].queries} queries" if records else "no batch"
+    resume = f"; continue it with --resume {args.save}" if args.save and records else ""
+    text = json.dumps(result, indent=1)
+    if args.out:
+        place = save_result(args.out, text)
+        where = args.out if place is None else place
+    else:
+        where = next((f for f in preflight.fallback_path() if _try_write(f, text)), None)
+    if where is None:
+        print(f"interrupted after {done}; the partial run could not be written", file=sys.stderr)
+    else:
+        print(f"interrupted after {done}; the partial run is in {where}{resume}", file=sys.stderr)
+
+
+def _try_write(path: Path, text: str) -> bool:
+    try:
+        write_text(path, text)
+    except OSError:
+        return False
+    return True
 
 
 def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
