@@ -20,6 +20,9 @@ from .base import Rollout, Task
 
 
 def _gymnasium():
+    from .mujoco_util import ensure_gl_backend
+
+    ensure_gl_backend()  # before a MuJoCo environment imports mujoco: headless rendering
     try:
         import gymnasium
     except ImportError:

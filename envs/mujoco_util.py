@@ -3,7 +3,8 @@
 Lazy import, batched open-loop rollouts through ``mujoco.rollout`` and offscreen rendering.
 
 Nothing here imports MuJoCo at module import time; :func:`import_mujoco` does, after it has
-chosen a headless OpenGL backend (``MUJOCO_GL=egl`` unless the variable is already set).
+chosen a headless OpenGL backend (``MUJOCO_GL=egl``, or ``osmesa`` where only OSMesa is
+installed, unless the variable is already set).
 """
 
 from __future__ import annotations
@@ -23,15 +24,41 @@ ASSETS = Path(__file__).resolve().parent / "assets"
 INSTALL_HINT = 'pip install "torchpref[envs]"'
 
 
-def ensure_gl_backend(default: str = "egl") -> str:
+# headless OpenGL backends MuJoCo can use on Linux, best first, with the library each loads
+HEADLESS_BACKENDS = (("egl", "EGL"), ("osmesa", "OSMesa"))
+
+
+def headless_backend(find_library: Any = None) -> str | None:
+    """The first headless backend of ``HEADLESS_BACKENDS`` whose library this machine has.
+
+    ``None`` off Linux (macOS and Windows render offscreen with their own backends) or when
+    neither library is installed.
+
+    Args:
+        find_library: ``name -> path or None`` (default ``ctypes.util.find_library``).
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    if find_library is None:
+        from ctypes.util import find_library
+    for backend, library in HEADLESS_BACKENDS:
+        if find_library(library):
+            return backend
+    return None
+
+
+def ensure_gl_backend(default: str | None = None) -> str:
     """Choose MuJoCo's OpenGL backend before ``mujoco`` is first imported.
 
     MuJoCo reads ``MUJOCO_GL`` once, when it is imported; unset, it means GLFW, which needs a
-    display. This sets it to ``default`` when it is unset and returns the value in use.
-    After ``mujoco`` has been imported, the variable is left alone.
+    display. When the variable is unset this sets it to ``default``, else to ``egl`` or
+    ``osmesa``, whichever library is installed (:func:`headless_backend`), and returns the
+    value in use. After ``mujoco`` has been imported, the variable is left alone.
     """
-    if "mujoco" not in sys.modules:
-        os.environ.setdefault("MUJOCO_GL", default)
+    if "mujoco" not in sys.modules and not os.environ.get("MUJOCO_GL"):
+        backend = default or headless_backend()
+        if backend:
+            os.environ["MUJOCO_GL"] = backend
     return os.environ.get("MUJOCO_GL", "")
 
 
@@ -213,6 +240,7 @@ __all__: Sequence[str] = [
     "INSTALL_HINT",
     "as_numpy64",
     "ensure_gl_backend",
+    "headless_backend",
     "import_mujoco",
     "initial_states",
     "load_model",

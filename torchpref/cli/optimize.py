@@ -25,6 +25,10 @@ def execute(args) -> int:
     import torch
 
     from torchpref.behaviour import optimal_behaviour
+    from torchpref.envs.mujoco_util import ensure_gl_backend
+
+    if args.out:
+        ensure_gl_backend()  # headless MuJoCo for any task, also one imported from a module:factory path
     from torchpref.pool import QueryPool
 
     task = make_task(args.task, args.task_dim)

@@ -48,6 +48,9 @@ def _pool_task(args, pool):
 
 def execute(args) -> int:
     """Render query ``--query`` of ``--pool`` to ``--out``."""
+    from torchpref.envs.mujoco_util import ensure_gl_backend
+
+    ensure_gl_backend()  # headless MuJoCo for any task, also one imported from a module:factory path
     from torchpref.envs.render import side_by_side, write_clip
     from torchpref.pool import QueryPool
 

@@ -1,0 +1,72 @@
+"""Headless MuJoCo rendering without MUJOCO_GL: GymnasiumTask, the own_task walk-through, the CLI.
+
+tests/conftest.py sets MUJOCO_GL for the suite, so these run in subprocesses whose environment
+has it removed, as a new user's shell would.
+"""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("gymnasium")
+
+from torchpref.envs.mujoco_util import headless_backend  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "own_task.md"
+MARKER = "# mytasks.py ends here"
+
+
+def _bare_env(tmp_path) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    return dict(env, TORCHPREF_CACHE=str(tmp_path / "cache"), OMP_NUM_THREADS="1")
+
+
+def _run(args, tmp_path, timeout=300):
+    out = subprocess.run(args, cwd=tmp_path, env=_bare_env(tmp_path), capture_output=True, text=True,
+                         timeout=timeout)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+def test_headless_backend_prefers_egl_then_osmesa(monkeypatch):
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert headless_backend(lambda name: f"lib{name}.so") == "egl"
+    assert headless_backend(lambda name: "libOSMesa.so" if name == "OSMesa" else None) == "osmesa"
+    assert headless_backend(lambda name: None) is None
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert headless_backend(lambda name: f"lib{name}.so") is None
+
+
+@pytest.mark.slow
+def test_the_own_task_walkthrough_renders_without_mujoco_gl(tmp_path):
+    code = re.search(r"```python\n(.*?)```", DOC.read_text(), re.S).group(1)
+    script = tmp_path / "walkthrough.py"
+    script.write_text(
+        f"import tempfile\ntempfile.tempdir = {str(tmp_path)!r}\n" + code
+        + "\nimport os\nprint('MUJOCO_GL=' + os.environ.get('MUJOCO_GL', ''))\n"
+    )  # fmt: skip
+    out = _run([sys.executable, str(script)], tmp_path)
+    assert re.search(r"alignment after 100 answers: -?\d\.\d{3}", out)
+    assert (tmp_path / "pendulum_best.gif").stat().st_size > 0
+    assert out.strip().splitlines()[-1] in ("MUJOCO_GL=egl", "MUJOCO_GL=osmesa")
+
+
+@pytest.mark.slow
+def test_render_and_optimize_commands_draw_a_gymnasium_task_without_mujoco_gl(tmp_path):
+    (tmp_path / "mytasks.py").write_text(DOC.read_text().split("```python\n")[1].split(MARKER)[0])
+    cli = [sys.executable, "-m", "torchpref.cli"]
+    task = ["--task", "mytasks:make_pendulum"]
+    pool = str(tmp_path / "pool")
+    _run([*cli, "pool", *task, "--size", "4", "--out", pool], tmp_path)
+    out = _run([*cli, "render", *task, "--pool", pool, "--query", "0", "--out", "q.gif", "--frames", "4"],
+               tmp_path)  # fmt: skip
+    assert "wrote q.gif (4 frames)" in out and (tmp_path / "q.gif").stat().st_size > 0
+    optimize = [*cli, "optimize", *task, "--w=1,-0.3,-0.3,-0.5", "--pool", pool, "--out", "best.gif"]
+    out = _run(optimize, tmp_path)
+    assert "wrote best.gif" in out and (tmp_path / "best.gif").stat().st_size > 0
