@@ -347,16 +347,22 @@ def test_a_restart_continues_exactly_where_it_was(study, tmp_path):
     assert indices == indices_plain
 
 
-def test_a_checkpoint_that_disagrees_with_the_log_is_refused(study):
-    p = study.add_participant()
-    sched = Scheduler(study)
-    sched.advance(p["participant"])
-    for q in study.store.queries(p["participant"]):
-        study.store.record_answer(p["participant"], q.id, "left")
-    db = study.store.connection()
-    db.execute("UPDATE checkpoints SET answered = 2")
-    with pytest.raises(StudyError, match="disagrees with the answer log"):
-        Scheduler(study).advance(p["participant"])
+def test_a_checkpoint_that_disagrees_with_the_log_is_passed_over_for_the_log(study, tmp_path, capsys):
+    control = Study(shutil.copytree(study.directory, tmp_path / "control"))
+    pids = []
+    for s in (study, control):
+        p = s.add_participant()
+        Scheduler(s).advance(p["participant"])
+        for q in s.store.queries(p["participant"]):
+            s.store.record_answer(p["participant"], q.id, "left")
+        pids.append(p["participant"])
+    study.store.connection().execute("UPDATE checkpoints SET answered = 2")
+    capsys.readouterr()
+    Scheduler(study).advance(pids[0])
+    Scheduler(control).advance(pids[1])
+    assert "disagrees with the answer log" in capsys.readouterr().err
+    indices = [[q.pool_index for q in s.store.queries(pid)] for s, pid in zip((study, control), pids)]
+    assert len(indices[0]) == 6 and indices[0] == indices[1]
 
 
 # ---- export ----------------------------------------------------------------------------------

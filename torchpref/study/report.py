@@ -160,10 +160,10 @@ def participant_results(study: Study, truth: dict[str, Any] | None = None) -> li
     for p in study.store.participants():
         queries = study.store.queries(p.id)
         learning = [q for q in queries if q.repeat_of is None and q.answer is not None]
-        saved = study.store.latest_checkpoint(p.id)
-        if not learning or saved is None:
+        if not learning:
             continue
-        learner = study.restore_learner(p, saved[2], saved[3])
+        # the latest checkpoint, or (damaged or missing) the learner replayed from the answer log
+        learner, _ = study.learner_for(p, [q for q in queries if q.repeat_of is None])
         untold = [q for q in learning[learner.num_answered :] if q.learner_id in set(learner.pending_ids)]
         if untold:  # answers after the latest checkpoint (a study in progress)
             learner.tell([q.learner_id for q in untold], [q.outcome for q in untold])

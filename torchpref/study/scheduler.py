@@ -6,8 +6,11 @@ tells the learner the new answers, asks the next batch, renders any clips it lac
 the queries together with the learner's checkpoint in one transaction. The request handlers
 only look at the database and say ``preparing`` meanwhile.
 
-A learner is kept in memory between batches; after a restart it is rebuilt from its latest
-checkpoint, which is checked against the answer log, and the answers after it are replayed.
+A learner is kept in memory between batches; after a restart it is restored from its latest
+checkpoint (its content digests checked, and checked against the answer log) and told the
+answers after it. The checkpoint is only a cache: when it is damaged, unreadable or disagrees
+with the log, the learner is rebuilt by replaying the whole answer log with the participant's
+seed, which gives the very learner an uninterrupted run would have.
 """
 
 from __future__ import annotations
@@ -18,9 +21,11 @@ import threading
 import time
 import traceback
 
-from ..errors import StudyError
+from ..errors import TorchprefError
 from .store import Participant, Query, StaleBatch
 from .study import Study, learner_checkpoint, left_side
+
+MAX_BACKOFF_S = 60.0  # the longest wait between two attempts at a participant's failing batch
 
 
 class Scheduler:
@@ -36,6 +41,8 @@ class Scheduler:
         self._due: set[str] = set()
         self._busy: set[str] = set()
         self._failed: dict[str, str] = {}
+        self._retry_at: dict[str, tuple[float, int]] = {}  # pid -> (monotonic time, failures in a row)
+        self.rebuilt: dict[str, str] = {}  # pid -> why its learner was last rebuilt from the log
         self._cond = threading.Condition()
         self._stop = False
         self._thread: threading.Thread | None = None
@@ -59,12 +66,19 @@ class Scheduler:
             self._thread.join(timeout)
 
     def request(self, pid: str) -> bool:
-        """Queue ``pid`` if their batch is due; True when it is due or being computed."""
+        """Queue ``pid`` if their batch is due; True when it is due or being computed.
+
+        After a failed attempt the next one waits (1 s, doubling with each failure in a row, at
+        most :data:`MAX_BACKOFF_S`), however often the participant's page asks.
+        """
         with self._cond:
             if pid in self._busy or pid in self._due:
                 return True
         if not self.is_due(pid):
             return False
+        retry = self._retry_at.get(pid)
+        if retry is not None and time.monotonic() < retry[0]:
+            return True  # backing off after a failure
         with self._cond:
             self._due.add(pid)
             self._cond.notify_all()
@@ -131,6 +145,7 @@ class Scheduler:
                 for pid in due:
                     self._failed[pid] = "internal error"
                     self.learners.pop(pid, None)
+                    self._back_off(pid)
             finally:
                 with self._cond:
                     self._busy.difference_update(due)
@@ -179,18 +194,36 @@ class Scheduler:
             except Exception as err:
                 self._fail(participant.id, err, errors)
                 continue
-            self._failed.pop(participant.id, None)
+            self._succeeded(participant.id)
             if added:
                 out[participant.id] = added
         return out
 
     def _fail(self, pid: str, err: Exception, errors: str) -> None:
-        self._failed[pid] = f"{type(err).__name__}: {err}"
+        message = f"{type(err).__name__}: {err}"
+        repeated = self._failed.get(pid) == message
+        self._failed[pid] = message
         self.learners.pop(pid, None)
+        delay = self._back_off(pid)
         if errors == "raise":
             raise err
-        print(f"torchpref study: the next batch of {pid} failed:", file=sys.stderr)
-        traceback.print_exception(err)
+        if repeated:
+            return  # logged already: the same failure again, later and later
+        print(f"torchpref study: the next batch of {pid} failed ({message}); retrying in "
+              f"{delay:g} s, then less often", file=sys.stderr, flush=True)  # fmt: skip
+        if not isinstance(err, TorchprefError):  # a bug: its traceback, once
+            traceback.print_exception(err)
+
+    def _back_off(self, pid: str) -> float:
+        """Put the next attempt at ``pid``'s batch off (1 s, doubling, at most MAX_BACKOFF_S)."""
+        failures = self._retry_at.get(pid, (0.0, 0))[1] + 1
+        delay = min(MAX_BACKOFF_S, 2.0 ** (failures - 1))
+        self._retry_at[pid] = (time.monotonic() + delay, failures)
+        return delay
+
+    def _succeeded(self, pid: str) -> None:
+        self._failed.pop(pid, None)
+        self._retry_at.pop(pid, None)
 
     def _prepare(self, pid: str):
         """The participant's learner, told every answer, and the size of the batch it owes.
@@ -265,27 +298,22 @@ class Scheduler:
         return rng.randrange(config.batch_size + 1), row
 
     def _learner(self, participant: Participant, learning: list[Query]):
-        """The participant's learner, from memory or rebuilt from its checkpoint and the log."""
+        """The participant's learner: from memory, its checkpoint, or replayed from the log.
+
+        A checkpoint is a cache: one that is damaged, unreadable or disagrees with the answer
+        log is passed over and the learner rebuilt from the log (logged once, one line).
+        """
         learner = self.learners.get(participant.id)
         if learner is not None and learner.num_answered + learner.num_pending == len(learning):
             return learner  # else another process moved on: rebuild from the database
-        saved = self.study.store.latest_checkpoint(participant.id)
-        if saved is None:
-            if learning:
-                raise StudyError(f"participant {participant.id} has queries but no learner checkpoint")
-            return self.study.make_learner(participant)
-        batch, answered, meta, tensors = saved
-        learner = self.study.restore_learner(participant, meta, tensors)
-        # the checkpoint must agree with the log: it knows the answers before its batch and
-        # waits for exactly the learning queries of its batch
-        told, pending = learning[: learner.num_answered], learning[learner.num_answered :]
-        if (
-            learner.num_answered != answered
-            or any(q.batch >= batch for q in told)
-            or sorted(learner.pending_ids) != sorted(q.learner_id for q in pending)
-        ):
-            raise StudyError(
-                f"the learner checkpoint of {participant.id} (batch {batch}) disagrees with the answer log"
+        learner, reason = self.study.learner_for(participant, learning)
+        if reason is not None:
+            self.rebuilt[participant.id] = reason
+            print(
+                f"torchpref study: rebuilt the learner of {participant.id} from the answer log "
+                f"({len(learning)} queries replayed): {reason}",
+                file=sys.stderr,
+                flush=True,
             )
         return learner
 

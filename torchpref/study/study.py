@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from ..errors import StudyError, ValidationError
+from ..errors import StudyError, TorchprefError, ValidationError
 from .config import StudyConfig
 from .store import DATABASE, Participant, Query, Store, hash_token, new_token
 
@@ -24,12 +24,19 @@ CLIPS = "clips"
 
 
 def learner_checkpoint(learner) -> tuple[int, str, bytes]:
-    """``(answered, meta JSON, safetensors bytes)`` of a learner's :meth:`state_dict`."""
+    """``(answered, meta JSON, safetensors bytes)`` of a learner's :meth:`state_dict`.
+
+    The JSON carries the content digests of the tensors and of itself (under
+    :data:`~torchpref.loop.DIGESTS_KEY`), which :meth:`Study.restore_learner` checks.
+    """
     from safetensors.torch import save
+
+    from ..loop import DIGESTS_KEY, content_digests
 
     state = learner.state_dict()
     tensors = {k: v.contiguous() for k, v in state.items() if isinstance(v, torch.Tensor)}
-    meta = {k: v for k, v in state.items() if not isinstance(v, torch.Tensor)}
+    meta = json.loads(json.dumps({k: v for k, v in state.items() if not isinstance(v, torch.Tensor)}))
+    meta[DIGESTS_KEY] = content_digests(tensors, meta)
     return learner.num_answered, json.dumps(meta, allow_nan=True), save(tensors)
 
 
@@ -132,13 +139,108 @@ class Study:
         return _make_learner(self.config, self.pool, participant.seed, self.device)
 
     def restore_learner(self, participant: Participant, meta: str, tensors: bytes):
-        """The learner of a checkpoint :func:`learner_checkpoint` wrote."""
+        """The learner of a checkpoint :func:`learner_checkpoint` wrote, its digests checked.
+
+        Raises:
+            StudyError: a checkpoint without digests (an older torchpref wrote it), or one that
+                cannot be read. ValidationError: one whose content does not match its digests.
+        """
         from safetensors.torch import load
 
+        from ..loop import DIGESTS_KEY, check_digests
+
+        where = f"the learner checkpoint of {participant.id}"
+        try:
+            state: dict[str, Any] = json.loads(meta)
+            digests = state.pop(DIGESTS_KEY, None) if isinstance(state, dict) else None
+            weights = load(tensors)
+        except Exception as err:  # JSON, UTF-8 or safetensors errors of a damaged blob
+            raise StudyError(f"{where} is unreadable ({type(err).__name__}: {err})") from err
+        if digests is None:
+            raise StudyError(f"{where} has no content digests (an older torchpref wrote it)")
+        check_digests(digests, weights, state, where)
         learner = self.make_learner(participant)
-        state: dict[str, Any] = json.loads(meta)
-        state.update(load(tensors))
-        learner.load_state_dict(state)
+        learner.load_state_dict({**state, **weights})
+        return learner
+
+    def learner_for(self, participant: Participant, learning: list[Query]):
+        """The participant's learner after the answers of ``learning``, and why it was rebuilt.
+
+        It is restored from the latest checkpoint when that checkpoint is sound and agrees with
+        the answer log (it knows the answers before its batch and waits for exactly the queries
+        of its batch); otherwise (damaged, unreadable, from another version, or missing) it is
+        rebuilt by replaying the log from the start with the participant's seed
+        (:meth:`replay_learner`). The answers after the checkpoint are left for the caller.
+
+        Args:
+            participant: the participant.
+            learning: their learning queries (planted repeats left out), in order.
+
+        Returns:
+            ``(learner, reason)``: ``reason`` is None when the checkpoint was used, else one
+            line saying why it was not.
+
+        Raises:
+            StudyError: the log does not replay (see :meth:`replay_learner`).
+        """
+        if not learning:
+            return self.make_learner(participant), None
+        saved = self.store.latest_checkpoint(participant.id)
+        try:
+            if saved is None:
+                raise StudyError(f"participant {participant.id} has queries but no learner checkpoint")
+            batch, answered, meta, tensors = saved
+            learner = self.restore_learner(participant, meta, tensors)
+            told, pending = learning[: learner.num_answered], learning[learner.num_answered :]
+            if (
+                learner.num_answered != answered
+                or any(q.batch >= batch for q in told)
+                or sorted(learner.pending_ids) != sorted(q.learner_id for q in pending)
+            ):
+                raise StudyError(
+                    f"the learner checkpoint of {participant.id} (batch {batch}) disagrees with the "
+                    "answer log"
+                )
+            return learner, None
+        except Exception as err:  # a checkpoint is a cache: whatever is wrong with it, use the log
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+            if not isinstance(err, TorchprefError):
+                reason = f"{type(err).__name__}: {reason}"
+        return self.replay_learner(participant, learning), reason
+
+    def replay_learner(self, participant: Participant, learning: list[Query]):
+        """The participant's learner rebuilt from the answer log alone.
+
+        A fresh learner with the participant's seed asks each batch again (as the scheduler
+        did, through :func:`~torchpref.population.ask_together`) and is told its answers; each
+        batch it asks must be the one the log holds. The last batch may be unanswered (the
+        learner then waits for it).
+
+        Raises:
+            StudyError: a batch differs from the log (the study's pool or torchpref changed).
+        """
+        from ..population import ask_together
+
+        learner = self.make_learner(participant)
+        batches: dict[int, list[Query]] = {}
+        for q in learning:
+            batches.setdefault(q.batch, []).append(q)
+        for number, group in sorted(batches.items()):
+            if learner.num_pending:
+                raise StudyError(
+                    f"the answer log of {participant.id} does not replay: batch {number} follows an "
+                    "unanswered one"
+                )
+            batch = ask_together([learner], [len(group)])[0]
+            if batch.ids.tolist() != [q.learner_id for q in group] or batch.indices.tolist() != [
+                q.pool_index for q in group
+            ]:
+                raise StudyError(
+                    f"the answer log of {participant.id} does not replay: batch {number} comes out "
+                    "otherwise (the study's pool or torchpref version changed?)"
+                )
+            if all(q.answer is not None for q in group):
+                learner.tell([q.learner_id for q in group], [q.outcome for q in group])
         return learner
 
     def trajectories(self, pool_index: int) -> tuple[int, int]:
