@@ -65,7 +65,7 @@ def task_choice(names: list[str]):
     ...
     argparse.ArgumentTypeError: unknown task 'lunar_volcano'; known: lds (or give a module:factory path)
     """
-    from torchpref.envs import is_import_path
+    from .names import is_import_path
 
     known = registry_choice(names, "task")
 

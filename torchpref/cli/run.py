@@ -15,13 +15,10 @@ NAME = "run"
 
 
 def _learner_defaults() -> dict:
-    """``ActiveLearner``'s keyword defaults, so that the flags restate none of them."""
-    import inspect
+    """``ActiveLearner``'s keyword defaults, so that the flags restate none of them (no torch)."""
+    from .names import learner_defaults
 
-    from torchpref.learner import ActiveLearner
-
-    params = inspect.signature(ActiveLearner).parameters
-    return {name: p.default for name, p in params.items() if p.default is not inspect.Parameter.empty}
+    return learner_defaults()
 
 
 def add_parser(sub) -> None:
@@ -29,14 +26,19 @@ def add_parser(sub) -> None:
 
     Choices come from the registries and defaults from ``ActiveLearner``'s signature.
     """
-    from torchpref.envs import TASKS
-    from torchpref.learner import NONBATCH, SCORING, default_batch_size, default_objective
-    from torchpref.likelihood import NOISE_MODELS
-    from torchpref.objectives import OBJECTIVES
-    from torchpref.posterior import SAMPLERS
-    from torchpref.posterior.base import PRIORS
-    from torchpref.selectors import SELECTORS
-    from torchpref.users import USERS
+    from .names import (
+        NOISE_MODELS,
+        NONBATCH,
+        OBJECTIVES,
+        PRIORS,
+        SAMPLERS,
+        SCORING,
+        SELECTORS,
+        TASKS,
+        USERS,
+        default_batch_size,
+        default_objective,
+    )
 
     learner = _learner_defaults()
     run = sub.add_parser(NAME, help="learn a reward from a simulated user")
@@ -157,7 +159,7 @@ def add_parser(sub) -> None:
         help="ask a query again that was answered before, as the paper's code does (default: %(default)s)",
     )
     run.add_argument("--seed", type=int, default=0)
-    from torchpref.features import FEATURE_NETS
+    from .names import FEATURE_NETS
 
     run.add_argument(
         "--features",
@@ -341,7 +343,7 @@ def _check_arguments(args, batch_size: int) -> None:
 
 def _check_weak(args) -> None:
     """``--weak`` and ``--delta`` against the other flags; sets the likelihood ``--weak`` implies."""
-    from torchpref.learner import NONBATCH
+    from .names import NONBATCH
 
     weak = getattr(args, "weak", False)
     delta = getattr(args, "delta", 1.0)
@@ -375,7 +377,7 @@ def _check_weak(args) -> None:
 
 def _check_queries_fit(args, size: int, pool: str) -> None:
     """Without repeats, a run asks each pool query at most once (the holdout is separate)."""
-    from torchpref.learner import NONBATCH
+    from .names import NONBATCH
 
     if args.allow_repeats or args.method == NONBATCH or args.queries <= size:
         return
@@ -599,7 +601,7 @@ def execute(args) -> int:
     """Run the learning loop ``args`` describe; write JSON (``--out``) or print a table."""
     if args.threads is not None:
         preflight.check_threads(args.threads)
-    from torchpref.learner import default_batch_size
+    from .names import default_batch_size
 
     saved_run = None
     if args.resume:

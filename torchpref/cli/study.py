@@ -12,14 +12,8 @@ NAME = "study"
 
 def add_parser(sub) -> None:
     """Add ``study`` and its subcommands to the ``subparsers`` object ``sub``."""
-    from torchpref.learner import NONBATCH
-    from torchpref.likelihood import NOISE_MODELS
-    from torchpref.objectives import OBJECTIVES
-    from torchpref.posterior import SAMPLERS
-    from torchpref.posterior.base import PRIORS
-    from torchpref.selectors import SELECTORS
-
-    from .run import _learner_defaults
+    from .names import NOISE_MODELS, NONBATCH, OBJECTIVES, PRIORS, SAMPLERS, SELECTORS
+    from .names import learner_defaults as _learner_defaults
 
     learner = _learner_defaults()
     study = sub.add_parser(NAME, help="run a preference study with people (browser or terminal)")

@@ -1,0 +1,119 @@
+"""The registry names and defaults the parsers show, without importing torch.
+
+Building the parsers imports nothing heavy, so ``torchpref --version``, ``--help`` and argument
+errors answer in a fraction of a second. The registries' names are listed here (each object
+answers ``.names()`` like a :class:`~torchpref.registry.Registry`), and ``tests/test_cli_fast.py``
+checks every list against its registry, so a newly registered name fails that test until it is
+added here. ``ActiveLearner``'s keyword defaults, the priors and the person model's defaults
+are read from their source with :mod:`ast` (no import), so they never disagree with the code.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+from pathlib import Path
+from typing import Any
+
+
+class Names(tuple):
+    """A registry's names, sorted: ``.names()`` as :class:`~torchpref.registry.Registry` has it.
+
+    >>> Names(("b", "a")).names()
+    ['a', 'b']
+    """
+
+    def names(self) -> list[str]:
+        """The names, sorted."""
+        return sorted(self)
+
+
+TASKS = Names(("arm", "driver", "lds", "lunar_lander", "mountain_car", "swimmer", "tosser"))
+VARIABLE_DIM = {"lds": "dim"}  # tasks whose feature dimension is an option, and that option
+NOISE_MODELS = Names(("paper", "softmax", "weak"))
+OBJECTIVES = Names(("information_gain", "volume_removal"))
+SAMPLERS = Names(("adaptive_metropolis", "adaptive_metropolis_chain", "nuts"))
+SELECTORS = Names(("boundary_medoids", "dpp", "greedy", "medoids", "random", "successive_elimination"))
+USERS = Names(("oracle", "softmax", "weak"))
+FEATURE_NETS = Names(("conv", "mlp"))
+NONBATCH = "nonbatch"  # the method that synthesises each query instead of choosing from the pool
+SCORING = ("exact", "two_stage")
+
+_PACKAGE = Path(__file__).resolve().parents[1]
+_LEARNER = _PACKAGE / "learner.py"
+# constants read from the source when asked for (``names.PRIORS``): name -> module file
+_CONSTANTS = {"DEFAULT_BETA_PRIOR": _LEARNER, "PRIORS": _PACKAGE / "posterior" / "base.py"}
+
+
+@functools.cache
+def _source(path: Path) -> ast.Module:
+    return ast.parse(path.read_text(encoding="utf-8"))
+
+
+def _learner_source() -> ast.Module:
+    return _source(_LEARNER)
+
+
+def learner_defaults() -> dict[str, Any]:
+    """``ActiveLearner``'s keyword defaults that are literals (strings, numbers, None, tuples).
+
+    >>> learner_defaults()["num_samples"]
+    1000
+    """
+    for node in _learner_source().body:
+        if isinstance(node, ast.ClassDef) and node.name == "ActiveLearner":
+            init = next(n for n in node.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
+            args = init.args.args[len(init.args.args) - len(init.args.defaults) :]
+            pairs = [*zip(args, init.args.defaults), *zip(init.args.kwonlyargs, init.args.kw_defaults)]
+            out = {}
+            for arg, default in pairs:
+                if default is None:
+                    continue
+                try:
+                    out[arg.arg] = ast.literal_eval(default)
+                except ValueError:  # not a literal: a flag states its own default
+                    continue
+            return out
+    raise LookupError(f"no class ActiveLearner in {_LEARNER}")
+
+
+def constant(name: str, path: Path = _LEARNER) -> Any:
+    """The literal value of the module-level constant ``name`` in the source file ``path``.
+
+    >>> constant("SAVE_FORMAT")
+    'torchpref.learner/1'
+    """
+    for node in _source(path).body:
+        targets = node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)]
+        if any(isinstance(t, ast.Name) and t.id == name for t in targets) and node.value is not None:
+            return ast.literal_eval(node.value)
+    raise LookupError(f"no constant {name} in {path}")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _CONSTANTS:  # the priors and the person model's defaults, read from their source
+        return constant(name, _CONSTANTS[name])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def default_batch_size(selector: object) -> int:
+    """``b`` when none is given: 1 for the non-batch method, else 10 (the paper's).
+
+    >>> default_batch_size("nonbatch"), default_batch_size("greedy")
+    (1, 10)
+    """
+    return 1 if selector == NONBATCH else 10
+
+
+def default_objective(likelihood: str | None) -> str:
+    """The objective a run uses unless given: volume removal for the paper's likelihood.
+
+    >>> default_objective(None), default_objective("paper")
+    ('information_gain', 'volume_removal')
+    """
+    return "volume_removal" if likelihood == "paper" else "information_gain"
+
+
+def is_import_path(name: str) -> bool:
+    """Whether ``name`` is a ``module:factory`` import path rather than a registry name."""
+    return ":" in name
