@@ -7,13 +7,20 @@ while it handles the answer). After each kill the server is restarted on a new p
 participants reconnect; one whose POST got no reply retries the very same answer (a
 participant never sends a different answer to a query it already sent).
 
+With ``--damage-fraction F``, before a fraction F of the restarts one participant's latest
+learner checkpoint is damaged (a byte of its tensors blob flipped, or its JSON cut short), as a
+torn write or a bad copy would: the server must rebuild that learner from the answer log and
+the participant go on.
+
 At the end, with the server stopped, the database is checked with :mod:`sqlite3`: every
 acknowledged answer is stored unchanged, no query is answered twice, ``PRAGMA
 integrity_check`` is ok, queries, batches and checkpoints agree; then after a final restart
-every participant must continue at its first unanswered query (or be done).
+every participant must continue at its first unanswered query (or be done), every participant
+then answers to the end, and each participant's whole log must replay: a fresh learner with
+its seed asks exactly the batches the log holds, so no rebuild changed a query.
 
     python benchmarks/study_crash.py --kills 200 --participants 4 --queries 30 \
-        --batch-size 5 --seed 0 --out study_crash.json
+        --batch-size 5 --seed 0 --damage-fraction 0.1 --out study_crash.json
 
 Prints progress on stderr and one JSON summary line on stdout; exits 1 when a check fails.
 """
@@ -181,9 +188,13 @@ class Harness:
     """The participants' threads, the killer and the counters."""
 
     def __init__(self, study: Path, workdir: Path, queries: int, batch_size: int, seed: int,
-                 max_delay: float = 0.3, post_fraction: float = 0.4, post_wait: float = 2.0):  # fmt: skip
+                 max_delay: float = 0.3, post_fraction: float = 0.4, post_wait: float = 2.0,
+                 damage_fraction: float = 0.0):  # fmt: skip
         self.study, self.queries, self.batch_size = study, queries, batch_size
         self.rng = random.Random(seed)
+        self.damage_rng = random.Random(f"{seed}/damage")  # its own stream: kill moments as without
+        self.damage_fraction = damage_fraction
+        self.damaged: list[dict] = []
         self.max_delay, self.post_fraction, self.post_wait = max_delay, post_fraction, post_wait
         self.server = Server(study, workdir / "server.log")
         self.cond = threading.Condition()
@@ -228,12 +239,76 @@ class Harness:
 
     # ---- the server's life -------------------------------------------------------------------
     def start_server(self) -> None:
+        if self.restart_seconds and self.damage_rng.random() < self.damage_fraction:
+            self.damage_checkpoint()  # the server is down: as a torn write or a bad copy would
         seconds = self.server.start()
         with self.cond:
             self.gen += 1
             self.port = self.server.port
             self.restart_seconds.append(seconds)
             self.cond.notify_all()
+
+    def damage_checkpoint(self) -> None:
+        """Damage one participant's latest checkpoint: a byte of its blob flipped, or its JSON cut."""
+        db = sqlite3.connect(self.study / "study.sqlite", timeout=30)
+        try:
+            rows = db.execute(
+                "SELECT participant, MAX(batch) FROM checkpoints GROUP BY participant ORDER BY participant"
+            ).fetchall()
+            if not rows:
+                return
+            pid, batch = self.damage_rng.choice(rows)
+            meta, blob = db.execute(
+                "SELECT meta, tensors FROM checkpoints WHERE participant = ? AND batch = ?", (pid, batch)
+            ).fetchone()
+            if self.damage_rng.random() < 0.8:
+                blob = bytearray(blob)
+                blob[self.damage_rng.randrange(len(blob))] ^= 1 << self.damage_rng.randrange(8)
+                db.execute("UPDATE checkpoints SET tensors = ? WHERE participant = ? AND batch = ?",
+                           (bytes(blob), pid, batch))  # fmt: skip
+                what = "blob bit flipped"
+            else:
+                db.execute("UPDATE checkpoints SET meta = ? WHERE participant = ? AND batch = ?",
+                           (meta[: self.damage_rng.randrange(len(meta))], pid, batch))  # fmt: skip
+                what = "JSON cut short"
+            db.commit()
+            self.damaged.append({"participant": pid, "batch": batch, "what": what})
+        finally:
+            db.close()
+
+    def finish_all(self, timeout: float = 120.0) -> None:
+        """With the final server up: every participant answers to the end."""
+        deadline = time.monotonic() + timeout
+        for p in self.participants:
+            while not p.done and not p.broken and time.monotonic() < deadline:
+                port, gen = self.current(timeout=1.0)
+                if port is None:
+                    self.problem("the final server is down")
+                    return
+                try:
+                    self.step(p, port, gen)
+                except NO_REPLY as err:
+                    self.problem(f"{p.id}: the final server gave no reply ({err})")
+                    return
+            if not p.done:
+                self.problem(f"{p.id}: did not finish on the final server")
+
+    def check_replay(self) -> int:
+        """Replay each participant's log with a fresh learner; the number whose log replays."""
+        from torchpref.errors import StudyError
+        from torchpref.study import Study
+
+        study, ok = Study(self.study), 0
+        for p in self.participants:
+            participant = study.store.participant(p.id)
+            learning = [q for q in study.store.queries(p.id) if q.repeat_of is None]
+            try:
+                study.replay_learner(participant, learning)
+                ok += 1
+            except StudyError as err:
+                self.problem(f"{p.id}: {err}")
+        study.store.close()
+        return ok
 
     def kill_server(self) -> None:
         with self.cond:
@@ -425,7 +500,9 @@ class Harness:
                 self.problem(f"database (server killed): {message}")
             self.start_server()  # the final restart
             self.check_continuation()
+            self.finish_all()
             self.server.kill(signal.SIGTERM)
+            replayed = self.check_replay()
             final = check_database(self.study / "study.sqlite", self.participants, self.queries,
                                    self.batch_size)  # fmt: skip
             for message in final["problems"]:
@@ -436,6 +513,17 @@ class Harness:
         wall = time.perf_counter() - start
         log_text = self.server.log_path.read_text() if self.server.log_path.exists() else ""
         failures = log_text.count("the next batch of")
+        rebuilt = [
+            line.split("replayed): ", 1)[-1]
+            for line in log_text.splitlines()
+            if "rebuilt the learner" in line
+        ]
+        reasons: dict[str, int] = {}
+        for reason in rebuilt:  # the reason without the participant's id
+            key = re.sub(r"p\d+-[0-9a-f]{8}", "P", reason)
+            key = re.sub(r"\(batch \d+\)", "(batch k)", key)
+            key = key if len(key) < 120 else key[:117] + "..."
+            reasons[key] = reasons.get(key, 0) + 1
         if failures:
             self.problem(f"{failures} batch computations failed (see {self.server.log_path})")
         restarts = self.restart_seconds[1:]
@@ -455,6 +543,14 @@ class Harness:
             "conflicts": self.stats["conflicts"],
             "http_errors": self.stats["http_errors"],
             "batch_failures": failures,
+            "checkpoints_damaged": len(self.damaged),
+            "checkpoints_damaged_how": {
+                w: sum(d["what"] == w for d in self.damaged) for w in ("blob bit flipped", "JSON cut short")
+            },  # fmt: skip
+            "learners_rebuilt_from_log": len(rebuilt),
+            "rebuild_reasons": reasons,
+            "logs_that_replay": replayed,
+            "tracebacks_in_log": log_text.count("Traceback"),
             "participants": len(self.participants),
             "participants_done": final["done"],
             "answers_in_db": final["answers"],
@@ -483,7 +579,7 @@ class Harness:
                     if port is None:
                         self.problem("the final server is down")
                         return
-                    status, body = request(port, "GET", "/api/query", p.token)
+                    # the log before the GET: a batch stored after it cannot look like one missed
                     answered = db.execute(
                         "SELECT COUNT(*) FROM answers WHERE participant = ?", (p.id,)
                     ).fetchone()[0]
@@ -492,6 +588,7 @@ class Harness:
                         "WHERE q.participant = ? AND a.query IS NULL ORDER BY q.seq LIMIT 1",
                         (p.id,),
                     ).fetchone()
+                    status, body = request(port, "GET", "/api/query", p.token)
                     if status != 200:
                         self.problem(f"{p.id}: final GET -> {status} {body}")
                         break
@@ -629,19 +726,28 @@ def check_database(path: Path, participants: list[Participant], queries: int, ba
 
 
 def run_crash(workdir: Path, kills: int, participants: int, queries: int, batch_size: int, seed: int,
-              samples: int = 200, max_delay: float = 0.3, post_fraction: float = 0.4) -> dict:  # fmt: skip
+              samples: int = 200, max_delay: float = 0.3, post_fraction: float = 0.4,
+              damage_fraction: float = 0.0) -> dict:  # fmt: skip
     """Build a study in ``workdir`` and crash its server ``kills`` times; the summary dict."""
     workdir = Path(workdir)
     start = time.perf_counter()
     study = make_study(workdir, queries, batch_size, samples, seed)
     log(f"study ready in {time.perf_counter() - start:.1f} s: {study}")
     harness = Harness(
-        study, workdir, queries, batch_size, seed, max_delay=max_delay, post_fraction=post_fraction
+        study,
+        workdir,
+        queries,
+        batch_size,
+        seed,
+        max_delay=max_delay,
+        post_fraction=post_fraction,
+        damage_fraction=damage_fraction,
     )
     summary = harness.run(participants, kills)
     summary["config"] = {"kills": kills, "participants": participants, "queries": queries,
                          "batch_size": batch_size, "seed": seed, "samples": samples,
-                         "max_delay_ms": int(max_delay * 1000), "post_fraction": post_fraction}  # fmt: skip
+                         "max_delay_ms": int(max_delay * 1000), "post_fraction": post_fraction,
+                         "damage_fraction": damage_fraction}  # fmt: skip
     return summary
 
 
@@ -655,6 +761,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-delay-ms", type=int, default=300, help="timed kills: 0 to this after ready")
     parser.add_argument("--post-fraction", type=float, default=0.4, help="kills fired right after a POST")
+    parser.add_argument("--damage-fraction", type=float, default=0.0,
+                        help="restarts before which a learner checkpoint is damaged")  # fmt: skip
     parser.add_argument("--workdir", default=None, help="keep the study here (default: a temporary folder)")
     parser.add_argument("--out", default=None, help="also write the summary JSON here")
     args = parser.parse_args(argv)
@@ -663,7 +771,8 @@ def main(argv: list[str] | None = None) -> int:
         workdir.mkdir(parents=True, exist_ok=True)
         summary = run_crash(workdir, args.kills, args.participants, args.queries, args.batch_size, args.seed,
                             samples=args.samples, max_delay=args.max_delay_ms / 1000,
-                            post_fraction=args.post_fraction)  # fmt: skip
+                            post_fraction=args.post_fraction,
+                            damage_fraction=args.damage_fraction)  # fmt: skip
     text = json.dumps(summary)
     if args.out:
         Path(args.out).write_text(json.dumps(summary, indent=1))

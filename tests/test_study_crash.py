@@ -1,4 +1,4 @@
-"""The study server survives SIGKILLs: benchmarks/study_crash.py with 10 kills, small sizes."""
+"""The study server survives SIGKILLs and damaged checkpoints: benchmarks/study_crash.py, 10 kills."""
 
 from __future__ import annotations
 
@@ -26,7 +26,9 @@ def test_answer_is_deterministic(crash):
 def test_ten_kills_lose_nothing(crash, tmp_path):
     queries, batch_size = 10, 3
     study = crash.make_study(tmp_path, queries, batch_size, samples=100, seed=0)
-    harness = crash.Harness(study, tmp_path, queries, batch_size, seed=0, post_fraction=0.5)
+    harness = crash.Harness(
+        study, tmp_path, queries, batch_size, seed=0, post_fraction=0.5, damage_fraction=0.5
+    )
     try:
         summary = harness.run(participants=2, kills=10)
     finally:
@@ -40,5 +42,11 @@ def test_ten_kills_lose_nothing(crash, tmp_path):
     assert summary["conflicts"] == 0 and summary["batch_failures"] == 0
     assert summary["integrity_check"] == "ok"
     assert summary["answers_acknowledged"] > 0
+    # damaged checkpoints were rebuilt from the log, and every participant finished
+    assert summary["checkpoints_damaged"] > 0 and summary["tracebacks_in_log"] == 0
+    # (a learner rebuilt and killed before its next checkpoint is rebuilt again on the restart)
+    assert summary["learners_rebuilt_from_log"] >= 1
+    assert all("checkpoint of P" in reason for reason in summary["rebuild_reasons"])
+    assert summary["participants_done"] == summary["participants"] == summary["logs_that_replay"], summary
     # every acknowledged answer (and a settled pending one) is in the database
     assert summary["answers_in_db"] == summary["answers_acknowledged"]
