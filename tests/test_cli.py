@@ -250,13 +250,15 @@ def test_run_with_the_sphere_prior_records_it(tmp_path):
     assert main(["run", *SMALL, "--out", str(out), "--prior", "sphere"]) == 0
     assert json.loads(out.read_text())["config"]["prior"] == "sphere"
     assert main(["run", *SMALL, "--out", str(out)]) == 0
-    assert json.loads(out.read_text())["config"]["prior"] == "ball"  # the learner's default, named
+    config = json.loads(out.read_text())["config"]
+    assert config["prior"] == "scaled" and config["beta"] is None  # the default: beta inferred, named
+    assert config["beta_prior"] == [3.0, 1.5]
 
 
 def test_an_unknown_prior_is_one_line(capsys):
     assert main(["run", *SMALL, "--prior", "cube"]) == 2
     err = capsys.readouterr().err
-    assert "unknown prior 'cube'; known: ball, sphere" in err and err.count("\n") == 1
+    assert "unknown prior 'cube'; known: ball, scaled, sphere" in err and err.count("\n") == 1
 
 
 # ---- help, version, output -----------------------------------------------------------------

@@ -27,7 +27,8 @@ def records(pool, **parts):
 
 
 def test_objects_and_names_give_the_same_run(pool):
-    by_name = records(pool, selector="dpp", objective="volume_removal", sampler="adaptive_metropolis")
+    fixed = dict(selector="dpp", objective="volume_removal", sampler="adaptive_metropolis", beta=1.0)
+    by_name = records(pool, **fixed)
     by_object = records(
         pool,
         selector=Selector("dpp"),
@@ -36,8 +37,22 @@ def test_objects_and_names_give_the_same_run(pool):
     )
     assert by_object == by_name
     # a factory with options and a noise-model object
-    partial = records(pool, selector="dpp", objective=functools.partial(VolumeRemoval, chunk=7))
+    partial = records(pool, selector="dpp", objective=functools.partial(VolumeRemoval, chunk=7), beta=1.0)
     assert partial == by_name
+
+
+def test_an_inferred_beta_by_default_is_the_scaled_sampler_object(pool):
+    from torchpref.learner import DEFAULT_BETA_PRIOR
+    from torchpref.likelihood import reference_beta
+
+    by_default = records(pool, selector="dpp", objective="volume_removal")
+    median, sigma = DEFAULT_BETA_PRIOR
+    reference = reference_beta(pool.psi)
+    sampler = AdaptiveMetropolis(
+        3, PaperApproximation(), prior="scaled", beta_median=median * reference, beta_sigma=sigma
+    )
+    assert records(pool, selector="dpp", objective=VolumeRemoval, sampler=sampler) == by_default
+    assert by_default != records(pool, selector="dpp", objective="volume_removal", beta=1.0)
 
 
 def test_a_selector_carries_its_options_and_a_function_is_a_selector(pool):
@@ -112,7 +127,8 @@ def test_the_command_line_takes_its_choices_from_the_registries(tmp_path, monkey
 def test_the_prior_goes_to_a_sampler_given_by_name_or_class_and_must_match_an_object(pool):
     from torchpref.posterior import NUTS
 
-    assert ActiveLearner(pool).prior == "ball"  # None: the sampler's default
+    assert ActiveLearner(pool).prior == "scaled"  # None, beta None: the rationality inferred
+    assert ActiveLearner(pool, beta=1.0).prior == "ball"  # a fixed beta: the sampler's default
     learner = ActiveLearner(pool, prior="sphere")
     assert learner.prior == learner.sampler.prior == "sphere"
     assert ActiveLearner(pool, sampler=NUTS, prior="sphere").sampler.prior == "sphere"
@@ -121,7 +137,7 @@ def test_the_prior_goes_to_a_sampler_given_by_name_or_class_and_must_match_an_ob
     assert ActiveLearner(pool, sampler=given, prior="sphere").sampler is given
     with pytest.raises(UnsupportedError, match='prior="ball" given beside AdaptiveMetropolis'):
         ActiveLearner(pool, sampler=given, prior="ball")
-    with pytest.raises(UnknownNameError, match="unknown prior 'cube'; known: ball, sphere"):
+    with pytest.raises(UnknownNameError, match="unknown prior 'cube'; known: ball, scaled, sphere"):
         ActiveLearner(pool, sampler=given, prior="cube")
     # The learner's draws are the sphere sampler's draws.
     assert records(pool, prior="sphere", likelihood="paper") == records(pool, sampler=given)

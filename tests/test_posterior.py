@@ -403,7 +403,15 @@ def test_learner_warm_starts_through_its_chain_state():
     assert [r.diagnostics["warm_started"] for r in records] == [0.0, 1.0, 1.0]  # the first batch is random
     assert lrn.chain_state is lrn.posterior().state and lrn.chain_state.psi.shape == (15, 3)
     psi, answers = lrn.data()
-    replay = make_sampler("adaptive_metropolis", 3, lrn.likelihood)
+    sampler = lrn.sampler  # the rationality inferred (prior "scaled"), the pool's prior on it
+    replay = make_sampler(
+        "adaptive_metropolis",
+        3,
+        lrn.likelihood,
+        prior="scaled",
+        beta_median=sampler.beta_median,
+        beta_sigma=sampler.beta_sigma,
+    )
     gen = ActiveLearner(pool, seed=4)._sampler_gen
     state = None
     for n, record in zip((5, 10, 15), records):
@@ -640,7 +648,7 @@ def test_bad_prior_names_are_refused():
     from torchpref.errors import UnknownNameError
 
     for bad in ("cube", "Sphere", None, 1):
-        with pytest.raises(UnknownNameError, match=r"unknown prior .*; known: ball, sphere"):
+        with pytest.raises(UnknownNameError, match=r"unknown prior .*; known: ball, scaled, sphere"):
             make_sampler("adaptive_metropolis", 3, prior=bad)
     with pytest.raises(UnknownNameError, match="unknown prior 'cube'"):
         NUTS(3, prior="cube")

@@ -88,7 +88,9 @@ class TensorBoardCallback(Callback):
     Scalars: ``alignment/by_queries`` (step = queries answered), ``alignment/by_milliseconds``
     (step = milliseconds of wall time since the start), ``holdout/accuracy``,
     ``time/sample_seconds``, ``time/select_seconds``, ``w_hat/<feature>``, ``diagnostics/<name>``,
-    ``objective/mean`` and ``objective/max`` of the chosen batch; histogram ``objective/batch``;
+    ``objective/mean`` and ``objective/max`` of the chosen batch; where the rationality is
+    inferred, ``beta/mean`` with its 90% interval ``beta/low_5`` and ``beta/high_95``;
+    histogram ``objective/batch``;
     and every entry of ``record.extra["scalars"]`` under its own name (learned features:
     ``features/train_loss``, ``features/val_accuracy``, ``features/spearman``).
     """
@@ -121,6 +123,10 @@ class TensorBoardCallback(Callback):
             )
         if record.holdout_accuracy is not None:
             w.add_scalar("holdout/accuracy", record.holdout_accuracy, step, walltime=now)
+        if record.beta_mean is not None:  # the person's inferred rationality and its 90% interval
+            w.add_scalar("beta/mean", record.beta_mean, step, walltime=now)
+            w.add_scalar("beta/low_5", record.beta_interval[0], step, walltime=now)
+            w.add_scalar("beta/high_95", record.beta_interval[1], step, walltime=now)
         w.add_scalar("time/sample_seconds", record.sample_seconds, step, walltime=now)
         w.add_scalar("time/select_seconds", record.select_seconds, step, walltime=now)
         names = self.feature_names or [f"w{i}" for i in range(len(record.w_hat))]

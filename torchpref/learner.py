@@ -28,7 +28,7 @@ from .checks import (
 )
 from .errors import TorchprefTypeError, UnknownNameError, UnsupportedError, ValidationError
 from .features.spec import Learned, learned_spec
-from .likelihood import NoiseModel, make_noise_model
+from .likelihood import NoiseModel, make_noise_model, reference_beta
 from .loop import (
     NONBATCH,
     SCORING,
@@ -83,7 +83,18 @@ class ActiveLearner:
             (``0``, "about the same") and goes with information gain over three outcomes
             (volume removal has no form for ties). One noise model serves the whole run; a
             combination that cannot work is refused here.
-        beta: the rationality of a likelihood given by name.
+        beta: the person's rationality. ``None`` (the default) infers it jointly with the
+            weights (prior ``"scaled"``: every sample is a ``(w, beta)`` pair, and the
+            objectives integrate over both); a number fixes it, as the paper does with 1. With
+            a fixed-direction prior (``prior="ball"`` or ``"sphere"``) given explicitly, or a
+            :class:`~torchpref.likelihood.NoiseModel` object, an unset beta is the model's own
+            (1 for a name).
+        beta_prior: ``(median, sigma)``, the prior of an inferred beta: ``log beta`` is normal
+            with median ``median`` times the pool's reference rationality
+            (:func:`~torchpref.likelihood.reference_beta`, so that one default means the same
+            on every task) and standard deviation ``sigma``. Default
+            :data:`DEFAULT_BETA_PRIOR`, settled on a grid of tasks and users
+            (``docs/results/person_model.md``).
         delta: the tie threshold of ``likelihood="weak"`` given by name (``> 0``; ``None``:
             the model's default, 1.0); refused beside any other likelihood or a
             :class:`~torchpref.likelihood.NoiseModel` object (which carries its own).
@@ -95,8 +106,10 @@ class ActiveLearner:
             must match the run's), a sampler class, or a registry name
             (``"adaptive_metropolis"``, ``"adaptive_metropolis_chain"``, ``"nuts"``).
         prior: the sampler's prior over the weights, for a sampler given by name or class:
+            ``"scaled"`` (directions uniform on the sphere, the rationality inferred),
             ``"ball"`` (uniform on the unit ball, the paper's) or ``"sphere"`` (uniform on the
-            unit sphere); ``None`` (the default) takes the sampler's default, ``"ball"``. A
+            unit sphere), the last two with a fixed beta; ``None`` (the default) is
+            ``"scaled"`` when ``beta`` is ``None``, else ``"ball"``. A
             :class:`~torchpref.posterior.Sampler` object carries its own: ``prior`` must then
             be ``None`` or the same. The one used is :attr:`prior`.
         scoring: ``"exact"`` (default) or ``"two_stage"`` (score with a sample subset, rescore
@@ -169,7 +182,7 @@ class ActiveLearner:
         selector: str | Selector | Callable[..., Tensor] = "successive_elimination",
         objective: str | type[Objective] | Callable[..., Objective] | None = None,
         likelihood: str | NoiseModel | None = None,
-        beta: float = 1.0,
+        beta: float | None = None,
         delta: float | None = None,
         batch_size: int | None = None,
         prefilter: int | None = None,
@@ -186,6 +199,7 @@ class ActiveLearner:
         task: Task | None = None,
         workers: int | None = None,
         features: str | Learned = "task",
+        beta_prior: Sequence[float] | None = None,
     ):
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
@@ -200,9 +214,18 @@ class ActiveLearner:
             objective = default_objective(given)
         self._objective, objective_class = objective_factory(objective)
         self.objective_name = objective_name(objective_class, objective)
-        self.noise = self._resolve_noise(likelihood, beta, delta, sampler, objective, objective_class)
-        self.likelihood, self.beta = self.noise.name, self.noise.beta
+        prior = _resolve_prior(prior, beta, likelihood, sampler)
+        self.beta_prior = check_beta_prior(DEFAULT_BETA_PRIOR if beta_prior is None else beta_prior)
+        noise_beta = 1.0 if beta is None else beta  # inferred: the chains carry the scale
+        self.noise = self._resolve_noise(likelihood, noise_beta, delta, sampler, objective, objective_class)
+        self.likelihood = self.noise.name
         self.sampler = self._resolve_sampler(sampler, prior)
+        self.beta = None if self.sampler.infers_beta else self.noise.beta
+        if self.beta is not None and beta_prior is not None:
+            raise UnsupportedError(
+                f"beta_prior={tuple(beta_prior)} is the prior of an inferred beta, but beta is fixed "
+                f"(prior {self.prior!r}); leave beta (and prior) out to infer it"
+            )
         if self.selector is None:  # non-batch
             if batch_size != 1:
                 raise UnsupportedError(
@@ -251,6 +274,9 @@ class ActiveLearner:
         """The run's sampler object, under the run's noise model, dimension, device and prior."""
         d = self.pool.dim
         options = {} if prior is None else {"prior": check_prior(prior)}
+        if prior == "scaled" and not isinstance(sampler, Sampler):
+            median, sigma = self.beta_prior
+            options.update(beta_median=median * reference_beta(self.pool.psi), beta_sigma=sigma)
         if isinstance(sampler, str):
             return make_sampler(sampler, d, likelihood=self.noise, device=self.device, **options)
         if isinstance(sampler, type) and issubclass(sampler, Sampler):
@@ -280,8 +306,13 @@ class ActiveLearner:
 
     @property
     def prior(self) -> str:
-        """The sampler's prior over the weights: ``"ball"`` or ``"sphere"``."""
+        """The sampler's prior over the weights: ``"scaled"``, ``"ball"`` or ``"sphere"``."""
         return self.sampler.prior
+
+    @property
+    def infers_beta(self) -> bool:
+        """Whether the person's rationality is inferred with the weights (``beta`` is ``None``)."""
+        return self.sampler.infers_beta
 
     @property
     def selector_name(self) -> str:
@@ -297,10 +328,13 @@ class ActiveLearner:
         """The run's objective over ``samples [M, d]``.
 
         The factory gets ``likelihood``, ``beta`` and ``workers``, plus the noise model's own
-        options (``delta`` for ``"weak"``).
+        options (``delta`` for ``"weak"``). With an inferred beta, ``samples`` are the
+        posterior's ``v = beta w`` (:attr:`~torchpref.posterior.Samples.scaled`) and the
+        objective's beta is 1.
         """
+        beta = 1.0 if self.beta is None else self.beta
         return self._objective(
-            samples, likelihood=self.likelihood, beta=self.beta, workers=self.workers, **self.noise.options()
+            samples, likelihood=self.likelihood, beta=beta, workers=self.workers, **self.noise.options()
         )
 
     # ---- state -----------------------------------------------------------------------------
@@ -460,7 +494,7 @@ class ActiveLearner:
     def _ask_synthesised(self, b: int) -> Batch:
         from .optim import synthesize_query
 
-        samples = self.posterior().samples.to(self.device)
+        samples = self.posterior().scaled.to(self.device)
         objective = self.make_objective(samples)
         result = synthesize_query(
             self.task, objective, pool=self.pool, exclude=self._excluded(), generator=self._synth_gen
@@ -535,6 +569,11 @@ class ActiveLearner:
                 truth = self.holdout @ self.w_true.to(self.device) >= 0
                 guess = self.holdout @ w_hat.to(self.device) >= 0
                 holdout = float((truth == guess).float().mean())
+        beta_mean = beta_interval = None
+        if samples.beta is not None:
+            beta = samples.beta.double().cpu()
+            beta_mean = float(beta.mean())
+            beta_interval = beta.quantile(beta.new_tensor([0.05, 0.95])).tolist()
         last = dict(self._last_batch or {"select_seconds": 0.0, "indices": [], "objective": []})
         select_seconds = last.pop("select_seconds")
         indices, objective = last.pop("indices"), last.pop("objective")
@@ -549,6 +588,8 @@ class ActiveLearner:
             sample_seconds=self._sample_seconds,
             select_seconds=select_seconds,
             holdout_accuracy=holdout,
+            beta_mean=beta_mean,
+            beta_interval=beta_interval,
             extra=last,
         )
 
@@ -591,6 +632,7 @@ class ActiveLearner:
             "objective": self._objective_config(),
             "likelihood": self.likelihood,
             "beta": self.beta,
+            **({"beta_prior": list(self.beta_prior)} if self.infers_beta else {}),
             **({"likelihood_options": self.noise.options()} if self.noise.options() else {}),
             "sampler": self._sampler_config(),
             "batch_size": self.batch_size,
@@ -646,7 +688,7 @@ class ActiveLearner:
                 options[key] = str(sampler.dtype).removeprefix("torch.")
             elif key == "initial_cov":
                 default = torch.linalg.cholesky(
-                    param.default * torch.eye(sampler.dim, device=sampler.device, dtype=sampler.dtype)
+                    param.default * torch.eye(sampler.state_width, device=sampler.device, dtype=sampler.dtype)
                 )
                 if not torch.equal(sampler.initial_chol, default):
                     raise UnsupportedError(
@@ -705,6 +747,8 @@ class ActiveLearner:
         drawn = self._samples is not None and self._samples_n >= 0
         if drawn:
             tensors["posterior.samples"] = self._samples.samples
+            if self._samples.beta is not None:
+                tensors["posterior.beta"] = self._samples.beta
         if self.w_true is not None:
             tensors["w_true"] = self.w_true
         if self.holdout is not None:
@@ -775,8 +819,12 @@ class ActiveLearner:
             ChainState.from_tensors({k: v.to(dev) for k, v in chain.items()}) if chain else None
         )
         if "posterior.samples" in state and meta["samples_n"] >= 0:
+            beta = state.get("posterior.beta")
             self._samples = Samples(
-                state["posterior.samples"].to(dev), dict(meta["diagnostics"]), self.chain_state
+                state["posterior.samples"].to(dev),
+                dict(meta["diagnostics"]),
+                self.chain_state,
+                None if beta is None else beta.to(dev),
             )
             self._samples_n = int(meta["samples_n"])
         else:
@@ -841,6 +889,42 @@ class ActiveLearner:
 
 
 SAVE_FORMAT = "torchpref.learner/1"
+DEFAULT_BETA_PRIOR = (
+    3.0,
+    1.5,
+)  # (median / reference_beta(pool), sd of log beta): docs/results/person_model.md
+
+
+def check_beta_prior(prior: Sequence[float]) -> tuple[float, float]:
+    """``(median, sigma)`` of an inferred beta's prior, both positive numbers.
+
+    >>> check_beta_prior([3, 1.5])
+    (3.0, 1.5)
+    """
+    if isinstance(prior, (str, bytes, Tensor)) or not isinstance(prior, Sequence) or len(prior) != 2:
+        raise ValidationError(f"beta_prior must be a pair (median, sigma), got {prior!r}")
+    check_positive(prior[0], "the beta prior's median")
+    check_positive(prior[1], "the beta prior's sigma")
+    return float(prior[0]), float(prior[1])
+
+
+def _resolve_prior(prior: str | None, beta: float | None, likelihood: object, sampler: object) -> str | None:
+    """The prior a learner asks its sampler for: ``"scaled"`` where beta is left to infer.
+
+    ``None`` keeps a sampler object's own prior (or, with a fixed beta, the sampler's default).
+    """
+    if prior is not None:
+        check_prior(prior)
+        if prior == "scaled" and beta is not None:
+            raise UnsupportedError(
+                f'prior "scaled" infers beta, so it takes no fixed beta (got beta={beta}); leave beta out'
+            )
+        return prior
+    if beta is not None or isinstance(likelihood, NoiseModel) or isinstance(sampler, Sampler):
+        return None
+    return "scaled"
+
+
 _STREAMS = ("sampler", "selector", "scoring", "synth")
 
 
@@ -935,7 +1019,8 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
             f"{_describe_pool({'spec': pool.spec, 'size': len(pool)})}"
         )
     device = torch.device(overrides.get("device", "cpu"))
-    noise = make_noise_model(cfg["likelihood"], cfg["beta"], **cfg.get("likelihood_options", {}))
+    beta = 1.0 if cfg["beta"] is None else cfg["beta"]  # inferred: the saved sampler's prior carries it
+    noise = make_noise_model(cfg["likelihood"], beta, **cfg.get("likelihood_options", {}))
     options = dict(cfg["sampler"]["options"])
     if "dtype" in options:
         options["dtype"] = getattr(torch, options["dtype"])
@@ -951,6 +1036,8 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
         selector=selector,
         objective=cfg["objective"],
         likelihood=noise,
+        beta=cfg["beta"],
+        beta_prior=cfg.get("beta_prior"),
         batch_size=cfg["batch_size"],
         num_samples=cfg["num_samples"],
         sampler=sampler,

@@ -240,6 +240,42 @@ def make_noise_model(name: str, beta: float = 1.0, **options: float) -> NoiseMod
     return cls(beta=beta, **options)
 
 
+def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192) -> float:
+    """The pool's reference rationality: ``1 / median |u . psi|`` over its rows and random unit ``u``.
+
+    At this beta a typical query's answer is ``sigmoid(1) = 73%`` predictable for a typical
+    direction, whatever the scale of the task's features; the prior of an inferred beta is
+    set relative to it, so that one default means the same on every task. Deterministic: up
+    to ``max_rows`` evenly spaced rows and ``num_directions`` directions from a fixed seed.
+
+    Args:
+        psi: ``[K, d]`` feature differences of the pool (any float dtype, any device).
+        num_directions: random unit directions ``u``.
+        max_rows: the most rows of ``psi`` used.
+
+    Returns:
+        A positive float.
+
+    Raises:
+        ValidationError: an empty pool, or one whose rows are all zero.
+
+    >>> reference_beta(torch.tensor([[2.0, 0.0], [0.0, -2.0]])) < reference_beta(torch.tensor([[0.2, 0.0]]))
+    True
+    """
+    check_matrix(psi, "psi")
+    if psi.shape[0] == 0:
+        raise ValidationError("reference_beta needs a pool with at least one query")
+    rows = psi[torch.linspace(0, psi.shape[0] - 1, min(max_rows, psi.shape[0])).long()]
+    u = torch.randn(
+        num_directions, psi.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64
+    )
+    u = u / u.norm(dim=1, keepdim=True)
+    median = float((rows.detach().cpu().double() @ u.T).abs().median())
+    if not median > 0:
+        raise ValidationError("reference_beta needs a pool whose queries differ (every psi here is 0)")
+    return 1.0 / median
+
+
 def answer_probability(psi: Tensor, W: Tensor, beta: float = 1.0) -> Tensor:
     """``P(I = +1 | w)`` under Bradley-Terry: ``psi [N, d]``, ``W [M, d]`` -> ``[N, M]``.
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -35,6 +36,67 @@ def random_w_true(dim: int, seed: int = 0) -> Tensor:
     """A direction drawn uniformly on the unit sphere from ``seed``: ``w [d]`` float32."""
     g = torch.Generator().manual_seed(int(seed) + 7_919)  # stream apart from the learner's
     return as_unit(torch.randn(dim, generator=g, dtype=torch.float64)).float()
+
+
+def oracle_agreement(w_true: Tensor, psi: Tensor, beta: float | Tensor) -> Tensor:
+    """How often a softmax user of rationality ``beta`` agrees with the oracle over ``psi``.
+
+    The mean over the pool's pairs of ``sigmoid(beta |w . psi|)``, with ``w`` the unit
+    ``w_true``: the share of its answers that match the sign of ``w . psi``.
+
+    Args:
+        w_true: ``[d]`` true weights (any non-zero length).
+        psi: ``[K, d]`` feature differences.
+        beta: a rationality, or ``[B]`` of them.
+
+    Returns:
+        A 0-d tensor, or ``[B]`` (float64).
+
+    >>> oracle_agreement(torch.tensor([1.0, 0.0]), torch.tensor([[1.0, 0.0], [-2.0, 1.0]]), 1.0)
+    tensor(0.8059, dtype=torch.float64)
+    """
+    w = as_unit(as_float32(w_true, "w_true"), "w_true").double()
+    margin = (check_matrix(psi, "psi", cols=w.numel()).detach().cpu().double() @ w).abs()  # [K]
+    beta = torch.as_tensor(beta, dtype=torch.float64)
+    return torch.sigmoid(beta[..., None] * margin).mean(-1)
+
+
+def beta_for_agreement(w_true: Tensor, psi: Tensor, agreement: float) -> float:
+    """The softmax rationality at which a user agrees with the oracle on ``agreement`` of ``psi``.
+
+    Solves :func:`oracle_agreement` ``= agreement`` by bisection in ``log beta`` (it rises
+    monotonically from 0.5 at ``beta = 0`` towards 1), so that simulated users of one agreement
+    are alike across tasks whose features have different scales.
+
+    Args:
+        w_true: ``[d]`` true weights.
+        psi: ``[K, d]`` the pool's feature differences.
+        agreement: in ``(0.5, 1)``.
+
+    Raises:
+        ValidationError: ``agreement`` outside ``(0.5, 1)``, or one the pool cannot reach (its
+            pairs are ties under ``w_true``).
+
+    >>> w, psi = torch.tensor([1.0, 0.0]), torch.tensor([[1.0, 0.0], [-2.0, 1.0]])
+    >>> beta = beta_for_agreement(w, psi, 0.9)
+    >>> round(float(oracle_agreement(w, psi, beta)), 6)
+    0.9
+    """
+    if isinstance(agreement, bool) or not isinstance(agreement, (int, float)) or not 0.5 < agreement < 1:
+        raise ValidationError(f"agreement must be a number in (0.5, 1), got {agreement!r}")
+    low, high = -30.0, 30.0  # log beta
+    if float(oracle_agreement(w_true, psi, math.exp(high))) < agreement:
+        raise ValidationError(
+            f"no rationality agrees with the oracle on {agreement} of these pairs: "
+            "too many are ties under w_true"
+        )
+    for _ in range(100):
+        mid = (low + high) / 2
+        if float(oracle_agreement(w_true, psi, math.exp(mid))) < agreement:
+            low = mid
+        else:
+            high = mid
+    return math.exp((low + high) / 2)
 
 
 class SimulatedUser(User):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -27,6 +28,7 @@ def add_parser(sub) -> None:
     Choices come from the registries and defaults from ``ActiveLearner``'s signature.
     """
     from .names import (
+        DEFAULT_BETA_PRIOR,
         NOISE_MODELS,
         NONBATCH,
         OBJECTIVES,
@@ -75,7 +77,22 @@ def add_parser(sub) -> None:
         help=f"the model's noise model for sampling and scoring: {', '.join(NOISE_MODELS.names())} "
         "(default: the objective's)",
     )
-    run.add_argument("--beta", type=float, default=learner["beta"], help="the model's rationality")
+    run.add_argument(
+        "--beta",
+        type=float,
+        default=learner["beta"],
+        help="the model's rationality of the person, fixed to this number (default: inferred with the "
+        "weights from the answers; --beta 1 --prior ball is the paper's)",
+    )
+    run.add_argument(
+        "--beta-prior",
+        type=floats,
+        default=None,
+        metavar="MEDIAN,SIGMA",
+        help="the prior of an inferred rationality: its median in units of the pool's reference "
+        "rationality and the standard deviation of log beta "
+        f"(default {','.join(map(str, DEFAULT_BETA_PRIOR))})",
+    )
     run.add_argument(
         "--weak",
         action="store_true",
@@ -143,7 +160,17 @@ def add_parser(sub) -> None:
         type=registry_choice(USERS.names(), "user"),
         help=f"simulated user: {', '.join(USERS.names())} (default %(default)s)",
     )
-    run.add_argument("--user-beta", type=float, default=1.0)
+    run.add_argument(
+        "--user-beta", type=float, default=1.0, help="the simulated user's rationality (default %(default)s)"
+    )
+    run.add_argument(
+        "--user-agreement",
+        type=float,
+        default=None,
+        metavar="A",
+        help="a softmax user who agrees with the oracle on a share A of the pool's pairs, in (0.5, 1) "
+        "(sets its rationality from the pool instead of --user-beta)",
+    )
     run.add_argument("--holdout", type=int, default=1000, help="held-out pairs for accuracy (0: off)")
     run.add_argument(
         "--w-true",
@@ -317,8 +344,10 @@ def _check_arguments(args, batch_size: int) -> None:
     preflight.check_int(args.seed, "--seed", low=0, high=preflight.SEED_LIMIT, why=why)
     preflight.check_int(args.pool_seed, "--pool-seed", low=0, high=preflight.SEED_LIMIT, why=why)
     preflight.check_float32(args.w_true, "--w-true")
-    preflight.check_positive_float(args.beta, "--beta")
+    if args.beta is not None:
+        preflight.check_positive_float(args.beta, "--beta")
     preflight.check_positive_float(args.user_beta, "--user-beta")
+    _check_person_model(args)
     if args.objective == "information_gain" and args.likelihood == "paper":
         raise UsageError(
             "--objective information_gain needs the softmax likelihood (the paper's one does not "
@@ -616,7 +645,7 @@ def execute(args) -> int:
     from torchpref.callbacks import ProgressCallback, TensorBoardCallback
     from torchpref.learner import NONBATCH, ActiveLearner, derive_seed
     from torchpref.pool import cached_pool, no_task_message, versions
-    from torchpref.users import USERS, SimulatedUser, random_w_true
+    from torchpref.users import USERS, SimulatedUser, beta_for_agreement, random_w_true
 
     device = preflight.check_device(args.device)
     torch.set_num_threads(1)  # simulation and small ops; scoring runs on `workers` threads
@@ -636,6 +665,8 @@ def execute(args) -> int:
         w_true = torch.tensor(args.w_true, dtype=torch.float32)
     else:
         w_true = random_w_true(d, args.seed)
+    if args.user_agreement is not None:  # the rationality that agrees this often over this pool
+        args.user_beta = beta_for_agreement(w_true, pool.psi, args.user_agreement)
     user = SimulatedUser(
         w_true,
         kind=args.user,
@@ -699,6 +730,8 @@ def execute(args) -> int:
         objective=learner.objective_name,
         likelihood=learner.likelihood,
         prior=learner.prior,
+        beta=learner.beta,
+        beta_prior=list(learner.beta_prior) if getattr(learner, "infers_beta", False) else None,
         batch_size=batch_size,
         pool_size=len(pool),
         pool_seed=pool.manifest["seed"],
@@ -817,6 +850,7 @@ def _learner_options(args, user, batch_size, callbacks, device) -> dict:
         objective=args.objective,
         likelihood=args.likelihood,
         beta=args.beta,
+        **({} if args.beta_prior is None else {"beta_prior": args.beta_prior}),
         batch_size=batch_size,
         prefilter=args.prefilter,
         num_samples=args.samples,
@@ -832,10 +866,40 @@ def _learner_options(args, user, batch_size, callbacks, device) -> dict:
 
 
 def summary_table(records) -> str:
-    """One line per batch: queries, alignment, holdout accuracy and timings."""
-    rows = ["queries  alignment  holdout  sample_s  select_s"]
+    """One line per batch: queries, alignment, holdout accuracy, timings (and inferred beta)."""
+    inferred = any(r.beta_mean is not None for r in records)
+    rows = ["queries  alignment  holdout  sample_s  select_s" + "  beta (90% interval)" * inferred]
     for r in records:
         align = f"{r.alignment:9.3f}" if r.alignment is not None else "        -"
         hold = f"{r.holdout_accuracy:7.3f}" if r.holdout_accuracy is not None else "      -"
-        rows.append(f"{r.queries:7d}  {align}  {hold}  {r.sample_seconds:8.3f}  {r.select_seconds:8.3f}")
+        row = f"{r.queries:7d}  {align}  {hold}  {r.sample_seconds:8.3f}  {r.select_seconds:8.3f}"
+        if inferred and r.beta_mean is not None:
+            low, high = r.beta_interval
+            row += f"  {r.beta_mean:.3g} ({low:.3g} to {high:.3g})"
+        rows.append(row)
     return "\n".join(rows)
+
+
+def _check_person_model(args) -> None:
+    """``--beta``, ``--beta-prior``, ``--prior`` and ``--user-agreement`` fit together."""
+    if args.beta_prior is not None:
+        if len(args.beta_prior) != 2 or not all(math.isfinite(v) and v > 0 for v in args.beta_prior):
+            raise UsageError(
+                "--beta-prior takes two positive numbers MEDIAN,SIGMA, got "
+                + ",".join(map(str, args.beta_prior))
+            )
+        if args.beta is not None:
+            raise UsageError(
+                "--beta-prior is the prior of an inferred rationality; it does not go with --beta"
+            )
+    if args.beta is None and args.prior in ("ball", "sphere") and args.beta_prior is not None:
+        raise UsageError(f"--prior {args.prior} fixes the rationality; --beta-prior needs it inferred")
+    if args.beta is not None and args.prior == "scaled":
+        raise UsageError("--prior scaled infers the rationality; leave --beta out")
+    if args.user_agreement is not None:
+        if not 0.5 < args.user_agreement < 1:
+            raise UsageError(f"--user-agreement must be in (0.5, 1), got {args.user_agreement}")
+        if args.user != "softmax":
+            raise UsageError(
+                f"--user-agreement sets a softmax user's rationality, not a {args.user!r} user's"
+            )

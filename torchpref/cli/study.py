@@ -48,7 +48,12 @@ def add_parser(sub) -> None:
         "--likelihood", default=None, type=registry_choice(NOISE_MODELS.names(), "likelihood"),
         help=f"{', '.join(NOISE_MODELS.names())} (default: the objective's)",
     )  # fmt: skip
-    create.add_argument("--beta", type=float, default=learner["beta"], help="the model's rationality")
+    create.add_argument(
+        "--beta",
+        type=float,
+        default=learner["beta"],
+        help="fix the participants' rationality to this number (default: inferred per participant)",
+    )
     create.add_argument("--samples", type=int, default=learner["num_samples"], help="M posterior samples")
     create.add_argument("--prefilter", type=int, default=None, help="B, candidates for diversity")
     create.add_argument(

@@ -175,7 +175,7 @@ class NeuralActiveLearner:
         selector="successive_elimination",
         objective=None,
         likelihood=None,
-        beta: float = 1.0,
+        beta: float | None = 1.0,
         delta: float | None = None,
         batch_size: int | None = None,
         prefilter: int | None = None,
@@ -207,6 +207,8 @@ class NeuralActiveLearner:
         objective = default_objective(likelihood) if objective is None else objective
         self._objective, objective_class = objective_factory(objective)
         self.objective_name = objective_name(objective_class, objective)
+        # the members' head norms carry the person's scale, so beta stays fixed (None: 1)
+        beta = 1.0 if beta is None else beta
         self.noise = resolve_noise(likelihood, beta, delta, sampler, objective, objective_class)
         self.likelihood, self.beta = self.noise.name, self.noise.beta
         options = {} if prior is None else {"prior": prior}

@@ -65,8 +65,8 @@ class AdaptiveMetropolisChain(Sampler):
     the chain's running mean and covariance updated from its whole history every
     ``adapt_every`` steps (Chan's merge of block moments: O(d^2) per step, exact).
 
-    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads`` and ``prior`` are
-    those of :class:`~torchpref.posterior.Sampler`.
+    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads``, ``prior``,
+    ``beta_median`` and ``beta_sigma`` are those of :class:`~torchpref.posterior.Sampler`.
 
     Args:
         burn_in: steps discarded before the first kept sample.
@@ -102,6 +102,8 @@ class AdaptiveMetropolisChain(Sampler):
         num_threads: int | None = 1,
         *,
         prior: str = "ball",
+        beta_median: float = 1.0,
+        beta_sigma: float = 1.5,
         burn_in: int = 1000,
         thin: int = 50,
         initial_cov: float | Tensor = 1e-4,
@@ -111,7 +113,15 @@ class AdaptiveMetropolisChain(Sampler):
         warm_start: bool = False,
     ):
         super().__init__(
-            dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads, prior=prior
+            dim,
+            likelihood,
+            beta,
+            device=device,
+            dtype=dtype,
+            num_threads=num_threads,
+            prior=prior,
+            beta_median=beta_median,
+            beta_sigma=beta_sigma,
         )
         self.burn_in = _check_int(burn_in, "burn_in", 0)
         self.thin = _check_int(thin, "thin", 1)
@@ -119,15 +129,16 @@ class AdaptiveMetropolisChain(Sampler):
         self.adapt_every = _check_int(adapt_every, "adapt_every", 1)
         self.eps = _check_float(eps, "eps")
         self.warm_start = bool(warm_start)
+        width = self.state_width  # d, or d + 1 with log beta
         if isinstance(initial_cov, Tensor):
-            if initial_cov.shape != (dim, dim):
+            if initial_cov.shape != (width, width):
                 raise ValidationError(
-                    f"initial_cov must be [{dim}, {dim}], got shape {tuple(initial_cov.shape)}"
+                    f"initial_cov must be [{width}, {width}], got shape {tuple(initial_cov.shape)}"
                 )
             cov0 = initial_cov.to(self.device, self.dtype)
         else:
             cov0 = _check_float(initial_cov, "initial_cov") * torch.eye(
-                dim, device=self.device, dtype=self.dtype
+                width, device=self.device, dtype=self.dtype
             )
         L0, info = torch.linalg.cholesky_ex(cov0)
         if int(info) != 0:
@@ -143,7 +154,7 @@ class AdaptiveMetropolisChain(Sampler):
         generator: torch.Generator,
         init: ChainState | None,
     ) -> Samples:
-        d, dev, dt = self.dim, self.device, self.dtype
+        d, dev, dt = self.state_width, self.device, self.dtype  # the chain's width
         gen = self.device_generator(generator)
         spsi, tpsi = self.split_data(psi, answers)  # signed strict rows (y = spsi @ w), tie rows
         ties = tpsi is not None and tpsi.shape[0] > 0
@@ -151,10 +162,10 @@ class AdaptiveMetropolisChain(Sampler):
         s_d = 2.4**2 / d
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
 
-        sphere = self.prior == "sphere"
+        sphere, scaled = self.prior == "sphere", self.infers_beta
         warm = self.warm_start and init is not None
         x = init.samples[-1].clone() if warm else self.draw_prior(1, gen)[0]
-        lp = (self.log_density if sphere else self.log_likelihood)(x[None], spsi, tpsi)[0]
+        lp = (self.log_density if sphere or scaled else self.log_likelihood)(x[None], spsi, tpsi)[0]
         L = self.initial_chol
         count, mean, m2 = 0, torch.zeros(d, device=dev, dtype=sdt), torch.zeros(d, d, device=dev, dtype=sdt)
         total = self.burn_in + self.thin * num_samples
@@ -168,7 +179,9 @@ class AdaptiveMetropolisChain(Sampler):
             history = [x]  # x_t .. x_{t+B-1} (the states before each step)
             for j in range(B):
                 prop = x + inc[j]
-                if sphere:
+                if scaled:
+                    lp_prop = self.log_density(prop[None], spsi, tpsi)[0]
+                elif sphere:
                     sq = prop.dot(prop)
                     w = prop / sq.sqrt()
                     ll = self.noise.log_lik(spsi @ w).sum()
@@ -202,8 +215,8 @@ class AdaptiveMetropolisChain(Sampler):
             count = new_count
             if t >= self.adapt_start and count >= 2:
                 L = _cholesky((m2 / (count - 1)).to(dt), s_d, self.eps)
-        chain = torch.stack(kept)  # M x d, inside the ball (or the raw z)
-        samples = normalise(chain)
+        chain = torch.stack(kept)  # M x d, inside the ball (or the raw z, and log beta)
+        samples = normalise(chain[:, : self.dim])
         acc_rate = float(torch.stack(accepted).to(dt).mean())
         diagnostics = {
             "acceptance_rate": acc_rate,
@@ -215,7 +228,7 @@ class AdaptiveMetropolisChain(Sampler):
         }
         if self.warm_start:
             diagnostics["warm_started"] = float(warm)
-        return Samples(samples, diagnostics, ChainState(chain, psi.clone(), answers.clone()))
+        return self.make_samples(chain, diagnostics, psi, answers)
 
 
 @SAMPLERS.register("adaptive_metropolis")
@@ -265,8 +278,8 @@ class AdaptiveMetropolis(Sampler):
     Pyro call per group (about 2.5 ms per participant at ``M = 1000``, under a tenth of the
     sampling; ``diagnostics=False`` skips them).
 
-    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads`` and ``prior`` are
-    those of :class:`~torchpref.posterior.Sampler`.
+    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads``, ``prior``,
+    ``beta_median`` and ``beta_sigma`` are those of :class:`~torchpref.posterior.Sampler`.
 
     Args:
         num_chains: ``C`` (the most chains; see ``min_draws``).
@@ -299,6 +312,8 @@ class AdaptiveMetropolis(Sampler):
         num_threads: int | None = 1,
         *,
         prior: str = "ball",
+        beta_median: float = 1.0,
+        beta_sigma: float = 1.5,
         num_chains: int = 100,
         warmup: int = 300,
         warm_warmup: int = 100,
@@ -310,7 +325,15 @@ class AdaptiveMetropolis(Sampler):
         diagnostics: bool = True,
     ):
         super().__init__(
-            dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads, prior=prior
+            dim,
+            likelihood,
+            beta,
+            device=device,
+            dtype=dtype,
+            num_threads=num_threads,
+            prior=prior,
+            beta_median=beta_median,
+            beta_sigma=beta_sigma,
         )
         self.num_chains = _check_int(num_chains, "num_chains", 2)
         self.warmup = _check_int(warmup, "warmup", 0)
@@ -333,8 +356,7 @@ class AdaptiveMetropolis(Sampler):
         if self.warm_start and init is not None:
             raw, n_old = init.samples, init.psi.shape[0]
             new_spsi, new_tpsi = self.split_data(psi[n_old:], answers[n_old:])
-            directions = normalise(raw) if self.prior == "sphere" else raw
-            weights = torch.softmax(self.log_likelihood(directions, new_spsi, new_tpsi), 0)
+            weights = torch.softmax(self.log_likelihood(self.weights_of(raw), new_spsi, new_tpsi), 0)
             ess = float(1.0 / weights.square().sum())
             idx = torch.multinomial(weights, C, replacement=raw.shape[0] < C, generator=gen)
             steps = self.warm_warmup if ess >= C / 4 else self.warmup
@@ -365,7 +387,7 @@ class AdaptiveMetropolis(Sampler):
         a single draw does; participants with the same warm-up length share a block schedule
         and run as one batch (:meth:`_run_chains`).
         """
-        d, dt = self.dim, self.dtype
+        d, width = self.dim, self.state_width
         C = min(max(num_samples // self.min_draws, 2), self.num_chains)
         per_chain = -(-num_samples // C)
         starts = []  # (device generator, [C, d] starting states, warm, warm-up length)
@@ -383,11 +405,14 @@ class AdaptiveMetropolis(Sampler):
             rates = (accepted.to(torch.float64) / steps).tolist()
             ess = r = [float("nan")] * len(group)
             if self.diagnostics and per_chain >= 4:
-                unit = normalise(chains)
+                unit = normalise(chains[..., :d])
                 ess, r = effective_sample_sizes(unit).tolist(), r_hats(unit).tolist()
+                if self.infers_beta:  # of log beta, a [G, C, T, 1] coordinate of its own
+                    ess_beta = effective_sample_sizes(chains[..., d:]).tolist()
+                    r_beta = r_hats(chains[..., d:]).tolist()
             for j, p in enumerate(group):
                 psi, answers = data[p]
-                raw = chains[j].transpose(0, 1).reshape(-1, d)[-num_samples:]  # step-major, latest M
+                raw = chains[j].transpose(0, 1).reshape(-1, width)[-num_samples:]  # step-major, latest M
                 diagnostics = {
                     "acceptance_rate": rates[j],
                     "num_chains": float(C),
@@ -399,8 +424,9 @@ class AdaptiveMetropolis(Sampler):
                 }
                 if self.diagnostics and per_chain >= 4:
                     diagnostics["r_hat"] = r[j]
-                state = ChainState(raw, psi.clone(), answers.clone())
-                results[p] = Samples(normalise(raw).to(dt), diagnostics, state)
+                    if self.infers_beta:
+                        diagnostics["ess_beta"], diagnostics["r_hat_beta"] = ess_beta[j], r_beta[j]
+                results[p] = self.make_samples(raw, diagnostics, psi, answers)
         return [out for out in results if out is not None]
 
     def _run_chains(
@@ -423,14 +449,21 @@ class AdaptiveMetropolis(Sampler):
             ``[G, C, T, d]`` kept raw states (``T = per_chain``) and ``[G]`` accepted moves
             in the sampling phase (int64).
         """
-        G, C, d = x.shape
-        dev, dt = self.device, self.dtype
-        s_d = 2.4**2 / d
+        G, C, D = x.shape  # D = d, or d + 1 with log beta
+        d, dev, dt = self.dim, self.device, self.dtype
+        s_d = 2.4**2 / D
         rows, strict, tie = _pad_rows([self.split_rows(psi, answers) for psi, answers in data], d)
         sphere = self.prior == "sphere"
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
+        log_median, sigma = math.log(self.beta_median), self.beta_sigma
 
-        def log_target(X: Tensor, first: bool = False) -> Tensor:  # [G, C, d] -> [G, C]
+        def log_target(X: Tensor, first: bool = False) -> Tensor:  # [G, C, D] -> [G, C]
+            if self.infers_beta:
+                z, lam = X[..., :d], X[..., d]
+                sq = z.square().sum(-1)
+                W = z * (lam.exp() / sq.sqrt().clamp_min(torch.finfo(dt).tiny))[..., None]
+                log_prior = -0.5 * (sq + ((lam - log_median) / sigma).square())
+                return _log_lik(self.noise, W, rows, strict, tie) + log_prior
             sq = X.square().sum(-1)
             if sphere:
                 W = X / sq.sqrt().clamp_min(torch.finfo(dt).tiny)[..., None]
@@ -438,13 +471,13 @@ class AdaptiveMetropolis(Sampler):
             ll = _log_lik(self.noise, X, rows, strict, tie)
             return ll if first else torch.where(sq <= 1, ll, neg_inf)
 
-        def proposal(states: Tensor) -> Tensor:  # [G, N, d] -> [G, d, d] lower Cholesky
-            covs = torch.stack([torch.cov(chain.T).reshape(d, d) for chain in states])
+        def proposal(states: Tensor) -> Tensor:  # [G, N, D] -> [G, D, D] lower Cholesky
+            covs = torch.stack([torch.cov(chain.T).reshape(D, D) for chain in states])
             return _cholesky(covs, s_d, self.eps)
 
         lp = log_target(x, first=True)
         total = warmup + self.thin * per_chain
-        Lt = proposal(x).transpose(-1, -2)  # [G, d, d]: increments are z @ L.T
+        Lt = proposal(x).transpose(-1, -2)  # [G, D, D]: increments are z @ L.T
         visited: list[Tensor] = []  # states since the last adaptation (warm-up only)
         kept: list[Tensor] = []
         accepted: list[Tensor] = []  # [G, C] per sampling step
@@ -452,8 +485,8 @@ class AdaptiveMetropolis(Sampler):
         while t < total:
             # Blocks end at every adaptation point and at the end of warm-up.
             B = min(self.adapt_every, warmup - t) if t < warmup else min(256, total - t)
-            z = torch.stack([torch.randn(B, C, d, generator=g, device=dev, dtype=dt) for g in gens], 1)
-            inc = _matvec(z, Lt[None, :, None])  # [B, G, C, d]
+            z = torch.stack([torch.randn(B, C, D, generator=g, device=dev, dtype=dt) for g in gens], 1)
+            inc = _matvec(z, Lt[None, :, None])  # [B, G, C, D]
             log_u = torch.stack(
                 [torch.rand(B, C, generator=g, device=dev, dtype=dt).log() for g in gens], 1
             )  # [B, G, C]
@@ -474,7 +507,7 @@ class AdaptiveMetropolis(Sampler):
             if t <= warmup:
                 Lt = proposal(torch.cat(visited, 1)).transpose(-1, -2)
                 visited = []
-        # [G, C, T, d] inside the ball (or the raw z); accepted moves per participant
+        # [G, C, T, D] inside the ball (or the raw z, and log beta); accepted moves per participant
         return torch.stack(kept, 2), torch.stack(accepted).sum((0, 2))
 
     def split_rows(self, psi: Tensor, answers: Tensor) -> tuple[Tensor, Tensor]:

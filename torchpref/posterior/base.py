@@ -15,8 +15,16 @@ from a :class:`~torchpref.likelihood.NoiseModel`, and one of two priors (``prior
   ``w_true`` generates the answers), and the same random-walk and NUTS samplers apply
   unchanged.
 
-Either way the returned samples are unit length (only the direction of ``w`` matters for the
-answers' order).
+- ``"scaled"``: the person's rationality ``beta`` is inferred with ``w``. The answers depend
+  on ``v = beta * w`` only, so the chains run on ``(z, lambda)`` in ``R^(d + 1)`` with
+  ``w = z / |z|``, ``beta = exp(lambda)``, ``z ~ N(0, I)`` (so ``w`` is uniform on the
+  sphere) and ``lambda ~ Normal(log beta_median, beta_sigma^2)``; the likelihood sees
+  ``v``, so the noise model's own ``beta`` must be 1. A random walk in ``log beta`` mixes
+  over orders of magnitude of rationality, where one in ``v`` would crawl along a cone.
+
+The returned samples are unit length (only the direction of ``w`` matters for the answers'
+order); under ``"scaled"`` :attr:`Samples.beta` holds each sample's rationality, and
+:attr:`Samples.scaled` the ``v = beta w`` an objective scores with ``beta = 1``.
 
 Tie answers (``I_i = 0``, "about the same"), where the noise model supports them (``"weak"``),
 contribute ``log_lik_tie(w . psi_i)`` instead: the samplers split the data once per call into
@@ -42,17 +50,17 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..checks import check_integer, check_matrix
-from ..errors import TorchprefError, TorchprefTypeError, UnknownNameError, ValidationError
+from ..checks import check_integer, check_matrix, check_positive
+from ..errors import TorchprefError, TorchprefTypeError, UnknownNameError, UnsupportedError, ValidationError
 from ..likelihood import NoiseModel, make_noise_model
 from ..registry import Registry
 
 SAMPLERS: Registry[type[Sampler]] = Registry("sampler")
-PRIORS = ("ball", "sphere")
+PRIORS = ("ball", "scaled", "sphere")
 
 
 def check_prior(prior: object) -> str:
-    """``prior`` if it is one of :data:`PRIORS` (``"ball"``, ``"sphere"``).
+    """``prior`` if it is one of :data:`PRIORS` (``"ball"``, ``"sphere"``, ``"scaled"``).
 
     Raises:
         UnknownNameError: any other value.
@@ -74,7 +82,8 @@ class ChainState:
 
     Attributes:
         samples: ``[M, d]`` raw chain samples, not normalised: inside the unit ball for the
-            ``"ball"`` prior, the unconstrained ``z`` (any nonzero length) for ``"sphere"``. A
+            ``"ball"`` prior, the unconstrained ``z`` (any nonzero length) for ``"sphere"``;
+            ``[M, d + 1]`` for ``"scaled"``: ``z`` and ``log beta`` in the last column. A
             state belongs to samplers of the prior it was drawn under.
         psi: ``[n, d]`` feature differences of the answered queries they were drawn for.
         answers: ``[n]`` the answers they were drawn for, in the sampler's float dtype
@@ -146,11 +155,26 @@ class Samples:
         state: the chains' :class:`ChainState` (raw samples and the data); pass it as the next
             call's ``init=`` to warm-start. Every sampler fills it; ``None`` only for
             :class:`Samples` built by hand.
+        beta: ``[M]`` each sample's rationality where it is inferred (``prior="scaled"``),
+            else ``None`` (the noise model's fixed ``beta``).
+
+    >>> out = Samples(torch.tensor([[0.6, 0.8]]), beta=torch.tensor([10.0]))
+    >>> out.scaled
+    tensor([[6., 8.]])
     """
 
     samples: Tensor
     diagnostics: dict[str, float] = field(default_factory=dict)
     state: ChainState | None = None
+    beta: Tensor | None = None
+
+    @property
+    def scaled(self) -> Tensor:
+        """``[M, d]`` ``v = beta * w`` per sample (the samples themselves where beta is fixed).
+
+        What an objective scores with ``beta = 1`` when the rationality is inferred.
+        """
+        return self.samples if self.beta is None else self.samples * self.beta[:, None].to(self.samples)
 
 
 class Sampler(ABC):
@@ -168,12 +192,17 @@ class Sampler(ABC):
             restored afterwards); ``None`` keeps the caller's setting. The chains' tensors are
             tiny, so one thread is fastest, and it avoids OpenMP stalls when another process
             holds a core (timings in ``docs/results.md``).
-        prior: ``"ball"`` (uniform on the unit ball, the paper's) or ``"sphere"`` (uniform on
-            the unit sphere, sampled through ``z ~ N(0, I)``, ``w = z / |z|``); see the module
-            docstring.
+        prior: ``"ball"`` (uniform on the unit ball, the paper's), ``"sphere"`` (uniform on
+            the unit sphere, sampled through ``z ~ N(0, I)``, ``w = z / |z|``) or ``"scaled"``
+            (the sphere's direction with the rationality inferred: ``v = beta w``); see the
+            module docstring.
+        beta_median: under ``"scaled"``, the prior median of ``beta`` (``> 0``).
+        beta_sigma: under ``"scaled"``, the prior standard deviation of ``log beta`` (``> 0``).
 
     Raises:
-        UnknownNameError: a ``prior`` other than ``"ball"`` or ``"sphere"``.
+        UnknownNameError: a ``prior`` other than ``"ball"``, ``"sphere"`` or ``"scaled"``.
+        UnsupportedError: ``"scaled"`` with a noise model whose ``beta`` is not 1 (the chains
+            infer it).
     """
 
     name: str = ""
@@ -188,6 +217,8 @@ class Sampler(ABC):
         num_threads: int | None = 1,
         *,
         prior: str = "ball",
+        beta_median: float = 1.0,
+        beta_sigma: float = 1.5,
     ):
         check_integer(dim, "sampler dim")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -198,6 +229,14 @@ class Sampler(ABC):
         self.prior = check_prior(prior)
         self.num_threads = num_threads
         self.noise = likelihood if isinstance(likelihood, NoiseModel) else make_noise_model(likelihood, beta)
+        check_positive(beta_median, "beta_median")
+        check_positive(beta_sigma, "beta_sigma")
+        self.beta_median, self.beta_sigma = float(beta_median), float(beta_sigma)
+        if self.prior == "scaled" and self.noise.beta != 1.0:
+            raise UnsupportedError(
+                f'prior "scaled" infers the rationality, so the noise model\'s beta must be 1, got '
+                f'{self.noise.beta}; fix beta with prior "ball" or "sphere" instead'
+            )
         self.device = torch.device(device)
         self.dtype = dtype
         self.noise.to(self.device)
@@ -407,16 +446,17 @@ class Sampler(ABC):
                 "init must be a ChainState (a previous Samples.state) or None, "
                 f"got {type(init).__name__}{hint}"
             )
-        d = self.dim
+        d, width = self.dim, self.state_width
         for key in ChainState.KEYS:
             if not isinstance(getattr(init, key), Tensor):
                 raise TorchprefTypeError(
                     f"init.{key} must be a torch.Tensor, got {type(getattr(init, key)).__name__}"
                 )
         raw, psi, answers = init.samples, init.psi, init.answers
-        if raw.dim() != 2 or raw.shape[0] < 1 or raw.shape[1] != d:
+        if raw.dim() != 2 or raw.shape[0] < 1 or raw.shape[1] != width:
+            extra = ' (z and log beta: prior "scaled")' if width != d else ""
             raise ValidationError(
-                f"init.samples must have shape [M, {d}] with M >= 1, got {tuple(raw.shape)}"
+                f"init.samples must have shape [M, {width}]{extra} with M >= 1, got {tuple(raw.shape)}"
             )
         if psi.dim() != 2 or psi.shape[1] != d:
             raise ValidationError(f"init.psi must have shape [n, {d}], got {tuple(psi.shape)}")
@@ -434,9 +474,11 @@ class Sampler(ABC):
             if value.is_floating_point() and not bool(torch.isfinite(value).all()):
                 raise ValidationError(f"init.{key} holds NaN or infinite values")
         raw, psi, answers = (t.detach().to(self.device, self.dtype) for t in (raw, psi, answers))
-        if self.prior == "sphere":
-            if bool((raw.square().sum(-1) == 0).any()):
-                raise ValidationError("init.samples must be nonzero (the raw z of a sphere-prior state)")
+        if self.prior != "ball":
+            if bool((raw[:, :d].square().sum(-1) == 0).any()):
+                raise ValidationError(
+                    f"init.samples must be nonzero (the raw z of a {self.prior}-prior state)"
+                )
         elif bool((raw.square().sum(-1) > 1 + 1e-5).any()):
             raise ValidationError(
                 "init.samples must lie in the unit ball (they are the raw chain samples of a "
@@ -481,13 +523,53 @@ class Sampler(ABC):
             ll = ll + self.noise.log_lik_tie(W @ tie_psi.T).sum(-1)
         return ll
 
+    @property
+    def infers_beta(self) -> bool:
+        """Whether the rationality is inferred with the weights (``prior="scaled"``)."""
+        return self.prior == "scaled"
+
+    @property
+    def state_width(self) -> int:
+        """Columns of a chain state: ``d``, or ``d + 1`` under ``"scaled"`` (``z``, ``log beta``)."""
+        return self.dim + 1 if self.infers_beta else self.dim
+
+    def weights_of(self, X: Tensor) -> Tensor:
+        """What the likelihood sees of chain states ``X [..., width]``: ``[..., d]``.
+
+        ``X`` itself (``"ball"``), ``X / |X|`` (``"sphere"``), or ``v = exp(lambda) z / |z|``
+        (``"scaled"``, ``X = (z, lambda)``).
+        """
+        if self.prior == "ball":
+            return X
+        if self.prior == "sphere":
+            return normalise(X)
+        return normalise(X[..., :-1]) * X[..., -1:].exp()
+
+    def log_prior(self, X: Tensor) -> Tensor:
+        """Unnormalised log prior of chain states ``X [..., width]`` -> ``[...]``.
+
+        ``0`` inside the unit ball and ``-inf`` outside (``"ball"``), ``-|z|^2 / 2``
+        (``"sphere"``), and that plus ``-(lambda - log beta_median)^2 / (2 beta_sigma^2)``
+        (``"scaled"``).
+        """
+        if self.prior == "ball":
+            sq = X.square().sum(-1)
+            return torch.where(sq <= 1, torch.zeros_like(sq), torch.full_like(sq, -math.inf))
+        if self.prior == "sphere":
+            return -0.5 * X.square().sum(-1)
+        lam = (X[..., -1] - math.log(self.beta_median)) / self.beta_sigma
+        return -0.5 * (X[..., :-1].square().sum(-1) + lam.square())
+
     def log_density(self, X: Tensor, signed_psi: Tensor, tie_psi: Tensor | None = None) -> Tensor:
-        """Unnormalised log posterior of chain states ``X [C, d]`` -> ``C``, under the prior.
+        """Unnormalised log posterior of chain states ``X [C, width]`` -> ``C``, under the prior.
 
         ``"ball"``: the log likelihood of ``X`` inside the unit ball, ``-inf`` outside.
-        ``"sphere"``: the log likelihood of ``X / |X|`` minus ``|X|^2 / 2``. ``signed_psi`` and
+        ``"sphere"``: the log likelihood of ``X / |X|`` minus ``|X|^2 / 2``. ``"scaled"``: the
+        log likelihood of :meth:`weights_of` plus :meth:`log_prior`. ``signed_psi`` and
         ``tie_psi`` as in :meth:`log_likelihood`.
         """
+        if self.prior == "scaled":
+            return self.log_likelihood(self.weights_of(X), signed_psi, tie_psi) + self.log_prior(X)
         sq = X.square().sum(-1)
         if self.prior == "sphere":
             return self.log_likelihood(normalise(X), signed_psi, tie_psi) - 0.5 * sq
@@ -497,10 +579,29 @@ class Sampler(ABC):
         )
 
     def draw_prior(self, num: int, generator: torch.Generator) -> Tensor:
-        """``[num, d]`` chain states drawn from the prior: uniform in the ball, or ``N(0, I)``."""
+        """``[num, width]`` chain states drawn from the prior: uniform in the ball, or ``N(0, I)``.
+
+        Under ``"scaled"``, ``z ~ N(0, I)`` and ``log beta ~ Normal(log beta_median, beta_sigma^2)``.
+        """
         if self.prior == "sphere":
             return torch.randn(num, self.dim, generator=generator, device=self.device, dtype=self.dtype)
+        if self.prior == "scaled":
+            x = torch.randn(num, self.dim + 1, generator=generator, device=self.device, dtype=self.dtype)
+            return torch.cat([x[:, :-1], math.log(self.beta_median) + self.beta_sigma * x[:, -1:]], 1)
         return self.uniform_ball(num, generator)
+
+    def make_samples(
+        self, raw: Tensor, diagnostics: dict[str, float], psi: Tensor, answers: Tensor
+    ) -> Samples:
+        """:class:`Samples` of raw chain states ``raw [M, width]`` drawn for ``psi``, ``answers``.
+
+        Unit-length directions, and under ``"scaled"`` each sample's ``beta``; the state keeps
+        ``raw`` and the data for a warm start.
+        """
+        state = ChainState(raw, psi.clone(), answers.clone())
+        if self.infers_beta:
+            return Samples(normalise(raw[:, :-1]).to(self.dtype), diagnostics, state, raw[:, -1].exp())
+        return Samples(normalise(raw).to(self.dtype), diagnostics, state)
 
     def device_generator(self, generator: torch.Generator) -> torch.Generator:
         """A generator on the sampler's device, seeded from ``generator`` (advancing it)."""
@@ -514,9 +615,11 @@ class Sampler(ABC):
         return z / z.norm(dim=1, keepdim=True).clamp_min(torch.finfo(self.dtype).tiny) * r
 
     def __repr__(self) -> str:
+        scale = f", beta_median={self.beta_median}, beta_sigma={self.beta_sigma}" if self.infers_beta else ""
+        beta = "inferred" if self.infers_beta else self.noise.beta
         return (
-            f"{type(self).__name__}(dim={self.dim}, likelihood={self.noise.name!r}, beta={self.noise.beta}, "
-            f"prior={self.prior!r})"
+            f"{type(self).__name__}(dim={self.dim}, likelihood={self.noise.name!r}, beta={beta}, "
+            f"prior={self.prior!r}{scale})"
         )
 
 

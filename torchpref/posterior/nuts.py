@@ -8,8 +8,10 @@ a radial map with ``log |det dw/dv| = log sech^2(s) + (d - 1) log(tanh(s) / s)``
 potential is ``-(log-likelihood(w) + log |det J|)`` (the uniform prior on the ball is
 constant; tie answers add ``log_lik_tie(w . psi)`` to the log-likelihood). With
 ``prior="sphere"`` no bijection is needed: NUTS runs on ``z`` in ``R^d`` with the potential
-``-(log-likelihood(z / |z|) - |z|^2 / 2)``. Pyro is imported inside the class, so importing
-this module stays light.
+``-(log-likelihood(z / |z|) - |z|^2 / 2)``, and with ``prior="scaled"`` on ``(z, log beta)``
+with the potential ``-(log-likelihood(beta z / |z|) + log prior)`` (see
+:mod:`torchpref.posterior.base`). Pyro is imported inside the class, so importing this module
+stays light.
 """
 
 from __future__ import annotations
@@ -84,8 +86,8 @@ class NUTS(Sampler):
     ``z ~ N(0, I)`` (``init_scale`` is not used) or at the state's last raw ``z``, and the
     state holds the raw ``z``.
 
-    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads`` and ``prior`` are
-    those of :class:`~torchpref.posterior.Sampler`.
+    ``dim``, ``likelihood``, ``beta``, ``device``, ``dtype``, ``num_threads``, ``prior``,
+    ``beta_median`` and ``beta_sigma`` are those of :class:`~torchpref.posterior.Sampler`.
 
     Args:
         warmup: NUTS warm-up steps (step size and diagonal mass matrix adaptation).
@@ -116,6 +118,8 @@ class NUTS(Sampler):
         num_threads: int | None = 1,
         *,
         prior: str = "ball",
+        beta_median: float = 1.0,
+        beta_sigma: float = 1.5,
         warmup: int = 300,
         target_accept: float = 0.8,
         max_tree_depth: int = 10,
@@ -126,7 +130,15 @@ class NUTS(Sampler):
         warm_start: bool = False,
     ):
         super().__init__(
-            dim, likelihood, beta, device=device, dtype=dtype, num_threads=num_threads, prior=prior
+            dim,
+            likelihood,
+            beta,
+            device=device,
+            dtype=dtype,
+            num_threads=num_threads,
+            prior=prior,
+            beta_median=beta_median,
+            beta_sigma=beta_sigma,
         )
         check_integer(warmup, "warmup", low=0)
         if not 0 < target_accept < 1:
@@ -163,7 +175,7 @@ class NUTS(Sampler):
 
         spsi, tpsi = self.split_data(psi, answers)  # signed strict rows, tie rows
         ties = tpsi is not None and tpsi.shape[0] > 0
-        sphere = self.prior == "sphere"
+        sphere = self.prior in ("sphere", "scaled")  # chains on z (and log beta): no bijection
 
         def potential(params: dict[str, Tensor]) -> Tensor:
             if sphere:
@@ -177,10 +189,12 @@ class NUTS(Sampler):
 
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device))
         v0 = self.init_scale * torch.randn(
-            self.dim, generator=self.device_generator(generator), device=self.device, dtype=self.dtype
+            self.state_width, generator=self.device_generator(generator), device=self.device, dtype=self.dtype
         )  # drawn even when warm, so the seed stream is the same either way
         if sphere:
             v0 = v0 / self.init_scale  # z ~ N(0, I), from the same draw
+        if self.infers_beta:  # log beta from its prior, from the same draw
+            v0[-1] = math.log(self.beta_median) + self.beta_sigma * v0[-1]
         warm = self.warm_start and init is not None
         if warm:
             v0 = init.samples[-1].clone() if sphere else ball_inverse(init.samples[-1])
@@ -210,9 +224,9 @@ class NUTS(Sampler):
             random.setstate(py_state)
             np.random.set_state(np_state)
 
-        v = mcmc.get_samples()["v"].to(self.device, self.dtype).reshape(num_samples, self.dim)
+        v = mcmc.get_samples()["v"].to(self.device, self.dtype).reshape(num_samples, self.state_width)
         raw = v if sphere else ball_transform(v)[0]
-        samples = normalise(raw)
+        samples = normalise(raw[:, : self.dim])
         pyro_diag = mcmc.diagnostics()
         diagnostics = {
             "acceptance_rate": float(next(iter(pyro_diag["acceptance rate"].values()))),
@@ -228,4 +242,4 @@ class NUTS(Sampler):
             diagnostics["warm_started"] = float(warm)
         if num_samples >= 4:
             diagnostics["split_r_hat"] = r_hat(samples[None], split=True)
-        return Samples(samples, diagnostics, ChainState(raw, psi.clone(), answers.clone()))
+        return self.make_samples(raw, diagnostics, psi, answers)

@@ -48,7 +48,7 @@ class StudyConfig:
     delta: float = 1.0
     objective: str | None = None
     likelihood: str | None = None
-    beta: float = 1.0
+    beta: float | None = None  # None: each participant's rationality is inferred
     samples: int = 1000
     prefilter: int | None = None
     sampler: str = "adaptive_metropolis"

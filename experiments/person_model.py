@@ -1,0 +1,334 @@
+"""Settle the model of the person on a grid: tasks x simulated users x learners x w_true draws.
+
+Every cell compares, paired (same pool, same ``w_true``, same first batch, same user noise):
+
+* ``default``: the learner's default, the rationality inferred with the weights (information
+  gain), and ``default_vr``: the same with volume removal (the paper's likelihood);
+* ``informed``: told the user's true beta (prior ``sphere``); for the oracle the best of
+  ``beta = 10, 30, 100`` (``informed_10`` ...), chosen per cell on the mean at N = 100;
+* ``fixed1``: the old default, ``beta = 1`` fixed, prior ``ball``, information gain;
+* ``paper``: the paper's configuration (volume removal, its likelihood, ``beta = 1``, ball).
+
+Users: the oracle, softmax users agreeing with the oracle on 95%, 85% and 70% of the pool's
+pairs (their beta from :func:`torchpref.users.beta_for_agreement`, so they are alike across
+tasks), and a weak user (ties, ``delta = 1``, the 85% user's beta) whose learners use the weak
+likelihood (the paper's configuration has no form for ties and is left out there).
+
+``w_true`` is drawn per seed from one of two generators, alternating: uniform on the sphere
+(even seeds) and "one feature dominates" (odd seeds: a random axis plus N(0, 0.3^2) noise).
+
+Each run writes ``<out>/runs/<task>/<user>/<learner>/seed_<s>.json`` atomically and a stopped
+sweep resumes (finished files are kept). ``--report`` writes the table and plots::
+
+    python experiments/person_model.py --out docs/results/person_model --seeds 3 --workers 2
+    python experiments/person_model.py --out docs/results/person_model --report
+    python experiments/person_model.py --quick --out /tmp/pm          # smoke run, seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+# tasks: name -> (envs.make kwargs, pool: ("independent", K) or ("pairs_from", N), max N)
+TASKS: dict[str, dict[str, Any]] = {
+    "lds4": {"env": "lds", "options": {"dim": 4}, "pool": ("independent", 20_000), "queries": 200},
+    "lds6": {"env": "lds", "options": {"dim": 6}, "pool": ("independent", 20_000), "queries": 200},
+    "driver": {"env": "driver", "options": {}, "pool": ("independent", 20_000), "queries": 100},
+    "mountain_car": {"env": "mountain_car", "options": {}, "pool": ("pairs_from", 200), "queries": 100},
+    "lunar_lander": {"env": "lunar_lander", "options": {}, "pool": ("pairs_from", 200), "queries": 100},
+    "tosser": {"env": "tosser", "options": {}, "pool": ("pairs_from", 200), "queries": 100},
+    "arm": {"env": "arm", "options": {}, "pool": ("pairs_from", 200), "queries": 100},
+}
+USERS = ("oracle", "agree95", "agree85", "agree70", "weak")
+LEARNERS = ("default", "default_vr", "informed", "fixed1", "paper")
+ORACLE_BETAS = (10.0, 30.0, 100.0)
+BATCH, SAMPLES = 10, 1000
+CHECKPOINTS = (50, 100, 200)
+
+
+def user_beta(user: str, w_true, psi) -> float | None:
+    """The simulated user's rationality on this pool (None for the oracle)."""
+    from torchpref.users import beta_for_agreement
+
+    if user == "oracle":
+        return None
+    agreement = {"agree95": 0.95, "agree85": 0.85, "agree70": 0.70, "weak": 0.85}[user]
+    return beta_for_agreement(w_true, psi, agreement)
+
+
+def draw_w_true(dim: int, seed: int):
+    """``w_true [d]`` for seed ``seed``: uniform on the sphere (even) or one axis dominating (odd)."""
+    import numpy as np
+    import torch
+
+    rng = np.random.default_rng(1000 + seed)
+    w = rng.normal(size=dim)
+    if seed % 2:
+        w = 0.3 * w
+        w[rng.integers(dim)] += 1.0 if rng.random() < 0.5 else -1.0
+    return torch.tensor(w / np.linalg.norm(w), dtype=torch.float32)
+
+
+def learner_options(learner: str, user: str, beta: float | None) -> dict[str, Any]:
+    """``ActiveLearner`` keywords of one learner against one user."""
+    weak = {"likelihood": "weak", "objective": "information_gain", "delta": 1.0} if user == "weak" else {}
+    if learner == "default":
+        return {**weak}
+    if learner == "default_vr":
+        return {"objective": "volume_removal"}
+    if learner.startswith("informed"):
+        fixed = float(learner.split("_")[1]) if "_" in learner else beta
+        return {**weak, "beta": fixed, "prior": "sphere"}
+    if learner == "fixed1":
+        return {**weak, "beta": 1.0, "prior": "ball"}
+    if learner == "paper":
+        return {"objective": "volume_removal", "likelihood": "paper", "beta": 1.0, "prior": "ball"}
+    raise ValueError(f"unknown learner {learner!r}")
+
+
+def cells(tasks, users, learners, seeds: int) -> list[tuple[str, str, str, int]]:
+    """Every (task, user, learner, seed) the sweep runs, oracle-informed expanded and n/a dropped."""
+    out = []
+    for task in tasks:
+        for user in users:
+            for learner in learners:
+                if learner in ("paper", "default_vr") and user == "weak":
+                    continue  # volume removal has no form for ties
+                names = [learner]
+                if learner == "informed" and user == "oracle":
+                    names = [f"informed_{b:g}" for b in ORACLE_BETAS]
+                out += [(task, user, name, seed) for name in names for seed in range(seeds)]
+    return out
+
+
+_POOLS: dict[tuple, Any] = {}
+
+
+def pool_for(task: str, quick: bool):
+    """The task and its pool (cached per process and on disk)."""
+    from torchpref import envs
+    from torchpref.pool import QueryPool, cached_pool
+
+    key = (task, quick)
+    if key not in _POOLS:
+        spec = TASKS[task]
+        made = envs.make(spec["env"], **spec["options"])
+        kind, size = spec["pool"]
+        if quick:
+            pool = QueryPool.sample(made, 300, seed=0)
+        elif kind == "independent":
+            pool = cached_pool(made, size, 0, progress=False)[0]
+        else:
+            pool = cached_pool(made, None, 0, pairs_from=size, progress=False)[0]
+        _POOLS[key] = (made, pool)
+    return _POOLS[key]
+
+
+def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
+    """Run one (task, user, learner, seed) and write its JSON; returns the path."""
+    import torch
+
+    from torchpref import ActiveLearner, SimulatedUser
+    from torchpref.learner import derive_seed
+
+    task, user, learner, seed, out, quick = job
+    path = Path(out) / "runs" / task / user / learner / f"seed_{seed}.json"
+    if path.exists():
+        return str(path)
+    torch.set_num_threads(1)
+    made, pool = pool_for(task, quick)
+    w_true = draw_w_true(pool.dim, seed)
+    beta = user_beta(user, w_true, pool.psi)
+    kind = {"oracle": "oracle", "weak": "weak"}.get(user, "softmax")
+    simulated = SimulatedUser(
+        w_true,
+        kind=kind,
+        beta=1.0 if beta is None else beta,
+        seed=derive_seed(seed, "user"),
+        delta=1.0 if kind == "weak" else None,
+    )
+    queries = 20 if quick else TASKS[task]["queries"]
+    options = learner_options(learner, user, beta)
+    active = ActiveLearner(
+        pool,
+        batch_size=5 if quick else BATCH,
+        num_samples=100 if quick else SAMPLES,
+        w_true=simulated.w_true,
+        seed=seed,
+        task=made,
+        **options,
+    )
+    start = time.perf_counter()
+    records = active.run(simulated, queries)
+    result = {
+        "task": task,
+        "user": user,
+        "learner": learner,
+        "seed": seed,
+        "user_beta": beta,
+        "w_true": w_true.tolist(),
+        "options": options,
+        "seconds": time.perf_counter() - start,
+        "queries": [r.queries for r in records],
+        "alignment": [r.alignment for r in records],
+        "beta_mean": [r.beta_mean for r in records],
+        "beta_interval": [r.beta_interval for r in records],
+        "acceptance": [r.diagnostics.get("acceptance_rate") for r in records],
+        "ess_beta": [r.diagnostics.get("ess_beta") for r in records],
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(result, f)
+    os.replace(tmp, path)
+    return str(path)
+
+
+# ---- the report --------------------------------------------------------------------------------
+
+
+def load_runs(out: Path) -> list[dict[str, Any]]:
+    """Every finished run under ``out/runs``."""
+    return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/*/*/seed_*.json"))]
+
+
+def at(run: dict[str, Any], n: int, key: str = "alignment"):
+    """``run[key]`` after ``n`` queries (None where the run is shorter)."""
+    return dict(zip(run["queries"], run[key])).get(n)
+
+
+def mean_se(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error (0 for a single value)."""
+    k = len(values)
+    mean = sum(values) / k
+    if k < 2:
+        return mean, 0.0
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (k - 1) / k)
+
+
+def summarise(runs: list[dict[str, Any]], checkpoints=CHECKPOINTS) -> dict[str, Any]:
+    """Per cell (task, user): each learner's alignment at the checkpoints, and paired checks.
+
+    The paired differences are taken at the first two checkpoints (``early``, ``late``: 50 and
+    100); the oracle's informed beta is chosen, and the true beta's coverage counted, at ``late``.
+    """
+    early, late = checkpoints[0], checkpoints[1]
+    by_cell: dict[tuple[str, str], dict[str, dict[int, dict]]] = {}
+    for run in runs:
+        by_cell.setdefault((run["task"], run["user"]), {}).setdefault(run["learner"], {})[run["seed"]] = run
+    table = []
+    for (task, user), learners in sorted(by_cell.items()):
+        informed = [name for name in learners if name.startswith("informed_")]
+        best_beta = None
+        if informed:  # the oracle: the best fixed beta
+            best = max(informed, key=lambda name: mean_se([at(r, late) for r in learners[name].values()])[0])
+            learners = {**learners, "informed": learners[best]}
+            best_beta = best.split("_")[1]
+        row: dict[str, Any] = {"task": task, "user": user, "informed_beta": best_beta}
+        for name in ("default", "default_vr", "informed", "fixed1", "paper"):
+            for n in checkpoints:
+                values = [at(r, n) for r in learners.get(name, {}).values() if at(r, n) is not None]
+                if values:
+                    row[f"{name}@{n}"] = mean_se(values)
+        for name in ("informed", "fixed1", "paper", "default_vr"):
+            seeds = sorted(set(learners.get("default", {})) & set(learners.get(name, {})))
+            for n, label in ((early, "early"), (late, "late")):
+                pairs = [(at(learners["default"][s], n), at(learners[name][s], n)) for s in seeds]
+                diffs = [a - b for a, b in pairs if a is not None and b is not None]
+                if diffs:
+                    row[f"default-{name}@{label}"] = mean_se(diffs)
+        if user != "oracle" and "default" in learners:
+            found = [(at(r, late, "beta_interval"), r["user_beta"]) for r in learners["default"].values()]
+            covered = [low <= beta <= high for (low, high), beta in (f for f in found if f[0] is not None)]
+            row["coverage"] = (sum(covered), len(covered))
+        table.append(row)
+    return {"checkpoints": list(checkpoints), "cells": table}
+
+
+def fmt(pair) -> str:
+    return "-" if pair is None else f"{pair[0]:.3f} ± {pair[1]:.3f}"
+
+
+def write_report(out: Path, checkpoints=CHECKPOINTS) -> str:
+    """The markdown table of every cell (mean ± s.e. over seeds), and ``summary.json``."""
+    summary = summarise(load_runs(out), checkpoints)
+    e, n = checkpoints[0], checkpoints[1]
+    head = [
+        "task", "user", f"default @{e}", f"default @{n}", f"informed @{n}", f"fixed β=1 @{n}",
+        f"paper @{n}", f"default − informed @{n}", f"default − fixed β=1 @{e} / @{n}",
+        f"default − paper @{e} / @{n}", f"default − default_vr @{n}", f"β 90% covers true @{n}",
+    ]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for row in summary["cells"]:
+        cov = row.get("coverage")
+        beta = f" (β={row['informed_beta']})" if row["informed_beta"] else ""
+        cols = [
+            row["task"],
+            row["user"],
+            fmt(row.get(f"default@{e}")),
+            fmt(row.get(f"default@{n}")),
+            fmt(row.get(f"informed@{n}")) + beta,
+            fmt(row.get(f"fixed1@{n}")),
+            fmt(row.get(f"paper@{n}")),
+            fmt(row.get("default-informed@late")),
+            f"{fmt(row.get('default-fixed1@early'))} / {fmt(row.get('default-fixed1@late'))}",
+            f"{fmt(row.get('default-paper@early'))} / {fmt(row.get('default-paper@late'))}",
+            fmt(row.get("default-default_vr@late")),
+            "-" if not cov else f"{cov[0]}/{cov[1]}",
+        ]
+        lines.append("| " + " | ".join(cols) + " |")
+    text = "\n".join(lines) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(text)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default="docs/results/person_model", help="results folder")
+    parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
+    parser.add_argument("--users", default=",".join(USERS), help="comma-separated users")
+    parser.add_argument("--learners", default=",".join(LEARNERS), help="comma-separated learners")
+    parser.add_argument("--seeds", type=int, default=3, help="w_true draws (seeds 0 .. S-1)")
+    parser.add_argument("--workers", type=int, default=1, help="processes")
+    parser.add_argument("--quick", action="store_true", help="tiny pools and M, N = 20: a smoke run")
+    parser.add_argument("--report", action="store_true", help="only write the report from finished runs")
+    parser.add_argument(
+        "--checkpoints", default=None, help="N of the report's columns (default 50,100,200; quick: 10,20)"
+    )
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    if not args.report:
+        split = [s.split(",") for s in (args.tasks, args.users, args.learners)]
+        for values, known, what in zip(split, (TASKS, USERS, LEARNERS), ("task", "user", "learner")):
+            unknown = [v for v in values if v not in known]
+            if unknown:
+                parser.error(f"unknown {what} {unknown[0]!r}; known: {', '.join(known)}")
+        jobs = [(*cell, str(out), args.quick) for cell in cells(*split, args.seeds)]
+        start = time.perf_counter()
+        if args.workers > 1:
+            with ProcessPoolExecutor(args.workers) as pool:
+                for k, path in enumerate(pool.map(run_one, jobs, chunksize=1), 1):
+                    print(f"[{k}/{len(jobs)}] {path}", flush=True)
+        else:
+            for k, job in enumerate(jobs, 1):
+                print(f"[{k}/{len(jobs)}] {run_one(job)}", flush=True)
+        print(f"{len(jobs)} runs in {time.perf_counter() - start:.0f} s", file=sys.stderr)
+    default = "10,20" if args.quick else ",".join(map(str, CHECKPOINTS))
+    checkpoints = tuple(int(v) for v in (args.checkpoints or default).split(","))
+    print(write_report(out, checkpoints))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
