@@ -42,6 +42,8 @@ def test_objects_and_names_give_the_same_run(pool):
 
 
 def test_an_inferred_beta_by_default_is_the_scaled_sampler_object(pool):
+    # volume removal with an inferred beta scores under softmax: the paper's likelihood cannot
+    # carry a rationality (its answer probabilities do not sum to 1)
     from torchpref.learner import DEFAULT_BETA_PRIOR
     from torchpref.likelihood import reference_beta
 
@@ -49,7 +51,7 @@ def test_an_inferred_beta_by_default_is_the_scaled_sampler_object(pool):
     median, sigma = DEFAULT_BETA_PRIOR
     reference = reference_beta(pool.psi)
     sampler = AdaptiveMetropolis(
-        3, PaperApproximation(), prior="scaled", beta_median=median * reference, beta_sigma=sigma
+        3, BradleyTerry(), prior="scaled", beta_median=median * reference, beta_sigma=sigma
     )
     assert records(pool, selector="dpp", objective=VolumeRemoval, sampler=sampler) == by_default
     assert by_default != records(pool, selector="dpp", objective="volume_removal", beta=1.0)

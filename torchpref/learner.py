@@ -88,7 +88,10 @@ class ActiveLearner:
             objectives integrate over both); a number fixes it, as the paper does with 1. With
             a fixed-direction prior (``prior="ball"`` or ``"sphere"``) given explicitly, or a
             :class:`~torchpref.likelihood.NoiseModel` object, an unset beta is the model's own
-            (1 for a name).
+            (1 for a name); so it is with ``likelihood="paper"``, whose answer probabilities do
+            not sum to 1 and so cannot carry an inferred beta (it is the paper's configuration).
+            An inferred beta takes the softmax likelihood unless ``"weak"`` is given, whatever
+            the objective.
         beta_prior: ``(median, sigma)``, the prior of an inferred beta: ``log beta`` is normal
             with median ``median`` times the pool's reference rationality
             (:func:`~torchpref.likelihood.reference_beta`, so that one default means the same
@@ -215,6 +218,8 @@ class ActiveLearner:
         self._objective, objective_class = objective_factory(objective)
         self.objective_name = objective_name(objective_class, objective)
         prior = _resolve_prior(prior, beta, likelihood, sampler)
+        if prior == "scaled" and likelihood is None:
+            likelihood = "softmax"  # inferring beta needs answers' probabilities that sum to 1
         self.beta_prior = check_beta_prior(DEFAULT_BETA_PRIOR if beta_prior is None else beta_prior)
         noise_beta = 1.0 if beta is None else beta  # inferred: the chains carry the scale
         self.noise = self._resolve_noise(likelihood, noise_beta, delta, sampler, objective, objective_class)
@@ -912,6 +917,8 @@ def _resolve_prior(prior: str | None, beta: float | None, likelihood: object, sa
     """The prior a learner asks its sampler for: ``"scaled"`` where beta is left to infer.
 
     ``None`` keeps a sampler object's own prior (or, with a fixed beta, the sampler's default).
+    The paper's likelihood does not sum to 1 over the answers, so it cannot carry an inferred
+    beta: with it an unset beta is the paper's fixed 1.
     """
     if prior is not None:
         check_prior(prior)
@@ -922,7 +929,7 @@ def _resolve_prior(prior: str | None, beta: float | None, likelihood: object, sa
         return prior
     if beta is not None or isinstance(likelihood, NoiseModel) or isinstance(sampler, Sampler):
         return None
-    return "scaled"
+    return None if likelihood == "paper" else "scaled"
 
 
 _STREAMS = ("sampler", "selector", "scoring", "synth")

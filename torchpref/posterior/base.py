@@ -202,7 +202,7 @@ class Sampler(ABC):
     Raises:
         UnknownNameError: a ``prior`` other than ``"ball"``, ``"sphere"`` or ``"scaled"``.
         UnsupportedError: ``"scaled"`` with a noise model whose ``beta`` is not 1 (the chains
-            infer it).
+            infer it), or with the paper's likelihood (not a distribution over the answers).
     """
 
     name: str = ""
@@ -232,6 +232,12 @@ class Sampler(ABC):
         check_positive(beta_median, "beta_median")
         check_positive(beta_sigma, "beta_sigma")
         self.beta_median, self.beta_sigma = float(beta_median), float(beta_sigma)
+        if self.prior == "scaled" and self.noise.name == "paper":
+            raise UnsupportedError(
+                'prior "scaled" cannot infer the rationality under the paper\'s likelihood: its answer '
+                "probabilities do not sum to 1, so the smallest beta always fits best; use likelihood "
+                '"softmax" (or "weak"), or fix beta with prior "ball" or "sphere"'
+            )
         if self.prior == "scaled" and self.noise.beta != 1.0:
             raise UnsupportedError(
                 f'prior "scaled" infers the rationality, so the noise model\'s beta must be 1, got '
