@@ -341,7 +341,19 @@ def test_run_announces_a_long_pool_build_and_the_faster_routes(monkeypatch, caps
     monkeypatch.setattr(torchpref.pool, "estimate_build_seconds", lambda *a, **k: 1200.0)
     assert (
         main(
-            ["run", "--pool-size", "800", "--queries", "10", "--samples", "100", "--holdout", "50", "--quiet"]
+            [
+                "run",
+                "--pool-size",
+                "800",
+                "--queries",
+                "10",
+                "--samples",
+                "100",
+                "--holdout",
+                "50",
+                "--quiet",
+                "--yes",
+            ]
         )
         == 0
     )

@@ -8,6 +8,7 @@ at module level (``check_device`` imports it when called).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import tempfile
@@ -235,3 +236,41 @@ def fallback_path(stamp: float | None = None) -> list[Path]:
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "torchpref"
     )
     return [Path(cache) / "runs" / name, Path.cwd() / name, Path(tempfile.gettempdir()) / name]
+
+
+# ---- time -------------------------------------------------------------------------------------
+CALIBRATION_PAIRS = 50_000  # the small LDS pool whose build times the writing and hashing
+
+
+@functools.cache
+def store_seconds_per_byte() -> float:
+    """Seconds a pool build spends per byte besides simulating: assembling, writing, hashing.
+
+    Timed here, once per process, by building a small LDS pool in a temporary folder and
+    subtracting its simulation time.
+    """
+    from torchpref import envs
+    from torchpref.pool import QueryPool, estimate_build_seconds
+
+    task = envs.make("lds", dim=4)
+    simulate = estimate_build_seconds(task, CALIBRATION_PAIRS)
+    with tempfile.TemporaryDirectory(prefix="torchpref-estimate-") as folder:
+        start = time.perf_counter()
+        QueryPool.build(task, Path(folder) / "pool", CALIBRATION_PAIRS, 0, progress=False)
+        seconds = time.perf_counter() - start
+    stored = estimate_pool_bytes(task.input_dim, task.feature_dim, CALIBRATION_PAIRS, None)
+    return max(seconds - simulate, 0.0) / stored
+
+
+def build_seconds(task, size: int | None, *, pairs_from: int | None = None, seed: int = 0) -> float:
+    """Seconds one process would take to build a pool: simulation, then writing and hashing.
+
+    The simulation is extrapolated from a few timed trajectories
+    (:func:`torchpref.pool.estimate_build_seconds`), the rest from the pool's bytes at the rate
+    :func:`store_seconds_per_byte` measured.
+    """
+    from torchpref.pool import estimate_build_seconds
+
+    simulate = estimate_build_seconds(task, size, pairs_from=pairs_from, seed=seed)
+    stored = estimate_pool_bytes(task.input_dim, task.feature_dim, size, pairs_from)
+    return simulate + stored * store_seconds_per_byte()

@@ -224,6 +224,11 @@ def add_parser(sub) -> None:
         metavar="FILE",
         help="continue the run saved in FILE (a --save file) to the --queries total, with its flags",
     )
+    run.add_argument(
+        "--yes",
+        action="store_true",
+        help=f"build a pool estimated at more than {REFUSE_BUILD_SECONDS / 60:.0f} min instead of refusing",
+    )
     run.set_defaults(func=execute)
     _PARSER_DEFAULTS.update({a.dest: a.default for a in run._actions if a.dest != "help"})
 
@@ -494,6 +499,8 @@ def _resolve_pool(args, device):
     """
     from torchpref.pool import QueryPool, cached_pool
 
+    from .names import NONBATCH
+
     if args.pool:
         task, size = _saved_pool_task(args)
         if task is not None:
@@ -504,8 +511,11 @@ def _resolve_pool(args, device):
     pairs_from = getattr(args, "pairs_from", None)
     size = args.pool_size if pairs_from is not None else _pool_size(args)
     seed = args.pool_seed if args.pool_seed is not None else RUN_DEFAULTS["pool_seed"]
+    if args.method == NONBATCH and not task.differentiable and args.pool_size is None and pairs_from is None:
+        size = NONBATCH_STARTS  # its pool only seeds each search: a few starts, not 50 000 pairs
     _check_task_memory(args, task, _pool_size(args))
-    warn_slow_build(task, size, seed, pairs_from=pairs_from, what="the pool", faster=True)
+    refuse = None if getattr(args, "yes", True) else REFUSE_BUILD_SECONDS
+    warn_slow_build(task, size, seed, pairs_from=pairs_from, what="the pool", faster=True, refuse=refuse)
     start = time.perf_counter()
     # learned features read raw trajectories: a black-box simulator's are stored with the pool,
     # a differentiable task's are re-simulated when needed (docs/pool_trajectories.md)
@@ -526,28 +536,46 @@ def _pool_size(args) -> int:
 
 
 SLOW_BUILD_SECONDS = 30.0  # a build estimated longer than this is announced with the faster routes
+REFUSE_BUILD_SECONDS = 600.0  # and one longer than this is refused unless --yes
+NONBATCH_STARTS = 1000  # the default pool of --method nonbatch on a simulator: starts for its search
 
 
 def warn_slow_build(
-    task, size, seed, *, pairs_from=None, what="the pool", faster=False, limit=None
+    task, size, seed, *, pairs_from=None, what="the pool", faster=False, limit=None, refuse=None
 ) -> float | None:
     """Print to stderr how long building a pool will take, if it is not cached and takes long.
 
-    The time is extrapolated from a few simulated trajectories (``estimate_build_seconds``).
+    The time is the simulation, extrapolated from a few simulated trajectories, plus writing and
+    hashing the chunks (``preflight.build_seconds``).
+
+    Args:
+        task: the task.
+        size: K pairs (with ``pairs_from``: a subsample, or None for all pairs).
+        seed: the pool seed.
+        pairs_from: N trajectories whose pairs make the pool.
+        what: the pool's name in the message.
+        faster: name the faster routes (``torchpref pool`` ahead, ``--pairs-from``).
+        limit: seconds above which the build is announced (default ``SLOW_BUILD_SECONDS``).
+        refuse: seconds above which the build is refused (``None``: never).
 
     Returns:
         The estimate in seconds, or None when the pool is cached.
+
+    Raises:
+        UsageError: the estimate is above ``refuse``; the message names ``--yes`` and the faster
+            routes.
     """
-    from torchpref.pool import cache_entry, estimate_build_seconds
+    from torchpref.pool import cache_entry
 
     directory, complete = cache_entry(task, size, seed, pairs_from=pairs_from)
     if complete:
         return None
-    seconds = estimate_build_seconds(task, size, pairs_from=pairs_from, seed=seed)
+    seconds = preflight.build_seconds(task, size, pairs_from=pairs_from, seed=seed)
     if seconds <= (SLOW_BUILD_SECONDS if limit is None else limit):
         return seconds
     count = f"all pairs of {pairs_from} trajectories" if pairs_from is not None else f"{size} pairs"
-    note = f"note: building {what} ({count} of task '{task.name}') will take about {_duration(seconds)}, once"
+    about, took = f"{what} ({count} of task '{task.name}')", _duration(seconds)
+    routes = ""
     if faster:
         dim = f" --task-dim {task.feature_dim}" if task.name in _variable_dim() else ""
         if pairs_from is not None:
@@ -559,12 +587,17 @@ def warn_slow_build(
             other = (
                 f", or pass --pairs-from {n} (all pairs of {n} trajectories: {n} simulations, not {2 * size})"
             )
-        note += (
-            f"; faster: build it ahead with `torchpref pool --task {task.name}{dim}{sizes} --out DIR "
+        routes = (
+            f"faster: build it ahead with `torchpref pool --task {task.name}{dim}{sizes} --out DIR "
             f"--workers N` and pass --pool DIR{other}"
         )
-    else:
-        note += f" (cached in {directory}); --holdout 0 skips it"
+    if refuse is not None and seconds > refuse:
+        raise UsageError(
+            f"building {about} would take about {took}; pass --yes to build it anyway"
+            + (f", or {routes}" if routes else "")
+        )
+    note = f"note: building {about} will take about {took}, once"
+    note += f"; {routes}" if routes else f" (cached in {directory}); --holdout 0 skips it"
     print(note, file=sys.stderr)
     return seconds
 
