@@ -202,3 +202,30 @@ def test_population_experiment_quick_mode(tmp_path, capsys):
     assert all(-1.0 <= r["alignment"] <= 1.0 for r in rows)
     assert lines[-1]["summary"]["participants"] == 3
     assert (tmp_path / "report" / "report.md").is_file() and (tmp_path / "truth.json").is_file()
+
+
+def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path, pool_dir, answered):
+    pool = QueryPool.load(pool_dir)
+    config = StudyConfig(
+        task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=9, batch_size=3,
+        samples=100, clips=False, repeats=2, frames=5,
+    )  # fmt: skip  (beta left out: each participant's rationality is inferred)
+    study = Study.create(tmp_path / "s", config, progress=False)[0]
+    users = {}
+    for k, beta in ((1, 200.0), (2, 1.0), (3, 30.0)):
+        pid = study.add_participant(f"sim-{k:02d}")["participant"]
+        users[pid] = SimulatedUser(random_w_true(4, seed=k), beta=beta, seed=k)
+    load_experiment().simulate(study, users)
+    page = write_report(study, tmp_path / "report", max_frames=5)
+    text = page.read_text()
+    assert "](carefulness.png)" in text and "](carefulness_consistency.png)" in text
+    assert "| rationality β (90% interval) |" in text
+    doc = json.loads((page.parent / "report.json").read_text())
+    for row in doc["participants"]:
+        low, high = row["beta_interval"]
+        assert low < row["beta_mean"] < high
+        assert f"{row['beta_mean']:.3g} ({low:.3g} to {high:.3g})" in text
+    # a study with a fixed beta has no carefulness to report
+    fixed, _ = answered
+    fixed_page = write_report(fixed, tmp_path / "fixed", max_frames=5).read_text()
+    assert "carefulness" not in fixed_page and "rationality β" not in fixed_page

@@ -55,6 +55,8 @@ class ParticipantResult:
         alignment: ``cos(w_hat, w_true)``, or None without truth.
         w_true: ``[d]`` the unit true weights, or None.
         behaviour: what the behaviour step produced (reward, files, or a note).
+        beta: ``[M]`` posterior samples of the participant's rationality (how carefully they
+            answer), where the study infers it; else None.
     """
 
     id: str
@@ -69,6 +71,19 @@ class ParticipantResult:
     alignment: float | None = None
     w_true: Tensor | None = None
     behaviour: dict[str, Any] = field(default_factory=dict)
+    beta: Tensor | None = None
+
+    @property
+    def beta_mean(self) -> float | None:
+        """The posterior mean of the rationality (None where it is not inferred)."""
+        return None if self.beta is None else float(self.beta.double().mean())
+
+    @property
+    def beta_interval(self) -> list[float] | None:
+        """The central 90% posterior interval ``[5%, 95%]`` of the rationality, or None."""
+        if self.beta is None:
+            return None
+        return self.beta.double().quantile(torch.tensor([0.05, 0.95], dtype=torch.float64)).tolist()
 
     @property
     def label(self) -> str:
@@ -167,7 +182,8 @@ def participant_results(study: Study, truth: dict[str, Any] | None = None) -> li
         untold = [q for q in learning[learner.num_answered :] if q.learner_id in set(learner.pending_ids)]
         if untold:  # answers after the latest checkpoint (a study in progress)
             learner.tell([q.learner_id for q in untold], [q.outcome for q in untold])
-        samples = learner.posterior().samples.detach().float().cpu()
+        posterior = learner.posterior()
+        samples = posterior.samples.detach().float().cpu()
         mean = samples.mean(0)
         w_hat = mean / mean.norm().clamp_min(1e-12)
         repeats, consistent = consistency_counts(queries)
@@ -175,6 +191,8 @@ def participant_results(study: Study, truth: dict[str, Any] | None = None) -> li
             p.id, p.name, p.number, learner.num_answered, samples, w_hat, answer_times(queries),
             repeats, consistent,
         )  # fmt: skip
+        if posterior.beta is not None:
+            result.beta = posterior.beta.detach().float().cpu()
         if p.id in w_true:
             result.w_true = w_true[p.id]
             result.alignment = float(w_hat @ result.w_true)
@@ -301,6 +319,55 @@ def _times_figure(results: list[ParticipantResult], path: Path) -> Path:
     ax.plot([], [], color="orange", label="median")
     ax.legend(fontsize=7)
     return _save(fig, path)
+
+
+def _carefulness_figure(results: list[ParticipantResult], path: Path) -> Path:
+    """Each participant's inferred rationality: posterior mean with its 90% interval (log scale)."""
+    plt = _plt()
+    shown = [r for r in results if r.beta is not None]
+    fig, ax = plt.subplots(figsize=(max(4.5, 0.5 * len(shown) + 2), 3.2))
+    means = [r.beta_mean for r in shown]
+    low = [m - r.beta_interval[0] for m, r in zip(means, shown)]
+    high = [r.beta_interval[1] - m for m, r in zip(means, shown)]
+    ax.errorbar(range(len(shown)), means, yerr=[low, high], fmt="o", color=PALETTE[1], capsize=3,
+                label="posterior mean, 90% interval")  # fmt: skip
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(shown)), [r.label for r in shown], rotation=45, ha="right", fontsize=8)
+    ax.set_xlabel("participant")
+    ax.set_ylabel("rationality β (higher: more careful)")
+    ax.set_title("How carefully each participant answers")
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def _carefulness_consistency_figure(
+    results: list[ParticipantResult], path: Path
+) -> tuple[Path, float | None]:
+    """Inferred rationality against consistency on the planted repeats, and their rank correlation."""
+    plt = _plt()
+    shown = [r for r in results if r.beta is not None and r.repeats]
+    fig, ax = plt.subplots(figsize=(4.5, 3.4))
+    x = [r.consistency for r in shown]
+    y = [r.beta_mean for r in shown]
+    err = [
+        [m - r.beta_interval[0] for m, r in zip(y, shown)],
+        [r.beta_interval[1] - m for m, r in zip(y, shown)],
+    ]
+    ax.errorbar(x, y, yerr=err, fmt="o", color=PALETTE[1], capsize=3, label="participant (90% interval)")
+    for xi, yi, r in zip(x, y, shown):
+        ax.annotate(r.label, (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_yscale("log")
+    ax.set_xlim(-0.05, 1.05)
+    ax.set_xlabel("consistent repeats (fraction)")
+    ax.set_ylabel("inferred rationality β")
+    ax.set_title("Carefulness against consistency")
+    ax.legend(fontsize=7)
+    rho = None
+    if len(shown) >= 3 and len(set(x)) > 1 and len(set(y)) > 1:
+        from scipy.stats import spearmanr
+
+        rho = float(spearmanr(x, y).statistic)
+    return _save(fig, path), rho
 
 
 def _bar_figure(labels, values, ylabel: str, title: str, path: Path, colour: str, ylim, note=None) -> Path:
@@ -477,6 +544,27 @@ def write_report(
                 "the same both times; counts on the bars.",
             )
         )
+    if any(r.beta is not None for r in results):
+        _carefulness_figure(results, out / "carefulness.png")
+        figures.append(
+            (
+                "carefulness.png",
+                "Each participant's inferred rationality β (how carefully they answer: the answer model "
+                "is P(A) = sigmoid(β w . psi)), posterior mean and 90% interval.",
+            )
+        )
+        if any(r.repeats for r in results if r.beta is not None):
+            _, rho = _carefulness_consistency_figure(results, out / "carefulness_consistency.png")
+            agree = (
+                "too few participants for a rank correlation" if rho is None else f"Spearman ρ = {rho:.2f}"
+            )
+            figures.append(
+                (
+                    "carefulness_consistency.png",
+                    "Inferred rationality against consistency on the planted repeats: careful participants "
+                    f"should also repeat their answers ({agree}).",
+                )
+            )
     if any(r.alignment is not None for r in results):
         aligned = [r for r in results if r.alignment is not None]
         values = [r.alignment for r in aligned]
@@ -503,7 +591,9 @@ def write_report(
         "",
     ]
     has_truth = any(r.alignment is not None for r in results)
+    inferred = any(r.beta is not None for r in results)
     head = ["participant", "id", "answers", "consistent repeats", "median answer time (s)", "w_hat"]
+    head += ["rationality β (90% interval)"] if inferred else []
     head += ["alignment"] if has_truth else []
     head += ["behaviour reward"] if not note else []
     lines += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
@@ -511,6 +601,12 @@ def write_report(
         row = [r.label, f"`{r.id}`", str(r.answered),
                f"{r.consistent}/{r.repeats}" if r.repeats else "-", _fmt(_median(r.times), 3),
                "[" + ", ".join(f"{x:.2f}" for x in r.w_hat.tolist()) + "]"]  # fmt: skip
+        if inferred:
+            row.append(
+                "-"
+                if r.beta is None
+                else f"{r.beta_mean:.3g} ({r.beta_interval[0]:.3g} to {r.beta_interval[1]:.3g})"
+            )
         row += [_fmt(r.alignment, 3)] if has_truth else []
         row += [_fmt(r.behaviour.get("reward"), 3)] if not note else []
         lines.append("| " + " | ".join(row) + " |")
@@ -545,6 +641,8 @@ def write_report(
             "w_hat": r.w_hat.tolist(),
             "w_true": None if r.w_true is None else r.w_true.tolist(),
             "alignment": r.alignment,
+            "beta_mean": r.beta_mean,
+            "beta_interval": r.beta_interval,
             "behaviour": r.behaviour,
         }  # fmt: skip
         for r in results
