@@ -92,7 +92,13 @@ def add_parser(sub) -> None:
     serve.add_argument(
         "--host", default="127.0.0.1", help="the address to bind (default %(default)s: this machine only)"
     )
-    serve.add_argument("--port", type=int, default=8000, help="0 picks a free port (default %(default)s)")
+    serve.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help="the port to listen on; 0 picks a free one (default: the port of the study's participant "
+        "links, set by study create --public-url; 8000 where that URL is not this machine's)",
+    )
     serve.add_argument("--device", default="cpu", help="where the learners compute")
     serve.set_defaults(func=execute_serve)
 
@@ -183,11 +189,28 @@ def execute_add(args) -> int:
     return 0
 
 
+def link_port(public_url: str) -> int:
+    """The port ``serve`` listens on by default: the one participant links point at.
+
+    That is the public URL's port where the URL names this machine, else 8000 (a proxy in front).
+
+    >>> link_port("http://127.0.0.1:8123"), link_port("https://study.invalid")
+    (8123, 8000)
+    """
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(public_url)
+    if parts.hostname in ("127.0.0.1", "localhost", "::1") and parts.port is not None:
+        return parts.port
+    return 8000
+
+
 def execute_serve(args) -> int:
-    """Serve until interrupted."""
+    """Serve until interrupted, by default on the port the participant links point at."""
     from torchpref.study.server import serve
 
-    serve(args.dir, host=args.host, port=args.port, device=args.device)
+    port = args.port if args.port is not None else link_port(_open(args.dir).config.public_url)
+    serve(args.dir, host=args.host, port=port, device=args.device)
     return 0
 
 
