@@ -340,3 +340,39 @@ def test_tensorboard_shows_the_inferred_beta(tmp_path):
     assert [e.value for e in events.Scalars("beta/high_95")] == pytest.approx(
         [r.beta_interval[1] for r in records]
     )
+
+
+def test_the_grid_experiment_runs_pairs_and_reports_in_quick_mode(tmp_path, capsys):
+    from .conftest import script_module
+
+    with script_module("experiments/person_model.py", "person_model") as experiment:
+        args = [
+            "--quick",
+            "--out",
+            str(tmp_path),
+            "--tasks",
+            "lds4",
+            "--users",
+            "oracle,agree85,weak",
+            "--seeds",
+            "1",
+        ]
+        assert experiment.main(args) == 0
+        runs = experiment.load_runs(tmp_path)
+        names = {(r["user"], r["learner"]) for r in runs}
+        assert ("oracle", "informed_30") in names and ("agree85", "informed") in names
+        assert ("weak", "paper") not in names  # volume removal has no form for ties
+        # paired: every learner of a cell saw the same w_true and the same user
+        for user in ("oracle", "agree85", "weak"):
+            cell = [r for r in runs if r["user"] == user]
+            assert len({tuple(r["w_true"]) for r in cell}) == 1 and len({r["user_beta"] for r in cell}) == 1
+        default = next(r for r in runs if (r["user"], r["learner"]) == ("agree85", "default"))
+        assert all(m is not None for m in default["beta_mean"])
+        assert all(m is None for m in next(r for r in runs if r["learner"] == "fixed1")["beta_mean"])
+        table = (tmp_path / "table.md").read_text().splitlines()
+        assert len(table) == 2 + 3 and table[2].startswith("| lds4 | agree85 |")
+        assert "(β=" in next(line for line in table if "| oracle |" in line)  # the best fixed beta named
+        # a finished run is kept, not rerun
+        before = (tmp_path / "runs/lds4/oracle/default/seed_0.json").stat().st_mtime_ns
+        assert experiment.main(args) == 0
+        assert (tmp_path / "runs/lds4/oracle/default/seed_0.json").stat().st_mtime_ns == before
