@@ -376,3 +376,14 @@ def test_the_grid_experiment_runs_pairs_and_reports_in_quick_mode(tmp_path, caps
         before = (tmp_path / "runs/lds4/oracle/default/seed_0.json").stat().st_mtime_ns
         assert experiment.main(args) == 0
         assert (tmp_path / "runs/lds4/oracle/default/seed_0.json").stat().st_mtime_ns == before
+
+
+def test_nonbatch_synthesis_scores_the_joint_samples():
+    task = envs.make("lds", dim=3)
+    pool = QueryPool.sample(task, 300, seed=0)
+    w = torch.tensor([0.6, -0.8, 0.0])
+    learner = ActiveLearner(pool, selector="nonbatch", num_samples=200, w_true=w, seed=0, task=task)
+    records = learner.run(SimulatedUser(w, beta=5.0, seed=1), 4)
+    assert all(r.beta_mean is not None for r in records)
+    for r in records[1:]:  # synthesised: at least as good as its best start from the pool
+        assert r.extra["synthesis"]["value"] >= r.extra["synthesis"]["pool_value"] - 1e-6
