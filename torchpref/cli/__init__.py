@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import re
 import sys
 import traceback
 from pathlib import Path
@@ -46,8 +47,38 @@ class ArgumentParser(argparse.ArgumentParser):
     """
 
     def error(self, message: str):
-        """Raise :class:`UsageError` with ``message`` and a pointer to ``--help``."""
-        raise UsageError(f"{message} (see {self.prog} --help)")
+        """Raise :class:`UsageError` with ``message``, a hint where one helps, and ``--help``.
+
+        An unknown option gets the closest known one ("did you mean"); an option that lost its
+        value to a leading minus sign (``--w-true -0.3,...``) gets the ``=`` form.
+        """
+        raise UsageError(f"{message}{_hint(self, message)} (see {self.prog} --help)")
+
+
+def _options(parser: argparse.ArgumentParser) -> list[str]:
+    """Every option string of ``parser`` and of its subcommands, recursively."""
+    found = []
+    for action in parser._actions:
+        found += [o for o in action.option_strings if o.startswith("--")]
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                found += _options(sub)
+    return sorted(set(found))
+
+
+def _hint(parser: argparse.ArgumentParser, message: str) -> str:
+    import difflib
+
+    unknown = re.match(r"unrecognized arguments: (\S+)", message)
+    if unknown and unknown.group(1).startswith("--"):
+        word = unknown.group(1).split("=")[0]
+        close = difflib.get_close_matches(word, _options(parser), n=1, cutoff=0.75)
+        if close:
+            return f"; did you mean {close[0]}?"
+    lost = re.match(r"argument (--[\w-]+)(?:/\S+)?: expected one argument", message)
+    if lost:
+        return f"; a value that starts with '-' needs the = form: {lost.group(1)}=-0.3,..."
+    return ""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,11 +92,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
     for module in SUBCOMMANDS:
         module.add_parser(sub)
-    for subparser in sub.choices.values():
+    for subparser in _subcommands(parser):
         # SUPPRESS: a subcommand without --debug leaves the global flag as it is
         subparser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
         show_defaults(subparser)
     return parser
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The parsers of every subcommand below ``parser``, nested ones (``study status``) too."""
+    found = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                found += [sub, *_subcommands(sub)]
+    return found
 
 
 def show_defaults(parser: argparse.ArgumentParser) -> None:

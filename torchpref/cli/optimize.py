@@ -10,13 +10,13 @@ NAME = "optimize"
 def add_parser(sub) -> None:
     """Add ``optimize`` and its options to the ``subparsers`` object ``sub``."""
     p = sub.add_parser(NAME, help="the behaviour that maximises a reward w . phi")
-    p.add_argument("--task", required=True)
-    p.add_argument("--task-dim", type=int, default=None)
+    p.add_argument("--task", required=True, help="task name or module:factory path")
+    p.add_argument("--task-dim", type=int, default=None, help="feature dimension (lds; default 4)")
     p.add_argument("--w", type=floats, required=True, help="reward weights, e.g. --w=0.5,-0.2,...")
     p.add_argument("--state", type=floats, default=None, help="initial state (default: the nominal one)")
     p.add_argument("--pool", default=None, help="a pool whose sides seed black-box search")
     p.add_argument("--out", default=None, help="render the behaviour to this clip")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the search's random starts")
     p.set_defaults(func=execute)
 
 

@@ -17,12 +17,17 @@ NAME = "pool"
 def add_parser(sub) -> None:
     """Add ``pool`` and its options to the ``subparsers`` object ``sub``."""
     p = sub.add_parser(NAME, help="build a query pool on disk, or verify one")
-    p.add_argument("--task", default=None, help="task name (required to build)")
-    p.add_argument("--task-dim", type=int, default=None)
+    p.add_argument("--task", default=None, help="task name or module:factory path (required to build)")
+    p.add_argument(
+        "--task-dim",
+        type=int,
+        default=None,
+        help="feature dimension (tasks of variable dimension: lds; default 4)",
+    )
     p.add_argument("--size", type=int, default=None, help="K pairs (with --pairs-from: a subsample)")
     p.add_argument("--seed", type=int, default=0, help="the pool seed")
     p.add_argument("--out", default=None, help="pool directory (required to build)")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1, help="simulation processes (or Ray tasks) at once")
     p.add_argument("--pairs-from", type=int, default=None, help="all pairs of N simulated trajectories")
     p.add_argument(
         "--chunk-size",

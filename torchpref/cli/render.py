@@ -15,7 +15,7 @@ def add_parser(sub) -> None:
         default=None,
         help="checked against the pool's task; required for a module:factory task (it is imported)",
     )
-    p.add_argument("--pool", required=True)
+    p.add_argument("--pool", required=True, help="the pool folder whose query to render")
     p.add_argument("--query", type=int, required=True, help="pool index of the query")
     p.add_argument("--out", required=True, help="clip.gif or clip.mp4")
     p.add_argument("--frames", type=int, default=60, help="at most this many frames")

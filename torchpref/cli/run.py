@@ -43,7 +43,16 @@ def add_parser(sub) -> None:
     )
 
     learner = _learner_defaults()
-    run = sub.add_parser(NAME, help="learn a reward from a simulated user")
+    run = sub.add_parser(
+        NAME,
+        help="learn a reward from a simulated user",
+        description="Learn a reward w . phi from a simulated user's answers to pairwise queries, chosen "
+        "in batches from a pool of pre-simulated pairs, and print or save (--out) one line per batch.",
+        epilog="Letters: K pairs in the pool, N queries answered, b queries per batch, B candidates a "
+        "diversity method (medoids, dpp, ...) keeps before choosing its batch, M posterior samples. "
+        "two_stage scoring scores the whole pool with a random subset of the M samples, then "
+        "rescores a shortlist of the best with all of them.",
+    )
     run.add_argument(
         "--task",
         default=None,
@@ -105,7 +114,7 @@ def add_parser(sub) -> None:
         default=1.0,
         help="the tie threshold of --weak, for the model and the simulated user (default %(default)s)",
     )
-    run.add_argument("--queries", type=int, default=100)
+    run.add_argument("--queries", type=int, default=100, help="N, queries the simulated user answers in all")
     run.add_argument(
         "--batch-size",
         type=int,
@@ -185,7 +194,12 @@ def add_parser(sub) -> None:
         default=learner["allow_repeats"],
         help="ask a query again that was answered before, as the paper's code does (default: %(default)s)",
     )
-    run.add_argument("--seed", type=int, default=0)
+    run.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="the run's seed: the sampler, selector and simulated user's streams",
+    )
     from .names import FEATURE_NETS
 
     run.add_argument(
@@ -200,7 +214,9 @@ def add_parser(sub) -> None:
     run.add_argument(
         "--pretrain", action="store_true", help="self-supervised pre-training of the learned features"
     )
-    run.add_argument("--device", default="cpu")
+    run.add_argument(
+        "--device", default="cpu", help="where the posterior and the scoring compute: cpu, cuda, cuda:N, mps"
+    )
     run.add_argument(
         "--threads",
         type=int,

@@ -17,7 +17,13 @@ def add_parser(sub) -> None:
 
     learner = _learner_defaults()
     study = sub.add_parser(NAME, help="run a preference study with people (browser or terminal)")
-    commands = study.add_subparsers(dest="study_command", required=True, parser_class=type(study))
+    commands = study.add_subparsers(
+        dest="study_command",
+        required=True,
+        parser_class=type(study),
+        metavar="COMMAND",
+        help="create, add-participant, serve, status, revoke, export, report or terminal",
+    )
 
     create = commands.add_parser("create", help="make a study folder from a pool: config, clips, database")
     create.add_argument("dir", help="the study folder to create")
@@ -60,7 +66,10 @@ def add_parser(sub) -> None:
         "--sampler", default=learner["sampler"], type=registry_choice(SAMPLERS.names(), "sampler"),
         help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
     )  # fmt: skip
-    create.add_argument("--prior", default=None, type=registry_choice(list(PRIORS), "prior"))
+    create.add_argument(
+        "--prior", default=None, type=registry_choice(list(PRIORS), "prior"),
+        help=f"the sampler's prior: {', '.join(PRIORS)} (default: the learner's)",
+    )  # fmt: skip
     create.add_argument(
         "--repeats",
         type=int,
@@ -82,13 +91,13 @@ def add_parser(sub) -> None:
     create.set_defaults(func=execute_create)
 
     add = commands.add_parser("add-participant", help="a new participant: prints {participant, token, url}")
-    add.add_argument("dir")
+    add.add_argument("dir", help="the study folder (made by study create)")
     add.add_argument("--name", default=None, help="a label for you (participants never see it)")
     add.add_argument("--public-url", default=None, help="the base of the link (default: the study's)")
     add.set_defaults(func=execute_add)
 
     serve = commands.add_parser("serve", help="serve the study to participants' browsers")
-    serve.add_argument("dir")
+    serve.add_argument("dir", help="the study folder (made by study create)")
     serve.add_argument(
         "--host", default="127.0.0.1", help="the address to bind (default %(default)s: this machine only)"
     )
@@ -103,21 +112,21 @@ def add_parser(sub) -> None:
     serve.set_defaults(func=execute_serve)
 
     status = commands.add_parser("status", help="each participant's progress, as JSON")
-    status.add_argument("dir")
+    status.add_argument("dir", help="the study folder (made by study create)")
     status.set_defaults(func=execute_status)
 
     revoke = commands.add_parser("revoke", help="revoke a participant's link (their answers are kept)")
-    revoke.add_argument("dir")
+    revoke.add_argument("dir", help="the study folder (made by study create)")
     revoke.add_argument("participant", help="the id add-participant printed")
     revoke.set_defaults(func=execute_revoke)
 
     export = commands.add_parser("export", help="every answer as JSON or CSV")
-    export.add_argument("dir")
+    export.add_argument("dir", help="the study folder (made by study create)")
     export.add_argument("--out", required=True, help="answers.json or answers.csv")
     export.set_defaults(func=execute_export)
 
     report = commands.add_parser("report", help="figures and a Markdown page of what the answers say")
-    report.add_argument("dir")
+    report.add_argument("dir", help="the study folder (made by study create)")
     report.add_argument("--out", required=True, help="the folder to write report.md and its figures to")
     report.add_argument(
         "--truth", default=None, help="a JSON file {participant id or name: [w...]} of known true weights"
@@ -130,7 +139,7 @@ def add_parser(sub) -> None:
     report.set_defaults(func=execute_report)
 
     terminal = commands.add_parser("terminal", help="answer a study's queries at this keyboard")
-    terminal.add_argument("dir")
+    terminal.add_argument("dir", help="the study folder (made by study create)")
     terminal.add_argument("--participant", default=None, help="a participant id (default: a new one)")
     terminal.add_argument(
         "--no-open", action="store_true", help="print the clips' paths; do not open a viewer"
