@@ -223,7 +223,13 @@ def verify(directory: str) -> int:
     if report["trajectories"]:
         stored = f", trajectories stored ({human_bytes(report['trajectory_bytes'])})"
     print(
-        f"pool {directory} is sound: {report['chunks']} chunks, {report['rows']} rows{stored}, "
+        f"pool {directory} is sound: {_count(report['chunks'], 'chunk')}, "
+        f"{_count(report['rows'], 'row')}{stored}, "
         f"checked in {report['seconds']:.2f} s"
     )
     return 0
+
+
+def _count(n: int, word: str) -> str:
+    """``1 chunk``, ``3 chunks``."""
+    return f"{n} {word}{'' if n == 1 else 's'}"
