@@ -387,3 +387,23 @@ def test_nonbatch_synthesis_scores_the_joint_samples():
     assert all(r.beta_mean is not None for r in records)
     for r in records[1:]:  # synthesised: at least as good as its best start from the pool
         assert r.extra["synthesis"]["value"] >= r.extra["synthesis"]["pool_value"] - 1e-6
+
+
+def test_reproduce_person_model_checks_its_config_and_reports(tmp_path):
+    from torchpref.reproduce import ConfigError, load_config, reproduce
+
+    exp = load_config("person-model", quick=True)
+    assert exp.kind == "person_model" and exp.person_model["tasks"] == ["lds4"] and exp.seeds == 1
+    assert load_config("person-model").person_model["users"] == [
+        "oracle",
+        "agree95",
+        "agree85",
+        "agree70",
+        "weak",
+    ]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('kind = "person_model"\n[person_model]\ntasks = ["lds9"]\n')
+    with pytest.raises(ConfigError, match="unknown task 'lds9'; known: lds4, lds6, driver"):
+        reproduce(str(bad), out=tmp_path, progress=False)
+    result = reproduce("person-model", quick=True, out=tmp_path, progress=False, report_only=True)
+    assert result["ran"] == 0 and result["report"].read_text().startswith("| task | user |")

@@ -44,8 +44,9 @@ else:  # pragma: no cover - Python 3.10
 
 ROOT = Path(__file__).resolve().parents[1]  # the checkout: experiments/ lives beside torchpref/
 CONFIG_DIR = ROOT / "experiments" / "configs"
-EXPERIMENTS = ("lds", "tasks", "batch-size", "query-times", "same-work")
-KINDS = ("curves", "query_times", "same_work")
+EXPERIMENTS = ("lds", "tasks", "batch-size", "query-times", "same-work", "person-model")
+KINDS = ("curves", "query_times", "same_work", "person_model")
+SCRIPTED = ("same_work", "person_model")  # kinds run by their own script in experiments/
 NONBATCH = "nonbatch"
 
 # Okabe & Ito's colour-blind-safe palette (black first), then line styles once it runs out.
@@ -130,6 +131,8 @@ class Experiment:
         x: the plots' x axes (``queries``, ``seconds``).
         paper: the paper's figures (``query_times``: task -> method -> seconds per query).
         same_work: the ``experiments/same_work.py`` settings, variants and baseline.
+        person_model: the ``experiments/person_model.py`` grid: ``tasks``, ``users``,
+            ``learners`` (lists of its names), ``checkpoints`` and ``quick`` (tiny pools).
         extra_args: more ``torchpref run`` flags for every run.
     """
 
@@ -150,6 +153,7 @@ class Experiment:
     x: tuple[str, ...] = ("queries",)
     paper: dict[str, dict[str, float]] = field(default_factory=dict)
     same_work: dict[str, Any] = field(default_factory=dict)
+    person_model: dict[str, Any] = field(default_factory=dict)
     extra_args: tuple[str, ...] = ()
 
 
@@ -173,6 +177,7 @@ _TYPES: dict[str, tuple[type, ...]] = {  # key -> accepted TOML types (bool is n
     "x": (list,),
     "paper": (dict,),
     "same_work": (dict,),
+    "person_model": (dict,),
     "extra_args": (list,),
     "quick": (dict,),
     "name": (str,),
@@ -256,14 +261,14 @@ def merge_quick(data: dict) -> dict:
 
     Top-level keys replace the config's; ``quick.tasks`` and ``quick.methods`` are tables keyed
     by task name / method label whose fields update those entries (``quick.tasks.keep`` and
-    ``quick.methods.keep``, arrays, keep only the named ones); ``quick.same_work`` updates
-    ``same_work`` key by key.
+    ``quick.methods.keep``, arrays, keep only the named ones); ``quick.same_work`` and
+    ``quick.person_model`` update theirs key by key.
     """
     quick = dict(data.get("quick") or {})
     out = {k: v for k, v in data.items() if k != "quick"}
     tasks = quick.pop("tasks", None)
     methods = quick.pop("methods", None)
-    same = quick.pop("same_work", None)
+    scripted = {key: quick.pop(key, None) for key in SCRIPTED}
     out.update(quick)
     for key, patch in (("tasks", tasks), ("methods", methods)):
         if patch is None:
@@ -281,8 +286,9 @@ def merge_quick(data: dict) -> dict:
                 continue
             entries.append({**entry, **patch.get(ident, {})})
         out[key] = entries
-    if same is not None:
-        out["same_work"] = {**out.get("same_work", {}), **same}
+    for key, patch in scripted.items():
+        if patch is not None:
+            out[key] = {**out.get(key, {}), **patch}
     return out
 
 
@@ -341,7 +347,7 @@ def parse_config(data: dict, name: str, *, quick: bool = False, where: str | Non
     for x in data.get("x", []):
         if x not in ("queries", "seconds"):
             raise ConfigError(f"{where}: unknown x axis '{x}'; known: queries, seconds")
-    if kind != "same_work" and (not tasks or not methods):
+    if kind not in SCRIPTED and (not tasks or not methods):
         raise ConfigError(f"{where}: a {kind} experiment needs at least one [[tasks]] and one [[methods]]")
     fields = {k: v for k, v in data.items() if k not in ("tasks", "methods")}
     for key in ("checkpoints", "x", "extra_args"):
@@ -1041,8 +1047,8 @@ def report(exp: Experiment, runs: list[RunSpec], out: str | os.PathLike, command
     return md
 
 
-def same_work_module():
-    """``experiments/same_work.py`` as the module ``same_work`` (its functions run the experiment).
+def experiment_module(name: str = "same_work"):
+    """``experiments/<name>.py`` as the module ``name`` (its functions run the experiment).
 
     It is imported by name with ``experiments/`` on ``sys.path`` (appended, so it shadows
     nothing), so that the worker processes of its sweep, which start with this process's
@@ -1051,15 +1057,51 @@ def same_work_module():
     import importlib
 
     folder = ROOT / "experiments"
-    path = folder / "same_work.py"
+    path = folder / f"{name}.py"
     if not path.exists():
-        raise ConfigError(f"the same-work experiment needs {path}, which this installation lacks")
+        what = name.replace("_", "-")
+        raise ConfigError(f"the {what} experiment needs {path}, which this installation lacks")
     if str(folder) not in sys.path:
         sys.path.append(str(folder))
-    module = importlib.import_module("same_work")
+    module = importlib.import_module(name)
     if Path(module.__file__).resolve() != path.resolve():
-        raise ConfigError(f"another module named same_work ({module.__file__}) hides {path}")
+        raise ConfigError(f"another module named {name} ({module.__file__}) hides {path}")
     return module
+
+
+same_work_module = experiment_module  # the same-work experiment's module (its default name)
+
+
+def run_person_model(
+    exp: Experiment, out: str | os.PathLike, *, seeds: int | None, workers: int, report_only: bool
+) -> dict[str, Any]:
+    """``experiments/person_model.py``'s grid and report with the config's tasks, users and learners."""
+    pm = experiment_module("person_model")
+    cfg = dict(exp.person_model)
+    unknown = sorted(set(cfg) - {"tasks", "users", "learners", "checkpoints", "quick"})
+    if unknown:
+        raise ConfigError(
+            f"person_model: unknown setting '{unknown[0]}'; known: checkpoints, learners, quick, tasks, users"
+        )
+    folder = Path(out) / exp.name
+    args = ["--out", str(folder), "--seeds", str(seeds if seeds is not None else exp.seeds)]
+    args += ["--workers", str(workers)]
+    for key, known in (("tasks", pm.TASKS), ("users", pm.USERS), ("learners", pm.LEARNERS)):
+        values = cfg.get(key, list(known))
+        bad = [v for v in values if v not in known]
+        if bad:
+            raise ConfigError(f"person_model: unknown {key[:-1]} '{bad[0]}'; known: {', '.join(known)}")
+        args += [f"--{key}", ",".join(values)]
+    if "checkpoints" in cfg:
+        args += ["--checkpoints", ",".join(map(str, cfg["checkpoints"]))]
+    args += ["--quick"] * bool(cfg.get("quick")) + ["--report"] * report_only
+
+    def finished() -> int:
+        return len(list((folder / "runs").glob("*/*/*/seed_*.json")))
+
+    before = finished()
+    pm.main(args)
+    return {"ran": finished() - before, "existing": before, "failed": [], "report": folder / "table.md"}
 
 
 def run_same_work(
@@ -1133,6 +1175,8 @@ def reproduce(
     """
     exp = load_config(name, quick=quick)
     command = command or f"torchpref reproduce {name}" + (" --quick" if quick else "")
+    if exp.kind == "person_model":
+        return run_person_model(exp, out, seeds=seeds, workers=workers, report_only=report_only)
     if exp.kind == "same_work":
         if report_only:
             sw = same_work_module()

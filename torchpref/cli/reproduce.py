@@ -8,7 +8,14 @@ import sys
 from .common import UsageError
 
 NAME = "reproduce"
-EXPERIMENTS = ("lds", "tasks", "batch-size", "query-times", "same-work")  # torchpref.reproduce's
+EXPERIMENTS = (
+    "lds",
+    "tasks",
+    "batch-size",
+    "query-times",
+    "same-work",
+    "person-model",
+)  # torchpref.reproduce's
 
 
 def add_parser(sub) -> None:
