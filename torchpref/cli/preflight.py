@@ -246,20 +246,20 @@ CALIBRATION_PAIRS = 50_000  # the small LDS pool whose build times the writing a
 def store_seconds_per_byte() -> float:
     """Seconds a pool build spends per byte besides simulating: assembling, writing, hashing.
 
-    Timed here, once per process, by building a small LDS pool in a temporary folder and
-    subtracting its simulation time.
+    Timed here, once per process, by building a small LDS pool in a temporary folder: LDS
+    simulates so fast that nearly all of that time is assembling, writing and hashing (the
+    rest, about a tenth, makes the estimate slightly high, never low).
     """
     from torchpref import envs
-    from torchpref.pool import QueryPool, estimate_build_seconds
+    from torchpref.pool import QueryPool
 
     task = envs.make("lds", dim=4)
-    simulate = estimate_build_seconds(task, CALIBRATION_PAIRS)
     with tempfile.TemporaryDirectory(prefix="torchpref-estimate-") as folder:
         start = time.perf_counter()
         QueryPool.build(task, Path(folder) / "pool", CALIBRATION_PAIRS, 0, progress=False)
         seconds = time.perf_counter() - start
     stored = estimate_pool_bytes(task.input_dim, task.feature_dim, CALIBRATION_PAIRS, None)
-    return max(seconds - simulate, 0.0) / stored
+    return seconds / stored
 
 
 def build_seconds(task, size: int | None, *, pairs_from: int | None = None, seed: int = 0) -> float:
