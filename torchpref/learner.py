@@ -894,10 +894,8 @@ class ActiveLearner:
 
 
 SAVE_FORMAT = "torchpref.learner/1"
-DEFAULT_BETA_PRIOR = (
-    3.0,
-    1.5,
-)  # (median / reference_beta(pool), sd of log beta): docs/results/person_model.md
+# (median / reference_beta(pool), sd of log beta), settled on a grid: docs/results/person_model.md
+DEFAULT_BETA_PRIOR = (3.0, 1.5)
 
 
 def check_beta_prior(prior: Sequence[float]) -> tuple[float, float]:
