@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from .common import UsageError, registry_choice
@@ -85,13 +86,20 @@ def add_parser(sub) -> None:
     )
     create.add_argument("--public-url", default="http://127.0.0.1:8000", help="the base of participant links")
     create.add_argument(
+        "--instructions",
+        default=None,
+        metavar="FILE",
+        help="a Markdown file shown to participants before the first query and behind the page's help "
+        "button: what to judge, and consent text (default: a short text for the task)",
+    )
+    create.add_argument(
         "--workers", type=int, default=None, help="clip-rendering processes (default: every CPU)"
     )
     create.add_argument("--quiet", action="store_true", help="no progress bar")
     create.set_defaults(func=execute_create)
 
     add = commands.add_parser("add-participant", help="a new participant: prints {participant, token, url}")
-    add.add_argument("dir", help="the study folder (made by study create)")
+    add.add_argument("dir", help="the study folder")
     add.add_argument("--name", default=None, help="a label for you (participants never see it)")
     add.add_argument("--public-url", default=None, help="the base of the link (default: the study's)")
     add.set_defaults(func=execute_add)
@@ -113,6 +121,10 @@ def add_parser(sub) -> None:
 
     status = commands.add_parser("status", help="each participant's progress, as JSON")
     status.add_argument("dir", help="the study folder (made by study create)")
+    status.add_argument(
+        "--check", action="store_true",
+        help="also run SQLite's full integrity check and read every answer back (exit 1 on damage)",
+    )  # fmt: skip
     status.set_defaults(func=execute_status)
 
     revoke = commands.add_parser("revoke", help="revoke a participant's link (their answers are kept)")
@@ -147,17 +159,19 @@ def add_parser(sub) -> None:
     terminal.set_defaults(func=execute_terminal)
 
 
-def _open(directory: str):
+def _open(directory: str, readonly: bool = False):
     from torchpref.study import Study
 
-    return Study(directory)
+    return Study(directory, readonly=readonly)
 
 
 def execute_create(args) -> int:
     """Create the study folder ``args.dir`` and print its admin token."""
     from torchpref.pool import QueryPool, versions
     from torchpref.study import Study, StudyConfig, pool_identity
+    from torchpref.study.instructions import FILENAME
 
+    instructions = _read_instructions(args.instructions)
     pool = QueryPool.load(args.pool)
     if pool.task_name != args.task:
         raise UsageError(
@@ -188,8 +202,25 @@ def execute_create(args) -> int:
         versions=versions(),
     )
     study, admin = Study.create(args.dir, config, workers=args.workers, progress=not args.quiet)
+    if instructions is not None:
+        (study.directory / FILENAME).write_text(instructions, encoding="utf-8")
     print(json.dumps({"study": str(study.directory), "admin_token": admin}))
     return 0
+
+
+def _read_instructions(path: str | None) -> str | None:
+    """The text of ``--instructions FILE`` (None without it), refused in one line if unreadable."""
+    if path is None:
+        return None
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UsageError(f"--instructions {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise UsageError(f"--instructions {path} cannot be read as UTF-8 text ({err})") from None
+    if not text.strip():
+        raise UsageError(f"--instructions {path} is empty")
+    return text
 
 
 def execute_add(args) -> int:
@@ -224,8 +255,15 @@ def execute_serve(args) -> int:
 
 
 def execute_status(args) -> int:
-    """Print the study's status as JSON."""
-    print(json.dumps(_open(args.dir).status(), indent=1))
+    """Print the study's status as JSON (with ``--check``, the full check's verdict too)."""
+    study = _open(args.dir, readonly=True)
+    if args.check:
+        verdict = study.check()
+        print(json.dumps({**(study.status() if verdict["ok"] else {}), "check": verdict}, indent=1))
+        for problem in verdict["problems"]:
+            print(f"error: {problem}", file=sys.stderr)
+        return 0 if verdict["ok"] else 1
+    print(json.dumps(study.status(), indent=1))
     return 0
 
 
@@ -239,7 +277,7 @@ def execute_revoke(args) -> int:
 
 def execute_export(args) -> int:
     """Write every answer to ``--out``."""
-    n = _open(args.dir).export(args.out)
+    n = _open(args.dir, readonly=True).export(args.out)
     print(f"wrote {n} answers to {args.out}")
     return 0
 
@@ -267,6 +305,7 @@ def execute_report(args) -> int:
             raise UsageError(f"--truth {args.truth} must hold an object {{participant id or name: [w...]}}")
     if args.frames < 1:
         raise UsageError(f"--frames must be at least 1, got {args.frames}")
-    path = write_report(_open(args.dir), args.out, truth, behaviour=args.behaviour, max_frames=args.frames)
+    study = _open(args.dir, readonly=True)
+    path = write_report(study, args.out, truth, behaviour=args.behaviour, max_frames=args.frames)
     print(path)
     return 0

@@ -205,7 +205,7 @@ class ClipStore:
 
     def __init__(self, directory: str | os.PathLike):
         self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
+        self.directory.mkdir(parents=True, exist_ok=True, mode=0o700)  # the owner alone (as the study)
 
     def __repr__(self) -> str:
         return f"ClipStore({str(self.directory)!r})"
@@ -228,6 +228,7 @@ class ClipStore:
         path = self._file(clip_id)
         if not path.is_file():
             _write_bytes(path, data, fsync=True)
+            path.chmod(0o600)
             _fsync_directory(self.directory)
         return clip_id
 

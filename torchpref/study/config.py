@@ -145,10 +145,47 @@ class StudyConfig:
 
     @classmethod
     def from_json(cls, text: str) -> StudyConfig:
-        """The configuration :meth:`to_json` wrote."""
+        """The configuration :meth:`to_json` wrote, each value checked against its field's type.
+
+        Raises:
+            StudyError: unreadable JSON, a value of the wrong type, or one out of range (a
+                damaged or edited database), in one line naming the field.
+        """
         try:
             data = json.loads(text)
-            names = {f.name for f in dataclasses.fields(cls)}
-            return cls(**{k: v for k, v in data.items() if k in names})
         except (TypeError, json.JSONDecodeError) as err:
             raise StudyError(f"the study's stored configuration is unreadable ({err})") from err
+        if not isinstance(data, dict):
+            raise StudyError("the study's stored configuration is not a JSON object (table meta is damaged)")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for name, value in data.items():
+            if name in fields and not _has_type(value, fields[name].type):
+                raise StudyError(
+                    f"the study's stored configuration is damaged (table meta): {name} is {value!r}, "
+                    f"not of type {fields[name].type}"
+                )
+        try:
+            return cls(**{k: v for k, v in data.items() if k in fields})
+        except (TypeError, ValueError) as err:
+            raise StudyError(f"the study's stored configuration is damaged (table meta): {err}") from err
+
+
+_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,), "None": (type(None),)}
+
+
+def _has_type(value: Any, annotation: str) -> bool:
+    """Whether a JSON value fits a field annotation written as text (``int``, ``float | None``, ...)."""
+    for part in str(annotation).split("|"):
+        part = part.strip()
+        if part.startswith("dict"):
+            if isinstance(value, dict):
+                return True
+            continue
+        kinds = _TYPES.get(part)
+        if kinds is None:
+            return True  # a type this check does not know: left to the constructor
+        if isinstance(value, bool) and bool not in kinds:
+            continue  # JSON true is no number here
+        if isinstance(value, kinds):
+            return not (isinstance(value, float) and value != value)  # NaN is no value of a study
+    return False

@@ -22,10 +22,13 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import math
+import os
 import secrets
 import sqlite3
 import threading
 import time
+import urllib.parse
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,22 +194,45 @@ def outcome_of(answer: str, left_side: int) -> int:
 class Store:
     """The study database at ``path``; one SQLite connection per thread.
 
+    Opening an existing database runs ``PRAGMA quick_check`` (a damaged one is refused in one
+    line naming the damaged table); rows read back are checked against the schema's values
+    (an answer that is none of ``left``, ``right``, ``same``, an outcome that disagrees with
+    the side shown), since a damaged file does not enforce its ``CHECK`` constraints.
+
     Args:
         path: the database file (``DIR/study.sqlite``).
-        create: make a new database (refused if one exists); otherwise open an existing one and
-            migrate it to :data:`SCHEMA_VERSION`.
+        create: make a new database, readable by its owner only (0600; refused if one
+            exists); otherwise open an existing one and migrate it to :data:`SCHEMA_VERSION`.
+        readonly: open it read-only (nothing is written, not even a migration), so that a
+            study on a read-only disk or in a read-only folder can be inspected.
     """
 
-    def __init__(self, path: str | Path, create: bool = False):
+    def __init__(self, path: str | Path, create: bool = False, readonly: bool = False):
         self.path = Path(path)
+        self.readonly = readonly and not create
         if create and self.path.exists():
             raise StudyError(f"a study database already exists at {self.path}")
         if not create and not self.path.is_file():
             raise StudyError(f"no study at {self.path.parent} (no {self.path.name}); create one first")
         self._local = threading.local()
         if create:
+            os.close(os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))  # WAL files follow
             version = f"INSERT INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');"
             self.connection().executescript("BEGIN IMMEDIATE;" + _SCHEMA + version + "COMMIT;")
+            return
+        problem = self.check(quick=True)
+        if problem is not None:
+            raise StudyError(
+                f"{self.path} is damaged ({problem}); restore it from a backup "
+                f"(torchpref study status {self.path.parent} --check lists every problem)"
+            )
+        if self.readonly:
+            version = self.schema_version()
+            if version != SCHEMA_VERSION:
+                raise StudyError(
+                    f"{self.path} has schema {version}, not {SCHEMA_VERSION}; open it once writable "
+                    "(torchpref study status) to upgrade it, or use the torchpref that wrote it"
+                )
         else:
             self._migrate()
 
@@ -215,31 +241,111 @@ class Store:
         """This thread's connection (WAL, ``synchronous=FULL``, busy timeout, foreign keys)."""
         db = getattr(self._local, "db", None)
         if db is None:
-            db = sqlite3.connect(self.path, isolation_level=None, timeout=BUSY_TIMEOUT_MS / 1000)
-            db.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
-            mode = db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
-            if mode.lower() != "wal":
-                raise StudyError(f"{self.path}: SQLite refused WAL mode ({mode}); use a local filesystem")
-            db.execute("PRAGMA synchronous = FULL")
-            db.execute("PRAGMA foreign_keys = ON")
+            try:
+                db = self._connect()
+            except sqlite3.DatabaseError as err:
+                raise self._damaged(err) from err
             self._local.db = db
         return db
+
+    def _connect(self) -> sqlite3.Connection:
+        if self.readonly:
+            # a folder we cannot write holds no -wal or -shm we could make: open it immutable
+            writable = os.access(self.path.parent, os.W_OK) and os.access(self.path, os.W_OK)
+            mode = "ro" if writable else "ro&immutable=1"
+            uri = f"file:{urllib.parse.quote(str(self.path.resolve()))}?mode={mode}"
+            db = sqlite3.connect(uri, uri=True, isolation_level=None, timeout=BUSY_TIMEOUT_MS / 1000)
+            db.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            db.execute("PRAGMA query_only = ON")
+            return db
+        db = sqlite3.connect(self.path, isolation_level=None, timeout=BUSY_TIMEOUT_MS / 1000)
+        db.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+        mode = db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        if mode.lower() != "wal":
+            raise StudyError(f"{self.path}: SQLite refused WAL mode ({mode}); use a local filesystem")
+        db.execute("PRAGMA synchronous = FULL")
+        db.execute("PRAGMA foreign_keys = ON")
+        return db
+
+    def _damaged(self, err: Exception) -> StudyError:
+        """The one-line error for SQLite's word that the file is damaged (or not a database)."""
+        if isinstance(err, sqlite3.OperationalError) and "readonly" in str(err):
+            return StudyError(
+                f"{self.path} is read-only ({err}); commands that only read a study (status, export, "
+                "report) work on it"
+            )
+        if "not a database" in str(err):
+            return StudyError(f"{self.path} is not a readable study database ({err})")
+        return StudyError(
+            f"{self.path} is damaged ({err}); restore it from a backup "
+            f"(torchpref study status {self.path.parent} --check lists every problem)"
+        )
 
     @contextlib.contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
         """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on an exception)."""
+        if self.readonly:
+            raise StudyError(f"{self.path} was opened read-only; nothing can be written to it")
         db = self.connection()
-        db.execute("BEGIN IMMEDIATE")
+        try:
+            db.execute("BEGIN IMMEDIATE")
+        except sqlite3.DatabaseError as err:
+            raise self._damaged(err) from err
         try:
             yield db
-        except BaseException:
-            db.execute("ROLLBACK")
+        except BaseException as err:
+            with contextlib.suppress(sqlite3.Error):
+                db.execute("ROLLBACK")
+            if _is_damage(err):
+                raise self._damaged(err) from err
             raise
-        db.execute("COMMIT")
+        try:
+            db.execute("COMMIT")
+        except sqlite3.DatabaseError as err:
+            raise self._damaged(err) from err
 
     def read(self, sql: str, params: tuple = ()) -> list[tuple]:
         """Rows of one read-only statement (its own snapshot)."""
-        return self.connection().execute(sql, params).fetchall()
+        try:
+            return self.connection().execute(sql, params).fetchall()
+        except sqlite3.DatabaseError as err:
+            if _is_damage(err):
+                raise self._damaged(err) from err
+            raise
+
+    def check(self, quick: bool = False) -> str | None:
+        """None for a sound database, else one line naming the damaged table(s) and the first problem.
+
+        Args:
+            quick: ``PRAGMA quick_check`` (pages and records, without matching each index to
+                its table; fast, run on every open) instead of ``PRAGMA integrity_check``.
+        """
+        pragma = "quick_check" if quick else "integrity_check"
+        db = self.connection()
+        try:
+            rows = db.execute(f"PRAGMA {pragma}").fetchall()
+            verdict = [x for row in rows for x in str(row[0]).splitlines() if not x.startswith("***")]
+        except sqlite3.DatabaseError as err:
+            if "not a database" in str(err):
+                raise self._damaged(err) from err
+            verdict = [f"SQLite cannot read it: {err}"]
+        if verdict == ["ok"]:
+            return None
+        try:
+            names = [r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+        except sqlite3.DatabaseError as err:
+            return f"SQLite cannot read it: {err}"
+        damaged = []
+        for name in names:  # each table on its own (its indexes with it), to name the damaged ones
+            try:
+                rows = [r[0] for r in db.execute(f'PRAGMA {pragma}("{name}")').fetchall()]
+            except sqlite3.DatabaseError:
+                rows = ["unreadable"]
+            if rows != ["ok"]:
+                damaged.append(name)
+        where = f"table{'s' * (len(damaged) > 1)} {', '.join(damaged)}" if damaged else "its pages"
+        first = verdict[0] if verdict else "no verdict"
+        return f"{pragma}: {where}: {first}" + (f" (and {len(verdict) - 1} more)" if len(verdict) > 1 else "")
 
     def close(self) -> None:
         """Close this thread's connection."""
@@ -357,7 +463,7 @@ class Store:
             "ORDER BY q.participant, q.seq",
             params,
         )
-        return [Query(*row) for row in rows]
+        return [checked_query(row) for row in rows]
 
     def current_query(self, pid: str, mark_shown: bool = True) -> Query | None:
         """The participant's first unanswered query (marked shown), or None when there is none."""
@@ -368,7 +474,7 @@ class Store:
         )
         if not rows:
             return None
-        query = Query(*rows[0])
+        query = checked_query(rows[0])
         if mark_shown and query.shown_at is None:
             with self.transaction() as db:
                 db.execute(
@@ -414,7 +520,7 @@ class Store:
             revoked = db.execute("SELECT revoked_at FROM participants WHERE id = ?", (pid,)).fetchone()[0]
             if revoked is not None:
                 raise Revoked(f"participant {pid} was revoked; the answer is not stored")
-            query = Query(*rows[0])
+            query = checked_query(rows[0])
             duplicate = query.answer is not None
             if duplicate and query.answer != answer:
                 raise AnswerConflict(
@@ -499,8 +605,56 @@ class Store:
         return (int(rows[0][0]), int(rows[0][1]), rows[0][2], bytes(rows[0][3])) if rows else None
 
     def integrity_check(self) -> str:
-        """``PRAGMA integrity_check``'s verdict (``"ok"`` for a sound database)."""
-        return self.read("PRAGMA integrity_check")[0][0]
+        """``PRAGMA integrity_check``'s verdict: ``"ok"``, or one line naming the damaged tables."""
+        return self.check() or "ok"
+
+
+def _is_damage(err: BaseException) -> bool:
+    """Whether SQLite says the file is damaged or not a database (not a lock, not a constraint)."""
+    if not isinstance(err, sqlite3.DatabaseError) or isinstance(err, sqlite3.IntegrityError):
+        return False
+    if type(err) is sqlite3.DatabaseError:
+        return True
+    text = str(err).lower()
+    return any(w in text for w in ("malformed", "not a database", "corrupt", "readonly", "read-only"))
+
+
+_ANSWERS = ("left", "right", "same")
+
+
+def checked_query(row: tuple) -> Query:
+    """A :class:`Query` of a row of ``_QUERY_COLUMNS``, its values checked.
+
+    Raises:
+        StudyError: a value the schema forbids (the file is damaged), naming the table.
+    """
+    q = Query(*row)
+
+    def bad(table: str, what: str) -> StudyError:
+        return StudyError(
+            f"the study database is damaged: table {table} holds {what} for query {q.id!r}; "
+            "restore it from a backup"
+        )
+
+    if not isinstance(q.id, str) or not isinstance(q.participant, str):
+        raise bad("queries", "an id that is not text")
+    for name in ("seq", "batch", "learner_id", "pool_index"):
+        if type(getattr(q, name)) is not int:
+            raise bad("queries", f"{name} {getattr(q, name)!r} (not an integer)")
+    if q.seq < 0 or q.batch < 0 or q.pool_index < 0 or q.learner_id < -1:
+        raise bad("queries", "a negative seq, batch, pool index or learner id")
+    if q.left_side not in (0, 1) or type(q.left_side) is not int:
+        raise bad("queries", f"left_side {q.left_side!r}")
+    for name in ("created_at", "shown_at", "answered_at"):
+        value = getattr(q, name)
+        if value is not None and (not isinstance(value, (int, float)) or not math.isfinite(value)):
+            raise bad("queries" if name != "answered_at" else "answers", f"{name} {value!r}")
+    if q.answer is not None:
+        if q.answer not in _ANSWERS:
+            raise bad("answers", f"the answer {q.answer!r} (not left, right or same)")
+        if q.outcome != outcome_of(q.answer, q.left_side) or type(q.outcome) is not int:
+            raise bad("answers", f"outcome {q.outcome!r}, which disagrees with the answer {q.answer!r}")
+    return q
 
 
 def _query_row(q: Query) -> tuple:

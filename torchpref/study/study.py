@@ -8,6 +8,7 @@ built and is checked against the identity recorded at creation whenever the stud
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import random
 import time
@@ -54,20 +55,30 @@ class Study:
     Args:
         directory: the folder ``torchpref study create`` made.
         device: where participants' learners compute.
+        readonly: open the database read-only (``status``, ``export`` and ``report`` do), so
+            that a study in a read-only folder can be inspected.
 
     Raises:
-        StudyError: no study there, one whose creation did not finish, or a pool that changed.
+        StudyError: no study there, one whose creation did not finish, a damaged database or
+            configuration, or a pool that changed.
     """
 
-    def __init__(self, directory: str | Path, device: str | torch.device = "cpu"):
+    def __init__(self, directory: str | Path, device: str | torch.device = "cpu", readonly: bool = False):
         self.directory = Path(directory)
-        self.store = Store(self.directory / DATABASE)
+        self.store = Store(self.directory / DATABASE, readonly=readonly)
         if self.store.get_meta("complete") != "1":
             raise StudyError(
-                f"the study in {self.directory} was not fully created (interrupted?); "
-                "delete it and create it again"
+                f"the study in {self.directory} was not fully created (interrupted?); run the same "
+                "torchpref study create again to finish it, or delete the folder"
             )
-        self.config = StudyConfig.from_json(self.store.get_meta("config") or "{}")
+        text = self.store.get_meta("config") or "{}"
+        digest = self.store.get_meta("config_sha256")
+        if digest is not None and digest != hashlib.sha256(text.encode()).hexdigest():
+            raise StudyError(
+                f"the study database in {self.directory} is damaged: table meta holds a configuration "
+                "that does not match its SHA-256 (edited or damaged); restore it from a backup"
+            )
+        self.config = StudyConfig.from_json(text)
         self.device = torch.device(device)
         self._pool = None
         self._task = None
@@ -87,17 +98,22 @@ class Study:
             ValidationError, UnsupportedError, PoolError: a configuration that cannot run.
         """
         directory = Path(directory)
-        if (directory / DATABASE).exists():
-            raise StudyError(f"{directory} already holds a study; choose another folder")
+        unfinished = _unfinished(directory, config)
         pool = _load_pool(config.pool, None)
         _check_fits(config, pool)
         _make_learner(config, pool, config.seed, "cpu")  # refuses an impossible combination now
         task = _pool_task(config, pool)
-        directory.mkdir(parents=True, exist_ok=True)
+        directory.mkdir(parents=True, exist_ok=True, mode=0o700)
+        directory.chmod(0o700)  # the answers are the participants' own: the owner alone reads them
+        if unfinished:  # the same create, interrupted: start it again (clips already made are kept)
+            (directory / DATABASE).unlink()
+            for extra in ("-wal", "-shm"):
+                (directory / (DATABASE + extra)).unlink(missing_ok=True)
         store = Store(directory / DATABASE, create=True)
         admin = new_token()
         with store.transaction() as db:
             store.set_meta(db, "config", config.to_json())
+            store.set_meta(db, "config_sha256", hashlib.sha256(config.to_json().encode()).hexdigest())
             store.set_meta(db, "admin_token_hash", hash_token(admin))
             store.set_meta(db, "created_at", repr(time.time()))
         if config.clips and pool.pairs is not None:
@@ -118,7 +134,12 @@ class Study:
     def pool(self):
         """The study's pool (loaded and verified once)."""
         if self._pool is None:
-            self._pool = _load_pool(self.config.pool, self.config.pool_identity)
+            pool = _load_pool(self.config.pool, self.config.pool_identity)
+            try:
+                _check_fits(self.config, pool)  # a stored configuration the pool cannot serve
+            except ValidationError as err:
+                raise StudyError(f"the study's stored configuration is damaged (table meta): {err}") from err
+            self._pool = pool
         return self._pool
 
     @property
@@ -266,7 +287,9 @@ class Study:
         """Per participant: answered, asked, total, revoked, last answer time."""
         total = self.config.total
         rows = []
-        for p, answered, asked, last in self.store.progress():
+        progress = self.store.progress()
+        self._check_counts(progress)
+        for p, answered, asked, last in progress:
             rows.append(
                 {
                     "participant": p.id,
@@ -292,15 +315,62 @@ class Study:
             "answers": sum(r["answered"] for r in rows),
         }
 
+    def _check_counts(self, progress) -> None:
+        """Refuse counts through the indexes that disagree with the tables read in full."""
+        store = self.store
+        for table in ("answers", "queries"):
+            full = dict(
+                store.read(f"SELECT participant, COUNT(*) FROM {table} NOT INDEXED GROUP BY participant")
+            )
+            column = 1 if table == "answers" else 2
+            for row in progress:
+                if row[column] != full.get(row[0].id, 0):
+                    raise StudyError(
+                        f"the study database in {self.directory} is damaged: an index of table {table} "
+                        f"counts {row[column]} rows of {row[0].id}, the table {full.get(row[0].id, 0)}; "
+                        f"restore it from a backup (torchpref study status {self.directory} --check)"
+                    )
+
+    def check(self) -> dict[str, Any]:
+        """The full check of the database: ``PRAGMA integrity_check`` and every row read back.
+
+        Returns:
+            ``{"integrity_check": "ok" or one line, "problems": [one line each]}``.
+        """
+        problems = []
+        verdict = self.store.integrity_check()
+        if verdict != "ok":
+            problems.append(verdict)
+        for step in (self.status, self.answer_rows):
+            try:
+                step()
+            except StudyError as err:
+                problems.append(str(err))
+        return {"integrity_check": verdict, "problems": problems, "ok": not problems}
+
     # ---- export ----------------------------------------------------------------------------
     def answer_rows(self) -> list[dict[str, Any]]:
-        """Every answer with its query, pool index, trajectories, side shown left and features."""
+        """Every answer with its query, pool index, trajectories, side shown left and features.
+
+        Raises:
+            StudyError: a stored value this study cannot hold (the database is damaged).
+        """
         pool = self.pool
         names = _feature_names(self.config, pool)
         out = []
         for q in self.store.queries():
             if q.answer is None:
                 continue
+            if q.answer not in self.config.answers or not q.pool_index < len(pool):
+                what = (
+                    f"table answers holds the answer {q.answer!r}, which this study does not take,"
+                    if q.answer not in self.config.answers
+                    else f"table queries holds pool index {q.pool_index} (the pool has {len(pool)})"
+                )
+                raise StudyError(
+                    f"the study database in {self.directory} is damaged: {what} for query {q.id!r}; "
+                    "restore it from a backup"
+                )
             traj_a, traj_b = self.trajectories(q.pool_index)
             fa, fb = pool.features[q.pool_index].tolist()
             out.append(
@@ -351,6 +421,30 @@ class Study:
         else:
             raise ValidationError(f"export writes .json or .csv, not {out.name!r}")
         return len(rows)
+
+
+def _unfinished(directory: Path, config: StudyConfig) -> bool:
+    """Whether ``directory`` holds this very study's interrupted creation (else refuse a study there).
+
+    Raises:
+        StudyError: a finished study, or the interrupted creation of another configuration.
+    """
+    if not (directory / DATABASE).exists():
+        return False
+    try:
+        store = Store(directory / DATABASE)
+        complete, text = store.get_meta("complete"), store.get_meta("config")
+        store.close()
+    except StudyError:
+        complete, text = None, None
+    if complete == "1":
+        raise StudyError(f"{directory} already holds a study; choose another folder")
+    if text is None or json.loads(text) != json.loads(config.to_json()):
+        raise StudyError(
+            f"{directory} holds a study whose creation was interrupted, with another configuration; "
+            "delete the folder to create this one there, or rerun the interrupted command"
+        )
+    return True
 
 
 def _write_csv(out: Path, rows: list[dict[str, Any]]) -> None:
