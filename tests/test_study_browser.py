@@ -151,12 +151,13 @@ def test_participant_goes_through_the_whole_study(study, server, browser):
     page.on("request", lambda r: posts.append(r) if r.method == "POST" else None)
 
     page.goto(url, wait_until="domcontentloaded")
+    page.click("#btn-start")  # the instructions come first, once
     expected: dict[str, str] = {}
     # (how, what, answer): the 3rd query is reloaded before it is answered
     plan = [
         ("click", "#btn-left", "left"),
-        ("key", "2", "right"),
-        ("key", "3", "same"),
+        ("key", "3", "right"),  # number keys in the order of the buttons: 1 left, 2 same, 3 right
+        ("key", "2", "same"),
         ("key", "ArrowLeft", "left"),
         ("click", "#btn-same", "same"),
         ("key", "ArrowRight", "right"),
@@ -234,7 +235,7 @@ def test_participant_goes_through_the_whole_study(study, server, browser):
             page.unroute("**/api/answer")
 
     assert next_query(page, query, seen) is None
-    assert {"query", "done"} <= seen <= {"loading", "query", "preparing", "done"}, seen
+    assert {"query", "done"} <= seen <= {"loading", "intro", "query", "preparing", "done"}, seen
     assert page.text_content("#preparing .big") == "Preparing your next questions…"
     assert page.text_content("#done-text") == f"Thank you — all {QUERIES} answers are saved."
     assert page.text_content("#progress-text") == f"{QUERIES} of {QUERIES}"

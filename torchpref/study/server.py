@@ -10,6 +10,9 @@ Routes (the participant's token in ``Authorization: Bearer`` or the link's ``?to
   ``{"stored": true, "duplicate": ...}`` once the answer is committed; 409 for a different
   answer to an answered query; 404 for a query that is not the participant's;
 - ``GET /clips/{id}.webm``: a clip by content hash, with HTTP range requests;
+- ``GET /api/instructions``: ``{"html", "legend"}``, the study's instructions
+  (``instructions.md``, else the task's default) as HTML, shown before the first query and
+  behind the page's help button, and a line under the clips that says what they show;
 - ``GET /api/admin/status`` and ``GET /api/admin/export``: need the admin token.
 
 Handlers are plain functions, which Starlette runs in its thread pool, so a commit's fsync
@@ -25,6 +28,7 @@ import sys
 from pathlib import Path
 
 from ..errors import MissingDependencyError, StudyError
+from .instructions import LEGENDS, read_instructions, render_markdown
 from .store import AnswerConflict, Revoked, UnknownQuery
 from .study import Study
 
@@ -72,6 +76,7 @@ def create_app(study: Study, scheduler=None):
     scheduler = scheduler if scheduler is not None else Scheduler(study)
     store, config = study.store, study.config
     clips = study.clip_store()
+    instructions = render_markdown(read_instructions(study.directory, config.task))
 
     def error(status: int, message: str) -> JSONResponse:
         return JSONResponse({"error": message}, status_code=status, headers={"Cache-Control": "no-store"})
@@ -112,6 +117,9 @@ def create_app(study: Study, scheduler=None):
             "total": config.total,
             "answers": list(config.answers),
         }
+
+    def get_instructions(request: Request) -> Response:
+        return ok({"html": instructions, "legend": LEGENDS.get(config.task, "")})
 
     def get_query(request: Request) -> Response:
         participant, err = participant_of(request)
@@ -229,6 +237,7 @@ def create_app(study: Study, scheduler=None):
             Route("/static/app.js", static("app.js", "text/javascript; charset=utf-8")),
             Route("/static/style.css", static("style.css", "text/css; charset=utf-8")),
             Route("/api/query", get_query),
+            Route("/api/instructions", get_instructions),
             Route("/api/answer", post_answer, methods=["POST"]),
             Route("/clips/{clip}.webm", get_clip),
             Route("/api/admin/status", get_status),

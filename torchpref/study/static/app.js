@@ -3,20 +3,46 @@
 "use strict";
 
 (function () {
-  const token = new URLSearchParams(window.location.search).get("token") || "";
+  // The link's token moves at once out of the address bar (history, bookmarks, screenshots,
+  // a shared screen) into this tab's session storage, which a reload keeps.
+  const token = (function () {
+    const params = new URLSearchParams(window.location.search);
+    const fromLink = params.get("token");
+    try {
+      if (!fromLink) return window.sessionStorage.getItem("torchpref-token") || "";
+      window.sessionStorage.setItem("torchpref-token", fromLink);
+      params.delete("token");
+      const rest = params.toString();
+      window.history.replaceState(null, "", window.location.pathname + (rest ? `?${rest}` : "") + window.location.hash);
+    } catch (err) {
+      // no session storage (a locked-down browser): keep the token in the address
+    }
+    return fromLink || "";
+  })();
   const $ = (id) => document.getElementById(id);
   const app = $("app");
   const videos = { left: $("left-video"), right: $("right-video") };
   const buttons = { left: $("btn-left"), right: $("btn-right"), same: $("btn-same") };
   const replayButton = $("btn-replay");
   const status = $("status");
-  const VIEWS = ["loading", "query-view", "preparing", "done", "error"];
+  const VIEWS = ["loading", "intro", "query-view", "preparing", "done", "error"];
+  const NARROW = window.matchMedia("(max-width: 40rem)"); // style.css stacks the clips there
+  const helpButton = $("btn-help");
+  const startButton = $("btn-start");
+  const startedKey = `torchpref-started:${token}`;
 
   let current = null; // the query shown: {query, left, right, answered, total, answers}
   let busy = false; // a request for the shown query is in flight
   let loadSeq = 0; // drops stale /api/query responses
   let pollTimer = null;
   let stopped = false; // a fatal state (link revoked, done): no more requests
+  let started = false; // the participant has read the instructions (or answered before)
+  let waiting = null; // a query that arrived while the instructions were shown
+  try {
+    started = window.sessionStorage.getItem(startedKey) === "1";
+  } catch (_) {
+    started = false;
+  }
 
   const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
   const backoff = (attempt) => Math.min(10000, 500 * 2 ** attempt) * (0.8 + 0.4 * Math.random());
@@ -107,6 +133,12 @@
 
   function handleQuery(body) {
     setProgress(body.answered, body.total);
+    if (!started && !body.done && body.answered === 0) {
+      waiting = body; // the first visit: the instructions come first
+      showIntro("Start");
+      return;
+    }
+    started = true;
     if (body.done) {
       stopped = true;
       pauseVideos();
@@ -128,10 +160,84 @@
     showQuery(body);
   }
 
+  // ---- instructions -------------------------------------------------------------------------
+  async function loadInstructions() {
+    for (let attempt = 0; attempt < 5; attempt++) {
+      try {
+        const response = await api("/api/instructions");
+        if (response.ok) {
+          const body = await response.json();
+          $("instructions-text").innerHTML = body.html || ""; // made from escaped Markdown by the server
+          const legend = $("legend");
+          legend.textContent = body.legend || "";
+          legend.hidden = !body.legend;
+          helpButton.hidden = false;
+          return;
+        }
+      } catch (_) {
+        /* retry */
+      }
+      await sleep(backoff(attempt));
+    }
+  }
+
+  let before = null; // the view the help button left
+  function showIntro(label) {
+    pauseVideos();
+    before = app.dataset.state === "intro" ? before : app.dataset.state;
+    startButton.textContent = label;
+    show("intro");
+    startButton.focus();
+  }
+
+  function leaveIntro() {
+    if (!started) {
+      started = true;
+      try {
+        window.sessionStorage.setItem(startedKey, "1");
+      } catch (_) {
+        /* private mode: asked again after a reload, no harm */
+      }
+    }
+    if (waiting) {
+      const body = waiting;
+      waiting = null;
+      handleQuery(body);
+    } else if (before === "query" && current) {
+      show("query-view");
+      playBoth();
+    } else if (before) {
+      show(before === "query" ? "query-view" : before);
+    }
+  }
+
+  // ---- sides and keys: "left"/"right" to the server; on a phone the clips are top and bottom
+  function label() {
+    const narrow = NARROW.matches;
+    for (const el of document.querySelectorAll("[data-wide]")) {
+      el.textContent = narrow ? el.dataset.narrow : el.dataset.wide;
+    }
+  }
+
+  let KEYS = {};
+  function assignKeys(withSame) {
+    // number keys in the order of the buttons: 1 | 2 | 3 with "about the same", else 1 | 2
+    const order = withSame ? ["left", "same", "right"] : ["left", "right"];
+    KEYS = { ArrowLeft: "left", ArrowRight: "right", ArrowDown: "same", ArrowUp: "left" };
+    order.forEach((answer, i) => {
+      KEYS[String(i + 1)] = answer;
+      buttons[answer].querySelector("kbd.num").textContent = String(i + 1);
+      const arrow = { left: "ArrowLeft", same: "ArrowDown", right: "ArrowRight" }[answer];
+      buttons[answer].setAttribute("aria-keyshortcuts", `${arrow} ${i + 1}`);
+    });
+  }
+
   function showQuery(query) {
     current = query;
     app.dataset.query = query.query;
-    buttons.same.hidden = !(query.answers || []).includes("same");
+    const withSame = (query.answers || []).includes("same");
+    buttons.same.hidden = !withSame;
+    assignKeys(withSame);
     show("query-view");
     setBusy(false);
     loadClips(query.left, query.right);
@@ -270,10 +376,22 @@
   buttons.right.addEventListener("click", () => submit("right"));
   buttons.same.addEventListener("click", () => submit("same"));
   replayButton.addEventListener("click", () => playBoth());
+  startButton.addEventListener("click", () => leaveIntro());
+  helpButton.addEventListener("click", () => {
+    if (app.dataset.state === "intro") leaveIntro();
+    else if (!stopped) showIntro("Back to the question");
+  });
+  NARROW.addEventListener("change", label);
+  label();
 
-  const KEYS = { ArrowLeft: "left", 1: "left", ArrowRight: "right", 2: "right", ArrowDown: "same", 3: "same" };
   document.addEventListener("keydown", (event) => {
     if (event.ctrlKey || event.altKey || event.metaKey || event.repeat) return;
+    if ((event.key === "h" || event.key === "H") && !stopped && !helpButton.hidden) {
+      event.preventDefault();
+      if (app.dataset.state === "intro") leaveIntro();
+      else showIntro("Back to the question");
+      return;
+    }
     if (app.dataset.state !== "query") return;
     const answer = KEYS[event.key];
     if (answer) {
@@ -286,5 +404,8 @@
   });
 
   if (!token) fatal(null);
-  else loadQuery();
+  else {
+    loadInstructions();
+    loadQuery();
+  }
 })();
