@@ -1,6 +1,7 @@
 """The study's HTTP server: a Starlette app of JSON routes, the page and the clips; no math.
 
-Routes (the participant's token in ``Authorization: Bearer`` or the link's ``?token=``):
+Routes (the participant's token in ``Authorization: Bearer`` or the link's ``?token=``, which
+the page moves out of the address bar at once; the admin token only in the header):
 
 - ``GET /``: the page (plain HTML and JavaScript from ``static/``);
 - ``GET /api/query``: the current query ``{"query", "left", "right", "answered", "total",
@@ -17,10 +18,18 @@ Routes (the participant's token in ``Authorization: Bearer`` or the link's ``?to
 
 Handlers are plain functions, which Starlette runs in its thread pool, so a commit's fsync
 never blocks the event loop; batches are computed by the :class:`Scheduler`'s thread.
+
+:func:`serve` bounds what a slow or idle client can hold: a request's headers must arrive
+within :data:`HEADER_TIMEOUT_S` of the connection (or of the previous reply), a POST body within
+:data:`BODY_TIMEOUT_S`, an idle kept-alive connection is closed after
+:data:`KEEP_ALIVE_TIMEOUT_S`, and beyond :data:`MAX_CONNECTIONS` open connections a new one
+gets 503. Every response the process sends, uvicorn's own 400 and that 503 included, carries
+:data:`SECURITY_HEADERS`.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 import socket
@@ -34,6 +43,10 @@ from .study import Study
 
 STATIC = Path(__file__).parent / "static"
 MAX_BODY = 4096  # bytes of a POST body
+HEADER_TIMEOUT_S = 10.0  # a request's line and headers, from the connection or the previous reply
+BODY_TIMEOUT_S = 10.0  # a POST body, once its headers are in
+KEEP_ALIVE_TIMEOUT_S = 5  # an idle kept-alive connection (uvicorn's timeout_keep_alive)
+MAX_CONNECTIONS = 256  # open connections at once; beyond it a new one gets 503 and is closed
 _CLIP_RE = re.compile(r"^[0-9a-f]{64}$")
 _QUERY_RE = re.compile(r"^q[0-9a-f]{16}$")
 SECURITY_HEADERS = {
@@ -67,7 +80,7 @@ def create_app(study: Study, scheduler=None):
     from contextlib import asynccontextmanager
 
     from starlette.applications import Starlette
-    from starlette.requests import Request
+    from starlette.requests import ClientDisconnect, Request
     from starlette.responses import FileResponse, JSONResponse, Response
     from starlette.routing import Route
 
@@ -84,11 +97,11 @@ def create_app(study: Study, scheduler=None):
     def ok(body: dict) -> JSONResponse:
         return JSONResponse(body, headers={"Cache-Control": "no-store"})
 
-    def token_of(request: Request) -> str | None:
+    def token_of(request: Request, header_only: bool = False) -> str | None:
         header = request.headers.get("authorization", "")
         if header.lower().startswith("bearer "):
             return header[7:].strip()
-        return request.query_params.get("token")
+        return None if header_only else request.query_params.get("token")
 
     def participant_of(request: Request):
         """The participant, or the error response to send."""
@@ -147,15 +160,25 @@ def create_app(study: Study, scheduler=None):
         if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
             return error(413, f"the request body is larger than {MAX_BODY} bytes")
         body = b""
-        async for part in request.stream():
-            body += part
-            if len(body) > MAX_BODY:
-                return error(413, f"the request body is larger than {MAX_BODY} bytes")
+        try:
+            async with asyncio.timeout(BODY_TIMEOUT_S):
+                async for part in request.stream():
+                    body += part
+                    if len(body) > MAX_BODY:
+                        return error(413, f"the request body is larger than {MAX_BODY} bytes")
+        except ClientDisconnect:
+            return Response(status_code=400)  # the client left mid-body: nothing to answer, or log
+        except TimeoutError:
+            return error(408, f"the request body did not arrive within {BODY_TIMEOUT_S:g} s")
         try:
             data = json.loads(body)
         except (json.JSONDecodeError, UnicodeDecodeError):
             return error(400, 'the body must be JSON: {"query": id, "answer": "left" | "right" | "same"}')
-        if not isinstance(data, dict) or set(data) - {"query", "answer", "client"}:
+        if (
+            not isinstance(data, dict)
+            or set(data) - {"query", "answer", "client"}
+            or not {"query", "answer"} <= set(data)
+        ):
             return error(400, 'the body must be an object with "query" and "answer"')
         query_id, answer = data.get("query"), data.get("answer")
         if not isinstance(query_id, str) or not _QUERY_RE.match(query_id):
@@ -199,9 +222,9 @@ def create_app(study: Study, scheduler=None):
         )
 
     def admin(request: Request) -> Response | None:
-        token = token_of(request)
+        token = token_of(request, header_only=True)  # never in the address (it lands in logs)
         if not token or not study.check_admin(token):
-            return error(401, "this needs the study's admin token")
+            return error(401, "this needs the study's admin token in an Authorization: Bearer header")
         return None
 
     def get_status(request: Request) -> Response:
@@ -291,7 +314,7 @@ def serve(directory: str | Path, host: str = "127.0.0.1", port: int = 8000, devi
         raise StudyError(f"cannot listen on {host}:{port} ({err.strerror}); choose another --port") from err
     sock.listen(512)
     bound = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on"))
+    server = uvicorn.Server(uvicorn_config(app))
     print(f"serving {directory} on http://{host}:{bound}", flush=True)
     print(f"  participants: torchpref study add-participant {directory}", file=sys.stderr, flush=True)
     link_base = study.config.public_url.rstrip("/")
@@ -303,3 +326,94 @@ def serve(directory: str | Path, host: str = "127.0.0.1", port: int = 8000, devi
             flush=True,
         )
     server.run(sockets=[sock])
+
+
+def uvicorn_config(
+    app,
+    *,
+    header_timeout: float = HEADER_TIMEOUT_S,
+    keep_alive: float = KEEP_ALIVE_TIMEOUT_S,
+    max_connections: int = MAX_CONNECTIONS,
+    **options,
+):
+    """The ``uvicorn.Config`` :func:`serve` runs ``app`` with: the timeouts and the cap above.
+
+    ``options`` go to ``uvicorn.Config`` as well (the tests pass ``log_config=None``).
+    """
+    import uvicorn
+
+    settings = dict(log_level="warning", access_log=False, lifespan="on", timeout_graceful_shutdown=10)
+    settings.update(options)
+    return uvicorn.Config(
+        app, http=guarded_protocol(header_timeout, max_connections), timeout_keep_alive=keep_alive, **settings
+    )
+
+
+def guarded_protocol(header_timeout: float = HEADER_TIMEOUT_S, max_connections: int = MAX_CONNECTIONS):
+    """The h11 protocol of uvicorn, with a header deadline, a connection cap and headers on its own replies.
+
+    uvicorn closes an idle kept-alive connection, but waits for ever for the headers of a request
+    that trickle in byte by byte (slowloris); this one closes a connection whose request line and
+    headers are not all in ``header_timeout`` seconds after it opened or after its previous reply.
+    Beyond ``max_connections`` open connections a new one is answered 503 and closed. The 400
+    that uvicorn writes itself for a request it cannot parse carries :data:`SECURITY_HEADERS`.
+    """
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    extra = [(k.lower().encode(), v.encode()) for k, v in SECURITY_HEADERS.items()]
+
+    class GuardedH11Protocol(H11Protocol):
+        _deadline = None  # asyncio.TimerHandle of the headers being waited for
+        _waiting_cycle = None  # the request cycle before them: a new one means they arrived
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            if len(self.connections) > max_connections:
+                body = b"the study server is busy; try again in a moment"
+                head = [b"HTTP/1.1 503 Service Unavailable", b"content-type: text/plain; charset=utf-8",
+                        b"content-length: " + str(len(body)).encode(), b"connection: close",
+                        b"retry-after: 1",
+                        *(k + b": " + v for k, v in extra)]  # fmt: skip
+                transport.write(b"\r\n".join(head) + b"\r\n\r\n" + body)
+                transport.close()
+                return
+            self._wait_for_headers()
+
+        def _wait_for_headers(self) -> None:
+            self._stop_waiting()
+            self._waiting_cycle = self.cycle
+            self._deadline = self.loop.call_later(header_timeout, self._headers_too_slow)
+
+        def _stop_waiting(self) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+                self._deadline = None
+
+        def _headers_too_slow(self) -> None:
+            self._deadline = None
+            if not self.transport.is_closing():
+                self.transport.close()  # no reply: a client this slow is not reading one
+
+        def handle_events(self) -> None:
+            super().handle_events()
+            if self._deadline is not None and self.cycle is not self._waiting_cycle:
+                self._stop_waiting()  # a request's headers are complete
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if not self.transport.is_closing():
+                self._wait_for_headers()  # the next request on this connection
+
+        def connection_lost(self, exc) -> None:
+            self._stop_waiting()
+            super().connection_lost(exc)
+
+        def send_400_response(self, msg: str) -> None:
+            headers = [(b"content-type", b"text/plain; charset=utf-8"), (b"connection", b"close"), *extra]
+            for event in (h11.Response(status_code=400, headers=headers, reason=b"Bad Request"),
+                          h11.Data(data=msg.encode("ascii", "replace")), h11.EndOfMessage()):  # fmt: skip
+                self.transport.write(self.conn.send(event))
+            self.transport.close()
+
+    return GuardedH11Protocol
