@@ -569,20 +569,11 @@ class Sampler(ABC):
     def log_density(self, X: Tensor, signed_psi: Tensor, tie_psi: Tensor | None = None) -> Tensor:
         """Unnormalised log posterior of chain states ``X [C, width]`` -> ``C``, under the prior.
 
-        ``"ball"``: the log likelihood of ``X`` inside the unit ball, ``-inf`` outside.
-        ``"sphere"``: the log likelihood of ``X / |X|`` minus ``|X|^2 / 2``. ``"scaled"``: the
-        log likelihood of :meth:`weights_of` plus :meth:`log_prior`. ``signed_psi`` and
-        ``tie_psi`` as in :meth:`log_likelihood`.
+        The log likelihood of :meth:`weights_of` plus :meth:`log_prior`: inside the unit ball
+        (``-inf`` outside) for ``"ball"``, of ``X / |X|`` minus ``|X|^2 / 2`` for ``"sphere"``.
+        ``signed_psi`` and ``tie_psi`` as in :meth:`log_likelihood`.
         """
-        if self.prior == "scaled":
-            return self.log_likelihood(self.weights_of(X), signed_psi, tie_psi) + self.log_prior(X)
-        sq = X.square().sum(-1)
-        if self.prior == "sphere":
-            return self.log_likelihood(normalise(X), signed_psi, tie_psi) - 0.5 * sq
-        inside = sq <= 1
-        return torch.where(
-            inside, self.log_likelihood(X, signed_psi, tie_psi), torch.full_like(sq, -math.inf)
-        )
+        return self.log_likelihood(self.weights_of(X), signed_psi, tie_psi) + self.log_prior(X)
 
     def draw_prior(self, num: int, generator: torch.Generator) -> Tensor:
         """``[num, width]`` chain states drawn from the prior: uniform in the ball, or ``N(0, I)``.
