@@ -7,7 +7,8 @@ Every cell compares, paired (same pool, same ``w_true``, same first batch, same 
 * ``informed``: told the user's true beta (prior ``sphere``); for the oracle the best of
   ``beta = 10, 30, 100`` (``informed_10`` ...), chosen per cell on the mean at N = 100;
 * ``fixed1``: the old default, ``beta = 1`` fixed, prior ``ball``, information gain;
-* ``paper``: the paper's configuration (volume removal, its likelihood, ``beta = 1``, ball).
+* ``paper``: the paper's configuration (volume removal, its likelihood, ``beta = 1``, ball);
+* ``prior_<median>_<sigma>``: the default with another prior on beta (a sensitivity screen).
 
 Users: the oracle, softmax users agreeing with the oracle on 95%, 85% and 70% of the pool's
 pairs (their beta from :func:`torchpref.users.beta_for_agreement`, so they are alike across
@@ -83,6 +84,9 @@ def learner_options(learner: str, user: str, beta: float | None) -> dict[str, An
     weak = {"likelihood": "weak", "objective": "information_gain", "delta": 1.0} if user == "weak" else {}
     if learner == "default":
         return {**weak}
+    if learner.startswith("prior_"):  # prior_<median>_<sigma>: the default with another beta prior
+        median, sigma = (float(v) for v in learner.split("_")[1:])
+        return {**weak, "beta_prior": (median, sigma)}
     if learner == "default_vr":
         return {"objective": "volume_removal"}
     if learner.startswith("informed"):
@@ -93,6 +97,14 @@ def learner_options(learner: str, user: str, beta: float | None) -> dict[str, An
     if learner == "paper":
         return {"objective": "volume_removal", "likelihood": "paper", "beta": 1.0, "prior": "ball"}
     raise ValueError(f"unknown learner {learner!r}")
+
+
+def _is_prior(name: str) -> bool:
+    parts = name.split("_")
+    try:
+        return parts[0] == "prior" and len(parts) == 3 and all(float(v) > 0 for v in parts[1:])
+    except ValueError:
+        return False
 
 
 def cells(tasks, users, learners, seeds: int) -> list[tuple[str, str, str, int]]:
@@ -234,7 +246,9 @@ def summarise(runs: list[dict[str, Any]], checkpoints=CHECKPOINTS) -> dict[str, 
             learners = {**learners, "informed": learners[best]}
             best_beta = best.split("_")[1]
         row: dict[str, Any] = {"task": task, "user": user, "informed_beta": best_beta}
-        for name in ("default", "default_vr", "informed", "fixed1", "paper"):
+        priors = sorted(name for name in learners if name.startswith("prior_"))
+        row["priors"] = priors
+        for name in ("default", "default_vr", "informed", "fixed1", "paper", *priors):
             for n in checkpoints:
                 values = [at(r, n) for r in learners.get(name, {}).values() if at(r, n) is not None]
                 if values:
@@ -286,6 +300,19 @@ def write_report(out: Path, checkpoints=CHECKPOINTS) -> str:
             "-" if not cov else f"{cov[0]}/{cov[1]}",
         ]
         lines.append("| " + " | ".join(cols) + " |")
+    screened = [row for row in summary["cells"] if row["priors"]]
+    if screened:  # the prior sensitivity screen: the default's prior against others, same runs
+        names = sorted({p for row in screened for p in row["priors"]})
+        from torchpref.learner import DEFAULT_BETA_PRIOR
+
+        head = ["task", "user", f"default {DEFAULT_BETA_PRIOR} @{e} / @{n}"]
+        head += [f"{p.split('_', 1)[1].replace('_', ', ')} @{e} / @{n}" for p in names]
+        lines += ["", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+        for row in screened:
+            cols = [row["task"], row["user"]]
+            for name in ("default", *names):
+                cols.append(f"{fmt(row.get(f'{name}@{e}'))} / {fmt(row.get(f'{name}@{n}'))}")
+            lines.append("| " + " | ".join(cols) + " |")
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(text)
@@ -311,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.report:
         split = [s.split(",") for s in (args.tasks, args.users, args.learners)]
         for values, known, what in zip(split, (TASKS, USERS, LEARNERS), ("task", "user", "learner")):
-            unknown = [v for v in values if v not in known]
+            unknown = [v for v in values if v not in known and not (what == "learner" and _is_prior(v))]
             if unknown:
                 parser.error(f"unknown {what} {unknown[0]!r}; known: {', '.join(known)}")
         jobs = [(*cell, str(out), args.quick) for cell in cells(*split, args.seeds)]
