@@ -320,6 +320,89 @@ def write_report(out: Path, checkpoints=CHECKPOINTS) -> str:
     return text
 
 
+LABELS = {
+    "default": "default (β inferred, information gain)",
+    "default_vr": "β inferred, volume removal",
+    "informed": "told the true β",
+    "fixed1": "old default (β = 1 fixed)",
+    "paper": "the paper's configuration",
+}
+
+
+def plot_report(out: Path) -> list[Path]:
+    """One figure per task (a panel per user: alignment against N, mean ± s.e. over seeds) and
+    the calibration figure (inferred β against the user's true β at the second checkpoint)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    runs = load_runs(out)
+    written = []
+    for task in sorted({r["task"] for r in runs}):
+        users = [u for u in USERS if any(r["task"] == task and r["user"] == u for r in runs)]
+        fig, axes = plt.subplots(1, len(users), figsize=(3.2 * len(users), 3.0), squeeze=False, sharey=True)
+        for ax, user in zip(axes[0], users):
+            cell = [r for r in runs if r["task"] == task and r["user"] == user]
+            informed = [r for r in cell if r["learner"].startswith("informed_")]
+            if informed:  # the oracle: the best fixed beta at the last N, as in the table
+                best = max(
+                    {r["learner"] for r in informed},
+                    key=lambda n: mean_se([r["alignment"][-1] for r in informed if r["learner"] == n])[0],
+                )
+                cell = [r for r in cell if not r["learner"].startswith("informed_")]
+                cell += [{**r, "learner": "informed"} for r in informed if r["learner"] == best]
+            for k, name in enumerate(LABELS):
+                mine = [r for r in cell if r["learner"] == name]
+                if not mine:
+                    continue
+                qs = mine[0]["queries"]
+                stats = [mean_se([r["alignment"][i] for r in mine]) for i in range(len(qs))]
+                mean = [m for m, _ in stats]
+                se = [e for _, e in stats]
+                ax.plot(qs, mean, color=f"C{k}", label=LABELS[name], lw=1.4)
+                ax.fill_between(qs, [m - e for m, e in zip(mean, se)], [m + e for m, e in zip(mean, se)],
+                                color=f"C{k}", alpha=0.2, lw=0)  # fmt: skip
+            ax.set_title(f"{task}, user {user}", fontsize=9)
+            ax.set_xlabel("queries answered (N)")
+            ax.xaxis.set_major_locator(MaxNLocator(nbins=5, integer=True))
+            ax.grid(alpha=0.3)
+        axes[0][0].set_ylabel("alignment (mean ± s.e. over seeds)")
+        handles, labels = axes[0][0].get_legend_handles_labels()
+        fig.legend(
+            handles, labels, loc="upper center", ncol=len(labels), fontsize=8, bbox_to_anchor=(0.5, -0.02)
+        )
+        path = out / f"alignment_{task}.png"
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
+    softmax = [r for r in runs if r["learner"] == "default" and r["user_beta"] is not None]
+    if softmax:
+        fig, ax = plt.subplots(figsize=(4.6, 4.0))
+        for k, task in enumerate(sorted({r["task"] for r in softmax})):
+            mine = [r for r in softmax if r["task"] == task]
+            late = [min(100, r["queries"][-1]) for r in mine]
+            means = [at(r, n, "beta_mean") for r, n in zip(mine, late)]
+            low = [m - at(r, n, "beta_interval")[0] for m, r, n in zip(means, mine, late)]
+            high = [at(r, n, "beta_interval")[1] - m for m, r, n in zip(means, mine, late)]
+            ax.errorbar([r["user_beta"] for r in mine], means, yerr=[low, high], fmt="o", ms=3, capsize=2,
+                        color=f"C{k}", label=task)  # fmt: skip
+        lims = [min(r["user_beta"] for r in softmax) / 2, max(r["user_beta"] for r in softmax) * 2]
+        ax.plot(lims, lims, color="grey", ls="--", lw=0.8, label="inferred = true")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("the simulated user's true β")
+        ax.set_ylabel("inferred β at N = 100 (mean, 90% interval)")
+        ax.set_title("Calibration of the inferred rationality", fontsize=10)
+        ax.legend(fontsize=7)
+        path = out / "calibration.png"
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="docs/results/person_model", help="results folder")
@@ -354,6 +437,9 @@ def main(argv: list[str] | None = None) -> int:
     default = "10,20" if args.quick else ",".join(map(str, CHECKPOINTS))
     checkpoints = tuple(int(v) for v in (args.checkpoints or default).split(","))
     print(write_report(out, checkpoints))
+    if not args.quick:
+        for path in plot_report(out):
+            print(f"wrote {path}", file=sys.stderr)
     return 0
 
 
