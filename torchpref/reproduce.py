@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import shlex
 import sys
 import tempfile
@@ -302,6 +303,11 @@ def parse_config(data: dict, name: str, *, quick: bool = False, where: str | Non
         for key in ("tasks", "methods"):
             if not isinstance(data["quick"].get(key, {}), dict):
                 raise ConfigError(f"{where} [quick]: '{key}' must be a table keyed by name / label")
+    if quick and "quick" not in data:
+        raise ConfigError(
+            f"{where} has no [quick] section, so --quick would run it at full size; "
+            "add one or leave --quick out"
+        )
     data = merge_quick(data) if quick else {k: v for k, v in data.items() if k != "quick"}
     kind = data.get("kind", "curves")
     if kind not in KINDS:
@@ -353,7 +359,18 @@ def parse_config(data: dict, name: str, *, quick: bool = False, where: str | Non
     for key in ("checkpoints", "x", "extra_args"):
         if key in fields:
             fields[key] = tuple(fields[key])
-    return Experiment(name=name, tasks=tuple(tasks), methods=tuple(methods), **fields)
+    exp = Experiment(name=name, tasks=tuple(tasks), methods=tuple(methods), **fields)
+    for task in exp.tasks:  # a run refuses N that is not a multiple of b: say so now, not mid-sweep
+        for base in exp.methods:
+            m = _method_for(task, base)
+            b = m.batch_size or (1 if m.method == NONBATCH else exp.batch_size)
+            n = m.queries or exp.queries
+            if n % b:
+                raise ConfigError(
+                    f"{where}: method '{m.label}' on task '{task.name}' asks {n} queries in batches of {b}; "
+                    "queries must be a multiple of batch_size"
+                )
+    return exp
 
 
 def load_config(name_or_path: str | os.PathLike, *, quick: bool = False) -> Experiment:
@@ -370,6 +387,10 @@ def load_config(name_or_path: str | os.PathLike, *, quick: bool = False) -> Expe
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{path}: not a TOML text file (not UTF-8: {err.reason} at byte {err.start})"
+        ) from None
     return parse_config(data, name, quick=quick, where=str(path))
 
 
@@ -724,7 +745,8 @@ def group_labels(runs: list[dict]) -> list[str]:
     tasks = {r["config"].get("task") for r in runs}
     labels = []
     for k, r in zip(keys, runs):
-        label = default_label(r["config"])
+        # a reproduce run keeps its experiment's name for the method, as in that experiment's figures
+        label = (r.get("reproduce") or {}).get("method") or default_label(r["config"])
         if len(sizes[k]) > 1:
             label += f", b = {r['config'].get('batch_size')}"
         if len(tasks) > 1:
@@ -824,10 +846,32 @@ def by_label(curves: list[Curve], order: Sequence[str] | None = None) -> dict[st
     return {k: v for k, v in groups.items() if v}
 
 
+def ranked_checkpoints(
+    groups: dict[str, list[Curve]], checkpoints: Sequence[int]
+) -> tuple[list[int], list[str]]:
+    """The checkpoints a ranking uses, and the methods it leaves out.
+
+    Checkpoints within the first batch (up to the largest first N of any run) are left out:
+    every method's first batch is a random one, so they say little about the methods. A method
+    that stops before the first checkpoint after it (the non-batch method's shorter run, say)
+    is left out of the ranking rather than cutting it down to the first batch.
+
+    Returns:
+        ``(used, left_out)``: the N values, and the labels of the methods not ranked.
+    """
+    first = max((c.queries[0] for g in groups.values() for c in g if c.queries), default=0)
+    later = [n for n in checkpoints if n > first]
+    reaches = {label: [n for n in later if all(n in c.queries for c in g)] for label, g in groups.items()}
+    used = [n for n in later if all(n in r for r in reaches.values())]
+    if used or not later:
+        return used or list(checkpoints), []
+    ranked = {label for label, r in reaches.items() if r}
+    used = [n for n in later if all(n in reaches[label] for label in ranked)]
+    return used, [label for label in groups if label not in ranked]
+
+
 def ordering(groups: dict[str, list[Curve]], checkpoints: Sequence[int]) -> list[tuple[str, float]]:
-    """Methods from worst to best by mean alignment over seeds and the ``checkpoints`` all reached."""
-    reached = [n for n in checkpoints if all(any(n in c.queries for c in g) for g in groups.values())]
-    checkpoints = reached or checkpoints
+    """Methods from worst to best by mean alignment over seeds at the ``checkpoints``."""
     scores = {}
     for label, curves in groups.items():
         vals = [value_at(c, n) for c in curves for n in checkpoints]
@@ -903,6 +947,37 @@ def query_times_table(curves: list[Curve], exp: Experiment, labels: Sequence[str
 # ---- plots ------------------------------------------------------------------------------------
 
 
+# one colour per method, whatever else is plotted beside it (reproduce's figures and plot's)
+METHOD_COLOURS = {
+    "random": OKABE_ITO[0],
+    "greedy": OKABE_ITO[1],
+    "medoids": OKABE_ITO[2],
+    "boundary_medoids": OKABE_ITO[3],
+    "successive_elimination": OKABE_ITO[5],
+    "dpp": OKABE_ITO[6],
+    "nonbatch": OKABE_ITO[7],
+}
+
+
+def method_style(label: str, index: int = 0) -> tuple[str, str]:
+    """``(colour, line style)`` of a line: the colour of the method its label starts with.
+
+    The same method gets the same colour in every figure, whichever others share it; lines
+    scored by information gain are dashed, so a method's two objectives stay apart. Labels
+    of no known method take the palette in order (``index``).
+
+    >>> method_style("greedy") == method_style("greedy (volume_removal)")
+    True
+    >>> method_style("dpp_ig")[1], method_style("dpp (information_gain)")[1], method_style("dpp")[1]
+    ('--', '--', '-')
+    """
+    text = label.split(": ")[-1].strip()
+    known = [m for m in METHOD_COLOURS if text.startswith(m)]
+    colour = METHOD_COLOURS[max(known, key=len)] if known else OKABE_ITO[index % len(OKABE_ITO)]
+    gain = "information_gain" in text or re.search(r"_ig\b", text) is not None
+    return colour, "--" if gain else "-"
+
+
 def plot_curves(
     curves: list[Curve],
     path: str | os.PathLike,
@@ -940,32 +1015,42 @@ def plot_curves(
         raise ValidationError(f"unknown x axis '{x}'; known: queries, seconds")
     if y not in ("alignment", "holdout"):
         raise ValidationError(f"unknown y axis '{y}'; known: alignment, holdout")
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
     groups = by_label(curves, order)
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    fig, ax = plt.subplots(figsize=(8.4, 4.4))
     for i, (label, group) in enumerate(groups.items()):
         xs, means, ses = band(group, x, y)
+        if x == "seconds":  # a log axis: times of 0 (nothing sampled yet) have no place on it
+            keep = [j for j, v in enumerate(xs) if v > 0]
+            xs, means, ses = [xs[j] for j in keep], [means[j] for j in keep], [ses[j] for j in keep]
         if not xs:
             continue
-        colour = OKABE_ITO[i % len(OKABE_ITO)]
-        style = LINESTYLES[(i // len(OKABE_ITO)) % len(LINESTYLES)]
+        colour, style = method_style(label, i)
         lo = [m - s for m, s in zip(means, ses)]
         hi = [m + s for m, s in zip(means, ses)]
-        ax.plot(xs, means, color=colour, linestyle=style, label=f"{label} ({len(group)} seeds)", lw=1.6)
+        seeds = f"{len(group)} seed{'' if len(group) == 1 else 's'}"
+        ax.plot(xs, means, color=colour, linestyle=style, label=f"{label} ({seeds})", lw=1.6)
         ax.fill_between(xs, lo, hi, color=colour, alpha=0.18, linewidth=0)
     if x == "seconds":
-        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    else:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # N is a count: no 2.5 or 7.5
     ax.set_xlabel(AXIS_LABELS[x])
     ax.set_ylabel(AXIS_LABELS[y])
     if title:
         ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    # beside the axes, never over the data; the bands say what they are
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+              title="mean, band: ±1 standard error over seeds", title_fontsize=7)  # fmt: skip
     fig.tight_layout()
     png = Path(path).with_suffix(".png")
     png.parent.mkdir(parents=True, exist_ok=True)
     svg = png.with_suffix(".svg")
-    fig.savefig(png, dpi=130)
-    fig.savefig(svg)
+    fig.savefig(png, dpi=130, bbox_inches="tight")
+    fig.savefig(svg, bbox_inches="tight")
     plt.close(fig)
     return [png, svg]
 
@@ -977,6 +1062,23 @@ def _write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def plot_title(task: TaskSpec, x: str) -> str:
+    """A figure's title from what ran: the task, the axis and the pool's size.
+
+    >>> plot_title(TaskSpec(name="lds", pool_size=300), "seconds")
+    'lds: alignment against seconds of sampling and selection (K = 300)'
+    """
+    against = "N" if x == "queries" else "seconds of sampling and selection"
+    if task.pairs_from is not None:
+        pool = f"all pairs of {task.pairs_from} trajectories"
+        pool += f", K = {task.pool_size:,}".replace(",", " ") if task.pool_size is not None else ""
+    elif task.pool_size is not None:
+        pool = f"K = {task.pool_size:,}".replace(",", " ")
+    else:
+        pool = ""
+    return f"{task.label or task.name}: alignment against {against}" + (f" ({pool})" if pool else "")
 
 
 def report(exp: Experiment, runs: list[RunSpec], out: str | os.PathLike, command: str) -> Path:
@@ -1008,18 +1110,23 @@ def report(exp: Experiment, runs: list[RunSpec], out: str | os.PathLike, command
         lines += [alignment_table(groups, checkpoints), ""]
         for x in exp.x:
             stem = folder / f"{prefix}alignment_vs_{x}"
-            plot_curves(tcurves, stem.with_suffix(".png"), x=x, title=f"{exp.title}: {name}", order=order)
+            plot_curves(tcurves, stem.with_suffix(".png"), x=x, title=plot_title(task, x), order=order)
             lines += [f"![{name}: alignment against {x}]({stem.name}.png)", ""]
         if exp.wilcoxon:
-            worst_to_best = ordering(groups, checkpoints)
-            used = [n for n in checkpoints if all(any(n in c.queries for c in g) for g in groups.values())]
+            used, left_out = ranked_checkpoints(groups, checkpoints)
+            worst_to_best = ordering({k: v for k, v in groups.items() if k not in left_out}, used)
             table = wilcoxon_table(groups, checkpoints)
             _write_text(folder / f"{prefix}wilcoxon.md", table + "\n")
             lines += [
                 "Methods from worst to best (mean alignment over seeds and N = "
-                f"{', '.join(map(str, used or checkpoints))}): "
+                f"{', '.join(map(str, used))}, after the first batch): "
                 + " < ".join(f"{label} ({score:.4f})" for label, score in worst_to_best)
-                + ".",
+                + "."
+                + (
+                    f" Not ranked (their runs stop before N = {used[0]}): {', '.join(left_out)}."
+                    if left_out and used
+                    else ""
+                ),
                 "",
                 "Two-sided Wilcoxon signed-rank p-values over the paired (seed, N) differences of",
                 "row minus column (+: the row is ahead on average):",

@@ -287,7 +287,8 @@ def _cosine_figure(results: list[ParticipantResult], path: Path) -> Path:
     plt = _plt()
     c = cosine_matrix(torch.stack([r.w_hat for r in results])).numpy()
     P = len(results)
-    fig, ax = plt.subplots(figsize=(max(3.5, 0.45 * P + 2), max(3.0, 0.45 * P + 1.5)))
+    size = (max(4.5, 0.45 * P + 2.5), max(3.5, 0.45 * P + 2))
+    fig, ax = plt.subplots(figsize=size, layout="constrained")  # the title spans axes and colour bar
     image = ax.imshow(c, cmap="cividis", vmin=-1, vmax=1)
     labels = [r.label for r in results]
     ax.set_xticks(range(P), labels, rotation=45, ha="right", fontsize=7)
@@ -298,7 +299,7 @@ def _cosine_figure(results: list[ParticipantResult], path: Path) -> Path:
                 ax.text(k, i, f"{c[i, k]:.2f}", ha="center", va="center", fontsize=6,
                         color="black" if c[i, k] > 0.2 else "white")  # fmt: skip
     fig.colorbar(image, ax=ax, label="cosine similarity of w_hat (unitless)")
-    ax.set_title("Pairwise cosine similarity between participants")
+    fig.suptitle("Pairwise cosine similarity between participants", fontsize=10)
     return _save(fig, path)
 
 
