@@ -65,3 +65,18 @@ def test_debug_after_a_nested_subcommand_is_accepted(tmp_path, capsys):
     assert main(["study", "status", str(tmp_path / "none"), "--debug"]) == 2
     err = capsys.readouterr().err
     assert "unrecognized arguments" not in err and "no study at" in err
+
+
+def test_a_missing_pool_is_named_once(tmp_path, capsys):
+    assert main(["run", "--pool", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: --pool {tmp_path / 'nope'}: no pool there (no such directory)"
+
+
+def test_study_status_prints_the_last_answer_as_a_time():
+    from torchpref.cli.study import _readable
+
+    status = {"participants": [{"last_answer_at": 86400.5}, {"last_answer_at": None}]}
+    rows = _readable(status)["participants"]
+    assert rows[0] == {"last_answer_at": 86400.5, "last_answer": "1970-01-02 00:00:00 UTC"}
+    assert rows[1]["last_answer"] is None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -473,7 +474,8 @@ def _saved_pool_task(args):
     try:
         m = read_manifest(args.pool)
     except PoolNotFoundError as err:
-        raise UsageError(f"--pool {args.pool}: no pool there ({err})") from None
+        why = re.search(r"\(([^()]*)\)$", str(err))  # "no pool in DIR (no such directory)": the reason
+        raise UsageError(f"--pool {args.pool}: no pool there ({why.group(1) if why else err})") from None
     name, options = m["task"], dict(m.get("options") or {})
     given = {"task": args.task, "pool_size": args.pool_size, "pool_seed": args.pool_seed}
     saved = {"task": name, "pool_size": m.get("size"), "pool_seed": m.get("seed")}

@@ -259,12 +259,24 @@ def execute_status(args) -> int:
     study = _open(args.dir, readonly=True)
     if args.check:
         verdict = study.check()
-        print(json.dumps({**(study.status() if verdict["ok"] else {}), "check": verdict}, indent=1))
+        print(
+            json.dumps({**(_readable(study.status()) if verdict["ok"] else {}), "check": verdict}, indent=1)
+        )
         for problem in verdict["problems"]:
             print(f"error: {problem}", file=sys.stderr)
         return 0 if verdict["ok"] else 1
-    print(json.dumps(study.status(), indent=1))
+    print(json.dumps(_readable(study.status()), indent=1))
     return 0
+
+
+def _readable(status: dict) -> dict:
+    """``status`` with each participant's ``last_answer`` as a UTC time beside ``last_answer_at``."""
+    import time
+
+    for row in status.get("participants", []):
+        at = row.get("last_answer_at")
+        row["last_answer"] = None if at is None else time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(at))
+    return status
 
 
 def execute_revoke(args) -> int:
