@@ -237,11 +237,6 @@ def test_resume_refuses_a_damaged_file_in_one_line(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "tensor 'posterior.samples' does not match its SHA-256" in err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a file saved before the inferred rationality lacks the sampler options beta_median and "
-    "beta_sigma, so load_checkpoint finds it 'configured otherwise (differs in: sampler)'",
-)
 def test_a_file_saved_before_content_digests_loads_with_a_warning():
     # tests/data: a learner file exactly as torchpref wrote it before content digests
     from torchpref.errors import TorchprefWarning

@@ -19,6 +19,7 @@ from .callbacks import Callback, check_callbacks
 from .checks import (
     as_float32,
     as_unit,
+    check_answer_values,
     check_answers,
     check_batch,
     check_ids,
@@ -549,7 +550,7 @@ class ActiveLearner:
                 ``"weak"``).
         """
         ids = check_ids(ids, "ids")
-        answers = torch.as_tensor(answers).reshape(-1).cpu()
+        answers = check_answer_values(answers)
         self.noise.check_answers(answers, ids.numel())
         if ids.unique().numel() != ids.numel():
             raise ValidationError("tell got the same query id twice")
@@ -689,6 +690,8 @@ class ActiveLearner:
         for key, param in inspect.signature(cls.__init__).parameters.items():
             if key in ("self", "dim", "likelihood", "beta", "device"):
                 continue
+            if key in ("beta_median", "beta_sigma") and not sampler.infers_beta:
+                continue  # the prior of an inferred beta: no option of a fixed-beta sampler's file
             if key == "dtype":
                 options[key] = str(sampler.dtype).removeprefix("torch.")
             elif key == "initial_cov":
