@@ -80,3 +80,14 @@ def test_study_status_prints_the_last_answer_as_a_time():
     rows = _readable(status)["participants"]
     assert rows[0] == {"last_answer_at": 86400.5, "last_answer": "1970-01-02 00:00:00 UTC"}
     assert rows[1]["last_answer"] is None
+
+
+def test_run_help_groups_its_options(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = capsys.readouterr().out
+    sections = [line[:-1] for line in out.splitlines() if line.endswith(":") and not line.startswith(" ")]
+    assert sections[-5:] == ["task and pool", "the learner", "learned features", "the simulated user",
+                             "running and output"]  # fmt: skip
+    general = out.split("\noptions:\n")[1].split("\n\n")[0]
+    assert "--help" in general and "--queries" not in general  # every run option is in a section

@@ -113,3 +113,20 @@ def registry_choice(names: list[str], kind: str):
 
     parse.__name__ = kind  # argparse names the type in its messages
     return parse
+
+
+def group_options(parser: argparse.ArgumentParser, groups: dict[str, list[str]]) -> None:
+    """Show ``parser``'s options under titled groups in ``--help``: ``title -> dests`` in order.
+
+    Only the help layout changes (the options were added to the parser as usual); dests that
+    the parser lacks are skipped, and options in no group stay under "options".
+    """
+    by_dest = {a.dest: a for a in parser._actions if a.option_strings}
+    general = parser._optionals._group_actions
+    for title, dests in groups.items():
+        group = parser.add_argument_group(title)
+        for dest in dests:
+            action = by_dest.get(dest)
+            if action is not None and action in general:
+                general.remove(action)
+                group._group_actions.append(action)

@@ -11,7 +11,16 @@ import time
 from pathlib import Path
 
 from . import preflight
-from .common import RUN_DEFAULTS, UsageError, floats, git_rev, make_task, registry_choice, task_choice
+from .common import (
+    RUN_DEFAULTS,
+    UsageError,
+    floats,
+    git_rev,
+    group_options,
+    make_task,
+    registry_choice,
+    task_choice,
+)
 
 NAME = "run"
 
@@ -246,10 +255,19 @@ def add_parser(sub) -> None:
         action="store_true",
         help=f"build a pool estimated at more than {REFUSE_BUILD_SECONDS / 60:.0f} min instead of refusing",
     )
+    group_options(run, RUN_GROUPS)
     run.set_defaults(func=execute)
     _PARSER_DEFAULTS.update({a.dest: a.default for a in run._actions if a.dest != "help"})
 
 
+RUN_GROUPS = {  # run --help's sections: dests in order
+    "task and pool": ["task", "task_dim", "pool", "pool_size", "pool_seed", "pairs_from", "holdout", "yes"],
+    "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
+                    "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats"],
+    "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain"],
+    "the simulated user": ["user", "user_beta", "user_agreement", "w_true", "queries", "seed"],
+    "running and output": ["device", "threads", "logdir", "out", "quiet", "save", "resume"],
+}  # fmt: skip
 _PARSER_DEFAULTS: dict = {}  # the run flags' defaults, to tell the flags given beside --resume
 # flags that a resumed run takes from its own command line; the rest come from the saved run
 RESUME_OWN = ("queries", "out", "save", "resume", "quiet", "logdir", "threads", "device")
