@@ -171,6 +171,19 @@ def _car_corners(x: float, y: float, h: float) -> np.ndarray:
     return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
 
 
+def _camera(robot_y: float, other_y: float, half_h: float, margin: float = 0.2) -> tuple[float, float]:
+    """``(centre y, zoom)`` of a frame: the robot low in the picture, zoomed out to keep the other car.
+
+    The view is ``2 half_h`` high at zoom 1 with the robot 0.4 ``half_h`` below its centre; when
+    the other car would leave it (``margin`` from the edge), the view widens about both cars.
+    """
+    cy = robot_y + 0.4 * half_h
+    if abs(other_y - cy) + margin <= half_h:
+        return cy, 1.0
+    lo, hi = min(robot_y, other_y) - margin, max(robot_y, other_y) + margin
+    return (lo + hi) / 2, max(1.0, (hi - lo) / (2 * half_h))
+
+
 def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = (480, 320)) -> np.ndarray:
     """Draw the Driver scene from above with matplotlib (Agg, no display).
 
@@ -181,8 +194,8 @@ def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = 
         size: ``(H, W)`` pixels of each frame.
 
     Returns:
-        ``[F, H, W, 3]`` uint8 frames; the camera follows the robot (orange), the other car is
-        white, both leave a trail.
+        ``[F, H, W, 3]`` uint8 frames; the camera follows the robot (orange) and widens to keep
+        the other car (white) in the picture; both leave a trail.
     """
     need("matplotlib", "viz")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -200,7 +213,8 @@ def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = 
     fig.set_facecolor("#4a8c3a")
     half_w = 0.5
     half_h = half_w * height / width
-    ylo, yhi = path[:, [1, 5]].min() - 2 * half_h, path[:, [1, 5]].max() + 2 * half_h
+    most = max(_camera(path[i, 1], path[i, 5], half_h)[1] for i in range(path.shape[0]))
+    ylo, yhi = path[:, [1, 5]].min() - 2 * half_h * most, path[:, [1, 5]].max() + 2 * half_h * most
     ax.add_patch(Rectangle((FENCES[0], ylo), FENCES[1] - FENCES[0], yhi - ylo, color="#555555", zorder=0))
     for edge in (LANE_CENTRES[0] - LANE_WIDTH / 2, LANE_CENTRES[-1] + LANE_WIDTH / 2):
         ax.plot([edge, edge], [ylo, yhi], color="white", lw=2, zorder=1)
@@ -233,9 +247,9 @@ def draw_driver(path: np.ndarray, max_frames: int = 60, size: tuple[int, int] = 
         car_r.set_xy(_car_corners(*path[i, :3]))
         car_h.set_xy(_car_corners(*path[i, 4:7]))
         text.set_text(f"t = {i}  v = {path[i, 3]:.2f}")
-        cy = path[i, 1] + 0.4 * half_h
-        ax.set_xlim(-half_w, half_w)
-        ax.set_ylim(cy - half_h, cy + half_h)
+        cy, zoom = _camera(path[i, 1], path[i, 5], half_h)
+        ax.set_xlim(-half_w * zoom, half_w * zoom)
+        ax.set_ylim(cy - half_h * zoom, cy + half_h * zoom)
         canvas.draw()
         rgba = np.asarray(canvas.buffer_rgba())
         frames.append(rgba[..., :3].copy())
