@@ -110,11 +110,36 @@ def check_ids(ids, name: str = "ids") -> Tensor:
     Raises:
         TypeError: ids that are not integers.
     """
-    t = torch.as_tensor(ids)
+    if isinstance(ids, (str, bytes)):
+        raise TorchprefTypeError(f"{name} must be integer query ids (from ask), got the string {ids!r}")
+    try:
+        t = torch.as_tensor(ids)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TorchprefTypeError(
+            f"{name} must be integer query ids (from ask), got {type(ids).__name__} ({err})"
+        ) from None
+    if t.numel() == 0:
+        raise ValidationError(f"{name} is empty: pass the ids of the queries answered (from ask)")
     if t.dtype == torch.bool or t.is_floating_point() or t.is_complex():
         shown = t.reshape(-1)[:5].tolist()
         raise TorchprefTypeError(f"{name} must be integer query ids (from ask), got {t.dtype} values {shown}")
     return t.to(torch.long).reshape(-1)
+
+
+def check_answer_values(answers, name: str = "answers") -> Tensor:
+    """Answers as a flat CPU tensor of numbers (their values are the noise model's to check).
+
+    Raises:
+        TypeError: a string, or anything that is not numbers.
+    """
+    if isinstance(answers, (str, bytes)):
+        raise TorchprefTypeError(f"{name} must be numbers (+1, -1, 0 for a tie), not the string {answers!r}")
+    try:
+        return torch.as_tensor(answers).reshape(-1).cpu()
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TorchprefTypeError(
+            f"{name} must be numbers (+1, -1, or 0 for a tie), got {type(answers).__name__} ({err})"
+        ) from None
 
 
 def as_float32(x, name: str) -> Tensor:

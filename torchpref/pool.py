@@ -819,9 +819,17 @@ class QueryPool:
             if bad is not None:
                 raise PoolError(f"ids row {bad} is {ids[bad]!r}, not a string or an integer")
         if kind == "pairs_from":
-            same = _identical(table[index[:, 0]] - table[index[:, 1]])
+            diff = table[index[:, 0]] - table[index[:, 1]]
         else:
-            same = _identical(features[:, 0] - features[:, 1])
+            diff = features[:, 0] - features[:, 1]
+        overflow = ~torch.isfinite(diff).all(-1)
+        if bool(overflow.any()):
+            row = int(overflow.nonzero()[0])
+            raise PoolError(
+                f"query {row}: the difference of its two sides overflows float32 (beyond about 3.4e38); "
+                "rescale the features"
+            )
+        same = _identical(diff)
         if bool(same.all()):
             raise PoolError(
                 f"all {k} queries have two sides with identical features; a pool needs a difference"

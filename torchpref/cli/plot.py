@@ -52,8 +52,11 @@ def execute(args) -> int:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as err:
             raise UsageError(f"{path}: not JSON ({err.msg} at line {err.lineno})") from None
+        except UnicodeDecodeError:
+            raise UsageError(f"{path}: not JSON (not UTF-8 text)") from None
         if not isinstance(data, dict) or "config" not in data or "batches" not in data:
             raise UsageError(f"{path}: not a torchpref run --out file (no config and batches)")
+        _check_batches(path, data["batches"], args.y)
         runs.append(data)
     curves = [curve_from_run(r, label) for r, label in zip(runs, group_labels(runs))]
     if args.y == "holdout" and all(h is None for c in curves for h in c.holdout):
@@ -61,3 +64,25 @@ def execute(args) -> int:
     written = plot_curves(curves, args.out, x=args.x, y=args.y, title=args.title)
     print("wrote " + " and ".join(map(str, written)))
     return 0
+
+
+def _check_batches(path: Path, batches, y: str) -> None:
+    """Refuse a run with nothing to draw, or with values that are not finite numbers."""
+    import math
+
+    if not isinstance(batches, list) or not batches:
+        raise UsageError(f"{path}: the run has no batches to plot")
+    key = "alignment" if y == "alignment" else "holdout_accuracy"
+    for i, batch in enumerate(batches):
+        if not isinstance(batch, dict):
+            raise UsageError(f"{path}: batch {i} is not a JSON object")
+        for name in ("queries", key):
+            value = batch.get(name)
+            if value is None and name == key:
+                continue  # not measured in this batch (a run without w_true or holdout)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise UsageError(f"{path}: batch {i}'s {name} is {value!r}, not a number")
+            if not math.isfinite(value):
+                raise UsageError(f"{path}: batch {i}'s {name} is {value}; only finite values can be plotted")
+    if y == "alignment" and all(b.get(key) is None for b in batches):
+        raise UsageError(f"{path}: the run measured no alignment (it had no w_true)")

@@ -40,7 +40,15 @@ from torch import Tensor
 
 from torchpref import selectors
 from torchpref.callbacks import Callback, check_callbacks
-from torchpref.checks import as_float32, as_unit, check_batch, check_ids, check_integer, check_positive
+from torchpref.checks import (
+    as_float32,
+    as_unit,
+    check_answer_values,
+    check_batch,
+    check_ids,
+    check_integer,
+    check_positive,
+)
 from torchpref.errors import ValidationError
 from torchpref.loop import (
     Batch,
@@ -411,7 +419,7 @@ class NeuralActiveLearner:
     def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:
         """Record answers (+1: A preferred, -1: B) for pending query ids."""
         ids = check_ids(ids, "ids")
-        answers = torch.as_tensor(answers).reshape(-1).cpu()
+        answers = check_answer_values(answers)
         self.noise.check_answers(answers, ids.numel())
         unknown = [int(i) for i in ids if int(i) not in self._pending]
         if unknown or ids.unique().numel() != ids.numel():
