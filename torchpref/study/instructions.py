@@ -30,8 +30,8 @@ DEFAULTS = {
 # How to answer
 
 You are choosing how **the orange car** should drive. It is seen from above on a three-lane
-road, and the camera follows it; the **white car** is another driver (it may leave the picture
-when the two cars are far apart). Both cars leave a trail.
+road, and the camera follows it; the **white car** is another driver (the picture widens when
+the two cars are far apart, so both stay in view). Both cars leave a trail.
 
 Choose the clip where the orange car drives the way you would prefer a car to drive: think of
 safety, staying on the road, keeping a lane, the distance to the white car and a sensible speed.
