@@ -23,9 +23,12 @@ $(VENV)/.dev: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.core
 	$(BIN)/torchpref run
 
+# The suite on every core (pytest-xdist): one worker per CPU, each test file on one worker, the
+# longest files first (tests/conftest.py). `make test WORKERS=0` runs it in this process alone.
+WORKERS ?= auto
 test: $(VENV)/.dev
 	$(BIN)/ruff check .
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

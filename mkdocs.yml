@@ -106,6 +106,7 @@ nav:
       - Same work, paired: results/same_work.md
       - "Population study: Driver": results/population/driver/report.md
       - "Population study: Tosser": results/population/tosser/report.md
+  - Contributing: contributing.md
 
 extra:
   generator: false  # no "Made with Material" link: the site links nowhere outside

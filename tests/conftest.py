@@ -1,14 +1,27 @@
-"""Shared test set-up: one torch thread, headless rendering, small fixtures."""
+"""Shared test set-up: one torch thread, headless rendering, small fixtures.
 
+``make test`` runs the suite on every core (pytest-xdist, ``-n auto``): each worker is its own
+process with this set-up, its own temporary folders (``tmp_path``) and its own pool cache, so
+tests never share a cache folder or a lock with another worker.
+"""
+
+import atexit
 import contextlib
 import importlib.util
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# One pool cache per test process (per xdist worker), removed at exit: the suite never writes to
+# the user's ~/.cache/torchpref, and two workers never build into one cache folder.
+_CACHE = tempfile.mkdtemp(prefix="torchpref-test-cache-")
+os.environ["TORCHPREF_CACHE"] = _CACHE
+atexit.register(shutil.rmtree, _CACHE, True)
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
@@ -38,6 +51,17 @@ def generator() -> torch.Generator:
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def installed_command() -> str:
+    """The ``torchpref`` console script that pip installed beside this Python (its path).
+
+    The tests of "the installed command" run it, not ``python -m torchpref.cli``: a broken entry
+    point in ``pyproject.toml`` fails them.
+    """
+    path = Path(sys.executable).with_name("torchpref")
+    assert path.is_file(), f"no console script {path}: install the package (pip install -e .)"
+    return str(path)
+
+
 @contextlib.contextmanager
 def script_module(relative_path: str, name: str):
     """A script of the repository (``benchmarks/...``, ``experiments/...``) imported as ``name``.
@@ -52,3 +76,56 @@ def script_module(relative_path: str, name: str):
         yield module
     finally:
         sys.modules.pop(name, None)
+
+
+# The files that take longest run first, so that the xdist workers finish together (a long file
+# started last would leave one core idle while it runs). Measured with
+# `pytest --durations=0 --junitxml=...`; order within a file is kept.
+LONGEST_FIRST = (
+    "test_reproduce.py",
+    "test_features.py",
+    "test_posterior.py",
+    "test_study_crash.py",
+    "test_study.py",
+    "test_docs_examples.py",
+    "test_pool_integrity.py",
+    "test_pool.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+# ---- under CI, a skip is a failure unless it is for the missing GPU ------------------------
+# A broken install must not turn into skips and a green run: with CI set (``.ci/run`` sets it),
+# every skip whose reason is not "needs a CUDA GPU" fails its test (or its file, for a skip at
+# import time), naming the reason.
+ALLOWED_SKIP = "needs a CUDA GPU"
+
+
+def _skip_reason(report) -> str:
+    longrepr = report.longrepr
+    return longrepr[2] if isinstance(longrepr, tuple) and len(longrepr) == 3 else str(longrepr)
+
+
+def _fail_a_skip_under_ci(report) -> None:
+    if not os.environ.get("CI") or not report.skipped or hasattr(report, "wasxfail"):
+        return
+    reason = _skip_reason(report)
+    if ALLOWED_SKIP not in reason:
+        report.outcome = "failed"
+        report.longrepr = f"skipped under CI ({ALLOWED_SKIP!r} is the only skip allowed there): {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_a_skip_under_ci(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_a_skip_under_ci(outcome.get_result())

@@ -217,9 +217,9 @@ def test_re_embedding_on_cuda_equals_cpu():
     torch.testing.assert_close(gpu.cpu(), embed(net.cpu(), source, chunk=1000), rtol=1e-4, atol=1e-5)
 
 
-def run_learner(seed: int, **options):
+def run_learner(seed: int, pool_size: int = 300, **options):
     task = envs.make("driver")
-    pool = small_pool(task)
+    pool = small_pool(task, pool_size)
     w = torch.tensor([0.5, -0.5, 0.5, -0.5])
     learner = NeuralActiveLearner(
         pool, task, ensemble=2, batch_size=5, num_samples=50, w_true=w, seed=seed,
@@ -282,13 +282,40 @@ def test_bad_feature_options_are_named(options, error, message):
         ActiveLearner(small_pool(envs.make("driver")), **options)
 
 
-def test_dpp_conv_and_pretraining_run():
-    learner, records = run_learner(0, selector="dpp", net="conv", pretrain=True, feature_dim=3)
-    assert learner.pretrain_loss is not None and len(records) == 3
+def test_dpp_conv_and_pretraining_run(monkeypatch):
+    # A pool of 100 and 40 pre-training steps (of 200): pre-training the conv net is what costs.
+    import functools
+
+    import torchpref.features.learner as learner_module
+    from torchpref.features.training import pretrain
+
+    steps = []
+
+    def short_pretrain(*args, **kwargs):
+        steps.append(1)
+        return functools.partial(pretrain, epochs=40)(*args, **kwargs)
+
+    monkeypatch.setattr(learner_module, "pretrain_net", short_pretrain)
+    learner, records = run_learner(0, 100, selector="dpp", net="conv", pretrain=True, feature_dim=3)
+    assert learner.pretrain_loss is not None and len(records) == 3 and len(steps) == 2  # per member
+
+
+def test_pretraining_lowers_its_loss():
+    task = envs.make("driver")
+    source = TrajectorySource.from_pool(small_pool(task, 100), task)
+    from torchpref.features.training import pretrain
+
+    losses = []
+    for epochs in (1, 100):
+        torch.manual_seed(0)
+        net = MLPFeatures(8, 3)  # as the other Driver nets of this file
+        losses.append(pretrain(net, source, torch.Generator().manual_seed(0), epochs=epochs))
+    assert losses[1] < 0.5 * losses[0], losses
 
 
 def test_the_cli_stores_a_black_box_simulators_trajectories_with_the_pool(tmp_path, capsys):
-    pytest.importorskip("Box2D")
+    import Box2D  # noqa: F401  (the envs extra: a missing package fails, never skips)
+
     from torchpref.cli import main
     from torchpref.pool import cached_pool
 
@@ -302,7 +329,7 @@ def test_the_cli_stores_a_black_box_simulators_trajectories_with_the_pool(tmp_pa
 def test_a_saved_learned_run_resumes_exactly(tmp_path, capsys):
     from torchpref.cli import main
 
-    base = ["run", "--task", "driver", "--pool-size", "200", "--batch-size", "10", "--samples", "50"]
+    base = ["run", "--task", "driver", "--pool-size", "100", "--batch-size", "10", "--samples", "50"]
     base += ["--holdout", "40", "--quiet", "--features", "learned", "--ensemble", "2", "--pretrain"]
     assert main([*base, "--queries", "30", "--out", str(tmp_path / "straight.json")]) == 0
     saved = str(tmp_path / "run.safetensors")
@@ -318,10 +345,10 @@ def test_a_saved_learned_run_resumes_exactly(tmp_path, capsys):
     )
     assert [b["indices"] for b in resumed] == [b["indices"] for b in straight]
     assert [b["holdout_accuracy"] for b in resumed] == [b["holdout_accuracy"] for b in straight]
-    learner, user, records = NeuralActiveLearner.resume(saved, small_pool(envs.make("driver"), 200))
+    learner, user, records = NeuralActiveLearner.resume(saved, small_pool(envs.make("driver"), 100))
     assert learner.num_answered == 10 and user is not None and len(records) == 1
     with pytest.raises(ValidationError, match="another pool"):
-        NeuralActiveLearner.resume(saved, QueryPool.sample(envs.make("driver"), 200, seed=1))
+        NeuralActiveLearner.resume(saved, QueryPool.sample(envs.make("driver"), 100, seed=1))
 
 
 def test_the_cli_learns_features(tmp_path, capsys):

@@ -139,8 +139,7 @@ def test_two_workers_give_the_same_pool(tmp_path):
 
 @pytest.mark.slow
 def test_simulator_pool_is_the_same_for_one_and_two_workers_and_resumes(tmp_path):
-    pytest.importorskip("mujoco")
-    task = envs.make("swimmer")
+    task = envs.make("swimmer")  # mujoco: the envs extra
     one = QueryPool.build(task, tmp_path / "w1", 30, seed=1, chunk_size=10, workers=1, progress=False)
     two = QueryPool.build(task, tmp_path / "w2", 30, seed=1, chunk_size=10, workers=2, progress=False)
     assert torch.equal(one.features, two.features) and torch.equal(one.inputs, two.inputs)
@@ -155,7 +154,6 @@ def test_a_killed_build_resumes_where_it_stopped(tmp_path):
     import sys
     import time
 
-    pytest.importorskip("mujoco")
     out = tmp_path / "pool"
     cmd = [
         sys.executable,
@@ -182,7 +180,9 @@ def test_a_killed_build_resumes_where_it_stopped(tmp_path):
     written = len(list(out.glob("chunk_*.safetensors")))
     assert 1 <= written < 8, written
     assert not json.loads((out / "manifest.json").read_text())["complete"]
-    assert subprocess.run(cmd, capture_output=True).returncode == 0
+    from torchpref.cli import main
+
+    assert main(cmd[3:]) == 0  # the resume in this process: only the kill needs a child
     resumed = QueryPool.load(out)
     fresh = QueryPool.sample(envs.make("swimmer"), 80, seed=2, chunk_size=10)
     assert torch.equal(resumed.features, fresh.features)

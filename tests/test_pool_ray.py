@@ -1,25 +1,39 @@
-"""The Ray backend builds the same pool as local processes (a local Ray on loopback)."""
+"""The Ray backend builds the same pool as local processes (a local Ray on loopback).
+
+The file's tests share one local Ray: the first build starts it, the module's end shuts it down.
+"""
 
 import pytest
+import ray  # the ray extra: a missing package fails, never skips
 import torch
 
 from torchpref import envs
 from torchpref.pool import QueryPool
 
-ray = pytest.importorskip("ray")
+from .test_pool_trajectories import assert_worker_built_chunks_carry_the_trajectories
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    assert not ray.is_initialized()
+    yield
+    ray.shutdown()
 
 
 @pytest.mark.slow
-def test_ray_backend_gives_the_same_pool(tmp_path):
+def test_ray_backend_gives_the_same_pool(tmp_path, local_ray):
     task = envs.make("lds", dim=3)
     local = QueryPool.build(task, tmp_path / "local", 90, seed=4, chunk_size=30, progress=False)
-    try:
-        remote = QueryPool.build(
-            task, tmp_path / "ray", 90, seed=4, chunk_size=30, workers=2, backend="ray", progress=False
-        )
-    finally:
-        ray.shutdown()
+    remote = QueryPool.build(
+        task, tmp_path / "ray", 90, seed=4, chunk_size=30, workers=2, backend="ray", progress=False
+    )
+    assert ray.is_initialized()  # the build started the Ray it ran on
     assert torch.equal(local.inputs, remote.inputs) and torch.equal(local.features, remote.features)
+
+
+@pytest.mark.slow
+def test_ray_built_chunks_carry_the_trajectories(tmp_path, local_ray):
+    assert_worker_built_chunks_carry_the_trajectories(tmp_path, "ray")
 
 
 def test_unknown_backend_is_named(tmp_path):

@@ -218,29 +218,20 @@ def test_the_cache_adds_trajectories_to_an_entry_without_them():
     assert cached_pool(task, 30, 0, progress=False)[2]  # and serves runs without them
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("backend", ["process", "ray"])
-def test_worker_built_chunks_carry_the_trajectories(tmp_path, backend):
-    if backend == "ray":
-        ray = pytest.importorskip("ray")
+def assert_worker_built_chunks_carry_the_trajectories(tmp_path, backend):
     task = envs.make("driver")
     local = QueryPool.build(task, tmp_path / "one", 40, chunk_size=10, trajectories=True, progress=False)
-    try:
-        pool = QueryPool.build(
-            task,
-            tmp_path / "w",
-            40,
-            chunk_size=10,
-            workers=2,
-            backend=backend,
-            trajectories=True,
-            progress=False,
-        )
-    finally:
-        if backend == "ray":
-            ray.shutdown()
+    pool = QueryPool.build(
+        task, tmp_path / "w", 40, chunk_size=10, workers=2, backend=backend, trajectories=True, progress=False
+    )
     assert torch.equal(pool.raw_trajectories.varying, local.raw_trajectories.varying)
     assert torch.equal(pool.raw_trajectories.constant, local.raw_trajectories.constant)
+
+
+@pytest.mark.slow
+def test_worker_built_chunks_carry_the_trajectories(tmp_path):
+    # the Ray backend's case is in test_pool_ray.py, on the Ray that file starts once
+    assert_worker_built_chunks_carry_the_trajectories(tmp_path, "process")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")

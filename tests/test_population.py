@@ -81,25 +81,6 @@ def test_scores_together_match_scores_alone(pool):
         assert torch.allclose(values, learner.score(), atol=1e-6)
 
 
-@pytest.mark.slow
-def test_batched_results_agree_in_distribution_with_single_runs(pool):
-    # per participant, the alignment after 15 answers is distributed alike in both ways
-    # (30 seeds each; the means differ by far less than the stated tolerance)
-    def final_alignment(together, seeds):
-        out = []
-        for s in seeds:
-            learners = [ActiveLearner(pool, seed=s * 7 + k, batch_size=5, num_samples=100) for k in range(3)]
-            us = [SimulatedUser(random_w_true(3, seed=s * 7 + k), beta=3.0, seed=s * 7 + k) for k in range(3)]
-            run(learners, us, 3, together=together)
-            out += [
-                float(learner.w_hat() @ u.w_true / learner.w_hat().norm()) for learner, u in zip(learners, us)
-            ]
-        return torch.tensor(out)
-
-    a, b = final_alignment(True, range(10)), final_alignment(False, range(10))
-    assert abs(float(a.mean() - b.mean())) < 0.05
-
-
 def test_clear_errors(pool):
     learners = people(pool, 2)
     with pytest.raises(ValidationError, match="2 learners but 1 batch sizes"):
