@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -54,3 +55,25 @@ def test_ctrl_c_during_run_exits_130_and_writes_the_partial_run(tmp_path):
         assert run["batches"], "the partial run has the batches done before Ctrl-C"
         queries = run["batches"][-1]["queries"]
         assert f"interrupted after {queries} queries; the partial run is in {out}" in stderr
+
+
+def test_without_out_the_partial_run_goes_to_a_named_file(tmp_path, monkeypatch, capsys):
+    import torchpref.learner
+    from torchpref.cli import main
+
+    monkeypatch.setenv("TORCHPREF_CACHE", str(tmp_path / "cache"))
+    real_run = torchpref.learner.ActiveLearner.run
+
+    def interrupted_run(self, user, num_queries):
+        real_run(self, user, 20)  # two batches of 10, through the callbacks
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torchpref.learner.ActiveLearner, "run", interrupted_run)
+    small = ["--queries", "40", "--pool-size", "500", "--samples", "100", "--holdout", "0", "--quiet"]
+    assert main(["run", *small]) == 130
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if x.startswith("interrupted after 20 queries"))
+    path = line.split("the partial run is in ")[1]
+    assert path.startswith(str(tmp_path / "cache" / "runs" / "torchpref-run-"))
+    run = json.loads(Path(path).read_text())
+    assert run["interrupted"] and [b["queries"] for b in run["batches"]] == [10, 20]
