@@ -26,7 +26,14 @@ def add_parser(sub) -> None:
         help="create, add-participant, serve, status, revoke, export, report or terminal",
     )
 
-    create = commands.add_parser("create", help="make a study folder from a pool: config, clips, database")
+    create = commands.add_parser(
+        "create",
+        help="make a study folder from a pool: config, clips, database",
+        description="Make a study folder from a pool: its configuration, a clip of every trajectory and "
+        "the answer database. Participants then get links (add-participant) and answer in a browser (serve).",
+        epilog="Letters: N queries per participant, b queries per batch, B candidates a diversity method "
+        "keeps before choosing its batch, M posterior samples.",
+    )
     create.add_argument("dir", help="the study folder to create")
     create.add_argument("--task", required=True, help="the pool's task (checked against the pool)")
     create.add_argument("--pool", required=True, help="a pool folder (best built with --pairs-from N)")
