@@ -69,7 +69,9 @@ def add_parser(sub) -> None:
         help="fix the participants' rationality to this number (default: inferred per participant)",
     )
     create.add_argument("--samples", type=int, default=learner["num_samples"], help="M posterior samples")
-    create.add_argument("--prefilter", type=int, default=None, help="B, candidates for diversity")
+    create.add_argument(
+        "--prefilter", type=int, default=None, help="B, candidates a diversity method keeps (default 20 b)"
+    )
     create.add_argument(
         "--sampler", default=learner["sampler"], type=registry_choice(SAMPLERS.names(), "sampler"),
         help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
