@@ -87,7 +87,7 @@ def test_run_help_groups_its_options(capsys):
         main(["run", "--help"])
     out = capsys.readouterr().out
     sections = [line[:-1] for line in out.splitlines() if line.endswith(":") and not line.startswith(" ")]
-    assert sections[-5:] == ["task and pool", "the learner", "learned features", "the simulated user",
-                             "running and output"]  # fmt: skip
+    expected = ["task and pool", "the learner", "learned features", "queries and the simulated user"]
+    assert sections[-5:] == [*expected, "running and output"]
     general = out.split("\noptions:\n")[1].split("\n\n")[0]
     assert "--help" in general and "--queries" not in general  # every run option is in a section
