@@ -5,11 +5,10 @@ import math
 
 import numpy as np
 import pytest
+import pytorch_kinematics  # noqa: F401  (the envs extra: a missing package fails, never skips)
 import torch
 
-pytest.importorskip("pytorch_kinematics")
-
-from torchpref.envs import make  # noqa: E402
+from torchpref.envs import make
 
 LENGTHS = (0.375, 0.375, 0.25)  # upper arm, forearm, hand; the column is 0.25 m high
 TARGET = np.array([0.5, 0.3, 0.4])

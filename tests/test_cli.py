@@ -7,6 +7,8 @@ import pytest
 
 from torchpref.cli import main
 
+from .conftest import installed_command
+
 SMALL = ["--pool-size", "800", "--queries", "20", "--samples", "200", "--holdout", "100", "--quiet"]
 
 
@@ -120,7 +122,7 @@ def test_bad_input_is_one_line_and_nonzero(args, message, capsys):
 
 def test_error_from_the_installed_command_has_no_traceback(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "torchpref.cli", "run", "--queries", "15"],
+        [installed_command(), "run", "--queries", "15"],
         capture_output=True,
         text=True,
         timeout=120,

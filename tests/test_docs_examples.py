@@ -6,6 +6,7 @@ are signatures (``fn(psi: Tensor [K, d], ...) -> ...``) and are only listed. The
 fresh folder (its install block, ``make`` and ``pip``, does not).
 """
 
+import importlib
 import os
 import re
 import shlex
@@ -43,7 +44,7 @@ def test_the_readme_and_the_docs_have_examples():
 @pytest.mark.parametrize("path, code", EXAMPLES)
 def test_example_runs(path, code, capsys):
     if path.name in NEEDS:
-        pytest.importorskip(NEEDS[path.name])
+        importlib.import_module(NEEDS[path.name])  # the envs extra: a missing one fails, never skips
     exec(compile(code, str(path), "exec"), {"__name__": "__docs__"})
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import html
+import importlib
 import os
 import re
 import subprocess
@@ -46,7 +47,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def site(tmp_path_factory) -> Path:
     for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
-        pytest.importorskip(module, reason="the docs extra is not installed: pip install -e '.[docs]'")
+        importlib.import_module(module)  # the docs extra of dev: a missing package fails, never skips
     out = tmp_path_factory.mktemp("site")
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "OMP_NUM_THREADS": "1"}
     config = str(ROOT / "mkdocs.yml")

@@ -9,18 +9,10 @@ import torch
 from torchpref import envs
 from torchpref.cli import main
 
-NEEDS = {
-    "swimmer": "mujoco",
-    "tosser": "mujoco",
-    "arm": "pytorch_kinematics",
-    "lunar_lander": "Box2D",
-    "mountain_car": "gymnasium",
-}
-
 
 def make(name):
-    if name in NEEDS:
-        pytest.importorskip(NEEDS[name])
+    # every task's simulator comes with the install (`pip install -e ".[dev]"`): a missing one
+    # fails here rather than skipping
     return envs.make(name)
 
 
@@ -88,4 +80,7 @@ def test_run_works_on_every_task(name, tmp_path, monkeypatch):
         assert main(args) == 0
         result = json.loads(out.read_text())
         assert result["config"]["task"] == name and len(result["batches"]) == 2
-        assert -1 <= result["batches"][-1]["alignment"] <= 1
+        last = result["batches"][-1]
+        w_hat, w_true = torch.tensor(last["w_hat"]), torch.tensor(result["w_true"])
+        cosine = float(w_hat @ w_true / (w_hat.norm() * w_true.norm()))
+        assert last["alignment"] == pytest.approx(cosine, abs=1e-5)  # the recorded value, recomputed

@@ -4,14 +4,14 @@ and a run whose --out fails at the end still saves its records."""
 import json
 import os
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from torchpref.cli import main, preflight
 from torchpref.resources import cpu_count
+
+from .conftest import installed_command
 
 SMALL = ["--pool-size", "800", "--queries", "20", "--samples", "200", "--holdout", "100", "--quiet"]
 GB = 10**9
@@ -33,6 +33,17 @@ def one_line_error(capsys) -> str:
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
     return err
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    """Fails the test if any trajectory is simulated: "refused before any work", without a clock."""
+    import torchpref.pool
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a pool chunk was simulated before the refusal")
+
+    monkeypatch.setattr(torchpref.pool, "simulate_chunk", refuse)
 
 
 def no_pool_was_built(cache) -> bool:
@@ -85,10 +96,8 @@ def test_a_late_write_failure_saves_the_run_in_a_fallback_file(tmp_path, cache, 
 
 
 # ---- the pool must serve the queries ----------------------------------------------------------
-def test_more_queries_than_the_pool_holds_are_refused_at_once(cache, capsys):
-    start = time.perf_counter()
+def test_more_queries_than_the_pool_holds_are_refused_at_once(cache, no_simulation, capsys):
     assert main(["run", *SMALL, "--queries", "1000"]) == 2
-    assert time.perf_counter() - start < 1
     assert (
         "--queries 1000 is more than the 800 queries the pool holds (--pool-size 800); lower --queries, "
         "build a bigger pool, or pass --allow-repeats" in one_line_error(capsys)
@@ -119,10 +128,10 @@ def test_a_saved_pool_too_small_for_the_queries_is_refused(tmp_path, capsys):
         (["--task-dim", "100000000"], "--task-dim 100000000 needs at least"),
     ],
 )
-def test_sizes_beyond_the_machine_are_refused_within_a_second(args, message, machine_22gb, cache, capsys):
-    start = time.perf_counter()
+def test_sizes_beyond_the_machine_are_refused_before_any_work(
+    args, message, machine_22gb, cache, no_simulation, capsys
+):
     assert main(["run", "--quiet", *args]) == 2
-    assert time.perf_counter() - start < 1
     err = one_line_error(capsys)
     assert message in err and "this machine has 22 GB available; lower " + args[0] in err
     assert no_pool_was_built(cache)
@@ -163,7 +172,7 @@ def test_a_huge_pool_is_refused_by_the_installed_command_before_any_work(tmp_pat
     # The options come from the registries (so torch loads), but nothing is built or cached.
     env = dict(os.environ, TORCHPREF_CACHE=str(tmp_path / "cache"))
     proc = subprocess.run(
-        [sys.executable, "-m", "torchpref.cli", "run", "--pool-size", "1000000000000"],
+        [installed_command(), "run", "--pool-size", "1000000000000"],
         capture_output=True,
         text=True,
         timeout=60,

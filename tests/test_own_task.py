@@ -5,17 +5,16 @@ import json
 import re
 from pathlib import Path
 
+import gymnasium  # noqa: F401  (the envs extra: a missing package fails, never skips)
 import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("gymnasium")
-
-from torchpref import envs  # noqa: E402
-from torchpref.cli import main  # noqa: E402
-from torchpref.envs import GymnasiumTask  # noqa: E402
-from torchpref.errors import TorchprefTypeError, UnknownNameError, ValidationError  # noqa: E402
-from torchpref.pool import QueryPool  # noqa: E402
+from torchpref import envs
+from torchpref.cli import main
+from torchpref.envs import GymnasiumTask
+from torchpref.errors import TorchprefTypeError, UnknownNameError, ValidationError
+from torchpref.pool import QueryPool
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "own_task.md"
 MARKER = "# mytasks.py ends here"
@@ -116,8 +115,6 @@ def test_a_given_initial_state_is_written_by_the_hook():
 
 
 def test_truncation_before_the_horizon_is_an_error():
-    import gymnasium
-
     task = GymnasiumTask(
         lambda render_mode=None: gymnasium.make("MountainCarContinuous-v0", max_episode_steps=5),
         car_features,

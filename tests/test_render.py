@@ -1,7 +1,5 @@
 """Rendering: non-blank frames for Driver/MountainCar/LunarLander, side-by-side clips, GIF/MP4 files."""
 
-import importlib.util
-
 import numpy as np
 import pytest
 import torch
@@ -115,7 +113,6 @@ def test_gif_reads_back(tmp_path):
         assert im.info["duration"] == 100
 
 
-@pytest.mark.skipif(importlib.util.find_spec("imageio_ffmpeg") is None, reason="imageio-ffmpeg not installed")
 def test_mp4_reads_back_padded_to_16(tmp_path):
     import imageio.v3 as iio
 

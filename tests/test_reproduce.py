@@ -180,7 +180,8 @@ def test_plot_reads_run_json_against_queries_and_seconds(tmp_path, batch_size_ru
 
 @pytest.mark.slow
 def test_the_ray_backend_gives_the_same_runs_as_processes(tmp_path):
-    ray = pytest.importorskip("ray")
+    import ray  # the ray extra: a missing package fails, never skips
+
     config = tmp_path / "tiny.toml"
     text = config_path("batch-size").read_text()
     config.write_text(text.replace('keep = ["b1", "b5", "b10", "b20"]', 'keep = ["b5", "b10"]'))
@@ -229,10 +230,8 @@ def ray_head():
 
     Stopped by signalling that session only: ``ray stop`` would stop every Ray of this user.
     """
-    pytest.importorskip("ray")
-    exe = Path(sys.executable).with_name("ray")
-    if not exe.exists() or not sys.platform.startswith("linux"):
-        pytest.skip("needs the ray command next to python, on Linux")
+    exe = Path(sys.executable).with_name("ray")  # the ray extra installs the command beside python
+    assert exe.exists(), f"no {exe}: install the ray extra"
     temp = tempfile.mkdtemp(prefix="tpray", dir="/tmp")  # short: Ray's socket paths have a limit
     port = _free_port()
     ports = {p: _free_port() for p in ("ray-client-server", "dashboard", "dashboard-agent-listen")}

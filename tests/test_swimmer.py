@@ -3,14 +3,13 @@ input checks, shapes and rendering."""
 
 import math
 
+import gymnasium  # noqa: F401  (the envs extra: a missing package fails, never skips)
+import mujoco
 import numpy as np
 import pytest
 import torch
 
-mujoco = pytest.importorskip("mujoco")
-pytest.importorskip("gymnasium")
-
-from torchpref.envs import make  # noqa: E402
+from torchpref.envs import make
 
 REFERENCE = [
     ([0.0, 0.0, 0.0] + [1.0, -1.0] * 12, [-0.530536, 0.555224, 1.272748]),

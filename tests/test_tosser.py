@@ -5,13 +5,12 @@ import math
 import subprocess
 import sys
 
+import mujoco  # the envs extra: a missing package fails, never skips
 import numpy as np
 import pytest
 import torch
 
-mujoco = pytest.importorskip("mujoco")
-
-from torchpref.envs import make  # noqa: E402
+from torchpref.envs import make
 
 REFERENCE = [
     ([0, 0, 0, -0.085, 0, 1, 1, -1, -1], [0.750507, -0.487036, 0.623300, 0.415435]),
