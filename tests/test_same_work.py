@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+from scipy.stats import wilcoxon
 
 from .conftest import script_module
 
@@ -51,7 +52,8 @@ def test_runs_write_json_and_resume(swept):
     runs = {p: json.loads(p.read_text()) for p in paths}
     for r in runs.values():
         assert set(r["checkpoints"]) == {"10", "20"}
-        assert all(-1 <= a <= 1 for a in r["checkpoints"].values())
+        # each checkpoint is the alignment recorded after that many queries
+        assert r["checkpoints"] == {str(n): r["alignment"][r["queries"].index(n)] for n in (10, 20)}
         assert r["ess"] > 0 and r["r_hat"] > 0 and r["seconds"] > 0
         assert (r["asked"], r["repeats"]) == (20, 0)
     # pairing: under a seed both variants ask the same random first batch
@@ -78,7 +80,10 @@ def test_paired_table_and_report(swept, tmp_path):
     assert list(diffs) == ["random"]
     first = diffs["random"][10]
     assert (first["n"], first["mean"], first["p"]) == (2, 0.0, 1.0)  # identical first batches: all ties
-    assert diffs["random"][20]["n"] == 2 and 0 <= diffs["random"][20]["p"] <= 1
+    # at N = 20, the figures against a hand computation and SciPy's exact signed-rank test
+    d = [runs["random"][s]["checkpoints"]["20"] - runs["se"][s]["checkpoints"]["20"] for s in (0, 1)]
+    assert diffs["random"][20]["n"] == 2 and diffs["random"][20]["mean"] == pytest.approx(sum(d) / 2)
+    assert diffs["random"][20]["p"] == pytest.approx(wilcoxon(d, method="exact").pvalue)
     md = sw.write_report(out, tmp_path / "report", baseline="se", command="python experiments/same_work.py x")
     text = md.read_text()
     assert md.name == "same_work.md"

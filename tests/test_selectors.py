@@ -264,13 +264,32 @@ def test_boundary_medoids_are_exact_hull_vertices(d, seed):
     assert set(chosen) <= vertices
 
 
+def shell_and_core_pool(seed: int, K: int = 400, d: int = 6, shell: int = 24, core: int = 56):
+    """A pool whose shortlist (the top 80 values) is ``shell`` unit vectors around ``core``
+    points near the origin: only the shell are hull vertices, and the core holds the best values.
+    """
+    g = torch.Generator().manual_seed(seed)
+    psi = torch.randn(K, d, generator=g)
+    psi = psi / psi.norm(dim=1, keepdim=True)
+    psi[shell:] *= 0.05
+    values = torch.rand(K, generator=g)
+    values[:shell] += 1.0
+    values[shell : shell + core] += 2.0
+    return psi, values
+
+
 @pytest.mark.parametrize("seed", range(2))
 def test_boundary_medoids_from_d6_are_hull_vertices(seed):
-    psi, values = random_pool(K=400, d=6, seed=seed)
+    # Most of the shortlist is inside the hull: a random pick of 4 of its 80 points passes with
+    # probability C(24, 4) / C(80, 4) < 1 %, and the 4 best values are all inside.
+    psi, values = shell_and_core_pool(seed)
     b = 4
     index, pts = top_psi(psi, values, 20 * b)
     vertices = {index[v] for v in ConvexHull(pts).vertices}
+    assert len(vertices) == 24 and math.comb(24, b) / math.comb(20 * b, b) < 0.01
+    assert not set(index[:b]) & vertices  # the greedy choice would fail
     chosen = select("boundary_medoids", psi, values, b, generator=torch.Generator().manual_seed(seed))
+    assert hull_vertices(torch.as_tensor(pts))[1] == "support"  # d = 6: the approximate method
     assert set(chosen.tolist()) <= vertices
 
 

@@ -95,13 +95,43 @@ def test_models_without_ties_refuse_them_clearly():
 SAMPLERS = [  # (name, options, M): small runs, Pyro's NUTS being the slowest per step
     ("adaptive_metropolis", {"num_chains": 20}, 200),
     ("adaptive_metropolis", {"num_chains": 20, "prior": "sphere"}, 200),
-    ("adaptive_metropolis_chain", {"burn_in": 300, "thin": 3}, 200),
-    ("nuts", {"warmup": 20, "max_tree_depth": 4, "prior": "sphere"}, 40),
+    ("adaptive_metropolis_chain", {"burn_in": 1000, "thin": 3}, 200),  # one chain: the paper's burn-in
+    ("nuts", {"warmup": 20, "max_tree_depth": 4, "prior": "sphere"}, 80),
 ]
 
 
+def exact_statistics(beta: float, delta: float, prior: str, n: int = 25) -> tuple[float, float]:
+    """``E|u|`` after ``n`` ties and ``E[u]`` after ``n`` strict +1 answers to the query ``q``,
+    for ``u = (w / |w|) . q`` in d = 3, by a 1-d midpoint rule over ``t = w . q``.
+
+    The likelihood depends on ``t`` alone. Sphere prior: ``t`` is uniform on [-1, 1] and
+    ``u = t``. Ball prior: ``t`` has density ``(1 - t^2) * 3/4``, and given ``t`` the rest of ``w``
+    is uniform in a disk of radius ``R = sqrt(1 - t^2)``, so that ``E[|u| | t] = 2|t| / (1 + |t|)``.
+    """
+    k = 4000
+    sums = {"tie": [0.0, 0.0], "strict": [0.0, 0.0]}
+    for i in range(k):
+        t = -1 + (i + 0.5) * 2 / k
+        plus, _, tie = _probs(beta * t, delta)
+        weight = 1.0 if prior == "sphere" else 1 - t * t
+        u_abs = abs(t) if prior == "sphere" else 2 * abs(t) / (1 + abs(t))
+        for key, lik, stat in (("tie", tie, u_abs), ("strict", plus, math.copysign(u_abs, t))):
+            w = weight * math.exp(n * math.log(lik))
+            sums[key][0] += w * stat
+            sums[key][1] += w
+    return sums["tie"][0] / sums["tie"][1], sums["strict"][0] / sums["strict"][1]
+
+
+def agrees(ties_abs_mean: float, strict_mean: float, exact: tuple[float, float]) -> bool:
+    """The stated tolerances: the tie mean within a factor 0.7 to 1.45 of the exact one, the strict
+    mean within 0.06 (measured on seeds 0-5 here: factors 0.76 to 1.32, differences <= 0.053)."""
+    return 0.7 < ties_abs_mean / exact[0] < 1.45 and abs(strict_mean - exact[1]) < 0.06
+
+
 @pytest.mark.parametrize("name,options,M", SAMPLERS)
-def test_many_ties_pull_w_dot_psi_to_zero_and_strict_answers_push_it_away(name, options, M):
+def test_ties_and_strict_answers_match_the_exact_one_dimensional_posterior(name, options, M):
+    # 25 ties (or 25 strict answers) to one query q: the posterior of u = w . q, computed exactly
+    # on a grid, against the sampler's draws. The prior alone gives E|u| = 1/2 (sphere).
     noise = WeakPreference(beta=4.0, delta=1.0)
     sampler = make_sampler(name, 3, likelihood=noise, **options)
     q = torch.tensor([[1.0, 0.0, 0.0]])
@@ -109,9 +139,12 @@ def test_many_ties_pull_w_dot_psi_to_zero_and_strict_answers_push_it_away(name, 
     g = torch.Generator().manual_seed(0)
     ties = sampler.sample(psi, torch.zeros(25), M, generator=g).samples @ q[0]
     strict = sampler.sample(psi, torch.ones(25), M, generator=g).samples @ q[0]
-    # prior: |w . q| has mean 1/2 for unit w in d = 3; the tie posterior puts it near 0
-    assert float(ties.abs().mean()) < 0.2
-    assert float(strict.mean()) > 0.6
+    prior = options.get("prior", "ball")
+    got = (float(ties.abs().mean()), float(strict.mean()))
+    assert agrees(*got, exact_statistics(4.0, 1.0, prior)), (got, exact_statistics(4.0, 1.0, prior))
+    # The test of the test: the same draws fail against a planted wrong model's exact posterior.
+    for wrong in ((8.0, 1.0), (4.0, 4.0)):  # beta x 2, delta x 4
+        assert not agrees(*got, exact_statistics(*wrong, prior)), wrong
 
 
 def test_the_sampler_likelihood_with_ties_is_the_noise_model_log_prob():
@@ -165,7 +198,8 @@ def test_information_gain_over_three_outcomes_matches_a_brute_force_loop():
     torch.testing.assert_close(fast, expected)
     torch.testing.assert_close(graded.detach(), expected)
     assert bool((fast >= -1e-12).all())
-    graded.sum().backward()  # gradients exist for the non-batch optimiser
+    # the gradient the non-batch optimiser follows, against central differences (float64)
+    torch.autograd.gradcheck(lambda p: objective(p), (psi.clone().requires_grad_(),))
 
 
 def test_information_gain_over_three_outcomes_reduces_sensibly():
