@@ -265,14 +265,6 @@ RUN_GROUPS = {  # run --help's sections: dests in order
     "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
                     "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats"],
     "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain"],
-    "the simulated user": ["user", "user_beta", "user_agreement", "w_true", "queries", "seed"],
-    "running and output": ["device", "threads", "logdir", "out", "quiet", "save", "resume"],
-}  # fmt: skip
-RUN_GROUPS = {  # run --help's sections: dests in order
-    "task and pool": ["task", "task_dim", "pool", "pool_size", "pool_seed", "pairs_from", "holdout", "yes"],
-    "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
-                    "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats"],
-    "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain"],
     "queries and the simulated user": ["queries", "seed", "user", "user_beta", "user_agreement", "w_true"],
     "running and output": ["device", "threads", "logdir", "out", "quiet", "save", "resume"],
 }  # fmt: skip
