@@ -278,3 +278,18 @@ def test_participant_goes_through_the_whole_study(study, server, browser):
         assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     finally:
         db.close()
+
+
+def test_the_token_moves_from_the_address_into_the_tabs_session(study, server, browser):
+    _, participant = study
+    page = browser.new_page()
+    page.set_default_timeout(WAIT_MS)
+    page.goto(server + "/?token=" + participant["token"], wait_until="domcontentloaded")
+    page.wait_for_function("() => document.getElementById('app').dataset.state !== 'loading'")
+    assert page.evaluate("() => document.getElementById('app').dataset.state") != "error"
+    assert participant["token"] not in page.url and page.url.rstrip("/") == server
+    assert page.evaluate("() => window.sessionStorage.getItem('torchpref-token')") == participant["token"]
+    page.reload(wait_until="domcontentloaded")  # the address has no token now: the session has it
+    page.wait_for_function("() => document.getElementById('app').dataset.state !== 'loading'")
+    assert page.evaluate("() => document.getElementById('app').dataset.state") != "error"
+    page.close()
