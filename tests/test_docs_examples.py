@@ -1,9 +1,17 @@
-"""The README's and the docs' Python examples run as written.
+"""The README's and the docs' examples run as a user runs them, and print what the docs say.
 
 A ```` ```python ```` block counts as an example when it starts with an import; the other blocks
-are signatures (``fn(psi: Tensor [K, d], ...) -> ...``) and are only listed. The quickstart's
-```` ```bash ```` blocks of ``torchpref`` commands run too, one command after the other in a
-fresh folder (its install block, ``make`` and ``pip``, does not).
+are signatures (``fn(psi: Tensor [K, d], ...) -> ...``) and are only listed. Each page's examples
+run in a fresh Python process, in a fresh folder, with a user's environment: the project's
+``python`` first on PATH (as after ``source .venv/bin/activate``), a fresh HOME, and none of the
+suite's variables (no MUJOCO_GL, SDL_VIDEODRIVER or TORCHPREF_CACHE); only OMP_NUM_THREADS=1 is
+kept, the suite's one torch thread. Each example runs in a namespace of its own. Where the page
+says "It prints `...`" after an example, the last line the example printed must be that line, its
+numbers within ``PRINT_TOL``.
+
+The quickstart's ```` ```bash ```` blocks of ``torchpref`` commands run too, with the installed
+``torchpref`` command, one after the other in a fresh folder (its install block, ``make`` and
+``pip``, does not).
 """
 
 import importlib
@@ -16,11 +24,16 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import installed_command
+
 ROOT = Path(__file__).resolve().parents[1]
 FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-NEEDS = {"tasks_mujoco.md": "mujoco"}  # optional dependency an example needs
+NEEDS = {"tasks_mujoco.md": "mujoco"}  # the envs extra: imported here, so a missing one fails
 QUICKSTART = ROOT / "docs" / "quickstart.md"
 COMMAND_SECONDS = 240  # per command of the quickstart (each takes a few seconds)
+PAGE_SECONDS = 600  # all the examples of one page
+PRINT_TOL = 0.005  # a documented figure of 3 decimals: the printed one within half a hundredth
+NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
 
 
 def blocks():
@@ -29,23 +42,116 @@ def blocks():
         for i, m in enumerate(re.finditer(r"```python\n(.*?)```", text, re.S)):
             code = m.group(1)
             if code.lstrip().startswith(("import ", "from ")):
-                yield pytest.param(path, code, id=f"{path.name}[{i}]")
+                documented = re.match(r"\s*It prints `([^`]*)`", text[m.end() :])
+                yield pytest.param(path, i, documented and documented.group(1), id=f"{path.name}[{i}]")
 
 
 EXAMPLES = list(blocks())
 
 
+WRITES = {("own_task.md", 0): ["pendulum_best.gif"]}  # files an example writes to its temp folder
+
+
+def user_env(home: Path, temp: Path | None = None) -> dict[str, str]:
+    """A user's shell after ``source .venv/bin/activate``: nothing of the test harness.
+
+    ``temp`` (``TMPDIR``) keeps what an example writes to the temporary folder inside the test's.
+    """
+    bin_dir = str(Path(sys.executable).parent)
+    env = {
+        "PATH": os.pathsep.join([bin_dir, "/usr/local/bin", "/usr/bin", "/bin"]),
+        "VIRTUAL_ENV": str(Path(bin_dir).parent),
+        "HOME": str(home),
+        "LANG": "C.UTF-8",
+        "OMP_NUM_THREADS": "1",
+    }
+    return env if temp is None else {**env, "TMPDIR": str(temp)}
+
+
+# Runs the page's examples given as files, each in a fresh namespace, in this process; one line
+# "@@ <index> ok" or "@@ <index> failed" after each, the traceback on stderr.
+RUNNER = """
+import runpy, sys, traceback
+for index, script in zip(sys.argv[1::2], sys.argv[2::2]):
+    try:
+        runpy.run_path(script, run_name="__main__")
+        print(f"@@ {index} ok", flush=True)
+    except BaseException:
+        traceback.print_exc()
+        print(f"@@ {index} failed", flush=True)
+"""
+_pages: dict[Path, dict] = {}
+
+
+def run_page(path: Path, tmp_path_factory) -> dict:
+    """Each example's printed lines and outcome, the page's examples run once in one process."""
+    if path not in _pages:
+        folder = tmp_path_factory.mktemp(path.stem)
+        (folder / "home").mkdir()
+        work = folder / "work"
+        work.mkdir()
+        args = []
+        for i, m in enumerate(re.finditer(r"```python\n(.*?)```", path.read_text(), re.S)):
+            if any(p.values[:2] == (path, i) for p in EXAMPLES):
+                script = folder / f"example_{i}.py"
+                script.write_text(m.group(1))
+                args += [str(i), str(script)]
+        done = subprocess.run(
+            [sys.executable, "-c", RUNNER, *args],
+            cwd=work,
+            env=user_env(folder / "home", temp=work),
+            capture_output=True,
+            text=True,
+            timeout=PAGE_SECONDS,
+        )
+        results, printed = {}, []
+        for line in done.stdout.splitlines():
+            marker = re.fullmatch(r"@@ (\d+) (ok|failed)", line)
+            if marker:
+                results[int(marker.group(1))] = (marker.group(2), printed)
+                printed = []
+            else:
+                printed.append(line)
+        _pages[path] = {"results": results, "stderr": done.stderr, "work": work}
+    return _pages[path]
+
+
+def same_line(printed: str, documented: str) -> bool:
+    """The words equal, each number within PRINT_TOL of the documented one."""
+    if NUMBER.split(printed) != NUMBER.split(documented):
+        return False
+    pairs = zip(NUMBER.findall(printed), NUMBER.findall(documented))
+    return all(abs(float(a) - float(b)) <= PRINT_TOL for a, b in pairs)
+
+
 def test_the_readme_and_the_docs_have_examples():
     names = {p.values[0].name for p in EXAMPLES}
     assert {"README.md", "nonbatch.md", "selectors.md", "tasks.md", "quickstart.md"} <= names
+    documented = {p.values[0].name for p in EXAMPLES if p.values[2]}
+    assert {"README.md", "own_data.md"} <= documented  # the pages that state a printed line
+
+
+def test_a_printed_line_is_compared_word_for_word_and_figure_by_figure():
+    assert same_line("100 queries, alignment 0.883", "100 queries, alignment 0.881")
+    assert not same_line("100 queries, alignment 0.905", "100 queries, alignment 0.966")
+    assert not same_line("100 queries, alignment -0.881", "100 queries, alignment 0.881")
+    assert not same_line("90 queries, alignment 0.881", "100 queries, alignment 0.881")
+    assert not same_line("100 answers, alignment 0.881", "100 queries, alignment 0.881")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path, code", EXAMPLES)
-def test_example_runs(path, code, capsys):
+@pytest.mark.parametrize("path, index, documented", EXAMPLES)
+def test_example_runs(path, index, documented, tmp_path_factory):
     if path.name in NEEDS:
-        importlib.import_module(NEEDS[path.name])  # the envs extra: a missing one fails, never skips
-    exec(compile(code, str(path), "exec"), {"__name__": "__docs__"})
+        importlib.import_module(NEEDS[path.name])
+    page = run_page(path, tmp_path_factory)
+    outcome, printed = page["results"].get(index, ("did not finish", []))
+    assert outcome == "ok", f"{path.name}[{index}] {outcome}:\n{page['stderr'][-4000:]}"
+    if documented:
+        assert printed, f"{path.name}[{index}] printed nothing; the page says it prints {documented!r}"
+        assert same_line(printed[-1], documented), f"printed {printed[-1]!r}, the page says {documented!r}"
+    for name in WRITES.get((path.name, index), []):
+        assert (page["work"] / name).stat().st_size > 0, name
 
 
 def shell_blocks(path: Path) -> list[list[str]]:
@@ -69,9 +175,10 @@ def test_the_quickstart_has_commands():
     "block", range(len(shell_blocks(QUICKSTART))), ids=lambda i: f"quickstart.md[bash {i}]"
 )
 def test_quickstart_commands_run(block, tmp_path):
-    env = {**os.environ, "TORCHPREF_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
+    (tmp_path / "home").mkdir()
+    env = user_env(tmp_path / "home")
     for words in shell_blocks(QUICKSTART)[block]:
-        command = [sys.executable, "-m", "torchpref.cli", *words[1:]]
+        command = [installed_command(), *words[1:]]  # `torchpref` from PATH, as typed
         done = subprocess.run(
             command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=COMMAND_SECONDS
         )

@@ -12,6 +12,8 @@ from torchpref.cli import main
 from torchpref.errors import PoolError, UnsupportedError
 from torchpref.pool import QueryPool, read_feature_file, read_manifest, verify_pool
 
+from .test_docs_examples import same_line
+
 ROOT = Path(__file__).resolve().parents[1]
 W = "--w-true=0.5,-0.3,0.7,0.1"
 
@@ -174,7 +176,8 @@ def test_the_readme_example_gives_the_batches_of_torchpref_run(tmp_path, capsys)
     exec(compile(readme_example(), "README.md", "exec"), namespace)
     printed = capsys.readouterr().out
     api = [r.to_json() for r in namespace["records"]]
-    assert re.fullmatch(r"100 queries, alignment 0\.\d{3}\n", printed)
+    documented = re.search(r"It prints `([^`]*)`", (ROOT / "README.md").read_text()).group(1)
+    assert same_line(printed.rstrip("\n"), documented), (printed, documented)  # the README's figure
     out = tmp_path / "run.json"
     assert main(["run", "--seed", "0", W, "--holdout", "0", "--quiet", "--out", str(out)]) == 0
     cli = json.loads(out.read_text())["batches"]

@@ -150,12 +150,8 @@ def test_register_and_load_task():
         envs.make(f"{__name__}:car_task")
 
 
-def test_the_walkthrough_runs(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
-    exec(compile(walkthrough(), str(DOC), "exec"), {"__name__": "__own_task__"})
-    out = capsys.readouterr().out
-    assert re.search(r"alignment after 100 answers: -?\d\.\d{3}", out)
-    assert (tmp_path / "pendulum_best.gif").stat().st_size > 0
+# The walk-through itself runs in tests/test_docs_examples.py (own_task.md[0]): in a fresh process
+# with a user's environment (no MUJOCO_GL), writing pendulum_best.gif to its temporary folder.
 
 
 def test_an_import_path_task_works_in_every_subcommand(tmp_path, monkeypatch, capsys):
