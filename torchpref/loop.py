@@ -321,8 +321,12 @@ def read_learner_file(
 ) -> tuple[dict[str, Any], dict[str, Tensor]]:
     """The JSON and the tensors of a file :func:`write_learner_file` wrote with format ``fmt``.
 
+    The file's content digests are checked first (:func:`check_digests`); a file written before
+    torchpref wrote them loads with a :class:`~torchpref.errors.TorchprefWarning`.
+
     Raises:
-        FileNotFoundError: no file there. ValidationError: not such a file (``what`` names it).
+        FileNotFoundError: no file there. ValidationError: a damaged file (naming the tensor or
+            the metadata that does not match its SHA-256), or not such a file (``what`` names it).
     """
     from safetensors import safe_open
 
