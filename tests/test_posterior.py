@@ -205,6 +205,31 @@ def test_no_answers_gives_uniform_directions(name, M, options):
     # Uniform on the sphere: E[u] = 0 (|mean| ~ 1/sqrt(ESS)) and E[u_i^2] = 1/d.
     assert float(u.mean(0).norm()) < 0.12
     assert torch.allclose(u.square().mean(0), torch.full((d,), 1 / d, dtype=torch.float64), atol=0.06)
+    assert fourth_moment_is_uniform(u)
+
+
+# E[u_i^4] = 3 / (d (d + 2)) on the unit sphere; normalised draws from the cube [-1, 1]^d have the
+# same first and second moments but a fourth moment of 0.107 at d = 4 (0.125 uniform). Measured
+# here (seeds 0-2, every sampler and prior): within 0.006; cube draws (5 seeds, M = 300 to 2000)
+# off by 0.015 or more.
+U4_TOL = 0.01
+
+
+def fourth_moment_is_uniform(u: torch.Tensor) -> bool:
+    d = u.shape[1]
+    return abs(float(u.pow(4).mean()) - 3 / (d * (d + 2))) < U4_TOL
+
+
+@pytest.mark.parametrize("M", [300, 400, 2000])
+def test_the_uniformity_check_rejects_normalised_cube_draws(M):
+    # The test of the test: the planted wrong model "uniform in the cube, then normalised".
+    g = torch.Generator().manual_seed(0)
+    cube = torch.rand(M, 4, generator=g, dtype=torch.float64) * 2 - 1
+    cube = cube / cube.norm(dim=1, keepdim=True)
+    sphere = torch.randn(M, 4, generator=g, dtype=torch.float64)
+    sphere = sphere / sphere.norm(dim=1, keepdim=True)
+    assert torch.allclose(cube.square().mean(0), torch.full((4,), 0.25, dtype=torch.float64), atol=0.06)
+    assert not fourth_moment_is_uniform(cube) and fourth_moment_is_uniform(sphere)
 
 
 def test_warm_start_after_more_answers_stays_accurate():
@@ -601,6 +626,7 @@ def test_sphere_prior_alone_is_uniform_on_the_sphere(name, M, options):
     assert float(u.mean(0).norm()) < 0.12
     second = u.T @ u / M
     assert torch.allclose(second, torch.eye(d, dtype=torch.float64) / d, atol=0.06)
+    assert fourth_moment_is_uniform(u)
     # The raw z are standard normal: E|z|^2 = d.
     assert abs(float(out.state.samples.double().square().sum(1).mean()) - d) < 0.2 * d
 
