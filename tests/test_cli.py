@@ -375,20 +375,24 @@ def test_a_short_build_is_not_announced(capsys):
 
 
 def test_the_estimate_times_a_small_chunk_of_a_slow_task(monkeypatch):
+    import types
+
+    import torchpref.pool
     from torchpref import envs
     from torchpref.pool import estimate_build_seconds
 
     task = envs.make("lds", dim=2)
     features = task.features
+    clock = [0.0]  # the pool module's clock, advanced by the simulation alone: no sleep, no load
 
     def slow(inputs):
-        import time
-
-        time.sleep(0.001 * inputs.shape[0])  # 1 ms a trajectory
+        clock[0] += 0.001 * inputs.shape[0]  # 1 ms a trajectory
         return features(inputs)
 
     monkeypatch.setattr(task, "features", slow)
-    assert 1.5 < estimate_build_seconds(task, 1000) < 4  # 2000 trajectories at 1 ms
+    monkeypatch.setattr(torchpref.pool, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+    assert estimate_build_seconds(task, 1000) == pytest.approx(2.0)  # 2000 trajectories at 1 ms
+    assert clock[0] == pytest.approx(0.008 + 0.064)  # 8 timed, then 64 once 8 took under 0.05 s
 
 
 def test_the_holdout_progress_bar_is_labelled(capsys):

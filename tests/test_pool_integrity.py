@@ -422,8 +422,13 @@ def test_a_nan_pair_is_not_counted_as_identical(lds):
 
 
 # ---- memory -----------------------------------------------------------------------------------
-def test_a_pool_too_big_for_memory_is_refused_at_once(tmp_path, lds):
-    start = time.perf_counter()
+def test_a_pool_too_big_for_memory_is_refused_at_once(tmp_path, lds, monkeypatch):
+    import torchpref.pool
+
+    def refuse(*args, **kwargs):  # "at once": before any simulation, whatever the machine's load
+        raise AssertionError("a chunk was simulated before the refusal")
+
+    monkeypatch.setattr(torchpref.pool, "simulate_chunk", refuse)
     with pytest.raises(
         PoolError,
         match=r"a pool of 1000000000000 pairs needs about .* TB of memory, more "
@@ -436,7 +441,7 @@ def test_a_pool_too_big_for_memory_is_refused_at_once(tmp_path, lds):
         QueryPool.build(lds, tmp_path / "huge", 100, pairs_from=10_000_000, progress=False)
     with pytest.raises(PoolError, match=r"lower size"):
         QueryPool.sample(lds, 1_000_000_000_000)
-    assert time.perf_counter() - start < 0.5 and not (tmp_path / "huge").exists()
+    assert not (tmp_path / "huge").exists()
 
 
 def test_memory_estimate_covers_the_loaded_pool(lds):
