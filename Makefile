@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 
-.PHONY: demo test lint bench docs clean
+.PHONY: demo test test-gpu lint bench docs clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,19 @@ test: $(VENV)/.dev
 	$(BIN)/ruff check .
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
+# The CUDA tests (each compares its results with the CPU's) on a machine with an NVIDIA GPU: the
+# CUDA wheel of the same torch goes into its own environment, never into $(VENV).
+GPU_VENV ?= .venv-gpu
+TORCH_CUDA_INDEX ?= https://download.pytorch.org/whl/cu126
+CUDA_TESTS := tests/test_cuda.py tests/test_features.py tests/test_pool_trajectories.py tests/test_posterior_population.py
+test-gpu:
+	@command -v nvidia-smi >/dev/null && nvidia-smi -L >/dev/null 2>&1 || { echo "error: make test-gpu needs an NVIDIA GPU (nvidia-smi finds none)" >&2; exit 2; }
+	test -x $(GPU_VENV)/bin/python || $(PYTHON) -m venv $(GPU_VENV)
+	$(GPU_VENV)/bin/pip install -q "$(TORCH)" --index-url $(TORCH_CUDA_INDEX)
+	$(GPU_VENV)/bin/pip install -q -e ".[dev]"
+	$(GPU_VENV)/bin/python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'error: the CUDA wheel sees no GPU')"
+	OMP_NUM_THREADS=1 $(GPU_VENV)/bin/python -m pytest -q $(CUDA_TESTS) -k cuda
+
 lint: $(VENV)/.dev
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
 
@@ -41,4 +54,4 @@ docs: $(VENV)/.dev
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -d site
 
 clean:
-	rm -rf $(VENV) build site *.egg-info .pytest_cache
+	rm -rf $(VENV) $(GPU_VENV) build site *.egg-info .pytest_cache

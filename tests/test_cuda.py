@@ -59,17 +59,28 @@ def test_selectors_on_cuda_equal_cpu(method):
 def test_samplers_on_cuda(name):
     psi, _ = random_pool(K=30, d=3, seed=5)
     answers = torch.where(psi @ torch.tensor([1.0, 0.5, -0.5]) >= 0, 1, -1)
-    options = {"burn_in": 200, "thin": 2} if name == "adaptive_metropolis_chain" else {}
-    sampler = make_sampler(name, 3, device="cuda", **options)
-    out = sampler.sample(psi.cuda(), answers.cuda(), 300, generator=torch.Generator().manual_seed(0))
+    options = {"burn_in": 1000, "thin": 2} if name == "adaptive_metropolis_chain" else {}
+    out = make_sampler(name, 3, device="cuda", **options).sample(
+        psi.cuda(), answers.cuda(), 300, generator=torch.Generator().manual_seed(0)
+    )
+    g = torch.Generator().manual_seed(0)
+    cpu = make_sampler(name, 3, **options).sample(psi, answers, 300, generator=g)
     assert out.samples.device.type == "cuda"
     torch.testing.assert_close(out.samples.norm(dim=1).cpu(), torch.ones(300), rtol=1e-4, atol=1e-4)
+    # the same posterior as the CPU's, seeded alike: its mean within 0.15 (seeds on the CPU
+    # differ by up to 0.08 for the vectorised sampler)
+    torch.testing.assert_close(out.samples.mean(0).cpu(), cpu.samples.mean(0), rtol=0, atol=0.15)
 
 
 def test_learner_runs_on_cuda():
     pool = QueryPool.sample(envs.make("lds", dim=3), 2000, seed=0)
-    user = SimulatedUser(torch.tensor([0.6, -0.64, 0.48]), kind="oracle")
-    learner = ActiveLearner(pool, batch_size=10, num_samples=300, w_true=user.w_true, device="cuda")
-    records = learner.run(user, 30)
-    assert learner.pool.psi.device.type == "cuda"
-    assert records[-1].alignment > 0.85
+    runs = {}
+    for device in ("cuda", "cpu"):
+        user = SimulatedUser(torch.tensor([0.6, -0.64, 0.48]), kind="oracle")
+        learner = ActiveLearner(pool, batch_size=10, num_samples=300, w_true=user.w_true, device=device)
+        runs[device] = learner.run(user, 30)
+        assert learner.pool.psi.device.type == device
+    gpu, cpu = runs["cuda"], runs["cpu"]
+    assert gpu[0].indices == cpu[0].indices  # the first batch is drawn before any answer
+    # the CPU run reaches 0.997 to 1.0 over seeds 0-3; the GPU's within 0.05 of it
+    assert abs(gpu[-1].alignment - cpu[-1].alignment) < 0.05
