@@ -235,7 +235,7 @@ def test_worker_built_chunks_carry_the_trajectories(tmp_path):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-def test_to_moves_the_trajectories():
+def test_to_cuda_moves_the_trajectories():
     pool = QueryPool.sample(envs.make("driver"), 10, trajectories=True).to("cuda")
     assert pool.raw_trajectories.varying.is_cuda and pool.raw_trajectories.take(torch.arange(3))[0].is_cuda
 
