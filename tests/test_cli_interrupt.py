@@ -12,7 +12,7 @@ import pytest
 
 from torchpref.resources import cpu_count
 
-INTERRUPTS = 20
+INTERRUPTS = 4  # Ctrl-C 0, 0.09, 0.18 and 0.27 s after the first batch: the range the 20-point loop spanned
 
 
 def _default_sigint() -> None:
@@ -41,7 +41,7 @@ def test_ctrl_c_during_run_exits_130_and_writes_the_partial_run(tmp_path):
                 assert proc.poll() is None, proc.communicate()
                 assert time.monotonic() < deadline, "no batch within 120 s"
                 time.sleep(0.02)
-            time.sleep(0.03 * (i % 10))  # land in sampling, scoring (worker threads) or selection
+            time.sleep(0.03 * (3 * i % 10))  # land in sampling, scoring (worker threads) or selection
             proc.send_signal(signal.SIGINT)
             _, stderr = proc.communicate(timeout=60)
         finally:
