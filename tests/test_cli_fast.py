@@ -1,6 +1,8 @@
 """The parsers import nothing heavy: their names and defaults agree with the registries."""
 
 import inspect
+import json
+import os
 import subprocess
 import sys
 import time
@@ -9,24 +11,44 @@ import pytest
 
 from torchpref.cli import names
 
+REGISTRIES = {
+    "TASKS": "torchpref.envs", "NOISE_MODELS": "torchpref.likelihood", "OBJECTIVES": "torchpref.objectives",
+    "SAMPLERS": "torchpref.posterior", "SELECTORS": "torchpref.selectors", "USERS": "torchpref.users",
+    "FEATURE_NETS": "torchpref.features",
+}  # fmt: skip
+
 
 def test_each_listed_name_is_its_registry_s():
-    from torchpref.envs import TASKS, VARIABLE_DIM
-    from torchpref.features import FEATURE_NETS
-    from torchpref.likelihood import NOISE_MODELS
-    from torchpref.objectives import OBJECTIVES
-    from torchpref.posterior import SAMPLERS
-    from torchpref.posterior.base import PRIORS
-    from torchpref.selectors import SELECTORS
-    from torchpref.users import USERS
+    # in a fresh process: the built-in names only (tests may register more in this one)
+    code = (
+        "import importlib, json\n"
+        + "\n".join(
+            f"print(json.dumps([{name!r}, importlib.import_module({module!r}).{name}.names()]))"
+            for name, module in REGISTRIES.items()
+        )
+        + "\nfrom torchpref.envs import VARIABLE_DIM\nfrom torchpref.posterior.base import PRIORS\n"
+    )
+    code += "print(json.dumps(['VARIABLE_DIM', VARIABLE_DIM]))\nprint(json.dumps(['PRIORS', list(PRIORS)]))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    for line in out.stdout.splitlines():
+        name, registered = json.loads(line)
+        listed = getattr(names, name)  # the built-in names, not this process's registrations
+        listed = sorted(listed) if isinstance(listed, names.Names) else listed
+        assert (list(listed) if name != "VARIABLE_DIM" else listed) == registered, (
+            f"update torchpref/cli/names.py: {name}"
+        )
 
-    for listed, registry in [(names.TASKS, TASKS), (names.NOISE_MODELS, NOISE_MODELS),
-                             (names.OBJECTIVES, OBJECTIVES), (names.SAMPLERS, SAMPLERS),
-                             (names.SELECTORS, SELECTORS), (names.USERS, USERS),
-                             (names.FEATURE_NETS, FEATURE_NETS)]:  # fmt: skip
-        assert listed.names() == registry.names(), f"update torchpref/cli/names.py for the {registry.kind}s"
-    assert tuple(names.PRIORS) == tuple(PRIORS)
-    assert names.VARIABLE_DIM == VARIABLE_DIM
+
+def test_a_name_registered_at_run_time_joins_the_built_in_ones():
+    from torchpref.selectors import SELECTORS
+
+    SELECTORS.add("zz_first_b", lambda psi, values, b, **kw: values.topk(b).indices)
+    try:
+        assert names.SELECTORS.names()[-1] == "zz_first_b"
+    finally:
+        del SELECTORS._entries["zz_first_b"]
+    assert "zz_first_b" not in names.SELECTORS.names()
 
 
 def test_defaults_and_constants_are_the_learner_s():
@@ -65,13 +87,18 @@ def test_building_every_parser_imports_neither_torch_nor_numpy():
     ],
 )
 def test_quick_answers_take_under_a_second_in_a_fresh_process(args, status, text):
-    # the issue's bound for a fresh process (it took 3.6 to 6.3 s while the parser imported torch);
-    # about 0.2 s here, so a shared CPU leaves a wide margin
-    best = float("inf")
+    # The issue's bound (3.6 to 6.3 s while the parser imported torch). Counted in CPU seconds
+    # of the process (about 0.2 s here), which other programs on a shared CPU do not inflate as
+    # they do the wall clock; the wall time is in the message.
+    best_cpu, best_wall = float("inf"), float("inf")
     for _ in range(3):
         start = time.perf_counter()
-        out = subprocess.run([sys.executable, "-m", "torchpref.cli", *args], capture_output=True, text=True,
-                             timeout=60)  # fmt: skip
-        best = min(best, time.perf_counter() - start)
-        assert out.returncode == status and text in out.stdout + out.stderr, out.stderr
-    assert best < 1.0, f"torchpref {' '.join(args)} took {best:.2f} s"
+        proc = subprocess.Popen([sys.executable, "-m", "torchpref.cli", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)  # fmt: skip
+        out = proc.stdout.read()
+        _, code, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(code)
+        best_wall = min(best_wall, time.perf_counter() - start)
+        best_cpu = min(best_cpu, usage.ru_utime + usage.ru_stime)
+        assert proc.returncode == status and text in out, out
+    assert best_cpu < 1.0, f"torchpref {' '.join(args)}: {best_cpu:.2f} s of CPU ({best_wall:.2f} s wall)"

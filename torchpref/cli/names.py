@@ -1,41 +1,61 @@
 """The registry names and defaults the parsers show, without importing torch.
 
 Building the parsers imports nothing heavy, so ``torchpref --version``, ``--help`` and argument
-errors answer in a fraction of a second. The registries' names are listed here (each object
-answers ``.names()`` like a :class:`~torchpref.registry.Registry`), and ``tests/test_cli_fast.py``
-checks every list against its registry, so a newly registered name fails that test until it is
-added here. ``ActiveLearner``'s keyword defaults, the priors and the person model's defaults
-are read from their source with :mod:`ast` (no import), so they never disagree with the code.
+errors answer in a fraction of a second. The registries' built-in names are listed here (each
+object answers ``.names()`` like a :class:`~torchpref.registry.Registry`, adding names
+registered at run time), and ``tests/test_cli_fast.py`` checks every list against its registry
+in a fresh process, so a new built-in name fails that test until it is added here.
+``ActiveLearner``'s keyword defaults, the priors and the person model's defaults are read from
+their source with :mod:`ast` (no import), so they never disagree with the code.
 """
 
 from __future__ import annotations
 
 import ast
 import functools
+import sys
 from pathlib import Path
 from typing import Any
 
 
 class Names(tuple):
-    """A registry's names, sorted: ``.names()`` as :class:`~torchpref.registry.Registry` has it.
+    """A registry's built-in names; ``.names()`` as :class:`~torchpref.registry.Registry` has it.
+
+    ``.names()`` also holds the names registered at run time when the registry's module is
+    imported already (it is, by whoever registered one: ``SELECTORS.add("mine", fn)`` before
+    ``torchpref.cli.main([...])``), so a new name appears in ``--help`` without editing the
+    CLI; a fresh ``torchpref`` process imports nothing heavy to build its parsers.
 
     >>> Names(("b", "a")).names()
     ['a', 'b']
     """
 
+    def __new__(cls, names, registry: str = ""):
+        """``names``, and the live registry as ``"module:ATTRIBUTE"``."""
+        made = super().__new__(cls, names)
+        made.registry = registry  # "module:ATTRIBUTE" of the live registry
+        return made
+
     def names(self) -> list[str]:
-        """The names, sorted."""
-        return sorted(self)
+        """The built-in names and those of the live registry (if its module is loaded), sorted."""
+        module, _, attr = self.registry.partition(":")
+        live = getattr(sys.modules.get(module), attr, None) if module else None
+        return sorted(set(self) | set(live.names() if live is not None else ()))
 
 
-TASKS = Names(("arm", "driver", "lds", "lunar_lander", "mountain_car", "swimmer", "tosser"))
+TASKS = Names(
+    ("arm", "driver", "lds", "lunar_lander", "mountain_car", "swimmer", "tosser"), "torchpref.envs:TASKS"
+)
 VARIABLE_DIM = {"lds": "dim"}  # tasks whose feature dimension is an option, and that option
-NOISE_MODELS = Names(("paper", "softmax", "weak"))
-OBJECTIVES = Names(("information_gain", "volume_removal"))
-SAMPLERS = Names(("adaptive_metropolis", "adaptive_metropolis_chain", "nuts"))
-SELECTORS = Names(("boundary_medoids", "dpp", "greedy", "medoids", "random", "successive_elimination"))
-USERS = Names(("oracle", "softmax", "weak"))
-FEATURE_NETS = Names(("conv", "mlp"))
+NOISE_MODELS = Names(("paper", "softmax", "weak"), "torchpref.likelihood:NOISE_MODELS")
+OBJECTIVES = Names(("information_gain", "volume_removal"), "torchpref.objectives:OBJECTIVES")
+SAMPLERS = Names(("adaptive_metropolis", "adaptive_metropolis_chain", "nuts"), "torchpref.posterior:SAMPLERS")
+SELECTORS = Names(
+    ("boundary_medoids", "dpp", "greedy", "medoids", "random", "successive_elimination"),
+    "torchpref.selectors:SELECTORS",
+)
+USERS = Names(("oracle", "softmax", "weak"), "torchpref.users:USERS")
+FEATURE_NETS = Names(("conv", "mlp"), "torchpref.features:FEATURE_NETS")
 NONBATCH = "nonbatch"  # the method that synthesises each query instead of choosing from the pool
 SCORING = ("exact", "two_stage")
 
