@@ -184,7 +184,7 @@ class Study:
         learner.load_state_dict({**state, **weights})
         return learner
 
-    def learner_for(self, participant: Participant, learning: list[Query]):
+    def learner_for(self, participant: Participant, learning: list[Query]) -> tuple[Any, str | None]:
         """The participant's learner after the answers of ``learning``, and why it was rebuilt.
 
         It is restored from the latest checkpoint when that checkpoint is sound and agrees with
@@ -198,8 +198,8 @@ class Study:
             learning: their learning queries (planted repeats left out), in order.
 
         Returns:
-            ``(learner, reason)``: ``reason`` is None when the checkpoint was used, else one
-            line saying why it was not.
+            The learner and the reason it was rebuilt (None when the checkpoint was used,
+            else one line saying why it was not).
 
         Raises:
             StudyError: the log does not replay (see :meth:`replay_learner`).
