@@ -213,7 +213,8 @@ def test_render_writes_a_side_by_side_clip(tmp_path, capsys):
     "args,used",
     [
         ([], ("information_gain", "softmax", False)),
-        (["--objective", "volume_removal"], ("volume_removal", "paper", False)),
+        (["--objective", "volume_removal"], ("volume_removal", "softmax", False)),  # beta inferred
+        (["--objective", "volume_removal", "--beta", "1"], ("volume_removal", "paper", False)),
         (["--likelihood", "paper", "--allow-repeats"], ("volume_removal", "paper", True)),  # the paper's
         (["--objective", "volume_removal", "--likelihood", "softmax"], ("volume_removal", "softmax", False)),
         (["--no-allow-repeats"], ("information_gain", "softmax", False)),

@@ -175,7 +175,9 @@ def test_the_objective_and_the_likelihood_follow_each_other_unless_given(pool):
     assert default.sampler.noise.name == "softmax"
     paper = learner(pool, likelihood="paper")  # the paper's configuration
     assert (paper.objective_name, paper.sampler.noise.name) == ("volume_removal", "paper")
-    assert learner(pool, objective="volume_removal").likelihood == "paper"
+    # an inferred beta needs a normalised likelihood; a fixed one follows the objective
+    assert learner(pool, objective="volume_removal").likelihood == "softmax"
+    assert learner(pool, objective="volume_removal", beta=1.0).likelihood == "paper"
     assert learner(pool, objective="volume_removal", likelihood="softmax").likelihood == "softmax"
     assert learner(pool, objective="information_gain").likelihood == "softmax"
     with pytest.raises(ValueError, match='objective "information_gain" needs likelihood="softmax"'):
