@@ -91,3 +91,13 @@ def test_run_help_groups_its_options(capsys):
     assert sections[-5:] == [*expected, "running and output"]
     general = out.split("\noptions:\n")[1].split("\n\n")[0]
     assert "--help" in general and "--queries" not in general  # every run option is in a section
+
+
+def test_study_create_help_groups_its_options(capsys):
+    with pytest.raises(SystemExit):
+        main(["study", "create", "--help"])
+    out = capsys.readouterr().out
+    sections = [line[:-1] for line in out.splitlines() if line.endswith(":") and not line.startswith(" ")]
+    assert sections[-4:] == ["task and pool", "the learner", "what participants see", "output"]
+    general = out.split("\noptions:\n")[1].split("\n\n")[0]
+    assert "--help" in general and "--beta" not in general and "--fps" not in general

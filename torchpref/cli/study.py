@@ -6,9 +6,18 @@ import json
 import sys
 from pathlib import Path
 
-from .common import UsageError, registry_choice
+from .common import UsageError, group_options, registry_choice
 
 NAME = "study"
+
+
+CREATE_GROUPS = {  # study create --help's sections: dests in order
+    "task and pool": ["task", "pool"],
+    "the learner": ["method", "queries", "batch_size", "weak", "delta", "seed", "objective", "likelihood",
+                    "beta", "samples", "prefilter", "sampler", "prior", "workers"],
+    "what participants see": ["repeats", "frames", "fps", "no_clips", "public_url", "instructions"],
+    "output": ["quiet", "debug"],
+}  # fmt: skip
 
 
 def add_parser(sub) -> None:
@@ -105,6 +114,7 @@ def add_parser(sub) -> None:
         "--workers", type=int, default=None, help="clip-rendering processes (default: every CPU)"
     )
     create.add_argument("--quiet", action="store_true", help="no progress bar")
+    group_options(create, CREATE_GROUPS)
     create.set_defaults(func=execute_create)
 
     add = commands.add_parser("add-participant", help="a new participant: prints {participant, token, url}")
