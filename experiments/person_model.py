@@ -31,9 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -151,6 +149,7 @@ def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
 
     from torchpref import ActiveLearner, SimulatedUser
     from torchpref.learner import derive_seed
+    from torchpref.reproduce import write_json_atomic
 
     task, user, learner, seed, out, quick = job
     path = Path(out) / "runs" / task / user / learner / f"seed_{seed}.json"
@@ -197,11 +196,7 @@ def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
         "acceptance": [r.diagnostics.get("acceptance_rate") for r in records],
         "ess_beta": [r.diagnostics.get("ess_beta") for r in records],
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(result, f)
-    os.replace(tmp, path)
+    write_json_atomic(path, result)  # a stopped sweep never leaves half a file
     return str(path)
 
 
