@@ -37,6 +37,12 @@ from torchpref.posterior.nuts import ball_inverse, ball_transform
 COS_TOL = 0.98  # cosine between mean directions (an angle of at most ~11 degrees)
 R_TOL = {"paper": 0.06, "softmax": 0.025}  # |R_sampler - R_truth|; halving/doubling the softmax
 # beta moves R by ~0.04 here, more than its tolerance.
+# The paper's likelihood at d = 3 gets a tighter one: the right samplers are within 0.015 there
+# (4 seeds of adaptive Metropolis at M = 2000 within 0.006, NUTS 0.015), while doubling beta moves
+# R by 0.064 (sampled: 0.052 to 0.075), which it now rejects. At d = 2 the two overlap at M = 2000
+# (right: 0.007 to 0.029, beta x 2: 0.028 to 0.050), so that case keeps 0.06 and proves the
+# direction only.
+R_TOL_BY_DIM = {("paper", 3): 0.03}
 
 
 def preference_data(d: int, n: int, seed: int, user_beta: float = 2.0):
@@ -82,7 +88,8 @@ def assert_matches(samples: torch.Tensor, truth: np.ndarray, lik: str) -> None:
     cos = float(m @ truth / np.linalg.norm(m) / np.linalg.norm(truth))
     dR = abs(float(np.linalg.norm(m) - np.linalg.norm(truth)))
     assert cos >= COS_TOL, f"mean direction off: cos {cos:.4f} < {COS_TOL}"
-    assert dR <= R_TOL[lik], f"spread off: |R - R_true| = {dR:.4f} > {R_TOL[lik]}"
+    tol = R_TOL_BY_DIM.get((lik, samples.shape[1]), R_TOL[lik])
+    assert dR <= tol, f"spread off: |R - R_true| = {dR:.4f} > {tol}"
 
 
 BETA = {"paper": 1.0, "softmax": 2.0}
@@ -106,6 +113,20 @@ def test_sampler_matches_ground_truth_posterior(name, lik, d, M, options):
     sampler = make_sampler(name, d, lik, BETA[lik], **options)
     out = sampler.sample(psi, answers, M, torch.Generator().manual_seed(0))
     assert_matches(out.samples, truth, lik)
+
+
+def test_the_test_detects_a_doubled_beta_under_the_paper_likelihood():
+    psi, answers = preference_data(3, 30, seed=3)
+    truth = ground_truth_mean_direction(psi, answers, "paper", 1.0)
+    right = make_sampler("adaptive_metropolis", 3, "paper", 1.0).sample(
+        psi, answers, 2000, torch.Generator().manual_seed(0)
+    )
+    assert_matches(right.samples, truth, "paper")
+    wrong = make_sampler("adaptive_metropolis", 3, "paper", 2.0).sample(
+        psi, answers, 2000, torch.Generator().manual_seed(0)
+    )
+    with pytest.raises(AssertionError, match="spread off"):
+        assert_matches(wrong.samples, truth, "paper")
 
 
 def test_the_test_detects_a_wrong_posterior():
