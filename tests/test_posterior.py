@@ -42,7 +42,10 @@ R_TOL = {"paper": 0.06, "softmax": 0.025}  # |R_sampler - R_truth|; halving/doub
 # R by 0.064 (sampled: 0.052 to 0.075), which it now rejects. At d = 2 the two overlap at M = 2000
 # (right: 0.007 to 0.029, beta x 2: 0.028 to 0.050), so that case keeps 0.06 and proves the
 # direction only.
-R_TOL_BY_DIM = {("paper", 3): 0.03}
+# Softmax at d = 3 gets 0.015: the right samplers are within 0.0113 (the paper's chain at M = 300,
+# 3 seeds; adaptive Metropolis and NUTS within 0.0065), while the ball's samples sit 0.019 to 0.031
+# from the sphere's posterior (the truths differ by 0.0244), which the old 0.025 let through.
+R_TOL_BY_DIM = {("paper", 3): 0.03, ("softmax", 3): 0.015}
 
 
 def preference_data(d: int, n: int, seed: int, user_beta: float = 2.0):
@@ -589,6 +592,16 @@ def test_sphere_sampler_matches_ground_truth_posterior(name, lik, d, M, options)
     assert_matches(out.samples, truth, lik)
     # The chains run on z: the samples are the normalised raw states.
     torch.testing.assert_close(out.samples, out.state.samples / out.state.samples.norm(dim=1, keepdim=True))
+
+
+def test_the_sphere_test_rejects_the_ball_sampler_under_softmax_at_d3():
+    psi, answers = preference_data(3, 30, seed=3)
+    truth = sphere_mean_direction(psi, answers, "softmax", BETA["softmax"])
+    ball = make_sampler("adaptive_metropolis", 3, "softmax", BETA["softmax"]).sample(
+        psi, answers, 2000, torch.Generator().manual_seed(0)
+    )
+    with pytest.raises(AssertionError, match="spread off"):
+        assert_matches(ball.samples, truth, "softmax")
 
 
 def test_the_ball_and_sphere_posteriors_differ_and_the_test_tells_them_apart():
