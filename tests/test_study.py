@@ -40,7 +40,8 @@ def make_config(pool_dir, **kw):
 @pytest.fixture(scope="module")
 def study_template(tmp_path_factory, driver_pool):
     directory = tmp_path_factory.mktemp("study") / "template"
-    _, admin = Study.create(directory, make_config(driver_pool), workers=1, progress=False)
+    created, admin = Study.create(directory, make_config(driver_pool), workers=1, progress=False)
+    created.store.close()  # no connection left to add or drop the -shm file while it is copied
     return directory, admin
 
 
@@ -48,7 +49,9 @@ def study_template(tmp_path_factory, driver_pool):
 def study(tmp_path, study_template):
     template, admin = study_template
     directory = tmp_path / "study"
-    shutil.copytree(template, directory)
+    # SQLite's shared-memory index (-shm) is rebuilt on open; another thread's connection may
+    # create or delete it while the folder is copied
+    shutil.copytree(template, directory, ignore=shutil.ignore_patterns("*-shm"))
     s = Study(directory)
     s.admin = admin
     return s
