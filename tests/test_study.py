@@ -327,7 +327,7 @@ def test_a_restart_continues_exactly_where_it_was(study, tmp_path):
     # one participant answers without a restart; a copy of the study is restarted after every
     # answer (learners rebuilt from their checkpoints): both see the same queries
     copy = tmp_path / "copy"
-    shutil.copytree(study.directory, copy)
+    shutil.copytree(study.directory, copy, ignore=shutil.ignore_patterns("*-shm"))
     p = study.add_participant()
     seen_plain = []
     with TestClient(create_app(study)) as client:
@@ -351,7 +351,9 @@ def test_a_restart_continues_exactly_where_it_was(study, tmp_path):
 
 
 def test_a_checkpoint_that_disagrees_with_the_log_is_passed_over_for_the_log(study, tmp_path, capsys):
-    control = Study(shutil.copytree(study.directory, tmp_path / "control"))
+    control = Study(
+        shutil.copytree(study.directory, tmp_path / "control", ignore=shutil.ignore_patterns("*-shm"))
+    )
     pids = []
     for s in (study, control):
         p = s.add_participant()

@@ -38,7 +38,7 @@ def template(tmp_path_factory):
 
 
 def copy_of(template, tmp_path, name):
-    shutil.copytree(template, tmp_path / name)
+    shutil.copytree(template, tmp_path / name, ignore=shutil.ignore_patterns("*-shm"))
     return Study(tmp_path / name)
 
 

@@ -42,7 +42,7 @@ def template(tmp_path_factory):
 @pytest.fixture
 def study(template, tmp_path):
     directory, admin = template
-    shutil.copytree(directory, tmp_path / "study")
+    shutil.copytree(directory, tmp_path / "study", ignore=shutil.ignore_patterns("*-shm"))
     s = Study(tmp_path / "study")
     s.admin = admin
     return s
