@@ -3,7 +3,6 @@
 import functools
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -123,13 +122,20 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_result(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     command = [sys.executable, "-m", "torchpref.cli", "run", *SMALL_RUN, "--quiet", "--save", str(save)]
     proc = subprocess.Popen([*command, "--out", str(cut)], env=env, stdout=subprocess.DEVNULL)
+    # killed on an event, not a clock: as soon as the saved file holds two batches
     deadline = time.monotonic() + 60
-    while not save.exists() and proc.poll() is None and time.monotonic() < deadline:
+
+    def saved_batches() -> int:
+        try:
+            return len(read_checkpoint(save)[0]["records"])
+        except (OSError, ValueError):  # not written yet
+            return 0
+
+    while saved_batches() < 2 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.001)
-    time.sleep(random.Random(0).uniform(0.0, 0.05))
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL and len(read_checkpoint(save)[0]["records"]) < 6  # mid-run
+    assert proc.returncode == -signal.SIGKILL and 2 <= len(read_checkpoint(save)[0]["records"]) < 6  # mid-run
     assert main(["run", "--resume", str(save), "--quiet", "--out", str(resumed)]) == 0
     expected, got = json.loads(whole.read_text()), json.loads(resumed.read_text())
     assert got["w_true"] == expected["w_true"] and len(got["batches"]) == 6
