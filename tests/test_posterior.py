@@ -86,12 +86,12 @@ def ground_truth_mean_direction(psi, answers, lik: str, beta: float) -> np.ndarr
     return (p[:, None] * W / np.linalg.norm(W, axis=1, keepdims=True)).sum(0)
 
 
-def assert_matches(samples: torch.Tensor, truth: np.ndarray, lik: str) -> None:
+def assert_matches(samples: torch.Tensor, truth: np.ndarray, lik: str, r_tol: float | None = None) -> None:
     m = samples.double().mean(0).numpy()
     cos = float(m @ truth / np.linalg.norm(m) / np.linalg.norm(truth))
     dR = abs(float(np.linalg.norm(m) - np.linalg.norm(truth)))
     assert cos >= COS_TOL, f"mean direction off: cos {cos:.4f} < {COS_TOL}"
-    tol = R_TOL_BY_DIM.get((lik, samples.shape[1]), R_TOL[lik])
+    tol = r_tol if r_tol is not None else R_TOL_BY_DIM.get((lik, samples.shape[1]), R_TOL[lik])
     assert dR <= tol, f"spread off: |R - R_true| = {dR:.4f} > {tol}"
 
 
@@ -116,6 +116,23 @@ def test_sampler_matches_ground_truth_posterior(name, lik, d, M, options):
     sampler = make_sampler(name, d, lik, BETA[lik], **options)
     out = sampler.sample(psi, answers, M, torch.Generator().manual_seed(0))
     assert_matches(out.samples, truth, lik)
+
+
+def test_the_paper_ball_case_at_d2_with_more_draws_rejects_a_doubled_beta():
+    # At d = 2 and M = 2000 the right sampler and one with beta doubled overlap; at M = 16 000
+    # (0.8 s) the right one is within 0.0033 of the truth's spread over 3 seeds and the doubled
+    # one 0.038 to 0.048 away, so a tolerance of 0.02 keeps the one and rejects the other.
+    psi, answers = preference_data(2, 30, seed=2)
+    truth = ground_truth_mean_direction(psi, answers, "paper", 1.0)
+    right = make_sampler("adaptive_metropolis", 2, "paper", 1.0).sample(
+        psi, answers, 16000, torch.Generator().manual_seed(0)
+    )
+    assert_matches(right.samples, truth, "paper", r_tol=0.02)
+    wrong = make_sampler("adaptive_metropolis", 2, "paper", 2.0).sample(
+        psi, answers, 16000, torch.Generator().manual_seed(0)
+    )
+    with pytest.raises(AssertionError, match="spread off"):
+        assert_matches(wrong.samples, truth, "paper", r_tol=0.02)
 
 
 def test_the_test_detects_a_doubled_beta_under_the_paper_likelihood():
