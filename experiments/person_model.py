@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -214,12 +213,10 @@ def at(run: dict[str, Any], n: int, key: str = "alignment"):
 
 
 def mean_se(values: list[float]) -> tuple[float, float]:
-    """Mean and standard error (0 for a single value)."""
-    k = len(values)
-    mean = sum(values) / k
-    if k < 2:
-        return mean, 0.0
-    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (k - 1) / k)
+    """Mean and standard error (0 for a single value): ``torchpref.reproduce.mean_se`` without the count."""
+    from torchpref.reproduce import mean_se as mean_se_count
+
+    return mean_se_count(values)[:2]
 
 
 def summarise(runs: list[dict[str, Any]], checkpoints=CHECKPOINTS) -> dict[str, Any]:

@@ -48,7 +48,7 @@ from .objectives import Objective, objective_factory, objective_name
 from .parallel import check_workers, single_threaded
 from .pool import QueryPool, _describe_spec, _spec_identity
 from .posterior import SAMPLERS, ChainState, Sampler, make_sampler
-from .posterior.base import Samples, check_prior
+from .posterior.base import Samples, beta_summary, check_prior
 from .selectors import Selector
 
 if TYPE_CHECKING:
@@ -575,11 +575,7 @@ class ActiveLearner:
                 truth = self.holdout @ self.w_true.to(self.device) >= 0
                 guess = self.holdout @ w_hat.to(self.device) >= 0
                 holdout = float((truth == guess).float().mean())
-        beta_mean = beta_interval = None
-        if samples.beta is not None:
-            beta = samples.beta.double().cpu()
-            beta_mean = float(beta.mean())
-            beta_interval = beta.quantile(beta.new_tensor([0.05, 0.95])).tolist()
+        beta_mean, beta_interval = (None, None) if samples.beta is None else beta_summary(samples.beta)
         last = dict(self._last_batch or {"select_seconds": 0.0, "indices": [], "objective": []})
         select_seconds = last.pop("select_seconds")
         indices, objective = last.pop("indices"), last.pop("objective")

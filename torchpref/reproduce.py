@@ -1154,7 +1154,7 @@ def report(exp: Experiment, runs: list[RunSpec], out: str | os.PathLike, command
     return md
 
 
-def experiment_module(name: str = "same_work"):
+def experiment_module(name: str):
     """``experiments/<name>.py`` as the module ``name`` (its functions run the experiment).
 
     It is imported by name with ``experiments/`` on ``sys.path`` (appended, so it shadows
@@ -1174,9 +1174,6 @@ def experiment_module(name: str = "same_work"):
     if Path(module.__file__).resolve() != path.resolve():
         raise ConfigError(f"another module named {name} ({module.__file__}) hides {path}")
     return module
-
-
-same_work_module = experiment_module  # the same-work experiment's module (its default name)
 
 
 def run_person_model(
@@ -1215,7 +1212,7 @@ def run_same_work(
     exp: Experiment, out: str | os.PathLike, *, seeds: int | None, workers: int, progress: bool, command: str
 ) -> dict[str, Any]:
     """``experiments/same_work.py``'s sweep and report with the config's settings and variants."""
-    sw = same_work_module()
+    sw = experiment_module("same_work")
     cfg = dict(exp.same_work)
     names = cfg.get("settings", list(sw.SETTINGS))
     patch = cfg.get("setting_overrides", {})
@@ -1286,7 +1283,7 @@ def reproduce(
         return run_person_model(exp, out, seeds=seeds, workers=workers, report_only=report_only)
     if exp.kind == "same_work":
         if report_only:
-            sw = same_work_module()
+            sw = experiment_module("same_work")
             folder = Path(out) / exp.name
             baseline = exp.same_work.get("baseline", "se")
             md = sw.write_report(folder / "runs", folder, baseline=baseline, command=command)

@@ -620,6 +620,16 @@ class Sampler(ABC):
         )
 
 
+def beta_summary(beta: Tensor) -> tuple[float, list[float]]:
+    """The mean and the central 90% interval ``[5%, 95%]`` of rationality samples ``beta [M]``.
+
+    >>> beta_summary(torch.arange(1.0, 101.0))
+    (50.5, [5.95, 95.05])
+    """
+    beta = beta.detach().double().cpu()
+    return float(beta.mean()), beta.quantile(beta.new_tensor([0.05, 0.95])).tolist()
+
+
 def normalise(W: Tensor) -> Tensor:
     """Rows of ``W [..., d]`` scaled to unit length."""
     return W / W.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(W.dtype).tiny)

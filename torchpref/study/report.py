@@ -31,6 +31,7 @@ import torch
 from torch import Tensor
 
 from ..errors import StudyError, TorchprefError, ValidationError
+from ..posterior.base import beta_summary
 from .study import Study, _feature_names, _pool_task
 
 BEHAVIOURS = ("pool", "optimize")
@@ -76,14 +77,12 @@ class ParticipantResult:
     @property
     def beta_mean(self) -> float | None:
         """The posterior mean of the rationality (None where it is not inferred)."""
-        return None if self.beta is None else float(self.beta.double().mean())
+        return None if self.beta is None else beta_summary(self.beta)[0]
 
     @property
     def beta_interval(self) -> list[float] | None:
         """The central 90% posterior interval ``[5%, 95%]`` of the rationality, or None."""
-        if self.beta is None:
-            return None
-        return self.beta.double().quantile(torch.tensor([0.05, 0.95], dtype=torch.float64)).tolist()
+        return None if self.beta is None else beta_summary(self.beta)[1]
 
     @property
     def label(self) -> str:
