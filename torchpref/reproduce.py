@@ -18,10 +18,7 @@ batch (for the same b) and the same stream of user noise (``derive_seed(s, "user
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import dataclasses
-import io
 import json
 import math
 import os
@@ -134,7 +131,8 @@ class Experiment:
         same_work: the ``experiments/same_work.py`` settings, variants and baseline.
         person_model: the ``experiments/person_model.py`` grid: ``tasks``, ``users``,
             ``learners`` (lists of its names), ``checkpoints`` and ``quick`` (tiny pools).
-        extra_args: more ``torchpref run`` flags for every run.
+        settings: more run settings for every run, named as ``torchpref run``'s flags with
+            underscores (a TOML table, e.g. ``prior = "ball"``), as ``(name, value)`` pairs.
     """
 
     name: str
@@ -155,7 +153,7 @@ class Experiment:
     paper: dict[str, dict[str, float]] = field(default_factory=dict)
     same_work: dict[str, Any] = field(default_factory=dict)
     person_model: dict[str, Any] = field(default_factory=dict)
-    extra_args: tuple[str, ...] = ()
+    settings: tuple[tuple[str, Any], ...] = ()
 
 
 _TOP_KEYS = {f.name for f in dataclasses.fields(Experiment)} - {"name"} | {"quick"}
@@ -179,7 +177,7 @@ _TYPES: dict[str, tuple[type, ...]] = {  # key -> accepted TOML types (bool is n
     "paper": (dict,),
     "same_work": (dict,),
     "person_model": (dict,),
-    "extra_args": (list,),
+    "settings": (dict,),
     "quick": (dict,),
     "name": (str,),
     "dim": (int,),
@@ -356,9 +354,11 @@ def parse_config(data: dict, name: str, *, quick: bool = False, where: str | Non
     if kind not in SCRIPTED and (not tasks or not methods):
         raise ConfigError(f"{where}: a {kind} experiment needs at least one [[tasks]] and one [[methods]]")
     fields = {k: v for k, v in data.items() if k not in ("tasks", "methods")}
-    for key in ("checkpoints", "x", "extra_args"):
+    for key in ("checkpoints", "x"):
         if key in fields:
             fields[key] = tuple(fields[key])
+    if "settings" in fields:
+        fields["settings"] = _run_settings_of(where, fields["settings"])
     exp = Experiment(name=name, tasks=tuple(tasks), methods=tuple(methods), **fields)
     for task in exp.tasks:  # a run refuses N that is not a multiple of b: say so now, not mid-sweep
         for base in exp.methods:
@@ -371,6 +371,20 @@ def parse_config(data: dict, name: str, *, quick: bool = False, where: str | Non
                     "queries must be a multiple of batch_size"
                 )
     return exp
+
+
+def _run_settings_of(where: str, table: dict) -> tuple[tuple[str, Any], ...]:
+    """A config's ``settings`` table as ``(name, value)`` pairs, each a known run setting."""
+    from .experiment import SETTINGS
+
+    own = {"out", "save", "resume", "quiet", "threads", "logdir", "debug", "yes"}  # the sweep's, not a run's
+    for key, value in table.items():
+        if key not in SETTINGS or key in own:
+            known = ", ".join(k for k in SETTINGS if k not in own)
+            raise ConfigError(f"{where} settings: unknown run setting '{key}'; known: {known}")
+        if isinstance(value, dict):
+            raise ConfigError(f"{where} settings: '{key}' must be a value, not a table")
+    return tuple((k, list(v) if isinstance(v, list) else v) for k, v in table.items())
 
 
 def load_config(name_or_path: str | os.PathLike, *, quick: bool = False) -> Experiment:
@@ -404,6 +418,8 @@ class RunSpec:
     Attributes:
         args: the ``torchpref run`` flags (without ``--out``) that make this run alone.
         path: where its JSON goes, relative to ``--out``.
+        settings: the same run as ``(name, value)`` pairs of run settings
+            (:func:`torchpref.experiment.run_settings`), which is how it runs here.
     """
 
     experiment: str
@@ -412,6 +428,7 @@ class RunSpec:
     seed: int
     args: tuple[str, ...]
     path: str
+    settings: tuple[tuple[str, Any], ...] = ()
 
     @property
     def command(self) -> str:
@@ -436,24 +453,21 @@ def plan_runs(exp: Experiment, seeds: int | None = None) -> list[RunSpec]:
                     continue
                 b = m.batch_size or (1 if m.method == NONBATCH else exp.batch_size)
                 queries = m.queries or exp.queries
-                args = ["--task", task.name]
-                if task.dim is not None:
-                    args += ["--task-dim", str(task.dim)]
-                if task.pairs_from is not None:
-                    args += ["--pairs-from", str(task.pairs_from)]
-                if task.pool_size is not None:
-                    args += ["--pool-size", str(task.pool_size)]
-                args += ["--pool-seed", str(exp.pool_seed), "--method", m.method]
-                if m.objective:
-                    args += ["--objective", m.objective]
-                if m.likelihood:
-                    args += ["--likelihood", m.likelihood]
-                args += ["--batch-size", str(b), "--queries", str(queries), "--samples", str(exp.samples)]
-                args += ["--user", exp.user, "--user-beta", repr(float(exp.user_beta))]
-                args += ["--holdout", str(task.holdout), "--seed", str(seed), *exp.extra_args]
+                given: list[tuple[str, Any]] = [("task", task.name)]
+                for key in ("dim", "pairs_from", "pool_size"):
+                    if getattr(task, key) is not None:
+                        given.append(("task_dim" if key == "dim" else key, getattr(task, key)))
+                given += [("pool_seed", exp.pool_seed), ("method", m.method)]
+                given += [(k, getattr(m, k)) for k in ("objective", "likelihood") if getattr(m, k)]
+                given += [("batch_size", b), ("queries", queries), ("samples", exp.samples)]
+                given += [("user", exp.user), ("user_beta", float(exp.user_beta))]
+                given += [("holdout", task.holdout), ("seed", seed), *exp.settings]
+                args = run_flags(given)
                 parts = [exp.name, task.label or task.name] if multi else [exp.name]
                 path = "/".join([*parts, m.label, f"seed_{seed}.json"])
-                runs.append(RunSpec(exp.name, task.label or task.name, m.label, seed, tuple(args), path))
+                runs.append(
+                    RunSpec(exp.name, task.label or task.name, m.label, seed, tuple(args), path, tuple(given))
+                )
     return runs
 
 
@@ -463,45 +477,44 @@ def _single_threaded() -> None:
     torch.set_num_threads(1)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):
-        raise ValidationError(message)
+def run_flags(settings: Iterable[tuple[str, Any]]) -> list[str]:
+    """The ``torchpref run`` flags of run settings (``("pool_size", 300)`` -> ``--pool-size 300``).
 
-
-def run_command(argv: list[str]) -> int:
-    """``torchpref run ARGV`` in this process: the same flags, defaults and JSON.
-
-    Only the ``run`` subcommand is built (not the whole command line), so this module does not
-    import ``torchpref.cli``, which imports it.
+    ``True`` is the bare flag, ``False`` nothing where that is the default (else the ``--no-``
+    flag); a list is comma-separated.
     """
-    from torchpref.cli import run as run_cli
+    from .experiment import SETTINGS
 
-    parser = _Parser(prog="torchpref")
-    run_cli.add_parser(parser.add_subparsers(dest="command", required=True, parser_class=_Parser))
-    args = parser.parse_args(["run", *argv])
-    return args.func(args)
+    flags = []
+    for key, value in settings:
+        flag = "--" + key.replace("_", "-")
+        if isinstance(value, bool):
+            if value or SETTINGS.get(key) is not False:
+                flags.append(flag if value else "--no-" + key.replace("_", "-"))
+        elif isinstance(value, (list, tuple)):
+            flags += [flag, ",".join(str(v) for v in value)]
+        else:
+            flags += [flag, str(value)]
+    return flags
 
 
 def execute_run(run: RunSpec) -> dict:
-    """Run ``torchpref run`` in this process and return its JSON with a ``reproduce`` entry.
+    """The run JSON of one run made in this process, with a ``reproduce`` entry.
+
+    It runs through :func:`torchpref.experiment.run_experiment`, as ``torchpref run`` does.
 
     Raises:
-        RuntimeError: the run failed (its last stderr line).
+        RuntimeError: the run failed (its error's first line).
     """
+    from .experiment import run_experiment
+
     _single_threaded()
-    with tempfile.TemporaryDirectory(prefix="torchpref-reproduce-") as tmp:
-        out = Path(tmp) / "run.json"
-        err = io.StringIO()
-        start = time.perf_counter()
-        try:
-            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
-                status = run_command([*run.args, "--out", str(out), "--quiet", "--threads", "1"])
-        except Exception as exc:
-            raise RuntimeError(f"{run.command} failed: {type(exc).__name__}: {exc}") from None
-        if status != 0 or not out.exists():
-            lines = [line for line in err.getvalue().splitlines() if line.strip()]
-            raise RuntimeError(f"{run.command} failed: {lines[-1] if lines else f'status {status}'}")
-        data = json.loads(out.read_text())
+    start = time.perf_counter()
+    try:
+        _, data = run_experiment({**dict(run.settings), "quiet": True, "threads": 1})
+    except Exception as exc:
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise RuntimeError(f"{run.command} failed: {message}") from None
     data["reproduce"] = {
         "experiment": run.experiment,
         "task": run.task,
@@ -555,7 +568,7 @@ def pending_runs(runs: list[RunSpec], out: Path) -> tuple[list[RunSpec], int]:
 
 def prebuild_pools(exp: Experiment, workers: int = 1, progress: bool = True) -> None:
     """Build (or load) each task's pool and holdout in the cache before the runs need them."""
-    from torchpref.cli.common import make_task
+    from torchpref.experiment import make_task
     from torchpref.learner import derive_seed
     from torchpref.pool import cached_pool
 

@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import subprocess
-from pathlib import Path
 
 from torchpref.errors import TorchprefError
-
-RUN_DEFAULTS = {"task": "lds", "task_dim": 4, "pool_size": 50_000, "pool_seed": 0}
+from torchpref.experiment import RUN_DEFAULTS, git_rev  # noqa: F401 (the run defaults, for the flags)
 
 
 class UsageError(TorchprefError, ValueError):
@@ -35,24 +32,15 @@ def make_task(name: str, task_dim: int | None):
         UsageError: ``task_dim`` given for a task of fixed dimension.
         UnknownNameError: an unknown task name, or a path that does not import.
     """
-    from torchpref import envs
+    from torchpref.errors import ValidationError
+    from torchpref.experiment import make_task as library_make_task
 
-    if envs.is_import_path(name):
-        if task_dim is not None:
-            raise UsageError(f"--task-dim applies to registered tasks only; '{name}' sets its own features")
-        return envs.load_task(name)
-    envs.TASKS.get(name)
-    options = {}
-    if task_dim is not None:
-        if name not in envs.VARIABLE_DIM:
-            raise UsageError(
-                f"--task-dim applies only to tasks of variable dimension ({', '.join(envs.VARIABLE_DIM)}); "
-                f"'{name}' has a fixed feature dimension"
-            )
-        options[envs.VARIABLE_DIM[name]] = task_dim
-    elif name in envs.VARIABLE_DIM:
-        options[envs.VARIABLE_DIM[name]] = RUN_DEFAULTS["task_dim"]
-    return envs.make(name, **options)
+    try:
+        return library_make_task(name, task_dim, dim_name="--task-dim")
+    except ValidationError as err:
+        if type(err) is not ValidationError:
+            raise
+        raise UsageError(str(err)) from None
 
 
 def task_choice(names: list[str]):
@@ -79,21 +67,6 @@ def task_choice(names: list[str]):
 
     parse.__name__ = "task"
     return parse
-
-
-def git_rev() -> str | None:
-    """The short git revision of the checkout torchpref runs from, if it is one."""
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=Path(__file__).parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def registry_choice(names: list[str], kind: str):

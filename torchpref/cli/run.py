@@ -15,7 +15,6 @@ from .common import (
     RUN_DEFAULTS,
     UsageError,
     floats,
-    git_rev,
     group_options,
     make_task,
     registry_choice,
@@ -527,40 +526,30 @@ def _saved_pool_task(args):
 
 
 def _resolve_pool(args, device):
-    """The run's pool: a saved one (``--pool``) or the cached one for task, size and seed.
+    """The run's pool, as an :class:`~torchpref.experiment.OpenedPool`.
 
-    Returns:
-        ``(pool, task, source, directory, seconds)``: ``source`` is ``"loaded"`` (``--pool``),
-        ``"cached"`` or ``"built"``, ``directory`` the pool's folder.
+    A saved one (``--pool``) or the cached one for task, size and seed, after the memory check and
+    the slow-build note.
     """
-    from torchpref.pool import QueryPool, cached_pool
-
-    from .names import NONBATCH
+    from torchpref.experiment import OpenedPool, open_pool
+    from torchpref.pool import QueryPool
 
     if args.pool:
         task, size = _saved_pool_task(args)
         if task is not None:
             _check_task_memory(args, task, size, ("--pool", args.pool))
         pool = QueryPool.load(args.pool, spec=None if task is None else task.spec(), device=device)
-        return pool, task, "loaded", Path(args.pool), 0.0
+        return OpenedPool(pool, task, "loaded", Path(args.pool), 0.0)
+
+    def before_build(task, size, seed, pairs_from):
+        _check_task_memory(args, task, _pool_size(args))
+        refuse = None if getattr(args, "yes", True) else REFUSE_BUILD_SECONDS
+        warn_slow_build(task, size, seed, pairs_from=pairs_from, what="the pool", faster=True, refuse=refuse)
+
     task = make_task(args.task if args.task is not None else RUN_DEFAULTS["task"], args.task_dim)
-    pairs_from = getattr(args, "pairs_from", None)
-    size = args.pool_size if pairs_from is not None else _pool_size(args)
-    seed = args.pool_seed if args.pool_seed is not None else RUN_DEFAULTS["pool_seed"]
-    if args.method == NONBATCH and not task.differentiable and args.pool_size is None and pairs_from is None:
-        size = NONBATCH_STARTS  # its pool only seeds each search: a few starts, not 50 000 pairs
-    _check_task_memory(args, task, _pool_size(args))
-    refuse = None if getattr(args, "yes", True) else REFUSE_BUILD_SECONDS
-    warn_slow_build(task, size, seed, pairs_from=pairs_from, what="the pool", faster=True, refuse=refuse)
-    start = time.perf_counter()
-    # learned features read raw trajectories: a black-box simulator's are stored with the pool,
-    # a differentiable task's are re-simulated when needed (docs/pool_trajectories.md)
-    store = getattr(args, "features", "task") == "learned" and not task.differentiable
-    pool, directory, was_cached = cached_pool(
-        task, size, seed, pairs_from=pairs_from, device=device, progress=not args.quiet, trajectories=store
+    return open_pool(
+        _settings(args), task=task, device=device, progress=not args.quiet, before_build=before_build
     )
-    source = "cached" if was_cached else "built"
-    return pool, task, source, Path(directory), time.perf_counter() - start
 
 
 def _pool_size(args) -> int:
@@ -710,50 +699,37 @@ def execute(args) -> int:
 
     import torch
 
-    from torchpref import envs
+    from torchpref import experiment
     from torchpref.callbacks import ProgressCallback, TensorBoardCallback
-    from torchpref.learner import NONBATCH, ActiveLearner, derive_seed
-    from torchpref.pool import cached_pool, no_task_message, versions
-    from torchpref.users import USERS, SimulatedUser, beta_for_agreement, random_w_true
+    from torchpref.learner import NONBATCH
+    from torchpref.pool import no_task_message
+    from torchpref.users import USERS
 
     device = preflight.check_device(args.device)
     torch.set_num_threads(1)  # simulation and small ops; scoring runs on `workers` threads
     USERS.get(args.user)
 
-    pool, task, pool_source, pool_dir, pool_seconds = _resolve_pool(args, device)
-    where = _pool_place(pool_source, pool_dir)
+    opened = _resolve_pool(args, device)
+    pool, task, where = opened.pool, opened.task, opened.place
     if batch_size <= len(pool):
         _check_queries_fit(args, len(pool), where)
     d = pool.dim
     if task is None and args.method == NONBATCH:
         raise UsageError(no_task_message(pool.manifest, "synthesise queries (--method nonbatch)"))
-    if args.w_true is not None:
-        if len(args.w_true) != d:
-            owner = f"task '{task.name}'" if task is not None else f"the pool in {args.pool}"
-            raise UsageError(f"--w-true has {len(args.w_true)} entries but {owner} has {d} features")
-        w_true = torch.tensor(args.w_true, dtype=torch.float32)
-    else:
-        w_true = random_w_true(d, args.seed)
-    if args.user_agreement is not None:  # the rationality that agrees this often over this pool
-        args.user_beta = beta_for_agreement(w_true, pool.psi, args.user_agreement)
-    user = SimulatedUser(
-        w_true,
-        kind=args.user,
-        beta=args.user_beta,
-        seed=derive_seed(args.seed, "user"),
-        delta=args.delta if args.user == "weak" else None,
-    )
-    holdout = None
-    if args.holdout and w_true is not None and saved_run is None and task is None:
+    if args.w_true is not None and len(args.w_true) != d:
+        owner = f"task '{task.name}'" if task is not None else f"the pool in {args.pool}"
+        raise UsageError(f"--w-true has {len(args.w_true)} entries but {owner} has {d} features")
+    if args.features == "learned":
+        _check_learned(args, task)
+    if args.holdout and saved_run is None and task is None:
         print(
             f"note: no holdout accuracy: the pool in {args.pool} has no task to simulate held-out pairs",
             file=sys.stderr,
         )
-    elif args.holdout and w_true is not None and saved_run is None:
-        # independent pairs, not in the pool, from their own seed (cached: simulators are slow)
-        hseed = derive_seed(pool.manifest["seed"], "holdout") % (2**31)
-        warn_slow_build(task, args.holdout, hseed, what="the holdout", limit=5.0)
-        holdout = cached_pool(task, args.holdout, hseed, progress=not args.quiet, desc="holdout")[0].psi
+    settings = _settings(args)
+    user = experiment.make_user(settings, pool)
+    if args.user_agreement is not None:  # the rationality that agrees this often over this pool
+        args.user_beta = settings["user_beta"] = user.beta
     callbacks = []
     if not args.quiet:
         callbacks.append(ProgressCallback(args.queries, desc=f"{args.method}"))
@@ -768,57 +744,33 @@ def execute(args) -> int:
         callbacks.append(saver)
     collected = _collector()  # the batches so far, written if the run is interrupted
     callbacks.append(collected)
-    previous = []  # the batches of the run resumed from
+    saved = None
     if saved_run is not None:  # the saved learner, built once (not a fresh one first)
-        learner, user, previous = _load_saved_run(args, pool, device, task, callbacks, user)
-    elif args.features == "learned":
-        learner = _learned_learner(args, pool, task, user, batch_size, callbacks, device)
-    else:
-        learner = ActiveLearner(
-            pool,
-            **_learner_options(args, user, batch_size, callbacks, device),
-            delta=args.delta if args.likelihood == "weak" else None,
-            scoring=args.scoring,
-            holdout=holdout,
-            task=task,
-        )
-    if args.save:
-        saver.user, saver.records = user, list(previous)
-    start = time.perf_counter()
-    try:
-        records = previous + learner.run(user, args.queries)
-    except KeyboardInterrupt:  # Ctrl-C: keep the batches done so far, then exit with 130
-        _write_interrupted(args, previous + collected.records, time.perf_counter() - start)
-        raise
-    seconds = time.perf_counter() - start
-    config = {k: v for k, v in vars(args).items() if k not in ("command", "func")}
-    config.update(
-        task=None if task is None else task.name,
-        task_options=None if task is None else task.options,
-        pool_source_description=pool.manifest.get("source"),
-        objective=learner.objective_name,
-        likelihood=learner.likelihood,
-        prior=learner.prior,
-        beta=learner.beta,
-        beta_prior=list(learner.beta_prior) if getattr(learner, "infers_beta", False) else None,
-        batch_size=batch_size,
-        pool_size=len(pool),
-        pool_seed=pool.manifest["seed"],
-        task_dim=task.feature_dim if task is not None and task.name in envs.VARIABLE_DIM else None,
-        pool_dir=str(pool_dir.resolve()),
-        pool_source=pool_source,
-        versions=versions(),
-        threads=workers(args),
-        intra_op_threads=torch.get_num_threads(),
-        git=git_rev(),
+        saved = _load_saved_run(args, pool, device, task, callbacks, user)
+
+    def holdout_note(task, size, seed, _):
+        warn_slow_build(task, size, seed, what="the holdout", limit=5.0)
+
+    run = experiment.set_up(
+        settings,
+        opened,
+        callbacks=callbacks,
+        device=device,
+        workers=workers(args),
+        progress=not args.quiet,
+        saved=saved,
+        user=user,
+        before_build=holdout_note,
     )
-    result = {
-        "config": config,
-        "w_true": user.w_true.tolist(),
-        "pool_seconds": pool_seconds,
-        "run_seconds": seconds,
-        "batches": [r.to_json() for r in records],
-    }
+    if args.save:
+        saver.user, saver.records = run.user, list(run.previous)
+    try:
+        records = run.run()
+    except KeyboardInterrupt:  # Ctrl-C: keep the batches done so far, then exit with 130
+        _write_interrupted(args, run.previous + collected.records, time.perf_counter() - run.started)
+        raise
+    seconds = run.seconds
+    result = run.result(records)
     what = f"task '{task.name}'" if task is not None else pool.manifest.get("source")
     print(f"pool: {len(pool)} pairs of {what}, {where}", file=sys.stderr)
     status = 0
@@ -834,6 +786,13 @@ def execute(args) -> int:
         + (f", final alignment {records[-1].alignment:.3f}" if records[-1].alignment is not None else "")
     )
     return status
+
+
+def _settings(args) -> dict:
+    """The library's settings of a run (:func:`torchpref.experiment.run_settings`) from the flags."""
+    from torchpref.experiment import run_settings
+
+    return run_settings(**{k: v for k, v in vars(args).items() if k not in ("command", "func")})
 
 
 def _collector():
@@ -877,10 +836,9 @@ def _try_write(path: Path, text: str) -> bool:
     return True
 
 
-def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
-    """The :class:`~torchpref.features.NeuralActiveLearner` of ``--features learned``."""
-    from torchpref.features import Learned
-    from torchpref.learner import NONBATCH, ActiveLearner
+def _check_learned(args, task) -> None:
+    """``--features learned`` against the other flags and the pool."""
+    from .names import NONBATCH
 
     if args.method == NONBATCH:
         raise UsageError("--features learned chooses from the pool; --method nonbatch is not supported")
@@ -889,49 +847,13 @@ def _learned_learner(args, pool, task, user, batch_size, callbacks, device):
     for flag, value in (("--ensemble", args.ensemble), ("--feature-dim", args.feature_dim)):
         if value < 1:
             raise UsageError(f"{flag} must be at least 1, got {value}")
-    holdout = _learned_holdout(args, pool, task)
-    features = Learned(
-        net=args.feature_net, feature_dim=args.feature_dim, ensemble=args.ensemble, pretrain=args.pretrain
-    )
-    return ActiveLearner(
-        pool,
-        features=features,
-        task=task,
-        holdout=holdout,
-        **_learner_options(args, user, batch_size, callbacks, device),
-    )
 
 
 def _learned_holdout(args, pool, task):
     """``--holdout`` independent pairs of trajectories for a learned-features run (or None)."""
-    from torchpref.features import HeldOut
-    from torchpref.learner import derive_seed
+    from torchpref.experiment import learned_holdout
 
-    if not args.holdout or task is None:
-        return None
-    return HeldOut.sample(task, args.holdout, derive_seed(pool.manifest["seed"], "holdout") % (2**31))
-
-
-def _learner_options(args, user, batch_size, callbacks, device) -> dict:
-    """The learner keywords that both learners of ``run`` take from the flags."""
-    return dict(
-        selector=args.method,
-        objective=args.objective,
-        likelihood=args.likelihood,
-        beta=args.beta,
-        **({} if args.beta_prior is None else {"beta_prior": args.beta_prior}),
-        batch_size=batch_size,
-        prefilter=args.prefilter,
-        num_samples=args.samples,
-        sampler=args.sampler,
-        prior=args.prior,
-        allow_repeats=args.allow_repeats,
-        w_true=user.w_true,
-        callbacks=callbacks,
-        seed=args.seed,
-        device=device,
-        workers=workers(args),
-    )
+    return learned_holdout(vars(args), pool, task)
 
 
 def summary_table(records) -> str:
