@@ -94,3 +94,10 @@ def test_a_bad_settings_table_is_one_line(settings, message):
 def test_run_flags_spell_settings_as_the_command_line():
     flags = run_flags([("pool_size", 300), ("allow_repeats", True), ("weak", False), ("w_true", [1.0, -0.5])])
     assert flags == ["--pool-size", "300", "--allow-repeats", "--w-true", "1.0,-0.5"]  # False: the default
+
+
+def test_the_module_example_runs():
+    import doctest
+
+    result = doctest.testmod(experiment, optionflags=doctest.ELLIPSIS, verbose=False)
+    assert result.failed == 0 and result.attempted >= 2

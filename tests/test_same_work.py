@@ -93,10 +93,12 @@ def test_paired_table_and_report(swept, tmp_path):
 
 
 def test_prior_variants_skipped_without_prior(sw, monkeypatch):
-    monkeypatch.setattr(sw, "accepts_prior", lambda: False)
+    from torchpref.reproduce import same_work  # the script's harness lives there
+
+    monkeypatch.setattr(same_work, "accepts_prior", lambda: False)
     kept, skipped = sw.usable_variants({"se": {}, "se_sphere": {"prior": "sphere"}})
     assert list(kept) == ["se"] and skipped == ["se_sphere"]
-    monkeypatch.setattr(sw, "accepts_prior", lambda: True)
+    monkeypatch.setattr(same_work, "accepts_prior", lambda: True)
     assert sw.usable_variants({"se_sphere": {"prior": "sphere"}}) == ({"se_sphere": {"prior": "sphere"}}, [])
 
 
