@@ -23,6 +23,7 @@ The rules, so that the test means something:
 from __future__ import annotations
 
 import ast
+import json
 from pathlib import Path
 
 import pytest
@@ -205,3 +206,296 @@ def test_allowed_shapes_in_a_fake_package_are_not_circles(tmp_path):
     graph = import_graph({root: "fake"})
     assert graph["fake.high"] == {"fake.low"} and graph["fake"] == {"fake.low", "fake.high"}
     assert circles(graph) == []
+
+
+# ---- layers: the learner below the apps, the command line on top ------------------------------
+# The learner modules (and the learner package once it exists) run without the study, the command
+# line, the reproduce sweeps or the experiment entry point: nothing they import, at any depth,
+# reaches those.
+LEARNER_MODULES = (
+    "torchpref.learner",
+    "torchpref.loop",
+    "torchpref.population",
+    "torchpref.features.learner",
+)
+ABOVE_THE_LEARNER = ("torchpref.study", "torchpref.cli", "torchpref.reproduce", "torchpref.experiment")
+COMMAND_LINE = "torchpref.cli"
+ENTRY_POINTS = ("torchpref.__main__",)  # `python -m torchpref`: the command line's own entry point
+
+
+def under(module: str, package: str) -> bool:
+    """``module`` is ``package`` or one of its submodules."""
+    return module == package or module.startswith(package + ".")
+
+
+def import_path(graph: dict[str, set[str]], start: str, goal) -> list[str] | None:
+    """The shortest chain of imports from ``start`` to a module ``goal(m)`` accepts (None if none)."""
+    parents, frontier = {start: None}, [start]
+    while frontier:
+        nxt = []
+        for m in frontier:
+            for n in sorted(graph[m]):
+                if n in parents:
+                    continue
+                parents[n] = m
+                if goal(n):
+                    chain = [n]
+                    while parents[chain[-1]] is not None:
+                        chain.append(parents[chain[-1]])
+                    return chain[::-1]
+                nxt.append(n)
+        frontier = nxt
+    return None
+
+
+def learner_modules(graph: dict[str, set[str]]) -> list[str]:
+    return sorted(m for m in graph if any(under(m, p) for p in LEARNER_MODULES))
+
+
+def test_the_learner_never_imports_the_study_the_command_line_or_reproduce():
+    graph = import_graph(PACKAGES)
+    modules = learner_modules(graph)
+    assert "torchpref.learner" in modules and "torchpref.population" in modules
+    bad = []
+    for m in modules:
+        chain = import_path(graph, m, lambda n: any(under(n, p) for p in ABOVE_THE_LEARNER))
+        if chain:
+            bad.append(" -> ".join(chain))
+    assert not bad, "the learner reaches the apps:\n" + "\n".join(bad)
+
+
+def test_only_the_command_line_imports_the_command_line():
+    graph = import_graph(PACKAGES)
+    bad = [
+        f"{m} -> {n}"
+        for m in sorted(graph)
+        if not under(m, COMMAND_LINE) and m not in ENTRY_POINTS
+        for n in sorted(graph[m])
+        if under(n, COMMAND_LINE)
+    ]
+    assert not bad, "library modules import torchpref.cli:\n" + "\n".join(bad)
+
+
+EXPERIMENTS_PREFIXES = ("experiments/", "/experiments")
+
+
+def experiments_paths(tree: ast.AST) -> list[str]:
+    """String constants (not docstrings) that name the checkout's ``experiments`` folder."""
+    docstrings = {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+        and node.body
+        and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
+    return [
+        node.value
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Constant)
+        and isinstance(node.value, str)
+        and id(node) not in docstrings
+        and (node.value.strip("/") == "experiments" or node.value.startswith(EXPERIMENTS_PREFIXES))
+    ]
+
+
+# modules that still read experiments/ (may only shrink), and why
+READS_EXPERIMENTS = {
+    "torchpref.reproduce": "experiment_module loads experiments/person_model.py until its library part moves",
+}
+
+
+def test_the_library_never_reads_the_experiments_folder():
+    found = {
+        name: experiments_paths(ast.parse(path.read_text()))
+        for name, (path, _) in module_files(PACKAGES).items()
+        if not under(name, COMMAND_LINE)
+    }
+    found = {k: v for k, v in found.items() if v}
+    assert set(found) == set(READS_EXPERIMENTS), (
+        f"library modules that name the experiments/ folder: {found}; allowed: {sorted(READS_EXPERIMENTS)}"
+    )
+
+
+def test_the_layer_checks_catch_a_fake_offender(tmp_path):
+    root = _write(
+        tmp_path / "torchpref",
+        {
+            "__init__.py": "",
+            "learner.py": "from . import helper\n",
+            "helper.py": "def f():\n    from torchpref.study import x\n",
+            "study.py": "ROOT = 'experiments/configs'\n",
+            "cli/__init__.py": "",
+            "pool.py": "import torchpref.cli\n",
+        },
+    )
+    graph = import_graph({root: "torchpref"})
+    chain = import_path(graph, "torchpref.learner", lambda n: under(n, "torchpref.study"))
+    assert chain == ["torchpref.learner", "torchpref.helper", "torchpref.study"]
+    assert under("torchpref.cli", COMMAND_LINE) and "torchpref.cli" in graph["torchpref.pool"]
+    assert experiments_paths(ast.parse((root / "study.py").read_text())) == ["experiments/configs"]
+    assert experiments_paths(ast.parse('"""Reads experiments/ (a docstring)."""\n')) == []
+
+
+# ---- private names across modules -----------------------------------------------------------
+# A module uses another module's private name when it imports one (``from m import _name``) or
+# reads an attribute ``obj._name`` that it defines nowhere itself (as a function, class, variable,
+# ``self._name`` / ``cls._name``, or argument). Today's cases are listed below with why each
+# remains; the list may only shrink: a new crossing fails, and so does an entry that no longer
+# occurs (remove it). The failure prints the list to paste.
+PRIVATE = ("_",)
+
+ALLOWED_PRIVATE = {
+    "torchpref.behaviour": {
+        "from torchpref.optim import _count": "the optimiser's iteration counter; to become public in optim",
+    },
+    "torchpref.cli": {
+        "argparse._SubParsersAction": "argparse has no public type for the subcommands' action",
+        "parser._actions": "argparse lists a parser's options only in _actions (the --help defaults)",
+    },
+    "torchpref.cli.common": {
+        "group._group_actions": "argparse: a group's options (run --help's sections)",
+        "parser._actions": "argparse: a parser's options",
+        "parser._optionals": "argparse: the default options group, emptied into the sections",
+        "parser._optionals._group_actions": "argparse: that group's options",
+    },
+    "torchpref.cli.run": {
+        "run._actions": "argparse: the run flags' defaults, to tell the flags given beside --resume",
+    },
+    "torchpref.features.training": {
+        "net._prepare": "the feature nets' hook (features/nets.py); to become a public method",
+    },
+    "torchpref.learner": {
+        "from torchpref.pool import _describe_spec": "the pool identity's wording; moves with the pool",
+        "from torchpref.pool import _spec_identity": "the pool identity of saved files; moves with the pool",
+    },
+    "torchpref.loop": {
+        "from torchpref.pool import _write_bytes": "the atomic write; moves to the shared file helpers",
+    },
+    "torchpref.pool": {
+        "Base._rollout": "the task base class's rollout, called on a task class by the pool's workers",
+    },
+    "torchpref.population": {
+        "learner._objective": "the learner's objective; the learner package gives it a public name",
+        "learner._sampler_gen": "the learner's sampler stream; the learner package makes streams public",
+        "learner._scoring_gen": "the learner's scoring stream; as above",
+    },
+    "torchpref.workers": {
+        "os._exit": "the documented way to end a worker process at once (no cleanup handlers)",
+    },
+    "torchpref.study.report": {
+        "from torchpref.study.study import _feature_names": "the study's feature names; to become public",
+        "from torchpref.study.study import _pool_task": "the study's pool task; to become public",
+    },
+    "torchpref.study.study": {
+        "from torchpref.pool import _spec_identity": "the pool identity; moves with the pool package",
+    },
+    "torchpref.study.terminal": {
+        "from torchpref.study.study import _feature_names": "the study's feature names; to become public",
+    },
+}
+
+
+def _is_private(name: str) -> bool:
+    return name.startswith(PRIVATE) and len(name) > 1 and not name.startswith("__")
+
+
+def _own_names(tree: ast.AST) -> set[str]:
+    """Every name a module defines: functions, classes, variables, self./cls. attributes, arguments."""
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, (ast.Store, ast.Del)):
+            names.add(node.id)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, (ast.Store, ast.Del)):
+            if isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"):
+                names.add(node.attr)
+        elif isinstance(node, ast.arg):
+            names.add(node.arg)
+        elif isinstance(node, ast.alias) and node.asname:
+            names.add(node.asname)
+    return names
+
+
+def private_crossings(packages: dict[Path, str]) -> dict[str, set[str]]:
+    """``module -> {"from m import _x", "obj._x", ...}``: the private names it takes from others."""
+    found: dict[str, set[str]] = {}
+    roots = {name.split(".")[0] for name in packages.values()}
+    for name, (path, is_package) in module_files(packages).items():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        own = _own_names(tree)
+        hits = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                source = _resolve(name, is_package, node)
+                if source.split(".")[0] in roots and source != name:
+                    hits.update(f"from {source} import {a.name}" for a in node.names if _is_private(a.name))
+            elif isinstance(node, ast.Attribute) and _is_private(node.attr) and node.attr not in own:
+                hits.add(f"{ast.unparse(node.value)}.{node.attr}")
+        if hits:
+            found[name] = hits
+    return found
+
+
+def _allowlist_text(found: dict[str, set[str]]) -> str:
+    lines = ["ALLOWED_PRIVATE = {"]
+    for module in sorted(found):
+        lines.append(f"    {module!r}: {{")
+        for entry in sorted(found[module]):
+            why = ALLOWED_PRIVATE.get(module, {}).get(entry, "WHY IT REMAINS")
+            lines.append(f"        {entry!r}: {why!r},")
+        lines.append("    },")
+    return "\n".join([*lines, "}"])
+
+
+def test_no_private_name_crosses_modules_beyond_the_allowlist():
+    found = private_crossings(PACKAGES)
+    allowed = {m: set(entries) for m, entries in ALLOWED_PRIVATE.items()}
+    new = {m: sorted(found[m] - allowed.get(m, set())) for m in found if found[m] - allowed.get(m, set())}
+    gone = {m: sorted(allowed[m] - found.get(m, set())) for m in allowed if allowed[m] - found.get(m, set())}
+    assert not new and not gone, (
+        (f"private names newly taken across modules: {new}\n" if new else "")
+        + (f"allowed crossings that no longer occur (remove them): {gone}\n" if gone else "")
+        + "today's list, to paste if this is on purpose (say why each entry remains):\n"
+        + _allowlist_text(found)
+    )
+    assert all(why.strip() for entries in ALLOWED_PRIVATE.values() for why in entries.values())
+
+
+def test_the_private_name_check_catches_both_forms(tmp_path):
+    root = _write(
+        tmp_path / "fake",
+        {
+            "__init__.py": "",
+            "a.py": "_hidden = 1\n\nclass A:\n    def __init__(self):\n        self._state = 0\n"
+            "    def same(self, other):\n        return other._state\n",
+            "b.py": "from .a import _hidden\nfrom . import a\n\n"
+            "def f(obj):\n    return obj._state, a._hidden\n",
+            "c.py": "from .a import A\n\ndef g(x):\n    return x.__class__, x._asdict()\n",
+        },
+    )
+    found = private_crossings({root: "fake"})
+    assert found["fake.b"] == {"from fake.a import _hidden", "obj._state", "a._hidden"}
+    assert "fake.a" not in found  # its own attribute, on another object of its class
+    assert found["fake.c"] == {"x._asdict"}  # dunders are not private names
+
+
+# ---- public names: a snapshot a change updates on purpose -------------------------------------
+def test_the_public_names_match_the_snapshot():
+    from .golden import public_names
+
+    want = json.loads(public_names.SNAPSHOT.read_text())
+    got = public_names.snapshot()
+    changes = []
+    for module in sorted(set(want) | set(got)):
+        added = sorted(set(got.get(module, [])) - set(want.get(module, [])))
+        removed = sorted(set(want.get(module, [])) - set(got.get(module, [])))
+        if added:
+            changes.append(f"{module}: new public names {added}")
+        if removed:
+            changes.append(f"{module}: public names gone {removed}")
+    assert not changes, (
+        "\n".join(changes)
+        + "\nif this is on purpose, update the snapshot: .venv/bin/python -m tests.golden.public_names"
+    )
