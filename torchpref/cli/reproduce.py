@@ -24,7 +24,7 @@ def add_parser(sub) -> None:
         NAME,
         help="reproduce a result of the paper (runs, tables, plots)",
         description="Run the experiment's missing runs (each one JSON, resumable), then write its "
-        "Markdown tables and PNG/SVG plots into OUT/NAME. Configs: experiments/configs/NAME.toml.",
+        "Markdown tables and PNG/SVG plots into OUT/NAME. Configs: torchpref/reproduce/configs/NAME.toml.",
     )
     p.add_argument(
         "name",

@@ -1,6 +1,6 @@
 """Reproduce the paper's results in one command: configs, paired runs, tables, plots, tests.
 
-An experiment is a TOML file in ``experiments/configs/`` (``lds``, ``tasks``, ``batch_size``,
+An experiment is a TOML file in ``torchpref/reproduce/configs/`` (``lds``, ``tasks``, ``batch_size``,
 ``query_times``, ``same_work``), read into the dataclasses below and validated with one-line
 errors. A curves experiment is a grid of ``torchpref run`` invocations (task x method x seed);
 each finished run is written atomically as ``<out>/<name>/[<task>/]<method>/seed_<s>.json`` in
@@ -28,7 +28,6 @@ from .config import (
     EXPERIMENTS,
     KINDS,
     NONBATCH,
-    ROOT,
     SCRIPTED,
     ConfigError,
     Experiment,
@@ -71,6 +70,8 @@ from .runs import (
     sweep,
     write_json_atomic,
 )
+
+ROOT = Path(__file__).resolve().parents[2]  # the checkout: experiments/ lives beside torchpref/
 
 __all__ = [
     "AXIS_LABELS", "CONFIG_DIR", "EXPERIMENTS", "KINDS", "LINESTYLES", "METHOD_COLOURS", "NONBATCH",
@@ -144,6 +145,7 @@ def run_same_work(
     """The same-work sweep and report (:mod:`.same_work`) with the config's settings and variants."""
     from . import same_work as sw
     from .same_work_report import load_runs, write_report
+
     cfg = dict(exp.same_work)
     names = cfg.get("settings", list(sw.SETTINGS))
     patch = cfg.get("setting_overrides", {})
@@ -215,6 +217,7 @@ def reproduce(
     if exp.kind == "same_work":
         if report_only:
             from .same_work_report import write_report
+
             folder = Path(out) / exp.name
             baseline = exp.same_work.get("baseline", "se")
             md = write_report(folder / "runs", folder, baseline=baseline, command=command)

@@ -16,11 +16,10 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-ROOT = Path(__file__).resolve().parents[2]  # the checkout: experiments/ lives beside torchpref/
-CONFIG_DIR = ROOT / "experiments" / "configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"  # the experiments' TOML files, installed too
 EXPERIMENTS = ("lds", "tasks", "batch-size", "query-times", "same-work", "person-model")
 KINDS = ("curves", "query_times", "same_work", "person_model")
-SCRIPTED = ("same_work", "person_model")  # kinds run by their own script in experiments/
+SCRIPTED = ("same_work", "person_model")  # kinds with their own harness (not a grid of runs)
 NONBATCH = "nonbatch"
 
 
@@ -359,7 +358,7 @@ def method_for(task: TaskSpec, method: MethodSpec) -> MethodSpec:
 
 
 def load_config(name_or_path: str | os.PathLike, *, quick: bool = False) -> Experiment:
-    """The experiment ``name`` (from ``experiments/configs/``) or the TOML file at a path."""
+    """The experiment ``name`` (from ``torchpref/reproduce/configs/``) or the TOML file at a path."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
         if str(name_or_path) not in EXPERIMENTS:
