@@ -17,13 +17,13 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from torchpref import envs
+from torchpref.atomic import temporary_path
 from torchpref.envs.lds import LDS
 from torchpref.errors import PoolError, TorchprefError
 from torchpref.pool import (
     PoolPlan,
     QueryPool,
     _assemble,
-    _temporary,
     available_memory_bytes,
     cached_pool,
     content_hash,
@@ -511,7 +511,7 @@ def test_concurrent_builders_of_one_pool_share_it(tmp_path):
 
 
 def test_temporary_files_are_unique_per_writer(tmp_path):
-    a, b = _temporary(tmp_path / "chunk_00003.safetensors"), _temporary(tmp_path / "chunk_00003.safetensors")
+    a, b = temporary_path(tmp_path / "chunk_00003.safetensors"), temporary_path(tmp_path / "chunk_00003.safetensors")
     assert a != b and a.name.startswith(f"chunk_00003.safetensors.{os.getpid()}.") and a.suffix == ".tmp"
 
 

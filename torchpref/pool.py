@@ -63,11 +63,8 @@ import math
 import os
 import platform
 import re
-import secrets
-import signal
 import struct
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -78,9 +75,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .atomic import write_bytes
 from .checks import all_finite, check_finite, check_integer
 from .errors import (
-    MissingDependencyError,
     PoolError,
     PoolNotFoundError,
     TorchprefError,
@@ -88,6 +85,7 @@ from .errors import (
     UnsupportedOperationError,
 )
 from .resources import available_memory_bytes, estimate_pool_bytes, human_bytes
+from .workers import run_processes, run_ray
 
 if TYPE_CHECKING:
     from .envs import Rollout, Task
@@ -1359,90 +1357,10 @@ def _run_chunks(
 
 
 def _run_processes(args: list[tuple], workers: int, finish: Callable[[int, dict], None]) -> None:
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    ex = ProcessPoolExecutor(
-        max_workers=min(workers, len(args)),
-        mp_context=mp.get_context("spawn"),
-        initializer=_worker_init,
-        initargs=(os.getpid(),),
-    )
-    try:
-        with _sigterm_raises():
-            futures = {ex.submit(_worker_chunk, *a): a[3] for a in args}
-            for fut in as_completed(futures):
-                finish(futures[fut], fut.result())
-    except BaseException:
-        _stop_workers(ex)
-        raise
-    ex.shutdown(wait=True)
-
-
-def _stop_workers(ex) -> None:
-    """Cancel what is queued and terminate the worker processes now (then kill stragglers)."""
-    procs = list((getattr(ex, "_processes", None) or {}).values())
-    ex.shutdown(wait=False, cancel_futures=True)
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.terminate()
-    deadline = time.monotonic() + 5
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.join(max(deadline - time.monotonic(), 0))
-            if p.is_alive():
-                p.kill()
-                p.join(1)
-
-
-@contextlib.contextmanager
-def _sigterm_raises() -> Iterator[None]:
-    """Turn SIGTERM into ``SystemExit(143)`` meanwhile (main thread, default handler only)."""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) not in (
-        signal.SIG_DFL,
-        None,
-    ):
-        yield
-        return
-
-    def handler(signum, frame):
-        raise SystemExit(128 + signum)
-
-    signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    run_processes(_worker_chunk, args, workers, lambda i, chunk: finish(args[i][3], chunk))
 
 
 _WORKER_TASKS: dict[str, Any] = {}
-
-
-def _worker_init(parent: int | None = None) -> None:
-    """Set up a pool worker: one thread, Ctrl-C left to the parent, death with the parent."""
-    torch.set_num_threads(1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if parent is not None:
-        _die_with_parent(parent)
-
-
-def _die_with_parent(parent: int) -> None:
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(Exception):
-            import ctypes
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
-    if os.getppid() != parent:  # the parent died before the line above
-        os._exit(1)
-
-    def watch() -> None:  # where prctl is missing, or the spawning thread is gone
-        while True:
-            time.sleep(1.0)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="torchpref-parent-watch", daemon=True).start()
 
 
 def _worker_chunk(
@@ -1457,30 +1375,7 @@ def _worker_chunk(
 
 
 def _run_ray(args: list[tuple], workers: int, finish: Callable[[int, dict], None]) -> None:
-    try:
-        import ray
-    except ImportError:
-        raise MissingDependencyError(
-            'the ray backend needs Ray; install it with: pip install "torchpref[ray]"'
-        ) from None
-    if not ray.is_initialized():
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        ray.init(
-            num_cpus=max(workers, 1),
-            include_dashboard=False,
-            _node_ip_address="127.0.0.1",
-            log_to_driver=False,
-        )
-    remote = ray.remote(num_cpus=1)(_worker_chunk)
-    pending = {}
-    queue = list(args)
-    while queue or pending:
-        while queue and len(pending) < workers:
-            a = queue.pop(0)
-            pending[remote.remote(*a)] = a[3]
-        done, _ = ray.wait(list(pending), num_returns=1)
-        for ref in done:
-            finish(pending.pop(ref), ray.get(ref))
+    run_ray(_worker_chunk, args, workers, lambda i, chunk: finish(args[i][3], chunk))
 
 
 # ---- files ----------------------------------------------------------------------------------
@@ -1547,36 +1442,15 @@ def _write_tensors(path: Path, tensors: dict[str, Tensor], metadata: dict[str, s
     rows = int(tensors.get("features", next(iter(tensors.values()))).shape[0])
     digest = content_hash(tensors)
     data = save(tensors, metadata=dict(metadata, rows=str(rows), sha256=digest))
-    _write_bytes(path, data)
+    write_bytes(path, data)
     return {"rows": rows, "sha256": digest}
 
 
-def _temporary(path: Path) -> Path:
-    return path.with_name(f"{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-
-
-def _write_bytes(path: Path, data: bytes, *, fsync: bool = False) -> None:
-    """Write ``data`` to ``path`` atomically, through a temporary file unique to this writer.
-
-    With ``fsync`` the bytes reach the disk before the rename, so a crash of the machine, not
-    only of the process, leaves either the old file or the new one.
-    """
-    tmp = _temporary(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)  # atomic: a killed build never leaves a half-written file
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
+_write_bytes = write_bytes  # the old name, still imported by torchpref.loop: use torchpref.atomic.write_bytes
 
 
 def _write_json(path: Path, data: dict) -> None:
-    _write_bytes(path, json.dumps(data, indent=2, sort_keys=True).encode())
+    write_bytes(path, json.dumps(data, indent=2, sort_keys=True).encode())
 
 
 def _remove_stale_temporaries(directory: Path) -> None:

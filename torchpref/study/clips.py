@@ -215,7 +215,7 @@ class ClipStore:
 
     def put(self, data: bytes) -> str:
         """Store ``data`` (once) and return its id, the SHA-256 hex digest of the bytes."""
-        from torchpref.pool import _write_bytes
+        from torchpref.atomic import write_bytes
 
         if not isinstance(data, (bytes, bytearray, memoryview)):
             raise ValidationError(f"a clip is bytes, got {type(data).__name__}")
@@ -227,7 +227,7 @@ class ClipStore:
         clip_id = hashlib.sha256(data).hexdigest()
         path = self._file(clip_id)
         if not path.is_file():
-            _write_bytes(path, data, fsync=True)
+            write_bytes(path, data, fsync=True)
             path.chmod(0o600)
             _fsync_directory(self.directory)
         return clip_id
@@ -363,10 +363,10 @@ def _worker_recipe(task: Task) -> tuple[_Recipe | None, str]:
     return recipe, ""
 
 
-def _worker_render(recipe: _Recipe, key: str, index: int, row: np.ndarray, max_frames: int, fps: int):
+def _worker_render(recipe: _Recipe, key: str, row: np.ndarray, max_frames: int, fps: int) -> bytes:
     if key not in _WORKER_TASKS:
         _WORKER_TASKS[key] = _rebuild(recipe)
-    return index, render_clip(_WORKER_TASKS[key], torch.from_numpy(row), max_frames, fps)
+    return render_clip(_WORKER_TASKS[key], torch.from_numpy(row), max_frames, fps)
 
 
 def render_clips(
@@ -413,6 +413,7 @@ def render_clips(
     from tqdm.auto import tqdm
 
     from torchpref.parallel import available_cpus
+    from torchpref.workers import run_processes
 
     check_integer(max_frames, "max_frames")
     fps = check_integer(fps, "fps", low=1, high=240)
@@ -444,41 +445,17 @@ def render_clips(
                 ids[i] = store.put(render_clip(task, rows[i], max_frames, fps))
                 bar.update(1)
         else:
-            for i, data in _render_in_processes(
-                recipe, _spec_key(task), rows, max_frames, fps, min(workers, n)
-            ):
+            key = _spec_key(task)
+            calls = [(recipe, key, rows[i].numpy(), max_frames, fps) for i in range(n)]
+
+            def finish(i: int, data: bytes) -> None:
                 ids[i] = store.put(data)
                 bar.update(1)
+
+            run_processes(_worker_render, calls, min(workers, n), finish)
     finally:
         bar.close()
     return ids  # type: ignore[return-value]
-
-
-def _render_in_processes(recipe: _Recipe, key: str, rows: Tensor, max_frames: int, fps: int, workers: int):
-    """Yield ``(row index, clip bytes)`` as spawned workers finish them."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from torchpref.pool import _sigterm_raises, _stop_workers, _worker_init
-
-    ex = ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=mp.get_context("spawn"),
-        initializer=_worker_init,
-        initargs=(os.getpid(),),
-    )
-    try:
-        with _sigterm_raises():
-            futures = [
-                ex.submit(_worker_render, recipe, key, i, rows[i].numpy(), max_frames, fps)
-                for i in range(len(rows))
-            ]
-            for fut in as_completed(futures):
-                yield fut.result()
-    except BaseException:
-        _stop_workers(ex)
-        raise
-    ex.shutdown(wait=True)
 
 
 # ---- trajectory numbering ---------------------------------------------------------------

@@ -1,0 +1,225 @@
+"""Worker processes: spawned local pools and Ray, for work that runs one call per task.
+
+Pools (chunk simulation), clips (rendering) and sweeps share this module, so that every worker
+process of torchpref is started, signalled and stopped the same way:
+
+- :func:`run_processes` runs ``fn(*calls[i])`` in freshly spawned processes and hands each result
+  to ``finish(i, result)`` in this process as it arrives (in completion order). The workers run
+  :func:`worker_init`: one torch thread, Ctrl-C left to the parent, and death with the parent
+  (``PR_SET_PDEATHSIG`` on Linux, and a watch thread everywhere), so a killed parent leaves no
+  orphans. While they run, SIGTERM becomes ``SystemExit(143)`` (:func:`sigterm_raises`); on any
+  exception, Ctrl-C included, the queued calls are cancelled and the workers terminated
+  (:func:`stop_workers`) before it propagates.
+- :func:`run_ray` runs the same calls as Ray tasks, at most ``workers`` in flight, on a local
+  Ray started on loopback (or the cluster at ``address``) unless Ray is running already.
+- :func:`process_pool` is the executor :func:`run_processes` uses, for callers that submit work
+  themselves (then wrap the loop in :func:`sigterm_raises` and call :func:`stop_workers` on an
+  exception).
+
+``fn`` must be a module-level function (spawned workers import it by name) whose arguments and
+result pickle.
+
+>>> results = {}
+>>> run_processes(divmod, [(7, 2), (9, 4)], 1, results.__setitem__)
+>>> results
+{0: (3, 1), 1: (2, 1)}
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import torch
+
+from .errors import MissingDependencyError
+
+__all__ = [
+    "die_with_parent",
+    "process_pool",
+    "run_processes",
+    "run_ray",
+    "sigterm_raises",
+    "stop_workers",
+    "worker_init",
+]
+
+
+def worker_init(parent: int | None = None) -> None:
+    """Set up a worker process: one torch thread, Ctrl-C left to the parent, death with ``parent``.
+
+    Args:
+        parent: the parent's process id (``os.getpid()`` there); None: outlive it.
+    """
+    torch.set_num_threads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent is not None:
+        die_with_parent(parent)
+
+
+def die_with_parent(parent: int) -> None:
+    """End this process when process ``parent`` ends (at once if it has ended already).
+
+    On Linux the kernel sends SIGKILL when the parent dies (``PR_SET_PDEATHSIG``); a daemon thread
+    also checks the parent id every second, where ``prctl`` is missing or the spawning thread is gone.
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="torchpref-parent-watch", daemon=True).start()
+
+
+@contextlib.contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """Turn SIGTERM into ``SystemExit(143)`` meanwhile (in the main thread, over the default handler only)."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) not in (
+        signal.SIG_DFL,
+        None,
+    ):
+        yield
+        return
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def stop_workers(executor: ProcessPoolExecutor) -> None:
+    """Cancel what is queued and terminate the executor's worker processes now (then kill stragglers)."""
+    procs = list((getattr(executor, "_processes", None) or {}).values())
+    executor.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    deadline = time.monotonic() + 5
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(max(deadline - time.monotonic(), 0))
+            if p.is_alive():
+                p.kill()
+                p.join(1)
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` spawned processes set up by :func:`worker_init` to die with this process."""
+    import multiprocessing as mp
+
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=worker_init,
+        initargs=(os.getpid(),),
+    )
+
+
+def run_processes(
+    fn: Callable[..., Any], calls: Sequence[tuple], workers: int, finish: Callable[[int, Any], None]
+) -> None:
+    """Run ``fn(*calls[i])`` for every ``i`` in at most ``workers`` spawned processes.
+
+    Args:
+        fn: a module-level function.
+        calls: the argument tuples, one per call.
+        workers: processes to start (at most ``len(calls)``).
+        finish: called in this process with ``(i, fn(*calls[i]))`` as each call ends, in
+            completion order; an exception it raises stops the workers and propagates.
+
+    Raises:
+        BaseException: the first call's exception (or Ctrl-C, or ``SystemExit`` for SIGTERM),
+            after the workers were stopped.
+    """
+    from concurrent.futures import as_completed
+
+    if not calls:
+        return
+    ex = process_pool(min(workers, len(calls)))
+    try:
+        with sigterm_raises():
+            futures = {ex.submit(fn, *args): i for i, args in enumerate(calls)}
+            for fut in as_completed(futures):
+                finish(futures[fut], fut.result())
+    except BaseException:
+        stop_workers(ex)
+        raise
+    ex.shutdown(wait=True)
+
+
+def run_ray(
+    fn: Callable[..., Any],
+    calls: Sequence[tuple],
+    workers: int,
+    finish: Callable[[int, Any], None],
+    *,
+    address: str | None = None,
+    shutdown: bool = False,
+) -> None:
+    """Run ``fn(*calls[i])`` as Ray tasks of one CPU each, at most ``workers`` in flight.
+
+    Args:
+        fn: a module-level function.
+        calls: the argument tuples, one per call.
+        workers: tasks in flight (and the CPUs of a local Ray this starts).
+        finish: called in this process with ``(i, result)`` as each task ends.
+        address: the Ray cluster to join; None: a local Ray on 127.0.0.1 without a dashboard.
+            Ignored when Ray is running already.
+        shutdown: shut Ray down afterwards if this call started it.
+
+    Raises:
+        MissingDependencyError: Ray is not installed.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise MissingDependencyError(
+            'the ray backend needs Ray; install it with: pip install "torchpref[ray]"'
+        ) from None
+    started = not ray.is_initialized()
+    if started:
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(
+                num_cpus=max(workers, 1),
+                include_dashboard=False,
+                _node_ip_address="127.0.0.1",
+                log_to_driver=False,
+            )
+    remote = ray.remote(num_cpus=1)(fn)
+    try:
+        pending = {}
+        queue = list(enumerate(calls))
+        while queue or pending:
+            while queue and len(pending) < workers:
+                i, args = queue.pop(0)
+                pending[remote.remote(*args)] = i
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                finish(pending.pop(ref), ray.get(ref))
+    finally:
+        if started and shutdown:
+            ray.shutdown()
