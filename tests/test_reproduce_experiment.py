@@ -101,3 +101,21 @@ def test_the_module_example_runs():
 
     result = doctest.testmod(experiment, optionflags=doctest.ELLIPSIS, verbose=False)
     assert result.failed == 0 and result.attempted >= 2
+
+
+def test_reproduce_builds_no_parser_and_captures_no_output():
+    """A run is a library call: no argparse, no redirected stdout or stderr, in the reproduce package."""
+    import ast
+    from pathlib import Path
+
+    import torchpref.reproduce
+
+    folder = Path(torchpref.reproduce.__file__).parent
+    for path in sorted(folder.glob("*.py")):
+        nodes = list(ast.walk(ast.parse(path.read_text())))
+        imported = {alias.name for node in nodes if isinstance(node, ast.Import) for alias in node.names}
+        imported |= {node.module for node in nodes if isinstance(node, ast.ImportFrom) and node.module}
+        names = {node.attr for node in nodes if isinstance(node, ast.Attribute)}
+        names |= {node.id for node in nodes if isinstance(node, ast.Name)}
+        assert "argparse" not in imported, path.name
+        assert not {"redirect_stdout", "redirect_stderr"} & names, path.name
