@@ -107,6 +107,7 @@ nav:
       - "Population study: Driver": results/population/driver/report.md
       - "Population study: Tosser": results/population/tosser/report.md
   - Contributing: contributing.md
+  - Architecture: architecture.md
 
 extra:
   generator: false  # no "Made with Material" link: the site links nowhere outside
