@@ -90,6 +90,7 @@ nav:
       - torchpref.likelihood: reference/likelihood.md
       - torchpref.users: reference/users.md
       - torchpref.population: reference/population.md
+      - torchpref.experiment: reference/experiment.md
       - torchpref.study: reference/study.md
       - torchpref.envs: reference/envs.md
       - torchpref.features: reference/features.md
