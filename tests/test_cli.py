@@ -378,7 +378,7 @@ def test_a_short_build_is_not_announced(capsys):
 def test_the_estimate_times_a_small_chunk_of_a_slow_task(monkeypatch):
     import types
 
-    import torchpref.pool
+    import torchpref.pool.simulate
     from torchpref import envs
     from torchpref.pool import estimate_build_seconds
 
@@ -391,7 +391,7 @@ def test_the_estimate_times_a_small_chunk_of_a_slow_task(monkeypatch):
         return features(inputs)
 
     monkeypatch.setattr(task, "features", slow)
-    monkeypatch.setattr(torchpref.pool, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+    monkeypatch.setattr(torchpref.pool.simulate, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
     assert estimate_build_seconds(task, 1000) == pytest.approx(2.0)  # 2000 trajectories at 1 ms
     assert clock[0] == pytest.approx(0.008 + 0.064)  # 8 timed, then 64 once 8 took under 0.05 s
 

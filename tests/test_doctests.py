@@ -12,7 +12,13 @@ import pytest
 # module -> the least number of examples it must run (0: collected, none required yet)
 MIN_EXAMPLES = {
     "torchpref.objectives": 2,  # VolumeRemoval, InformationGain
-    "torchpref.pool": 3,  # QueryPool, QueryPool.sample, QueryPool.build / verify_pool
+    "torchpref.pool": 0,  # the package: its names come from the modules below
+    "torchpref.pool.query_pool": 4,  # QueryPool, QueryPool.sample, QueryPool.build, from_features
+    "torchpref.pool.layout": 1,  # verify_pool
+    "torchpref.pool.simulate": 2,  # trajectory_bytes, record_trajectories
+    "torchpref.pool.format": 1,  # content_hash
+    "torchpref.workers": 1,  # run_processes
+    "torchpref.atomic": 1,  # write_bytes
     "torchpref.parallel": 1,  # map_rows
     "torchpref.resources": 1,
     "torchpref.learner": 4,  # ActiveLearner (run, then ask / tell)

@@ -38,12 +38,12 @@ def one_line_error(capsys) -> str:
 @pytest.fixture
 def no_simulation(monkeypatch):
     """Fails the test if any trajectory is simulated: "refused before any work", without a clock."""
-    import torchpref.pool
+    import torchpref.pool.simulate
 
     def refuse(*args, **kwargs):
         raise AssertionError("a pool chunk was simulated before the refusal")
 
-    monkeypatch.setattr(torchpref.pool, "simulate_chunk", refuse)
+    monkeypatch.setattr(torchpref.pool.simulate, "simulate_chunk", refuse)
 
 
 def no_pool_was_built(cache) -> bool:

@@ -372,9 +372,6 @@ ALLOWED_PRIVATE = {
     "torchpref.loop": {
         "from torchpref.pool import _write_bytes": "the atomic write; moves to the shared file helpers",
     },
-    "torchpref.pool": {
-        "Base._rollout": "the task base class's rollout, called on a task class by the pool's workers",
-    },
     "torchpref.population": {
         "learner._objective": "the learner's objective; the learner package gives it a public name",
         "learner._sampler_gen": "the learner's sampler stream; the learner package makes streams public",
@@ -386,9 +383,6 @@ ALLOWED_PRIVATE = {
     "torchpref.study.report": {
         "from torchpref.study.study import _feature_names": "the study's feature names; to become public",
         "from torchpref.study.study import _pool_task": "the study's pool task; to become public",
-    },
-    "torchpref.study.study": {
-        "from torchpref.pool import _spec_identity": "the pool identity; moves with the pool package",
     },
     "torchpref.study.terminal": {
         "from torchpref.study.study import _feature_names": "the study's feature names; to become public",

@@ -106,10 +106,11 @@ def test_identical_pairs_are_dropped(tmp_path, lds):
     inputs = pool.inputs.clone()
     inputs[3, 1] = inputs[3, 0]
     features = torch.stack([lds.features(inputs[:, 0]), lds.features(inputs[:, 1])], 1)
-    from torchpref.pool import PoolPlan, _assemble
+    from torchpref.pool import PoolPlan
+    from torchpref.pool.assemble import assemble
 
     plan = PoolPlan(lds.spec(), 10, 0, 10, None)
-    cleaned = _assemble(plan, [{"inputs": inputs, "features": features}], "cpu")
+    cleaned = QueryPool(**assemble(plan, [{"inputs": inputs, "features": features}], "cpu"))
     assert len(cleaned) == 9 and cleaned.manifest["dropped_identical"] == 1
     assert (cleaned.psi.norm(dim=1) > 0).all()
 

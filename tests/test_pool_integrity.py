@@ -23,13 +23,12 @@ from torchpref.errors import PoolError, TorchprefError
 from torchpref.pool import (
     PoolPlan,
     QueryPool,
-    _assemble,
-    available_memory_bytes,
     cached_pool,
     content_hash,
-    estimate_pool_bytes,
     verify_pool,
 )
+from torchpref.pool.assemble import assemble
+from torchpref.resources import available_memory_bytes, estimate_pool_bytes
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -414,21 +413,20 @@ def test_a_nan_pair_is_not_counted_as_identical(lds):
     features[5, :, 0] = float("nan")  # identical and NaN: not dropped, refused
     plan = PoolPlan(lds.spec(), 10, 0, 10, None)
     with pytest.raises(PoolError, match="pool features holds 2 NaN"):
-        _assemble(plan, [{"inputs": inputs, "features": features}], "cpu")
+        QueryPool(**assemble(plan, [{"inputs": inputs, "features": features}], "cpu"))
     features[5, :, 0] = 0.5
-    assert (
-        _assemble(plan, [{"inputs": inputs, "features": features}], "cpu").manifest["dropped_identical"] == 1
-    )
+    parts = assemble(plan, [{"inputs": inputs, "features": features}], "cpu")
+    assert QueryPool(**parts).manifest["dropped_identical"] == 1
 
 
 # ---- memory -----------------------------------------------------------------------------------
 def test_a_pool_too_big_for_memory_is_refused_at_once(tmp_path, lds, monkeypatch):
-    import torchpref.pool
+    import torchpref.pool.simulate
 
     def refuse(*args, **kwargs):  # "at once": before any simulation, whatever the machine's load
         raise AssertionError("a chunk was simulated before the refusal")
 
-    monkeypatch.setattr(torchpref.pool, "simulate_chunk", refuse)
+    monkeypatch.setattr(torchpref.pool.simulate, "simulate_chunk", refuse)
     with pytest.raises(
         PoolError,
         match=r"a pool of 1000000000000 pairs needs about .* TB of memory, more "
@@ -511,7 +509,8 @@ def test_concurrent_builders_of_one_pool_share_it(tmp_path):
 
 
 def test_temporary_files_are_unique_per_writer(tmp_path):
-    a, b = temporary_path(tmp_path / "chunk_00003.safetensors"), temporary_path(tmp_path / "chunk_00003.safetensors")
+    target = tmp_path / "chunk_00003.safetensors"
+    a, b = temporary_path(target), temporary_path(target)
     assert a != b and a.name.startswith(f"chunk_00003.safetensors.{os.getpid()}.") and a.suffix == ".tmp"
 
 

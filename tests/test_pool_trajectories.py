@@ -11,7 +11,8 @@ from torchpref.cli import main
 from torchpref.envs.base import Task
 from torchpref.errors import PoolError, UnsupportedError
 from torchpref.features import TaskFeatures, TrajectorySource
-from torchpref.pool import PoolPlan, QueryPool, _assemble, simulate_chunk, verify_pool
+from torchpref.pool import PoolPlan, QueryPool, simulate_chunk, verify_pool
+from torchpref.pool.assemble import assemble
 
 
 @pytest.fixture(autouse=True)
@@ -133,7 +134,7 @@ def test_dropped_identical_pairs_drop_their_two_rows():
     chunk = simulate_chunk(task, 0, 0, 5, 2, trajectories=True)
     chunk["features"][2, 1] = chunk["features"][2, 0]  # pair 2 is dropped
     expected = chunk["states_varying"].flatten(0, 1)[[0, 1, 2, 3, 6, 7, 8, 9]]
-    pool = _assemble(PoolPlan(task.spec(), 5, 0, 5, None, True), [chunk], "cpu")
+    pool = QueryPool(**assemble(PoolPlan(task.spec(), 5, 0, 5, None, True), [chunk], "cpu"))
     assert len(pool) == 4 and torch.equal(pool.raw_trajectories.varying, expected)
 
 
@@ -241,12 +242,14 @@ def test_to_cuda_moves_the_trajectories():
 
 
 def test_the_memory_check_counts_the_trajectories(tmp_path, monkeypatch):
-    import torchpref.pool as pool_module
+    import torchpref.pool.plan
+    from torchpref.pool import trajectory_bytes
+    from torchpref.resources import estimate_pool_bytes
 
     task = envs.make("driver")
-    assert pool_module.trajectory_bytes(task) == 50 * 8 * 4 + 8
-    need = pool_module.estimate_pool_bytes(task.input_dim, task.feature_dim, 10_000, None)
-    monkeypatch.setattr(pool_module, "available_memory_bytes", lambda: need + 10**6)
+    assert trajectory_bytes(task) == 50 * 8 * 4 + 8
+    need = estimate_pool_bytes(task.input_dim, task.feature_dim, 10_000, None)
+    monkeypatch.setattr(torchpref.pool.plan, "available_memory_bytes", lambda: need + 10**6)
     QueryPool.sample(task, 10_000, chunk_size=10_000)  # fits without trajectories
     with pytest.raises(
         PoolError, match=r"^a pool of 10000 pairs with trajectories needs about .*; lower size$"

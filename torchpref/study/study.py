@@ -468,11 +468,11 @@ def _feature_names(config: StudyConfig, pool) -> list[str]:
 
 
 def _load_pool(path: str, identity: dict[str, Any] | None):
-    from ..pool import QueryPool, _spec_identity
+    from ..pool import QueryPool, spec_identity
 
     pool = QueryPool.load(path)
     if identity is not None and (
-        _spec_identity(identity["spec"]) != _spec_identity(pool.spec) or identity["size"] != len(pool)
+        spec_identity(identity["spec"]) != spec_identity(pool.spec) or identity["size"] != len(pool)
     ):
         raise StudyError(
             f"the pool in {path} is not the one this study was created with (another task spec or size); "
