@@ -7,7 +7,7 @@ import os
 import shlex
 import tempfile
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -207,6 +207,8 @@ def sweep(
     """
     from tqdm import tqdm
 
+    from ..workers import run_processes, run_ray
+
     out = Path(out)
     todo, existing = pending_runs(runs, out)
     failed: list[tuple[RunSpec, str]] = []
@@ -219,18 +221,16 @@ def sweep(
             write_json_atomic(out / run.path, result)
         bar.update()
 
+    if backend not in ("process", "ray"):
+        raise ConfigError(f"unknown backend '{backend}'; known: process, ray")
+    calls = [(run,) for run in todo]
     if not todo:
         pass
-    elif backend == "ray":
-        _sweep_ray(todo, workers, address, finish)
-    elif backend != "process":
-        raise ConfigError(f"unknown backend '{backend}'; known: process, ray")
+    elif backend == "ray":  # on a cluster every run is submitted at once; its CPUs set the pace
+        in_flight = len(todo) if address else workers
+        run_ray(_safe_run, calls, in_flight, lambda _, r: finish(*r), address=address, shutdown=True)
     elif workers > 1 and len(todo) > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers, initializer=_single_threaded) as p:
-            for run, result in p.imap_unordered(_safe_run, todo):
-                finish(run, result)
+        run_processes(_safe_run, calls, workers, lambda _, r: finish(*r))
     else:
         import torch
 
@@ -249,37 +249,3 @@ def _safe_run(run: RunSpec) -> tuple[RunSpec, dict | BaseException]:
         return run, execute_run(run)
     except Exception as err:  # reported after the sweep; the other runs go on
         return run, RuntimeError(str(err))
-
-
-def _sweep_ray(todo: list[RunSpec], workers: int, address: str | None, finish: Callable) -> None:
-    try:
-        import ray
-    except ImportError:
-        from ..errors import MissingDependencyError
-
-        raise MissingDependencyError(
-            'the ray backend needs Ray; install it with: pip install "torchpref[ray]"'
-        ) from None
-    started = not ray.is_initialized()
-    if started:
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(
-                num_cpus=max(workers, 1),
-                include_dashboard=False,
-                _node_ip_address="127.0.0.1",
-                log_to_driver=False,
-            )
-    remote = ray.remote(num_cpus=1)(_safe_run)
-    try:
-        pending = {remote.remote(run): run for run in todo}
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                pending.pop(ref)
-                finish(*ray.get(ref))
-    finally:
-        if started:
-            ray.shutdown()

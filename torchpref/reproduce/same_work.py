@@ -244,12 +244,6 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     return result
 
 
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def _safe_run(job: dict[str, Any]) -> tuple[dict[str, Any], str | None]:
     try:
         run_one(job)
@@ -328,13 +322,15 @@ def sweep(
     failed = []
     bar = tqdm(total=len(todo), desc="runs", disable=not progress, initial=0)
     if workers > 1 and len(todo) > 1:
-        import multiprocessing as mp
+        from ..workers import run_processes
 
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as p:
-            for job, err in p.imap_unordered(_safe_run, todo):
-                if err:
-                    failed.append((job, err))
-                bar.update()
+        def finish(_, outcome) -> None:
+            job, err = outcome
+            if err:
+                failed.append((job, err))
+            bar.update()
+
+        run_processes(_safe_run, [(job,) for job in todo], workers, finish)
     else:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
