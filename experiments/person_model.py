@@ -3,7 +3,8 @@
 Every cell compares, paired (same pool, same ``w_true``, same first batch, same user noise):
 
 * ``default``: the learner's default, the rationality inferred with the weights (information
-  gain), and ``default_vr``: the same with volume removal (the paper's likelihood);
+  gain, every sampled direction scored at the posterior median of beta), ``default_joint``: the
+  same scoring each sample at its own beta, and ``default_vr``: the default with volume removal;
 * ``informed``: told the user's true beta (prior ``sphere``); for the oracle the best of
   ``beta = 10, 30, 100`` (``informed_10`` ...), chosen per cell on the mean at N = 100;
 * ``fixed1``: the old default, ``beta = 1`` fixed, prior ``ball``, information gain;
@@ -47,7 +48,7 @@ TASKS: dict[str, dict[str, Any]] = {
     "arm": {"env": "arm", "options": {}, "pool": ("pairs_from", 200), "queries": 100},
 }
 USERS = ("oracle", "agree95", "agree85", "agree70", "weak")
-LEARNERS = ("default", "default_vr", "informed", "fixed1", "paper")
+LEARNERS = ("default", "default_joint", "default_vr", "informed", "fixed1", "paper")
 ORACLE_BETAS = (10.0, 30.0, 100.0)
 BATCH, SAMPLES = 10, 1000
 CHECKPOINTS = (50, 100, 200)
@@ -84,6 +85,8 @@ def learner_options(learner: str, user: str, beta: float | None) -> dict[str, An
     if learner.startswith("prior_"):  # prior_<median>_<sigma>: the default with another beta prior
         median, sigma = (float(v) for v in learner.split("_")[1:])
         return {**weak, "beta_prior": (median, sigma)}
+    if learner == "default_joint":
+        return {**weak, "beta_scoring": "joint"}
     if learner == "default_vr":
         return {"objective": "volume_removal"}
     if learner.startswith("informed"):
@@ -240,12 +243,13 @@ def summarise(runs: list[dict[str, Any]], checkpoints=CHECKPOINTS) -> dict[str, 
         row: dict[str, Any] = {"task": task, "user": user, "informed_beta": best_beta}
         priors = sorted(name for name in learners if name.startswith("prior_"))
         row["priors"] = priors
-        for name in ("default", "default_vr", "informed", "fixed1", "paper", *priors):
+        row["seeds"] = len(learners.get("default", {}))
+        for name in ("default", "default_joint", "default_vr", "informed", "fixed1", "paper", *priors):
             for n in checkpoints:
                 values = [at(r, n) for r in learners.get(name, {}).values() if at(r, n) is not None]
                 if values:
                     row[f"{name}@{n}"] = mean_se(values)
-        for name in ("informed", "fixed1", "paper", "default_vr"):
+        for name in ("informed", "fixed1", "paper", "default_vr", "default_joint"):
             seeds = sorted(set(learners.get("default", {})) & set(learners.get(name, {})))
             for n, label in ((early, "early"), (late, "late")):
                 pairs = [(at(learners["default"][s], n), at(learners[name][s], n)) for s in seeds]
@@ -271,7 +275,8 @@ def write_report(out: Path, checkpoints=CHECKPOINTS) -> str:
     head = [
         "task", "user", f"default @{e}", f"default @{n}", f"informed @{n}", f"fixed β=1 @{n}",
         f"paper @{n}", f"default − informed @{n}", f"default − fixed β=1 @{e} / @{n}",
-        f"default − paper @{e} / @{n}", f"default − default_vr @{n}", f"β 90% covers true @{n}",
+        f"default − paper @{e} / @{n}", f"default − default_vr @{n}", f"default − default_joint @{e} / @{n}",
+        f"β 90% covers true @{n}", "seeds",
     ]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for row in summary["cells"]:
@@ -289,7 +294,9 @@ def write_report(out: Path, checkpoints=CHECKPOINTS) -> str:
             f"{fmt(row.get('default-fixed1@early'))} / {fmt(row.get('default-fixed1@late'))}",
             f"{fmt(row.get('default-paper@early'))} / {fmt(row.get('default-paper@late'))}",
             fmt(row.get("default-default_vr@late")),
+            f"{fmt(row.get('default-default_joint@early'))} / {fmt(row.get('default-default_joint@late'))}",
             "-" if not cov else f"{cov[0]}/{cov[1]}",
+            str(row.get("seeds", "-")),
         ]
         lines.append("| " + " | ".join(cols) + " |")
     screened = [row for row in summary["cells"] if row["priors"]]
@@ -314,6 +321,7 @@ def write_report(out: Path, checkpoints=CHECKPOINTS) -> str:
 
 LABELS = {
     "default": "default (β inferred, information gain)",
+    "default_joint": "β inferred, each sample scored at its own β",
     "default_vr": "β inferred, volume removal",
     "informed": "told the true β",
     "fixed1": "old default (β = 1 fixed)",

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from torchpref import ActiveLearner, QueryPool, SimulatedUser, envs
-from torchpref.errors import UnsupportedError, ValidationError
+from torchpref.errors import UnknownNameError, UnsupportedError, ValidationError
 from torchpref.likelihood import reference_beta
 from torchpref.posterior import make_sampler
 from torchpref.users import beta_for_agreement, oracle_agreement
@@ -195,10 +195,12 @@ def test_the_default_learner_infers_beta_and_learns_an_oracle_on_driver(driver_p
 
 
 def test_the_inferred_beta_covers_a_softmax_users_true_beta(driver_pool):
+    # Scoring each sample at its own beta also asks what pins beta down; the default (each
+    # direction at the median beta) asks for the reward and leaves beta wider (measured on the grid).
     w = torch.tensor([0.45, -0.55, 0.4, -0.58])
     beta = beta_for_agreement(w, driver_pool.psi, 0.85)
     assert abs(float(oracle_agreement(w, driver_pool.psi, beta)) - 0.85) < 1e-6
-    learner = ActiveLearner(driver_pool, num_samples=500, w_true=w, seed=3)
+    learner = ActiveLearner(driver_pool, num_samples=500, w_true=w, seed=3, beta_scoring="joint")
     record = learner.run(SimulatedUser(w, beta=beta, seed=4), 100)[-1]
     low, high = record.beta_interval
     assert low < beta < high and high / low < 4  # the answers narrowed the prior's interval
@@ -206,19 +208,48 @@ def test_the_inferred_beta_covers_a_softmax_users_true_beta(driver_pool):
     assert prior.beta_sigma == learner.sampler.beta_sigma
 
 
-def test_objectives_score_the_joint_samples(driver_pool):
-    learner = ActiveLearner(driver_pool, num_samples=200, seed=0)
-    learner.tell(*_answers(learner, learner.ask(), torch.tensor([0.45, -0.55, 0.4, -0.58])))
-    samples = learner.posterior()
-    objective = learner.make_objective(samples.scaled)
-    assert objective.beta == 1.0
-    # the same scores as information gain over the unit samples with each sample's own beta
-    psi = driver_pool.psi[:50]
-    h = (psi @ (samples.samples * samples.beta[:, None]).T).double()
-    p = torch.sigmoid(h)
+def _information_gain(psi, v):
+    p = torch.sigmoid((psi @ v.T).double())
     entropy = lambda q: -(torch.special.xlogy(q, q) + torch.special.xlogy(1 - q, 1 - q))  # noqa: E731
-    expected = entropy(p.mean(1)) - entropy(p).mean(1)
-    assert torch.allclose(objective(psi).double(), expected, atol=1e-5)
+    return entropy(p.mean(1)) - entropy(p).mean(1)
+
+
+@pytest.mark.parametrize("beta_scoring", ["median", "joint"])
+def test_objectives_score_the_directions_at_the_median_or_each_samples_beta(driver_pool, beta_scoring):
+    w = torch.tensor([0.45, -0.55, 0.4, -0.58])
+    learner = ActiveLearner(driver_pool, num_samples=200, seed=0, beta_scoring=beta_scoring)
+    learner.tell(*_answers(learner, learner.ask(), w))
+    samples = learner.posterior()
+    assert samples.beta.std() > 0.1 * samples.beta.median()  # a spread the two scorings differ on
+    beta = samples.beta.median() if beta_scoring == "median" else samples.beta[:, None]
+    v = samples.samples * beta
+    assert torch.equal(learner.scoring_samples(), v)
+    objective = learner.make_objective(learner.scoring_samples())
+    assert objective.beta == 1.0
+    psi = driver_pool.psi[:50]
+    assert torch.allclose(objective(psi).double(), _information_gain(psi, v), atol=1e-5)
+    assert torch.allclose(learner.score()[:50].double(), _information_gain(psi, v), atol=1e-5)
+    other = samples.samples * (samples.beta[:, None] if beta_scoring == "median" else samples.beta.median())
+    assert not torch.allclose(objective(psi).double(), _information_gain(psi, other), atol=1e-3)
+    assert learner.config()["beta_scoring"] == beta_scoring
+
+
+def test_beta_scoring_is_checked_and_a_fixed_beta_scores_its_samples(driver_pool):
+    with pytest.raises(UnknownNameError, match="unknown beta_scoring 'mean'; known: median, joint"):
+        ActiveLearner(driver_pool, beta_scoring="mean")
+    fixed = ActiveLearner(driver_pool, beta=2.0, num_samples=50)
+    assert torch.equal(fixed.scoring_samples(), fixed.posterior().samples)
+    assert "beta_scoring" not in fixed.config()
+
+
+def test_a_file_saved_before_beta_scoring_resumes_with_each_samples_beta():
+    from pathlib import Path
+
+    old = Path(__file__).parent / "golden" / "learner_active_joint_scoring.safetensors"
+    pool = QueryPool.sample(envs.make("lds", dim=4), 300, seed=0)
+    learner = ActiveLearner.load(old, pool)
+    assert learner.infers_beta and learner.beta_scoring == "joint" and learner.num_answered == 10
+    assert len(learner.ask()) == 5
 
 
 def _answers(learner, batch, w):

@@ -85,12 +85,13 @@ class ActiveLearner:
             (volume removal has no form for ties). One noise model serves the whole run; a
             combination that cannot work is refused here.
         beta: the person's rationality. ``None`` (the default) infers it jointly with the
-            weights (prior ``"scaled"``: every sample is a ``(w, beta)`` pair, and the
-            objectives integrate over both); a number fixes it, as the paper does with 1. With
-            a fixed-direction prior (``prior="ball"`` or ``"sphere"``) given explicitly, or a
-            :class:`~torchpref.likelihood.NoiseModel` object, an unset beta is the model's own
-            (1 for a name); so it is with ``likelihood="paper"``, whose answer probabilities do
-            not sum to 1 and so cannot carry an inferred beta (it is the paper's configuration).
+            weights (prior ``"scaled"``: every sample is a ``(w, beta)`` pair; see
+            ``beta_scoring`` for how the objectives use them); a number fixes it, as the paper
+            does with 1. With a fixed-direction prior (``prior="ball"`` or ``"sphere"``) given
+            explicitly, or a :class:`~torchpref.likelihood.NoiseModel` object, an unset beta is
+            the model's own (1 for a name); so it is with ``likelihood="paper"``, whose answer
+            probabilities do not sum to 1 and so cannot carry an inferred beta (it is the
+            paper's configuration).
             An inferred beta takes the softmax likelihood unless ``"weak"`` is given, whatever
             the objective.
         beta_prior: ``(median, sigma)``, the prior of an inferred beta: ``log beta`` is normal
@@ -99,6 +100,13 @@ class ActiveLearner:
             on every task) and standard deviation ``sigma``. Default
             :data:`DEFAULT_BETA_PRIOR`, settled on a grid of tasks and users
             (``docs/results/person_model.md``).
+        beta_scoring: how the objective scores the samples of an inferred beta: ``"median"``
+            (the default) scores every sampled direction at the posterior median of beta, so
+            that queries are chosen for what they say about the reward; ``"joint"`` scores each
+            sample with its own beta, which also values what an answer says about beta itself
+            (measured on the grid: it spends queries on the rationality and learns the reward
+            more slowly where one feature dominates the others' scale). No effect with a fixed
+            beta.
         delta: the tie threshold of ``likelihood="weak"`` given by name (``> 0``; ``None``:
             the model's default, 1.0); refused beside any other likelihood or a
             :class:`~torchpref.likelihood.NoiseModel` object (which carries its own).
@@ -204,6 +212,7 @@ class ActiveLearner:
         workers: int | None = None,
         features: str | Learned = "task",
         beta_prior: Sequence[float] | None = None,
+        beta_scoring: str = "median",
     ):
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
@@ -222,6 +231,9 @@ class ActiveLearner:
         if prior == "scaled" and likelihood is None:
             likelihood = "softmax"  # inferring beta needs answers' probabilities that sum to 1
         self.beta_prior = check_beta_prior(DEFAULT_BETA_PRIOR if beta_prior is None else beta_prior)
+        if beta_scoring not in BETA_SCORING:
+            raise UnknownNameError(f"unknown beta_scoring {beta_scoring!r}; known: {', '.join(BETA_SCORING)}")
+        self.beta_scoring = beta_scoring
         noise_beta = 1.0 if beta is None else beta  # inferred: the chains carry the scale
         self.noise = self._resolve_noise(likelihood, noise_beta, delta, sampler, objective, objective_class)
         self.likelihood = self.noise.name
@@ -329,6 +341,18 @@ class ActiveLearner:
     def prefilter(self) -> int | None:
         """B, the selector's shortlist size (``None``: its default, 20 b)."""
         return None if self.selector is None else self.selector.prefilter
+
+    def scoring_samples(self) -> Tensor:
+        """``[M, d]`` float32 weights the objective scores with, on the learner's device.
+
+        The posterior samples where beta is fixed; where it is inferred, ``v = beta w`` for the
+        objective's beta of 1, with beta the posterior median (``beta_scoring="median"``) or
+        each sample's own (``"joint"``).
+        """
+        samples = self.posterior()
+        if samples.beta is None or self.beta_scoring == "joint":
+            return samples.scaled.to(self.device)
+        return (samples.samples * samples.beta.median()).to(self.device)
 
     def make_objective(self, samples: Tensor) -> Objective:
         """The run's objective over ``samples [M, d]``.
@@ -500,8 +524,7 @@ class ActiveLearner:
     def _ask_synthesised(self, b: int) -> Batch:
         from .optim import synthesize_query
 
-        samples = self.posterior().scaled.to(self.device)
-        objective = self.make_objective(samples)
+        objective = self.make_objective(self.scoring_samples())
         result = synthesize_query(
             self.task, objective, pool=self.pool, exclude=self._excluded(), generator=self._synth_gen
         )
@@ -635,6 +658,7 @@ class ActiveLearner:
             "likelihood": self.likelihood,
             "beta": self.beta,
             **({"beta_prior": list(self.beta_prior)} if self.infers_beta else {}),
+            **({"beta_scoring": self.beta_scoring} if self.infers_beta else {}),
             **({"likelihood_options": self.noise.options()} if self.noise.options() else {}),
             "sampler": self._sampler_config(),
             "batch_size": self.batch_size,
@@ -789,7 +813,7 @@ class ActiveLearner:
                 f"(psi digest {saved['digest'][:12]}, this pool's {mine['digest'][:12]})"
             )
         ignore = ("workers",)
-        theirs = {k: v for k, v in state["config"].items() if k not in ignore}
+        theirs = {k: v for k, v in _upgraded(state["config"]).items() if k not in ignore}
         ours = {k: v for k, v in self.config().items() if k not in ignore}
         if json.dumps(theirs, sort_keys=True) != json.dumps(ours, sort_keys=True):
             keys = theirs.keys() | ours.keys()
@@ -895,6 +919,7 @@ class ActiveLearner:
 SAVE_FORMAT = "torchpref.learner/1"
 # (median / reference_beta(pool), sd of log beta), settled on a grid: docs/results/person_model.md
 DEFAULT_BETA_PRIOR = (3.0, 1.5)
+BETA_SCORING = ("median", "joint")
 
 
 def check_beta_prior(prior: Sequence[float]) -> tuple[float, float]:
@@ -936,6 +961,13 @@ _STREAMS = ("sampler", "selector", "scoring", "synth")
 # parameters, not the dispatching ``__new__``'s ``*args, **kwargs``.
 _init = inspect.signature(ActiveLearner.__init__)
 ActiveLearner.__signature__ = _init.replace(parameters=list(_init.parameters.values())[1:])
+
+
+def _upgraded(config: dict[str, Any]) -> dict[str, Any]:
+    """A saved config in today's terms (files from before ``beta_scoring`` scored each sample at its beta)."""
+    if "beta_prior" in config and "beta_scoring" not in config:
+        return {**config, "beta_scoring": "joint"}
+    return config
 
 
 def _json(value: object) -> str:
@@ -1015,7 +1047,7 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
         raise UnknownNameError(
             f"unknown override(s) {', '.join(unknown)}; valid: callbacks, device, task, workers"
         )
-    cfg = meta["config"]
+    cfg = _upgraded(meta["config"])
     saved = meta["pool"]
     if _spec_identity(saved["spec"]) != _spec_identity(pool.spec) or saved["size"] != len(pool):
         raise PoolError(
@@ -1042,6 +1074,7 @@ def load_checkpoint(path: str | os.PathLike, pool: QueryPool, **overrides: Any) 
         likelihood=noise,
         beta=cfg["beta"],
         beta_prior=cfg.get("beta_prior"),
+        beta_scoring=cfg.get("beta_scoring", "median"),
         batch_size=cfg["batch_size"],
         num_samples=cfg["num_samples"],
         sampler=sampler,

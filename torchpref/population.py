@@ -120,8 +120,7 @@ def score_together(learners: Sequence, excluded: Sequence[Tensor | None] | None 
     order = {id(learner): i for i, learner in enumerate(learners)}
     for group in _groups(learners, _scoring_key):
         first = group[0]
-        # v = beta w per sample where beta is inferred (the objective's beta is then 1)
-        samples = torch.stack([learner.posterior().scaled.to(first.device) for learner in group])
+        samples = torch.stack([learner.scoring_samples().to(first.device) for learner in group])
         objective = first.make_objective(samples)  # [P, M, d] -> values [P, K]
         psi = first.pool.psi
         if first.scoring == "two_stage":
