@@ -117,13 +117,10 @@ class Scheduler:
         answered, asked = store.counts(pid)
         if answered != asked:
             return False
-        learning = store.read(
-            "SELECT COUNT(*) FROM queries WHERE participant = ? AND repeat_of IS NULL", (pid,)
-        )[0][0]
+        learning = store.learning_count(pid)
         if learning < self.study.config.queries:
             return True
-        told = store.read("SELECT MAX(answered) FROM checkpoints WHERE participant = ?", (pid,))[0][0]
-        return (told or 0) < learning
+        return store.checkpointed_answers(pid) < learning
 
     # ---- the worker ------------------------------------------------------------------------
     def _run(self) -> None:

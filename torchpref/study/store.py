@@ -503,6 +503,16 @@ class Store:
         )[0]
         return int(row[0]), int(row[1])
 
+    def learning_count(self, pid: str) -> int:
+        """The participant's learning queries so far: every query but the planted repeats."""
+        sql = "SELECT COUNT(*) FROM queries WHERE participant = ? AND repeat_of IS NULL"
+        return int(self.read(sql, (pid,))[0][0])
+
+    def checkpointed_answers(self, pid: str) -> int:
+        """Answers the participant's latest learner checkpoint was told (0 without a checkpoint)."""
+        told = self.read("SELECT MAX(answered) FROM checkpoints WHERE participant = ?", (pid,))[0][0]
+        return int(told or 0)
+
     def record_answer(self, pid: str, query_id: str, answer: str) -> Stored:
         """Store an answer in one transaction, committed before this returns.
 
