@@ -110,6 +110,8 @@ def sigterm_raises() -> Iterator[None]:
 
 def stop_workers(executor: ProcessPoolExecutor) -> None:
     """Cancel what is queued and terminate the executor's worker processes now (then kill stragglers)."""
+    # ProcessPoolExecutor names its processes only in ``_processes`` (Python 3.14 adds
+    # ``terminate_workers``); read defensively, so a change there only skips the termination.
     procs = list((getattr(executor, "_processes", None) or {}).values())
     executor.shutdown(wait=False, cancel_futures=True)
     for p in procs:
