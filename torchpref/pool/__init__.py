@@ -51,6 +51,14 @@ Builders of one pool directory take an exclusive ``fcntl.flock`` on ``.lock`` in
 concurrent builds (or ``torchpref run``s filling one cache entry) wait for each other and then
 share the finished chunks; every write goes to a temporary file unique to its writer and is
 renamed into place atomically.
+
+One module per job, each importing only those before it: ``format`` (file names, the content
+hash, strict reads, atomic writes), ``simulate`` (one chunk; what a worker process runs; the
+build-time estimate), ``trajectories`` (trajectory tables), ``plan`` (sizes, the memory check,
+the spec identity), ``layout`` (verification), ``assemble`` (a pool's tensors from its chunks),
+``build`` (the locked, resumable build, its chunks simulated by :mod:`torchpref.workers`),
+``feature_files`` (features computed elsewhere), ``query_pool`` (the :class:`QueryPool` API) and
+``cache`` (the pools of ``torchpref run``). Import the names below from ``torchpref.pool``.
 """
 
 from __future__ import annotations
