@@ -63,7 +63,6 @@ the spec identity), ``layout`` (verification), ``assemble`` (a pool's tensors fr
 
 from __future__ import annotations
 
-from ..atomic import write_bytes as _write_bytes  # noqa: F401  (an old name; see below)
 from .assemble import MIN_PSI_NORM
 from .cache import cache_dir, cache_entry, cache_key, cached_pool
 from .feature_files import FEATURE_FILE_KEYS, read_feature_file
@@ -88,10 +87,6 @@ from .simulate import (
     trajectory_bytes,
 )
 from .trajectories import Trajectories
-
-# The old private names that torchpref.learner and torchpref.loop still import while they are
-# rewritten; not part of the API (use spec_identity, describe_spec, torchpref.atomic.write_bytes).
-_describe_spec, _spec_identity = describe_spec, spec_identity
 
 __all__ = [
     "DEFAULT_CHUNK",
