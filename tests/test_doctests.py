@@ -21,7 +21,13 @@ MIN_EXAMPLES = {
     "torchpref.atomic": 1,  # write_bytes
     "torchpref.parallel": 1,  # map_rows
     "torchpref.resources": 1,
-    "torchpref.learner": 4,  # ActiveLearner (run, then ask / tell)
+    "torchpref.learner": 0,  # the package: its names come from the modules below
+    "torchpref.learner.active": 4,  # ActiveLearner (run, then ask / tell)
+    "torchpref.learner.active_state": 1,  # ActiveLearner.save
+    "torchpref.learner.options": 3,  # default_objective, default_likelihood, check_beta_prior
+    "torchpref.learner.batched": 1,  # ask_together
+    "torchpref.learner.files": 1,  # tensor_digest
+    "torchpref.learner.neural": 1,  # NeuralActiveLearner
     "torchpref.users": 2,  # SimulatedUser
     "torchpref.selectors": 2,  # select
     "torchpref.registry": 2,  # Registry

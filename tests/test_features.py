@@ -286,7 +286,7 @@ def test_dpp_conv_and_pretraining_run(monkeypatch):
     # A pool of 100 and 40 pre-training steps (of 200): pre-training the conv net is what costs.
     import functools
 
-    import torchpref.features.learner as learner_module
+    import torchpref.learner.neural as learner_module
     from torchpref.features.training import pretrain
 
     steps = []

@@ -59,7 +59,7 @@ def test_the_saved_active_learner_loads():
 
 
 def test_the_saved_neural_learner_loads():
-    from torchpref.features.learner import NeuralActiveLearner
+    from torchpref.learner.neural import NeuralActiveLearner
 
     pool = lds_pool()
     learner = NeuralActiveLearner.load(GOLDEN / cases.SAVES["run_learned"], pool)

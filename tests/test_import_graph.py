@@ -209,15 +209,10 @@ def test_allowed_shapes_in_a_fake_package_are_not_circles(tmp_path):
 
 
 # ---- layers: the learner below the apps, the command line on top ------------------------------
-# The learner modules (and the learner package once it exists) run without the study, the command
-# line, the reproduce sweeps or the experiment entry point: nothing they import, at any depth,
-# reaches those.
-LEARNER_MODULES = (
-    "torchpref.learner",
-    "torchpref.loop",
-    "torchpref.population",
-    "torchpref.features.learner",
-)
+# The learner package (and the population module kept for imports) runs without the study, the
+# command line, the reproduce sweeps or the experiment entry point: nothing they import, at any
+# depth, reaches those.
+LEARNER_MODULES = ("torchpref.learner", "torchpref.population")
 ABOVE_THE_LEARNER = ("torchpref.study", "torchpref.cli", "torchpref.reproduce", "torchpref.experiment")
 COMMAND_LINE = "torchpref.cli"
 ENTRY_POINTS = ("torchpref.__main__",)  # `python -m torchpref`: the command line's own entry point
@@ -255,7 +250,7 @@ def learner_modules(graph: dict[str, set[str]]) -> list[str]:
 def test_the_learner_never_imports_the_study_the_command_line_or_reproduce():
     graph = import_graph(PACKAGES)
     modules = learner_modules(graph)
-    assert "torchpref.learner" in modules and "torchpref.population" in modules
+    assert {"torchpref.learner.active", "torchpref.learner.neural", "torchpref.population"} <= set(modules)
     bad = []
     for m in modules:
         chain = import_path(graph, m, lambda n: any(under(n, p) for p in ABOVE_THE_LEARNER))
@@ -364,18 +359,6 @@ ALLOWED_PRIVATE = {
     },
     "torchpref.features.training": {
         "net._prepare": "the feature nets' hook (features/nets.py); to become a public method",
-    },
-    "torchpref.learner": {
-        "from torchpref.pool import _describe_spec": "the pool identity's wording; moves with the pool",
-        "from torchpref.pool import _spec_identity": "the pool identity of saved files; moves with the pool",
-    },
-    "torchpref.loop": {
-        "from torchpref.pool import _write_bytes": "the atomic write; moves to the shared file helpers",
-    },
-    "torchpref.population": {
-        "learner._objective": "the learner's objective; the learner package gives it a public name",
-        "learner._sampler_gen": "the learner's sampler stream; the learner package makes streams public",
-        "learner._scoring_gen": "the learner's scoring stream; as above",
     },
     "torchpref.workers": {
         "os._exit": "the documented way to end a worker process at once (no cleanup handlers)",

@@ -60,9 +60,12 @@ NONBATCH = "nonbatch"  # the method that synthesises each query instead of choos
 SCORING = ("exact", "two_stage")
 
 _PACKAGE = Path(__file__).resolve().parents[1]
-_LEARNER = _PACKAGE / "learner.py"
+_LEARNER = _PACKAGE / "learner" / "active.py"
 # constants read from the source when asked for (``names.PRIORS``): name -> module file
-_CONSTANTS = {"DEFAULT_BETA_PRIOR": _LEARNER, "PRIORS": _PACKAGE / "posterior" / "base.py"}
+_CONSTANTS = {
+    "DEFAULT_BETA_PRIOR": _PACKAGE / "learner" / "options.py",
+    "PRIORS": _PACKAGE / "posterior" / "base.py",
+}
 
 
 @functools.cache
@@ -100,7 +103,7 @@ def learner_defaults() -> dict[str, Any]:
 def constant(name: str, path: Path = _LEARNER) -> Any:
     """The literal value of the module-level constant ``name`` in the source file ``path``.
 
-    >>> constant("SAVE_FORMAT")
+    >>> constant("SAVE_FORMAT", _PACKAGE / "learner" / "active_state.py")
     'torchpref.learner/1'
     """
     for node in _source(path).body:

@@ -284,7 +284,7 @@ def _resume_arguments(args):
     try:
         meta, _ = read_checkpoint(args.resume)
     except TorchprefError:  # perhaps a learned-features run
-        from torchpref.features.learner import NeuralActiveLearner
+        from torchpref.learner.neural import NeuralActiveLearner
 
         try:
             meta, _ = NeuralActiveLearner.read(args.resume)
@@ -341,7 +341,7 @@ def _load_saved_run(args, pool, device, task, callbacks, user):
     from torchpref.learner import load_checkpoint
 
     if args.features == "learned":
-        from torchpref.features.learner import NeuralActiveLearner
+        from torchpref.learner.neural import NeuralActiveLearner
 
         try:
             learner, saved_user, records = NeuralActiveLearner.resume(

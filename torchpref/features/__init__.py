@@ -2,7 +2,7 @@
 
 ``FeatureMap.forward(states [N, T, s], actions [N, T, a] | None, lengths [N] | None) -> [N, d]``.
 Learned maps (:data:`FEATURE_NETS`: ``"mlp"``, ``"conv"``) are trained from preference answers
-by :class:`NeuralActiveLearner` (in :mod:`torchpref.features.learner`, loaded lazily), which
+by :class:`NeuralActiveLearner` (in :mod:`torchpref.learner.neural`, loaded lazily), which
 ``ActiveLearner(pool, features=Learned(...))`` gives.
 """
 
@@ -28,9 +28,9 @@ _LAZY = {"NeuralActiveLearner", "HeldOut", "spearman"}
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        from . import learner
+        from ..learner import neural
 
-        return getattr(learner, name)
+        return getattr(neural, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

@@ -170,7 +170,7 @@ class Scheduler:
         Returns:
             The queries handed out, by participant (those with none are left out).
         """
-        from ..population import ask_together
+        from ..learner.batched import ask_together
 
         ready = []  # (participant, learner, learning queries, all queries, b)
         for pid in pids:

@@ -28,11 +28,11 @@ def learner_checkpoint(learner) -> tuple[int, str, bytes]:
     """``(answered, meta JSON, safetensors bytes)`` of a learner's :meth:`state_dict`.
 
     The JSON carries the content digests of the tensors and of itself (under
-    :data:`~torchpref.loop.DIGESTS_KEY`), which :meth:`Study.restore_learner` checks.
+    :data:`~torchpref.learner.files.DIGESTS_KEY`), which :meth:`Study.restore_learner` checks.
     """
     from safetensors.torch import save
 
-    from ..loop import DIGESTS_KEY, content_digests
+    from ..learner.files import DIGESTS_KEY, content_digests
 
     state = learner.state_dict()
     tensors = {k: v.contiguous() for k, v in state.items() if isinstance(v, torch.Tensor)}
@@ -168,7 +168,7 @@ class Study:
         """
         from safetensors.torch import load
 
-        from ..loop import DIGESTS_KEY, check_digests
+        from ..learner.files import DIGESTS_KEY, check_digests
 
         where = f"the learner checkpoint of {participant.id}"
         try:
@@ -240,7 +240,7 @@ class Study:
         Raises:
             StudyError: a batch differs from the log (the study's pool or torchpref changed).
         """
-        from ..population import ask_together
+        from ..learner.batched import ask_together
 
         learner = self.make_learner(participant)
         batches: dict[int, list[Query]] = {}

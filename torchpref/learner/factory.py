@@ -1,0 +1,41 @@
+"""The one place that picks a learner class: for a saved file, by the format string it carries."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from ..errors import ValidationError
+from .active import load_checkpoint
+from .active_state import SAVE_FORMAT
+from .files import file_format
+from .neural import SAVE_FORMAT as NEURAL_FORMAT
+from .neural import NeuralActiveLearner
+
+
+def load_learner(path: str | os.PathLike, pool: Any, **overrides: Any):
+    """The learner saved in ``path`` (either kind), its saved user and its records.
+
+    Dispatches on the file's format: an :class:`~torchpref.ActiveLearner` file or a
+    :class:`~torchpref.features.NeuralActiveLearner` file.
+
+    Args:
+        path: a learner file.
+        pool: the pool it was saved with.
+        **overrides: what the learner's own loader takes (``callbacks``, ``device``, ...).
+
+    Returns:
+        ``(learner, user, records)``: the user is the saved simulated user or None.
+
+    Raises:
+        ValidationError: a damaged file, or a format no learner here writes.
+    """
+    found = file_format(path)
+    if found == SAVE_FORMAT:
+        saved = load_checkpoint(path, pool, **overrides)
+        return saved.learner, saved.user, saved.records
+    if found == NEURAL_FORMAT:
+        return NeuralActiveLearner.resume(path, pool, **overrides)
+    raise ValidationError(
+        f"{os.fspath(path)} has format {found!r}; known: {SAVE_FORMAT!r}, {NEURAL_FORMAT!r}"
+    )

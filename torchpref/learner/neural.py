@@ -1,0 +1,637 @@
+"""Active preference learning with learned features: ``r(xi) = w . f_theta(xi)``.
+
+:class:`NeuralActiveLearner` has :class:`~torchpref.ActiveLearner`'s ``ask`` / ``tell`` /
+``run`` / ``record`` API. After each batch of answers it
+
+1. trains each of E ensemble members (a feature map plus a reward head; different
+   initialisations, bootstrap resamples of the answers, early stopping on a held-out split;
+   warm-started from the previous batch's parameters),
+2. re-embeds the pool's trajectories with every member (chunked, on the learner's device):
+   member e's learned ``psi_e [K, d]`` is ``f_e(A) - f_e(B)`` scaled by ``|w_e| / beta``, where
+   ``w_e`` is its fitted head, so a unit-length weight with the run's rationality reproduces
+   the fitted reward (the unit-ball prior then means the same rationality as with
+   hand-crafted features: "beta fitted"),
+3. draws M posterior samples per member in that member's space with the core sampler's
+   ``sample_many`` (members play the role of participants),
+4. scores the pool for each member with its own samples over its own ``psi_e`` and averages
+   the E value vectors (the members' spaces are not aligned, so samples cannot be pooled
+   across members; averaging values is the ensemble's expected objective),
+5. runs the core selector unchanged on the members' concatenated ``psi [K, E d]`` (distances in
+   it are sums of the members' distances) and the averaged values.
+
+Batches hand out the pool's own ``psi`` (its task features, which a simulated user answers
+with); the learned ``psi`` drive the choice only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor
+
+from .. import selectors
+from ..callbacks import Callback, check_callbacks
+from ..checks import as_float32, as_unit, check_answer_values, check_batch, check_ids, check_integer
+from ..errors import ValidationError
+from ..features.maps import FEATURE_NETS, Normaliser, make_feature_net, step_mask
+from ..features.training import Member, TrainConfig, embed_many, extend_roles, train_member
+from ..features.training import pretrain as pretrain_net
+from ..features.trajectories import RawTrajectories, TrajectorySource
+from ..objectives import objective_factory, objective_name
+from ..parallel import run_tasks
+from ..posterior import make_sampler
+from .files import read_learner_file, saved_user, write_learner_file
+from .loop import run_batches
+from .options import default_batch_size, default_objective, derive_seed, resolve_noise, resolve_selector
+from .records import Batch, BatchRecord
+
+if TYPE_CHECKING:
+    from ..envs import Task
+    from ..pool import QueryPool
+    from ..users import User
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """Held-out pairs (not in the pool) to measure the learned reward on.
+
+    Attributes:
+        source: their trajectories; pair ``h`` is rows ``(2 h, 2 h + 1)``.
+        psi: ``[H, d]`` the pairs' true feature differences (the task's features).
+        phi: ``[2 H, d]`` each trajectory's true features (for rank correlation).
+    """
+
+    source: TrajectorySource
+    psi: Tensor
+    phi: Tensor
+
+    @classmethod
+    def sample(cls, task: Task, size: int, seed: int, chunk: int = 8192) -> HeldOut:
+        """``size`` independent pairs of ``task`` drawn from ``seed``."""
+        g = torch.Generator().manual_seed(int(seed))
+        inputs = task.sample_inputs(2 * size, generator=g)
+        phi = task.features(inputs).float()
+        pairs = torch.arange(2 * size).reshape(size, 2)
+        return cls(TrajectorySource(inputs, pairs, task, chunk=chunk), phi[0::2] - phi[1::2], phi)
+
+
+SAVE_FORMAT = "torchpref.neural_learner/1"
+
+
+def _check_answered_indices(tensors: dict[str, Tensor], size: int) -> None:
+    """Refuse saved ``answered.indices [n]`` outside the pool of ``size`` or not marked asked."""
+    idx, asked = tensors["answered.indices"].long(), tensors["asked"].bool()
+    if asked.shape != (size,):
+        raise ValidationError(f"the saved learner's asked mask has shape {list(asked.shape)}, not [{size}]")
+    bad = (idx < 0) | (idx >= size)
+    if not bool(bad.any()):
+        bad = ~asked[idx]
+    if bool(bad.any()):
+        row = int(bad.nonzero()[0])
+        raise ValidationError(
+            f"the saved learner's answered.indices entry {row} is not a query of the pool it asked "
+            "(a damaged file, or a learner of another pool)"
+        )
+
+
+def _seeded_member(net_name, in_dim, dim, normaliser, options, seed) -> Member:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return Member(make_feature_net(net_name, in_dim, dim, normaliser=normaliser, **options))
+
+
+def spearman(a: Tensor, b: Tensor) -> float:
+    """Spearman rank correlation of two ``[n]`` vectors (no tie correction)."""
+    ra = a.argsort().argsort().double()
+    rb = b.argsort().argsort().double()
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    return float((ra @ rb) / (ra.norm() * rb.norm()).clamp_min(1e-12))
+
+
+class NeuralActiveLearner:
+    """Batch active preference learning in a learned feature space.
+
+    ``ActiveLearner(pool, features=Learned(...))`` makes one. The options that are not about
+    the features (``selector``, ``objective``, ``likelihood``, ``beta``, ``delta``,
+    ``batch_size``, ``prefilter``, ``num_samples``, ``sampler``, ``prior``,
+    ``allow_repeats``, ``callbacks``, ``seed``, ``device``, ``workers``) mean what they mean
+    for :class:`~torchpref.ActiveLearner`, and apply in every member's learned space.
+
+    Args:
+        pool: the candidate queries (its ``psi`` are what batches hand to users).
+        task: the pool's task (re-simulates trajectories; default ``pool.make_task()``).
+        net: learned feature net, a :data:`~torchpref.features.FEATURE_NETS` name (``"mlp"``,
+            ``"conv"``).
+        feature_dim: ``d``, learned features per member.
+        ensemble: E, members.
+        pretrain: self-supervised pre-training of each member on the pool's trajectories.
+        net_options: options of the net (``hidden``, ``layers``, ...).
+        train: :class:`~torchpref.features.training.TrainConfig`.
+        trajectories: ``"auto"`` (the pool's stored table if any, else re-simulate),
+            ``"stored"`` or ``"simulate"``.
+        w_true: ``[d_task]`` true weights over the pool's features (for the Spearman figure).
+        holdout: a :class:`HeldOut` set, for held-out accuracy and rank correlation.
+        chunk: trajectories embedded at once.
+
+    >>> from torchpref import QueryPool, SimulatedUser, envs
+    >>> task = envs.make("lds", dim=2)
+    >>> pool = QueryPool.sample(task, 60, seed=0)
+    >>> learner = NeuralActiveLearner(pool, task, ensemble=2, feature_dim=2, batch_size=5, num_samples=50)
+    >>> records = learner.run(SimulatedUser(torch.tensor([1.0, 0.0]), seed=0), 10)
+    >>> [r.queries for r in records], learner.psi.shape
+    ([5, 10], torch.Size([60, 4]))
+    """
+
+    def __init__(
+        self,
+        pool: QueryPool,
+        task: Task | None = None,
+        *,
+        net: str = "mlp",
+        feature_dim: int = 4,
+        ensemble: int = 3,
+        pretrain: bool = False,
+        net_options: dict[str, Any] | None = None,
+        train: TrainConfig | None = None,
+        trajectories: str = "auto",
+        selector="successive_elimination",
+        objective=None,
+        likelihood=None,
+        beta: float | None = 1.0,
+        delta: float | None = None,
+        batch_size: int | None = None,
+        prefilter: int | None = None,
+        num_samples: int = 1000,
+        sampler: str = "adaptive_metropolis",
+        prior: str | None = None,
+        allow_repeats: bool = False,
+        w_true: Tensor | None = None,
+        holdout: HeldOut | None = None,
+        callbacks: Sequence[Callback] = (),
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        workers: int | None = None,
+        chunk: int = 8192,
+    ):
+        self.device = torch.device(device)
+        self.pool = pool.to(self.device)
+        FEATURE_NETS.get(net)
+        check_integer(feature_dim, "feature_dim")
+        check_integer(ensemble, "ensemble")
+        check_integer(num_samples, "num_samples")
+        self.batch_size = default_batch_size(selector) if batch_size is None else batch_size
+        check_batch(len(self.pool), self.batch_size)
+        self.selector = resolve_selector(selector, prefilter)
+        if self.selector is None:
+            raise ValidationError(
+                "learned features choose from the pool; the nonbatch method is not supported"
+            )
+        objective = default_objective(likelihood) if objective is None else objective
+        self._objective, objective_class = objective_factory(objective)
+        self.objective_name = objective_name(objective_class, objective)
+        # the members' head norms carry the person's scale, so beta stays fixed (None: 1)
+        beta = 1.0 if beta is None else beta
+        self.noise = resolve_noise(likelihood, beta, delta, sampler, objective, objective_class)
+        self.likelihood, self.beta = self.noise.name, self.noise.beta
+        options = {} if prior is None else {"prior": prior}
+        self.sampler = make_sampler(
+            sampler, feature_dim, likelihood=self.noise, device=self.device, **options
+        )
+        self.net_name, self.feature_dim, self.ensemble = net, int(feature_dim), int(ensemble)
+        # what save() writes and load() rebuilds from (checked to be plain JSON when saving)
+        self._options = {
+            "net": net, "feature_dim": int(feature_dim), "ensemble": int(ensemble), "pretrain": pretrain,
+            "net_options": net_options or {}, "train": dataclasses.asdict(train or TrainConfig()),
+            "trajectories": trajectories, "selector": selector, "objective": objective,
+            "likelihood": likelihood, "beta": beta, "delta": delta, "batch_size": self.batch_size,
+            "prefilter": prefilter, "num_samples": int(num_samples), "sampler": sampler, "prior": prior,
+            "allow_repeats": allow_repeats, "seed": int(seed), "chunk": int(chunk),
+        }  # fmt: skip
+        self.num_samples, self.allow_repeats, self.workers = int(num_samples), allow_repeats, workers
+        self.train_config, self.chunk, self.seed = train or TrainConfig(), int(chunk), int(seed)
+        self.callbacks = check_callbacks(callbacks)
+        self.w_true = None if w_true is None else as_unit(as_float32(w_true, "w_true"), "w_true")
+        self.holdout = holdout
+        self.source = TrajectorySource.from_pool(self.pool, task, trajectories, chunk)
+        self.task = self.source.task
+        # fixed input statistics from (up to 4096 of) the pool's trajectories
+        g = torch.Generator().manual_seed(derive_seed(seed, "features/normaliser"))
+        rows = torch.randperm(len(self.source), generator=g)[:4096]
+        states, actions, lengths = self.source.take(rows, self.device)
+        x = states if actions is None else torch.cat([states, actions], -1)
+        normaliser = Normaliser.fit(x, step_mask(lengths, x.shape[1], x.shape[0], x.device))
+        self.in_dim = x.shape[-1]
+        self.members = [
+            _seeded_member(
+                net,
+                self.in_dim,
+                feature_dim,
+                normaliser,
+                net_options or {},
+                derive_seed(seed, f"features/init/{e}"),
+            ).to(self.device)
+            for e in range(ensemble)
+        ]
+        self.pretrain_loss = None
+        if pretrain:
+            losses = []
+            for e, m in enumerate(self.members):
+                pg = torch.Generator().manual_seed(derive_seed(seed, f"features/pretrain/{e}"))
+                losses.append(pretrain_net(m.net, self.source, pg, device=self.device))
+            self.pretrain_loss = sum(losses) / len(losses)
+        self._train_gens = [
+            torch.Generator().manual_seed(derive_seed(seed, f"features/train/{e}")) for e in range(ensemble)
+        ]
+        # each member's fixed held-out answers and bootstrap weights, grown as answers arrive
+        self._roles: list[tuple[Tensor, Tensor] | None] = [None] * ensemble
+        self._sampler_gens = [
+            torch.Generator().manual_seed(derive_seed(seed, f"sampler/{e}")) for e in range(ensemble)
+        ]
+        self._selector_gen = torch.Generator().manual_seed(derive_seed(seed, "selector"))
+        self._indices: list[int] = []
+        self._answers: list[int] = []
+        self._asked = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
+        self._pending: dict[int, int] = {}
+        self._next_id = 0
+        self._state_n = -1  # answers the learned psi and samples are for
+        self.psi_members: Tensor | None = None  # [E, K, d] learned psi, scaled
+        self.samples: Tensor | None = None  # [E, M, d]
+        self.train_stats: list[dict[str, float]] = []
+        self._timings: dict[str, float] = {}
+        self._last: dict[str, Any] = {"indices": [], "objective": [], "select_seconds": 0.0}
+
+    # ---- state -------------------------------------------------------------------------
+    @property
+    def prior(self) -> str:
+        """The sampler's prior over the weights: ``"ball"`` or ``"sphere"``."""
+        return self.sampler.prior
+
+    @property
+    def selector_name(self) -> str:
+        """The selector's name."""
+        return self.selector.name
+
+    @property
+    def num_answered(self) -> int:
+        """``n``, the queries answered so far."""
+        return len(self._answers)
+
+    @property
+    def num_pending(self) -> int:
+        """Queries handed out by ``ask`` and not yet answered."""
+        return len(self._pending)
+
+    @property
+    def pending_ids(self) -> list[int]:
+        """The ids of the queries handed out by ``ask`` and not yet answered, in order."""
+        return list(self._pending)
+
+    @property
+    def psi(self) -> Tensor:
+        """``[K, E d]`` the members' learned psi side by side (what the selector sees)."""
+        self.update()
+        return self.psi_members.permute(1, 0, 2).reshape(len(self.pool), -1)
+
+    def data(self) -> tuple[Tensor, Tensor]:
+        """Answered queries: pool indices ``[n]`` and answers ``[n]`` (int64)."""
+        return torch.tensor(self._indices, dtype=torch.long), torch.tensor(self._answers, dtype=torch.long)
+
+    # ---- learning ----------------------------------------------------------------------
+    def update(self) -> None:
+        """Train the members on the answers so far, re-embed the pool and draw the posteriors."""
+        if self._state_n == self.num_answered:
+            return
+        t0 = time.perf_counter()
+        idx, answers = self.data()
+        pairs = self.source.pairs[idx.to(self.source.pairs.device)].cpu()
+        self.train_stats = []
+        if self.num_answered:
+            # the answered trajectories, simulated (or read) once for all members
+            rows, inverse = torch.unique(pairs.reshape(-1), return_inverse=True)
+            answered = TrajectorySource(None, pairs, raw=RawTrajectories.from_rollout(*self._take(rows)))
+            local = inverse.reshape(-1, 2)
+            for e, g in enumerate(self._train_gens):
+                self._roles[e] = extend_roles(self._roles[e], answers.numel(), self.train_config, g)
+            # members train side by side on the worker threads, each single-threaded
+            self.train_stats = run_tasks(
+                [
+                    functools.partial(
+                        train_member, m, answered, local, answers, self.train_config, g, self.device, roles
+                    )
+                    for m, g, roles in zip(self.members, self._train_gens, self._roles)
+                ],
+                self.workers,
+                self.device,
+            )
+        t1 = time.perf_counter()
+        all_pairs = self.source.pairs.to(self.device)
+        f = embed_many(
+            [m.net for m in self.members], self.source, self.device, self.chunk, self.workers
+        )  # [E, N, d]
+        scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
+        self.psi_members = (f[:, all_pairs[:, 0]] - f[:, all_pairs[:, 1]]) * scale[:, None, None]
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        t2 = time.perf_counter()
+        dev_idx = idx.to(self.device)
+        data = [(p[dev_idx], answers.to(self.device)) for p in self.psi_members]
+        drawn = self.sampler.sample_many(data, self.num_samples, generators=self._sampler_gens)
+        self.samples = torch.stack([s.samples.to(self.device) for s in drawn])
+        self.diagnostics = {
+            k: float(sum(float(s.diagnostics[k]) for s in drawn) / len(drawn)) for k in drawn[0].diagnostics
+        }
+        t3 = time.perf_counter()
+        self._timings = {"train_seconds": t1 - t0, "embed_seconds": t2 - t1, "sample_seconds": t3 - t2}
+        self._state_n = self.num_answered
+
+    def _take(self, rows: Tensor):
+        states, actions, lengths = self.source.take(rows, self.device)
+        return states, lengths, actions
+
+    def score(self) -> Tensor:
+        """``[K]`` objective values, each member's own samples over its own psi, averaged."""
+        self.update()
+        options = dict(
+            likelihood=self.likelihood, beta=self.beta, workers=self.workers, **self.noise.options()
+        )
+        values = [self._objective(s, **options)(psi) for psi, s in zip(self.psi_members, self.samples)]
+        return torch.stack(values).mean(0)
+
+    def reward(self, source: TrajectorySource) -> Tensor:
+        """``[N]`` learned reward of ``source``'s trajectories (members' posterior-mean rewards, averaged)."""
+        self.update()
+        nets = [m.net for m in self.members]
+        f = embed_many(nets, source, self.device, self.chunk, self.workers)  # [E, N, d]
+        scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
+        w_hat = self.samples.mean(1).to(f)  # [E, d]
+        return (torch.einsum("end,ed->en", f, w_hat) * scale[:, None]).mean(0)
+
+    # ---- asking ------------------------------------------------------------------------
+    def ask(self, b: int | None = None) -> Batch:
+        """The next ``b`` queries (the first batch at random, as in the paper)."""
+        b = self.batch_size if b is None else check_integer(b, "b")
+        start = time.perf_counter()
+        excluded = self._asked.clone() if not self.allow_repeats else torch.zeros_like(self._asked)
+        for i in self._pending.values():
+            excluded[i] = True
+        left = len(self.pool) - int(excluded.sum())
+        if b > left:
+            raise ValidationError(f"batch size b={b} is larger than the queries left in the pool ({left})")
+        first = self.num_answered + len(self._pending) == 0
+        if first or self.selector.fn is selectors.SELECTORS.get("random"):
+            values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
+            idx = selectors.select("random", self.pool.psi, values, b, generator=self._selector_gen)
+            chosen = torch.full((b,), math.nan, device=self.device)
+        else:
+            values = self.score().masked_fill(excluded, -math.inf)
+            idx = self.selector(self.psi, values, b, generator=self._selector_gen)
+            chosen = values[idx]
+        ids = torch.arange(self._next_id, self._next_id + b, dtype=torch.long)
+        self._next_id += b
+        for qid, i in zip(ids.tolist(), idx.tolist()):
+            self._pending[qid] = i
+        self._asked[idx] = True
+        inputs = self.pool.inputs[idx] if self.pool.inputs is not None else self.pool.psi.new_zeros(b, 2, 0)
+        seconds = time.perf_counter() - start
+        self._last = {
+            "indices": idx.tolist(),
+            "objective": chosen.tolist(),
+            "select_seconds": 0.0 if first else seconds,
+        }
+        return Batch(ids, idx, inputs, self.pool.psi[idx], chosen)
+
+    def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:
+        """Record answers (+1: A preferred, -1: B) for pending query ids."""
+        ids = check_ids(ids, "ids")
+        answers = check_answer_values(answers)
+        self.noise.check_answers(answers, ids.numel())
+        unknown = [int(i) for i in ids if int(i) not in self._pending]
+        if unknown or ids.unique().numel() != ids.numel():
+            raise ValidationError(f"query ids {unknown[:5]} are not awaiting answers (or repeated)")
+        for qid, a in zip(ids.tolist(), answers.tolist()):
+            self._indices.append(self._pending.pop(qid))
+            self._answers.append(int(a))
+
+    # ---- reporting ---------------------------------------------------------------------
+    def evaluate(self) -> dict[str, float]:
+        """Held-out accuracy and Spearman rank correlation of the learned reward (needs ``holdout``)."""
+        if self.holdout is None:
+            return {}
+        r = self.reward(self.holdout.source).cpu()
+        guess = r[0::2] - r[1::2] >= 0
+        out: dict[str, float] = {}
+        if self.w_true is not None:
+            truth = self.holdout.psi @ self.w_true >= 0
+            out["holdout_accuracy"] = float((guess == truth).float().mean())
+            out["spearman"] = spearman(r.double(), (self.holdout.phi @ self.w_true).double())
+        return out
+
+    def record(self, answers: Sequence[int] = ()) -> BatchRecord:
+        """A record of the state after the latest answers (trains and samples if needed)."""
+        self.update()
+        stats = self.train_stats
+        mean = lambda k: float(sum(s[k] for s in stats) / len(stats)) if stats else math.nan  # noqa: E731
+        scalars = {"features/train_loss": mean("loss"), "features/val_accuracy": mean("val_accuracy")}
+        scores = self.evaluate()
+        if "spearman" in scores:
+            scalars["features/spearman"] = scores["spearman"]
+        scalars.update({f"time/{k}": v for k, v in self._timings.items()})
+        w_hat = self.samples[0].mean(0).float().cpu()
+        return BatchRecord(
+            queries=self.num_answered,
+            alignment=None,
+            w_hat=w_hat.tolist(),
+            diagnostics=self.diagnostics,
+            indices=self._last["indices"],
+            answers=[int(a) for a in answers],
+            objective=self._last["objective"],
+            sample_seconds=self._timings.get("sample_seconds", 0.0),
+            select_seconds=self._last["select_seconds"],
+            holdout_accuracy=scores.get("holdout_accuracy"),
+            extra={"scalars": scalars, "train": stats},
+        )
+
+    # ---- saving ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """The learner's whole state: CPU tensors by name, plus JSON-able ``options`` and ``state``.
+
+        Tensors: ``member.{e}.{name}`` (each member's parameters and buffers),
+        ``rng.{train,sampler}.{e}`` and ``rng.selector`` (generator states, uint8),
+        ``roles.{e}.{held,weight} [n]`` (each member's fixed held-out answers and bootstrap weights),
+        ``answered.{indices,answers} [n]``, ``asked [K]`` (bool), ``pending.{ids,indices} [p]``,
+        ``psi_members [E, K, d]``, ``samples [E, M, d]`` (when drawn) and ``w_true``; so a
+        loaded learner continues exactly where this one stands, without retraining.
+
+        Raises:
+            UnsupportedError: an option given as an object (a selector, objective or sampler
+                that is not a registry name) cannot be saved.
+        """
+        from ..errors import UnsupportedError
+
+        try:
+            json.dumps(self._options)
+        except TypeError:
+            raise UnsupportedError(
+                "cannot save the learner: give its selector, objective and sampler as registry names"
+            ) from None
+        pending = list(self._pending.items())
+        tensors: dict[str, Tensor] = {
+            "answered.indices": torch.tensor(self._indices, dtype=torch.long),
+            "answered.answers": torch.tensor(self._answers, dtype=torch.long),
+            "asked": self._asked,
+            "pending.ids": torch.tensor([q for q, _ in pending], dtype=torch.long),
+            "pending.indices": torch.tensor([i for _, i in pending], dtype=torch.long),
+            "rng.selector": self._selector_gen.get_state(),
+        }
+        for e, m in enumerate(self.members):
+            tensors.update({f"member.{e}.{k}": v for k, v in m.state_dict().items()})
+            tensors[f"rng.train.{e}"] = self._train_gens[e].get_state()
+            if self._roles[e] is not None:
+                tensors[f"roles.{e}.held"], tensors[f"roles.{e}.weight"] = self._roles[e]
+            tensors[f"rng.sampler.{e}"] = self._sampler_gens[e].get_state()
+        drawn = self._state_n >= 0 and self.psi_members is not None
+        if drawn:
+            tensors["psi_members"], tensors["samples"] = self.psi_members, self.samples
+        if self.w_true is not None:
+            tensors["w_true"] = self.w_true
+        state = {
+            "next_id": self._next_id,
+            "state_n": self._state_n if drawn else -1,
+            "diagnostics": getattr(self, "diagnostics", {}) if drawn else {},
+            "train_stats": self.train_stats,
+            "timings": self._timings,
+            "last": self._last,
+            "pretrain_loss": self.pretrain_loss,
+            "pool_size": len(self.pool),
+            "pool_digest": self._pool_digest(),
+        }
+        out: dict[str, Any] = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
+        out.update(options=dict(self._options), state=state)
+        return out
+
+    def _pool_digest(self) -> str:
+        from ..pool import content_hash
+
+        return content_hash({"psi": self.pool.psi.float().cpu()})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take the state :meth:`state_dict` returned, for a learner built with the same options.
+
+        Raises:
+            ValidationError: a state of a learner with other options or another pool size.
+        """
+        if json.dumps(state["options"], sort_keys=True) != json.dumps(
+            {**self._options, "pretrain": state["options"].get("pretrain")}, sort_keys=True
+        ):
+            raise ValidationError("the saved learner was built with other options; rebuild it with load()")
+        meta, dev = state["state"], self.device
+        if meta["pool_size"] != len(self.pool):
+            raise ValidationError(
+                f"the saved learner had a pool of {meta['pool_size']} queries, not {len(self.pool)}"
+            )
+        if meta["pool_digest"] != self._pool_digest():
+            raise ValidationError("the saved learner was built for another pool (its psi differ)")
+        for e, m in enumerate(self.members):
+            prefix = f"member.{e}."
+            m.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
+            self._train_gens[e].set_state(state[f"rng.train.{e}"])
+            held = state.get(f"roles.{e}.held")
+            self._roles[e] = (
+                None if held is None else (held.bool().clone(), state[f"roles.{e}.weight"].clone())
+            )
+            self._sampler_gens[e].set_state(state[f"rng.sampler.{e}"])
+        self._selector_gen.set_state(state["rng.selector"])
+        self._indices = [int(i) for i in state["answered.indices"].tolist()]
+        self._answers = [int(a) for a in state["answered.answers"].tolist()]
+        self._asked = state["asked"].to(dev, torch.bool).clone()
+        self._pending = dict(zip(state["pending.ids"].tolist(), state["pending.indices"].tolist()))
+        self._next_id = int(meta["next_id"])
+        self._state_n = int(meta["state_n"])
+        if self._state_n >= 0:
+            self.psi_members, self.samples = state["psi_members"].to(dev), state["samples"].to(dev)
+            self.diagnostics = dict(meta["diagnostics"])
+        self.train_stats, self._timings, self._last = meta["train_stats"], meta["timings"], meta["last"]
+        self.pretrain_loss = meta["pretrain_loss"]
+
+    def save(
+        self,
+        path: str | os.PathLike,
+        *,
+        user: User | None = None,
+        records: Sequence[BatchRecord] = (),
+        extra: dict[str, Any] | None = None,
+    ) -> None:
+        """Write the learner's state to ``path`` atomically, as one safetensors file (no pickle).
+
+        Args:
+            path: the file to write (its folder is created).
+            user: a simulated user whose state to save with it, so that a resumed run is exact.
+            records: the records so far (:meth:`resume` hands them back).
+            extra: more JSON for the caller (the CLI keeps its flags here).
+        """
+        state = self.state_dict()
+        tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
+        meta = {"options": state["options"], "state": state["state"]}
+        write_learner_file(path, tensors, meta, SAVE_FORMAT, user=user, records=records, extra=extra)
+
+    @staticmethod
+    def read(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
+        """The JSON and tensors of a file :meth:`save` wrote.
+
+        Raises:
+            FileNotFoundError: no file there. ValidationError: not a saved learned-features learner.
+        """
+        return read_learner_file(path, SAVE_FORMAT, "learned-features learner")
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        pool: QueryPool,
+        task: Task | None = None,
+        **overrides: Any,
+    ) -> NeuralActiveLearner:
+        """The learner :meth:`save` wrote to ``path``, over ``pool``, continuing where it stood.
+
+        Args:
+            path: the saved file.
+            pool: the pool it was saved with.
+            task: the pool's task (default ``pool.make_task()``).
+            **overrides: ``w_true`` is restored; ``holdout``, ``callbacks``, ``device`` and
+                ``workers`` may be given again.
+        """
+        return cls.resume(path, pool, task, **overrides)[0]
+
+    @classmethod
+    def resume(
+        cls, path: str | os.PathLike, pool: QueryPool, task: Task | None = None, **overrides: Any
+    ) -> tuple[NeuralActiveLearner, User | None, list[BatchRecord]]:
+        """The learner (as :meth:`load`), the simulated user (None if none was saved) and the records."""
+        meta, tensors = cls.read(path)
+        try:
+            options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
+            options["train"] = TrainConfig(**options["train"])
+            _check_answered_indices(tensors, len(pool))
+            if "w_true" in tensors and "w_true" not in overrides:
+                overrides["w_true"] = tensors["w_true"]
+            learner = cls(pool, task, **options, **overrides)
+            learner._options["pretrain"] = meta["options"]["pretrain"]
+            learner.load_state_dict({**tensors, "options": meta["options"], "state": meta["state"]})
+        except (KeyError, TypeError, AttributeError, IndexError, RuntimeError) as err:
+            what = f"no entry {err}" if isinstance(err, KeyError) else str(err)
+            raise ValidationError(f"{os.fspath(path)} is malformed: {what}") from err
+        records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
+        return learner, saved_user(meta, tensors), records
+
+    def run(self, user: User, num_queries: int) -> list[BatchRecord]:
+        """Ask ``num_queries`` queries in batches, answering each with ``user`` (as ``ActiveLearner.run``)."""
+        return run_batches(self, user, num_queries)
