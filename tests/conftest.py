@@ -8,7 +8,9 @@ tests never share a cache folder or a lock with another worker.
 import atexit
 import contextlib
 import importlib.util
+import io
 import os
+import shlex
 import shutil
 import sys
 import tempfile
@@ -62,6 +64,22 @@ def installed_command() -> str:
     return str(path)
 
 
+def run_cli(*args: str) -> str:
+    """``torchpref ARGS`` in this process, without a new interpreter: its stdout.
+
+    Fails the test, with both outputs, unless the command returns 0. For building pools and
+    studies and for checking what a command prints; a test of the installed command itself,
+    of an exit status after a signal or of a fresh process's environment starts a subprocess.
+    """
+    from torchpref.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        status = main(list(args))
+    assert status == 0, f"torchpref {shlex.join(args)} returned {status}:\n{out.getvalue()}\n{err.getvalue()}"
+    return out.getvalue()
+
+
 @contextlib.contextmanager
 def script_module(relative_path: str, name: str):
     """A script of the repository (``benchmarks/...``, ``experiments/...``) imported as ``name``.
@@ -96,6 +114,45 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+# ---- per-file times: TORCHPREF_TEST_TIMES=FOLDER --------------------------------------------
+# With TORCHPREF_TEST_TIMES set, each test process (each xdist worker) writes one JSON file to
+# that folder: per test file, its tests, wall seconds and CPU seconds (this process's and the
+# children's it waited for: the subprocesses and servers a test starts). CPU time hardly changes
+# when other jobs share the machine, wall time does. `benchmarks/suite_times.py` prints the table.
+_TIMES: dict[str, list[float]] = {}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not os.environ.get("TORCHPREF_TEST_TIMES"):
+        yield
+        return
+    import resource
+    import time
+
+    def cpu() -> float:
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+    wall, start = time.perf_counter(), cpu()
+    yield
+    entry = _TIMES.setdefault(item.path.name, [0, 0.0, 0.0])
+    entry[0] += 1
+    entry[1] += time.perf_counter() - wall
+    entry[2] += cpu() - start
+
+
+def pytest_sessionfinish(session):
+    folder = os.environ.get("TORCHPREF_TEST_TIMES")
+    if folder and _TIMES:
+        import json
+
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        files = {name: {"tests": n, "wall_s": w, "cpu_s": c} for name, (n, w, c) in _TIMES.items()}
+        (Path(folder) / f"{worker}-{os.getpid()}.json").write_text(json.dumps(files, indent=1))
 
 
 # ---- under CI, a skip is a failure unless it is for the missing GPU ------------------------
