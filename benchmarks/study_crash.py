@@ -28,6 +28,7 @@ Prints progress on stderr and one JSON summary line on stdout; exits 1 when a ch
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import http.client
 import json
@@ -50,7 +51,6 @@ CLI = [sys.executable, "-c", "import sys; from torchpref.cli import main; sys.ex
 HOST = "127.0.0.1"
 REQUEST_TIMEOUT = 10.0  # seconds, every HTTP request
 READY_TIMEOUT = 90.0  # seconds for a server to print that it listens
-CLI_TIMEOUT = 300.0
 _SERVING = re.compile(r"serving .* on http://127\.0\.0\.1:(\d+)")
 NO_REPLY = (OSError, http.client.HTTPException)  # refused, reset, closed early, timed out
 
@@ -59,12 +59,18 @@ def log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def cli(*args: str) -> str:
-    """Run ``torchpref ARGS`` and return its stdout (raises on failure)."""
-    out = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=CLI_TIMEOUT)
-    if out.returncode != 0:
-        raise RuntimeError(f"torchpref {' '.join(args)} failed ({out.returncode}): {out.stderr.strip()}")
-    return out.stdout
+def cli(*args: str) -> None:
+    """Run ``torchpref ARGS`` in this process, its output on stderr (raises on failure).
+
+    Only the server has to be a process of its own (it is the one SIGKILLed); building the pool
+    and the study here spares an import of torch each.
+    """
+    from torchpref.cli import main as torchpref
+
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries the JSON summary alone
+        status = torchpref(list(args))
+    if status != 0:
+        raise RuntimeError(f"torchpref {' '.join(args)} failed ({status})")
 
 
 def make_study(root: Path, queries: int, batch_size: int, samples: int, seed: int) -> Path:
@@ -189,11 +195,22 @@ class Harness:
 
     def __init__(self, study: Path, workdir: Path, queries: int, batch_size: int, seed: int,
                  max_delay: float = 0.3, post_fraction: float = 0.4, post_wait: float = 2.0,
-                 damage_fraction: float = 0.0):  # fmt: skip
+                 damage_fraction: float = 0.0, schedule: list[str] | None = None,
+                 damage_at: set[int] | None = None):  # fmt: skip
+        """Kill moments and damage are drawn from ``seed`` unless given.
+
+        ``schedule`` names each kill's moment in turn instead ("after_post": as a POST's bytes
+        are written, "after_post_delayed": 5 ms after, "timed": ``max_delay / 2`` after the
+        restart is ready); ``damage_at`` holds the restarts (1 for the first) before which a
+        checkpoint is damaged instead of a ``damage_fraction`` of them. The suite's test uses
+        both: a few chosen kills rather than many random ones.
+        """
         self.study, self.queries, self.batch_size = study, queries, batch_size
         self.rng = random.Random(seed)
         self.damage_rng = random.Random(f"{seed}/damage")  # its own stream: kill moments as without
         self.damage_fraction = damage_fraction
+        self.schedule, self.damage_at = schedule, damage_at
+        self.kills_started = 0
         self.damaged: list[dict] = []
         self.max_delay, self.post_fraction, self.post_wait = max_delay, post_fraction, post_wait
         self.server = Server(study, workdir / "server.log")
@@ -239,7 +256,12 @@ class Harness:
 
     # ---- the server's life -------------------------------------------------------------------
     def start_server(self) -> None:
-        if self.restart_seconds and self.damage_rng.random() < self.damage_fraction:
+        restart = len(self.restart_seconds)  # 0: the first start
+        if self.damage_at is not None:
+            damage = restart in self.damage_at
+        else:
+            damage = bool(restart) and self.damage_rng.random() < self.damage_fraction
+        if damage:
             self.damage_checkpoint()  # the server is down: as a torn write or a bad copy would
         seconds = self.server.start()
         with self.cond:
@@ -255,6 +277,10 @@ class Harness:
             rows = db.execute(
                 "SELECT participant, MAX(batch) FROM checkpoints GROUP BY participant ORDER BY participant"
             ).fetchall()
+            if self.damage_at is not None:  # chosen restarts: a learner that has a batch to come
+                with self.cond:
+                    ahead = {p.id for p in self.participants if len(p.acked) + self.batch_size < self.queries}
+                rows = [row for row in rows if row[0] in ahead] or rows
             if not rows:
                 return
             pid, batch = self.damage_rng.choice(rows)
@@ -452,10 +478,21 @@ class Harness:
 
     # ---- the killer --------------------------------------------------------------------------
     def kill_once(self) -> None:
-        if self.rng.random() < self.post_fraction:
+        mode = self.schedule[self.kills_started] if self.schedule is not None else None
+        self.kills_started += 1
+        if mode not in (None, "after_post", "after_post_delayed", "timed"):
+            raise ValueError(f"unknown kill moment {mode!r}; known: after_post, after_post_delayed, timed")
+        if mode is None:
+            after_post = self.rng.random() < self.post_fraction
+        else:
+            after_post = mode in ("after_post", "after_post_delayed")
+        if after_post:
             self.killed.clear()
             # half at once, half up to 10 ms later: while the answer is parsed, committed, replied
-            delay = 0.0 if self.rng.random() < 0.5 else self.rng.uniform(0.0, 0.010)
+            if mode is None:
+                delay = 0.0 if self.rng.random() < 0.5 else self.rng.uniform(0.0, 0.010)
+            else:
+                delay = 0.0 if mode == "after_post" else 0.005
             with self.cond:
                 self.armed, self.armed_delay = self.gen, delay
             if self.killed.wait(self.post_wait):
@@ -467,7 +504,7 @@ class Harness:
             else:
                 self.kill_modes["post_wait_expired"] += 1
         else:
-            time.sleep(self.rng.uniform(0.0, self.max_delay))
+            time.sleep(self.rng.uniform(0.0, self.max_delay) if mode is None else self.max_delay / 2)
             self.kill_modes["timed"] += 1
         self.kill_server()
 
