@@ -191,9 +191,9 @@ def test_create_refuses_what_cannot_run(tmp_path, driver_pool):
     with pytest.raises(UnsupportedError, match="volume removal has no tie form"):
         make_config(driver_pool, weak=True, objective="volume_removal")
     with pytest.raises(ValidationError, match="larger than the pool"):
-        Study.create(tmp_path / "a", make_config(driver_pool, batch_size=29), progress=False)
+        Study.create(tmp_path / "a", make_config(driver_pool, batch_size=29), workers=1, progress=False)
     with pytest.raises(ValidationError, match="more than the pool holds"):
-        Study.create(tmp_path / "b", make_config(driver_pool, queries=29), progress=False)
+        Study.create(tmp_path / "b", make_config(driver_pool, queries=29), workers=1, progress=False)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
@@ -203,7 +203,7 @@ def test_create_renders_one_clip_per_trajectory(study):
     for _, clip in rows:
         assert study.clip_store().path(clip).read_bytes()[:4] == b"\x1a\x45\xdf\xa3"
     with pytest.raises(StudyError, match="already holds a study"):
-        Study.create(study.directory, study.config, progress=False)
+        Study.create(study.directory, study.config, workers=1, progress=False)
 
 
 # ---- the HTTP API ----------------------------------------------------------------------------
@@ -461,7 +461,8 @@ def test_a_participant_over_http_learns_as_the_learner_does_in_process(tmp_path,
 def test_a_pool_of_independent_pairs_gets_its_clips_per_query_on_demand(tmp_path):
     directory = tmp_path / "pool"
     QueryPool.build(envs.make("driver"), directory, size=12, seed=1)
-    study, _ = Study.create(tmp_path / "s", make_config(directory, queries=3, batch_size=3), progress=False)
+    config = make_config(directory, queries=3, batch_size=3)
+    study, _ = Study.create(tmp_path / "s", config, workers=1, progress=False)
     assert study.store.read("SELECT COUNT(*) FROM trajectories")[0][0] == 0  # nothing rendered up front
     p = study.add_participant()
     with TestClient(create_app(study)) as client:
@@ -500,7 +501,8 @@ def test_a_revoked_participant_cannot_store_an_answer(study):
 
 
 def test_a_weak_study_takes_about_the_same(tmp_path, driver_pool):
-    study, _ = Study.create(tmp_path / "w", make_config(driver_pool, weak=True, delta=0.5), progress=False)
+    config = make_config(driver_pool, weak=True, delta=0.5)
+    study, _ = Study.create(tmp_path / "w", config, workers=1, progress=False)
     assert study.config.learner_options()["likelihood"] == "weak"
     p = study.add_participant()
     with TestClient(create_app(study)) as client:
@@ -516,6 +518,8 @@ def test_a_weak_study_takes_about_the_same(tmp_path, driver_pool):
 
 
 def test_the_study_commands(tmp_path, driver_pool, capsys):
+    # `study create` without --workers: its clips rendered by one process per CPU, the default
+    # (the other tests of the suite render with one worker, which spares a torch import per CPU)
     from torchpref.cli import main
 
     d = str(tmp_path / "cli")
@@ -550,7 +554,7 @@ def test_the_study_commands(tmp_path, driver_pool, capsys):
 def test_planted_repeats_measure_consistency_without_reaching_the_learner(tmp_path, driver_pool):
     config = make_config(driver_pool, queries=9, batch_size=3, repeats=5)
     assert (config.num_batches, config.planted_repeats, config.total) == (3, 2, 11)
-    study, _ = Study.create(tmp_path / "r", config, progress=False)
+    study, _ = Study.create(tmp_path / "r", config, workers=1, progress=False)
     p = study.add_participant()
     with TestClient(create_app(study)) as client:
         seen = answer_all(client, p["token"], choose=lambda q: "left")

@@ -25,6 +25,8 @@ pytest.importorskip("starlette", reason="the study server needs starlette (pip i
 pytest.importorskip("uvicorn", reason="the study server needs uvicorn (pip install 'torchpref[study]')")
 sync_api = pytest.importorskip("playwright.sync_api", reason="the browser test needs the playwright package")
 
+from .conftest import run_cli  # noqa: E402
+
 CHROMIUM = "/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else shutil.which("chromium")
 if CHROMIUM is None:
     pytest.skip("no chromium (apt-get install chromium): skipping the browser test", allow_module_level=True)
@@ -41,22 +43,16 @@ QUERIES = 6
 WAIT_MS = 20_000  # for any one thing the page does
 
 
-def torchpref(*args: str, timeout: float = 120) -> str:
-    cmd = [sys.executable, "-m", "torchpref.cli", *args]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
-    assert done.returncode == 0, f"torchpref {' '.join(args)} failed:\n{done.stdout}\n{done.stderr}"
-    return done.stdout
-
-
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     """A study folder and its one participant (``{participant, token, url}``)."""
     base = tmp_path_factory.mktemp("study_browser")
     pool, folder = base / "pool", base / "study"
-    torchpref("pool", "--task", "driver", "--pairs-from", "6", "--seed", "0", "--out", str(pool))
-    torchpref(
+    # built in this process (run_cli); only the server is a subprocess, as a participant meets it
+    run_cli("pool", "--task", "driver", "--pairs-from", "6", "--seed", "0", "--out", str(pool))
+    run_cli(
         "study", "create", str(folder), "--task", "driver", "--pool", str(pool), "--queries", str(QUERIES),
-        "--batch-size", "3", "--weak", "--frames", "6", "--samples", "200", "--quiet",
+        "--batch-size", "3", "--weak", "--frames", "6", "--samples", "200", "--quiet", "--workers", "1",
     )  # fmt: skip
     from torchpref.study import Study
 

@@ -33,7 +33,7 @@ def template(tmp_path_factory):
         samples=100, clips=False, repeats=1,
     )  # fmt: skip
     directory = tmp_path_factory.mktemp("study") / "template"
-    Study.create(directory, config, progress=False)
+    Study.create(directory, config, workers=1, progress=False)
     return directory
 
 
@@ -395,20 +395,20 @@ def test_a_create_interrupted_is_finished_by_running_it_again(template, tmp_path
     study = Study(template)
     config = study.config
     target = tmp_path / "again"
-    Study.create(target, config, progress=False)
+    Study.create(target, config, workers=1, progress=False)
     db = raw(target)
     db.execute("DELETE FROM meta WHERE key = 'complete'")  # as a crash before the end would leave it
     db.close()
     with pytest.raises(StudyError, match="run the same torchpref study create again"):
         Study(target)
-    again, _ = Study.create(target, config, progress=False)
+    again, _ = Study.create(target, config, workers=1, progress=False)
     assert again.status()["participants"] == []
     other = StudyConfig(**{**json.loads(config.to_json()), "queries": 6})
     db = raw(target)
     db.execute("DELETE FROM meta WHERE key = 'complete'")
     db.close()
     with pytest.raises(StudyError, match="creation was interrupted, with another configuration"):
-        Study.create(target, other, progress=False)
-    Study.create(tmp_path / "fresh", config, progress=False)
+        Study.create(target, other, workers=1, progress=False)
+    Study.create(tmp_path / "fresh", config, workers=1, progress=False)
     with pytest.raises(StudyError, match="already holds a study; choose another folder"):
-        Study.create(tmp_path / "fresh", config, progress=False)
+        Study.create(tmp_path / "fresh", config, workers=1, progress=False)

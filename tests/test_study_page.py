@@ -21,6 +21,8 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="the browser test n
 
 from torchpref.study.instructions import default_instructions, render_markdown  # noqa: E402
 
+from .conftest import run_cli  # noqa: E402
+
 CHROMIUM = "/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else shutil.which("chromium")
 if CHROMIUM is None:
     pytest.skip("no chromium (apt-get install chromium): skipping the browser test", allow_module_level=True)
@@ -34,10 +36,7 @@ CUSTOM = "# Our study\n\nPick the **calmer** drive. By answering you agree to ta
 
 
 def _cli(*args):
-    done = subprocess.run([sys.executable, "-m", "torchpref.cli", *args], capture_output=True, text=True,
-                          timeout=300, cwd=ROOT)  # fmt: skip
-    assert done.returncode == 0, done.stderr
-    return done.stdout
+    return run_cli(*args)  # in this process: only the server is a subprocess, as a participant meets it
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +51,7 @@ def studies(tmp_path_factory):
         folder = base / name
         _cli("study", "create", str(folder), "--task", "driver", "--pool", str(pool), "--queries",
              "4", "--batch-size", "2", "--weak", "--frames", "8", "--samples", "100", "--quiet",
-             *extra)  # fmt: skip
+             "--workers", "1", *extra)  # fmt: skip
         made[name] = folder
     return made
 

@@ -40,7 +40,7 @@ def new_study(root: Path, pool_dir: Path) -> Study:
         task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=6, batch_size=3,
         samples=100, clips=False, repeats=1, beta=5.0, frames=5,
     )  # fmt: skip
-    return Study.create(root, config, progress=False)[0]
+    return Study.create(root, config, workers=1, progress=False)[0]
 
 
 @pytest.fixture(scope="module")
@@ -210,7 +210,7 @@ def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path
         task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=9, batch_size=3,
         samples=100, clips=False, repeats=2, frames=5,
     )  # fmt: skip  (beta left out: each participant's rationality is inferred)
-    study = Study.create(tmp_path / "s", config, progress=False)[0]
+    study = Study.create(tmp_path / "s", config, workers=1, progress=False)[0]
     users = {}
     for k, beta in ((1, 200.0), (2, 1.0), (3, 30.0)):
         pid = study.add_participant(f"sim-{k:02d}")["participant"]

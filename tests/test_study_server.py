@@ -35,7 +35,7 @@ def template(tmp_path_factory):
     config = StudyConfig(task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=6,
                          batch_size=3, samples=100, clips=False)  # fmt: skip
     directory = tmp_path_factory.mktemp("study") / "template"
-    _, admin = Study.create(directory, config, progress=False)
+    _, admin = Study.create(directory, config, workers=1, progress=False)
     return directory, admin
 
 

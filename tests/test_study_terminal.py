@@ -1,10 +1,10 @@
 """A study answered at the keyboard (``torchpref study terminal``) and the TerminalUser."""
 
+import functools
 import io
-import os
 import re
-import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -16,8 +16,6 @@ from torchpref.pool import QueryPool, versions
 from torchpref.study import Study, StudyConfig, pool_identity
 from torchpref.study.terminal import TERMINAL, run_terminal
 from torchpref.users import USERS, TerminalUser
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -219,17 +217,21 @@ def test_clips_are_opened_with_a_viewer_without_waiting_and_its_absence_is_said(
     assert "no viewer found" in out.getvalue() and "2/2 stored" in out.getvalue()
 
 
-def _cli(args, stdin: str):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run(
-        [sys.executable, "-m", "torchpref.cli", *args],
-        input=stdin, capture_output=True, text=True, timeout=180, env=env, cwd=ROOT,
-    )  # fmt: skip
+def _cli(args, stdin: str, monkeypatch, capsys):
+    """``torchpref ARGS`` in this process, reading ``stdin``: its status, stdout and stderr."""
+    from torchpref.cli import main
+
+    capsys.readouterr()
+    monkeypatch.setattr(sys, "stdin", io.StringIO(stdin))  # input() reads it as a pipe's lines
+    status = main(args)
+    out, err = capsys.readouterr()
+    return types.SimpleNamespace(returncode=status, stdout=out, stderr=err)
 
 
-def test_the_cli_terminal_command_answers_from_stdin_and_resumes(tmp_path, pool_dir):
+def test_the_cli_terminal_command_answers_from_stdin_and_resumes(tmp_path, pool_dir, monkeypatch, capsys):
     directory = make_study(tmp_path / "s", pool_dir, clips=True)
-    first = _cli(["study", "terminal", str(directory), "--no-open"], "1\nnope\n2\n")
+    cli = functools.partial(_cli, monkeypatch=monkeypatch, capsys=capsys)
+    first = cli(["study", "terminal", str(directory), "--no-open"], "1\nnope\n2\n")
     assert first.returncode == 0, first.stderr
     assert (
         "2/4 stored" in first.stdout
@@ -237,12 +239,12 @@ def test_the_cli_terminal_command_answers_from_stdin_and_resumes(tmp_path, pool_
         and "stopped (2/4 stored)" in first.stdout
     )
     pid = pid_of(first.stdout.splitlines()[-1])
-    rest = _cli(["study", "terminal", str(directory), "--no-open", "--participant", pid], "2\n1\n")
+    rest = cli(["study", "terminal", str(directory), "--no-open", "--participant", pid], "2\n1\n")
     assert rest.returncode == 0, rest.stderr
     assert "4/4 stored" in rest.stdout and "done: 4/4" in rest.stdout
     done, _ = answered(directory)
     assert len(done) == 4
-    bad = _cli(["study", "terminal", str(directory), "--participant", "nobody"], "")
+    bad = cli(["study", "terminal", str(directory), "--participant", "nobody"], "")
     assert bad.returncode == 2 and bad.stderr.strip() == (
         f"error: no participant 'nobody' in {directory} (see torchpref study status)"
     )
