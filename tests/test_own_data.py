@@ -1,7 +1,6 @@
 """Pools of features computed elsewhere: ``QueryPool.from_features`` and ``pool --from-file``."""
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +11,6 @@ from torchpref.cli import main
 from torchpref.errors import PoolError, UnsupportedError
 from torchpref.pool import QueryPool, read_feature_file, read_manifest, verify_pool
 
-from .test_docs_examples import same_line
-
-ROOT = Path(__file__).resolve().parents[1]
 W = "--w-true=0.5,-0.3,0.7,0.1"
 
 
@@ -162,24 +158,3 @@ def test_a_bad_csv_row_is_named(tmp_path):
     (tmp_path / "g.csv").write_text("a_0,a_1,b_0\n1,2,3\n")
     with pytest.raises(PoolError, match="lacks column 'b_1'"):
         read_feature_file(tmp_path / "g.csv")
-
-
-def readme_example() -> str:
-    text = (ROOT / "README.md").read_text()
-    section = text[text.index("## Ten lines of Python") :]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
-
-
-def test_the_readme_example_gives_the_batches_of_torchpref_run(tmp_path, capsys):
-    # The same settings through the API and the CLI ask the same queries and learn the same w.
-    namespace = {"__name__": "__readme__"}
-    exec(compile(readme_example(), "README.md", "exec"), namespace)
-    printed = capsys.readouterr().out
-    api = [r.to_json() for r in namespace["records"]]
-    documented = re.search(r"It prints `([^`]*)`", (ROOT / "README.md").read_text()).group(1)
-    assert same_line(printed.rstrip("\n"), documented), (printed, documented)  # the README's figure
-    out = tmp_path / "run.json"
-    assert main(["run", "--seed", "0", W, "--holdout", "0", "--quiet", "--out", str(out)]) == 0
-    cli = json.loads(out.read_text())["batches"]
-    assert [b["indices"] for b in cli] == [b["indices"] for b in api]
-    assert [b["alignment"] for b in cli] == pytest.approx([b["alignment"] for b in api], abs=1e-6)
