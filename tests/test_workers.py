@@ -45,19 +45,22 @@ def test_a_failing_call_raises_here_and_leaves_no_worker_behind():
     assert not _spawned_workers()  # stopped and joined before the error reached this frame
 
 
-def test_sigterm_raises_is_a_no_op_over_a_handler_already_set():
+def test_sigterm_raises_systemexit_over_the_default_handler_and_leaves_others_alone():
     import signal
 
     def handler(signum, frame):
         return None
 
-    old = signal.signal(signal.SIGTERM, handler)
+    old = signal.getsignal(signal.SIGTERM)  # pytest-xdist's workers have a handler of their own
     try:
+        signal.signal(signal.SIGTERM, handler)
         with sigterm_raises():
-            assert signal.getsignal(signal.SIGTERM) is handler
-        assert signal.getsignal(signal.SIGTERM) is handler
+            assert signal.getsignal(signal.SIGTERM) is handler  # someone else's handler: kept
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        with pytest.raises(SystemExit) as stopped, sigterm_raises():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises at the next bytecode, long before this ends
+        assert stopped.value.code == 143
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # restored afterwards
     finally:
         signal.signal(signal.SIGTERM, old)
-    with sigterm_raises():
-        assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, handler)
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
