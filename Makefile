@@ -1,5 +1,5 @@
 # Two entry points for a fresh machine: `make demo` and `make test`.
-# torch==2.13.0 is installed first so pip takes the CPU wheel on disk, never a CUDA build.
+# torch==2.13.0 is pinned in the project's pip call: pip takes the CPU wheel on disk, never a CUDA build.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -10,14 +10,14 @@ TORCH ?= torch==2.13.0
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
+# One pip call: torch pinned beside the project, so that the CPU wheel is chosen and everything
+# is resolved and installed once.
 $(VENV)/.core: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q "$(TORCH)"
-	$(BIN)/pip install -q -e .
+	$(BIN)/pip install -q "$(TORCH)" -e .
 	touch $@
 
 $(VENV)/.dev: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q "$(TORCH)"
-	$(BIN)/pip install -q -e ".[dev]"
+	$(BIN)/pip install -q "$(TORCH)" -e ".[dev]"
 	touch $@ $(VENV)/.core
 
 demo: $(VENV)/.core
