@@ -24,14 +24,14 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 API_MODULES = {  # page -> an object its page must document
-    "learner": "torchpref.learner.ActiveLearner",
+    "learner": "torchpref.learner.active.ActiveLearner",
     "pool": "torchpref.pool.QueryPool",
     "objectives": "torchpref.objectives.InformationGain",
     "selectors": "torchpref.selectors.Selector",
     "posterior": "torchpref.posterior.AdaptiveMetropolis",
     "likelihood": "torchpref.likelihood.BradleyTerry",
     "users": "torchpref.users.SimulatedUser",
-    "population": "torchpref.population.ask_together",
+    "population": "torchpref.learner.batched.ask_together",
     "study": "torchpref.study.Study",
     "envs": "torchpref.envs.Task",
     "callbacks": "torchpref.callbacks.Callback",

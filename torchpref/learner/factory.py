@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ValidationError
 from .active import load_checkpoint
@@ -12,8 +12,16 @@ from .files import file_format
 from .neural import SAVE_FORMAT as NEURAL_FORMAT
 from .neural import NeuralActiveLearner
 
+if TYPE_CHECKING:
+    from ..pool import QueryPool
+    from ..users import SimulatedUser
+    from .protocol import Learner
+    from .records import BatchRecord
 
-def load_learner(path: str | os.PathLike, pool: Any, **overrides: Any):
+
+def load_learner(
+    path: str | os.PathLike, pool: QueryPool, **overrides: Any
+) -> tuple[Learner, SimulatedUser | None, list[BatchRecord]]:
     """The learner saved in ``path`` (either kind), its saved user and its records.
 
     Dispatches on the file's format: an :class:`~torchpref.ActiveLearner` file or a
