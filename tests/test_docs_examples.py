@@ -50,6 +50,10 @@ EXAMPLES = list(blocks())
 
 
 WRITES = {("own_task.md", 0): ["pendulum_best.gif"]}  # files an example writes to its temp folder
+# Lines an example must print (a regular expression), and where MuJoCo had to find a headless
+# backend by itself (MUJOCO_GL unset, as in a user's shell): the one it chose, after the example.
+PRINTS = {("own_task.md", 0): r"alignment after 100 answers: -?\d\.\d{3}"}
+HEADLESS = {("own_task.md", 0): ("egl", "osmesa")}
 
 
 def user_env(home: Path, temp: Path | None = None) -> dict[str, str]:
@@ -69,16 +73,18 @@ def user_env(home: Path, temp: Path | None = None) -> dict[str, str]:
 
 
 # Runs the page's examples given as files, each in a fresh namespace, in this process; one line
-# "@@ <index> ok" or "@@ <index> failed" after each, the traceback on stderr.
+# "@@ <index> ok <MUJOCO_GL>" or "@@ <index> failed <MUJOCO_GL>" after each, the traceback on
+# stderr.
 RUNNER = """
-import runpy, sys, traceback
+import os, runpy, sys, traceback
 for index, script in zip(sys.argv[1::2], sys.argv[2::2]):
     try:
         runpy.run_path(script, run_name="__main__")
-        print(f"@@ {index} ok", flush=True)
+        outcome = "ok"
     except BaseException:
         traceback.print_exc()
-        print(f"@@ {index} failed", flush=True)
+        outcome = "failed"
+    print(f"@@ {index} {outcome} {os.environ.get('MUJOCO_GL', '-')}", flush=True)
 """
 _pages: dict[Path, dict] = {}
 
@@ -106,9 +112,9 @@ def run_page(path: Path, tmp_path_factory) -> dict:
         )
         results, printed = {}, []
         for line in done.stdout.splitlines():
-            marker = re.fullmatch(r"@@ (\d+) (ok|failed)", line)
+            marker = re.fullmatch(r"@@ (\d+) (ok|failed) (\S+)", line)
             if marker:
-                results[int(marker.group(1))] = (marker.group(2), printed)
+                results[int(marker.group(1))] = (marker.group(2), printed, marker.group(3))
                 printed = []
             else:
                 printed.append(line)
@@ -145,13 +151,17 @@ def test_example_runs(path, index, documented, tmp_path_factory):
     if path.name in NEEDS:
         importlib.import_module(NEEDS[path.name])
     page = run_page(path, tmp_path_factory)
-    outcome, printed = page["results"].get(index, ("did not finish", []))
+    outcome, printed, mujoco_gl = page["results"].get(index, ("did not finish", [], None))
     assert outcome == "ok", f"{path.name}[{index}] {outcome}:\n{page['stderr'][-4000:]}"
     if documented:
         assert printed, f"{path.name}[{index}] printed nothing; the page says it prints {documented!r}"
         assert same_line(printed[-1], documented), f"printed {printed[-1]!r}, the page says {documented!r}"
     for name in WRITES.get((path.name, index), []):
         assert (page["work"] / name).stat().st_size > 0, name
+    if (path.name, index) in PRINTS:
+        assert any(re.search(PRINTS[path.name, index], line) for line in printed), printed
+    if (path.name, index) in HEADLESS:
+        assert mujoco_gl in HEADLESS[path.name, index], f"MUJOCO_GL={mujoco_gl} after the example"
 
 
 def shell_blocks(path: Path) -> list[list[str]]:

@@ -1,11 +1,12 @@
-"""Headless MuJoCo rendering without MUJOCO_GL: GymnasiumTask, the own_task walk-through, the CLI.
+"""Headless MuJoCo rendering without MUJOCO_GL: the backend's choice and the CLI's drawing commands.
 
-tests/conftest.py sets MUJOCO_GL for the suite, so these run in subprocesses whose environment
-has it removed, as a new user's shell would.
+tests/conftest.py sets MUJOCO_GL for the suite, so the commands run in subprocesses whose
+environment has it removed, as a new user's shell would. The own_task walk-through, which renders
+a clip the same way, runs in such a process in tests/test_docs_examples.py (own_task.md[0], where
+MUJOCO_GL must end as egl or osmesa).
 """
 
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,8 @@ pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium")
 
 from torchpref.envs.mujoco_util import headless_backend  # noqa: E402
+
+from .conftest import run_cli  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "own_task.md"
@@ -44,26 +47,14 @@ def test_headless_backend_prefers_egl_then_osmesa(monkeypatch):
 
 
 @pytest.mark.slow
-def test_the_own_task_walkthrough_renders_without_mujoco_gl(tmp_path):
-    code = re.search(r"```python\n(.*?)```", DOC.read_text(), re.S).group(1)
-    script = tmp_path / "walkthrough.py"
-    script.write_text(
-        f"import tempfile\ntempfile.tempdir = {str(tmp_path)!r}\n" + code
-        + "\nimport os\nprint('MUJOCO_GL=' + os.environ.get('MUJOCO_GL', ''))\n"
-    )  # fmt: skip
-    out = _run([sys.executable, str(script)], tmp_path)
-    assert re.search(r"alignment after 100 answers: -?\d\.\d{3}", out)
-    assert (tmp_path / "pendulum_best.gif").stat().st_size > 0
-    assert out.strip().splitlines()[-1] in ("MUJOCO_GL=egl", "MUJOCO_GL=osmesa")
-
-
-@pytest.mark.slow
-def test_render_and_optimize_commands_draw_a_gymnasium_task_without_mujoco_gl(tmp_path):
+def test_render_and_optimize_commands_draw_a_gymnasium_task_without_mujoco_gl(tmp_path, monkeypatch):
     (tmp_path / "mytasks.py").write_text(DOC.read_text().split("```python\n")[1].split(MARKER)[0])
     cli = [sys.executable, "-m", "torchpref.cli"]
     task = ["--task", "mytasks:make_pendulum"]
     pool = str(tmp_path / "pool")
-    _run([*cli, "pool", *task, "--size", "4", "--out", pool], tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))  # the pool is only simulated: built in this process
+    run_cli("pool", *task, "--size", "4", "--out", pool)
+    sys.modules.pop("mytasks", None)
     out = _run([*cli, "render", *task, "--pool", pool, "--query", "0", "--out", "q.gif", "--frames", "4"],
                tmp_path)  # fmt: skip
     assert "wrote q.gif (4 frames)" in out and (tmp_path / "q.gif").stat().st_size > 0
