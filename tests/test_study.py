@@ -517,10 +517,13 @@ def test_a_weak_study_takes_about_the_same(tmp_path, driver_pool):
 # ---- the command line ------------------------------------------------------------------------
 
 
-def test_the_study_commands(tmp_path, driver_pool, capsys):
-    # `study create` without --workers: its clips rendered by one process per CPU, the default
-    # (the other tests of the suite render with one worker, which spares a torch import per CPU)
+def test_the_study_commands(tmp_path, driver_pool, capsys, monkeypatch):
+    # `study create` without --workers takes the default (a process per CPU, test_study_clips
+    # checks the count) on a machine that shows one CPU: no process spawned to import torch again
+    import torchpref.parallel
     from torchpref.cli import main
+
+    monkeypatch.setattr(torchpref.parallel, "available_cpus", lambda: 1)
 
     d = str(tmp_path / "cli")
     base = ["study", "create", d, "--task", "driver", "--pool", str(driver_pool), "--queries", "4"]

@@ -268,6 +268,28 @@ def test_render_clips_gives_the_same_ids_with_two_worker_processes(driver, tmp_p
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == sorted(f"{i}.webm" for i in set(one))
 
 
+def test_render_clips_without_workers_uses_one_process_per_cpu_up_to_the_clips(driver, tmp_path, monkeypatch):
+    # The default's choice, on a machine of 3 CPUs: the processes (spawned in the test above)
+    # replaced by a runner that records how many it was asked for and renders here
+    import torchpref.parallel
+    import torchpref.workers
+
+    asked = []
+
+    def runner(fn, calls, workers, finish):
+        asked.append(workers)
+        for i, call in enumerate(calls):
+            finish(i, fn(*call))
+
+    monkeypatch.setattr(torchpref.parallel, "available_cpus", lambda: 3)
+    monkeypatch.setattr(torchpref.workers, "run_processes", runner)
+    x = small_inputs(driver, 4, seed=1)
+    ids = render_clips(driver, x, ClipStore(tmp_path / "a"), max_frames=2, progress=False)
+    assert render_clips(driver, x[:2], ClipStore(tmp_path / "b"), max_frames=2, progress=False) == ids[:2]
+    assert asked == [3, 2]  # every CPU, and never more processes than clips
+    assert ids == render_clips(driver, x, ClipStore(tmp_path / "c"), max_frames=2, workers=1, progress=False)
+
+
 # ---- trajectory numbering ----------------------------------------------------------------
 def test_an_independent_pool_numbers_query_k_side_s_as_2k_plus_s(driver):
     pool = QueryPool.sample(driver, 6, seed=0)

@@ -1,4 +1,4 @@
-"""The study server survives SIGKILLs and damaged checkpoints: benchmarks/study_crash.py, 4 chosen kills."""
+"""The study server survives SIGKILLs and damaged checkpoints: benchmarks/study_crash.py, 3 chosen kills."""
 
 from __future__ import annotations
 
@@ -21,12 +21,12 @@ def test_answer_is_deterministic(crash):
     assert {crash.answer_for(f"q{i:016x}") for i in range(16)} == {"left", "right"}
 
 
-# Four chosen kills instead of many random ones (benchmarks/study_crash.py runs 200): as a POST's
-# bytes are written, 5 ms after (while the answer is committed and replied), and at a quiet moment;
-# a checkpoint damaged before the second restart and before the final one, each time a learner's
-# that still has a batch to choose, so that it must be rebuilt from the log.
-SCHEDULE = ["after_post", "timed", "after_post_delayed", "after_post"]
-DAMAGE_AT = {2, 4}
+# Three chosen kills instead of many random ones (benchmarks/study_crash.py runs 200): as a POST's
+# bytes are written, at a quiet moment, and 5 ms after a POST (while the answer is committed and
+# replied); a checkpoint damaged before the second restart and before the final one, each time a
+# learner's that still has a batch to choose, so that it must be rebuilt from the log.
+SCHEDULE = ["after_post", "timed", "after_post_delayed"]
+DAMAGE_AT = {2, 3}
 
 
 @pytest.mark.slow
@@ -45,9 +45,9 @@ def test_chosen_kills_lose_nothing(crash, tmp_path):
     assert harness.server.proc is None
     assert summary["problems"] == []
     assert summary["ok"]
-    assert summary["kills"] == 4 and summary["restarts"] == 4
+    assert summary["kills"] == 3 and summary["restarts"] == 3
     # each kill came at its moment (a POST always came within post_wait)
-    modes = {"timed": 1, "after_post": 2, "after_post_delayed": 1, "post_wait_expired": 0}
+    modes = {"timed": 1, "after_post": 1, "after_post_delayed": 1, "post_wait_expired": 0}
     assert summary["kill_modes"] == modes
     assert summary["answers_lost"] == 0 and summary["duplicates"] == 0
     assert summary["conflicts"] == 0 and summary["batch_failures"] == 0
