@@ -142,11 +142,11 @@ def test_answer_roles_are_drawn_once_and_kept_as_answers_arrive():
 
 def test_a_warm_started_member_is_never_scored_on_answers_it_trained_on():
     learner, _ = run_learner(3)
-    for held, weight in learner._roles:
+    for held, weight in learner.roles:
         assert held.numel() == learner.num_answered == weight.numel()
-    first = [(h.clone(), w.clone()) for h, w in learner._roles]
+    first = [(h.clone(), w.clone()) for h, w in learner.roles]
     learner.run(SimulatedUser(torch.tensor([1.0, 0.0, 0.0, 0.0]), beta=10.0, seed=3), 25)
-    for (h0, w0), (h1, w1) in zip(first, learner._roles):
+    for (h0, w0), (h1, w1) in zip(first, learner.roles):
         assert torch.equal(h1[: h0.numel()], h0) and torch.equal(w1[: w0.numel()], w0)
 
 

@@ -9,8 +9,8 @@ from ..errors import ValidationError
 from .active import load_checkpoint
 from .active_state import SAVE_FORMAT
 from .files import file_format
-from .neural import SAVE_FORMAT as NEURAL_FORMAT
 from .neural import NeuralActiveLearner
+from .neural_state import SAVE_FORMAT as NEURAL_FORMAT
 
 if TYPE_CHECKING:
     from ..pool import QueryPool

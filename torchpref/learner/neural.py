@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -49,8 +47,8 @@ from ..features.trajectories import RawTrajectories, TrajectorySource
 from ..objectives import objective_factory, objective_name
 from ..parallel import run_tasks
 from ..posterior import make_sampler
-from .files import read_learner_file, saved_user, write_learner_file
 from .loop import run_batches
+from .neural_state import NeuralSaving
 from .options import default_batch_size, default_objective, derive_seed, resolve_noise, resolve_selector
 from .records import Batch, BatchRecord
 
@@ -84,25 +82,6 @@ class HeldOut:
         return cls(TrajectorySource(inputs, pairs, task, chunk=chunk), phi[0::2] - phi[1::2], phi)
 
 
-SAVE_FORMAT = "torchpref.neural_learner/1"
-
-
-def _check_answered_indices(tensors: dict[str, Tensor], size: int) -> None:
-    """Refuse saved ``answered.indices [n]`` outside the pool of ``size`` or not marked asked."""
-    idx, asked = tensors["answered.indices"].long(), tensors["asked"].bool()
-    if asked.shape != (size,):
-        raise ValidationError(f"the saved learner's asked mask has shape {list(asked.shape)}, not [{size}]")
-    bad = (idx < 0) | (idx >= size)
-    if not bool(bad.any()):
-        bad = ~asked[idx]
-    if bool(bad.any()):
-        row = int(bad.nonzero()[0])
-        raise ValidationError(
-            f"the saved learner's answered.indices entry {row} is not a query of the pool it asked "
-            "(a damaged file, or a learner of another pool)"
-        )
-
-
 def _seeded_member(net_name, in_dim, dim, normaliser, options, seed) -> Member:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -117,7 +96,7 @@ def spearman(a: Tensor, b: Tensor) -> float:
     return float((ra @ rb) / (ra.norm() * rb.norm()).clamp_min(1e-12))
 
 
-class NeuralActiveLearner:
+class NeuralActiveLearner(NeuralSaving):
     """Batch active preference learning in a learned feature space.
 
     ``ActiveLearner(pool, features=Learned(...))`` makes one. The options that are not about
@@ -208,7 +187,7 @@ class NeuralActiveLearner:
         )
         self.net_name, self.feature_dim, self.ensemble = net, int(feature_dim), int(ensemble)
         # what save() writes and load() rebuilds from (checked to be plain JSON when saving)
-        self._options = {
+        self.saved_options = {
             "net": net, "feature_dim": int(feature_dim), "ensemble": int(ensemble), "pretrain": pretrain,
             "net_options": net_options or {}, "train": dataclasses.asdict(train or TrainConfig()),
             "trajectories": trajectories, "selector": selector, "objective": objective,
@@ -248,15 +227,15 @@ class NeuralActiveLearner:
                 pg = torch.Generator().manual_seed(derive_seed(seed, f"features/pretrain/{e}"))
                 losses.append(pretrain_net(m.net, self.source, pg, device=self.device))
             self.pretrain_loss = sum(losses) / len(losses)
-        self._train_gens = [
+        self.train_streams = [
             torch.Generator().manual_seed(derive_seed(seed, f"features/train/{e}")) for e in range(ensemble)
         ]
         # each member's fixed held-out answers and bootstrap weights, grown as answers arrive
-        self._roles: list[tuple[Tensor, Tensor] | None] = [None] * ensemble
-        self._sampler_gens = [
+        self.roles: list[tuple[Tensor, Tensor] | None] = [None] * ensemble
+        self.sampler_streams = [
             torch.Generator().manual_seed(derive_seed(seed, f"sampler/{e}")) for e in range(ensemble)
         ]
-        self._selector_gen = torch.Generator().manual_seed(derive_seed(seed, "selector"))
+        self.selector_stream = torch.Generator().manual_seed(derive_seed(seed, "selector"))
         self._indices: list[int] = []
         self._answers: list[int] = []
         self._asked = torch.zeros(len(self.pool), dtype=torch.bool, device=self.device)
@@ -319,15 +298,15 @@ class NeuralActiveLearner:
             rows, inverse = torch.unique(pairs.reshape(-1), return_inverse=True)
             answered = TrajectorySource(None, pairs, raw=RawTrajectories.from_rollout(*self._take(rows)))
             local = inverse.reshape(-1, 2)
-            for e, g in enumerate(self._train_gens):
-                self._roles[e] = extend_roles(self._roles[e], answers.numel(), self.train_config, g)
+            for e, g in enumerate(self.train_streams):
+                self.roles[e] = extend_roles(self.roles[e], answers.numel(), self.train_config, g)
             # members train side by side on the worker threads, each single-threaded
             self.train_stats = run_tasks(
                 [
                     functools.partial(
                         train_member, m, answered, local, answers, self.train_config, g, self.device, roles
                     )
-                    for m, g, roles in zip(self.members, self._train_gens, self._roles)
+                    for m, g, roles in zip(self.members, self.train_streams, self.roles)
                 ],
                 self.workers,
                 self.device,
@@ -344,7 +323,7 @@ class NeuralActiveLearner:
         t2 = time.perf_counter()
         dev_idx = idx.to(self.device)
         data = [(p[dev_idx], answers.to(self.device)) for p in self.psi_members]
-        drawn = self.sampler.sample_many(data, self.num_samples, generators=self._sampler_gens)
+        drawn = self.sampler.sample_many(data, self.num_samples, generators=self.sampler_streams)
         self.samples = torch.stack([s.samples.to(self.device) for s in drawn])
         self.diagnostics = {
             k: float(sum(float(s.diagnostics[k]) for s in drawn) / len(drawn)) for k in drawn[0].diagnostics
@@ -389,11 +368,11 @@ class NeuralActiveLearner:
         first = self.num_answered + len(self._pending) == 0
         if first or self.selector.fn is selectors.SELECTORS.get("random"):
             values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
-            idx = selectors.select("random", self.pool.psi, values, b, generator=self._selector_gen)
+            idx = selectors.select("random", self.pool.psi, values, b, generator=self.selector_stream)
             chosen = torch.full((b,), math.nan, device=self.device)
         else:
             values = self.score().masked_fill(excluded, -math.inf)
-            idx = self.selector(self.psi, values, b, generator=self._selector_gen)
+            idx = self.selector(self.psi, values, b, generator=self.selector_stream)
             chosen = values[idx]
         ids = torch.arange(self._next_id, self._next_id + b, dtype=torch.long)
         self._next_id += b
@@ -461,177 +440,6 @@ class NeuralActiveLearner:
         )
 
     # ---- saving ------------------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        """The learner's whole state: CPU tensors by name, plus JSON-able ``options`` and ``state``.
-
-        Tensors: ``member.{e}.{name}`` (each member's parameters and buffers),
-        ``rng.{train,sampler}.{e}`` and ``rng.selector`` (generator states, uint8),
-        ``roles.{e}.{held,weight} [n]`` (each member's fixed held-out answers and bootstrap weights),
-        ``answered.{indices,answers} [n]``, ``asked [K]`` (bool), ``pending.{ids,indices} [p]``,
-        ``psi_members [E, K, d]``, ``samples [E, M, d]`` (when drawn) and ``w_true``; so a
-        loaded learner continues exactly where this one stands, without retraining.
-
-        Raises:
-            UnsupportedError: an option given as an object (a selector, objective or sampler
-                that is not a registry name) cannot be saved.
-        """
-        from ..errors import UnsupportedError
-
-        try:
-            json.dumps(self._options)
-        except TypeError:
-            raise UnsupportedError(
-                "cannot save the learner: give its selector, objective and sampler as registry names"
-            ) from None
-        pending = list(self._pending.items())
-        tensors: dict[str, Tensor] = {
-            "answered.indices": torch.tensor(self._indices, dtype=torch.long),
-            "answered.answers": torch.tensor(self._answers, dtype=torch.long),
-            "asked": self._asked,
-            "pending.ids": torch.tensor([q for q, _ in pending], dtype=torch.long),
-            "pending.indices": torch.tensor([i for _, i in pending], dtype=torch.long),
-            "rng.selector": self._selector_gen.get_state(),
-        }
-        for e, m in enumerate(self.members):
-            tensors.update({f"member.{e}.{k}": v for k, v in m.state_dict().items()})
-            tensors[f"rng.train.{e}"] = self._train_gens[e].get_state()
-            if self._roles[e] is not None:
-                tensors[f"roles.{e}.held"], tensors[f"roles.{e}.weight"] = self._roles[e]
-            tensors[f"rng.sampler.{e}"] = self._sampler_gens[e].get_state()
-        drawn = self._state_n >= 0 and self.psi_members is not None
-        if drawn:
-            tensors["psi_members"], tensors["samples"] = self.psi_members, self.samples
-        if self.w_true is not None:
-            tensors["w_true"] = self.w_true
-        state = {
-            "next_id": self._next_id,
-            "state_n": self._state_n if drawn else -1,
-            "diagnostics": getattr(self, "diagnostics", {}) if drawn else {},
-            "train_stats": self.train_stats,
-            "timings": self._timings,
-            "last": self._last,
-            "pretrain_loss": self.pretrain_loss,
-            "pool_size": len(self.pool),
-            "pool_digest": self._pool_digest(),
-        }
-        out: dict[str, Any] = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
-        out.update(options=dict(self._options), state=state)
-        return out
-
-    def _pool_digest(self) -> str:
-        from ..pool import content_hash
-
-        return content_hash({"psi": self.pool.psi.float().cpu()})
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Take the state :meth:`state_dict` returned, for a learner built with the same options.
-
-        Raises:
-            ValidationError: a state of a learner with other options or another pool size.
-        """
-        if json.dumps(state["options"], sort_keys=True) != json.dumps(
-            {**self._options, "pretrain": state["options"].get("pretrain")}, sort_keys=True
-        ):
-            raise ValidationError("the saved learner was built with other options; rebuild it with load()")
-        meta, dev = state["state"], self.device
-        if meta["pool_size"] != len(self.pool):
-            raise ValidationError(
-                f"the saved learner had a pool of {meta['pool_size']} queries, not {len(self.pool)}"
-            )
-        if meta["pool_digest"] != self._pool_digest():
-            raise ValidationError("the saved learner was built for another pool (its psi differ)")
-        for e, m in enumerate(self.members):
-            prefix = f"member.{e}."
-            m.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
-            self._train_gens[e].set_state(state[f"rng.train.{e}"])
-            held = state.get(f"roles.{e}.held")
-            self._roles[e] = (
-                None if held is None else (held.bool().clone(), state[f"roles.{e}.weight"].clone())
-            )
-            self._sampler_gens[e].set_state(state[f"rng.sampler.{e}"])
-        self._selector_gen.set_state(state["rng.selector"])
-        self._indices = [int(i) for i in state["answered.indices"].tolist()]
-        self._answers = [int(a) for a in state["answered.answers"].tolist()]
-        self._asked = state["asked"].to(dev, torch.bool).clone()
-        self._pending = dict(zip(state["pending.ids"].tolist(), state["pending.indices"].tolist()))
-        self._next_id = int(meta["next_id"])
-        self._state_n = int(meta["state_n"])
-        if self._state_n >= 0:
-            self.psi_members, self.samples = state["psi_members"].to(dev), state["samples"].to(dev)
-            self.diagnostics = dict(meta["diagnostics"])
-        self.train_stats, self._timings, self._last = meta["train_stats"], meta["timings"], meta["last"]
-        self.pretrain_loss = meta["pretrain_loss"]
-
-    def save(
-        self,
-        path: str | os.PathLike,
-        *,
-        user: User | None = None,
-        records: Sequence[BatchRecord] = (),
-        extra: dict[str, Any] | None = None,
-    ) -> None:
-        """Write the learner's state to ``path`` atomically, as one safetensors file (no pickle).
-
-        Args:
-            path: the file to write (its folder is created).
-            user: a simulated user whose state to save with it, so that a resumed run is exact.
-            records: the records so far (:meth:`resume` hands them back).
-            extra: more JSON for the caller (the CLI keeps its flags here).
-        """
-        state = self.state_dict()
-        tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
-        meta = {"options": state["options"], "state": state["state"]}
-        write_learner_file(path, tensors, meta, SAVE_FORMAT, user=user, records=records, extra=extra)
-
-    @staticmethod
-    def read(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
-        """The JSON and tensors of a file :meth:`save` wrote.
-
-        Raises:
-            FileNotFoundError: no file there. ValidationError: not a saved learned-features learner.
-        """
-        return read_learner_file(path, SAVE_FORMAT, "learned-features learner")
-
-    @classmethod
-    def load(
-        cls,
-        path: str | os.PathLike,
-        pool: QueryPool,
-        task: Task | None = None,
-        **overrides: Any,
-    ) -> NeuralActiveLearner:
-        """The learner :meth:`save` wrote to ``path``, over ``pool``, continuing where it stood.
-
-        Args:
-            path: the saved file.
-            pool: the pool it was saved with.
-            task: the pool's task (default ``pool.make_task()``).
-            **overrides: ``w_true`` is restored; ``holdout``, ``callbacks``, ``device`` and
-                ``workers`` may be given again.
-        """
-        return cls.resume(path, pool, task, **overrides)[0]
-
-    @classmethod
-    def resume(
-        cls, path: str | os.PathLike, pool: QueryPool, task: Task | None = None, **overrides: Any
-    ) -> tuple[NeuralActiveLearner, User | None, list[BatchRecord]]:
-        """The learner (as :meth:`load`), the simulated user (None if none was saved) and the records."""
-        meta, tensors = cls.read(path)
-        try:
-            options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
-            options["train"] = TrainConfig(**options["train"])
-            _check_answered_indices(tensors, len(pool))
-            if "w_true" in tensors and "w_true" not in overrides:
-                overrides["w_true"] = tensors["w_true"]
-            learner = cls(pool, task, **options, **overrides)
-            learner._options["pretrain"] = meta["options"]["pretrain"]
-            learner.load_state_dict({**tensors, "options": meta["options"], "state": meta["state"]})
-        except (KeyError, TypeError, AttributeError, IndexError, RuntimeError) as err:
-            what = f"no entry {err}" if isinstance(err, KeyError) else str(err)
-            raise ValidationError(f"{os.fspath(path)} is malformed: {what}") from err
-        records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
-        return learner, saved_user(meta, tensors), records
-
     def run(self, user: User, num_queries: int) -> list[BatchRecord]:
         """Ask ``num_queries`` queries in batches, answering each with ``user`` (as ``ActiveLearner.run``)."""
         return run_batches(self, user, num_queries)

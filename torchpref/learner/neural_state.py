@@ -1,0 +1,214 @@
+"""Saving and loading the learned-features learner: its options, members, answers and file."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor
+
+from ..errors import ValidationError
+from ..features.training import TrainConfig
+from .files import read_learner_file, saved_user, write_learner_file
+from .records import BatchRecord
+
+if TYPE_CHECKING:
+    from ..envs import Task
+    from ..pool import QueryPool
+    from ..users import User
+
+SAVE_FORMAT = "torchpref.neural_learner/1"
+
+
+def _check_answered_indices(tensors: dict[str, Tensor], size: int) -> None:
+    """Refuse saved ``answered.indices [n]`` outside the pool of ``size`` or not marked asked."""
+    idx, asked = tensors["answered.indices"].long(), tensors["asked"].bool()
+    if asked.shape != (size,):
+        raise ValidationError(f"the saved learner's asked mask has shape {list(asked.shape)}, not [{size}]")
+    bad = (idx < 0) | (idx >= size)
+    if not bool(bad.any()):
+        bad = ~asked[idx]
+    if bool(bad.any()):
+        row = int(bad.nonzero()[0])
+        raise ValidationError(
+            f"the saved learner's answered.indices entry {row} is not a query of the pool it asked "
+            "(a damaged file, or a learner of another pool)"
+        )
+
+
+class NeuralSaving:
+    """The saving half of :class:`~torchpref.features.NeuralActiveLearner`."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """The learner's whole state: CPU tensors by name, plus JSON-able ``options`` and ``state``.
+
+        Tensors: ``member.{e}.{name}`` (each member's parameters and buffers),
+        ``rng.{train,sampler}.{e}`` and ``rng.selector`` (generator states, uint8),
+        ``roles.{e}.{held,weight} [n]`` (each member's fixed held-out answers and bootstrap weights),
+        ``answered.{indices,answers} [n]``, ``asked [K]`` (bool), ``pending.{ids,indices} [p]``,
+        ``psi_members [E, K, d]``, ``samples [E, M, d]`` (when drawn) and ``w_true``; so a
+        loaded learner continues exactly where this one stands, without retraining.
+
+        Raises:
+            UnsupportedError: an option given as an object (a selector, objective or sampler
+                that is not a registry name) cannot be saved.
+        """
+        from ..errors import UnsupportedError
+
+        try:
+            json.dumps(self.saved_options)
+        except TypeError:
+            raise UnsupportedError(
+                "cannot save the learner: give its selector, objective and sampler as registry names"
+            ) from None
+        pending = list(self._pending.items())
+        tensors: dict[str, Tensor] = {
+            "answered.indices": torch.tensor(self._indices, dtype=torch.long),
+            "answered.answers": torch.tensor(self._answers, dtype=torch.long),
+            "asked": self._asked,
+            "pending.ids": torch.tensor([q for q, _ in pending], dtype=torch.long),
+            "pending.indices": torch.tensor([i for _, i in pending], dtype=torch.long),
+            "rng.selector": self.selector_stream.get_state(),
+        }
+        for e, m in enumerate(self.members):
+            tensors.update({f"member.{e}.{k}": v for k, v in m.state_dict().items()})
+            tensors[f"rng.train.{e}"] = self.train_streams[e].get_state()
+            if self.roles[e] is not None:
+                tensors[f"roles.{e}.held"], tensors[f"roles.{e}.weight"] = self.roles[e]
+            tensors[f"rng.sampler.{e}"] = self.sampler_streams[e].get_state()
+        drawn = self._state_n >= 0 and self.psi_members is not None
+        if drawn:
+            tensors["psi_members"], tensors["samples"] = self.psi_members, self.samples
+        if self.w_true is not None:
+            tensors["w_true"] = self.w_true
+        state = {
+            "next_id": self._next_id,
+            "state_n": self._state_n if drawn else -1,
+            "diagnostics": getattr(self, "diagnostics", {}) if drawn else {},
+            "train_stats": self.train_stats,
+            "timings": self._timings,
+            "last": self._last,
+            "pretrain_loss": self.pretrain_loss,
+            "pool_size": len(self.pool),
+            "pool_digest": self._pool_digest(),
+        }
+        out: dict[str, Any] = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
+        out.update(options=dict(self.saved_options), state=state)
+        return out
+
+    def _pool_digest(self) -> str:
+        from ..pool import content_hash
+
+        return content_hash({"psi": self.pool.psi.float().cpu()})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take the state :meth:`state_dict` returned, for a learner built with the same options.
+
+        Raises:
+            ValidationError: a state of a learner with other options or another pool size.
+        """
+        if json.dumps(state["options"], sort_keys=True) != json.dumps(
+            {**self.saved_options, "pretrain": state["options"].get("pretrain")}, sort_keys=True
+        ):
+            raise ValidationError("the saved learner was built with other options; rebuild it with load()")
+        meta, dev = state["state"], self.device
+        if meta["pool_size"] != len(self.pool):
+            raise ValidationError(
+                f"the saved learner had a pool of {meta['pool_size']} queries, not {len(self.pool)}"
+            )
+        if meta["pool_digest"] != self._pool_digest():
+            raise ValidationError("the saved learner was built for another pool (its psi differ)")
+        for e, m in enumerate(self.members):
+            prefix = f"member.{e}."
+            m.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
+            self.train_streams[e].set_state(state[f"rng.train.{e}"])
+            held = state.get(f"roles.{e}.held")
+            self.roles[e] = (
+                None if held is None else (held.bool().clone(), state[f"roles.{e}.weight"].clone())
+            )
+            self.sampler_streams[e].set_state(state[f"rng.sampler.{e}"])
+        self.selector_stream.set_state(state["rng.selector"])
+        self._indices = [int(i) for i in state["answered.indices"].tolist()]
+        self._answers = [int(a) for a in state["answered.answers"].tolist()]
+        self._asked = state["asked"].to(dev, torch.bool).clone()
+        self._pending = dict(zip(state["pending.ids"].tolist(), state["pending.indices"].tolist()))
+        self._next_id = int(meta["next_id"])
+        self._state_n = int(meta["state_n"])
+        if self._state_n >= 0:
+            self.psi_members, self.samples = state["psi_members"].to(dev), state["samples"].to(dev)
+            self.diagnostics = dict(meta["diagnostics"])
+        self.train_stats, self._timings, self._last = meta["train_stats"], meta["timings"], meta["last"]
+        self.pretrain_loss = meta["pretrain_loss"]
+
+    def save(
+        self,
+        path: str | os.PathLike,
+        *,
+        user: User | None = None,
+        records: Sequence[BatchRecord] = (),
+        extra: dict[str, Any] | None = None,
+    ) -> None:
+        """Write the learner's state to ``path`` atomically, as one safetensors file (no pickle).
+
+        Args:
+            path: the file to write (its folder is created).
+            user: a simulated user whose state to save with it, so that a resumed run is exact.
+            records: the records so far (:meth:`resume` hands them back).
+            extra: more JSON for the caller (the CLI keeps its flags here).
+        """
+        state = self.state_dict()
+        tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
+        meta = {"options": state["options"], "state": state["state"]}
+        write_learner_file(path, tensors, meta, SAVE_FORMAT, user=user, records=records, extra=extra)
+
+    @staticmethod
+    def read(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
+        """The JSON and tensors of a file :meth:`save` wrote.
+
+        Raises:
+            FileNotFoundError: no file there. ValidationError: not a saved learned-features learner.
+        """
+        return read_learner_file(path, SAVE_FORMAT, "learned-features learner")
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        pool: QueryPool,
+        task: Task | None = None,
+        **overrides: Any,
+    ) -> NeuralSaving:
+        """The learner :meth:`save` wrote to ``path``, over ``pool``, continuing where it stood.
+
+        Args:
+            path: the saved file.
+            pool: the pool it was saved with.
+            task: the pool's task (default ``pool.make_task()``).
+            **overrides: ``w_true`` is restored; ``holdout``, ``callbacks``, ``device`` and
+                ``workers`` may be given again.
+        """
+        return cls.resume(path, pool, task, **overrides)[0]
+
+    @classmethod
+    def resume(
+        cls, path: str | os.PathLike, pool: QueryPool, task: Task | None = None, **overrides: Any
+    ) -> tuple[NeuralSaving, User | None, list[BatchRecord]]:
+        """The learner (as :meth:`load`), the simulated user (None if none was saved) and the records."""
+        meta, tensors = cls.read(path)
+        try:
+            options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
+            options["train"] = TrainConfig(**options["train"])
+            _check_answered_indices(tensors, len(pool))
+            if "w_true" in tensors and "w_true" not in overrides:
+                overrides["w_true"] = tensors["w_true"]
+            learner = cls(pool, task, **options, **overrides)
+            learner.saved_options["pretrain"] = meta["options"]["pretrain"]
+            learner.load_state_dict({**tensors, "options": meta["options"], "state": meta["state"]})
+        except (KeyError, TypeError, AttributeError, IndexError, RuntimeError) as err:
+            what = f"no entry {err}" if isinstance(err, KeyError) else str(err)
+            raise ValidationError(f"{os.fspath(path)} is malformed: {what}") from err
+        records = [BatchRecord.from_json(r) for r in meta.get("records", [])]
+        return learner, saved_user(meta, tensors), records
