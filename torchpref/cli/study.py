@@ -14,7 +14,7 @@ NAME = "study"
 CREATE_GROUPS = {  # study create --help's sections: dests in order
     "task and pool": ["task", "pool"],
     "the learner": ["method", "queries", "batch_size", "weak", "delta", "seed", "objective", "likelihood",
-                    "beta", "samples", "prefilter", "sampler", "prior", "workers"],
+                    "beta", "samples", "prefilter", "sampler", "prior", "features", "workers"],
     "what participants see": ["repeats", "frames", "fps", "no_clips", "public_url", "instructions"],
     "output": ["quiet", "debug"],
 }  # fmt: skip
@@ -62,6 +62,12 @@ def add_parser(sub) -> None:
         help='allow "about the same" answers (the tie noise model with information gain)',
     )
     create.add_argument("--delta", type=float, default=1.0, help="the tie model's threshold (with --weak)")
+    create.add_argument(
+        "--features",
+        choices=("task", "learned"),
+        default="task",
+        help="learn over the pool's features (task, the default) or learned ones (an ensemble of nets)",
+    )
     create.add_argument("--seed", type=int, default=0, help="participant n learns with seed + n - 1")
     create.add_argument(
         "--objective", default=None, type=registry_choice(OBJECTIVES.names(), "objective"),
@@ -213,6 +219,7 @@ def execute_create(args) -> int:
         prefilter=args.prefilter,
         sampler=args.sampler,
         prior=args.prior,
+        features=args.features,
         clips=not args.no_clips,
         repeats=args.repeats,
         frames=args.frames,

@@ -31,8 +31,9 @@ def ask_together(learners: Sequence, sizes: Sequence[int | None] | None = None) 
     """The next batch of each learner, computed together.
 
     Args:
-        learners: ``P`` :class:`~torchpref.ActiveLearner` objects (usually over one pool), none
-            of them the non-batch method after its first batch.
+        learners: ``P`` learners (usually over one pool): :class:`~torchpref.ActiveLearner`
+            objects, none of them the non-batch method after its first batch, are computed
+            together; other learners (learned features) each ask on their own.
         sizes: ``P`` batch sizes (``None`` entries: that learner's batch size).
 
     Returns:
@@ -57,9 +58,16 @@ def ask_together(learners: Sequence, sizes: Sequence[int | None] | None = None) 
     sizes = [None] * len(learners) if sizes is None else list(sizes)
     if len(sizes) != len(learners):
         raise ValidationError(f"ask_together got {len(learners)} learners but {len(sizes)} batch sizes")
-    if any(learner.selector is None and not learner.asks_at_random for learner in learners):
+    if any(batches_with_others(x) and x.selector is None and not x.asks_at_random for x in learners):
         raise ValidationError("ask_together serves pool batches; ask a non-batch learner on its own")
     sizes = [learner.batch_size if b is None else b for learner, b in zip(learners, sizes)]
+    alone = [i for i, learner in enumerate(learners) if not batches_with_others(learner)]
+    if alone:  # learners that choose their own way (learned features) ask on their own
+        out = [learners[i].ask(sizes[i]) if i in alone else None for i in range(len(learners))]
+        rest = [i for i in range(len(learners)) if i not in alone]
+        for i, batch in zip(rest, ask_together([learners[i] for i in rest], [sizes[i] for i in rest])):
+            out[i] = batch
+        return out
     start = time.perf_counter()
     excluded = [learner.excluded_for(b) for learner, b in zip(learners, sizes)]
     scored = [i for i, learner in enumerate(learners) if not learner.asks_at_random]
@@ -75,6 +83,17 @@ def ask_together(learners: Sequence, sizes: Sequence[int | None] | None = None) 
         learner.note_batch(batch, share + time.perf_counter() - t)
         batches.append(batch)
     return batches
+
+
+def batches_with_others(learner: object) -> bool:
+    """Whether ``learner``'s batches are computed together with others'.
+
+    So are an :class:`~torchpref.ActiveLearner`'s (it exposes ``excluded_for``, ``choose`` and
+    ``scoring_samples``); other learners ask on their own.
+    """
+    return all(
+        callable(getattr(learner, name, None)) for name in ("excluded_for", "choose", "scoring_samples")
+    )
 
 
 def draw_posteriors(learners: Sequence) -> None:

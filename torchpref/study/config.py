@@ -14,6 +14,9 @@ ANSWERS = ("left", "right")
 SAME = "same"
 
 
+FEATURES = ("task", "learned")  # the features a study learns over: the pool's, or learned ones
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """Everything that decides which queries a participant sees.
@@ -30,6 +33,8 @@ class StudyConfig:
         delta: the tie model's threshold (used when ``weak``).
         objective, likelihood, beta, samples, prefilter, sampler, prior: the learner's options
             (``None``: the learner's default).
+        features: ``"task"`` (the pool's features) or ``"learned"`` (an ensemble of feature
+            nets trained on the answers, :class:`~torchpref.features.NeuralActiveLearner`).
         clips: whether trajectories have video clips (a task that cannot render has none).
         repeats: queries asked a second time (sides swapped) to measure each participant's
             consistency, one per batch after the first; they are not told to the learner.
@@ -53,6 +58,7 @@ class StudyConfig:
     prefilter: int | None = None
     sampler: str = "adaptive_metropolis"
     prior: str | None = None
+    features: str = "task"
     clips: bool = True
     repeats: int = 0
     frames: int = 60
@@ -76,6 +82,8 @@ class StudyConfig:
         check_positive(self.frames, "frames")
         check_positive(self.fps, "fps")
         check_positive(self.delta, "delta")
+        if self.features not in FEATURES:
+            raise ValidationError(f"features must be one of {', '.join(FEATURES)}, got {self.features!r}")
         if self.weak:
             if self.likelihood not in (None, "weak"):
                 raise UnsupportedError(
@@ -137,6 +145,8 @@ class StudyConfig:
             options["prior"] = self.prior
         if self.weak:
             options["delta"] = self.delta
+        if self.features != "task":
+            options["features"] = self.features
         return options
 
     def to_json(self) -> str:
