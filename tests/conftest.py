@@ -97,17 +97,19 @@ def script_module(relative_path: str, name: str):
 
 
 # The files that take longest run first, so that the xdist workers finish together (a long file
-# started last would leave one core idle while it runs). Measured with
-# `pytest --durations=0 --junitxml=...`; order within a file is kept.
+# started last would leave one core idle while it runs). Measured with TORCHPREF_TEST_TIMES
+# (benchmarks/suite_times.py), wall seconds under two workers; order within a file is kept.
 LONGEST_FIRST = (
-    "test_reproduce.py",
-    "test_features.py",
     "test_posterior.py",
-    "test_study_crash.py",
-    "test_study.py",
+    "test_reproduce.py",
     "test_docs_examples.py",
+    "test_features.py",
+    "test_person_model.py",
     "test_pool_integrity.py",
+    "test_resume.py",
     "test_pool.py",
+    "test_cli_interrupt.py",
+    "test_study.py",
 )
 
 
