@@ -114,7 +114,8 @@ def test_training_drives_the_loss_near_zero_on_a_separable_problem():
     answers = torch.where(reward[pairs[:, 0]] >= reward[pairs[:, 1]], 1, -1)
     torch.manual_seed(0)
     member = Member(MLPFeatures(2, 2, normaliser=Normaliser.fit(states)))
-    config = TrainConfig(epochs=1500, lr=3e-2, weight_decay=0.0, holdout=0.0, bootstrap=False, patience=1500)
+    # 200 epochs reach a loss of 8e-6 (1500: 1e-6); untrained (lr 0) the member's loss stays 0.35
+    config = TrainConfig(epochs=200, lr=3e-2, weight_decay=0.0, holdout=0.0, bootstrap=False, patience=200)
     stats = train_member(member, source, pairs, answers, config, torch.Generator().manual_seed(0))
     assert stats["loss"] < 0.05
 
