@@ -108,3 +108,23 @@ def test_the_ledger_hands_out_ids_and_checks_answers():
     again = Ledger(6, 2, torch.device("cpu"))
     again.load_state_tensors(ledger.state_tensors(1), ledger.next_id)
     assert again.pending_ids == [0, 2] and again.next_id == 3 and torch.equal(again.data()[0], got_psi)
+
+
+def test_read_learner_reads_either_file_and_refuses_a_foreign_format(tmp_path, pool):
+    from safetensors.torch import save_file
+
+    from torchpref.learner import read_learner
+
+    for name, fmt in [
+        ("learner_active", "torchpref.learner/1"),
+        ("learner_neural", "torchpref.neural_learner/1"),
+    ]:
+        meta, tensors = read_learner(GOLDEN / f"{name}.safetensors")
+        assert meta["format"] == fmt and tensors
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"x": torch.zeros(1)}, str(foreign), metadata={"torchpref": '{"format": "someone.else/1"}'})
+    for reader in (read_learner, lambda path: load_learner(path, pool)):
+        with pytest.raises(
+            ValidationError, match="has format 'someone.else/1'; known: 'torchpref.learner/1'"
+        ):
+            reader(foreign)

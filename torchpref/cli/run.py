@@ -279,18 +279,11 @@ def _resume_arguments(args):
         ``(args, meta)``: the merged flags and the saved file's JSON.
     """
     from torchpref.errors import TorchprefError
-    from torchpref.learner import read_checkpoint
+    from torchpref.learner import read_learner
 
     try:
-        meta, _ = read_checkpoint(args.resume)
-    except TorchprefError:  # perhaps a learned-features run
-        from torchpref.learner.neural import NeuralActiveLearner
-
-        try:
-            meta, _ = NeuralActiveLearner.read(args.resume)
-        except (TorchprefError, OSError) as err:
-            raise UsageError(f"--resume {args.resume}: {err}") from None
-    except OSError as err:
+        meta, _ = read_learner(args.resume)  # either learner's file, by the format it carries
+    except (TorchprefError, OSError) as err:
         raise UsageError(f"--resume {args.resume}: {err}") from None
     saved = dict(meta.get("extra", {}).get("args") or {})
     if not saved:

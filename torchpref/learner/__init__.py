@@ -12,7 +12,7 @@
 
 from .active import ActiveLearner, load_checkpoint
 from .active_state import SAVE_FORMAT, Checkpoint, read_checkpoint
-from .factory import load_learner
+from .factory import load_learner, read_learner
 from .files import file_format, read_learner_file, saved_user, write_learner_file
 from .loop import run_batches
 from .options import (
@@ -53,6 +53,7 @@ __all__ = [
     "load_checkpoint",
     "load_learner",
     "read_checkpoint",
+    "read_learner",
     "read_learner_file",
     "resolve_noise",
     "resolve_selector",

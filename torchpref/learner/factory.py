@@ -7,12 +7,14 @@ from typing import TYPE_CHECKING, Any
 
 from ..errors import ValidationError
 from .active import load_checkpoint
-from .active_state import SAVE_FORMAT
+from .active_state import SAVE_FORMAT, read_checkpoint
 from .files import file_format
 from .neural import NeuralActiveLearner
 from .neural_state import SAVE_FORMAT as NEURAL_FORMAT
 
 if TYPE_CHECKING:
+    from torch import Tensor
+
     from ..pool import QueryPool
     from ..users import SimulatedUser
     from .protocol import Learner
@@ -44,6 +46,23 @@ def load_learner(
         return saved.learner, saved.user, saved.records
     if found == NEURAL_FORMAT:
         return NeuralActiveLearner.resume(path, pool, **overrides)
+    raise ValidationError(
+        f"{os.fspath(path)} has format {found!r}; known: {SAVE_FORMAT!r}, {NEURAL_FORMAT!r}"
+    )
+
+
+def read_learner(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
+    """The JSON and the tensors of a learner file of either kind, read by its own reader.
+
+    Raises:
+        FileNotFoundError: no file there. ValidationError: a damaged file, or a format no
+            learner here writes.
+    """
+    found = file_format(path)
+    if found == SAVE_FORMAT:
+        return read_checkpoint(path)
+    if found == NEURAL_FORMAT:
+        return NeuralActiveLearner.read(path)
     raise ValidationError(
         f"{os.fspath(path)} has format {found!r}; known: {SAVE_FORMAT!r}, {NEURAL_FORMAT!r}"
     )
