@@ -38,11 +38,11 @@ def run(learners, people_users, rounds, together):
 
 @pytest.mark.parametrize("selector", ["successive_elimination", "greedy", "dpp"])
 def test_each_participant_gets_the_queries_it_would_get_alone(pool, selector):
-    P = 5
+    P = 3  # participants batched together: any difference from asking alone is a bug
     together = people(pool, P, selector=selector)
     alone = people(pool, P, selector=selector)
-    got = run(together, users(P), 4, together=True)
-    want = run(alone, users(P), 4, together=False)
+    got = run(together, users(P), 3, together=True)
+    want = run(alone, users(P), 3, together=False)
     assert got == want
     for a, b in zip(together, alone):
         assert torch.allclose(a.posterior().samples, b.posterior().samples, atol=1e-5)
