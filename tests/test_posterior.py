@@ -478,7 +478,7 @@ def test_learner_warm_starts_through_its_chain_state():
         beta_median=sampler.beta_median,
         beta_sigma=sampler.beta_sigma,
     )
-    gen = ActiveLearner(pool, seed=4)._sampler_gen
+    gen = ActiveLearner(pool, seed=4).streams.sampler
     state = None
     for n, record in zip((5, 10, 15), records):
         out = replay.sample(psi[:n], answers[:n], 100, generator=gen, init=state)
