@@ -295,9 +295,7 @@ def experiments_paths(tree: ast.AST) -> list[str]:
 
 
 # modules that still read experiments/ (may only shrink), and why
-READS_EXPERIMENTS = {
-    "torchpref.reproduce": "experiment_module loads experiments/person_model.py until its library part moves",
-}
+READS_EXPERIMENTS: dict[str, str] = {}
 
 
 def test_the_library_never_reads_the_experiments_folder():

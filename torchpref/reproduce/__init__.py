@@ -71,11 +71,9 @@ from .runs import (
     write_json_atomic,
 )
 
-ROOT = Path(__file__).resolve().parents[2]  # the checkout: experiments/ lives beside torchpref/
-
 __all__ = [
     "AXIS_LABELS", "CONFIG_DIR", "EXPERIMENTS", "KINDS", "LINESTYLES", "METHOD_COLOURS", "NONBATCH",
-    "OKABE_ITO", "ROOT", "SCRIPTED", "ConfigError", "Curve", "Experiment", "MethodSpec", "RunSpec",
+    "OKABE_ITO", "SCRIPTED", "ConfigError", "Curve", "Experiment", "MethodSpec", "RunSpec",
     "TaskSpec", "alignment_table", "band", "by_label", "config_path", "curve_from_run", "default_label",
     "execute_run", "group_labels", "load_config", "load_curves", "mean_se", "merge_quick", "method_for",
     "method_style", "ordering", "paired_differences", "parse_config", "pending_runs", "plan_runs",
@@ -85,33 +83,12 @@ __all__ = [
 ]  # fmt: skip
 
 
-def experiment_module(name: str):
-    """``experiments/<name>.py`` as the module ``name`` (its functions run the experiment).
-
-    It is imported by name with ``experiments/`` on ``sys.path`` (appended, so it shadows
-    nothing), so that the worker processes of its sweep, which start with this process's
-    ``sys.path``, can import the functions they are sent.
-    """
-    import importlib
-
-    folder = ROOT / "experiments"
-    path = folder / f"{name}.py"
-    if not path.exists():
-        what = name.replace("_", "-")
-        raise ConfigError(f"the {what} experiment needs {path}, which this installation lacks")
-    if str(folder) not in sys.path:
-        sys.path.append(str(folder))
-    module = importlib.import_module(name)
-    if Path(module.__file__).resolve() != path.resolve():
-        raise ConfigError(f"another module named {name} ({module.__file__}) hides {path}")
-    return module
-
-
 def run_person_model(
     exp: Experiment, out: str | os.PathLike, *, seeds: int | None, workers: int, report_only: bool
 ) -> dict[str, Any]:
-    """``experiments/person_model.py``'s grid and report with the config's tasks, users and learners."""
-    pm = experiment_module("person_model")
+    """The person-model grid and report (:mod:`.person_model`) with the config's tasks, users and learners."""
+    from . import person_model as pm
+
     cfg = dict(exp.person_model)
     unknown = sorted(set(cfg) - {"tasks", "users", "learners", "checkpoints", "quick"})
     if unknown:
@@ -119,23 +96,29 @@ def run_person_model(
             f"person_model: unknown setting '{unknown[0]}'; known: checkpoints, learners, quick, tasks, users"
         )
     folder = Path(out) / exp.name
-    args = ["--out", str(folder), "--seeds", str(seeds if seeds is not None else exp.seeds)]
-    args += ["--workers", str(workers)]
+    names = {}
     for key, known in (("tasks", pm.TASKS), ("users", pm.USERS), ("learners", pm.LEARNERS)):
         values = cfg.get(key, list(known))
         bad = [v for v in values if v not in known]
         if bad:
             raise ConfigError(f"person_model: unknown {key[:-1]} '{bad[0]}'; known: {', '.join(known)}")
-        args += [f"--{key}", ",".join(values)]
-    if "checkpoints" in cfg:
-        args += ["--checkpoints", ",".join(map(str, cfg["checkpoints"]))]
-    args += ["--quick"] * bool(cfg.get("quick")) + ["--report"] * report_only
+        names[key] = list(values)
+    quick = bool(cfg.get("quick"))
 
     def finished() -> int:
         return len(list((folder / "runs").glob("*/*/*/seed_*.json")))
 
     before = finished()
-    pm.main(args)
+    if not report_only:
+        count = seeds if seeds is not None else exp.seeds
+        grid = (names["tasks"], names["users"], names["learners"])
+        pm.sweep(*grid, count, folder, quick=quick, workers=workers)
+    default = (10, 20) if quick else pm.CHECKPOINTS
+    checkpoints = tuple(int(n) for n in cfg["checkpoints"]) if "checkpoints" in cfg else default
+    print(pm.write_report(folder, checkpoints))
+    if not quick:
+        for path in pm.plot_report(folder):
+            print(f"wrote {path}", file=sys.stderr)
     return {"ran": finished() - before, "existing": before, "failed": [], "report": folder / "table.md"}
 
 
