@@ -35,7 +35,8 @@ MIN_EXAMPLES = {
     "torchpref.callbacks": 2,  # Callback, check_callbacks
     "torchpref.likelihood": 2,  # make_noise_model, answer_probability
     "torchpref.posterior": 0,
-    "torchpref.posterior.base": 2,
+    "torchpref.posterior.base": 1,  # make_sampler
+    "torchpref.posterior.samples": 2,  # beta_summary, stack_samples
     "torchpref.posterior.adaptive_metropolis": 2,
     "torchpref.posterior.nuts": 1,
     "torchpref.posterior.diagnostics": 0,

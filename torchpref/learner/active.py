@@ -27,7 +27,7 @@ from ..objectives import Objective, objective_factory, objective_name
 from ..parallel import check_workers, single_threaded
 from ..pool import QueryPool
 from ..posterior import ChainState, Sampler
-from ..posterior.base import Samples, beta_summary
+from ..posterior.samples import Samples, beta_summary
 from ..selectors import Selector
 from .active_state import Checkpoint, Saving, load_checkpoint_of
 from .ledger import Ledger

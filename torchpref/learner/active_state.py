@@ -23,7 +23,7 @@ from ..errors import PoolError, UnknownNameError, UnsupportedError, ValidationEr
 from ..likelihood import make_noise_model
 from ..pool import QueryPool, content_hash, describe_spec, spec_identity
 from ..posterior import SAMPLERS, ChainState, make_sampler
-from ..posterior.base import Samples
+from ..posterior.samples import Samples
 from ..selectors import Selector
 from .files import read_learner_file, saved_user, write_learner_file
 from .options import NONBATCH

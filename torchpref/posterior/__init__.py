@@ -10,9 +10,10 @@
 """
 
 from .adaptive_metropolis import AdaptiveMetropolis, AdaptiveMetropolisChain
-from .base import SAMPLERS, ChainState, Sampler, Samples, make_sampler, stack_samples
+from .base import SAMPLERS, Sampler, make_sampler
 from .diagnostics import effective_sample_size, r_hat
 from .nuts import NUTS
+from .samples import ChainState, Samples, stack_samples
 
 __all__ = [
     "NUTS",

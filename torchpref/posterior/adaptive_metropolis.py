@@ -29,8 +29,9 @@ from torch import Tensor
 from ..checks import check_integer, check_number
 from ..errors import ValidationError
 from ..likelihood import NoiseModel
-from .base import SAMPLERS, ChainState, Sampler, Samples, normalise
+from .base import SAMPLERS, Sampler
 from .diagnostics import effective_sample_size, effective_sample_sizes, r_hats
+from .samples import ChainState, Samples, normalise
 
 
 def _check_int(value: int, name: str, minimum: int) -> int:

@@ -25,8 +25,9 @@ from torch import Tensor
 from ..checks import check_integer
 from ..errors import MissingDependencyError, ValidationError
 from ..likelihood import NoiseModel
-from .base import SAMPLERS, ChainState, Sampler, Samples, normalise
+from .base import SAMPLERS, Sampler
 from .diagnostics import effective_sample_size, r_hat
+from .samples import ChainState, Samples, normalise
 
 _SMALL = 1e-2  # below this |v| the series expansions are exact to float64 precision
 

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from ..errors import StudyError, TorchprefError, ValidationError
-from ..posterior.base import beta_summary
+from ..posterior.samples import beta_summary
 from .study import Study, _feature_names, _pool_task
 
 BEHAVIOURS = ("pool", "optimize")
