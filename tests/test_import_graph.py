@@ -339,9 +339,6 @@ def test_the_layer_checks_catch_a_fake_offender(tmp_path):
 PRIVATE = ("_",)
 
 ALLOWED_PRIVATE = {
-    "torchpref.behaviour": {
-        "from torchpref.optim import _count": "the optimiser's iteration counter; to become public in optim",
-    },
     "torchpref.cli": {
         "argparse._SubParsersAction": "argparse has no public type for the subcommands' action",
         "parser._actions": "argparse lists a parser's options only in _actions (the --help defaults)",

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from .checks import check_finite
 from .errors import TorchprefTypeError, ValidationError
-from .optim import BoxInputs, _count, maximise_lbfgs, snap_to_bounds
+from .optim import BoxInputs, check_count, maximise_lbfgs, snap_to_bounds
 
 if TYPE_CHECKING:
     from .envs import Task
@@ -136,10 +136,10 @@ def optimal_behaviour(
     check_finite(w, "w")
     if not bool((w != 0).any()):
         raise ValidationError("w is all zeros; every behaviour has the same reward")
-    num_starts = _count(num_starts, 16, "num_starts", minimum=1)
-    pool_starts = _count(pool_starts, 4, "pool_starts", minimum=0)
-    max_pool_sides = _count(max_pool_sides, 256, "max_pool_sides", minimum=1)
-    max_iter = _count(max_iter, 100, "max_iter", minimum=1)
+    num_starts = check_count(num_starts, 16, "num_starts", minimum=1)
+    pool_starts = check_count(pool_starts, 4, "pool_starts", minimum=0)
+    max_pool_sides = check_count(max_pool_sides, 256, "max_pool_sides", minimum=1)
+    max_iter = check_count(max_iter, 100, "max_iter", minimum=1)
     generator = torch.Generator() if generator is None else generator
     w = w.to(dtype=dtype, device=device)
     state = _check_state(task, state, dtype, device)
