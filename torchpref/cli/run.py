@@ -634,11 +634,6 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def _pool_place(source: str, directory: Path) -> str:
-    """Where a run's pool came from, in words: ``built in DIR``, ``cached in DIR``, ``loaded from DIR``."""
-    return f"{source} {'from' if source == 'loaded' else 'in'} {directory}"
-
-
 def write_text(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` (creating its folder): the one place a run's JSON is written."""
     path = Path(path)
