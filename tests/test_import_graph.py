@@ -352,18 +352,8 @@ ALLOWED_PRIVATE = {
     "torchpref.cli.run": {
         "run._actions": "argparse: the run flags' defaults, to tell the flags given beside --resume",
     },
-    "torchpref.features.training": {
-        "net._prepare": "the feature nets' hook (features/nets.py); to become a public method",
-    },
     "torchpref.workers": {
         "os._exit": "the documented way to end a worker process at once (no cleanup handlers)",
-    },
-    "torchpref.study.report": {
-        "from torchpref.study.study import _feature_names": "the study's feature names; to become public",
-        "from torchpref.study.study import _pool_task": "the study's pool task; to become public",
-    },
-    "torchpref.study.terminal": {
-        "from torchpref.study.study import _feature_names": "the study's feature names; to become public",
     },
 }
 

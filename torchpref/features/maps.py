@@ -186,7 +186,8 @@ class LearnedFeatures(FeatureMap):
             )
         self.normaliser = normaliser
 
-    def _prepare(self, states, actions, lengths) -> tuple[Tensor, Tensor]:
+    def prepare_inputs(self, states, actions, lengths) -> tuple[Tensor, Tensor]:
+        """The normalised per-step inputs ``[N, T, in_dim]`` and their float step mask ``[N, T]``."""
         _check_states(states, actions, lengths)
         x = _inputs(states, actions)
         if x.shape[-1] != self.in_dim:
@@ -232,7 +233,7 @@ class MLPFeatures(LearnedFeatures):
 
     def forward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
         """``[N, d]`` float32 features of ``states [N, T, s]`` (masked mean over time)."""
-        x, mask = self._prepare(states, actions, lengths)
+        x, mask = self.prepare_inputs(states, actions, lengths)
         g = self.net(x)  # [N, T, d]
         return (g * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp_min(1.0)
 
@@ -272,7 +273,7 @@ class ConvFeatures(LearnedFeatures):
 
     def forward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
         """``[N, d]`` float32 features of ``states [N, T, s]``."""
-        x, mask = self._prepare(states, actions, lengths)
+        x, mask = self.prepare_inputs(states, actions, lengths)
         h = self.conv((x * mask[..., None]).transpose(1, 2)).transpose(1, 2)  # [N, T, hidden]
         mean = (h * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp_min(1.0)
         peak = h.masked_fill(mask[..., None] == 0, -torch.inf).amax(1)

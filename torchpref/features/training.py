@@ -231,7 +231,7 @@ def pretrain(
     pick = torch.randperm(len(source), generator=generator)[:rows]
     states, actions, lengths = source.take(pick, device)
     with torch.no_grad():
-        x, mask = net._prepare(states, actions, lengths)
+        x, mask = net.prepare_inputs(states, actions, lengths)
         m = mask[..., None]
         count = m.sum(1).clamp_min(1.0)
         mean = (x * m).sum(1) / count

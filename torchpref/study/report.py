@@ -32,7 +32,7 @@ from torch import Tensor
 
 from ..errors import StudyError, TorchprefError, ValidationError
 from ..posterior.samples import beta_summary
-from .study import Study, _feature_names, _pool_task
+from .study import Study, feature_names, pool_task
 
 BEHAVIOURS = ("pool", "optimize")
 # Okabe & Ito (2008): distinguishable with every common colour-vision deficiency
@@ -446,7 +446,7 @@ def _behaviours(study: Study, results: list[ParticipantResult], out: Path, behav
     if not pool.has_task:
         return "the pool has no task (it was made from features), so no behaviour can be shown"
     try:
-        task = _pool_task(study.config, pool)
+        task = pool_task(study.config, pool)
         inputs, rewards, method = _behaviour_inputs(study, task, results, behaviour)
     except TorchprefError as err:
         return f"no behaviour shown: {str(err).splitlines()[0]}"
@@ -505,7 +505,7 @@ def write_report(
     results = participant_results(study, truth)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    names = _feature_names(study.config, study.pool)
+    names = feature_names(study.config, study.pool)
     labels = [r.label for r in results]
     figures: list[tuple[str, str]] = []  # (file, caption)
 

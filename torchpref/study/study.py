@@ -102,7 +102,7 @@ class Study:
         pool = _load_pool(config.pool, None)
         _check_fits(config, pool)
         _make_learner(config, pool, config.seed, "cpu")  # refuses an impossible combination now
-        task = _pool_task(config, pool)
+        task = pool_task(config, pool)
         directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         directory.chmod(0o700)  # the answers are the participants' own: the owner alone reads them
         if unfinished:  # the same create, interrupted: start it again (clips already made are kept)
@@ -146,7 +146,7 @@ class Study:
     def task(self):
         """The pool's task (to render clips on demand), or None without clips."""
         if self._task is None and self.config.clips:
-            self._task = _pool_task(self.config, self.pool)
+            self._task = pool_task(self.config, self.pool)
         return self._task
 
     def clip_store(self):
@@ -356,7 +356,7 @@ class Study:
             StudyError: a stored value this study cannot hold (the database is damaged).
         """
         pool = self.pool
-        names = _feature_names(self.config, pool)
+        names = feature_names(self.config, pool)
         out = []
         for q in self.store.queries():
             if q.answer is None:
@@ -462,7 +462,7 @@ def _write_csv(out: Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(flat)
 
 
-def _feature_names(config: StudyConfig, pool) -> list[str]:
+def feature_names(config: StudyConfig, pool) -> list[str]:
     names = (pool.spec or {}).get("feature_names") if pool.has_task else None
     return list(names) if names else [f"f{i}" for i in range(pool.dim)]
 
@@ -506,7 +506,7 @@ def _check_fits(config: StudyConfig, pool) -> None:
         )
 
 
-def _pool_task(config: StudyConfig, pool):
+def pool_task(config: StudyConfig, pool):
     from .. import envs
 
     if not pool.has_task:

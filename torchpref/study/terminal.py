@@ -20,7 +20,7 @@ from typing import TextIO
 
 from ..errors import StudyError
 from .store import AnswerConflict, Query
-from .study import Study, _feature_names
+from .study import Study, feature_names
 
 TERMINAL = "terminal"  # DIR/terminal/: the clip copies shown at this keyboard
 
@@ -204,7 +204,7 @@ class _Session:
 
     def print_features(self, query: Query) -> None:
         pool = self.study.pool
-        names = _feature_names(self.config, pool)
+        names = feature_names(self.config, pool)
         a, b = pool.features[query.pool_index].tolist()
         left, right = (a, b) if query.left_side == 0 else (b, a)
         width = max(len(n) for n in names)
