@@ -34,3 +34,18 @@ def test_checkpointed_answers_is_the_most_any_checkpoint_was_told(tmp_path):
         store.record_answer(p.id, q.id, "right")
     store.put_checkpoint(p.id, 1, (2, "{}", b"x"))  # the final checkpoint, told both answers
     assert store.checkpointed_answers(p.id) == 2
+
+
+def test_full_counts_reads_each_participants_rows_without_the_indexes(tmp_path):
+    import pytest
+
+    store = Store(tmp_path / "study.db", create=True)
+    p, _ = store.add_participant("a", lambda n: n)
+    other, _ = store.add_participant("b", lambda n: n)
+    queries = store.add_batch(p.id, 0, _rows(3, 5, 8), (0, "{}", b""), expected=0)
+    store.record_answer(p.id, queries[0].id, "left")
+    assert store.full_counts("queries") == {p.id: 3}  # a participant with no rows is absent
+    assert store.full_counts("answers") == {p.id: 1}
+    assert other.id not in store.full_counts("queries")
+    with pytest.raises(ValueError, match="counts answers or queries, not 'tokens'"):
+        store.full_counts("tokens")

@@ -313,6 +313,15 @@ class Store:
                 raise self._damaged(err) from err
             raise
 
+    def full_counts(self, table: str) -> dict[str, int]:
+        """Rows per participant of ``table`` (``"answers"`` or ``"queries"``), read without its indexes.
+
+        What an index says can be checked against it (a damaged index counts otherwise).
+        """
+        if table not in ("answers", "queries"):
+            raise ValueError(f"full_counts counts answers or queries, not {table!r}")
+        return dict(self.read(f"SELECT participant, COUNT(*) FROM {table} NOT INDEXED GROUP BY participant"))
+
     def check(self, quick: bool = False) -> str | None:
         """None for a sound database, else one line naming the damaged table(s) and the first problem.
 

@@ -317,11 +317,8 @@ class Study:
 
     def _check_counts(self, progress) -> None:
         """Refuse counts through the indexes that disagree with the tables read in full."""
-        store = self.store
         for table in ("answers", "queries"):
-            full = dict(
-                store.read(f"SELECT participant, COUNT(*) FROM {table} NOT INDEXED GROUP BY participant")
-            )
+            full = self.store.full_counts(table)
             column = 1 if table == "answers" else 2
             for row in progress:
                 if row[column] != full.get(row[0].id, 0):
