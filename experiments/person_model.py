@@ -1,28 +1,9 @@
 """Settle the model of the person on a grid: tasks x simulated users x learners x w_true draws.
 
-Every cell compares, paired (same pool, same ``w_true``, same first batch, same user noise):
-
-* ``default``: the learner's default, the rationality inferred with the weights (information
-  gain, every sampled direction scored at the posterior median of beta), ``default_joint``: the
-  same scoring each sample at its own beta, and ``default_vr``: the default with volume removal;
-* ``informed``: told the user's true beta (prior ``sphere``); for the oracle the best of
-  ``beta = 10, 30, 100`` (``informed_10`` ...), chosen per cell on the mean at N = 100;
-* ``fixed1``: the old default, ``beta = 1`` fixed, prior ``ball``, information gain;
-* ``paper``: the paper's configuration (volume removal, its likelihood, ``beta = 1``, ball);
-* ``prior_<median>_<sigma>``: the default with another prior on beta (a sensitivity screen).
-
-Users: the oracle, softmax users agreeing with the oracle on 95%, 85% and 70% of the pool's
-pairs (their beta from :func:`torchpref.users.beta_for_agreement`, so they are alike across
-tasks), and a weak user (ties, ``delta = 1``, the 85% user's beta) whose learners use the weak
-likelihood (the paper's configuration has no form for ties and is left out there).
-
-``w_true`` is drawn per seed from one of two generators, alternating: uniform on the sphere
-(even seeds) and "one feature dominates" (odd seeds: a random axis plus N(0, 0.3^2) noise).
-
-Each run writes ``<out>/runs/<task>/<user>/<learner>/seed_<s>.json`` atomically and a stopped
-sweep resumes (finished files are kept). ``--report`` writes the table and plots. The experiment
-is ``torchpref.reproduce.person_model``; this script is its command line, and its names are
-that module's::
+The experiment (its learners, users, ``w_true`` draws and report) is described and implemented
+in ``torchpref.reproduce.person_model``; this script is its command line, and its names are that
+module's. Each run writes ``<out>/runs/<task>/<user>/<learner>/seed_<s>.json`` atomically and a
+stopped sweep resumes (finished files are kept)::
 
     python experiments/person_model.py --out docs/results/person_model --seeds 3 --workers 2
     python experiments/person_model.py --out docs/results/person_model --report

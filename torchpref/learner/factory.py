@@ -46,9 +46,7 @@ def load_learner(
         return saved.learner, saved.user, saved.records
     if found == NEURAL_FORMAT:
         return NeuralActiveLearner.resume(path, pool, **overrides)
-    raise ValidationError(
-        f"{os.fspath(path)} has format {found!r}; known: {SAVE_FORMAT!r}, {NEURAL_FORMAT!r}"
-    )
+    raise _unknown_format(path, found)
 
 
 def read_learner(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Tensor]]:
@@ -63,6 +61,10 @@ def read_learner(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, Ten
         return read_checkpoint(path)
     if found == NEURAL_FORMAT:
         return NeuralActiveLearner.read(path)
-    raise ValidationError(
+    raise _unknown_format(path, found)
+
+
+def _unknown_format(path: str | os.PathLike, found: str) -> ValidationError:
+    return ValidationError(
         f"{os.fspath(path)} has format {found!r}; known: {SAVE_FORMAT!r}, {NEURAL_FORMAT!r}"
     )
