@@ -1,29 +1,13 @@
 """Paired comparison of learner variants on the same work: same pool, w_true, first batch, noise.
 
-Two LDS settings, b = 10, M = 1000, a noisy softmax user with beta 1:
-
-* S2: d = 4, K = 50 000 independent pairs (pool seed 0), N = 50, 100, 150, 200;
-* S3: d = 6, K = 20 000 (pool seed 0), N = 20, 50, 80, 100.
-
-Under seed s every variant sees the same pool, the same ``w_true`` (drawn from
-``numpy.random.default_rng(1000 + s)``, normalised), the same random first batch (the learner's
-seed is s) and the same stream of user noise (the user's seed is derived from s alone), so the
-variants' differences under a seed are paired and tested with the Wilcoxon signed-rank test.
-
-Each run writes ``<out>/<setting>/<variant>/seed_<s>.json`` atomically; a stopped sweep picks up
-where it stopped (existing files are kept). The report (tables, paired differences, one plot per
-setting) goes to ``docs/results/``::
+The experiment (its settings, variants, pairing and report) is described and implemented in
+``torchpref.reproduce.same_work`` (the runs) and ``torchpref.reproduce.same_work_report`` (the
+report); this script is their command line, and its names are theirs. Each run writes
+``<out>/<setting>/<variant>/seed_<s>.json`` atomically; a stopped sweep picks up where it stopped::
 
     python experiments/same_work.py --settings S2,S3 --seeds 10 --workers 2
     python experiments/same_work.py --report-only            # rebuild the report from the JSON
     python experiments/same_work.py --quick --seeds 2        # smoke run: tiny pools and M
-
-The experiment itself is ``torchpref.reproduce.same_work`` (the runs) and
-``torchpref.reproduce.same_work_report`` (the report); this script is their command line, and its
-names are theirs.
-
-Variants that set ``prior`` are skipped, with a message, while ``ActiveLearner`` takes no
-``prior`` argument.
 """
 
 from __future__ import annotations

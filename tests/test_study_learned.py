@@ -16,11 +16,11 @@ from starlette.testclient import TestClient  # noqa: E402
 from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.features import NeuralActiveLearner  # noqa: E402
 from torchpref.learner import Learner  # noqa: E402
-from torchpref.study import Study, StudyConfig, pool_identity  # noqa: E402
+from torchpref.study import Study  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.server import create_app  # noqa: E402
 
-from .test_study import answer_all  # noqa: E402
+from .test_study import answer_all, make_config  # noqa: E402
 
 pytest.importorskip("playwright.sync_api", reason="the browser test needs the playwright package")
 # the browser test's fixtures: its server serves this module's `study` fixture
@@ -35,11 +35,8 @@ def pool_dir(tmp_path_factory):
 
 
 def learned_config(pool_dir, **kw):
-    pool = QueryPool.load(pool_dir)
-    options = dict(queries=6, batch_size=3, samples=50, frames=3, fps=5, features="learned")
-    return StudyConfig(
-        task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), **{**options, **kw}
-    )
+    """The study tests' small Driver study (``test_study.make_config``) on learned features."""
+    return make_config(pool_dir, **{"samples": 50, "features": "learned", **kw})
 
 
 def test_a_study_on_learned_features_over_http_resumes_from_its_checkpoint(tmp_path, pool_dir):
