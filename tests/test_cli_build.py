@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from torchpref.cli import main, preflight
-from torchpref.cli import run as run_cli
+from torchpref.cli import main, preflight, run_pool
+from torchpref.experiment import NONBATCH_STARTS
 
 SMALL = ["--pool-size", "800", "--queries", "10", "--samples", "100", "--holdout", "0", "--quiet"]
 
@@ -70,8 +70,8 @@ def test_nonbatch_on_a_simulator_builds_a_small_pool_of_starts(monkeypatch):
         raise KeyboardInterrupt  # stop before any simulation
 
     monkeypatch.setattr(torchpref.pool, "cached_pool", fake_cached_pool)
-    monkeypatch.setattr(run_cli, "warn_slow_build", lambda *a, **k: None)
+    monkeypatch.setattr(run_pool, "warn_slow_build", lambda *a, **k: None)
     assert main(["run", "--task", "lunar_lander", "--method", "nonbatch", "--queries", "2", "--quiet"]) == 130
-    assert asked == [("lunar_lander", run_cli.NONBATCH_STARTS, None)]
+    assert asked == [("lunar_lander", NONBATCH_STARTS, None)]
     assert main(["run", "--task", "lunar_lander", "--method", "nonbatch", "--pool-size", "5000"]) == 130
     assert asked[-1][1] == 5000  # a size given is kept

@@ -74,9 +74,9 @@ def test_out_parent_folders_are_created(tmp_path):
 
 
 def test_a_late_write_failure_saves_the_run_in_a_fallback_file(tmp_path, cache, monkeypatch, capsys):
-    from torchpref.cli import run
+    from torchpref.cli import run_output
 
-    real, calls = run.write_text, []
+    real, calls = run_output.write_text, []
 
     def fail_once(path, text):
         calls.append(path)
@@ -84,7 +84,7 @@ def test_a_late_write_failure_saves_the_run_in_a_fallback_file(tmp_path, cache, 
             raise OSError(28, "No space left on device")
         real(path, text)
 
-    monkeypatch.setattr(run, "write_text", fail_once)
+    monkeypatch.setattr(run_output, "write_text", fail_once)
     out = tmp_path / "run.json"
     assert main(["run", *SMALL, "--out", str(out)]) == 2
     err = capsys.readouterr().err

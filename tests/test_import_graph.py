@@ -349,9 +349,6 @@ ALLOWED_PRIVATE = {
         "parser._optionals": "argparse: the default options group, emptied into the sections",
         "parser._optionals._group_actions": "argparse: that group's options",
     },
-    "torchpref.cli.run": {
-        "run._actions": "argparse: the run flags' defaults, to tell the flags given beside --resume",
-    },
     "torchpref.workers": {
         "os._exit": "the documented way to end a worker process at once (no cleanup handlers)",
     },

@@ -1,0 +1,243 @@
+"""Every flag of ``torchpref run``: its name, type, default and help, and the ``--help`` sections.
+
+A new flag is one ``run.add_argument`` call in :func:`add_flags` and its dest in one section of
+:data:`RUN_GROUPS` (the sections also list the flags a ``--resume`` compares with the saved
+run's); a new run setting of the library goes into ``torchpref.experiment.SETTINGS`` under
+the same name, and what it must fit is checked in :mod:`torchpref.cli.run_checks` (flag
+words) or by the learner spec (:mod:`torchpref.spec`). Nothing here imports torch: choices and
+defaults come from :mod:`torchpref.cli.names`.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import RUN_DEFAULTS, floats, group_options, registry_choice, task_choice
+from .run_pool import REFUSE_BUILD_SECONDS
+
+RUN_GROUPS = {  # run --help's sections: dests in order
+    "task and pool": ["task", "task_dim", "pool", "pool_size", "pool_seed", "pairs_from", "holdout", "yes"],
+    "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
+                    "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats"],
+    "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain"],
+    "queries and the simulated user": ["queries", "seed", "user", "user_beta", "user_agreement", "w_true"],
+    "running and output": ["device", "threads", "logdir", "out", "quiet", "save", "resume"],
+}  # fmt: skip
+PARSER_DEFAULTS: dict = {}  # dest -> default of every run flag, to tell the flags given beside --resume
+
+
+def add_flags(run: argparse.ArgumentParser) -> None:
+    """Add every option of ``torchpref run`` to its parser ``run``, under the sections of ``RUN_GROUPS``.
+
+    Choices come from the registries and defaults from ``ActiveLearner``'s signature.
+    """
+    from .names import (
+        DEFAULT_BETA_PRIOR,
+        FEATURE_NETS,
+        NOISE_MODELS,
+        NONBATCH,
+        OBJECTIVES,
+        PRIORS,
+        SAMPLERS,
+        SCORING,
+        SELECTORS,
+        TASKS,
+        USERS,
+        default_batch_size,
+        default_objective,
+        learner_defaults,
+    )
+
+    learner = learner_defaults()
+    run.add_argument(
+        "--task",
+        default=None,
+        type=task_choice(TASKS.names()),
+        help=f"one of {', '.join(TASKS.names())} (default {RUN_DEFAULTS['task']}), "
+        "or a module:factory path returning a task (see docs/own_task.md)",
+    )
+    run.add_argument(
+        "--task-dim",
+        type=int,
+        default=None,
+        help=f"feature dimension (tasks of variable dimension; default {RUN_DEFAULTS['task_dim']})",
+    )
+    run.add_argument(
+        "--method",
+        default=learner["selector"],
+        type=registry_choice([*SELECTORS.names(), NONBATCH], "method"),
+        help=f"how a batch is chosen: {', '.join([*SELECTORS.names(), NONBATCH])} (default %(default)s)",
+    )
+    run.add_argument(
+        "--objective",
+        default=learner["objective"],
+        type=registry_choice(OBJECTIVES.names(), "objective"),
+        help=f"how a query is scored: {', '.join(OBJECTIVES.names())} (default {default_objective(None)}; "
+        f"{default_objective('paper')} with --likelihood paper)",
+    )
+    run.add_argument(
+        "--likelihood",
+        default=None,
+        type=registry_choice(NOISE_MODELS.names(), "likelihood"),
+        help=f"the model's noise model for sampling and scoring: {', '.join(NOISE_MODELS.names())} "
+        "(default: the objective's)",
+    )
+    run.add_argument(
+        "--beta",
+        type=float,
+        default=learner["beta"],
+        help="the model's rationality of the person, fixed to this number (default: inferred with the "
+        "weights from the answers; --beta 1 --prior ball is the paper's)",
+    )
+    run.add_argument(
+        "--beta-prior",
+        type=floats,
+        default=None,
+        metavar="MEDIAN,SIGMA",
+        help="the prior of an inferred rationality: its median in units of the pool's reference "
+        "rationality and the standard deviation of log beta "
+        f"(default {','.join(map(str, DEFAULT_BETA_PRIOR))})",
+    )
+    run.add_argument(
+        "--weak",
+        action="store_true",
+        help='weak preferences: the simulated user may answer "about the same" (0); implies '
+        "--likelihood weak with information gain",
+    )
+    run.add_argument(
+        "--delta",
+        type=float,
+        default=1.0,
+        help="the tie threshold of --weak, for the model and the simulated user (default %(default)s)",
+    )
+    run.add_argument("--queries", type=int, default=100, help="N, queries the simulated user answers in all")
+    run.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help=f"b (default {default_batch_size(learner['selector'])}; "
+        f"{default_batch_size(NONBATCH)} for {NONBATCH})",
+    )
+    run.add_argument("--prefilter", type=int, default=None, help="B, candidates for diversity (default 20 b)")
+    run.add_argument(
+        "--scoring",
+        default=learner["scoring"],
+        type=registry_choice(list(SCORING), "scoring"),
+        help=f"{', '.join(SCORING)} (default %(default)s)",
+    )
+    run.add_argument("--pool-size", type=int, default=None, help=f"K (default {RUN_DEFAULTS['pool_size']})")
+    run.add_argument(
+        "--pool-seed", type=int, default=None, help=f"pool seed (default {RUN_DEFAULTS['pool_seed']})"
+    )
+    run.add_argument(
+        "--pool", default=None, help="a saved pool directory (its manifest sets task, size and seed)"
+    )
+    run.add_argument(
+        "--pairs-from",
+        type=int,
+        default=None,
+        metavar="N",
+        help="build the pool from all pairs of N simulated trajectories (with --pool-size: a subsample); "
+        "far fewer simulations for slow tasks",
+    )
+    run.add_argument(
+        "--samples",
+        type=int,
+        default=learner["num_samples"],
+        help="M posterior samples (default %(default)s)",
+    )
+    run.add_argument(
+        "--sampler",
+        default=learner["sampler"],
+        type=registry_choice(SAMPLERS.names(), "sampler"),
+        help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
+    )
+    run.add_argument(
+        "--prior",
+        default=learner["prior"],
+        type=registry_choice(list(PRIORS), "prior"),
+        help=f"the sampler's prior over the weights: {', '.join(PRIORS)} (uniform on the unit ball "
+        "or on the unit sphere; default: the learner's, recorded in --out)",
+    )
+    run.add_argument(
+        "--user",
+        default="softmax",
+        type=registry_choice(USERS.names(), "user"),
+        help=f"simulated user: {', '.join(USERS.names())} (default %(default)s)",
+    )
+    run.add_argument(
+        "--user-beta", type=float, default=1.0, help="the simulated user's rationality (default %(default)s)"
+    )
+    run.add_argument(
+        "--user-agreement",
+        type=float,
+        default=None,
+        metavar="A",
+        help="a softmax user who agrees with the oracle on a share A of the pool's pairs, in (0.5, 1) "
+        "(sets its rationality from the pool instead of --user-beta)",
+    )
+    run.add_argument("--holdout", type=int, default=1000, help="held-out pairs for accuracy (0: off)")
+    run.add_argument(
+        "--w-true",
+        type=floats,
+        default=None,
+        metavar="W",
+        help="true weights, e.g. --w-true=-0.3,0.5,0.2,0.1 (default: uniform on the sphere)",
+    )
+    run.add_argument(
+        "--allow-repeats",
+        action=argparse.BooleanOptionalAction,
+        default=learner["allow_repeats"],
+        help="ask a query again that was answered before, as the paper's code does (default: %(default)s)",
+    )
+    run.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="the run's seed: the sampler, selector and simulated user's streams",
+    )
+    run.add_argument(
+        "--features",
+        choices=["task", "learned"],
+        default="task",
+        help="the learner's features: the task's hand-crafted ones, or learned from the answers",
+    )
+    run.add_argument("--ensemble", type=int, default=3, help="E, learned feature maps (--features learned)")
+    run.add_argument("--feature-net", choices=FEATURE_NETS.names(), default="mlp", help="learned feature net")
+    run.add_argument("--feature-dim", type=int, default=4, help="d of each learned feature map")
+    run.add_argument(
+        "--pretrain", action="store_true", help="self-supervised pre-training of the learned features"
+    )
+    run.add_argument(
+        "--device", default="cpu", help="where the posterior and the scoring compute: cpu, cuda, cuda:N, mps"
+    )
+    run.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="scoring threads, each with one torch intra-op thread (default: every CPU)",
+    )
+    run.add_argument("--logdir", default=None, help="write TensorBoard events here")
+    run.add_argument("--out", default=None, help="write the run as JSON here")
+    run.add_argument(
+        "--quiet", action="store_true", help="no progress bar; with --out, no per-batch table either"
+    )
+    run.add_argument(
+        "--save",
+        default=None,
+        metavar="FILE",
+        help="write the learner's state (answers, random streams, user) to FILE after every batch",
+    )
+    run.add_argument(
+        "--resume",
+        default=None,
+        metavar="FILE",
+        help="continue the run saved in FILE (a --save file) to the --queries total, with its flags",
+    )
+    run.add_argument(
+        "--yes",
+        action="store_true",
+        help=f"build a pool estimated at more than {REFUSE_BUILD_SECONDS / 60:.0f} min instead of refusing",
+    )
+    group_options(run, RUN_GROUPS)
+    PARSER_DEFAULTS.update({dest: run.get_default(dest) for dests in RUN_GROUPS.values() for dest in dests})

@@ -1,0 +1,98 @@
+"""``torchpref run --save FILE`` and ``--resume FILE``: a run's learner file, and continuing from one.
+
+A saved file carries the run's flags (``extra.args``); a resumed run takes them, except the
+flags of :data:`RESUME_OWN`, and a flag given beside ``--resume`` that disagrees is an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import UsageError
+from .run_checks import workers
+from .run_flags import PARSER_DEFAULTS
+
+# flags that a resumed run takes from its own command line; the rest come from the saved run
+RESUME_OWN = ("queries", "out", "save", "resume", "quiet", "logdir", "threads", "device")
+
+
+def resume_arguments(args):
+    """``args`` with the saved run's flags (``--resume FILE``); a conflicting flag is an error.
+
+    Returns:
+        ``(args, meta)``: the merged flags and the saved file's JSON.
+    """
+    from torchpref.errors import TorchprefError
+    from torchpref.learner import read_learner
+
+    try:
+        meta, _ = read_learner(args.resume)  # either learner's file, by the format it carries
+    except (TorchprefError, OSError) as err:
+        raise UsageError(f"--resume {args.resume}: {err}") from None
+    saved = dict(meta.get("extra", {}).get("args") or {})
+    if not saved:
+        raise UsageError(f"--resume {args.resume}: not saved by torchpref run --save (no run flags in it)")
+    merged = argparse.Namespace(**vars(args))
+    for key, value in saved.items():
+        if key in RESUME_OWN:
+            continue
+        given = getattr(args, key, None)
+        if key in PARSER_DEFAULTS and given != PARSER_DEFAULTS[key] and given != value:
+            flag = "--" + key.replace("_", "-")
+            raise UsageError(
+                f"{flag} {given} conflicts with the run saved in {args.resume} ({flag} {value}); "
+                f"leave {flag} out to resume it"
+            )
+        setattr(merged, key, value)
+    if args.queries == PARSER_DEFAULTS.get("queries"):
+        merged.queries = saved.get("queries", args.queries)
+    answered = sum(len(r["answers"]) for r in meta.get("records", []))
+    if answered > merged.queries:
+        raise UsageError(
+            f"--queries {merged.queries} is fewer than the {answered} queries the run in {args.resume} "
+            "has answered; raise --queries"
+        )
+    return merged, meta
+
+
+def save_callback(path: str, extra: dict):
+    """A callback that saves the learner, its ``user`` and ``records`` to ``path`` after every batch."""
+    from torchpref.callbacks import Callback
+
+    class SaveState(Callback):
+        user, records = None, []
+
+        def on_start(self, learner) -> None:
+            self.learner = learner
+
+        def on_batch(self, record) -> None:
+            self.records.append(record)
+            self.learner.save(path, user=self.user, records=self.records, extra=extra)
+
+    return SaveState()
+
+
+def load_saved_run(args, pool, device, task, callbacks, user):
+    """The learner, user and records saved in ``--resume FILE``, over ``pool``."""
+    from torchpref.errors import TorchprefError
+    from torchpref.learner import load_checkpoint
+
+    if args.features == "learned":
+        from torchpref.experiment import learned_holdout
+        from torchpref.learner.neural import NeuralActiveLearner
+
+        try:
+            learner, saved_user, records = NeuralActiveLearner.resume(
+                args.resume, pool, task, device=device, workers=workers(args), callbacks=callbacks,
+                holdout=learned_holdout(vars(args), pool, task),
+            )  # fmt: skip
+        except TorchprefError as err:
+            raise UsageError(f"--resume {args.resume}: {err}") from None
+        return learner, saved_user if saved_user is not None else user, records
+    try:
+        saved = load_checkpoint(
+            args.resume, pool, device=device, task=task, workers=workers(args), callbacks=callbacks
+        )
+    except TorchprefError as err:
+        raise UsageError(f"--resume {args.resume}: {err}") from None
+    return saved.learner, saved.user if saved.user is not None else user, list(saved.records)
