@@ -40,7 +40,10 @@ Figures (latencies in ms, percentiles by nearest rank; each configuration is one
   ``answers_acknowledged`` (more only for a POST cut off by the run's end).
 - ``server_cpu_s``: user + system seconds of the server process (``/proc/PID/stat``) from
   listening to the run's end, its mean percentage of one core and the peak over 1 s windows;
-  ``client_cpu_s`` the harness's own (it shares the machine's cores with the server).
+  ``worker_cpu_s`` those of its child processes (the round worker; a worker restarted during
+  the run counts from its start); ``client_cpu_s`` the harness's own (it shares the machine's
+  cores with the server); ``load_average_start`` / ``_end`` the machine's load averages (1, 5
+  and 15 minutes, as ``uptime`` prints them) when the participants started and stopped.
 
 The stated goals apply at human pace: p99 of ``POST /api/answer`` under 200 ms and p99 of the
 next-query-ready time under 1 s (judged on ``after_batch`` and ``after_any_post``); fast mode is
@@ -108,6 +111,27 @@ def cpu_seconds(pid: int) -> float | None:
         return None
     fields = text[text.rindex(")") + 2 :].split()  # after the command name, which may hold spaces
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+def children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (the server's round worker)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*/children"):
+        try:
+            out += [int(c) for c in task.read_text().split()]
+        except OSError:
+            continue
+    return out
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    """CPU seconds of the children of ``pid`` alive now (0 when none)."""
+    return sum(cpu_seconds(c) or 0.0 for c in children(pid))
+
+
+def load_average() -> list[float]:
+    """The machine's 1, 5 and 15 minute load averages (``uptime``'s figures)."""
+    return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
 
 
 class CpuMonitor(threading.Thread):
@@ -369,6 +393,7 @@ class Load:
                 threading.Thread(target=self.participant, args=(s, port), daemon=True) for s in self.sims
             ]
             cpu0, client0 = cpu_seconds(pid), time.process_time()
+            worker0, load0 = tree_cpu_seconds(pid), load_average()
             monitor = CpuMonitor(pid)
             monitor.start()
             start = time.perf_counter()
@@ -385,6 +410,7 @@ class Load:
             if any(t.is_alive() for t in threads):
                 self.problem("a participant thread did not stop")
             cpu1, client1 = cpu_seconds(pid), time.process_time()
+            worker1, load1 = tree_cpu_seconds(pid), load_average()
             monitor.halt.set()
             if self.server.proc.poll() is not None:
                 self.problem(f"the server exited with {self.server.proc.returncode} during the run")
@@ -439,7 +465,10 @@ class Load:
             "server_cpu_s": None if cpu is None else round(cpu, 2),
             "server_cpu_pct_of_core": None if cpu is None else round(100 * cpu / wall, 1),
             "server_cpu_peak_pct_1s": round(monitor.peak, 1),
+            "worker_cpu_s": round(worker1 - worker0, 2),
             "client_cpu_s": round(client1 - client0, 2),
+            "load_average_start": load0,
+            "load_average_end": load1,
         }
         if self.mode == "human":
             p99 = lambda f: f["p99"] is not None and f["p99"] < GOAL_READY_P99_MS  # noqa: E731

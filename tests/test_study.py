@@ -64,9 +64,10 @@ def answer_all(client, token, choose=lambda q: "left", limit=200):
     for _ in range(limit):
         body = client.get("/api/query", headers=headers).json()
         if body.get("done"):
+            assert client.app.rounds.wait_idle()  # the final checkpoint, after the last answer
             return seen
         if body.get("preparing"):
-            client.app.scheduler.wait_idle()
+            client.app.rounds.wait_idle()
             continue
         reply = client.post(
             "/api/answer", headers=headers, json={"query": body["query"], "answer": choose(body)}
@@ -211,7 +212,7 @@ def test_create_renders_one_clip_per_trajectory(study):
 
 @pytest.fixture
 def client(study):
-    with TestClient(create_app(study)) as c:
+    with TestClient(create_app(study, "thread")) as c:
         yield c
 
 
@@ -221,7 +222,7 @@ def first_query(client, token):
         body = client.get("/api/query", headers=headers).json()
         if not body.get("preparing"):
             return body
-        client.app.scheduler.wait_idle()
+        client.app.rounds.wait_idle()
     raise AssertionError("no query came")
 
 
@@ -239,7 +240,7 @@ def test_a_whole_study_over_http(study, client):
     status = client.get("/api/admin/status", headers={"Authorization": f"Bearer {study.admin}"}).json()
     assert status["participants"][0]["answered"] == 6 and status["participants"][0]["done"]
     # the final learner state is kept after the last answer
-    assert client.app.scheduler.wait_idle()
+    assert client.app.rounds.wait_idle()
     assert study.store.latest_checkpoint(p["participant"])[1] == 6
 
 
@@ -330,7 +331,7 @@ def test_a_restart_continues_exactly_where_it_was(study, tmp_path):
     shutil.copytree(study.directory, copy, ignore=shutil.ignore_patterns("*-shm"))
     p = study.add_participant()
     seen_plain = []
-    with TestClient(create_app(study)) as client:
+    with TestClient(create_app(study, "thread")) as client:
         seen_plain = [q["query"] for q in answer_all(client, p["token"])]
     indices_plain = [q.pool_index for q in study.store.queries(p["participant"])]
 
@@ -339,7 +340,7 @@ def test_a_restart_continues_exactly_where_it_was(study, tmp_path):
     indices = []
     for _ in range(20):
         s = Study(copy)
-        with TestClient(create_app(s)) as client:
+        with TestClient(create_app(s, "thread")) as client:
             body = first_query(client, q["token"])
             if body.get("done"):
                 break
@@ -438,7 +439,7 @@ def test_a_participant_over_http_learns_as_the_learner_does_in_process(tmp_path,
             else "right"
         )
 
-    with TestClient(create_app(study)) as client:
+    with TestClient(create_app(study, "thread")) as client:
         answer_all(client, p["token"], choose)
     http_indices = [q.pool_index for q in study.store.queries(p["participant"])]
 
@@ -465,7 +466,7 @@ def test_a_pool_of_independent_pairs_gets_its_clips_per_query_on_demand(tmp_path
     study, _ = Study.create(tmp_path / "s", config, workers=1, progress=False)
     assert study.store.read("SELECT COUNT(*) FROM trajectories")[0][0] == 0  # nothing rendered up front
     p = study.add_participant()
-    with TestClient(create_app(study)) as client:
+    with TestClient(create_app(study, "thread")) as client:
         assert client.get("/api/query", headers={"Authorization": f"Bearer {p['token']}"}).json()["preparing"]
         q = first_query(client, p["token"])
         for side in ("left", "right"):
@@ -505,7 +506,7 @@ def test_a_weak_study_takes_about_the_same(tmp_path, driver_pool):
     study, _ = Study.create(tmp_path / "w", config, workers=1, progress=False)
     assert study.config.learner_options()["likelihood"] == "weak"
     p = study.add_participant()
-    with TestClient(create_app(study)) as client:
+    with TestClient(create_app(study, "thread")) as client:
         seen = answer_all(client, p["token"], choose=lambda q: ["left", "right", "same"][q["answered"] % 3])
     assert all(q["answers"] == ["left", "right", "same"] for q in seen)
     outcomes = [q.outcome for q in study.store.queries(p["participant"])]
@@ -559,7 +560,7 @@ def test_planted_repeats_measure_consistency_without_reaching_the_learner(tmp_pa
     assert (config.num_batches, config.planted_repeats, config.total) == (3, 2, 11)
     study, _ = Study.create(tmp_path / "r", config, workers=1, progress=False)
     p = study.add_participant()
-    with TestClient(create_app(study)) as client:
+    with TestClient(create_app(study, "thread")) as client:
         seen = answer_all(client, p["token"], choose=lambda q: "left")
     assert len(seen) == 11 and {q["total"] for q in seen} == {11}
     queries = study.store.queries(p["participant"])

@@ -46,16 +46,16 @@ def answer(study, token, limit: int | None = None):
     """Answer (at most ``limit``) queries through the API; returns how many it answered."""
     headers = {"Authorization": f"Bearer {token}"}
     done = 0
-    with TestClient(create_app(study)) as client:
+    with TestClient(create_app(study, "thread")) as client:
         for _ in range(200):
             if limit is not None and done >= limit:
                 return done
             body = client.get("/api/query", headers=headers).json()
             if body.get("done"):
-                assert client.app.scheduler.wait_idle()  # the final checkpoint, after the last answer
+                assert client.app.rounds.wait_idle()  # the final checkpoint, after the last answer
                 return done
             if body.get("preparing"):
-                client.app.scheduler.wait_idle()
+                client.app.rounds.wait_idle()
                 continue
             choice = "left" if body["answered"] % 3 else "right"
             reply = client.post(
@@ -195,13 +195,13 @@ def test_a_log_that_does_not_replay_backs_off_and_logs_once(template, tmp_path, 
     monkeypatch.setattr(restarted, "replay_learner", refuse)
     headers = {"Authorization": f"Bearer {p['token']}"}
     capsys.readouterr()
-    with TestClient(create_app(restarted)) as client:
+    with TestClient(create_app(restarted, "thread")) as client:
         for _ in range(3):  # the rest of batch 1: the next batch is due
             body = client.get("/api/query", headers=headers).json()
             client.post("/api/answer", headers=headers, json={"query": body["query"], "answer": "left"})
         replies, start = [], time.monotonic()
         for _ in range(60):  # a page polling fast: one attempt, then waits of 1 s, 2 s, 4 s, ...
-            client.app.scheduler.wait_idle()
+            client.app.rounds.wait_idle()
             replies.append(client.get("/api/query", headers=headers).json())
         elapsed = time.monotonic() - start
     err = capsys.readouterr().err

@@ -43,12 +43,13 @@ def test_a_study_on_learned_features_over_http_resumes_from_its_checkpoint(tmp_p
     study, _ = Study.create(tmp_path / "s", learned_config(pool_dir), workers=1, progress=False)
     assert study.config.learner_options()["features"] == "learned"
     people = [study.add_participant() for _ in range(2)]
-    with TestClient(create_app(study)) as client:  # two participants: one batches alone beside the other
+    # two participants: one batches alone beside the other
+    with TestClient(create_app(study, "thread")) as client:
         seen = [
             answer_all(client, p["token"], choose=lambda q: ["left", "right"][q["answered"] % 2])
             for p in people
         ]
-        assert client.app.scheduler.wait_idle()
+        assert client.app.rounds.wait_idle()
     assert [len(s) for s in seen] == [6, 6]
     for p, queries in zip(people, seen):
         assert len({q["query"] for q in queries}) == 6

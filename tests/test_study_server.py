@@ -54,7 +54,8 @@ class Running:
     def __init__(self, study, max_connections: int = 64):
         import uvicorn
 
-        config = uvicorn_config(create_app(study), header_timeout=HEADER_TIMEOUT, keep_alive=KEEP_ALIVE,
+        app = create_app(study, "thread")
+        config = uvicorn_config(app, header_timeout=HEADER_TIMEOUT, keep_alive=KEEP_ALIVE,
                                 max_connections=max_connections, log_config=None)  # fmt: skip
         self.server = uvicorn.Server(config)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -225,12 +226,12 @@ def test_uvicorns_own_400_and_the_busy_503_carry_the_security_headers(study):
 def test_the_api_answers_the_documented_status_codes(study):
     p = study.add_participant()
     auth = {"Authorization": f"Bearer {p['token']}"}
-    with TestClient(create_app(study)) as client:
+    with TestClient(create_app(study, "thread")) as client:
         for _ in range(50):
             body = client.get("/api/query", headers=auth).json()
             if "query" in body:
                 break
-            client.app.scheduler.wait_idle()
+            client.app.rounds.wait_idle()
         query = body["query"]
 
         def post(data):

@@ -142,6 +142,11 @@ def add_parser(sub) -> None:
         "links, set by study create --public-url; 8000 where that URL is not this machine's)",
     )
     serve.add_argument("--device", default="cpu", help="where the learners compute")
+    serve.add_argument(
+        "--rounds", choices=("process", "thread"), default="process",
+        help="where the next batches are computed: a worker process beside the server (default), or a "
+        "thread of the server's own process",
+    )  # fmt: skip
     serve.set_defaults(func=execute_serve)
 
     status = commands.add_parser("status", help="each participant's progress, as JSON")
@@ -276,7 +281,7 @@ def execute_serve(args) -> int:
     from torchpref.study.server import serve
 
     port = args.port if args.port is not None else link_port(_open(args.dir).config.public_url)
-    serve(args.dir, host=args.host, port=port, device=args.device)
+    serve(args.dir, host=args.host, port=port, device=args.device, rounds=args.rounds)
     return 0
 
 

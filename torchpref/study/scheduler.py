@@ -1,10 +1,15 @@
-"""Compute participants' next batches off the request path.
+"""Compute participants' next batches in rounds, off the request path.
 
-One worker thread takes every participant whose batch is due at that moment (a batch is due
-when all the participant's queries are answered and fewer than N were asked) and, for each,
-tells the learner the new answers, asks the next batch, renders any clips it lacks and stores
-the queries together with the learner's checkpoint in one transaction. The request handlers
-only look at the database and say ``preparing`` meanwhile.
+A round takes every participant whose batch is due at its start (a batch is due when all the
+participant's queries are answered and fewer than N were asked, or the last answers are not
+yet in a checkpoint) and, for each, tells the learner the new answers, asks the next batches
+of all of them together, renders any clips they lack and stores each participant's queries
+with their learner's checkpoint in one transaction. :meth:`Scheduler.run_rounds` runs rounds
+back to back for as long as anyone is due (continuous batching) and otherwise waits for
+another connection's commit (``PRAGMA data_version``): it learns of answers from the database
+alone, so it can run in a process of its own (:mod:`torchpref.study.rounds`). It publishes its
+state in the database (the round running, the measured round times, the back-offs), from
+which the server tells a waiting page when to ask again.
 
 A learner is kept in memory between batches; after a restart it is restored from its latest
 checkpoint (its content digests checked, and checked against the answer log) and told the
@@ -15,17 +20,59 @@ seed, which gives the very learner an uninterrupted run would have.
 
 from __future__ import annotations
 
+import os
 import random
 import sys
-import threading
 import time
 import traceback
+from collections import deque
 
 from ..errors import TorchprefError
 from .store import Participant, Query, StaleBatch
 from .study import Study, learner_checkpoint, left_side
 
 MAX_BACKOFF_S = 60.0  # the longest wait between two attempts at a participant's failing batch
+POLL_S = 0.02  # how often an idle round loop looks for another connection's commit
+
+
+class RoundTimes:
+    """The measured times of recent rounds, fitted as ``fixed + per_participant * n`` seconds.
+
+    Args:
+        keep: how many recent rounds the fit uses.
+    """
+
+    def __init__(self, keep: int = 32):
+        self.rounds: deque[tuple[int, float]] = deque(maxlen=keep)
+
+    def add(self, participants: int, seconds: float) -> None:
+        """Record a round of ``participants`` that took ``seconds``."""
+        self.rounds.append((max(1, participants), seconds))
+
+    def fit(self) -> tuple[float, float] | None:
+        """``(fixed_s, per_participant_s)``, both at least 0, by least squares; None before any round.
+
+        >>> times = RoundTimes()
+        >>> for n in (1, 2, 4):
+        ...     times.add(n, 0.1 + 0.05 * n)
+        >>> [round(x, 3) for x in times.fit()]
+        [0.1, 0.05]
+        """
+        if not self.rounds:
+            return None
+        ns = [float(n) for n, _ in self.rounds]
+        ss = [s for _, s in self.rounds]
+        mean_n, mean_s = sum(ns) / len(ns), sum(ss) / len(ss)
+        var = sum((n - mean_n) ** 2 for n in ns)
+        if var > 0:
+            per = sum((n - mean_n) * (s - mean_s) for n, s in zip(ns, ss)) / var
+            fixed = mean_s - per * mean_n
+            if per >= 0 and fixed >= 0:
+                return fixed, per
+            if per < 0:
+                return mean_s, 0.0
+        # one size of round only, or a negative intercept: proportional to the participants
+        return 0.0, sum(n * s for n, s in zip(ns, ss)) / sum(n * n for n in ns)
 
 
 class Scheduler:
@@ -38,117 +85,89 @@ class Scheduler:
     def __init__(self, study: Study):
         self.study = study
         self.learners: dict[str, object] = {}
-        self._due: set[str] = set()
-        self._busy: set[str] = set()
         self._failed: dict[str, str] = {}
         self._retry_at: dict[str, tuple[float, int]] = {}  # pid -> (monotonic time, failures in a row)
         self.rebuilt: dict[str, str] = {}  # pid -> why its learner was last rebuilt from the log
-        self._cond = threading.Condition()
-        self._stop = False
-        self._thread: threading.Thread | None = None
-        self.batch_seconds = 0.2  # a round's running time (all due batches together), for retry_after_ms
+        self.times = RoundTimes()
 
-    # ---- control ---------------------------------------------------------------------------
-    def start(self) -> None:
-        """Start the worker and queue every participant whose batch is already due."""
-        self._thread = threading.Thread(target=self._run, name="torchpref-scheduler", daemon=True)
-        self._thread.start()
-        for p in self.study.store.participants():
-            if not p.revoked:
-                self.request(p.id)
+    # ---- the round loop ----------------------------------------------------------------------
+    def due(self) -> list[str]:
+        """The participants due now (from the database), less those backing off after a failure."""
+        now = time.monotonic()
+        return [
+            pid
+            for pid in self.study.store.due_participants(self.study.config.queries)
+            if pid not in self._retry_at or self._retry_at[pid][0] <= now
+        ]
 
-    def stop(self, timeout: float = 30.0) -> None:
-        """Stop after the batch in progress."""
-        with self._cond:
-            self._stop = True
-            self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout)
+    def run_rounds(self, stop) -> None:
+        """Run rounds until ``stop.is_set()``: each takes everyone due at its start.
 
-    def request(self, pid: str) -> bool:
-        """Queue ``pid`` if their batch is due; True when it is due or being computed.
+        Between rounds it waits, polling every :data:`POLL_S`, for another connection to
+        commit (an answer, a new participant) or for a back-off to end; the state it publishes
+        (:meth:`publish`) says when a round started and how long rounds take.
 
-        After a failed attempt the next one waits (1 s, doubling with each failure in a row, at
-        most :data:`MAX_BACKOFF_S`), however often the participant's page asks.
-        """
-        with self._cond:
-            if pid in self._busy or pid in self._due:
-                return True
-        if not self.is_due(pid):
-            return False
-        retry = self._retry_at.get(pid)
-        if retry is not None and time.monotonic() < retry[0]:
-            return True  # backing off after a failure
-        with self._cond:
-            self._due.add(pid)
-            self._cond.notify_all()
-        return True
-
-    def wait_idle(self, timeout: float = 60.0) -> bool:
-        """Wait until no batch is due or being computed; False on timeout."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while self._due or self._busy:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cond.wait(min(left, 0.05))
-        return True
-
-    def retry_after_ms(self) -> int:
-        """A polling interval for a participant whose batch is being computed.
-
-        Everyone due is computed in the next round together, so a participant waits for at
-        most the round in progress and their own: poll at half a recent round's time, between
-        0.1 and 1 s.
-        """
-        return int(min(1_000, max(100, 1000 * self.batch_seconds / 2)))
-
-    def failure(self, pid: str) -> str | None:
-        """The error of the last failed attempt at ``pid``'s batch, if it failed."""
-        return self._failed.get(pid)
-
-    def is_due(self, pid: str) -> bool:
-        """All the participant's queries answered, and fewer than N asked or the last answers untold.
-
-        After the last answer the learner takes it too, so its final state is kept.
+        Args:
+            stop: a ``threading.Event`` (or anything with ``is_set()`` and ``wait(seconds)``).
         """
         store = self.study.store
-        answered, asked = store.counts(pid)
-        if answered != asked:
-            return False
-        learning = store.learning_count(pid)
-        if learning < self.study.config.queries:
-            return True
-        return store.checkpointed_answers(pid) < learning
+        self.publish(None)
+        while not stop.is_set():
+            version = store.data_version()
+            due = self.due()
+            if due:
+                self.round(due)
+                continue
+            wake = min((t for t, _ in self._retry_at.values()), default=None)
+            while not stop.wait(POLL_S):
+                if store.data_version() != version or (wake is not None and time.monotonic() >= wake):
+                    break
 
-    # ---- the worker ------------------------------------------------------------------------
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._due and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-                due = sorted(self._due)  # everyone due now is computed together
-                self._due.clear()
-                self._busy.update(due)
-            start = time.perf_counter()
-            try:
-                self.advance_many(due)
-            except Exception:  # a bug, not one participant's problem: log it, retry on request
-                print("torchpref study: computing the next batches failed:", file=sys.stderr)
-                traceback.print_exc()
-                for pid in due:
-                    self._failed[pid] = "internal error"
-                    self.learners.pop(pid, None)
-                    self._back_off(pid)
-            finally:
-                with self._cond:
-                    self._busy.difference_update(due)
-                    self._cond.notify_all()
-            elapsed = time.perf_counter() - start
-            self.batch_seconds = 0.8 * self.batch_seconds + 0.2 * elapsed
+    def round(self, due: list[str]) -> None:
+        """One round: the next batches of ``due``, chosen together and stored; its time recorded."""
+        fit = self.times.fit()
+        expected = None if fit is None else fit[0] + fit[1] * len(due)
+        self.publish({"started": time.time(), "participants": len(due), "expected_s": expected})
+        start = time.perf_counter()
+        try:
+            self.advance_many(due)
+        except Exception:  # a bug, not one participant's problem: log it, retry after a back-off
+            print("torchpref study: computing the next batches failed:", file=sys.stderr)
+            traceback.print_exc()
+            for pid in due:
+                self._failed[pid] = "internal error"
+                self.learners.pop(pid, None)
+                self._back_off(pid)
+        self.times.add(len(due), time.perf_counter() - start)
+        stuck = set(due) & set(self.due()) - set(self._failed)
+        for pid in stuck:  # nothing stored and no error: do not spin on them
+            self._back_off(pid)
+        self.publish(None)
+
+    def publish(self, running: dict | None) -> None:
+        """Store the loop's state in the database (:meth:`Store.round_state` reads it).
+
+        ``{"worker": pid, "round": running, "fixed_s", "per_participant_s", "last_participants",
+        "backing_off": {participant: [until (UNIX time), problem]}, "at": UNIX time}``.
+        """
+        fit = self.times.fit()
+        now, wall = time.monotonic(), time.time()
+        backing = {
+            pid: [wall + (t - now), self._failed.get(pid, "no progress")]
+            for pid, (t, _) in self._retry_at.items()
+            if t > now
+        }
+        self.study.store.set_round_state(
+            {
+                "worker": os.getpid(),
+                "round": running,
+                "fixed_s": None if fit is None else fit[0],
+                "per_participant_s": None if fit is None else fit[1],
+                "last_participants": self.times.rounds[-1][0] if self.times.rounds else None,
+                "backing_off": backing,
+                "at": wall,
+            }
+        )
 
     def advance(self, pid: str) -> list[Query]:
         """Compute and store ``pid``'s next batch (nothing when it is not due).

@@ -17,7 +17,9 @@ the page moves out of the address bar at once; the admin token only in the heade
 - ``GET /api/admin/status`` and ``GET /api/admin/export``: need the admin token.
 
 Handlers are plain functions, which Starlette runs in its thread pool, so a commit's fsync
-never blocks the event loop; batches are computed by the :class:`Scheduler`'s thread.
+never blocks the event loop. Batches are computed in rounds by a worker process started and
+stopped with the app (:class:`~torchpref.study.rounds.RoundProcess`), which learns of answers
+from the database: a POST stores its answer and replies, nothing more.
 
 :func:`serve` bounds what a slow or idle client can hold: a request's headers must arrive
 within :data:`HEADER_TIMEOUT_S` of the connection (or of the previous reply), a POST body within
@@ -46,7 +48,7 @@ MAX_BODY = 4096  # bytes of a POST body
 HEADER_TIMEOUT_S = 10.0  # a request's line and headers, from the connection or the previous reply
 BODY_TIMEOUT_S = 10.0  # a POST body, once its headers are in
 KEEP_ALIVE_TIMEOUT_S = 5  # an idle kept-alive connection (uvicorn's timeout_keep_alive)
-MAX_CONNECTIONS = 256  # open connections at once; beyond it a new one gets 503 and is closed
+MAX_CONNECTIONS = 1024  # open connections at once; beyond it a new one gets 503 and is closed
 _CLIP_RE = re.compile(r"^[0-9a-f]{64}$")
 _QUERY_RE = re.compile(r"^q[0-9a-f]{16}$")
 SECURITY_HEADERS = {
@@ -69,12 +71,14 @@ def _starlette():
         ) from err
 
 
-def create_app(study: Study, scheduler=None):
-    """The ASGI app serving ``study`` (its scheduler started and stopped with the app).
+def create_app(study: Study, rounds=None):
+    """The ASGI app serving ``study`` (its rounds started and stopped with the app).
 
     Args:
         study: the open study.
-        scheduler: the batch worker (default: a new :class:`~torchpref.study.scheduler.Scheduler`).
+        rounds: where the batches are computed: a :class:`~torchpref.study.rounds.RoundProcess`
+            (the default: a worker process) or :class:`~torchpref.study.rounds.RoundThread`
+            (a thread of this process), or ``"process"`` / ``"thread"`` for a new one.
     """
     _starlette()
     from contextlib import asynccontextmanager
@@ -84,9 +88,14 @@ def create_app(study: Study, scheduler=None):
     from starlette.responses import FileResponse, JSONResponse, Response
     from starlette.routing import Route
 
-    from .scheduler import Scheduler
+    from .rounds import RoundProcess, RoundThread
 
-    scheduler = scheduler if scheduler is not None else Scheduler(study)
+    if rounds is None or rounds == "process":
+        rounds = RoundProcess(study)
+    elif rounds == "thread":
+        rounds = RoundThread(study)
+    elif isinstance(rounds, str):
+        raise ValueError(f"rounds must be 'process' or 'thread', not {rounds!r}")
     store, config = study.store, study.config
     clips = study.clip_store()
     instructions = render_markdown(read_instructions(study.directory, config.task))
@@ -144,13 +153,8 @@ def create_app(study: Study, scheduler=None):
             return ok(describe(query, answered))
         if answered >= config.total:
             return ok({"done": True, "answered": answered, "total": config.total})
-        scheduler.request(participant.id)
-        body = {"preparing": True, "retry_after_ms": scheduler.retry_after_ms(), "answered": answered,
-                "total": config.total}  # fmt: skip
-        failure = scheduler.failure(participant.id)
-        if failure is not None:
-            body["problem"] = "the next queries could not be prepared yet; retrying"
-        return ok(body)
+        return ok({"preparing": True, **rounds.preparing(participant), "answered": answered,
+                   "total": config.total})  # fmt: skip
 
     async def post_answer(request: Request) -> Response:
         participant, err = participant_of(request)
@@ -195,8 +199,6 @@ def create_app(study: Study, scheduler=None):
             return error(409, str(conflict))
         except Revoked:
             return error(403, "this link was revoked by the study's organisers")
-        if not stored.duplicate:
-            await run_in_threadpool(scheduler.request, participant.id)  # due when the batch is complete
         return ok(
             {
                 "stored": True,
@@ -247,11 +249,11 @@ def create_app(study: Study, scheduler=None):
 
     @asynccontextmanager
     async def lifespan(app):
-        scheduler.start()
+        rounds.start()
         try:
             yield
         finally:
-            scheduler.stop()
+            rounds.stop()
 
     app = Starlette(
         routes=[
@@ -282,15 +284,29 @@ def create_app(study: Study, scheduler=None):
 
         await app(scope, receive, send_with_headers if scope["type"] == "http" else send)
 
-    with_headers.scheduler = scheduler  # type: ignore[attr-defined]
+    with_headers.rounds = rounds  # type: ignore[attr-defined]
     return with_headers
 
 
-def serve(directory: str | Path, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu") -> None:
+def serve(
+    directory: str | Path,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    device: str = "cpu",
+    rounds: str = "process",
+) -> None:
     """Serve the study in ``directory`` until interrupted (Ctrl-C or SIGTERM).
 
     Prints ``serving <study> on http://host:port`` once the socket listens (``port=0`` picks a
     free port and prints it).
+
+    Args:
+        directory: the study folder.
+        host: the address to listen on.
+        port: the port (0: a free one).
+        device: where the learners compute.
+        rounds: ``"process"`` (a worker process computes the batches) or ``"thread"`` (a
+            thread of the server's own process).
     """
     _starlette()
     import uvicorn
@@ -302,7 +318,7 @@ def serve(directory: str | Path, host: str = "127.0.0.1", port: int = 8000, devi
             f"{study.store.path} is damaged ({problem}); restore it from a backup before serving it"
         )
     study.pool  # noqa: B018 (load and verify the pool before the first participant arrives)
-    app = create_app(study)
+    app = create_app(study, rounds)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     # IPPROTO_TCP, so that asyncio sets TCP_NODELAY on each connection (else Nagle's algorithm
     # and delayed ACKs add about 40 ms to a reply on a kept-alive connection)

@@ -8,7 +8,8 @@ a network share.
 
 Tables (schema version :data:`SCHEMA_VERSION`):
 
-- ``meta``: the schema version, the configuration (JSON) and the admin token's hash;
+- ``meta``: the schema version, the configuration (JSON), the admin token's hash and what
+  the round worker last published (:data:`ROUND_STATE`);
 - ``participants``: id, number, name, the token's SHA-256, seed, revocation time;
 - ``trajectories``: each pool trajectory's clip id (the SHA-256 of its WebM file);
 - ``queries``: every query handed out, with its opaque id, the participant, its place in the
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import math
 import os
 import secrets
@@ -39,6 +41,7 @@ from ..errors import StudyError
 SCHEMA_VERSION = 3
 BUSY_TIMEOUT_MS = 30_000
 DATABASE = "study.sqlite"
+ROUND_STATE = "round_state"  # the meta key under which the round worker publishes its state
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -521,6 +524,52 @@ class Store:
         """Answers the participant's latest learner checkpoint was told (0 without a checkpoint)."""
         told = self.read("SELECT MAX(answered) FROM checkpoints WHERE participant = ?", (pid,))[0][0]
         return int(told or 0)
+
+    def due_participants(self, queries: int) -> list[str]:
+        """Participants whose next batch is due, in the order they were added (one snapshot).
+
+        Due: not revoked, every query answered, and fewer than ``queries`` learning queries
+        asked, or the latest checkpoint told fewer answers than there are (the final one, kept
+        after the last answer, is still to store).
+        """
+        rows = self.read(
+            "SELECT id FROM (SELECT p.id AS id, p.number AS number, "
+            "(SELECT COUNT(*) FROM answers a WHERE a.participant = p.id) AS answered, "
+            "(SELECT COUNT(*) FROM queries q WHERE q.participant = p.id) AS asked, "
+            "(SELECT COUNT(*) FROM queries q WHERE q.participant = p.id AND q.repeat_of IS NULL) "
+            "AS learning, "
+            "(SELECT COALESCE(MAX(c.answered), 0) FROM checkpoints c WHERE c.participant = p.id) AS told "
+            "FROM participants p WHERE p.revoked_at IS NULL) "
+            "WHERE answered = asked AND (learning < ? OR told < learning) ORDER BY number",
+            (int(queries),),
+        )
+        return [r[0] for r in rows]
+
+    def last_answer_at(self, pid: str) -> float | None:
+        """When the participant's latest answer was stored (None before the first)."""
+        return self.read("SELECT MAX(answered_at) FROM answers WHERE participant = ?", (pid,))[0][0]
+
+    def data_version(self) -> int:
+        """SQLite's ``PRAGMA data_version`` on this thread's connection.
+
+        It changes whenever another connection (of any process) commits, and is cheap to read:
+        the round worker polls it to learn that answers came in.
+        """
+        return int(self.read("PRAGMA data_version")[0][0])
+
+    def round_state(self) -> dict[str, Any]:
+        """What the round worker last published (:data:`ROUND_STATE` in ``meta``), or ``{}``."""
+        text = self.get_meta(ROUND_STATE)
+        try:
+            state = json.loads(text) if text else {}
+        except ValueError:
+            return {}
+        return state if isinstance(state, dict) else {}
+
+    def set_round_state(self, state: dict[str, Any]) -> None:
+        """Publish the round worker's state (its rounds' times, the round running, back-offs)."""
+        with self.transaction() as db:
+            self.set_meta(db, ROUND_STATE, json.dumps(state, allow_nan=False))
 
     def record_answer(self, pid: str, query_id: str, answer: str) -> Stored:
         """Store an answer in one transaction, committed before this returns.
