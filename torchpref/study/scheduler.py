@@ -89,6 +89,7 @@ class Scheduler:
         self._retry_at: dict[str, tuple[float, int]] = {}  # pid -> (monotonic time, failures in a row)
         self.rebuilt: dict[str, str] = {}  # pid -> why its learner was last rebuilt from the log
         self.times = RoundTimes()
+        self.planted_repeats = study.config.planted_repeats  # fixed for the study's life
 
     # ---- the round loop ----------------------------------------------------------------------
     def due(self) -> list[str]:
@@ -297,7 +298,7 @@ class Scheduler:
         yet, shown with its sides swapped, at a position drawn from the study seed.
         """
         config = self.study.config
-        if not 1 <= batch_no <= config.planted_repeats:
+        if not 1 <= batch_no <= self.planted_repeats:
             return None
         repeated = {q.repeat_of for q in queries if q.repeat_of is not None}
         candidates = [q for q in learning if q.answer is not None and q.id not in repeated]

@@ -97,6 +97,7 @@ def create_app(study: Study, rounds=None):
     elif isinstance(rounds, str):
         raise ValueError(f"rounds must be 'process' or 'thread', not {rounds!r}")
     store, config = study.store, study.config
+    total, answers = config.total, list(config.answers)  # fixed for the study's life
     clips = study.clip_store()
     instructions = render_markdown(read_instructions(study.directory, config.task))
 
@@ -136,8 +137,8 @@ def create_app(study: Study, rounds=None):
             "left": clip_url(left) if config.clips else None,
             "right": clip_url(right) if config.clips else None,
             "answered": answered,
-            "total": config.total,
-            "answers": list(config.answers),
+            "total": total,
+            "answers": answers,
         }
 
     def get_instructions(request: Request) -> Response:
@@ -151,10 +152,10 @@ def create_app(study: Study, rounds=None):
         answered, _ = store.counts(participant.id)
         if query is not None:
             return ok(describe(query, answered))
-        if answered >= config.total:
-            return ok({"done": True, "answered": answered, "total": config.total})
+        if answered >= total:
+            return ok({"done": True, "answered": answered, "total": total})
         return ok({"preparing": True, **rounds.preparing(participant), "answered": answered,
-                   "total": config.total})  # fmt: skip
+                   "total": total})  # fmt: skip
 
     async def post_answer(request: Request) -> Response:
         participant, err = participant_of(request)
@@ -187,8 +188,8 @@ def create_app(study: Study, rounds=None):
         query_id, answer = data.get("query"), data.get("answer")
         if not isinstance(query_id, str) or not _QUERY_RE.match(query_id):
             return error(404, "unknown query")
-        if answer not in config.answers:
-            return error(422, f"answer must be one of {', '.join(config.answers)}")
+        if answer not in answers:
+            return error(422, f"answer must be one of {', '.join(answers)}")
         from starlette.concurrency import run_in_threadpool
 
         try:
@@ -206,8 +207,8 @@ def create_app(study: Study, rounds=None):
                 "query": query_id,
                 "answer": stored.query.answer,
                 "answered": stored.answered,
-                "total": config.total,
-                "done": stored.answered >= config.total,
+                "total": total,
+                "done": stored.answered >= total,
             }
         )
 
