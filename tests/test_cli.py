@@ -187,7 +187,7 @@ def test_nonbatch_run_records_synthesised_queries(tmp_path):
 
 def test_nonbatch_needs_batch_size_one(capsys):
     assert main(["run", "--method", "nonbatch", "--batch-size", "10", "--quiet", "--pool-size", "100"]) == 2
-    assert "the nonbatch method asks one query at a time; got batch size 10" in capsys.readouterr().err
+    assert "the nonbatch method asks one query at a time; got --batch-size 10" in capsys.readouterr().err
 
 
 def test_optimize_recovers_sign_of_w_on_lds(capsys):
@@ -232,7 +232,8 @@ def test_information_gain_with_the_paper_likelihood_is_refused(capsys):
     assert main(["run", *SMALL, "--objective", "information_gain", "--likelihood", "paper"]) == 2
     err = capsys.readouterr().err
     assert (
-        "--objective information_gain needs the softmax likelihood" in err and "--likelihood softmax" in err
+        "--objective information_gain needs --likelihood softmax or --weak, not --likelihood paper" in err
+        and "the paper's likelihood does not sum to 1 over the answers" in err
     )
     assert err.count("\n") == 1
 

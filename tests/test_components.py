@@ -77,7 +77,7 @@ def test_the_noise_model_comes_from_a_given_sampler_or_a_given_model(pool):
 def test_combinations_that_cannot_work_are_refused_where_the_learner_is_built(pool):
     with pytest.raises(UnsupportedError, match="one noise model serves the whole run"):
         ActiveLearner(pool, likelihood="softmax", sampler=AdaptiveMetropolis(3, PaperApproximation()))
-    with pytest.raises(UnsupportedError, match='objective "information_gain" needs likelihood="softmax"'):
+    with pytest.raises(UnsupportedError, match='objective="information_gain" needs likelihood="softmax"'):
         ActiveLearner(pool, objective=InformationGain, sampler=AdaptiveMetropolis(3, PaperApproximation()))
     with pytest.raises(ValueError, match="the sampler has dim=4 but the pool's features have 3"):
         ActiveLearner(pool, sampler=AdaptiveMetropolis(4))

@@ -180,7 +180,7 @@ def test_the_objective_and_the_likelihood_follow_each_other_unless_given(pool):
     assert learner(pool, objective="volume_removal", beta=1.0).likelihood == "paper"
     assert learner(pool, objective="volume_removal", likelihood="softmax").likelihood == "softmax"
     assert learner(pool, objective="information_gain").likelihood == "softmax"
-    with pytest.raises(ValueError, match='objective "information_gain" needs likelihood="softmax"'):
+    with pytest.raises(ValueError, match='objective="information_gain" needs likelihood="softmax"'):
         learner(pool, objective="information_gain", likelihood="paper")
 
 

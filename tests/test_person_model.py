@@ -286,9 +286,11 @@ def test_fixing_beta_and_the_prior_are_checked(driver_pool):
         ActiveLearner(driver_pool, likelihood="paper", prior="scaled")
     assert ActiveLearner(driver_pool, beta=2.0).beta == 2.0
     assert ActiveLearner(driver_pool, prior="sphere").beta == 1.0  # a prior of unit w: beta fixed
-    with pytest.raises(UnsupportedError, match='prior "scaled" infers beta'):
+    with pytest.raises(UnsupportedError, match='prior="scaled" infers the rationality; leave beta out'):
         ActiveLearner(driver_pool, beta=2.0, prior="scaled")
-    with pytest.raises(UnsupportedError, match="beta_prior=.* is the prior of an inferred beta"):
+    with pytest.raises(
+        UnsupportedError, match="beta_prior is the prior of an inferred rationality; it does not go with beta"
+    ):
         ActiveLearner(driver_pool, beta=2.0, beta_prior=(3.0, 1.0))
     with pytest.raises(ValidationError, match="beta_prior must be a pair"):
         ActiveLearner(driver_pool, beta_prior=(3.0,))
@@ -342,7 +344,7 @@ def test_run_records_beta_and_takes_the_person_model_flags(tmp_path, capsys):
     capsys.readouterr()
     for flags, message in [
         (["--beta", "1", "--beta-prior", "3,1"], "--beta-prior is the prior of an inferred rationality"),
-        (["--beta-prior", "3"], "--beta-prior takes two positive numbers"),
+        (["--beta-prior", "3"], "--beta-prior must be a pair of positive numbers"),
         (["--user-agreement", "1.2"], r"--user-agreement must be in \(0.5, 1\)"),
         (["--user", "oracle", "--user-agreement", "0.9"], "sets a softmax user's rationality"),
         (["--beta", "2", "--prior", "scaled"], "--prior scaled infers the rationality"),

@@ -319,7 +319,10 @@ def test_the_learner_refuses_what_cannot_work(lds_pool):
     softmax = ActiveLearner(lds_pool, batch_size=2, num_samples=50)
     with pytest.raises(ValidationError, match='ties need likelihood "weak"'):
         softmax.tell(softmax.ask().ids, [0, 1])
-    with pytest.raises(UnsupportedError, match="no form for tie answers; use objective information_gain"):
+    with pytest.raises(
+        UnsupportedError,
+        match=r'no form for tie answers \(likelihood="weak"\); use objective="information_gain"',
+    ):
         ActiveLearner(lds_pool, objective="volume_removal", likelihood="weak")
     with pytest.raises(UnsupportedError, match='delta=0.5 is the tie threshold of likelihood="weak"'):
         ActiveLearner(lds_pool, likelihood="softmax", delta=0.5)
@@ -349,7 +352,7 @@ def cache(tmp_path, monkeypatch):
         (["--weak", "--objective", "volume_removal"], "no form for tie answers"),
         (["--weak", "--method", "nonbatch"], "--weak does not work with --method nonbatch"),
         (["--weak", "--delta", "0"], "--delta must be"),
-        (["--delta", "2"], "--delta is the tie threshold of --weak"),
+        (["--delta", "2"], "--delta 2.0 is the tie threshold of --weak"),
         (["--user", "weak"], "needs --weak"),
     ],
 )

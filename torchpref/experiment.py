@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ValidationError
+from .spec import NONBATCH, LearnerSpec, default_batch_size
 
 # the task and pool when the settings leave them out
 RUN_DEFAULTS = {"task": "lds", "task_dim": 4, "pool_size": 50_000, "pool_seed": 0}
-NONBATCH = "nonbatch"
 NONBATCH_STARTS = 1000  # the default pool of nonbatch on a simulator: starts for its search
 
 # every setting of a run, in the order of the run JSON's config, with its default (None: resolved
@@ -57,11 +57,6 @@ def run_settings(**given: Any) -> dict[str, Any]:
     if unknown:
         raise ValidationError(f"unknown run setting '{unknown[0]}'; known: {', '.join(SETTINGS)}")
     return {**SETTINGS, **given}
-
-
-def default_batch_size(method: str) -> int:
-    """The batch size when the settings leave it out: 1 for the non-batch method, else 10."""
-    return 1 if method == NONBATCH else 10
 
 
 def batch_size_of(settings: Mapping[str, Any]) -> int:
@@ -269,26 +264,13 @@ def learned_holdout(settings: Mapping[str, Any], pool, task):
     return HeldOut.sample(task, settings["holdout"], holdout_seed(pool))
 
 
-def learner_options(settings: Mapping[str, Any], w_true, callbacks: Sequence, device, workers: int) -> dict:
-    """The learner keywords that both learners take from a run's settings."""
-    return dict(
-        selector=settings["method"],
-        objective=settings["objective"],
-        likelihood=settings["likelihood"],
-        beta=settings["beta"],
-        **({} if settings["beta_prior"] is None else {"beta_prior": settings["beta_prior"]}),
-        batch_size=batch_size_of(settings),
-        prefilter=settings["prefilter"],
-        num_samples=settings["samples"],
-        sampler=settings["sampler"],
-        prior=settings["prior"],
-        allow_repeats=settings["allow_repeats"],
-        w_true=w_true,
-        callbacks=list(callbacks),
-        seed=settings["seed"],
-        device=device,
-        workers=workers,
-    )
+def learner_spec(settings: Mapping[str, Any]) -> LearnerSpec:
+    """The learner's recipe in a run's settings (:meth:`~torchpref.spec.LearnerSpec.from_settings`).
+
+    Raises:
+        SpecError: options that do not fit together (the rule, in keyword words).
+    """
+    return LearnerSpec.from_settings(settings)
 
 
 def make_learner(
@@ -301,41 +283,27 @@ def make_learner(
     device: Any = "cpu",
     workers: int = 1,
 ):
-    """The learner of the settings over the opened pool (learned features: the neural learner).
+    """The learner of the settings' spec over the opened pool (learned features: the neural learner).
 
     Raises:
-        ValidationError: learned features with the non-batch method, without a task, or with an
-            ensemble or feature dimension below 1.
+        SpecError: the settings' learner options do not fit together, or learned features over
+            a pool without a task.
     """
     from torchpref.learner import ActiveLearner
 
-    pool, task = opened.pool, opened.task
-    options = learner_options(settings, user.w_true, callbacks, device, workers)
-    if settings["features"] != "learned":
-        return ActiveLearner(
-            pool,
-            **options,
-            delta=settings["delta"] if settings["likelihood"] == "weak" else None,
-            scoring=settings["scoring"],
-            holdout=holdout,
-            task=task,
-        )
-    from torchpref.features import Learned
-
-    if settings["method"] == NONBATCH:
-        raise ValidationError("learned features choose from the pool; the nonbatch method is not supported")
-    if task is None:
-        raise ValidationError("learned features re-simulate trajectories; give a pool built from a task")
-    for name in ("ensemble", "feature_dim"):
-        if settings[name] < 1:
-            raise ValidationError(f"{name} must be at least 1, got {settings[name]}")
-    features = Learned(
-        net=settings["feature_net"],
-        feature_dim=settings["feature_dim"],
-        ensemble=settings["ensemble"],
-        pretrain=settings["pretrain"],
+    spec = learner_spec(settings)
+    spec.check_pool(opened.task is not None)
+    return ActiveLearner(
+        opened.pool,
+        **spec.learner_kwargs(),
+        w_true=user.w_true,
+        callbacks=list(callbacks),
+        seed=settings["seed"],
+        device=device,
+        workers=workers,
+        holdout=holdout,
+        task=opened.task,
     )
-    return ActiveLearner(pool, features=features, task=task, holdout=holdout, **options)
 
 
 @dataclass

@@ -17,6 +17,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from torchpref.spec import (  # noqa: F401 (the learner's names and defaults, torch-free)
+    NONBATCH,
+    SCORING,
+    default_batch_size,
+    default_objective,
+)
+
 
 class Names(tuple):
     """A registry's built-in names; ``.names()`` as :class:`~torchpref.registry.Registry` has it.
@@ -56,8 +63,6 @@ SELECTORS = Names(
 )
 USERS = Names(("oracle", "softmax", "weak"), "torchpref.users:USERS")
 FEATURE_NETS = Names(("conv", "mlp"), "torchpref.features:FEATURE_NETS")
-NONBATCH = "nonbatch"  # the method that synthesises each query instead of choosing from the pool
-SCORING = ("exact", "two_stage")
 
 _PACKAGE = Path(__file__).resolve().parents[1]
 _LEARNER = _PACKAGE / "learner" / "active.py"
@@ -117,24 +122,6 @@ def __getattr__(name: str) -> Any:
     if name in _CONSTANTS:  # the priors and the person model's defaults, read from their source
         return constant(name, _CONSTANTS[name])
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def default_batch_size(selector: object) -> int:
-    """``b`` when none is given: 1 for the non-batch method, else 10 (the paper's).
-
-    >>> default_batch_size("nonbatch"), default_batch_size("greedy")
-    (1, 10)
-    """
-    return 1 if selector == NONBATCH else 10
-
-
-def default_objective(likelihood: str | None) -> str:
-    """The objective a run uses unless given: volume removal for the paper's likelihood.
-
-    >>> default_objective(None), default_objective("paper")
-    ('information_gain', 'volume_removal')
-    """
-    return "volume_removal" if likelihood == "paper" else "information_gain"
 
 
 def is_import_path(name: str) -> bool:

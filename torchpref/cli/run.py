@@ -18,7 +18,7 @@ import time
 
 from . import preflight, run_pool
 from .common import UsageError
-from .run_checks import check_arguments, check_learned, check_queries_fit, settings_of, workers
+from .run_checks import check_arguments, check_pool, check_queries_fit, settings_of, workers
 from .run_flags import add_flags
 from .run_output import collector, save_result, summary_table, write_interrupted
 from .run_resume import load_saved_run, resume_arguments, save_callback
@@ -77,8 +77,7 @@ def execute(args) -> int:
     if args.w_true is not None and len(args.w_true) != d:
         owner = f"task '{task.name}'" if task is not None else f"the pool in {args.pool}"
         raise UsageError(f"--w-true has {len(args.w_true)} entries but {owner} has {d} features")
-    if args.features == "learned":
-        check_learned(args, task)
+    check_pool(args, task)
     if args.holdout and saved_run is None and task is None:
         print(
             f"note: no holdout accuracy: the pool in {args.pool} has no task to simulate held-out pairs",

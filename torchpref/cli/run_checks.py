@@ -1,32 +1,68 @@
 """``torchpref run``'s checks of its flags, in flag words, before any work (most before torch loads).
 
-Counts, seeds, weights, output places and memory are checked here; the rules of the learner's
-configuration are the learner spec's, reworded in flags.
+Counts, seeds, weights, output places, the simulated user and memory are checked here. The
+learner's options are checked by its spec (:class:`torchpref.spec.LearnerSpec`, where each
+rule is stated), whose errors :func:`learner_spec` rewords in flags.
 """
 
 from __future__ import annotations
 
-import math
+from typing import Any
 
 from . import preflight
 from .common import RUN_DEFAULTS, UsageError
+
+
+def flag(name: str) -> str:
+    """The flag of a run setting: ``batch_size`` -> ``--batch-size``."""
+    return "--" + name.replace("_", "-")
+
+
+def flag_words(args):
+    """How a spec error names an option on this command line: ``(name, value) -> "--name value"``.
+
+    The weak likelihood is ``--weak`` unless the run asked for it as ``--likelihood weak``.
+    """
+
+    def word(name: str, value: Any) -> str:
+        if name == "likelihood" and value == "weak":
+            return "--likelihood weak" if args.likelihood == "weak" and not args.weak else "--weak"
+        if value is None or value is True:
+            return flag(name)
+        if isinstance(value, (list, tuple)):
+            return f"{flag(name)} {','.join(map(str, value))}"
+        return f"{flag(name)} {value}"
+
+    return word
+
+
+def learner_spec(args):
+    """The run's :class:`~torchpref.spec.LearnerSpec` from its flags; a rule it breaks, in flags.
+
+    Raises:
+        UsageError: the spec's error, worded in flags (``--objective`` for ``objective=``).
+    """
+    from torchpref.experiment import learner_spec as spec_of
+    from torchpref.spec import SpecError
+
+    try:
+        return spec_of(vars(args))
+    except SpecError as err:
+        raise UsageError(err.worded(flag_words(args), flag)) from None
 
 
 def check_arguments(args, batch_size: int) -> None:
     """Checks that need neither torch nor the task: counts, seeds, weights, output places."""
     from torchpref.experiment import pool_size_of
 
-    for name in ("queries", "samples"):
-        if getattr(args, name) < 1:
-            raise UsageError(f"--{name} must be positive, got {getattr(args, name)}")
-    if batch_size < 1:
-        raise UsageError(f"--batch-size must be positive, got {batch_size}")
+    if args.queries < 1:
+        raise UsageError(f"--queries must be positive, got {args.queries}")
+    learner_spec(args)  # every rule of the learner's options (--batch-size positive among them)
     if args.queries % batch_size:
         raise UsageError(f"--queries {args.queries} is not a multiple of --batch-size {batch_size}")
     if args.holdout < 0:
         raise UsageError(f"--holdout must be 0 or positive, got {args.holdout}")
     preflight.check_int(args.task_dim, "--task-dim")
-    preflight.check_int(args.prefilter, "--prefilter")
     preflight.check_int(getattr(args, "pairs_from", None), "--pairs-from")
     if getattr(args, "pairs_from", None) is not None:
         if args.pool is not None:
@@ -37,16 +73,8 @@ def check_arguments(args, batch_size: int) -> None:
     preflight.check_int(args.seed, "--seed", low=0, high=preflight.SEED_LIMIT, why=why)
     preflight.check_int(args.pool_seed, "--pool-seed", low=0, high=preflight.SEED_LIMIT, why=why)
     preflight.check_float32(args.w_true, "--w-true")
-    if args.beta is not None:
-        preflight.check_positive_float(args.beta, "--beta")
     preflight.check_positive_float(args.user_beta, "--user-beta")
-    check_person_model(args)
-    if args.objective == "information_gain" and args.likelihood == "paper":
-        raise UsageError(
-            "--objective information_gain needs the softmax likelihood (the paper's one does not "
-            "sum to 1 over the answers); use --likelihood softmax or leave --likelihood out"
-        )
-    check_weak(args)
+    check_user(args)
     if args.pool is None:
         size = pool_size_of(vars(args))
         if size >= batch_size:
@@ -63,38 +91,25 @@ def check_arguments(args, batch_size: int) -> None:
         preflight.check_writable(args.logdir, "--logdir", directory=True)
 
 
-def check_weak(args) -> None:
-    """``--weak`` and ``--delta`` against the other flags; sets the likelihood ``--weak`` implies."""
-    from .names import NONBATCH
+def check_user(args) -> None:
+    """The simulated user against the learner's flags; ``--weak`` makes it a weak user.
 
-    weak = getattr(args, "weak", False)
-    delta = getattr(args, "delta", 1.0)
-    preflight.check_positive_float(delta, "--delta")
-    if weak:
-        if args.likelihood not in (None, "weak"):
-            raise UsageError(
-                f"--weak answers need the weak likelihood, not --likelihood {args.likelihood}; "
-                "leave --likelihood out"
-            )
-        if args.objective == "volume_removal":
-            raise UsageError(
-                "--weak does not work with --objective volume_removal (it has no form for tie answers); "
-                "use --objective information_gain or leave --objective out"
-            )
-        if args.method == NONBATCH:
-            raise UsageError(f"--weak does not work with --method {NONBATCH}; choose a batch method")
+    ``--weak`` asks for tie answers from both sides: the learner's likelihood (its spec's rules)
+    and a user who gives them.
+    """
+    if args.weak:
         if args.user not in ("softmax", "weak"):
             raise UsageError(f"--weak simulates a weak-preference user; leave --user {args.user} out")
         args.likelihood, args.user = "weak", "weak"
     elif args.user == "weak":
         raise UsageError("--user weak answers 'about the same' (0), which needs --weak; add --weak")
-    elif args.likelihood == "weak" and args.objective == "volume_removal":
-        raise UsageError(
-            "--likelihood weak does not work with --objective volume_removal (it has no form for tie "
-            "answers); use --objective information_gain or leave --objective out"
-        )
-    if delta != 1.0 and args.likelihood != "weak":
-        raise UsageError("--delta is the tie threshold of --weak; add --weak (or --likelihood weak)")
+    if args.user_agreement is not None:
+        if not 0.5 < args.user_agreement < 1:
+            raise UsageError(f"--user-agreement must be in (0.5, 1), got {args.user_agreement}")
+        if args.user != "softmax":
+            raise UsageError(
+                f"--user-agreement sets a softmax user's rationality, not a {args.user!r} user's"
+            )
 
 
 def check_queries_fit(args, size: int, pool: str) -> None:
@@ -133,42 +148,14 @@ def check_task_memory(args, task, size: int, pool_flag: tuple[str, str] | None =
     )
 
 
-def check_learned(args, task) -> None:
-    """``--features learned`` against the other flags and the pool."""
-    from .names import NONBATCH
+def check_pool(args, task) -> None:
+    """The learner's spec against the pool (learned features need a task), in flags."""
+    from torchpref.spec import SpecError
 
-    if args.method == NONBATCH:
-        raise UsageError("--features learned chooses from the pool; --method nonbatch is not supported")
-    if task is None:
-        raise UsageError("--features learned re-simulates trajectories; give a pool built from a task")
-    for flag, value in (("--ensemble", args.ensemble), ("--feature-dim", args.feature_dim)):
-        if value < 1:
-            raise UsageError(f"{flag} must be at least 1, got {value}")
-
-
-def check_person_model(args) -> None:
-    """``--beta``, ``--beta-prior``, ``--prior`` and ``--user-agreement`` fit together."""
-    if args.beta_prior is not None:
-        if len(args.beta_prior) != 2 or not all(math.isfinite(v) and v > 0 for v in args.beta_prior):
-            raise UsageError(
-                "--beta-prior takes two positive numbers MEDIAN,SIGMA, got "
-                + ",".join(map(str, args.beta_prior))
-            )
-        if args.beta is not None:
-            raise UsageError(
-                "--beta-prior is the prior of an inferred rationality; it does not go with --beta"
-            )
-    if args.beta is None and args.prior in ("ball", "sphere") and args.beta_prior is not None:
-        raise UsageError(f"--prior {args.prior} fixes the rationality; --beta-prior needs it inferred")
-    if args.beta is not None and args.prior == "scaled":
-        raise UsageError("--prior scaled infers the rationality; leave --beta out")
-    if args.user_agreement is not None:
-        if not 0.5 < args.user_agreement < 1:
-            raise UsageError(f"--user-agreement must be in (0.5, 1), got {args.user_agreement}")
-        if args.user != "softmax":
-            raise UsageError(
-                f"--user-agreement sets a softmax user's rationality, not a {args.user!r} user's"
-            )
+    try:
+        learner_spec(args).check_pool(task is not None)
+    except SpecError as err:
+        raise UsageError(err.worded(flag_words(args), flag)) from None
 
 
 def workers(args) -> int:

@@ -29,6 +29,7 @@ from ..pool import QueryPool
 from ..posterior import ChainState, Sampler
 from ..posterior.samples import Samples, beta_summary
 from ..selectors import Selector
+from ..spec import check_batch_size, check_features, check_person_model
 from .active_state import Checkpoint, Saving, load_checkpoint_of
 from .ledger import Ledger
 from .loop import run_batches
@@ -169,10 +170,10 @@ class ActiveLearner(Saving):
             raise ValidationError(
                 "with learned features give the learner's options by keyword (after the pool)"
             )
-        if kwargs.get("scoring", "exact") != "exact":
-            raise UnsupportedError(
-                f"learned features score exactly; scoring={kwargs['scoring']!r} is not supported"
-            )
+        selector = kwargs.get("selector")
+        check_features(
+            "learned", selector if isinstance(selector, str) else None, kwargs.get("scoring", "exact")
+        )
         if isinstance(kwargs.get("holdout"), Tensor):
             raise UnsupportedError(
                 "learned features measure held-out accuracy on held-out trajectories: give "
@@ -236,16 +237,11 @@ class ActiveLearner(Saving):
             scale = {"beta_median": median * reference_beta(self.pool.psi), "beta_sigma": sigma}
         self.sampler = resolve_sampler(sampler, prior, self.pool.dim, self.noise, self.device, scale)
         self.beta = None if self.sampler.infers_beta else self.noise.beta
-        if self.beta is not None and beta_prior is not None:
-            raise UnsupportedError(
-                f"beta_prior={tuple(beta_prior)} is the prior of an inferred beta, but beta is fixed "
-                f"(prior {self.prior!r}); leave beta (and prior) out to infer it"
-            )
+        if beta_prior is not None:
+            named = prior if prior is not None and prior == self.sampler.prior else None
+            check_person_model(beta, beta_prior, named, self.likelihood, inferred=self.beta is None)
         if self.selector is None:  # non-batch
-            if batch_size != 1:
-                raise UnsupportedError(
-                    f"the nonbatch method asks one query at a time; got batch size {batch_size}"
-                )
+            check_batch_size(NONBATCH, batch_size)
             if task is None:
                 task = self.pool.make_task("synthesise queries (the nonbatch method)")
         self.batch_size, self.num_samples = batch_size, int(num_samples)

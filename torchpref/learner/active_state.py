@@ -25,6 +25,7 @@ from ..pool import QueryPool, content_hash, describe_spec, spec_identity
 from ..posterior import SAMPLERS, ChainState, make_sampler
 from ..posterior.samples import Samples
 from ..selectors import Selector
+from ..spec import LearnerSpec, SpecError
 from .files import read_learner_file, saved_user, write_learner_file
 from .options import NONBATCH
 from .records import BatchRecord
@@ -362,6 +363,10 @@ def load_checkpoint_of(cls: type, path: str | os.PathLike, pool: QueryPool, **ov
             f"unknown override(s) {', '.join(unknown)}; valid: callbacks, device, task, workers"
         )
     cfg = _upgraded(meta["config"])
+    try:
+        spec = LearnerSpec.from_config(cfg)  # the recipe the file carries, checked by every rule
+    except SpecError as err:
+        raise ValidationError(f"{os.fspath(path)} holds a learner that cannot be built: {err}") from None
     saved = meta["pool"]
     if spec_identity(saved["spec"]) != spec_identity(pool.spec) or saved["size"] != len(pool):
         raise PoolError(
@@ -381,19 +386,15 @@ def load_checkpoint_of(cls: type, path: str | os.PathLike, pool: QueryPool, **ov
         if sel["name"] == NONBATCH
         else Selector(sel["name"], prefilter=sel["prefilter"], **sel["options"])
     )
+    kwargs = spec.learner_kwargs()
+    for name in ("selector", "prefilter", "likelihood", "delta", "sampler", "prior"):
+        kwargs.pop(name, None)  # the file's own objects carry them, with their options
     learner = cls(
         pool,
+        **kwargs,
         selector=selector,
-        objective=cfg["objective"],
         likelihood=noise,
-        beta=cfg["beta"],
-        beta_prior=cfg.get("beta_prior"),
-        beta_scoring=cfg.get("beta_scoring", "median"),
-        batch_size=cfg["batch_size"],
-        num_samples=cfg["num_samples"],
         sampler=sampler,
-        scoring=cfg["scoring"],
-        allow_repeats=cfg["allow_repeats"],
         w_true=tensors.get("w_true"),
         holdout=tensors.get("holdout"),
         callbacks=overrides.get("callbacks", ()),

@@ -1,7 +1,8 @@
 """A learner's options: defaults, how each is resolved and checked, and its named random streams.
 
 Both learners (the task's features and learned ones) take their defaults, resolve their
-selector and noise model, and derive their random streams here, so each rule is stated once.
+selector and noise model, and derive their random streams here; the rules the options must
+fit are :mod:`torchpref.spec`'s, which these resolutions call on what they are given.
 """
 
 from __future__ import annotations
@@ -13,26 +14,28 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..checks import check_positive
 from ..errors import TorchprefTypeError, UnsupportedError, ValidationError
 from ..likelihood import NoiseModel, make_noise_model
 from ..objectives import Objective, objective_factory, objective_name
 from ..posterior import Sampler, make_sampler
 from ..posterior.base import check_prior
 from ..selectors import Selector
+from ..spec import (  # noqa: F401 (BETA_SCORING, NONBATCH, SCORING, default_batch_size: the learners')
+    BETA_SCORING,
+    NONBATCH,
+    SCORING,
+    check_delta,
+    check_objective_likelihood,
+    check_person_model,
+    default_batch_size,
+)
+from ..spec import default_objective as _default_objective_named
 
 
 def derive_seed(seed: int, stream: str) -> int:
     """A seed for one named random stream of a run (sampler, selector, ...)."""
     words = [int(seed), *stream.encode()]
     return int(np.random.SeedSequence(words).generate_state(1, np.uint64)[0] >> np.uint64(1))
-
-
-NONBATCH = "nonbatch"  # the selector value that synthesises each query instead of choosing from the pool
-SCORING = ("exact", "two_stage")
-
-
-DEFAULT_OBJECTIVE = "information_gain"  # measured best against the paper's setting: docs/results/same_work.md
 
 
 def default_objective(likelihood: str | NoiseModel | None) -> str:
@@ -48,8 +51,7 @@ def default_objective(likelihood: str | NoiseModel | None) -> str:
     'information_gain'
 
     """
-    name = likelihood.name if isinstance(likelihood, NoiseModel) else likelihood
-    return "volume_removal" if name == "paper" else DEFAULT_OBJECTIVE
+    return _default_objective_named(likelihood.name if isinstance(likelihood, NoiseModel) else likelihood)
 
 
 def default_likelihood(objective: str | type[Objective] | Callable[..., Objective]) -> str:
@@ -63,11 +65,6 @@ def default_likelihood(objective: str | type[Objective] | Callable[..., Objectiv
     """
     cls = objective_factory(objective)[1]
     return cls.default_likelihood if cls is not None else "paper"
-
-
-def default_batch_size(selector: object) -> int:
-    """``b`` when none is given: 1 for the non-batch method, else 10 (the paper's)."""
-    return 1 if selector == NONBATCH else 10
 
 
 def resolve_selector(selector, prefilter: int | None) -> Selector | None:
@@ -90,13 +87,8 @@ def resolve_selector(selector, prefilter: int | None) -> Selector | None:
 def resolve_noise(
     likelihood, beta: float, delta: float | None, sampler, objective, objective_class
 ) -> NoiseModel:
-    """The run's one noise model, checked against the objective."""
-    if delta is not None and likelihood != "weak":
-        if isinstance(likelihood, NoiseModel):
-            where = "given beside a NoiseModel object; set it there (WeakPreference(delta=...))"
-        else:
-            where = f'given beside likelihood={likelihood!r}; pass likelihood="weak" with it'
-        raise UnsupportedError(f'delta={delta!r} is the tie threshold of likelihood="weak", {where}')
+    """The run's one noise model, checked against the objective (the rules of :mod:`torchpref.spec`)."""
+    check_delta(delta, likelihood)
     if isinstance(likelihood, NoiseModel):
         noise = likelihood
     elif likelihood is None and isinstance(sampler, Sampler):
@@ -110,24 +102,13 @@ def resolve_noise(
             f"likelihood must be a name, a NoiseModel or None, got {type(likelihood).__name__}"
         )
     supported = getattr(objective_class, "likelihoods", None)
-    if supported is not None and noise.name not in supported:
-        raise UnsupportedError(
-            f'objective "{objective_name(objective_class, objective_class)}" needs likelihood='
-            + " or ".join(f'"{n}"' for n in supported)
-            + f', not "{noise.name}"'
-            + (" (the paper's likelihood does not sum to 1 over the answers)" * (noise.name == "paper"))
-            + (
-                " (it has no form for tie answers; use objective information_gain with them)"
-                * noise.supports_ties
-            )
-            + "; pass one of those or leave likelihood out"
-        )
+    name = objective_name(objective_class, objective_class)
+    check_objective_likelihood(name, noise.name, None if supported is None else tuple(supported))
     return noise
 
 
 # (median / reference_beta(pool), sd of log beta), settled on a grid: docs/results/person_model.md
 DEFAULT_BETA_PRIOR = (3.0, 1.5)
-BETA_SCORING = ("median", "joint")
 
 
 def check_beta_prior(prior: Sequence[float]) -> tuple[float, float]:
@@ -136,11 +117,9 @@ def check_beta_prior(prior: Sequence[float]) -> tuple[float, float]:
     >>> check_beta_prior([3, 1.5])
     (3.0, 1.5)
     """
-    if isinstance(prior, (str, bytes, Tensor)) or not isinstance(prior, Sequence) or len(prior) != 2:
-        raise ValidationError(f"beta_prior must be a pair (median, sigma), got {prior!r}")
-    check_positive(prior[0], "the beta prior's median")
-    check_positive(prior[1], "the beta prior's sigma")
-    return float(prior[0]), float(prior[1])
+    if isinstance(prior, Tensor):
+        prior = prior.tolist()
+    return check_person_model(None, prior, None, None)
 
 
 def resolve_prior(prior: str | None, beta: float | None, likelihood: object, sampler: object) -> str | None:
@@ -152,10 +131,7 @@ def resolve_prior(prior: str | None, beta: float | None, likelihood: object, sam
     """
     if prior is not None:
         check_prior(prior)
-        if prior == "scaled" and beta is not None:
-            raise UnsupportedError(
-                f'prior "scaled" infers beta, so it takes no fixed beta (got beta={beta}); leave beta out'
-            )
+        check_person_model(beta, None, prior, None)
         return prior
     if beta is not None or isinstance(likelihood, NoiseModel) or isinstance(sampler, Sampler):
         return None

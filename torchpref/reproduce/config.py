@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 from dataclasses import dataclass, field
@@ -10,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ValidationError
+from ..spec import NONBATCH
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -20,7 +22,6 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"  # the experiments' TOM
 EXPERIMENTS = ("lds", "tasks", "batch-size", "query-times", "same-work", "person-model")
 KINDS = ("curves", "query_times", "same_work", "person_model")
 SCRIPTED = ("same_work", "person_model")  # kinds with their own harness (not a grid of runs)
-NONBATCH = "nonbatch"
 
 
 class ConfigError(ValidationError):
@@ -325,10 +326,11 @@ def parse_config(data: dict, name: str, *, quick: bool = False, where: str | Non
     if "settings" in fields:
         fields["settings"] = _run_settings_of(where, fields["settings"])
     exp = Experiment(name=name, tasks=tuple(tasks), methods=tuple(methods), **fields)
-    for task in exp.tasks:  # a run refuses N that is not a multiple of b: say so now, not mid-sweep
+    for task in exp.tasks:  # what a run would refuse, said now, not mid-sweep
         for base in exp.methods:
             m = method_for(task, base)
             b = m.batch_size or (1 if m.method == NONBATCH else exp.batch_size)
+            _check_learner(f"{where}: method '{m.label}' on task '{task.name}'", exp, m, b)
             n = m.queries or exp.queries
             if n % b:
                 raise ConfigError(
@@ -336,6 +338,30 @@ def parse_config(data: dict, name: str, *, quick: bool = False, where: str | Non
                     "queries must be a multiple of batch_size"
                 )
     return exp
+
+
+def _check_learner(where: str, exp: Experiment, method: MethodSpec, batch_size: int) -> None:
+    """The learner a method's runs make, checked by its spec (:class:`~torchpref.spec.LearnerSpec`)."""
+    from ..spec import LearnerSpec, SpecError
+
+    settings = {
+        **dict(exp.settings),
+        "method": method.method,
+        "batch_size": batch_size,
+        "samples": exp.samples,
+    }
+    settings.update({k: getattr(method, k) for k in ("objective", "likelihood") if getattr(method, k)})
+    try:
+        LearnerSpec.from_settings(settings)
+    except SpecError as err:  # in the config's words: its keys as written in TOML
+        raise ConfigError(f"{where}: {err.worded(_toml_words, lambda key: repr(key))}") from None
+
+
+def _toml_words(name: str, value: Any) -> str:
+    """An option as a config writes it: ``objective = "volume_removal"`` (the key alone for None)."""
+    if value is None:
+        return f"'{name}'"
+    return f"{name} = {json.dumps(value)}"
 
 
 def _run_settings_of(where: str, table: dict) -> tuple[tuple[str, Any], ...]:

@@ -8,13 +8,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..checks import check_integer, check_positive
-from ..errors import StudyError, UnsupportedError, ValidationError
+from ..errors import StudyError, ValidationError
+from ..spec import LearnerSpec
 
 ANSWERS = ("left", "right")
 SAME = "same"
-
-
-FEATURES = ("task", "learned")  # the features a study learns over: the pool's, or learned ones
 
 
 @dataclass(frozen=True)
@@ -67,13 +65,6 @@ class StudyConfig:
     versions: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        from ..learner import NONBATCH
-
-        if self.method == NONBATCH:
-            raise UnsupportedError(
-                f"a study cannot use the '{NONBATCH}' method: its queries are synthesised, so they "
-                "have no pre-rendered clips; choose a batch method"
-            )
         check_integer(self.queries, "queries")
         check_positive(self.queries, "queries")
         check_integer(self.batch_size, "batch_size")
@@ -81,24 +72,7 @@ class StudyConfig:
         check_integer(self.repeats, "repeats", low=0)
         check_positive(self.frames, "frames")
         check_positive(self.fps, "fps")
-        check_positive(self.delta, "delta")
-        if self.features not in FEATURES:
-            raise ValidationError(f"features must be one of {', '.join(FEATURES)}, got {self.features!r}")
-        if self.weak:
-            if self.likelihood not in (None, "weak"):
-                raise UnsupportedError(
-                    f"weak answers need the tie noise model, not likelihood '{self.likelihood}' "
-                    '(neither the paper\'s min(1, exp) form nor softmax has an "about the same" answer)'
-                )
-            if self.objective not in (None, "information_gain"):
-                raise UnsupportedError(
-                    f"weak answers need information gain over three outcomes, not objective "
-                    f"'{self.objective}' (volume removal has no tie form)"
-                )
-        elif self.likelihood == "weak":
-            raise ValidationError(
-                "likelihood 'weak' is the model of \"about the same\" answers: create with weak"
-            )
+        self.learner_spec().check_study()  # every rule of the learner's options, and a study's own
         if not self.public_url.startswith(("http://", "https://")):
             raise ValidationError(f"public_url must start with http:// or https://, got {self.public_url!r}")
 
@@ -126,28 +100,20 @@ class StudyConfig:
         """The learner seed of participant ``number`` (1-based): ``seed + number - 1``."""
         return self.seed + number - 1
 
+    def learner_spec(self) -> LearnerSpec:
+        """The participants' learner (:class:`~torchpref.spec.LearnerSpec`; seeds are per participant).
+
+        Raises:
+            SpecError: options that do not fit together.
+        """
+        return LearnerSpec.from_settings(
+            {name: getattr(self, name) for name in ("method", "batch_size", "weak", "delta", "objective",
+             "likelihood", "beta", "samples", "prefilter", "sampler", "prior", "features")}
+        )  # fmt: skip
+
     def learner_options(self) -> dict[str, Any]:
         """Keyword arguments for :class:`~torchpref.ActiveLearner` (all but pool, seed, device)."""
-        likelihood = "weak" if self.weak else self.likelihood
-        objective = "information_gain" if self.weak else self.objective
-        options: dict[str, Any] = dict(
-            selector=self.method,
-            likelihood=likelihood,
-            beta=self.beta,
-            batch_size=self.batch_size,
-            prefilter=self.prefilter,
-            num_samples=self.samples,
-            sampler=self.sampler,
-        )
-        if objective is not None:
-            options["objective"] = objective
-        if self.prior is not None:
-            options["prior"] = self.prior
-        if self.weak:
-            options["delta"] = self.delta
-        if self.features != "task":
-            options["features"] = self.features
-        return options
+        return self.learner_spec().learner_kwargs()
 
     def to_json(self) -> str:
         """The configuration as JSON text."""
