@@ -147,6 +147,11 @@ def add_parser(sub) -> None:
         help="where the next batches are computed: a worker process beside the server (default), or a "
         "thread of the server's own process",
     )  # fmt: skip
+    serve.add_argument(
+        "--ray-address", default=None, metavar="ADDR",
+        help="draw the posteriors and score the pool as Ray tasks on the cluster at ADDR (host:port of "
+        "its head); its nodes must see the pool at the same path",
+    )  # fmt: skip
     serve.set_defaults(func=execute_serve)
 
     status = commands.add_parser("status", help="each participant's progress, as JSON")
@@ -281,7 +286,8 @@ def execute_serve(args) -> int:
     from torchpref.study.server import serve
 
     port = args.port if args.port is not None else link_port(_open(args.dir).config.public_url)
-    serve(args.dir, host=args.host, port=port, device=args.device, rounds=args.rounds)
+    serve(args.dir, host=args.host, port=port, device=args.device, rounds=args.rounds,
+          ray_address=args.ray_address)  # fmt: skip
     return 0
 
 

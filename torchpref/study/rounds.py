@@ -115,13 +115,14 @@ class RoundThread(_Runner):
 
     Args:
         study: the open study (its learners compute here, on its device).
+        ray_address: a Ray cluster for the rounds' draws and scoring (None: here).
     """
 
-    def __init__(self, study):
+    def __init__(self, study, ray_address: str | None = None):
         from .scheduler import Scheduler
 
         self.study, self.store, self.queries = study, study.store, study.config.queries
-        self.scheduler = Scheduler(study)
+        self.scheduler = Scheduler(study, ray_address=ray_address)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -147,10 +148,14 @@ class RoundProcess(_Runner):
         study: the open study (the worker opens its folder again, on ``device``).
         device: where the worker's learners compute (default: the study's device).
         stop_timeout: seconds a stopping worker may take to finish its round.
+        ray_address: a Ray cluster for the rounds' draws and scoring (None: in the worker).
     """
 
-    def __init__(self, study, device=None, stop_timeout: float = STOP_TIMEOUT_S):
+    def __init__(
+        self, study, device=None, stop_timeout: float = STOP_TIMEOUT_S, ray_address: str | None = None
+    ):
         self.directory = Path(study.directory)
+        self.ray_address = ray_address
         self.store, self.queries = study.store, study.config.queries
         self.device = str(study.device if device is None else device)
         self.stop_timeout = stop_timeout
@@ -180,7 +185,7 @@ class RoundProcess(_Runner):
         import multiprocessing as mp
 
         proc = mp.get_context("spawn").Process(
-            target=round_worker, args=(str(self.directory), self.device, os.getpid()),
+            target=round_worker, args=(str(self.directory), self.device, os.getpid(), self.ray_address),
             name="torchpref-rounds", daemon=True,
         )  # fmt: skip
         proc.start()
@@ -249,13 +254,14 @@ class _Flag:
         return self.flag
 
 
-def round_worker(directory: str, device: str, parent: int) -> None:
+def round_worker(directory: str, device: str, parent: int, ray_address: str | None = None) -> None:
     """The worker process's body: the round loop of the study in ``directory`` until SIGTERM.
 
     Args:
         directory: the study folder.
         device: where the learners compute.
         parent: the server's process id (the worker dies with it).
+        ray_address: a Ray cluster for the rounds' draws and scoring (None: here).
     """
     from ..workers import worker_init
     from .scheduler import Scheduler
@@ -266,7 +272,7 @@ def round_worker(directory: str, device: str, parent: int) -> None:
     signal.signal(signal.SIGTERM, stop.set)
     study = Study(directory, device=device)
     study.pool  # noqa: B018 (load and verify it before the first round)
-    Scheduler(study).run_rounds(stop)
+    Scheduler(study, ray_address=ray_address).run_rounds(stop)
 
 
 __all__ = ["RoundProcess", "RoundThread", "is_idle", "preparing", "round_worker"]

@@ -80,10 +80,13 @@ class Scheduler:
 
     Args:
         study: the open study.
+        ray_address: draw the posteriors and score the pool as Ray tasks on the cluster at
+            this address (:mod:`torchpref.study.remote`); None: here.
     """
 
-    def __init__(self, study: Study):
+    def __init__(self, study: Study, ray_address: str | None = None):
         self.study = study
+        self.ray_address = ray_address
         self.learners: dict[str, object] = {}
         self._failed: dict[str, str] = {}
         self._retry_at: dict[str, tuple[float, int]] = {}  # pid -> (monotonic time, failures in a row)
@@ -190,8 +193,6 @@ class Scheduler:
         Returns:
             The queries handed out, by participant (those with none are left out).
         """
-        from ..learner.batched import ask_together
-
         ready = []  # (participant, learner, learning queries, all queries, b)
         for pid in pids:
             try:
@@ -204,10 +205,9 @@ class Scheduler:
         out: dict[str, list[Query]] = {}
         if not ready:
             return out
-        batches = ask_together([r[1] for r in ready], [r[4] for r in ready])
-        for (participant, learner, learning, queries, _), batch in zip(ready, batches):
+        for (participant, _, learning, queries, _), (ids, indices, learner) in zip(ready, self._ask(ready)):
             try:
-                added = self._store_batch(participant, learner, learning, queries, batch)
+                added = self._store_batch(participant, learner, learning, queries, ids, indices)
             except Exception as err:
                 self._fail(participant.id, err, errors)
                 continue
@@ -268,12 +268,22 @@ class Scheduler:
             return None
         return participant, learner, learning, queries, b
 
-    def _store_batch(self, participant: Participant, learner, learning, queries, batch) -> list[Query]:
+    def _ask(self, ready) -> list[tuple[list[int], list[int], object]]:
+        """``(learner ids, pool indices, learner)`` of each ready participant's next batch."""
+        learners, sizes = [r[1] for r in ready], [r[4] for r in ready]
+        if self.ray_address is not None:
+            from .remote import ask_on_ray
+
+            return ask_on_ray(self.study, [r[0] for r in ready], learners, sizes, self.ray_address)
+        from ..learner.batched import ask_together
+
+        batches = ask_together(learners, sizes)
+        return [(b.ids.tolist(), b.indices.tolist(), learner) for b, learner in zip(batches, learners)]
+
+    def _store_batch(self, participant: Participant, learner, learning, queries, ids, indices) -> list[Query]:
         config = self.study.config
         batch_no = queries[-1].batch + 1 if queries else 0
-        rows = [
-            {"learner_id": q, "pool_index": i} for q, i in zip(batch.ids.tolist(), batch.indices.tolist())
-        ]
+        rows = [{"learner_id": q, "pool_index": i} for q, i in zip(ids, indices)]
         repeat = self._repeat(participant, learning, queries, batch_no)
         if repeat is not None:
             rows.insert(repeat[0], repeat[1])

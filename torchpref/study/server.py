@@ -295,6 +295,7 @@ def serve(
     port: int = 8000,
     device: str = "cpu",
     rounds: str = "process",
+    ray_address: str | None = None,
 ) -> None:
     """Serve the study in ``directory`` until interrupted (Ctrl-C or SIGTERM).
 
@@ -308,6 +309,8 @@ def serve(
         device: where the learners compute.
         rounds: ``"process"`` (a worker process computes the batches) or ``"thread"`` (a
             thread of the server's own process).
+        ray_address: draw the rounds' posteriors and score the pool as Ray tasks on the
+            cluster at this address (``host:port`` of its head).
     """
     _starlette()
     import uvicorn
@@ -319,7 +322,20 @@ def serve(
             f"{study.store.path} is damaged ({problem}); restore it from a backup before serving it"
         )
     study.pool  # noqa: B018 (load and verify the pool before the first participant arrives)
-    app = create_app(study, rounds)
+    if ray_address is not None:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise MissingDependencyError(
+                '--ray-address needs Ray; install it with: pip install "torchpref[ray]"'
+            ) from None
+    from .rounds import RoundProcess, RoundThread
+
+    if rounds == "thread":
+        runner = RoundThread(study, ray_address=ray_address)
+    else:
+        runner = RoundProcess(study, device=device, ray_address=ray_address)
+    app = create_app(study, runner)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     # IPPROTO_TCP, so that asyncio sets TCP_NODELAY on each connection (else Nagle's algorithm
     # and delayed ACKs add about 40 ms to a reply on a kept-alive connection)

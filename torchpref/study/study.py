@@ -101,7 +101,7 @@ class Study:
         unfinished = _unfinished(directory, config)
         pool = _load_pool(config.pool, None)
         _check_fits(config, pool)
-        _make_learner(config, pool, config.seed, "cpu")  # refuses an impossible combination now
+        seeded_learner(config, pool, config.seed, "cpu")  # refuses an impossible combination now
         task = pool_task(config, pool)
         directory.mkdir(parents=True, exist_ok=True, mode=0o700)
         directory.chmod(0o700)  # the answers are the participants' own: the owner alone reads them
@@ -157,7 +157,7 @@ class Study:
 
     def make_learner(self, participant: Participant):
         """A fresh learner for ``participant`` (seeded with their seed)."""
-        return _make_learner(self.config, self.pool, participant.seed, self.device)
+        return seeded_learner(self.config, self.pool, participant.seed, self.device)
 
     def restore_learner(self, participant: Participant, meta: str, tensors: bytes):
         """The learner of a checkpoint :func:`learner_checkpoint` wrote, its digests checked.
@@ -166,23 +166,8 @@ class Study:
             StudyError: a checkpoint without digests (an older torchpref wrote it), or one that
                 cannot be read. ValidationError: one whose content does not match its digests.
         """
-        from safetensors.torch import load
-
-        from ..learner.files import DIGESTS_KEY, check_digests
-
         where = f"the learner checkpoint of {participant.id}"
-        try:
-            state: dict[str, Any] = json.loads(meta)
-            digests = state.pop(DIGESTS_KEY, None) if isinstance(state, dict) else None
-            weights = load(tensors)
-        except Exception as err:  # JSON, UTF-8 or safetensors errors of a damaged blob
-            raise StudyError(f"{where} is unreadable ({type(err).__name__}: {err})") from err
-        if digests is None:
-            raise StudyError(f"{where} has no content digests (an older torchpref wrote it)")
-        check_digests(digests, weights, state, where)
-        learner = self.make_learner(participant)
-        learner.load_state_dict({**state, **weights})
-        return learner
+        return load_checkpoint(self.make_learner(participant), meta, tensors, where)
 
     def learner_for(self, participant: Participant, learning: list[Query]) -> tuple[Any, str | None]:
         """The participant's learner after the answers of ``learning``, and why it was rebuilt.
@@ -515,10 +500,47 @@ def pool_task(config: StudyConfig, pool):
     return pool.make_task("render clips")
 
 
-def _make_learner(config: StudyConfig, pool, seed: int, device):
+def seeded_learner(config: StudyConfig, pool, seed: int, device):
+    """A fresh learner of the study's configuration on ``pool``, seeded with ``seed``."""
     from ..learner import ActiveLearner
 
     return ActiveLearner(pool, seed=seed, device=device, **config.learner_options())
 
 
-__all__ = ["Query", "Study", "StudyConfig", "learner_checkpoint", "left_side", "pool_identity"]
+def load_checkpoint(learner, meta: str, tensors: bytes, where: str):
+    """Load a checkpoint :func:`learner_checkpoint` wrote into the fresh ``learner``, digests checked.
+
+    Args:
+        learner: a fresh learner of the participant (:func:`seeded_learner`).
+        meta: the checkpoint's JSON.
+        tensors: its safetensors bytes.
+        where: what the checkpoint is, for errors (``"the learner checkpoint of p1-..."``).
+
+    Returns:
+        ``learner``, in the checkpoint's state.
+
+    Raises:
+        StudyError: a checkpoint without digests (an older torchpref wrote it), or one that
+            cannot be read. ValidationError: one whose content does not match its digests.
+    """
+    from safetensors.torch import load
+
+    from ..learner.files import DIGESTS_KEY, check_digests
+
+    try:
+        state: dict[str, Any] = json.loads(meta)
+        digests = state.pop(DIGESTS_KEY, None) if isinstance(state, dict) else None
+        weights = load(tensors)
+    except Exception as err:  # JSON, UTF-8 or safetensors errors of a damaged blob
+        raise StudyError(f"{where} is unreadable ({type(err).__name__}: {err})") from err
+    if digests is None:
+        raise StudyError(f"{where} has no content digests (an older torchpref wrote it)")
+    check_digests(digests, weights, state, where)
+    learner.load_state_dict({**state, **weights})
+    return learner
+
+
+__all__ = [
+    "Query", "Study", "StudyConfig", "learner_checkpoint", "left_side", "load_checkpoint", "pool_identity",
+    "seeded_learner",
+]  # fmt: skip

@@ -1,0 +1,82 @@
+"""Rounds on a Ray cluster: the draws and scoring as Ray tasks give the local path's queries.
+
+The cluster is a Ray head started by the test on 127.0.0.1 (``ray start --head``, the fixture
+of test_reproduce), stopped by signalling its own session only.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+pytest.importorskip("starlette")
+import ray  # noqa: E402  (the ray extra: a missing package fails, never skips)
+
+from torchpref import QueryPool, envs  # noqa: E402
+from torchpref.learner.files import DIGESTS_KEY  # noqa: E402
+from torchpref.study import Study  # noqa: E402
+from torchpref.study.scheduler import Scheduler  # noqa: E402
+
+from .test_reproduce import ray_head  # noqa: E402, F401  (the fixture)
+from .test_study import make_config  # noqa: E402
+
+
+def run_study(study: Study, scheduler: Scheduler, rounds: int = 10) -> dict[str, list[tuple]]:
+    """Every participant to the end, a round at a time: each one's queries and final state."""
+    pids = [p.id for p in study.store.participants()]
+    for _ in range(rounds):
+        due = scheduler.due()
+        if not due:
+            break
+        scheduler.round(due)
+        for pid in pids:
+            for q in study.store.queries(pid):
+                if q.answer is None:  # a fixed rule of the pool index: the same answers both ways
+                    study.store.record_answer(pid, q.id, "left" if q.pool_index % 3 else "right")
+    assert not scheduler.due() and not scheduler._failed
+    out = {}
+    for pid in pids:
+        queries = study.store.queries(pid)
+        assert len(queries) == study.config.queries
+        out[pid.split("-")[0]] = [(q.batch, q.learner_id, q.pool_index, q.left_side) for q in queries]
+        _, answered, meta, tensors = study.store.latest_checkpoint(pid)
+        out[pid.split("-")[0] + " state"] = (answered, timeless(json.loads(meta)), tensors)
+    return out
+
+
+def timeless(state):
+    """A learner state without its timings (``*_seconds``) and the digests that cover them."""
+    if isinstance(state, dict):
+        return {k: timeless(v) for k, v in state.items() if not k.endswith("seconds") and k != DIGESTS_KEY}
+    if isinstance(state, list):
+        return [timeless(v) for v in state]
+    return state
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch):  # noqa: F811
+    address, head, temp = ray_head
+    QueryPool.build(envs.make("driver"), tmp_path / "pool", pairs_from=8, seed=0)
+    config = make_config(tmp_path / "pool", queries=6, batch_size=2, clips=False)
+    local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
+    for i in range(3):
+        local.add_participant(f"P{i}")
+    local.store.close()
+    shutil.copytree(tmp_path / "local", tmp_path / "ray", ignore=shutil.ignore_patterns("*-shm"))
+    local, remote = Study(tmp_path / "local"), Study(tmp_path / "ray")
+    expected = run_study(local, Scheduler(local))
+    monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
+    assert not ray.is_initialized()
+    try:
+        got = run_study(remote, Scheduler(remote, ray_address=address))
+        assert ray.cluster_resources().get("CPU") == 1  # the head's, joined at its address
+    finally:
+        ray.shutdown()
+    assert head.poll() is None  # the cluster it joined is left running
+    assert got == expected  # every batch, side shown and learner state but its timings
+    logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]
+    assert any(":task_name:ask_remote" in text for text in logs)  # the draws ran on that cluster
+
