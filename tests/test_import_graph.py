@@ -339,13 +339,9 @@ def test_the_layer_checks_catch_a_fake_offender(tmp_path):
 PRIVATE = ("_",)
 
 ALLOWED_PRIVATE = {
-    "torchpref.cli": {
-        "argparse._SubParsersAction": "argparse has no public type for the subcommands' action",
-        "parser._actions": "argparse lists a parser's options only in _actions (the --help defaults)",
-    },
     "torchpref.cli.common": {
+        # argparse has no public way to move an option into a --help section once added
         "group._group_actions": "argparse: a group's options (run --help's sections)",
-        "parser._actions": "argparse: a parser's options",
         "parser._optionals": "argparse: the default options group, emptied into the sections",
         "parser._optionals._group_actions": "argparse: that group's options",
     },

@@ -43,8 +43,28 @@ EPILOG = "Run 'torchpref COMMAND --help' for the options of a command and their 
 class ArgumentParser(argparse.ArgumentParser):
     """An ``argparse`` parser whose errors raise :class:`UsageError` (one line, exit 2).
 
-    It does not print the usage and exit.
+    It does not print the usage and exit. It keeps what was added to it, which ``argparse``
+    lists only in private attributes: :attr:`options` (every argument, in order) and
+    :attr:`subcommands` (name -> parser).
     """
+
+    def __init__(self, *args, **kwargs):
+        """As :class:`argparse.ArgumentParser`."""
+        self.options: list[argparse.Action] = []  # every argument added, ``--help`` first
+        self.subcommands: dict[str, argparse.ArgumentParser] = {}
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs) -> argparse.Action:
+        """As :meth:`argparse.ArgumentParser.add_argument`, remembering the argument in :attr:`options`."""
+        action = super().add_argument(*args, **kwargs)
+        self.options.append(action)
+        return action
+
+    def add_subparsers(self, **kwargs):
+        """As :meth:`argparse.ArgumentParser.add_subparsers`; its parsers appear in :attr:`subcommands`."""
+        action = super().add_subparsers(**kwargs)
+        self.subcommands = action.choices  # filled as subcommands are added
+        return action
 
     def error(self, message: str):
         """Raise :class:`UsageError` with ``message``, a hint where one helps, and ``--help``.
@@ -57,12 +77,11 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def _options(parser: argparse.ArgumentParser) -> list[str]:
     """Every option string of ``parser`` and of its subcommands, recursively."""
-    found = []
-    for action in parser._actions:
-        found += [o for o in action.option_strings if o.startswith("--")]
-        if isinstance(action, argparse._SubParsersAction):
-            for sub in action.choices.values():
-                found += _options(sub)
+    found = [
+        o for action in getattr(parser, "options", ()) for o in action.option_strings if o.startswith("--")
+    ]
+    for sub in getattr(parser, "subcommands", {}).values():
+        found += _options(sub)
     return sorted(set(found))
 
 
@@ -102,10 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _subcommands(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
     """The parsers of every subcommand below ``parser``, nested ones (``study status``) too."""
     found = []
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            for sub in action.choices.values():
-                found += [sub, *_subcommands(sub)]
+    for sub in getattr(parser, "subcommands", {}).values():
+        found += [sub, *_subcommands(sub)]
     return found
 
 
@@ -114,9 +131,9 @@ def show_defaults(parser: argparse.ArgumentParser) -> None:
 
     Options whose default is ``None``, ``False`` or suppressed are left alone (``None`` means
     "decided later", and the help says by what); so a new flag shows its default without
-    restating it in the help text.
+    restating it in the help text. ``parser`` is an :class:`ArgumentParser` (it lists its options).
     """
-    for action in parser._actions:
+    for action in parser.options:
         if not action.option_strings or action.help == argparse.SUPPRESS:
             continue
         if any(action.default is v for v in (None, False, argparse.SUPPRESS)) or "default" in (

@@ -94,8 +94,8 @@ def group_options(parser: argparse.ArgumentParser, groups: dict[str, list[str]])
     Only the help layout changes (the options were added to the parser as usual); dests that
     the parser lacks are skipped, and options in no group stay under "options".
     """
-    by_dest = {a.dest: a for a in parser._actions if a.option_strings}
     general = parser._optionals._group_actions
+    by_dest = {a.dest: a for a in general if a.option_strings}
     for title, dests in groups.items():
         group = parser.add_argument_group(title)
         for dest in dests:
