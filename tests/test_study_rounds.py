@@ -108,6 +108,7 @@ def test_a_round_worker_killed_mid_round_loses_nothing(crash, tmp_path):
                     elif step == "preparing":
                         time.sleep(0.02)
         assert len(done) == len(people)
+        wait_for(lambda: not study.store.due_participants(queries), 60)  # the final checkpoints
         # killing the server takes its worker with it (no orphan left computing)
         os.kill(server.proc.pid, signal.SIGKILL)
         wait_for(lambda: not alive(second), 10)
@@ -159,20 +160,24 @@ def test_retry_after_comes_from_the_measured_rounds(tmp_path, crash):
     assert fixed == pytest.approx(0.2) and per == pytest.approx(0.1)
     state = {"fixed_s": fixed, "per_participant_s": per, "last_participants": 8, "backing_off": {}}
     study.store.set_round_state({**state, "round": None})
-    assert preparing(study.store, participant)["retry_after_ms"] == int(1000 * 1.0 * 1.05 + 20)
+    assert preparing(study.store, participant)["retry_after_ms"] == int(1000 * 1.0 / 2 + 20)  # half of it
     c = participant.created_at
     running = {"started": c + 0.5, "participants": 10, "expected_s": 1.2}
     # due before the round started (added before it, no answer yet): the rest of this round
     study.store.set_round_state({**state, "round": running})
     reply = preparing(study.store, participant, now=c + 1.0)
-    assert reply["retry_after_ms"] == pytest.approx(1000 * 0.7 * 1.05 + 20, abs=1)
+    assert reply["retry_after_ms"] == pytest.approx(1000 * 0.7 / 2 + 20, abs=1)
     # due after it started: the rest of it and one more round of its size
     study.store.set_round_state({**state, "round": {**running, "started": c - 5}})
     reply = preparing(study.store, participant, now=c - 4.5)
-    assert reply["retry_after_ms"] == pytest.approx(1000 * (0.7 + 0.2 + 0.1 * 10) * 1.05 + 20, abs=1)
+    assert reply["retry_after_ms"] == pytest.approx(1000 * (0.7 + 0.2 + 0.1 * 10) / 2 + 20, abs=1)
     # a round later than expected: a tenth of its expected time left, then the next round
     reply = preparing(study.store, participant, now=c + 10)
-    assert reply["retry_after_ms"] == pytest.approx(1000 * (0.12 + 1.2) * 1.05 + 20, abs=1)
+    assert reply["retry_after_ms"] == pytest.approx(1000 * (0.12 + 1.2) / 2 + 20, abs=1)
+    # little left: all of it
+    study.store.set_round_state({**state, "round": {**running, "expected_s": 0.3}})
+    reply = preparing(study.store, participant, now=c + 0.6)
+    assert reply["retry_after_ms"] == pytest.approx(1000 * 0.2 + 20, abs=1)
     now = time.time()
     study.store.set_round_state({**state, "round": None, "backing_off": {participant.id: [now + 30, "boom"]}})
     reply = preparing(study.store, participant, now=now)

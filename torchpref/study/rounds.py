@@ -46,19 +46,24 @@ STEADY_S = 60.0  # a worker that ran this long before it died is restarted at on
 def preparing(store: Store, participant: Participant, now: float | None = None) -> dict[str, Any]:
     """``{"retry_after_ms"}`` (and ``"problem"`` while a failing batch backs off) for ``participant``.
 
-    Before any round was measured it is :data:`DEFAULT_RETRY_MS`; then what the published state
-    predicts: the rest of the round running when the
-    participant was due before it started, else that and one more round of the same size; with
-    no round running, one round of the last one's size; behind a back-off, until it ends. It is
-    stretched by 5 % and 20 ms (a reply a little late costs less than a poll too early), and
-    kept between :data:`MIN_RETRY_MS` and :data:`MAX_RETRY_MS`.
+    Before any round was measured it is :data:`DEFAULT_RETRY_MS`. Then the published state gives
+    the time left until the participant's batch is stored: the rest of the round running when
+    the participant was due before it started, else that and one more round of its size; with
+    no round running, one round of the last one's size. A page is asked back after half of it
+    (all of it below 0.4 s), so that it comes back soon after its batch is stored even when a
+    round is quicker than predicted; behind a back-off, when that ends. Plus 20 ms, between
+    :data:`MIN_RETRY_MS` and :data:`MAX_RETRY_MS`.
     """
     state = store.round_state()
     now = time.time() if now is None else now
     backing = (state.get("backing_off") or {}).get(participant.id)
     fixed, per = state.get("fixed_s"), state.get("per_participant_s")
-    if fixed is None or per is None:
-        wait_s = (DEFAULT_RETRY_MS - 20) / 1050
+    reply: dict[str, Any] = {}
+    if backing:
+        reply["problem"] = "the next queries could not be prepared yet; retrying"
+        wait_s = backing[0] - now
+    elif fixed is None or per is None:
+        wait_s = (DEFAULT_RETRY_MS - 20) / 1000
     else:
         running = state.get("round")
         if running:
@@ -69,14 +74,11 @@ def preparing(store: Store, participant: Participant, now: float | None = None) 
             if left <= 0:  # later than expected: ask again soon
                 left = 0.1 * expected
             since = store.last_answer_at(participant.id) or participant.created_at
-            wait_s = left if since < running["started"] else left + fixed + per * size
+            left = left if since < running["started"] else left + fixed + per * size
         else:
-            wait_s = fixed + per * int(state.get("last_participants") or 1)
-    reply: dict[str, Any] = {}
-    if backing:
-        wait_s = max(wait_s, backing[0] - now)
-        reply["problem"] = "the next queries could not be prepared yet; retrying"
-    reply["retry_after_ms"] = int(min(MAX_RETRY_MS, max(MIN_RETRY_MS, 1000 * wait_s * 1.05 + 20)))
+            left = fixed + per * int(state.get("last_participants") or 1)
+        wait_s = left / 2 if left > 0.4 else left
+    reply["retry_after_ms"] = int(min(MAX_RETRY_MS, max(MIN_RETRY_MS, 1000 * wait_s + 20)))
     return reply
 
 
@@ -172,7 +174,9 @@ class RoundProcess(_Runner):
         return None if proc is None else proc.pid
 
     def start(self) -> None:
-        """Start the worker (and the thread that starts it again when it dies)."""
+        """Start the worker (and the thread that starts it again when it dies); once only."""
+        if self._supervisor is not None and self._supervisor.is_alive():
+            return
         self._stopping.clear()
         self._started.clear()
         self._supervisor = threading.Thread(

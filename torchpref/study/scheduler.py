@@ -92,6 +92,7 @@ class Scheduler:
         self._retry_at: dict[str, tuple[float, int]] = {}  # pid -> (monotonic time, failures in a row)
         self.rebuilt: dict[str, str] = {}  # pid -> why its learner was last rebuilt from the log
         self.times = RoundTimes()
+        self.rounds_run = 0
         self.planted_repeats = study.config.planted_repeats  # fixed for the study's life
 
     # ---- the round loop ----------------------------------------------------------------------
@@ -142,7 +143,9 @@ class Scheduler:
                 self._failed[pid] = "internal error"
                 self.learners.pop(pid, None)
                 self._back_off(pid)
-        self.times.add(len(due), time.perf_counter() - start)
+        if self.rounds_run:  # the first round of a loop pays for warming up: not a measure
+            self.times.add(len(due), time.perf_counter() - start)
+        self.rounds_run += 1
         stuck = set(due) & set(self.due()) - set(self._failed)
         for pid in stuck:  # nothing stored and no error: do not spin on them
             self._back_off(pid)

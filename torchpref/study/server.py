@@ -313,15 +313,22 @@ def serve(
             cluster at this address (``host:port`` of its head).
     """
     _starlette()
-    import uvicorn
+    from .rounds import RoundProcess
 
     study = Study(directory, device=device)
-    problem = study.store.check()  # the full integrity check, once, before anyone is served
-    if problem is not None:
-        raise StudyError(
-            f"{study.store.path} is damaged ({problem}); restore it from a backup before serving it"
-        )
-    study.pool  # noqa: B018 (load and verify the pool before the first participant arrives)
+    runner = _runner(study, rounds, device, ray_address)
+    if isinstance(runner, RoundProcess):
+        runner.start()  # its imports overlap the checks below (the app's start finds it running)
+    try:
+        _serve(study, runner, directory, host, port)
+    finally:
+        runner.stop()
+
+
+def _runner(study: Study, rounds: str, device: str, ray_address: str | None):
+    """The rounds' runner :func:`serve` uses."""
+    from .rounds import RoundProcess, RoundThread
+
     if ray_address is not None:
         try:
             import ray  # noqa: F401
@@ -329,12 +336,20 @@ def serve(
             raise MissingDependencyError(
                 '--ray-address needs Ray; install it with: pip install "torchpref[ray]"'
             ) from None
-    from .rounds import RoundProcess, RoundThread
-
     if rounds == "thread":
-        runner = RoundThread(study, ray_address=ray_address)
-    else:
-        runner = RoundProcess(study, device=device, ray_address=ray_address)
+        return RoundThread(study, ray_address=ray_address)
+    return RoundProcess(study, device=device, ray_address=ray_address)
+
+
+def _serve(study: Study, runner, directory, host: str, port: int) -> None:
+    import uvicorn
+
+    problem = study.store.check()  # the full integrity check, once, before anyone is served
+    if problem is not None:
+        raise StudyError(
+            f"{study.store.path} is damaged ({problem}); restore it from a backup before serving it"
+        )
+    study.pool  # noqa: B018 (load and verify the pool before the first participant arrives)
     app = create_app(study, runner)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     # IPPROTO_TCP, so that asyncio sets TCP_NODELAY on each connection (else Nagle's algorithm
