@@ -9,10 +9,11 @@ the database alone:
 
 - :class:`RoundProcess` (what ``torchpref study serve`` runs): one spawned worker process
   that holds its own interpreter lock, so a round never delays a request. It has one torch
-  thread, ignores Ctrl-C (the server stops it), dies with the server (SIGKILL included), ends
-  after its round on SIGTERM (killed if that takes more than ``stop_timeout`` seconds) and is
-  started again when it dies unexpectedly, after 1 s, then 2 s, ... up to a minute while it
-  keeps dying within a minute of its start. Killing it at any moment loses nothing: answers
+  thread and a lower CPU priority than the server (:data:`WORKER_NICE`), ignores Ctrl-C (the
+  server stops it), dies with the server (SIGKILL included), ends after its round on SIGTERM
+  (killed if that takes more than ``stop_timeout`` seconds) and is started again when it dies
+  unexpectedly, after 1 s, then 2 s, ... up to a minute while it keeps dying within a minute
+  of its start. Killing it at any moment loses nothing: answers
   are stored by the server alone, and a batch is stored with its checkpoint in one
   transaction that refuses a batch already handed out.
 - :class:`RoundThread`: the same loop in a thread of this process (tests, and a study served
@@ -26,6 +27,7 @@ when its queries are there.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -41,6 +43,7 @@ MIN_RETRY_MS, MAX_RETRY_MS = 100, 10_000
 STOP_TIMEOUT_S = 10.0  # a stopping worker's round may take this long before it is killed
 MAX_RESTART_DELAY_S = 60.0
 STEADY_S = 60.0  # a worker that ran this long before it died is restarted at once
+WORKER_NICE = 5  # the worker's CPU priority below the server's (added to its nice value)
 
 
 def preparing(store: Store, participant: Participant, now: float | None = None) -> dict[str, Any]:
@@ -272,6 +275,8 @@ def round_worker(directory: str, device: str, parent: int, ray_address: str | No
     from .study import Study
 
     worker_init(parent)
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICE)  # on a busy machine requests come first, then rounds
     stop = _Flag()
     signal.signal(signal.SIGTERM, stop.set)
     study = Study(directory, device=device)

@@ -567,9 +567,18 @@ class Store:
         return state if isinstance(state, dict) else {}
 
     def set_round_state(self, state: dict[str, Any]) -> None:
-        """Publish the round worker's state (its rounds' times, the round running, back-offs)."""
-        with self.transaction() as db:
-            self.set_meta(db, ROUND_STATE, json.dumps(state, allow_nan=False))
+        """Publish the round worker's state (its rounds' times, the round running, back-offs).
+
+        It is an estimate, not an answer: its commit is not synced to disk on its own
+        (``synchronous=NORMAL`` for this one transaction; the next answer's commit syncs it).
+        """
+        db = self.connection()
+        db.execute("PRAGMA synchronous = NORMAL")
+        try:
+            with self.transaction() as tx:
+                self.set_meta(tx, ROUND_STATE, json.dumps(state, allow_nan=False))
+        finally:
+            db.execute("PRAGMA synchronous = FULL")
 
     def record_answer(self, pid: str, query_id: str, answer: str) -> Stored:
         """Store an answer in one transaction, committed before this returns.
