@@ -57,7 +57,9 @@ The pool is all pairs of ``--pool-trajectories`` Driver trajectories (100: 4950 
 once; ``--pool-size K`` builds K independent pairs instead (e.g. 50000; it takes longer to
 simulate, and with ``--no-clips`` no clip is rendered). Prints one JSON line per configuration
 and a final summary line on stdout (progress on stderr); ``--out`` writes them all as one JSON
-document. Exits 1 when an answer is lost or duplicated, a check fails or a participant of a
+document. ``--serve-args`` adds arguments to every ``study serve`` (``--rounds thread``: the
+rounds in the server's process; ``--ray-address ADDR``: their draws and scoring on a Ray
+cluster). Exits 1 when an answer is lost or duplicated, a check fails or a participant of a
 fast run does not finish; a goal not met is reported, not an exit status.
 """
 
@@ -570,6 +572,14 @@ def summarise(results: list[dict], wall: float) -> dict:
     }
 
 
+def serve_with(extra: list[str]) -> None:
+    """Start every server of this run with ``extra`` after ``study serve DIR --port 0``."""
+    import study_crash
+
+    code = f"import sys; from torchpref.cli import main; sys.exit(main(sys.argv[1:] + {extra!r}))"
+    study_crash.CLI = [sys.executable, "-c", code]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--participants", default="1,10,50,100,200", help="comma-separated P values")
@@ -585,10 +595,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--retry-fraction", type=float, default=0.1, help="participants who POST twice")
     parser.add_argument("--reload-fraction", type=float, default=0.1, help="participants who reload once")
     parser.add_argument("--fresh-connections", action="store_true", help="one connection per request")
+    parser.add_argument("--serve-args", default="",
+                        help='more arguments of torchpref study serve, e.g. "--rounds thread" or '
+                        '"--ray-address 127.0.0.1:6379"')  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workdir", default=None, help="keep the studies here (default: a temporary folder)")
     parser.add_argument("--out", default=None, help="also write every line as one JSON document here")
     args = parser.parse_args(argv)
+    if args.serve_args:
+        serve_with(args.serve_args.split())
     counts = [int(p) for p in args.participants.split(",") if p.strip()]
     modes = ["human", "fast"] if args.mode == "both" else [args.mode]
     start = time.perf_counter()
