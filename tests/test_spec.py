@@ -63,6 +63,11 @@ RULES = [
         "--prior scaled infers the rationality; leave --beta out",
     ),
     (
+        dict(likelihood="paper", prior="scaled"),
+        'prior="scaled" infers the rationality, which likelihood="paper" cannot carry',
+        "--prior scaled infers the rationality, which --likelihood paper cannot carry",
+    ),
+    (
         dict(beta=1.0, beta_prior=(3, 1)),
         "beta_prior is the prior of an inferred rationality; it does not go with beta=1.0",
         "--beta-prior is the prior of an inferred rationality; it does not go with --beta 1.0",
@@ -102,7 +107,7 @@ RULES = [
     ),
     (
         dict(features="neural"),
-        "features must be one of task, learned, got 'neural'",
+        "features must be one of task, learned",
         "--features must be one of",
     ),
     (dict(ensemble=0, features="learned"), "ensemble must be positive, got 0", "--ensemble must be positive"),

@@ -229,7 +229,7 @@ def infers_beta(beta: float | None, prior: str | None, likelihood: str | None) -
     ``"sphere"``) or the paper's likelihood (whose answer probabilities do not sum to 1, so it
     cannot carry an inferred beta: the paper's fixed 1) is asked for.
     """
-    return beta is None and prior in (None, "scaled") and (likelihood != "paper" or prior == "scaled")
+    return beta is None and prior in (None, "scaled") and likelihood != "paper"
 
 
 def check_person_model(
@@ -257,6 +257,12 @@ def check_person_model(
         _check_positive_number(beta, "beta")
     if prior == "scaled" and beta is not None:
         raise SpecError("{prior} infers the rationality; leave {beta:name} out", prior=prior, beta=beta)
+    if prior == "scaled" and likelihood == "paper":
+        raise SpecError(
+            "{prior} infers the rationality, which {likelihood} cannot carry (its answer probabilities "
+            "do not sum to 1); use {likelihood:=softmax} or leave {prior:name} out",
+            prior=prior, likelihood=likelihood,
+        )  # fmt: skip
     if beta_prior is None:
         return None
     if (

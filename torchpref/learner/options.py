@@ -28,6 +28,7 @@ from ..spec import (  # noqa: F401 (BETA_SCORING, NONBATCH, SCORING, default_bat
     check_objective_likelihood,
     check_person_model,
     default_batch_size,
+    infers_beta,
 )
 from ..spec import default_objective as _default_objective_named
 
@@ -135,7 +136,7 @@ def resolve_prior(prior: str | None, beta: float | None, likelihood: object, sam
         return prior
     if beta is not None or isinstance(likelihood, NoiseModel) or isinstance(sampler, Sampler):
         return None
-    return None if likelihood == "paper" else "scaled"
+    return "scaled" if infers_beta(None, None, likelihood) else None
 
 
 def resolve_sampler(
