@@ -41,6 +41,9 @@ class Task(ABC):
     name: str = ""
     feature_names: tuple[str, ...] = ()
     differentiable: bool = False
+    # False where autograd through the rollout costs more than the features surrogate
+    # (torchpref.surrogate): non-batch synthesis then optimises through the surrogate.
+    cheap_gradients: bool = True
     version: int = 1
     pool_chunk: int = 10_000  # pairs per pool chunk: smaller for slow simulators (resume granularity)
 

@@ -199,6 +199,7 @@ class MountainCarTorch(MountainCar):
     """
 
     differentiable = True
+    cheap_gradients = False  # autograd through 999 tiny steps: ~100 s a query; the surrogate ~1 s
     backend = "torch"
     exact = True  # False: the smooth float64 dynamics (for finite-difference checks)
 

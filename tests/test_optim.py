@@ -11,6 +11,7 @@ from torchpref import envs
 from torchpref.behaviour import optimal_behaviour
 from torchpref.objectives import InformationGain, VolumeRemoval
 from torchpref.optim import QueryModule, from_unit, maximise_lbfgs, separation_penalty, synthesize_query
+from torchpref.surrogate import fit_surrogate, surrogate_for
 
 from .conftest import unit_rows
 
@@ -272,11 +273,11 @@ def test_softmax_volume_removal_never_returns_coinciding_sides():
 
 
 # ---- black-box path ---------------------------------------------------------------------
-def test_black_box_task_uses_capped_finite_differences():
+def test_paper_style_path_uses_capped_finite_differences():
     task = SmoothTask(differentiable=False)
     objective = objectives(3, seed=15)["vr_paper"]
     pool = random_pool(task, 30, seed=16)
-    result = synthesize_query(task, objective, pool=pool, generator=gen(17))
+    result = synthesize_query(task, objective, pool=pool, generator=gen(17), gradient="finite_difference")
     assert result.gradient == "finite_difference"
     assert result.starts == 2 + 1  # the smaller default caps
     assert result.iterations <= 3 * 20
@@ -284,11 +285,50 @@ def test_black_box_task_uses_capped_finite_differences():
     assert result.value >= float(objective(pool.psi).max()) - 1e-12
     # A hard cap on simulator calls: one features call per evaluation plus one for the choice.
     task.calls = 0
-    capped = synthesize_query(task, objective, pool=pool, generator=gen(17), max_evals=30)
+    capped = synthesize_query(
+        task, objective, pool=pool, generator=gen(17), max_evals=30, gradient="finite_difference"
+    )
     assert capped.evaluations <= 3 * 30 and task.calls == capped.evaluations + 1
     assert capped.status == "max_iter"
     with pytest.raises(ValueError, match="not differentiable"):
         synthesize_query(task, objective, gradient="autograd")
+
+
+def test_black_box_task_optimises_through_a_surrogate_and_asks_an_exact_query():
+    task = SmoothTask(differentiable=False)
+    objective = objectives(3, seed=23)["info_gain"]
+    pool = random_pool(task, 200, seed=24)
+    task.calls = 0
+    result = synthesize_query(task, objective, pool=pool, generator=gen(25))
+    assert result.gradient == "surrogate" and result.starts == 8 + 8
+    # the surrogate is fitted once per pool, from its 400 sides topped up with random inputs
+    surrogate = surrogate_for(task, pool)
+    assert surrogate is surrogate_for(task, pool) and min(surrogate.r2) > 0.9
+    # the answered query is simulated for real: its psi and value are the task's, not the net's
+    phi = task.features(result.inputs)
+    torch.testing.assert_close(result.psi, phi[0] - phi[1], rtol=0, atol=1e-12)
+    assert result.value == pytest.approx(float(objective(result.psi[None])[0]), abs=1e-12)
+    assert result.value >= float(objective(pool.psi).max()) - 1e-12
+    assert result.source == "optimised"  # the search improved on every pool start
+    # the real task saw the top-up and the final choice only, never the search's evaluations
+    task.calls = 0
+    synthesize_query(task, objective, pool=pool, generator=gen(26))
+    assert task.calls == 1
+    fd = synthesize_query(task, objective, pool=pool, generator=gen(25), gradient="finite_difference")
+    assert result.value >= 0.98 * fd.value
+
+
+def test_surrogate_fit_checks_its_rows():
+    task = SmoothTask(differentiable=False)
+    x = task.sample_inputs(30, generator=gen(27), dtype=torch.float64)
+    with pytest.raises(ValueError, match="at least 20 trajectories"):
+        fit_surrogate(task, x[:10], task.features(x[:10]))
+    with pytest.raises(ValueError, match="surrogate features must be 30 x 3"):
+        fit_surrogate(task, x, task.features(x)[:, :2])
+    bad = task.features(x)
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="surrogate features"):
+        fit_surrogate(task, x, bad)
 
 
 # ---- optimal behaviour ------------------------------------------------------------------

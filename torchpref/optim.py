@@ -41,13 +41,14 @@ from torch import Tensor, nn
 from .checks import check_finite, check_integer
 from .errors import UnknownNameError, UnsupportedError, ValidationError
 from .maximise import from_unit, maximise_finite_difference, maximise_lbfgs, to_unit
+from .surrogate import SurrogateTask, surrogate_for
 
 if TYPE_CHECKING:
     from .envs import Task
     from .objectives import Objective
     from .pool import QueryPool
 
-GRADIENTS = ("autograd", "finite_difference")
+GRADIENTS = ("autograd", "finite_difference", "surrogate")
 PENALTY = 1.0  # size of the separation penalty; objective values are O(1) (VR <= 0.5, IG <= ln 2)
 SNAP = 1e-3  # relative distance to a bound under which a coordinate is also tried on the bound
 
@@ -252,14 +253,15 @@ def synthesize_query(
     if gradient not in ("auto", *GRADIENTS):
         raise UnknownNameError(f"unknown gradient '{gradient}'; known: auto, {', '.join(GRADIENTS)}")
     if gradient == "auto":
-        gradient = "autograd" if task.differentiable else "finite_difference"
+        gradient = "autograd" if task.differentiable and task.cheap_gradients else "surrogate"
     if gradient == "autograd" and not task.differentiable:
         raise UnsupportedError(
             f"task '{task.name}' is not differentiable; use gradient='finite_difference' (or 'auto')"
         )
     fd = gradient == "finite_difference"
     num_starts = check_count(num_starts, 2 if fd else 8, "num_starts", minimum=1)
-    pool_starts = check_count(pool_starts, 1 if fd else 4, "pool_starts", minimum=0)
+    pool_default = 1 if fd else 8 if gradient == "surrogate" else 4
+    pool_starts = check_count(pool_starts, pool_default, "pool_starts", minimum=0)
     max_iter = check_count(max_iter, 20 if fd else 50, "max_iter", minimum=1)
     if not (isinstance(min_separation, (int, float)) and min_separation >= 0):
         raise ValidationError(f"min_separation must be a number >= 0, got {min_separation!r}")
@@ -303,7 +305,8 @@ def synthesize_query(
         )
         optimised = [torch.stack(points).reshape(S, 2, z)]
     else:
-        module = QueryModule(task, objective, init, low, high, min_separation)
+        through = SurrogateTask(task, surrogate_for(task, pool)) if gradient == "surrogate" else task
+        module = QueryModule(through, objective, init, low, high, min_separation)
         theta, run = maximise_lbfgs(module.values, module.box.theta, max_iter)
         with torch.no_grad():
             module.box.theta.copy_(theta)

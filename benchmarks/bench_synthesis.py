@@ -1,0 +1,124 @@
+"""Non-batch synthesis on every task: the default path against the paper-style one, same samples.
+
+For each task and each of ``--queries`` posteriors (``5 + q`` simulated answers to random pool
+queries, resampled as in ``bench_nonbatch.py``), both paths synthesise one query for the same
+objective: the default (``gradient="auto"``: autograd where it is cheap, else the features
+surrogate) and the paper's (``gradient="finite_difference"``: SciPy's L-BFGS-B with forward
+differences). Printed per task: seconds per query of each (median over queries; the default's
+first call includes fitting its surrogate, reported apart), the speed-up, and the median ratio of
+objective values default / paper-style on the same samples.
+
+    python benchmarks/bench_synthesis.py                      # five tasks, 20 queries each
+    python benchmarks/bench_synthesis.py --tasks tosser --queries 5
+    python benchmarks/bench_synthesis.py --quick              # tiny: two queries on Driver, Tosser
+    python benchmarks/bench_synthesis.py --busy 1             # with one competing busy process
+
+Pools are the ones ``torchpref reproduce query-times`` uses (50 000 pairs; the simulators'
+are pairs of 317 trajectories), from the torchpref cache (built the first time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_nonbatch import make_objective, posterior_samples  # noqa: E402
+from common import emit  # noqa: E402
+
+POOLS = {  # task -> (pool_size, pairs_from), as in torchpref/reproduce/configs/query_times.toml
+    "driver": (50_000, None),
+    "lunar_lander": (50_000, 317),
+    "mountain_car": (50_000, None),
+    "swimmer": (50_000, 317),
+    "tosser": (50_000, 317),
+}
+
+
+def busy_loop() -> None:
+    while True:
+        sum(i * i for i in range(10_000))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--tasks", default=",".join(POOLS))
+    p.add_argument("--queries", type=int, default=20)
+    p.add_argument("--M", type=int, default=1000)
+    objectives = ["volume_removal_paper", "volume_removal_softmax", "information_gain"]
+    p.add_argument("--objective", default="volume_removal_paper", choices=objectives)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--busy", type=int, default=0, help="competing busy processes")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--no-paper", action="store_true", help="time the default path only")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    if a.quick:
+        a.tasks, a.queries, a.M = "driver,tosser", 2, 200
+
+    import multiprocessing as mp
+
+    from torchpref.experiment import open_pool, run_settings
+    from torchpref.optim import synthesize_query
+
+    busy = [mp.Process(target=busy_loop, daemon=True) for _ in range(a.busy)]
+    for proc in busy:
+        proc.start()
+    try:
+        for name in a.tasks.split(","):
+            size, pairs_from = POOLS[name]
+            if a.quick:
+                size = 2000
+            opened = open_pool(run_settings(task=name, pool_size=size, pairs_from=pairs_from, pool_seed=0))
+            pool, task = opened.pool, opened.task
+            rows = []
+            for q in range(a.queries):
+                g = torch.Generator().manual_seed(q)
+                objective = make_objective(a.objective, posterior_samples(pool, a.M, 5 + q, g))
+                row = {}
+                for gradient in ("auto",) if a.no_paper else ("auto", "finite_difference"):
+                    start = time.perf_counter()
+                    g = torch.Generator().manual_seed(q)
+                    result = synthesize_query(task, objective, pool=pool, gradient=gradient, generator=g)
+                    row[gradient] = (result, time.perf_counter() - start)
+                rows.append(row)
+            default = [r["auto"] for r in rows]
+            record = {
+                "bench": "non-batch synthesis: default vs paper-style",
+                "task": name,
+                "K": len(pool),
+                "M": a.M,
+                "objective": a.objective,
+                "queries": a.queries,
+                "busy": a.busy,
+                "default_gradient": default[0][0].gradient,
+                "default_first_s": round(default[0][1], 3),
+                "default_median_s": round(statistics.median(s for _, s in default[1:] or default), 3),
+                "default_mean_value": statistics.fmean(r.value for r, _ in default),
+                "default_sources": sorted({r.source for r, _ in default}),
+            }
+            if not a.no_paper:
+                paper = [r["finite_difference"] for r in rows]
+                ratios = [d.value / f.value for (d, _), (f, _) in zip(default, paper) if f.value > 0]
+                paper_s = statistics.median(s for _, s in paper)
+                record.update(
+                    paper_median_s=round(paper_s, 3),
+                    speedup=round(paper_s / record["default_median_s"], 1),
+                    value_ratio_median=round(statistics.median(ratios), 4),
+                    value_ratio_min=round(min(ratios), 4),
+                    paper_mean_value=statistics.fmean(r.value for r, _ in paper),
+                    pool_mean_value=statistics.fmean(r.pool_value for r, _ in paper),
+                )
+            emit(record)
+    finally:
+        for proc in busy:
+            proc.terminate()
+
+
+if __name__ == "__main__":
+    main()
