@@ -123,7 +123,8 @@ class Scheduler:
             if due:
                 self.round(due)
                 continue
-            wake = min((t for t, _ in self._retry_at.values()), default=None)
+            now = time.monotonic()
+            wake = min((t for t, _ in self._retry_at.values() if t > now), default=None)
             while not stop.wait(POLL_S):
                 if store.data_version() != version or (wake is not None and time.monotonic() >= wake):
                     break
