@@ -1,14 +1,15 @@
 """The active learner over the task's features: sample the posterior, score the pool, select, ask, update.
 
 Its parts have rooms of their own: the rules of its options (:mod:`torchpref.spec`), their
-defaults and resolution (:mod:`.options`), asking (:mod:`.asking`: choosing, synthesising and
-handing out queries), the queries handed out and answered (:mod:`.ledger`), the loop
+defaults and resolution (:mod:`.options`), asking on its own and the non-batch synthesis
+(:mod:`.asking`), the queries handed out and answered (:mod:`.ledger`), the loop
 (:mod:`.loop`), many learners at once (:mod:`.batched`) and saving (:mod:`.active_state`).
 """
 
 from __future__ import annotations
 
 import inspect
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -17,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from .. import selectors
 from ..callbacks import Callback, check_callbacks
 from ..checks import as_float32, as_unit, check_batch, check_integer, check_matrix
 from ..errors import UnknownNameError, UnsupportedError, ValidationError
@@ -47,7 +49,7 @@ from .options import (
     resolve_sampler,
     resolve_selector,
 )
-from .records import BatchRecord
+from .records import Batch, BatchRecord
 
 if TYPE_CHECKING:
     from ..envs import Task
@@ -371,6 +373,53 @@ class ActiveLearner(Saving, Asking):
     def w_hat(self) -> Tensor:
         """``w_hat [d]``, the posterior mean of the unit weight samples."""
         return self.posterior().samples.mean(0)
+
+    # ---- choosing (the hooks of the batched asking, :mod:`.batched`) ------------------------
+    def note_batch(self, batch: Batch, seconds: float, extra: dict[str, Any] | None = None) -> None:
+        """Record the batch just handed out (for :meth:`record`): its indices, values, time, ``extra``."""
+        self._last_batch = {
+            "select_seconds": seconds if batch.values.isfinite().any() else 0.0,
+            "indices": batch.indices.tolist(),
+            "objective": batch.values.tolist(),
+            **(extra or {}),
+        }
+
+    def excluded_for(self, b: int) -> Tensor:
+        """``[K]`` bool: the pool queries a batch of ``b`` may not take (asked, or pending).
+
+        Raises:
+            ValidationError: fewer than ``b`` queries are left.
+        """
+        excluded = self.ledger.excluded(self.allow_repeats)
+        available = len(self.pool) - int(excluded.sum())
+        if b > available:
+            raise ValidationError(
+                f"batch size b={b} is larger than the queries left in the pool ({available})"
+            )
+        return excluded
+
+    @property
+    def asks_at_random(self) -> bool:
+        """Whether the next pool batch is random (the first batch, or the random method)."""
+        first = self.num_answered + self.num_pending == 0
+        return first or self.selector is None or self.selector.fn is selectors.SELECTORS.get("random")
+
+    def choose(self, values: Tensor | None, excluded: Tensor, b: int) -> Batch:
+        """Select ``b`` pool queries from ``values [K]`` (None: at random) and hand them out."""
+        if values is None:
+            values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
+            idx = selectors.select("random", self.pool.psi, values, b, generator=self.streams.selector)
+            chosen = torch.full((b,), math.nan, device=self.device)
+        else:
+            idx = self.selector(self.pool.psi, values, b, generator=self.streams.selector)
+            chosen = values[idx]
+        # a pool of features alone has no inputs: its queries carry `[b, 2, 0]`
+        pool_inputs = self.pool.inputs
+        inputs = pool_inputs[idx] if pool_inputs is not None else self.pool.psi.new_zeros(len(idx), 2, 0)
+        return self._hand_out(idx, self.pool.psi[idx], inputs, chosen)
+
+    def _hand_out(self, idx: Tensor, psi: Tensor, inputs: Tensor, values: Tensor) -> Batch:
+        return Batch(self.ledger.hand_out(idx, psi, inputs), idx, inputs, psi, values)
 
     # ---- answers ---------------------------------------------------------------------------
     def tell(self, ids: Tensor | Sequence[int], answers: Tensor | Sequence[int]) -> None:

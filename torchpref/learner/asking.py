@@ -1,28 +1,27 @@
-"""How an :class:`~torchpref.ActiveLearner` asks: choose pool queries (or synthesise one) and hand them out.
+"""An :class:`~torchpref.ActiveLearner` asked on its own: ``ask``, ``score`` and the non-batch synthesis.
 
-The first batch of a run is random, as in the paper; later ones are chosen by the selector from
-the objective's values (:func:`~torchpref.learner.batched.ask_together` scores and chooses for
-many learners at once through these methods), or synthesised by the non-batch method. Every
-query handed out goes through the learner's :class:`~torchpref.learner.ledger.Ledger`.
+A learner asked alone is a population of one: :meth:`Asking.ask` and :meth:`Asking.score` run
+:func:`~torchpref.learner.batched.ask_together` and ``score_together``, which draw, score and
+choose through the learner's own hooks (``excluded_for``, ``choose``, ``note_batch``, ... in
+:mod:`.active`), the same path a study's many participants take together. The non-batch
+method's query is synthesised here instead, and handed out through the learner's ledger.
 """
 
 from __future__ import annotations
 
-import math
 import time
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from .. import selectors
 from ..checks import check_integer
-from ..errors import ValidationError
 from ..parallel import single_threaded
 from .records import Batch
 
 
 class Asking:
-    """The asking half of :class:`~torchpref.ActiveLearner`: ``ask``, ``choose``, ``score``.
+    """The asking-alone half of :class:`~torchpref.ActiveLearner`: ``ask``, ``score``, synthesis.
 
     It reads the learner's pool, selector, ledger, streams, batch size and objective.
     """
@@ -40,57 +39,13 @@ class Asking:
         b = self.batch_size if b is None else check_integer(b, "b")
         if self.selector is None and self.num_answered + self.num_pending > 0:
             start = time.perf_counter()
-            batch = self._ask_synthesised(b)
-            self.note_batch(batch, time.perf_counter() - start)
-            self._last_batch["inputs"] = batch.inputs.tolist()
-            self._last_batch["psi"] = batch.psi.tolist()
-            self._last_batch.update(self._synthesis_info)
+            batch, info = self._ask_synthesised(b)
+            extra = {"inputs": batch.inputs.tolist(), "psi": batch.psi.tolist(), **info}
+            self.note_batch(batch, time.perf_counter() - start, extra)
             return batch
         from .batched import ask_together
 
         return ask_together([self], [b])[0]  # the single learner is the population of one
-
-    def note_batch(self, batch: Batch, seconds: float) -> None:
-        """Record the batch just handed out (for :meth:`record`): its indices, values, time."""
-        self._last_batch = {
-            "select_seconds": seconds if batch.values.isfinite().any() else 0.0,
-            "indices": batch.indices.tolist(),
-            "objective": batch.values.tolist(),
-        }
-
-    def excluded_for(self, b: int) -> Tensor:
-        """``[K]`` bool: the pool queries a batch of ``b`` may not take (asked, or pending).
-
-        Raises:
-            ValidationError: fewer than ``b`` queries are left.
-        """
-        excluded = self.ledger.excluded(self.allow_repeats)
-        available = len(self.pool) - int(excluded.sum())
-        if b > available:
-            raise ValidationError(
-                f"batch size b={b} is larger than the queries left in the pool ({available})"
-            )
-        return excluded
-
-    @property
-    def asks_at_random(self) -> bool:
-        """Whether the next pool batch is random (the first batch, or the random method)."""
-        first = self.num_answered + self.num_pending == 0
-        return first or self.selector is None or self.selector.fn is selectors.SELECTORS.get("random")
-
-    def choose(self, values: Tensor | None, excluded: Tensor, b: int) -> Batch:
-        """Select ``b`` pool queries from ``values [K]`` (None: at random) and hand them out."""
-        if values is None:
-            values = torch.zeros(len(self.pool), device=self.device).masked_fill_(excluded, -math.inf)
-            idx = selectors.select("random", self.pool.psi, values, b, generator=self.streams.selector)
-            chosen = torch.full((b,), math.nan, device=self.device)
-        else:
-            idx = self.selector(self.pool.psi, values, b, generator=self.streams.selector)
-            chosen = values[idx]
-        # a pool of features alone has no inputs: its queries carry `[b, 2, 0]`
-        pool_inputs = self.pool.inputs
-        inputs = pool_inputs[idx] if pool_inputs is not None else self.pool.psi.new_zeros(len(idx), 2, 0)
-        return self._hand_out(idx, self.pool.psi[idx], inputs, chosen)
 
     @single_threaded
     def score(self, excluded: Tensor | None = None) -> Tensor:
@@ -109,7 +64,8 @@ class Asking:
         prefilter = self.prefilter or 20 * self.batch_size
         return max(50 * prefilter, len(self.pool) // 10)  # measured: 99%+ of top-B sets exact
 
-    def _ask_synthesised(self, b: int) -> Batch:
+    def _ask_synthesised(self, b: int) -> tuple[Batch, dict[str, Any]]:
+        """The non-batch method's query, synthesised by L-BFGS, and what its search reports."""
         from ..optim import synthesize_query
 
         objective = self.make_objective(self.scoring_samples())
@@ -120,7 +76,7 @@ class Asking:
             exclude=self.ledger.excluded(self.allow_repeats),
             generator=self.streams.synth,
         )
-        self._synthesis_info = {
+        info = {
             "synthesis": {
                 "value": result.value,
                 "pool_value": result.pool_value,
@@ -135,12 +91,6 @@ class Asking:
         }
         idx = torch.full((1,), -1, dtype=torch.long, device=self.device)
         values = torch.tensor([result.value], device=self.device)
-        return self._hand_out(
-            idx,
-            result.psi.reshape(1, -1).to(self.device, torch.float32),
-            result.inputs.reshape(1, 2, -1).to(self.device),
-            values,
-        )
-
-    def _hand_out(self, idx: Tensor, psi: Tensor, inputs: Tensor, values: Tensor) -> Batch:
-        return Batch(self.ledger.hand_out(idx, psi, inputs), idx, inputs, psi, values)
+        psi = result.psi.reshape(1, -1).to(self.device, torch.float32)
+        inputs = result.inputs.reshape(1, 2, -1).to(self.device)
+        return Batch(self.ledger.hand_out(idx, psi, inputs), idx, inputs, psi, values), info
