@@ -2,7 +2,6 @@
 
 import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -115,7 +114,7 @@ def test_training_drives_the_loss_near_zero_on_a_separable_problem():
     torch.manual_seed(0)
     member = Member(MLPFeatures(2, 2, normaliser=Normaliser.fit(states)))
     # 200 epochs reach a loss of 8e-6 (1500: 1e-6); untrained (lr 0) the member's loss stays 0.35
-    config = TrainConfig(epochs=200, lr=3e-2, weight_decay=0.0, holdout=0.0, bootstrap=False, patience=200)
+    config = TrainConfig(lr=3e-2, weight_decay=0.0, folds=0, min_steps=200, exact_head=False)
     stats = train_member(member, source, pairs, answers, config, torch.Generator().manual_seed(0))
     assert stats["loss"] < 0.05
 
@@ -128,7 +127,7 @@ def test_bootstrap_weights_count_answers_like_repeating_them():
 
 
 def test_answer_roles_are_drawn_once_and_kept_as_answers_arrive():
-    config = TrainConfig(holdout=0.3)
+    config = TrainConfig(holdout=0.3, bootstrap=True)
     g = torch.Generator().manual_seed(0)
     held, weight = extend_roles(None, 40, config, g)
     assert held.dtype == torch.bool and held.shape == weight.shape == (40,)
@@ -163,7 +162,8 @@ def test_the_ensemble_disagrees_more_far_from_the_answered_data():
     for e in range(5):
         torch.manual_seed(e)
         m = Member(MLPFeatures(2, 2, normaliser=norm))
-        train_member(m, source, pairs, answers, TrainConfig(holdout=0.0), torch.Generator().manual_seed(e))
+        config = TrainConfig(folds=0, min_steps=200)  # every answer, 200 steps
+        train_member(m, source, pairs, answers, config, torch.Generator().manual_seed(e))
         with torch.no_grad():
             scale = m.reward(states).std()  # put members on one scale; queries are differences
             near_r.append((m.reward(near[0::2]) - m.reward(near[1::2])) / scale)
@@ -218,13 +218,17 @@ def test_re_embedding_on_cuda_equals_cpu():
     torch.testing.assert_close(gpu.cpu(), embed(net.cpu(), source, chunk=1000), rtol=1e-4, atol=1e-5)
 
 
+# the default training with a shorter K-fold curve (the tests' pools are small)
+FAST = TrainConfig(epochs=40)
+
+
 def run_learner(seed: int, pool_size: int = 300, **options):
     task = envs.make("driver")
     pool = small_pool(task, pool_size)
     w = torch.tensor([0.5, -0.5, 0.5, -0.5])
     learner = NeuralActiveLearner(
         pool, task, ensemble=2, batch_size=5, num_samples=50, w_true=w, seed=seed,
-        holdout=HeldOut.sample(task, 50, seed=9), **options,
+        holdout=HeldOut.sample(task, 50, seed=9), **{"train": FAST, **options},
     )  # fmt: skip
     records = learner.run(SimulatedUser(w, beta=10.0, seed=seed), 15)
     return learner, records
@@ -256,7 +260,7 @@ def test_active_learner_with_learned_features_is_the_neural_learner():
     task = envs.make("driver")
     w = torch.tensor([0.5, -0.5, 0.5, -0.5])
     learner = ActiveLearner(
-        small_pool(task), features=Learned(ensemble=2), task=task, batch_size=5, num_samples=50,
+        small_pool(task), features=Learned(ensemble=2, train=FAST), task=task, batch_size=5, num_samples=50,
         w_true=w, seed=3, holdout=HeldOut.sample(task, 50, seed=9),
     )  # fmt: skip
     assert isinstance(learner, NeuralActiveLearner) and learner.ensemble == 2
@@ -270,7 +274,7 @@ def test_active_learner_with_learned_features_is_the_neural_learner():
 @pytest.mark.parametrize(
     ("options", "error", "message"),
     [
-        ({"features": "neural"}, UnknownNameError, "known: learned, task"),
+        ({"features": "neural"}, UnknownNameError, "known: learned, residual, task"),
         ({"features": 3}, ValidationError, "features must be"),
         ({"features": "learned", "scoring": "two_stage"}, UnsupportedError, "score exactly"),
         ({"features": "learned", "holdout": torch.zeros(3, 4)}, UnsupportedError, "HeldOut"),
@@ -387,16 +391,21 @@ def test_the_cli_learns_features(tmp_path, capsys):
 
 
 def test_the_quick_experiment_runs(tmp_path):
-    sys.path.insert(0, str(ROOT / "experiments"))
-    try:
-        import neural_features
-    finally:
-        sys.path.pop(0)
-    result = neural_features.main(["--quick", "--out", str(tmp_path)])
-    assert set(result["summary"]) == {"active_se", "active_dpp", "random", "ceiling"}
-    assert (tmp_path / "accuracy.png").stat().st_size > 0 and (tmp_path / "table.md").exists()
-    # a second run reads the finished runs back instead of repeating them
-    again = neural_features.main(["--quick", "--out", str(tmp_path)])
+    from .conftest import script_module
+
+    args = ["--quick", "--targets", "T2", "--learners", "hand", "residual", "--out", str(tmp_path)]
+    with script_module("experiments/neural_features.py", "neural_features_script") as module:
+        result = module.main(args)
+        names = {"T2 hand active", "T2 hand random", "T2 residual active", "T2 residual random"}
+        assert set(result["summary"]) == names
+        for run in result["runs"]:
+            assert run["queries"] == [10, 20] and all(0.0 <= a <= 1.0 for a in run["accuracy"])
+            assert all(-1.0 <= s <= 1.0 for s in run["spearman"]) and all(b <= 1.0 for b in run["best"])
+        shares = [s for r in result["runs"] if r["learner"] == "residual" for s in r["learned_share"]]
+        assert shares and all(0.0 <= s <= 1.0 for s in shares)
+        assert (tmp_path / "accuracy_T2.png").stat().st_size > 0 and (tmp_path / "table.md").exists()
+        # a second run reads the finished runs back instead of repeating them
+        again = module.main(args)
     assert [r["accuracy"] for r in again["runs"]] == [r["accuracy"] for r in result["runs"]]
 
 

@@ -42,6 +42,7 @@ SETTINGS: dict[str, Any] = {
     "sampler": "adaptive_metropolis", "prior": None, "user": "softmax", "user_beta": 1.0,
     "user_agreement": None, "holdout": 1000, "w_true": None, "allow_repeats": False, "seed": 0,
     "features": "task", "ensemble": 3, "feature_net": "mlp", "feature_dim": 4, "pretrain": False,
+    "true_features": None,
     "device": "cpu", "threads": None, "logdir": None, "out": None, "quiet": False, "save": None,
     "resume": None, "yes": False,
 }  # fmt: skip
@@ -187,7 +188,7 @@ def open_pool(
     start = time.perf_counter()
     # learned features read raw trajectories: a black-box simulator's are stored with the pool,
     # a differentiable task's are re-simulated when needed (docs/pool_trajectories.md)
-    store = settings.get("features", "task") == "learned" and not task.differentiable
+    store = settings.get("features", "task") != "task" and not task.differentiable
     pool, directory, was_cached = cached_pool(
         task, size, seed, pairs_from=pairs_from, device=device, progress=progress, trajectories=store
     )
@@ -213,14 +214,23 @@ def make_user(settings: Mapping[str, Any], pool) -> Any:
     from torchpref.learner import derive_seed
     from torchpref.users import SimulatedUser, beta_for_agreement, random_w_true
 
+    psi_true = true_pool_psi(settings, pool)  # None: the user answers with the pool's features
+    dim = pool.dim if psi_true is None else psi_true.shape[1]
+    owner = "the pool has" if psi_true is None else "the true features have"
     if settings.get("w_true") is not None:
-        if len(settings["w_true"]) != pool.dim:
-            raise ValidationError(
-                f"w_true has {len(settings['w_true'])} entries but the pool has {pool.dim} features"
-            )
+        if len(settings["w_true"]) != dim:
+            raise ValidationError(f"w_true has {len(settings['w_true'])} entries but {owner} {dim} features")
         w_true = torch.tensor(settings["w_true"], dtype=torch.float32)
     else:
-        w_true = random_w_true(pool.dim, settings["seed"])
+        w_true = random_w_true(dim, settings["seed"])
+    if psi_true is not None:
+        from torchpref.users import TrueFeaturesUser
+
+        kind, seed = settings["user"], derive_seed(settings["seed"], "user")
+        return TrueFeaturesUser(
+            w_true, psi_true, kind=kind, beta=settings["user_beta"], seed=seed,
+            delta=settings["delta"] if kind == "weak" else None,
+        )  # fmt: skip
     beta = settings["user_beta"]
     if settings.get("user_agreement") is not None:  # the rationality that agrees this often over this pool
         beta = beta_for_agreement(w_true, pool.psi, settings["user_agreement"])
@@ -231,6 +241,20 @@ def make_user(settings: Mapping[str, Any], pool) -> Any:
         seed=derive_seed(settings["seed"], "user"),
         delta=settings["delta"] if settings["user"] == "weak" else None,
     )
+
+
+def true_pool_psi(settings: Mapping[str, Any], pool):
+    """``[K, d']`` the pool's queries under the settings' ``true_features`` (None without them)."""
+    if not settings.get("true_features"):
+        return None
+    from torchpref.features.trajectories import TrajectorySource
+    from torchpref.users import load_true_features, true_features_of
+
+    fn = load_true_features(settings["true_features"])
+    source = TrajectorySource.from_pool(pool, pool.make_task())
+    phi = true_features_of(fn, source)
+    pairs = source.pairs.cpu()
+    return phi[pairs[:, 0]] - phi[pairs[:, 1]]
 
 
 def task_holdout(
@@ -261,7 +285,12 @@ def learned_holdout(settings: Mapping[str, Any], pool, task):
 
     if not settings["holdout"] or task is None:
         return None
-    return HeldOut.sample(task, settings["holdout"], holdout_seed(pool))
+    true = settings.get("true_features")
+    if true:
+        from torchpref.users import load_true_features
+
+        true = load_true_features(true)
+    return HeldOut.sample(task, settings["holdout"], holdout_seed(pool), true_features=true or None)
 
 
 def learner_spec(settings: Mapping[str, Any]) -> LearnerSpec:
@@ -293,10 +322,12 @@ def make_learner(
 
     spec = learner_spec(settings)
     spec.check_pool(opened.task is not None)
+    # with true features of their own, the task-features learner has no w_true in its space
+    own = settings.get("true_features") and spec.features == "task"
     return ActiveLearner(
         opened.pool,
         **spec.learner_kwargs(),
-        w_true=user.w_true,
+        w_true=None if own else user.w_true,
         callbacks=list(callbacks),
         seed=settings["seed"],
         device=device,
@@ -419,8 +450,10 @@ def set_up(
     if saved is not None:
         learner, saved_user, previous = saved
         return Experiment(settings, opened, saved_user or user, learner, workers, list(previous))
-    if settings["features"] == "learned":
+    if settings["features"] != "task":
         holdout = learned_holdout(settings, opened.pool, opened.task)
+    elif settings.get("true_features"):
+        holdout = None  # its accuracy needs the truth in the task's features
     else:
         holdout = task_holdout(settings, opened, progress=progress, before_build=before_build)
     learner = make_learner(

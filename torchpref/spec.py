@@ -56,7 +56,7 @@ from .errors import UnsupportedError, ValidationError
 NONBATCH = "nonbatch"  # the method that synthesises each query instead of choosing from the pool
 SCORING = ("exact", "two_stage")
 BETA_SCORING = ("median", "joint")
-FEATURES = ("task", "learned")  # the learner's features: the task's own, or learned from the answers
+FEATURES = ("task", "learned", "residual")  # the task's own, learned from the answers, or both
 DEFAULT_DELTA = 1.0  # the weak likelihood's tie threshold when none is given
 # the likelihoods each built-in objective is defined for (its class's ``likelihoods``; a test
 # checks they agree; an objective registered at run time is asked itself)
@@ -488,12 +488,12 @@ class LearnerSpec:
         """The learned features' :class:`~torchpref.features.Learned` (None for the task's)."""
         if self.features == "task":
             return None
-        from .features.spec import Learned
+        from .features.spec import Learned, Residual
 
         options = {"net": self.feature_net, "ensemble": self.ensemble, "pretrain": self.pretrain}
         if self.feature_dim is not None:
             options["feature_dim"] = self.feature_dim
-        return Learned(**options)
+        return (Residual if self.features == "residual" else Learned)(**options)
 
     def learner_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :class:`~torchpref.ActiveLearner` this spec makes.

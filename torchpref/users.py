@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -235,6 +236,95 @@ class SimulatedUser(User):
         p = torch.sigmoid(Delta)
         u = torch.rand(p.shape, generator=self.generator)
         return torch.where(u < p, 1, -1).long().to(psi.device)
+
+
+def load_true_features(path: str) -> Callable[..., Tensor]:
+    """The function ``module:function`` names: ``f_true(states, actions, lengths) -> [N, d']``.
+
+    Raises:
+        ValidationError: not of the form ``module:function``, a module that does not import,
+            no such function in it, or not callable (one line naming which).
+
+    >>> load_true_features("torchpref.reproduce.neural_features:lane_position").__name__
+    'lane_position'
+    """
+    import importlib
+
+    module_name, _, name = str(path).partition(":")
+    if not module_name or not name:
+        raise ValidationError(f"true features must be given as module:function, got {path!r}")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as err:  # any failure to import is the user's module's
+        raise ValidationError(
+            f"true features: cannot import {module_name!r} ({type(err).__name__}: {err})"
+        ) from None
+    fn = getattr(module, name, None)
+    if fn is None or not callable(fn):
+        raise ValidationError(f"true features: module {module_name!r} has no function {name!r}")
+    return fn
+
+
+def true_features_of(fn: Callable[..., Tensor], source: Any) -> Tensor:
+    """``[N, d']`` float32 ``fn`` over every trajectory of ``source`` (a ``TrajectorySource``).
+
+    Raises:
+        ValidationError: ``fn`` does not return a finite ``[n, d']`` tensor for a chunk of ``n``.
+    """
+    parts = []
+    for _, (states, actions, lengths) in source.chunks("cpu"):
+        out = fn(states, actions, lengths)
+        if not isinstance(out, Tensor) or out.dim() != 2 or out.shape[0] != states.shape[0]:
+            shape = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
+            raise ValidationError(
+                f"true features must return a [N, d'] tensor for N = {states.shape[0]} trajectories, "
+                f"got {shape}"
+            )
+        if not bool(torch.isfinite(out).all()):
+            raise ValidationError("true features returned NaN or infinite values")
+        parts.append(out.detach().float().cpu())
+    return torch.cat(parts)
+
+
+class TrueFeaturesUser(SimulatedUser):
+    """A simulated user whose reward is ``w_true . f_true(xi)`` over features of its own.
+
+    The learner sees the pool's features; this user answers each query of a batch with its
+    true feature difference, looked up by the query's pool index (``answer_batch``, which the
+    learners' loop calls).
+
+    Args:
+        w_true: ``[d']`` true weights over the true features.
+        psi_true: ``[K, d']`` the true feature differences of the pool's K queries.
+        kind, beta, seed, delta: as :class:`SimulatedUser`.
+
+    Raises:
+        ValidationError: ``psi_true`` of another width than ``w_true``.
+
+    >>> psi_true = torch.tensor([[1.0, -2.0], [0.0, 3.0]])
+    >>> user = TrueFeaturesUser(torch.tensor([0.0, 1.0]), psi_true, kind="oracle")
+    >>> from types import SimpleNamespace
+    >>> user.answer_batch(SimpleNamespace(indices=torch.tensor([1, 0])))
+    tensor([ 1, -1])
+    """
+
+    def __init__(
+        self,
+        w_true: Tensor,
+        psi_true: Tensor,
+        kind: str = "softmax",
+        beta: float = 1.0,
+        seed: int | None = None,
+        *,
+        delta: float | None = None,
+    ):
+        super().__init__(w_true, kind=kind, beta=beta, seed=seed, delta=delta)
+        self.psi_true = check_matrix(as_float32(psi_true, "psi_true"), "psi_true", cols=self.dim)
+
+    def answer_batch(self, batch: Any) -> Tensor:
+        """Answers to a batch (``batch.indices [b]``: pool indices), with the true features."""
+        idx = torch.as_tensor(batch.indices).long().cpu()
+        return self.answer(self.psi_true[idx])
 
 
 USERS.add("softmax", SimulatedUser)

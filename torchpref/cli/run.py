@@ -74,7 +74,7 @@ def execute(args) -> int:
     d = pool.dim
     if task is None and args.method == NONBATCH:
         raise UsageError(no_task_message(pool.manifest, "synthesise queries (--method nonbatch)"))
-    if args.w_true is not None and len(args.w_true) != d:
+    if args.w_true is not None and len(args.w_true) != d and not args.true_features:  # else: make_user checks
         owner = f"task '{task.name}'" if task is not None else f"the pool in {args.pool}"
         raise UsageError(f"--w-true has {len(args.w_true)} entries but {owner} has {d} features")
     check_pool(args, task)

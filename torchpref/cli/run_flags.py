@@ -20,7 +20,9 @@ RUN_GROUPS = {  # run --help's sections: dests in order
     "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
                     "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats"],
     "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain"],
-    "queries and the simulated user": ["queries", "seed", "user", "user_beta", "user_agreement", "w_true"],
+    "queries and the simulated user": [
+        "queries", "seed", "user", "user_beta", "user_agreement", "w_true", "true_features",
+    ],
     "running and output": ["device", "threads", "logdir", "out", "quiet", "save", "resume"],
 }  # fmt: skip
 PARSER_DEFAULTS: dict = {}  # dest -> default of every run flag, to tell the flags given beside --resume
@@ -185,6 +187,13 @@ def add_flags(run: argparse.ArgumentParser) -> None:
         help="true weights, e.g. --w-true=-0.3,0.5,0.2,0.1 (default: uniform on the sphere)",
     )
     run.add_argument(
+        "--true-features",
+        default=None,
+        metavar="MODULE:FUNCTION",
+        help="the simulated user's own features: a function (states, actions, lengths) -> [N, d'] "
+        "over the pool's trajectories; --w-true then has d' entries (default: the task's features)",
+    )
+    run.add_argument(
         "--allow-repeats",
         action=argparse.BooleanOptionalAction,
         default=learner["allow_repeats"],
@@ -198,9 +207,10 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     )
     run.add_argument(
         "--features",
-        choices=["task", "learned"],
+        choices=["task", "learned", "residual"],
         default="task",
-        help="the learner's features: the task's hand-crafted ones, or learned from the answers",
+        help="the learner's features: the task's hand-crafted ones, learned from the answers, or "
+        "residual (the task's, standardised, plus a small learned part)",
     )
     run.add_argument("--ensemble", type=int, default=3, help="E, learned feature maps (--features learned)")
     run.add_argument("--feature-net", choices=FEATURE_NETS.names(), default="mlp", help="learned feature net")

@@ -77,7 +77,7 @@ def load_saved_run(args, pool, device, task, callbacks, user):
     from torchpref.errors import TorchprefError
     from torchpref.learner import load_checkpoint
 
-    if args.features == "learned":
+    if args.features != "task":
         from torchpref.experiment import learned_holdout
         from torchpref.learner.neural import NeuralActiveLearner
 

@@ -64,7 +64,7 @@ def add_parser(sub) -> None:
     create.add_argument("--delta", type=float, default=1.0, help="the tie model's threshold (with --weak)")
     create.add_argument(
         "--features",
-        choices=("task", "learned"),
+        choices=("task", "learned", "residual"),
         default="task",
         help="learn over the pool's features (task, the default) or learned ones (an ensemble of nets)",
     )

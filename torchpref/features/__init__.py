@@ -17,10 +17,11 @@ from .maps import (
     LearnedFeatures,
     MLPFeatures,
     Normaliser,
+    ResidualFeatures,
     TaskFeatures,
     make_feature_net,
 )
-from .spec import Learned
+from .spec import Learned, Residual
 from .trajectories import RawTrajectories, TrajectorySource, simulate_raw
 
 _LAZY = {"NeuralActiveLearner", "HeldOut", "spearman"}
@@ -45,6 +46,8 @@ __all__ = [
     "NeuralActiveLearner",
     "Normaliser",
     "RawTrajectories",
+    "Residual",
+    "ResidualFeatures",
     "TaskFeatures",
     "TrajectorySource",
     "make_feature_net",

@@ -280,6 +280,49 @@ class ConvFeatures(LearnedFeatures):
         return self.head(torch.cat([mean, peak], -1))
 
 
+class ResidualFeatures(FeatureMap):
+    """Hand-crafted features repaired by a small learned part: ``psi = [standardised phi, g(xi)]``.
+
+    ``forward`` gives ``[N, d_task + k]``: the task's features standardised with fixed
+    statistics, then the ``k`` outputs of the learned map ``g``. A reward head over it with a
+    tighter prior on the last ``k`` weights falls back to the hand-crafted reward when ``g``
+    is of no use.
+
+    Args:
+        task_map: the hand-crafted map (a :class:`TaskFeatures`).
+        learned: the learned part ``g`` (``k = learned.feature_dim`` outputs).
+        mean: ``[d_task]`` means of the task's features (over the pool's trajectories).
+        std: ``[d_task]`` their standard deviations (clamped below at ``1e-6``).
+
+    >>> from torchpref import envs
+    >>> task = envs.make("lds", dim=2)
+    >>> net = ResidualFeatures(TaskFeatures(task), MLPFeatures(2, 1), torch.zeros(2), torch.ones(2))
+    >>> net(task.rollout(torch.tensor([[0.5, -0.25]])).states).shape, net.task_dim
+    (torch.Size([1, 3]), 2)
+    """
+
+    def __init__(self, task_map: FeatureMap, learned: LearnedFeatures, mean: Tensor, std: Tensor):
+        super().__init__()
+        self.task_map, self.learned = task_map, learned
+        self.task_dim = int(task_map.feature_dim)
+        self.feature_dim = self.task_dim + int(learned.feature_dim)
+        self.register_buffer("mean", mean.detach().float().clone())
+        self.register_buffer("std", std.detach().float().clamp_min(1e-6).clone())
+
+    def prepare_inputs(self, states, actions, lengths) -> tuple[Tensor, Tensor]:
+        """The learned part's normalised inputs and step mask (see :class:`LearnedFeatures`)."""
+        return self.learned.prepare_inputs(states, actions, lengths)
+
+    def task_features(self, states: Tensor, actions: Tensor | None = None, lengths=None) -> Tensor:
+        """``[N, d_task]`` the standardised hand-crafted features, float32."""
+        return (self.task_map(states, actions, lengths).float() - self.mean) / self.std
+
+    def forward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
+        """``[N, d_task + k]`` float32: standardised task features, then the learned part."""
+        phi = self.task_features(states, actions, lengths)
+        return torch.cat([phi, self.learned(states, actions, lengths)], -1)
+
+
 FEATURE_NETS: Registry[type[LearnedFeatures]] = Registry("feature net")
 FEATURE_NETS.add("mlp", MLPFeatures)
 FEATURE_NETS.add("conv", ConvFeatures)

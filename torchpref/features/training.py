@@ -2,8 +2,16 @@
 
 One ensemble member is a feature map ``f_theta`` plus a linear head ``w``: the reward of a
 trajectory is ``r(xi) = w . f_theta(xi)`` and an answer ``I`` to a pair ``(A, B)`` has
-``P(I) = sigmoid(I (r(A) - r(B)))``. Members differ by initialisation and by a bootstrap
-resample of the answers; each stops early on its own held-out split of them.
+``P(I) = sigmoid(I (r(A) - r(B)))``.
+
+By default every member is trained on every answer (:func:`train_member`): members differ by
+their initialisation and by the order in which their K folds take the answers; the number of
+Adam steps is chosen by K-fold cross-validation on the answers (at least ``min_steps``), then
+the member is refitted on all of them from its initialisation, and its head is fitted exactly
+(a convex L2-penalised logistic regression) on the features the net then gives.
+``TrainConfig(holdout=0.2, bootstrap=True, folds=0, exact_head=False)`` (:meth:`TrainConfig.legacy`)
+is the earlier scheme: a Poisson(1) bootstrap of the answers and early stopping on a held-out
+fifth of them, warm-started from the previous fit.
 """
 
 from __future__ import annotations
@@ -30,20 +38,52 @@ class TrainConfig:
     Attributes:
         epochs: most full-batch Adam steps per update.
         lr: Adam's learning rate.
-        weight_decay: L2 penalty on all parameters (keeps ``|w|`` finite on separable answers).
-        holdout: share of the answers held out for early stopping (none below 5 answers).
-        patience: steps without a better held-out loss before stopping.
-        bootstrap: resample the training answers with replacement (per member).
+        weight_decay: L2 penalty on the net's parameters (Adam's weight decay).
+        holdout: share of the answers held out for early stopping (none below 5 answers);
+            0 (the default): every answer trains every member.
+        patience: steps without a better held-out loss before stopping (with ``holdout``; in
+            the K-fold choice, a fold stops after this many steps without a better score).
+        bootstrap: weight the training answers by a Poisson(1) count per member and answer.
         scale_lr: Adam's learning rate of the head's log-length (:class:`Member`).
+        folds: K of the K-fold choice of the number of steps (``holdout = 0`` only; 0: always
+            ``epochs`` steps).
+        min_steps: fewest Adam steps of a refit.
+        exact_head: after the steps, fit the head exactly on the fixed features (``holdout = 0``).
+        head_decay: precision of the Gaussian prior on the head's weights, relative to the
+            features' spread (an L2 penalty ``head_decay m_j / 2 w_j^2`` added to the summed
+            loss, with ``m_j`` the mean square of feature j's differences over the answered
+            pairs: a prior standard deviation of ``1 / sqrt(head_decay)`` on each feature's
+            reward term); with residual features, that of the task features' weights.
+        learned_decay: with residual features, the precision on the learned part's weights
+            (tighter: the learner falls back to the task features when the learned part is
+            of no use).
+        reselect: the number of steps is chosen again once the answers have grown by this factor.
     """
 
-    epochs: int = 200
+    epochs: int = 150
     lr: float = 1e-2
     weight_decay: float = 1e-3
-    holdout: float = 0.2
+    holdout: float = 0.0
     patience: int = 25
-    bootstrap: bool = True
+    bootstrap: bool = False
     scale_lr: float = 0.1
+    folds: int = 3
+    min_steps: int = 20
+    exact_head: bool = True
+    head_decay: float = 0.1
+    learned_decay: float = 1.0
+    reselect: float = 1.5
+
+    @classmethod
+    def legacy(cls) -> TrainConfig:
+        """The earlier default: bootstrap, a held-out fifth and early stopping, warm starts."""
+        return cls(epochs=200, holdout=0.2, bootstrap=True, folds=0, min_steps=0, exact_head=False)
+
+    @classmethod
+    def from_saved(cls, saved: dict) -> TrainConfig:
+        """The config a saved learner file names; fields it predates take their earlier meaning."""
+        before = {"epochs": 200, "folds": 0, "min_steps": 0, "exact_head": False}
+        return cls(**{**before, **saved})
 
 
 class Member(nn.Module):
@@ -142,8 +182,18 @@ def train_member(
     generator: torch.Generator,
     device: str | torch.device | None = None,
     roles: tuple[Tensor, Tensor] | None = None,
+    initial: dict[str, Tensor] | None = None,
+    steps: int | None = None,
 ) -> dict[str, float]:
-    """Fit ``member`` (warm: from its current parameters) to answered pairs.
+    """Fit ``member`` to answered pairs.
+
+    With ``config.holdout = 0`` (the default) every answer trains the member: the number of
+    Adam steps is ``steps`` if given, else chosen by ``config.folds``-fold cross-validation
+    (the folds drawn from ``generator``, each fit from ``initial``); the member is then refitted
+    on all the answers from ``initial`` (its current parameters if None) for that many steps,
+    and its head is fitted exactly on the fixed features (``config.exact_head``).
+    With ``config.holdout > 0`` it is the earlier scheme: warm-started from its current
+    parameters, early stopping on its held-out answers (``roles``).
 
     Args:
         member: the member to train in place.
@@ -151,15 +201,225 @@ def train_member(
         pairs: ``[n, 2]`` int64 trajectory rows of the answered queries (A, B).
         answers: ``[n]`` +1 (A preferred) / -1 (B).
         config: the fitting options.
-        generator: the member's split and bootstrap stream (CPU), used without ``roles``.
+        generator: the member's stream (CPU): folds, or split and bootstrap without ``roles``.
         device: where the trajectories are put (that of the member).
         roles: ``(held [n] bool, weight [n] float32)`` from :func:`extend_roles`: fixed
             held-out answers and bootstrap weights; None: a fresh draw of them from ``generator``.
+        initial: the member's initial ``state_dict`` (fits start from it).
+        steps: the number of Adam steps to take (None: chosen by cross-validation).
 
     Returns:
-        ``{"loss", "val_loss", "val_accuracy", "epochs"}`` at the kept (best held-out) step;
-        ``val_*`` are NaN without a held-out split.
+        ``{"loss", "val_loss", "val_accuracy", "epochs"}``: the final training loss, the
+        held-out (or cross-validated) loss and accuracy, and the steps taken; ``val_*`` are NaN
+        without held-out answers.
     """
+    if config.holdout > 0:
+        return _train_early_stopping(member, source, pairs, answers, config, generator, device, roles)
+    if roles is None:
+        roles = extend_roles(None, answers.numel(), config, generator)
+    weight = roles[1] if config.bootstrap else torch.ones(answers.numel())
+    rows, inverse = torch.unique(pairs.cpu().reshape(-1), return_inverse=True)
+    inverse = inverse.reshape(-1, 2)
+    states, actions, lengths = source.take(rows, device)
+    dev = states.device
+    batch = (states, actions, lengths)
+    y = answers.cpu().to(torch.float32).to(dev)
+    ia, ib, weight = inverse[:, 0].to(dev), inverse[:, 1].to(dev), weight.to(dev)
+    decay = head_decays(member, config).to(dev)
+    start = copy.deepcopy(member.state_dict() if initial is None else initial)
+    stats = {"val_loss": math.nan, "val_accuracy": math.nan}
+    trainable = any(p.requires_grad for p in member.net.parameters())
+    n = answers.numel()
+    if not trainable:
+        steps = 0
+    elif steps is None:
+        if config.folds >= 2 and n >= 2 * config.folds:
+            order = torch.randperm(n, generator=generator).to(dev)
+            curves, accs = [], []
+            for k in range(config.folds):
+                val = order[k :: config.folds]
+                train = torch.ones(n, dtype=torch.bool, device=dev)
+                train[val] = False
+                member.load_state_dict(start)
+                loss_curve, acc_curve = _adam(
+                    member, batch, (ia, ib, y, weight), train, config, config.epochs, decay, val
+                )
+                curves.append(loss_curve)
+                accs.append(acc_curve)
+            points = config.epochs // CHECK_EVERY + 1  # a fold that stopped early stays at its last value
+            curves = [torch.cat([c, c[-1:].expand(points - c.numel())]) for c in curves]
+            accs = [torch.cat([a, a[-1:].expand(points - a.numel())]) for a in accs]
+            curve = torch.stack(curves).mean(0)  # mean held-out loss after 0, CHECK_EVERY, ... steps
+            best = int(curve.argmin())
+            steps = max(best * CHECK_EVERY, config.min_steps)
+            at = min(steps // CHECK_EVERY, curve.numel() - 1)
+            stats = {"val_loss": float(curve[at]), "val_accuracy": float(torch.stack(accs).mean(0)[at])}
+        else:
+            steps = config.min_steps
+    all_answers = torch.ones(n, dtype=torch.bool, device=dev)
+    member.load_state_dict(start)
+    _adam(member, batch, (ia, ib, y, weight), all_answers, config, int(steps), decay, None)
+    if config.exact_head:
+        with torch.no_grad():
+            f = member.net(states, actions, lengths)
+        x = f[ia] - f[ib]
+        fit_head(member, x, y, weight, decay * relative(x[(y != 0) & (weight > 0)]))
+    with torch.no_grad():
+        r = member.reward(states, actions, lengths)
+        loss = float(bradley_terry_loss(r[ia] - r[ib], y, weight))
+    member.eval()
+    return {"loss": loss, **stats, "epochs": float(steps)}
+
+
+def relative(x: Tensor) -> Tensor:
+    """``[d]`` the mean square of each feature difference in ``x [n, d]`` (1 where ``n = 0``).
+
+    The head's prior precisions are ``decay`` times these: a prior on how much each feature's
+    term varies the reward, whatever the features' units.
+    """
+    if x.shape[0] == 0:
+        return torch.ones(x.shape[1], dtype=x.dtype, device=x.device)
+    return x.pow(2).mean(0).clamp_min(1e-12)
+
+
+# the K-fold curves are scored every this many steps (each point fits the head exactly)
+CHECK_EVERY = 10
+
+
+def head_decays(member: Member, config: TrainConfig) -> Tensor:
+    """``[d]`` the prior precision on each head weight: ``learned_decay`` on a residual map's learned part."""
+    d = member.net.feature_dim
+    task_dim = int(getattr(member.net, "task_dim", d))
+    decay = torch.full((d,), float(config.head_decay))
+    decay[task_dim:] = float(config.learned_decay)
+    return decay
+
+
+def _adam(member, batch, data, train, config, steps, decay, val):
+    """``steps`` full-batch Adam steps on the ``train`` answers; the held-out curve on ``val``.
+
+    The loss is the summed Bradley-Terry loss plus ``decay / 2 |w|^2`` on the head, divided by
+    the number of training answers. Returns the held-out loss and accuracy on ``val`` after
+    0, ``CHECK_EVERY``, ``2 CHECK_EVERY``, ... steps, each with the head fitted exactly on the
+    training answers at that point (empty without ``val``).
+    """
+    states, actions, lengths = batch
+    ia, ib, y, weight = data
+    rest = [p for name, p in member.named_parameters() if name not in ("log_scale", "head.weight")]
+    groups = [
+        {"params": [member.head.weight], "weight_decay": 0.0},
+        {"params": [member.log_scale], "lr": config.scale_lr, "weight_decay": 0.0},
+    ]
+    if rest:
+        groups.append({"params": rest, "weight_decay": config.weight_decay})
+    opt = torch.optim.Adam(groups, lr=config.lr)
+    keep = train & (y != 0) & (weight > 0)
+    ta, tb, ty, tw = ia[keep], ib[keep], y[keep], weight[keep]
+    total = tw.sum().clamp_min(1.0)
+    losses, accs = [], []
+    patience = max(1, math.ceil(config.patience / CHECK_EVERY))
+    member.train()
+    for step in range(steps + 1):
+        f = member.net(states, actions, lengths)
+        w = member.log_scale.exp() * member.head.weight[0]
+        x = f[ta] - f[tb]
+        lam = decay * relative(x.detach())
+        if val is not None and step % CHECK_EVERY == 0:
+            with torch.no_grad():  # the held-out score of these features with the exact head
+                fd = f.detach()
+                head = exact_head(x.detach(), ty, tw, lam).to(fd)
+                dv = (fd[ia[val]] - fd[ib[val]]) @ head
+                losses.append(float(bradley_terry_loss(dv, y[val])))
+                accs.append(float(((dv >= 0).float() * 2 - 1 == y[val]).float().mean()))
+            if len(losses) - 1 - min(range(len(losses)), key=losses.__getitem__) >= patience:
+                break  # no better held-out loss for `patience` checks: the rest of the curve is flat
+        if step == steps:
+            break
+        loss = ((F.softplus(-ty * (x @ w)) * tw).sum() + 0.5 * (lam * w * w).sum()) / total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    member.eval()
+    return torch.tensor(losses), torch.tensor(accs)
+
+
+@torch.no_grad()
+def fit_head(
+    member: Member, x: Tensor, y: Tensor, weight: Tensor, decay: Tensor, iterations: int = 50
+) -> None:
+    """Set ``member``'s head to the exact minimiser on fixed features (:func:`exact_head`).
+
+    Args:
+        member: its head (length and direction) is replaced.
+        x: ``[n, d]`` feature differences ``f(A) - f(B)``.
+        y: ``[n]`` answers +1 / -1 (0: left out).
+        weight: ``[n]`` answer weights.
+        decay: ``[d]`` prior precisions (positive).
+        iterations: most Newton steps.
+    """
+    w = exact_head(x, y, weight, decay, member.weight.to(x.device), iterations)
+    norm = float(w.norm())
+    if norm > 0:
+        member.log_scale.copy_(torch.tensor(math.log(norm)))
+        member.head.weight.copy_((w / norm).float()[None].to(member.head.weight))
+
+
+@torch.no_grad()
+def exact_head(
+    x: Tensor, y: Tensor, weight: Tensor, decay: Tensor, start: Tensor | None = None, iterations: int = 50
+) -> Tensor:
+    """``[d]`` float64 minimiser of ``sum_i weight_i softplus(-y_i w . x_i) + decay / 2 |w|^2``.
+
+    The penalised logistic regression is convex; damped Newton steps from ``start`` (zeros).
+
+    Args:
+        x: ``[n, d]`` feature differences.
+        y: ``[n]`` answers +1 / -1 (0: left out).
+        weight: ``[n]`` answer weights.
+        decay: ``[d]`` prior precisions (positive).
+        start: ``[d]`` the first guess.
+        iterations: most Newton steps.
+    """
+    keep = (y != 0) & (weight > 0)
+    x, y, c = x[keep].double(), y[keep].double(), weight[keep].double()
+    lam = decay.to(x).clamp_min(1e-8)
+    w = torch.zeros(x.shape[1], dtype=x.dtype, device=x.device) if start is None else start.to(x).clone()
+
+    def objective(w):
+        return (c * F.softplus(-y * (x @ w))).sum() + 0.5 * (lam * w * w).sum()
+
+    value = objective(w)
+    for _ in range(iterations):
+        s = torch.sigmoid(-y * (x @ w))  # d/dm softplus(-y m) = -y s
+        grad = -(x * (c * y * s)[:, None]).sum(0) + lam * w
+        hess = (x * (c * s * (1 - s))[:, None]).T @ x + torch.diag(lam)
+        step = torch.linalg.solve(hess, grad)
+        t = 1.0
+        while t > 1e-4:
+            candidate = objective(w - t * step)
+            if candidate <= value:
+                break
+            t /= 2
+        if t <= 1e-4:
+            break
+        w, gain = w - t * step, float(value - candidate)
+        value = candidate
+        if gain < 1e-10 * max(1.0, float(value)):
+            break
+    return w
+
+
+def _train_early_stopping(
+    member: Member,
+    source: TrajectorySource,
+    pairs: Tensor,
+    answers: Tensor,
+    config: TrainConfig,
+    generator: torch.Generator,
+    device: str | torch.device | None = None,
+    roles: tuple[Tensor, Tensor] | None = None,
+) -> dict[str, float]:
+    """The earlier scheme (``holdout > 0``): bootstrap weights, early stopping, warm start."""
     if roles is None:
         roles = extend_roles(None, answers.numel(), config, generator)
     train, weights, val = _role_indices(*roles)
@@ -310,6 +570,9 @@ __all__ = [
     "embed",
     "embed_many",
     "extend_roles",
+    "exact_head",
+    "fit_head",
+    "head_decays",
     "pretrain",
     "step_mask",
     "train_member",

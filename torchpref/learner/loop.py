@@ -32,7 +32,8 @@ def run_batches(learner: Learner, user: User, num_queries: int) -> list[BatchRec
         cb.on_start(learner)
     while learner.num_answered < num_queries:
         batch = learner.ask(learner.batch_size)  # sample the posterior, score the pool, select
-        answers = user.answer(batch.psi)  # the human (or a simulation) answers
+        # the human (or a simulation) answers; a user with features of its own looks the queries up
+        answers = user.answer_batch(batch) if hasattr(user, "answer_batch") else user.answer(batch.psi)
         learner.tell(batch.ids, answers)
         records.append(learner.record(answers.tolist()))  # alignment, timings, diagnostics
         for cb in learner.callbacks:

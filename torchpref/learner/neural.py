@@ -3,9 +3,10 @@
 :class:`NeuralActiveLearner` has :class:`~torchpref.ActiveLearner`'s ``ask`` / ``tell`` /
 ``run`` / ``record`` API. After each batch of answers it
 
-1. trains each of E ensemble members (a feature map plus a reward head; different
-   initialisations, bootstrap resamples of the answers, early stopping on a held-out split;
-   warm-started from the previous batch's parameters),
+1. trains each of E ensemble members (a feature map plus a reward head) on every answer:
+   different initialisations and fold orders of the answers, the number of steps chosen by
+   K-fold cross-validation and refitted on all of them, the head then fitted exactly
+   (:func:`~torchpref.features.training.train_member`),
 2. re-embeds the pool's trajectories with every member (chunked, on the learner's device):
    member e's learned ``psi_e [K, d]`` is ``f_e(A) - f_e(B)`` scaled by ``|w_e| / beta``, where
    ``w_e`` is its fitted head, so a unit-length weight with the run's rationality reproduces
@@ -13,9 +14,10 @@
    hand-crafted features: "beta fitted"),
 3. draws M posterior samples per member in that member's space with the core sampler's
    ``sample_many`` (members play the role of participants),
-4. scores the pool for each member with its own samples over its own ``psi_e`` and averages
-   the E value vectors (the members' spaces are not aligned, so samples cannot be pooled
-   across members; averaging values is the ensemble's expected objective),
+4. scores the pool with the whole ensemble's information gain about the answer,
+   ``H[E_e E_w p] - E_e E_w H[p]``: the mean of the members' own information gains (each over
+   its own samples and ``psi_e``) plus how much the members disagree on ``P(A over B)``
+   (``disagreement``; other objectives average the members' values),
 5. runs the core selector unchanged on the members' concatenated ``psi [K, E d]`` (distances in
    it are sums of the members' distances) and the averaged values.
 
@@ -39,8 +41,15 @@ from torch import Tensor
 from .. import selectors
 from ..callbacks import Callback, check_callbacks
 from ..checks import as_float32, as_unit, check_answer_values, check_batch, check_ids, check_integer
-from ..errors import ValidationError
-from ..features.maps import FEATURE_NETS, Normaliser, make_feature_net, step_mask
+from ..errors import UnsupportedError, ValidationError
+from ..features.maps import (
+    FEATURE_NETS,
+    Normaliser,
+    ResidualFeatures,
+    TaskFeatures,
+    make_feature_net,
+    step_mask,
+)
 from ..features.training import Member, TrainConfig, embed_many, extend_roles, train_member
 from ..features.training import pretrain as pretrain_net
 from ..features.trajectories import RawTrajectories, TrajectorySource
@@ -73,19 +82,57 @@ class HeldOut:
     phi: Tensor
 
     @classmethod
-    def sample(cls, task: Task, size: int, seed: int, chunk: int = 8192) -> HeldOut:
-        """``size`` independent pairs of ``task`` drawn from ``seed``."""
+    def sample(cls, task: Task, size: int, seed: int, chunk: int = 8192, true_features=None) -> HeldOut:
+        """``size`` independent pairs of ``task`` drawn from ``seed``.
+
+        ``true_features``: a function ``(states, actions, lengths) -> [N, d']`` whose values
+        replace the task's features in ``psi`` and ``phi`` (None: the task's features).
+        """
         g = torch.Generator().manual_seed(int(seed))
         inputs = task.sample_inputs(2 * size, generator=g)
-        phi = task.features(inputs).float()
         pairs = torch.arange(2 * size).reshape(size, 2)
-        return cls(TrajectorySource(inputs, pairs, task, chunk=chunk), phi[0::2] - phi[1::2], phi)
+        source = TrajectorySource(inputs, pairs, task, chunk=chunk)
+        if true_features is None:
+            phi = task.features(inputs).float()
+        else:
+            phi = torch.cat([true_features(*batch).float() for _, batch in source.chunks("cpu")])
+        return cls(source, phi[0::2] - phi[1::2], phi)
 
 
-def _seeded_member(net_name, in_dim, dim, normaliser, options, seed) -> Member:
+def _seeded_member(net_name, in_dim, dim, normaliser, options, seed, residual=None) -> Member:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return Member(make_feature_net(net_name, in_dim, dim, normaliser=normaliser, **options))
+        net = make_feature_net(net_name, in_dim, dim, normaliser=normaliser, **options)
+        if residual is not None:
+            net = ResidualFeatures(residual[0], net, residual[1], residual[2])
+        return Member(net)
+
+
+def _entropy(p: Tensor) -> Tensor:
+    """Binary entropy (nats) of ``p``, elementwise."""
+    q = p.double().clamp(1e-12, 1 - 1e-12)
+    return -(q * q.log() + (1 - q) * (1 - q).log())
+
+
+def ensemble_disagreement(psi_members: Tensor, samples: Tensor, beta: float, chunk: int = 8192) -> Tensor:
+    """``[K]`` how much the members disagree on ``P(A over B)``: ``H[E_e pbar_e] - E_e H[pbar_e]``.
+
+    ``pbar_e = E_w sigmoid(beta w . psi_e)`` over member e's samples. Added to the mean of the
+    members' own information gains it gives the ensemble's information gain
+    ``H[E_e E_w p] - E_e E_w H[p]``.
+
+    Args:
+        psi_members: ``[E, K, d]`` each member's psi.
+        samples: ``[E, M, d]`` each member's weight samples.
+        beta: the rationality.
+        chunk: rows scored at once.
+    """
+    out = []
+    for start in range(0, psi_members.shape[1], chunk):
+        part = psi_members[:, start : start + chunk]
+        pbar = torch.sigmoid(beta * torch.einsum("ekd,emd->ekm", part, samples.to(part))).mean(-1)  # [E, k]
+        out.append(_entropy(pbar.mean(0)) - _entropy(pbar).mean(0))
+    return torch.cat(out).to(psi_members.dtype)
 
 
 def spearman(a: Tensor, b: Tensor) -> float:
@@ -108,6 +155,9 @@ class NeuralActiveLearner(NeuralSaving):
     Args:
         pool: the candidate queries (its ``psi`` are what batches hand to users).
         task: the pool's task (re-simulates trajectories; default ``pool.make_task()``).
+        residual: residual features: each member's map is ``[standardised task features,
+            g(xi)]`` with ``feature_dim`` learned outputs ``g``
+            (:class:`~torchpref.features.ResidualFeatures`).
         net: learned feature net, a :data:`~torchpref.features.FEATURE_NETS` name (``"mlp"``,
             ``"conv"``).
         feature_dim: ``d``, learned features per member.
@@ -120,6 +170,11 @@ class NeuralActiveLearner(NeuralSaving):
         w_true: ``[d_task]`` true weights over the pool's features (for the Spearman figure).
         holdout: a :class:`HeldOut` set, for held-out accuracy and rank correlation.
         chunk: trajectories embedded at once.
+        disagreement: add the members' disagreement to the information gain (the ensemble's
+            own information gain); None: when the objective is information gain under the
+            softmax model.
+        bayesian_head: sample each member's head from its posterior (the core sampler);
+            False: each member's fitted head alone (then only the disagreement term scores).
 
     >>> from torchpref import QueryPool, SimulatedUser, envs
     >>> task = envs.make("lds", dim=2)
@@ -160,6 +215,9 @@ class NeuralActiveLearner(NeuralSaving):
         device: str | torch.device = "cpu",
         workers: int | None = None,
         chunk: int = 8192,
+        residual: bool = False,
+        disagreement: bool | None = None,
+        bayesian_head: bool = True,
     ):
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
@@ -181,9 +239,27 @@ class NeuralActiveLearner(NeuralSaving):
         beta = 1.0 if beta is None else beta
         self.noise = resolve_noise(likelihood, beta, delta, sampler, objective, objective_class)
         self.likelihood, self.beta = self.noise.name, self.noise.beta
+        if disagreement is None:
+            disagreement = self.objective_name == "information_gain" and self.likelihood == "softmax"
+        elif disagreement and not (
+            self.objective_name == "information_gain" and self.likelihood == "softmax"
+        ):
+            raise UnsupportedError(
+                "the ensemble's disagreement term is part of information gain under the softmax model; "
+                f"not of {self.objective_name} with likelihood {self.likelihood!r}"
+            )
+        self.residual, self.disagreement, self.bayesian_head = (
+            bool(residual),
+            bool(disagreement),
+            bool(bayesian_head),
+        )
+        self.source = TrajectorySource.from_pool(self.pool, task, trajectories, chunk)
+        self.task = self.source.task
+        task_dim = TaskFeatures(self.task).feature_dim if self.residual else 0
+        self.member_dim = int(feature_dim) + task_dim
         options = {} if prior is None else {"prior": prior}
         self.sampler = make_sampler(
-            sampler, feature_dim, likelihood=self.noise, device=self.device, **options
+            sampler, self.member_dim, likelihood=self.noise, device=self.device, **options
         )
         self.net_name, self.feature_dim, self.ensemble = net, int(feature_dim), int(ensemble)
         # what save() writes and load() rebuilds from (checked to be plain JSON when saving)
@@ -194,14 +270,13 @@ class NeuralActiveLearner(NeuralSaving):
             "likelihood": likelihood, "beta": beta, "delta": delta, "batch_size": self.batch_size,
             "prefilter": prefilter, "num_samples": int(num_samples), "sampler": sampler, "prior": prior,
             "allow_repeats": allow_repeats, "seed": int(seed), "chunk": int(chunk),
+            "residual": self.residual, "disagreement": self.disagreement, "bayesian_head": self.bayesian_head,
         }  # fmt: skip
         self.num_samples, self.allow_repeats, self.workers = int(num_samples), allow_repeats, workers
         self.train_config, self.chunk, self.seed = train or TrainConfig(), int(chunk), int(seed)
         self.callbacks = check_callbacks(callbacks)
         self.w_true = None if w_true is None else as_unit(as_float32(w_true, "w_true"), "w_true")
         self.holdout = holdout
-        self.source = TrajectorySource.from_pool(self.pool, task, trajectories, chunk)
-        self.task = self.source.task
         # fixed input statistics from (up to 4096 of) the pool's trajectories
         g = torch.Generator().manual_seed(derive_seed(seed, "features/normaliser"))
         rows = torch.randperm(len(self.source), generator=g)[:4096]
@@ -209,6 +284,11 @@ class NeuralActiveLearner(NeuralSaving):
         x = states if actions is None else torch.cat([states, actions], -1)
         normaliser = Normaliser.fit(x, step_mask(lengths, x.shape[1], x.shape[0], x.device))
         self.in_dim = x.shape[-1]
+        residual_parts = None
+        if self.residual:
+            task_map = TaskFeatures(self.task).to(self.device)
+            phi = task_map(states, actions, lengths).float()
+            residual_parts = (task_map, phi.mean(0), phi.std(0))
         self.members = [
             _seeded_member(
                 net,
@@ -217,6 +297,7 @@ class NeuralActiveLearner(NeuralSaving):
                 normaliser,
                 net_options or {},
                 derive_seed(seed, f"features/init/{e}"),
+                residual_parts,
             ).to(self.device)
             for e in range(ensemble)
         ]
@@ -225,8 +306,17 @@ class NeuralActiveLearner(NeuralSaving):
             losses = []
             for e, m in enumerate(self.members):
                 pg = torch.Generator().manual_seed(derive_seed(seed, f"features/pretrain/{e}"))
-                losses.append(pretrain_net(m.net, self.source, pg, device=self.device))
+                net_e = m.net.learned if self.residual else m.net
+                losses.append(pretrain_net(net_e, self.source, pg, device=self.device))
             self.pretrain_loss = sum(losses) / len(losses)
+        # what every refit starts from (every answer, from the initialisation) and its steps
+        self.initial = [{k: v.detach().clone() for k, v in m.state_dict().items()} for m in self.members]
+        self.steps: list[int | None] = [None] * ensemble  # Adam steps chosen by K-fold
+        self.steps_n = [0] * ensemble  # answers when they were chosen
+        self.cv_stats: list[dict[str, float]] = [{} for _ in range(ensemble)]
+        self.reward_std: Tensor | None = None  # [E] each member's reward spread over the pool
+        self.col_scale = torch.ones(ensemble, self.member_dim, device=self.device)  # [E, d] (residual)
+        self.learned_share: float | None = None
         self.train_streams = [
             torch.Generator().manual_seed(derive_seed(seed, f"features/train/{e}")) for e in range(ensemble)
         ]
@@ -298,61 +388,143 @@ class NeuralActiveLearner(NeuralSaving):
             rows, inverse = torch.unique(pairs.reshape(-1), return_inverse=True)
             answered = TrajectorySource(None, pairs, raw=RawTrajectories.from_rollout(*self._take(rows)))
             local = inverse.reshape(-1, 2)
+            n = answers.numel()
             for e, g in enumerate(self.train_streams):
-                self.roles[e] = extend_roles(self.roles[e], answers.numel(), self.train_config, g)
+                self.roles[e] = extend_roles(self.roles[e], n, self.train_config, g)
+            every = self.train_config.holdout == 0
+            # the number of steps is chosen again (K-fold) once the answers have grown enough
+            choose = [
+                every and (s is None or n >= self.train_config.reselect * max(m, 1))
+                for s, m in zip(self.steps, self.steps_n)
+            ]
             # members train side by side on the worker threads, each single-threaded
-            self.train_stats = run_tasks(
-                [
+            calls = []
+            for e, (m, g, roles) in enumerate(zip(self.members, self.train_streams, self.roles)):
+                extra = (
+                    {"initial": self.initial[e], "steps": None if choose[e] else self.steps[e]}
+                    if every
+                    else {}
+                )
+                calls.append(
                     functools.partial(
-                        train_member, m, answered, local, answers, self.train_config, g, self.device, roles
+                        train_member, m, answered, local, answers, self.train_config, g, self.device, roles,
+                        **extra,
                     )
-                    for m, g, roles in zip(self.members, self.train_streams, self.roles)
-                ],
-                self.workers,
-                self.device,
-            )
+                )  # fmt: skip
+            self.train_stats = run_tasks(calls, self.workers, self.device)
+            if every:
+                for e, stats in enumerate(self.train_stats):
+                    self.steps[e] = int(stats["epochs"])
+                    if choose[e]:
+                        self.steps_n[e] = n
+                        self.cv_stats[e] = {k: stats[k] for k in ("val_loss", "val_accuracy")}
+                    else:
+                        stats.update(self.cv_stats[e])
         t1 = time.perf_counter()
         all_pairs = self.source.pairs.to(self.device)
         f = embed_many(
             [m.net for m in self.members], self.source, self.device, self.chunk, self.workers
         )  # [E, N, d]
-        scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
-        self.psi_members = (f[:, all_pairs[:, 0]] - f[:, all_pairs[:, 1]]) * scale[:, None, None]
+        diff = f[:, all_pairs[:, 0]] - f[:, all_pairs[:, 1]]  # [E, K, d]
+        self.col_scale = self._column_scales(diff)
+        scale = self._scales()
+        self.psi_members = diff * (self.col_scale * scale[:, None])[:, None, :]
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         t2 = time.perf_counter()
         dev_idx = idx.to(self.device)
-        data = [(p[dev_idx], answers.to(self.device)) for p in self.psi_members]
-        drawn = self.sampler.sample_many(data, self.num_samples, generators=self.sampler_streams)
-        self.samples = torch.stack([s.samples.to(self.device) for s in drawn])
-        self.diagnostics = {
-            k: float(sum(float(s.diagnostics[k]) for s in drawn) / len(drawn)) for k in drawn[0].diagnostics
-        }
+        if self.bayesian_head:
+            data = [(p[dev_idx], answers.to(self.device)) for p in self.psi_members]
+            drawn = self.sampler.sample_many(data, self.num_samples, generators=self.sampler_streams)
+            self.samples = torch.stack([s.samples.to(self.device) for s in drawn])
+            self.diagnostics = {
+                k: float(sum(float(s.diagnostics[k]) for s in drawn) / len(drawn))
+                for k in drawn[0].diagnostics
+            }
+        else:  # each member's fitted head, as a unit weight in its scaled space
+            heads = torch.stack([m.weight for m in self.members]).to(self.device) / self.col_scale
+            self.samples = (heads / heads.norm(dim=1, keepdim=True).clamp_min(1e-12))[:, None]
+            self.diagnostics = {}
+        self._reward_spread(f)
         t3 = time.perf_counter()
         self._timings = {"train_seconds": t1 - t0, "embed_seconds": t2 - t1, "sample_seconds": t3 - t2}
         self._state_n = self.num_answered
+
+    def _column_scales(self, diff: Tensor) -> Tensor:
+        """``[E, d]`` how each member's psi columns are scaled for the sampler's unit-ball prior.
+
+        All 1, except for residual features' learned columns: scaled to ``sqrt(head_decay /
+        learned_decay)`` times the task columns' mean root-mean-square over the pool's pairs, so
+        that the posterior has the tighter prior on the learned part that training has.
+        """
+        col = torch.ones(diff.shape[0], diff.shape[2], device=diff.device)
+        if self.residual:
+            dt = self.member_dim - self.feature_dim
+            rms = diff.pow(2).mean(1).sqrt().clamp_min(1e-12)  # [E, d]
+            ratio = math.sqrt(self.train_config.head_decay / self.train_config.learned_decay)
+            col[:, dt:] = ratio * rms[:, :dt].mean(1, keepdim=True) / rms[:, dt:]
+        return col
+
+    def _scales(self) -> Tensor:
+        """``[E]`` each member's psi scale: the length of its head in the sampler's coordinates over beta."""
+        col = self.col_scale.to(self.device)
+        heads = torch.stack([m.weight.to(self.device) for m in self.members]) / col
+        return heads.norm(dim=1).clamp_min(1e-3) / self.beta
+
+    def _head_means(self) -> Tensor:
+        """``[E, d]`` each member's posterior-mean head in its net's own units."""
+        scale = self._scales().to(self.samples.device)
+        return self.samples.mean(1).float() * scale[:, None] * self.col_scale.to(self.samples.device)
+
+    def _reward_spread(self, f: Tensor) -> None:
+        """Each member's reward spread over the pool's trajectories ``f [E, N, d]``.
+
+        That is the common scale of :meth:`reward`; with residual features, also the share of
+        the reward's variance over the pool that the learned part carries (``learned_share``:
+        ``Var(w_g . g) / (Var(w_phi . phi) + Var(w_g . g))``, averaged over the members).
+        """
+        w = self._head_means().to(f)
+        r = torch.einsum("end,ed->en", f, w)
+        self.reward_std = r.std(1).clamp_min(1e-12)
+        if self.residual:
+            dt = self.member_dim - self.feature_dim
+            task = torch.einsum("end,ed->en", f[..., :dt], w[:, :dt]).var(1)
+            learned = torch.einsum("end,ed->en", f[..., dt:], w[:, dt:]).var(1)
+            self.learned_share = float((learned / (task + learned).clamp_min(1e-12)).mean())
 
     def _take(self, rows: Tensor):
         states, actions, lengths = self.source.take(rows, self.device)
         return states, lengths, actions
 
     def score(self) -> Tensor:
-        """``[K]`` objective values, each member's own samples over its own psi, averaged."""
+        """``[K]`` objective values: the members' own values, averaged, plus their disagreement.
+
+        Each member scores with its own samples over its own psi; with ``disagreement`` on,
+        :func:`ensemble_disagreement` is added, which makes it the ensemble's information gain.
+        """
         self.update()
         options = dict(
             likelihood=self.likelihood, beta=self.beta, workers=self.workers, **self.noise.options()
         )
         values = [self._objective(s, **options)(psi) for psi, s in zip(self.psi_members, self.samples)]
-        return torch.stack(values).mean(0)
+        mean = torch.stack(values).mean(0)
+        if self.disagreement:
+            mean = mean + ensemble_disagreement(self.psi_members, self.samples, self.beta).to(mean)
+        return mean
 
     def reward(self, source: TrajectorySource) -> Tensor:
-        """``[N]`` learned reward of ``source``'s trajectories (members' posterior-mean rewards, averaged)."""
+        """``[N]`` learned reward of ``source``'s trajectories.
+
+        Each member's posterior-mean reward, divided by its standard deviation over the pool's
+        trajectories (a common scale), averaged over the members.
+        """
         self.update()
         nets = [m.net for m in self.members]
         f = embed_many(nets, source, self.device, self.chunk, self.workers)  # [E, N, d]
-        scale = torch.stack([m.weight.norm().clamp_min(1e-3) for m in self.members]) / self.beta
-        w_hat = self.samples.mean(1).to(f)  # [E, d]
-        return (torch.einsum("end,ed->en", f, w_hat) * scale[:, None]).mean(0)
+        if self.reward_std is None:  # a learner loaded from a file that predates it
+            self._reward_spread(embed_many(nets, self.source, self.device, self.chunk, self.workers))
+        r = torch.einsum("end,ed->en", f, self._head_means().to(f))
+        return (r / self.reward_std.to(r)[:, None]).mean(0)
 
     # ---- asking ------------------------------------------------------------------------
     def ask(self, b: int | None = None) -> Batch:
@@ -420,6 +592,10 @@ class NeuralActiveLearner(NeuralSaving):
         stats = self.train_stats
         mean = lambda k: float(sum(s[k] for s in stats) / len(stats)) if stats else math.nan  # noqa: E731
         scalars = {"features/train_loss": mean("loss"), "features/val_accuracy": mean("val_accuracy")}
+        if stats:
+            scalars["features/steps"] = mean("epochs")
+        if self.residual and self.learned_share is not None:
+            scalars["features/learned_share"] = self.learned_share
         scores = self.evaluate()
         if "spearman" in scores:
             scalars["features/spearman"] = scores["spearman"]

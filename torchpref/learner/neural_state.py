@@ -22,6 +22,18 @@ if TYPE_CHECKING:
 
 SAVE_FORMAT = "torchpref.neural_learner/1"
 
+# what the options of a file written before they existed mean (that learner's behaviour)
+LEGACY_OPTIONS = {"residual": False, "disagreement": False, "bayesian_head": True}
+
+
+def saved_options(options: dict[str, Any]) -> dict[str, Any]:
+    """A file's options completed with the meaning of those it predates (:data:`LEGACY_OPTIONS`)."""
+    import dataclasses
+
+    out = {**LEGACY_OPTIONS, **options}
+    out["train"] = dataclasses.asdict(TrainConfig.from_saved(options["train"]))
+    return out
+
 
 def _check_answered_indices(tensors: dict[str, Tensor], size: int) -> None:
     """Refuse saved ``answered.indices [n]`` outside the pool of ``size`` or not marked asked."""
@@ -49,8 +61,11 @@ class NeuralSaving:
         ``rng.{train,sampler}.{e}`` and ``rng.selector`` (generator states, uint8),
         ``roles.{e}.{held,weight} [n]`` (each member's fixed held-out answers and bootstrap weights),
         ``answered.{indices,answers} [n]``, ``asked [K]`` (bool), ``pending.{ids,indices} [p]``,
-        ``psi_members [E, K, d]``, ``samples [E, M, d]`` (when drawn) and ``w_true``; so a
-        loaded learner continues exactly where this one stands, without retraining.
+        ``psi_members [E, K, d]``, ``samples [E, M, d]``, ``reward_std [E]`` and, with residual
+        features, ``col_scale [E, d]`` (when drawn),
+        ``init.{e}.{name}`` (each member's initial parameters, which refits start from) and
+        ``w_true``; so a loaded learner continues exactly where this one stands, without
+        retraining.
 
         Raises:
             UnsupportedError: an option given as an object (a selector, objective or sampler
@@ -75,6 +90,8 @@ class NeuralSaving:
         }
         for e, m in enumerate(self.members):
             tensors.update({f"member.{e}.{k}": v for k, v in m.state_dict().items()})
+            if self.train_config.holdout == 0:
+                tensors.update({f"init.{e}.{k}": v for k, v in self.initial[e].items()})
             tensors[f"rng.train.{e}"] = self.train_streams[e].get_state()
             if self.roles[e] is not None:
                 tensors[f"roles.{e}.held"], tensors[f"roles.{e}.weight"] = self.roles[e]
@@ -82,6 +99,10 @@ class NeuralSaving:
         drawn = self._state_n >= 0 and self.psi_members is not None
         if drawn:
             tensors["psi_members"], tensors["samples"] = self.psi_members, self.samples
+            if self.reward_std is not None:
+                tensors["reward_std"] = self.reward_std
+            if self.residual:
+                tensors["col_scale"] = self.col_scale
         if self.w_true is not None:
             tensors["w_true"] = self.w_true
         state = {
@@ -95,6 +116,10 @@ class NeuralSaving:
             "pool_size": len(self.pool),
             "pool_digest": self._pool_digest(),
         }
+        if self.train_config.holdout == 0:
+            state.update(steps=self.steps, steps_n=self.steps_n, cv_stats=self.cv_stats)
+        if self.learned_share is not None:
+            state["learned_share"] = self.learned_share
         out: dict[str, Any] = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
         out.update(options=dict(self.saved_options), state=state)
         return out
@@ -110,7 +135,7 @@ class NeuralSaving:
         Raises:
             ValidationError: a state of a learner with other options or another pool size.
         """
-        if json.dumps(state["options"], sort_keys=True) != json.dumps(
+        if json.dumps(saved_options(state["options"]), sort_keys=True) != json.dumps(
             {**self.saved_options, "pretrain": state["options"].get("pretrain")}, sort_keys=True
         ):
             raise ValidationError("the saved learner was built with other options; rebuild it with load()")
@@ -130,6 +155,10 @@ class NeuralSaving:
                 None if held is None else (held.bool().clone(), state[f"roles.{e}.weight"].clone())
             )
             self.sampler_streams[e].set_state(state[f"rng.sampler.{e}"])
+            prefix = f"init.{e}."
+            initial = {k[len(prefix) :]: v.clone() for k, v in state.items() if k.startswith(prefix)}
+            if initial:
+                self.initial[e] = initial
         self.selector_stream.set_state(state["rng.selector"])
         self._indices = [int(i) for i in state["answered.indices"].tolist()]
         self._answers = [int(a) for a in state["answered.answers"].tolist()]
@@ -140,6 +169,13 @@ class NeuralSaving:
         if self._state_n >= 0:
             self.psi_members, self.samples = state["psi_members"].to(dev), state["samples"].to(dev)
             self.diagnostics = dict(meta["diagnostics"])
+            self.reward_std = state["reward_std"].to(dev) if "reward_std" in state else None
+            if "col_scale" in state:
+                self.col_scale = state["col_scale"].to(dev)
+        if "steps" in meta:
+            self.steps, self.steps_n = list(meta["steps"]), list(meta["steps_n"])
+            self.cv_stats = [dict(c) for c in meta["cv_stats"]]
+        self.learned_share = meta.get("learned_share")
         self.train_stats, self._timings, self._last = meta["train_stats"], meta["timings"], meta["last"]
         self.pretrain_loss = meta["pretrain_loss"]
 
@@ -199,7 +235,7 @@ class NeuralSaving:
         """The learner (as :meth:`load`), the simulated user (None if none was saved) and the records."""
         meta, tensors = cls.read(path)
         try:
-            options = dict(meta["options"], pretrain=False)  # the saved parameters replace pre-training
+            options = dict(saved_options(meta["options"]), pretrain=False)  # the saved parameters replace it
             options["train"] = TrainConfig(**options["train"])
             _check_answered_indices(tensors, len(pool))
             if "w_true" in tensors and "w_true" not in overrides:
