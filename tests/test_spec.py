@@ -15,7 +15,7 @@ from torchpref.spec import FIELDS, OBJECTIVE_LIKELIHOODS, LearnerSpec, SpecError
 
 
 def flags(name, value):
-    """How the command line words an option (as torchpref.cli.run_checks.flag_words does)."""
+    """How the command line words an option (as torchpref.cli.common.flag_words does)."""
     flag = "--" + name.replace("_", "-")
     return flag if value is None or value is True else f"{flag} {value}"
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from torchpref.errors import TorchprefError
 from torchpref.experiment import RUN_DEFAULTS, git_rev  # noqa: F401 (the run defaults, for the flags)
@@ -103,3 +104,35 @@ def group_options(parser: argparse.ArgumentParser, groups: dict[str, list[str]])
             if action is not None and action in general:
                 general.remove(action)
                 group._group_actions.append(action)
+
+
+def flag(name: str) -> str:
+    """The flag of a run setting: ``batch_size`` -> ``--batch-size``."""
+    return "--" + name.replace("_", "-")
+
+
+def flag_words(args):
+    """How a spec error names an option on this command line: ``(name, value) -> "--name value"``.
+
+    The weak likelihood is ``--weak`` unless the command asked for it as ``--likelihood weak``
+    (``args`` has ``weak`` and ``likelihood``, as ``torchpref run`` and ``study create`` do).
+    """
+
+    def word(name: str, value: Any) -> str:
+        if name == "likelihood" and value == "weak":
+            return "--likelihood weak" if args.likelihood == "weak" and not args.weak else "--weak"
+        if value is None or value is True:
+            return flag(name)
+        if isinstance(value, (list, tuple)):
+            return f"{flag(name)} {','.join(map(str, value))}"
+        return f"{flag(name)} {value}"
+
+    return word
+
+
+def reworded(err, args) -> UsageError:
+    """A :class:`~torchpref.spec.SpecError` as a :class:`UsageError` worded in the flags of ``args``.
+
+    ``raise reworded(err, args) from None`` in ``except SpecError as err:``.
+    """
+    return UsageError(err.worded(flag_words(args), flag))

@@ -7,33 +7,8 @@ rule is stated), whose errors :func:`learner_spec` rewords in flags.
 
 from __future__ import annotations
 
-from typing import Any
-
 from . import preflight
-from .common import RUN_DEFAULTS, UsageError
-
-
-def flag(name: str) -> str:
-    """The flag of a run setting: ``batch_size`` -> ``--batch-size``."""
-    return "--" + name.replace("_", "-")
-
-
-def flag_words(args):
-    """How a spec error names an option on this command line: ``(name, value) -> "--name value"``.
-
-    The weak likelihood is ``--weak`` unless the run asked for it as ``--likelihood weak``.
-    """
-
-    def word(name: str, value: Any) -> str:
-        if name == "likelihood" and value == "weak":
-            return "--likelihood weak" if args.likelihood == "weak" and not args.weak else "--weak"
-        if value is None or value is True:
-            return flag(name)
-        if isinstance(value, (list, tuple)):
-            return f"{flag(name)} {','.join(map(str, value))}"
-        return f"{flag(name)} {value}"
-
-    return word
+from .common import RUN_DEFAULTS, UsageError, reworded
 
 
 def learner_spec(args):
@@ -48,7 +23,7 @@ def learner_spec(args):
     try:
         return spec_of(vars(args))
     except SpecError as err:
-        raise UsageError(err.worded(flag_words(args), flag)) from None
+        raise reworded(err, args) from None
 
 
 def check_arguments(args, batch_size: int) -> None:
@@ -155,7 +130,7 @@ def check_pool(args, task) -> None:
     try:
         learner_spec(args).check_pool(task is not None)
     except SpecError as err:
-        raise UsageError(err.worded(flag_words(args), flag)) from None
+        raise reworded(err, args) from None
 
 
 def workers(args) -> int:
