@@ -238,6 +238,39 @@ def test_information_gain_with_the_paper_likelihood_is_refused(capsys):
     assert err.count("\n") == 1
 
 
+@pytest.mark.parametrize(
+    "flags,spec",
+    [
+        (["--objective", "volume_removal", "--weak"], dict(objective="volume_removal", weak=True)),
+        (["--likelihood", "weak", "--objective", "volume_removal"],
+         dict(likelihood="weak", objective="volume_removal")),
+        (["--beta", "2", "--prior", "scaled"], dict(beta=2.0, prior="scaled")),
+        (["--features", "learned", "--scoring", "two_stage"], dict(features="learned", scoring="two_stage")),
+        (["--method", "nonbatch", "--batch-size", "10"], dict(method="nonbatch", batch_size=10)),
+    ],
+)  # fmt: skip
+def test_a_learner_rule_is_the_specs_error_in_flag_words(flags, spec, capsys, tmp_path, monkeypatch):
+    # The command line states no learner rule of its own: its line is the spec's, in flags.
+    from torchpref.spec import LearnerSpec, SpecError
+
+    monkeypatch.setenv("TORCHPREF_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(SpecError) as info:
+        LearnerSpec(**spec)
+    queries = ["--queries", "10"] if "nonbatch" in flags else []
+    assert main(["run", *SMALL, *queries, *flags]) == 2
+    err = capsys.readouterr().err
+    words = {"likelihood": "--likelihood weak" if "--likelihood" in flags else "--weak"}
+
+    def flag(name, value):
+        if name in words and value == "weak":
+            return words[name]
+        dashed = "--" + name.replace("_", "-")
+        return dashed if value is None or value is True else f"{dashed} {value}"
+
+    assert err == f"error: {info.value.worded(flag)}\n"
+    assert not (tmp_path / "cache").exists()  # refused before any pool was built
+
+
 def test_python_m_and_the_package_layout():
     import torchpref.cli as cli
 
