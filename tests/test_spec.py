@@ -187,6 +187,16 @@ def test_the_objective_table_is_the_objectives_own():
         assert tuple(OBJECTIVES.get(name).likelihoods) == likelihoods
 
 
+def test_an_error_pickles_with_its_terms():
+    import pickle
+
+    with pytest.raises(SpecError) as info:
+        LearnerSpec.from_dict({"method": "dpp", "weak": {"not": "a bool"}})
+    again = pickle.loads(pickle.dumps(info.value))
+    assert str(again) == str(info.value) and again.terms == info.value.terms
+    assert again.worded(flags) == info.value.worded(flags)
+
+
 def test_keyword_words():
     assert keyword("objective", "volume_removal") == 'objective="volume_removal"'
     assert keyword("beta", 2.0) == "beta=2.0" and keyword("weak", True) == "weak=True"

@@ -92,6 +92,14 @@ class SpecError(UnsupportedError, ValidationError):
         name = name or (lambda n: word(n, None))
         return self.template.format(**{k: _Term(k, v, word, name) for k, v in self.terms.items()})
 
+    def __reduce__(self):
+        """Pickled as its template and terms (it crosses to and from worker processes)."""
+        return _spec_error, (type(self), self.template, self.terms)
+
+
+def _spec_error(cls: type, template: str, terms: dict[str, Any]) -> SpecError:
+    return cls(template, **terms)
+
 
 def keyword(name: str, value: Any) -> str:
     """An option as a keyword argument: ``objective="volume_removal"`` (the name alone for None)."""
