@@ -11,7 +11,7 @@ import torch
 from torchpref import QueryPool, SimulatedUser, envs
 from torchpref.errors import UnsupportedError, ValidationError
 from torchpref.learner import ActiveLearner, load_checkpoint, read_checkpoint
-from torchpref.spec import FIELDS, OBJECTIVE_LIKELIHOODS, LearnerSpec, SpecError, keyword
+from torchpref.spec import FIELDS, OBJECTIVE_LIKELIHOODS, SYNTHESIS, LearnerSpec, SpecError, keyword
 
 
 def flags(name, value):
@@ -92,6 +92,13 @@ RULES = [
         "the nonbatch method asks one query at a time; got batch_size=10",
         "the nonbatch method asks one query at a time; got --batch-size 10",
     ),
+    (
+        dict(synthesis="surrogate"),
+        'synthesis="surrogate" is how the non-batch method searches for its query; '
+        'it does not apply to method="successive_elimination"',
+        "--synthesis surrogate is how the non-batch method searches for its query",
+    ),
+    (dict(method="nonbatch", synthesis="newton"), 'unknown synthesis="newton"', "unknown --synthesis newton"),
     (dict(batch_size=0), "batch_size must be positive, got 0", "--batch-size must be positive, got 0"),
     (dict(samples=2.5), "samples must be an integer, got 2.5", "--samples must be an integer"),
     (dict(prefilter=0), "prefilter must be positive, got 0", "--prefilter must be positive"),
@@ -195,6 +202,30 @@ def test_an_error_pickles_with_its_terms():
     again = pickle.loads(pickle.dumps(info.value))
     assert str(again) == str(info.value) and again.terms == info.value.terms
     assert again.worded(flags) == info.value.worded(flags)
+
+
+def test_the_synthesis_names_are_the_optimisers():
+    from torchpref.optim import GRADIENTS
+
+    assert sorted(SYNTHESIS) == sorted(("auto", *GRADIENTS))
+
+
+def test_a_nonbatch_learner_searches_as_its_spec_says_and_saves_it(tmp_path):
+    task = envs.make("lds", dim=2)
+    pool = QueryPool.sample(task, 40, seed=0)
+    w_true = torch.tensor([1.0, 0.0])
+    spec = LearnerSpec(method="nonbatch", synthesis="finite_difference", samples=30)
+    learner = ActiveLearner(pool, **spec.learner_kwargs(), task=task, w_true=w_true)
+    records = learner.run(SimulatedUser(w_true, seed=0), 2)
+    assert records[-1].extra["synthesis"]["gradient"] == "finite_difference"
+    learner.save(tmp_path / "n.safetensors")
+    meta, _ = read_checkpoint(tmp_path / "n.safetensors")
+    assert meta["config"]["synthesis"] == "finite_difference"
+    assert LearnerSpec.from_config(meta["config"]).synthesis == "finite_difference"
+    assert (
+        load_checkpoint(tmp_path / "n.safetensors", pool, task=task).learner.synthesis == "finite_difference"
+    )
+    assert "synthesis" not in ActiveLearner(pool, selector="nonbatch", task=task).config()  # auto: as before
 
 
 def test_keyword_words():

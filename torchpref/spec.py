@@ -20,7 +20,8 @@ The rules:
   alone: :func:`check_ties`, :func:`check_delta`; the non-batch method has no tie answers;
 - an inferred rationality (``beta`` left out) is what ``prior="scaled"`` and ``beta_prior``
   are about: :func:`check_person_model`;
-- the non-batch method asks one query at a time: :func:`check_batch_size`;
+- the non-batch method asks one query at a time, and only it synthesises queries (``synthesis``):
+  :func:`check_batch_size`, :func:`check_synthesis`;
 - learned features choose from the pool, score exactly and re-simulate a task's trajectories:
   :func:`check_features`, :meth:`LearnerSpec.check_pool`;
 - a study shows pre-rendered pairs, offers "about the same" exactly when the model has ties:
@@ -62,6 +63,8 @@ DEFAULT_DELTA = 1.0  # the weak likelihood's tie threshold when none is given
 # checks they agree; an objective registered at run time is asked itself)
 OBJECTIVE_LIKELIHOODS = {"information_gain": ("softmax", "weak"), "volume_removal": ("paper", "softmax")}
 TIES = ("weak",)  # the likelihoods with tie answers ("about the same")
+# how the non-batch method searches for its query (torchpref.optim's gradients, and "auto")
+SYNTHESIS = ("auto", "autograd", "finite_difference", "surrogate")
 
 
 # ---- errors worded by the caller --------------------------------------------------------------
@@ -326,6 +329,16 @@ def check_batch_size(method: str, batch_size: int | None) -> int:
     return batch_size
 
 
+def check_synthesis(method: str, synthesis: str) -> None:
+    """``synthesis`` is a known search, and how the non-batch method searches: it goes with it only."""
+    _check_name(synthesis, "synthesis", SYNTHESIS)
+    if synthesis != "auto" and method != NONBATCH:
+        raise SpecError(
+            "{synthesis} is how the non-batch method searches for its query; it does not apply to {method}",
+            synthesis=synthesis, method=method,
+        )  # fmt: skip
+
+
 def check_features(features: str, method: str | None = None, scoring: str = "exact") -> None:
     """Learned features choose from the pool and score exactly."""
     if features not in FEATURES:
@@ -398,6 +411,9 @@ class LearnerSpec:
         scoring: ``"exact"`` or ``"two_stage"``.
         allow_repeats: ask a query again that was answered before.
         beta_scoring: ``"median"`` or ``"joint"`` (how an inferred beta's samples are scored).
+        synthesis: how the non-batch method searches for its query: ``"auto"`` (autograd where
+            the task has cheap gradients, else a surrogate), ``"autograd"``, ``"surrogate"`` or
+            ``"finite_difference"`` (the paper's).
         features: ``"task"`` (the pool's) or ``"learned"``.
         feature_net, feature_dim, ensemble, pretrain: the learned features' net, ``d`` per
             member (None: the kind's default), members and self-supervised pre-training.
@@ -418,6 +434,7 @@ class LearnerSpec:
     scoring: str = "exact"
     allow_repeats: bool = False
     beta_scoring: str = "median"
+    synthesis: str = "auto"
     features: str = "task"
     feature_net: str = "mlp"
     feature_dim: int | None = None
@@ -456,6 +473,7 @@ class LearnerSpec:
         object.__setattr__(self, "beta_prior", beta_prior)
         if self.beta is not None:
             object.__setattr__(self, "beta", float(self.beta))
+        check_synthesis(self.method, self.synthesis)
         check_features(self.features, self.method, self.scoring)
 
     # ---- what the spec says ---------------------------------------------------------------
@@ -524,7 +542,7 @@ class LearnerSpec:
             allow_repeats=self.allow_repeats,
         )
         if self.features == "task":
-            kwargs.update(scoring=self.scoring, beta_scoring=self.beta_scoring)
+            kwargs.update(scoring=self.scoring, beta_scoring=self.beta_scoring, synthesis=self.synthesis)
         else:  # the kind's name for its defaults, else its options
             learned = self.features_object()
             kwargs["features"] = self.features if learned == type(learned)() else learned
@@ -610,6 +628,7 @@ class LearnerSpec:
             scoring=config["scoring"],
             allow_repeats=config["allow_repeats"],
             beta_scoring=config.get("beta_scoring", "median"),
+            synthesis=config.get("synthesis", "auto"),
         )
 
 
@@ -621,6 +640,7 @@ __all__ = [
     "FIELDS",
     "NONBATCH",
     "SCORING",
+    "SYNTHESIS",
     "LearnerSpec",
     "SpecError",
     "check_batch_size",
@@ -628,6 +648,7 @@ __all__ = [
     "check_features",
     "check_objective_likelihood",
     "check_person_model",
+    "check_synthesis",
     "check_ties",
     "default_batch_size",
     "default_objective",

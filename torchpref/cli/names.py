@@ -20,6 +20,7 @@ from typing import Any
 from torchpref.spec import (  # noqa: F401 (the learner's names and defaults, torch-free)
     NONBATCH,
     SCORING,
+    SYNTHESIS,
     default_batch_size,
     default_objective,
 )

@@ -18,7 +18,7 @@ from .run_pool import REFUSE_BUILD_SECONDS
 RUN_GROUPS = {  # run --help's sections: dests in order
     "task and pool": ["task", "task_dim", "pool", "pool_size", "pool_seed", "pairs_from", "holdout", "yes"],
     "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
-                    "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats"],
+                    "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats", "synthesis"],
     "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain"],
     "queries and the simulated user": [
         "queries", "seed", "user", "user_beta", "user_agreement", "w_true", "true_features",
@@ -43,6 +43,7 @@ def add_flags(run: argparse.ArgumentParser) -> None:
         SAMPLERS,
         SCORING,
         SELECTORS,
+        SYNTHESIS,
         TASKS,
         USERS,
         default_batch_size,
@@ -198,6 +199,14 @@ def add_flags(run: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=learner["allow_repeats"],
         help="ask a query again that was answered before, as the paper's code does (default: %(default)s)",
+    )
+    run.add_argument(
+        "--synthesis",
+        default="auto",
+        type=registry_choice(list(SYNTHESIS), "synthesis"),
+        help=f"how --method {NONBATCH} searches for its query: {', '.join(SYNTHESIS)} (auto: autograd where "
+        "the task has cheap gradients, else a surrogate fitted to the pool; finite_difference is the "
+        "paper's; default %(default)s)",
     )
     run.add_argument(
         "--seed",

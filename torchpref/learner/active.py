@@ -30,7 +30,7 @@ from ..pool import QueryPool
 from ..posterior import ChainState, Sampler
 from ..posterior.samples import Samples, beta_summary
 from ..selectors import Selector
-from ..spec import check_batch_size, check_features, check_person_model
+from ..spec import check_batch_size, check_features, check_person_model, check_synthesis
 from .active_state import Checkpoint, Saving, load_checkpoint_of
 from .asking import Asking
 from .ledger import Ledger
@@ -135,6 +135,8 @@ class ActiveLearner(Saving, Asking):
             scores row chunks with one torch intra-op thread, taking them from a shared
             counter, and the learner's other work runs with one intra-op thread, so a batch
             stays fast when other processes share the CPU; results do not depend on it.
+        synthesis: how ``"nonbatch"`` searches (``synthesize_query``'s ``gradient``): ``"auto"``,
+            ``"autograd"``, ``"surrogate"`` or ``"finite_difference"`` (the paper's).
         features: ``"task"`` (the pool's features, the default) or learned ones:
             ``"learned"`` or a :class:`~torchpref.features.Learned` with their options, which
             makes the learner a :class:`~torchpref.features.NeuralActiveLearner` (the other
@@ -209,6 +211,7 @@ class ActiveLearner(Saving, Asking):
         features: str | Learned = "task",
         beta_prior: Sequence[float] | None = None,
         beta_scoring: str = "median",
+        synthesis: str = "auto",
     ):
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
@@ -242,6 +245,8 @@ class ActiveLearner(Saving, Asking):
         if beta_prior is not None:
             named = prior if prior is not None and prior == self.sampler.prior else None
             check_person_model(beta, beta_prior, named, self.likelihood, inferred=self.beta is None)
+        check_synthesis(self.selector_name, synthesis)
+        self.synthesis = synthesis
         if self.selector is None:  # non-batch
             check_batch_size(NONBATCH, batch_size)
             if task is None:

@@ -62,6 +62,7 @@ class Saving:
             "allow_repeats": self.allow_repeats,
             "seed": self.seed,
             "workers": self.workers,
+            **({"synthesis": self.synthesis} if self.synthesis != "auto" else {}),  # files before it: auto
         }
 
     def _selector_config(self) -> dict[str, Any]:

@@ -75,6 +75,7 @@ class Asking:
             pool=self.pool,
             exclude=self.ledger.excluded(self.allow_repeats),
             generator=self.streams.synth,
+            gradient=self.synthesis,
         )
         info = {
             "synthesis": {
