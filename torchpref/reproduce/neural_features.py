@@ -339,7 +339,7 @@ def sweep(jobs: list[tuple], folder: Path, workers: int = 1, log=None) -> list[d
 
 def jobs_for(cfg: dict, targets=tuple(TARGETS), learners=LEARNERS, ablations: bool = False,
              learned_targets=("T1",), ablation_target: str = "T2") -> list[tuple]:  # fmt: skip
-    """The sweep's jobs, seed by seed (so that a stopped sweep has whole seeds).
+    """The sweep's jobs, two seeds at a time (so that a stopped sweep has whole pairs of seeds).
 
     Each job carries ``cfg`` without ``seeds``, so that a sweep asked for more seeds keeps the
     runs it has.
@@ -355,7 +355,14 @@ def jobs_for(cfg: dict, targets=tuple(TARGETS), learners=LEARNERS, ablations: bo
                     jobs.append((target, learner, query, seed, sizes, None))
         if ablations:
             jobs += [(ablation_target, "residual", "active", seed, sizes, v) for v in ABLATIONS]
-    return jobs
+    return sorted(jobs, key=_priority)
+
+
+def _priority(job: tuple) -> tuple:
+    """Seeds in pairs; within a pair, T2 first, then T1, the purely learned runs, T3, ablations."""
+    target, learner, _, seed, _, variant = job
+    rank = 4 if variant else 2 if learner == "learned" else {"T2": 0, "T1": 1}.get(target, 3)
+    return (seed // 2, rank, seed)
 
 
 def run_config(cfg: dict) -> dict:
