@@ -5,6 +5,7 @@ Record a run with ``TORCHPREF_TEST_TIMES``, then print it::
     TORCHPREF_TEST_TIMES=/tmp/times make test
     python benchmarks/suite_times.py /tmp/times              # one run, the slowest files first
     python benchmarks/suite_times.py /tmp/before /tmp/after  # two runs side by side
+    python benchmarks/suite_times.py --tests 30 /tmp/times   # the 30 tests that cost most CPU
 
 Each test process (each pytest-xdist worker) writes one JSON file to the folder
 (``tests/conftest.py``). CPU seconds are the test process's and those of the subprocesses and
@@ -34,10 +35,31 @@ def load(folder: Path) -> dict[str, dict[str, float]]:
     return total
 
 
+def costliest_tests(folder: Path, count: int) -> list[tuple[str, float, float]]:
+    """The ``count`` tests that took most CPU: ``(node id, wall s, CPU s)``, the most first.
+
+    A test's module- and session-scoped fixtures count in the first test that uses them.
+    """
+    tests = []
+    for path in sorted(folder.glob("*.json")):
+        for row in json.loads(path.read_text()).values():
+            tests += [(node, wall, cpu) for node, (wall, cpu) in row.get("per_test", {}).items()]
+    return sorted(tests, key=lambda t: -t[2])[:count]
+
+
 def main(argv: list[str]) -> int:
+    if len(argv) == 3 and argv[0] == "--tests" and argv[1].isdigit():
+        print("| test | wall s | CPU s |\n|---|---|---|")
+        for node, wall, cpu in costliest_tests(Path(argv[2]), int(argv[1])):
+            print(f"| {node} | {wall:.1f} | {cpu:.1f} |")
+        return 0
     if len(argv) not in (1, 2):
         print(__doc__.strip().splitlines()[0], file=sys.stderr)
-        print("usage: python benchmarks/suite_times.py RUN_FOLDER [SECOND_RUN_FOLDER]", file=sys.stderr)
+        print(
+            "usage: python benchmarks/suite_times.py RUN_FOLDER [SECOND_RUN_FOLDER]\n"
+            "       python benchmarks/suite_times.py --tests N RUN_FOLDER",
+            file=sys.stderr,
+        )
         return 2
     runs = [load(Path(a)) for a in argv]
     names = sorted(set().union(*runs), key=lambda n: -max(r.get(n, {}).get("cpu_s", 0) for r in runs))

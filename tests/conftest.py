@@ -80,6 +80,22 @@ def run_cli(*args: str) -> str:
     return out.getvalue()
 
 
+def forked(target, *args):
+    """``target(*args)`` started in a fork of this test process: a ``multiprocessing.Process``.
+
+    No new interpreter, so no second import of torch (2 to 4 CPU seconds each): for the tests of
+    several processes at once or of a process that is killed, where a fresh interpreter is not
+    what they check. Its ``exitcode`` reads as a ``Popen``'s ``returncode``: 0 when ``target``
+    returns, the code of a ``SystemExit``, 1 after another exception (its traceback on stderr),
+    ``-N`` after signal N. Join it (or kill it) before the test ends.
+    """
+    import multiprocessing
+
+    process = multiprocessing.get_context("fork").Process(target=target, args=args)
+    process.start()
+    return process
+
+
 @contextlib.contextmanager
 def script_module(relative_path: str, name: str):
     """A script of the repository (``benchmarks/...``, ``experiments/...``) imported as ``name``.
@@ -123,7 +139,8 @@ def pytest_collection_modifyitems(config, items):
 # that folder: per test file, its tests, wall seconds and CPU seconds (this process's and the
 # children's it waited for: the subprocesses and servers a test starts). CPU time hardly changes
 # when other jobs share the machine, wall time does. `benchmarks/suite_times.py` prints the table.
-_TIMES: dict[str, list[float]] = {}
+# Each test's own pair (wall, CPU) is kept too: `suite_times.py --tests N` lists the costliest.
+_TIMES: dict[str, list] = {}
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -140,10 +157,12 @@ def pytest_runtest_protocol(item, nextitem):
 
     wall, start = time.perf_counter(), cpu()
     yield
-    entry = _TIMES.setdefault(item.path.name, [0, 0.0, 0.0])
+    wall, start = time.perf_counter() - wall, cpu() - start
+    entry = _TIMES.setdefault(item.path.name, [0, 0.0, 0.0, {}])
     entry[0] += 1
-    entry[1] += time.perf_counter() - wall
-    entry[2] += cpu() - start
+    entry[1] += wall
+    entry[2] += start
+    entry[3][item.nodeid] = [round(wall, 3), round(start, 3)]
 
 
 def pytest_sessionfinish(session):
@@ -153,7 +172,10 @@ def pytest_sessionfinish(session):
 
         worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
         Path(folder).mkdir(parents=True, exist_ok=True)
-        files = {name: {"tests": n, "wall_s": w, "cpu_s": c} for name, (n, w, c) in _TIMES.items()}
+        files = {
+            name: {"tests": n, "wall_s": w, "cpu_s": c, "per_test": each}
+            for name, (n, w, c, each) in _TIMES.items()
+        }
         (Path(folder) / f"{worker}-{os.getpid()}.json").write_text(json.dumps(files, indent=1))
 
 

@@ -6,6 +6,8 @@ import torch
 from torchpref import envs
 from torchpref.pool import QueryPool, cache_key, cached_pool, chunk_seed
 
+from .conftest import forked
+
 
 @pytest.fixture
 def lds():
@@ -149,41 +151,26 @@ def test_simulator_pool_is_the_same_for_one_and_two_workers_and_resumes(tmp_path
     assert torch.equal(resumed.features, one.features)
 
 
-@pytest.mark.slow
 def test_a_killed_build_resumes_where_it_stopped(tmp_path):
-    import subprocess
-    import sys
+    import signal
     import time
 
+    from torchpref.cli import main
+
     out = tmp_path / "pool"
-    cmd = [
-        sys.executable,
-        "-m",
-        "torchpref.cli",
-        "pool",
-        "--task",
-        "swimmer",
-        "--size",
-        "80",
-        "--seed",
-        "2",
-        "--chunk-size",
-        "10",
-        "--out",
-        str(out),
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = ["pool", "--task", "swimmer", "--size", "80", "--seed", "2", "--chunk-size", "10"]
+    args += ["--out", str(out)]
+    proc = forked(main, args)  # the build that is killed: a fork of this process, no new interpreter
     deadline = time.time() + 60
     while not list(out.glob("chunk_*.safetensors")) and time.time() < deadline:
         time.sleep(0.05)
     proc.kill()
-    proc.wait()
+    proc.join()
+    assert proc.exitcode == -signal.SIGKILL
     written = len(list(out.glob("chunk_*.safetensors")))
     assert 1 <= written < 8, written
     assert not json.loads((out / "manifest.json").read_text())["complete"]
-    from torchpref.cli import main
-
-    assert main(cmd[3:]) == 0  # the resume in this process: only the kill needs a child
+    assert main(args) == 0  # the resume in this process
     resumed = QueryPool.load(out)
     fresh = QueryPool.sample(envs.make("swimmer"), 80, seed=2, chunk_size=10)
     assert torch.equal(resumed.features, fresh.features)

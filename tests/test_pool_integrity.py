@@ -5,9 +5,7 @@ import os
 import random
 import shutil
 import signal
-import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -30,7 +28,7 @@ from torchpref.pool import (
 from torchpref.pool.assemble import assemble
 from torchpref.resources import available_memory_bytes, estimate_pool_bytes
 
-REPO = Path(__file__).resolve().parents[1]
+from .conftest import forked
 
 
 @pytest.fixture
@@ -451,49 +449,34 @@ def test_memory_estimate_covers_the_loaded_pool(lds):
 
 
 # ---- concurrency ------------------------------------------------------------------------------
-BUILDER = textwrap.dedent(
-    """
-    import os, sys, time
-    import torch
-    torch.set_num_threads(1)
-    from torchpref import envs
-    from torchpref.pool import QueryPool, cached_pool
-    root, me = sys.argv[1], sys.argv[2]
+def _builder(root: Path, me: int) -> None:
+    """One of the concurrent builders: the same 20 pools and 20 cache entries as the others."""
+    os.environ["TORCHPREF_CACHE"] = str(root / "cache")
     task = envs.make("lds", dim=2)
-    open(os.path.join(root, "ready" + me), "w").close()
-    while not os.path.exists(os.path.join(root, "go")):
+    (root / f"ready{me}").touch()
+    while not (root / "go").exists():
         time.sleep(0.005)
     for r in range(20):
-        QueryPool.build(task, os.path.join(root, f"p{r}"), 90, seed=r, chunk_size=30, progress=False)
+        QueryPool.build(task, root / f"p{r}", 90, seed=r, chunk_size=30, progress=False)
         cached_pool(task, 40, r, chunk_size=20, progress=False)
-    """
-)
 
 
-@pytest.mark.slow  # 3.5 to 9 s here: four Python processes import torch on two cores
 def test_concurrent_builders_of_one_pool_share_it(tmp_path):
-    # 4 processes build the same 20 pools (and 20 cache entries) at once
-    env = dict(os.environ, TORCHPREF_CACHE=str(tmp_path / "cache"), OMP_NUM_THREADS="1")
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", BUILDER, str(tmp_path), str(k)],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-        )
-        for k in range(4)
-    ]
+    # 4 processes build the same 20 pools (and 20 cache entries) at once: forks of this one, so
+    # that they start together without importing torch four times
+    procs = [forked(_builder, tmp_path, k) for k in range(4)]
     try:
         deadline = time.time() + 60
         while len(list(tmp_path.glob("ready*"))) < 4 and time.time() < deadline:
             time.sleep(0.01)
         (tmp_path / "go").touch()
-        outputs = [p.communicate(timeout=60)[0].decode() for p in procs]
+        for p in procs:
+            p.join(60)
     finally:
         for p in procs:
             p.kill()
-    assert [p.returncode for p in procs] == [0] * 4, outputs
+            p.join()
+    assert [p.exitcode for p in procs] == [0] * 4  # a builder's traceback is on stderr
     task = envs.make("lds", dim=2)
     for r in range(20):
         d = tmp_path / f"p{r}"
@@ -515,15 +498,9 @@ def test_temporary_files_are_unique_per_writer(tmp_path):
 
 
 # ---- workers die with their parent ------------------------------------------------------------
-SLOW_BUILD = textwrap.dedent(
-    """
-    import sys
-    from torchpref import envs
-    from torchpref.pool import QueryPool
-    QueryPool.build(envs.make("lds", dim=2), sys.argv[1], 5_000_000, chunk_size=2_000, workers=2,
-                    progress=False)
-    """
-)
+def _slow_build(out: Path) -> None:
+    """A build of two spawned workers that would run for minutes (a fork of this process)."""
+    QueryPool.build(envs.make("lds", dim=2), out, 5_000_000, chunk_size=2_000, workers=2, progress=False)
 
 
 def _children(pid):
@@ -551,21 +528,17 @@ def _alive(pid):
 
 
 def _start_build_and_wait_for_workers(out):
-    proc = subprocess.Popen(
-        [sys.executable, "-c", SLOW_BUILD, str(out)],
-        cwd=REPO,
-        env=dict(os.environ, OMP_NUM_THREADS="1"),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
+    # The building process is a fork of this one (its torch is imported already); its two
+    # workers are spawned by the pool as in any run.
+    proc = forked(_slow_build, out)
     deadline = time.time() + 60
     workers = []
-    while time.time() < deadline and proc.poll() is None:
+    while time.time() < deadline and proc.is_alive():
         workers = [pid for pid, cmd in _children(proc.pid) if "spawn_main" in cmd]
         if len(workers) == 2 and list(out.glob("chunk_*.safetensors")):
             break
         time.sleep(0.02)
-    assert len(workers) == 2 and proc.poll() is None, proc.stderr.read() if proc.poll() is not None else ""
+    assert len(workers) == 2 and proc.is_alive(), f"the build ended with exit code {proc.exitcode}"
     return proc, workers
 
 
@@ -575,9 +548,11 @@ def test_workers_die_with_their_parent(tmp_path, sig):
     proc, workers = _start_build_and_wait_for_workers(tmp_path / "p")
     try:
         os.kill(proc.pid, sig)
-        rc = proc.wait(timeout=20)
+        proc.join(20)
+        # SIGTERM: the build raises SystemExit(143) and stops its workers (a traceback, if any,
+        # is on stderr); SIGKILL: the kernel ends the workers (PR_SET_PDEATHSIG)
         expected = -signal.SIGKILL if sig == signal.SIGKILL else 128 + signal.SIGTERM
-        assert rc == expected, proc.stderr.read().decode()[-2000:]  # the traceback, if any
+        assert proc.exitcode == expected
         deadline = time.time() + 10
         while any(_alive(w) for w in workers) and time.time() < deadline:
             time.sleep(0.05)
@@ -586,6 +561,7 @@ def test_workers_die_with_their_parent(tmp_path, sig):
             assert not list((tmp_path / "p").glob("*.tmp"))
     finally:
         proc.kill()
+        proc.join()
         for w in workers:
             if _alive(w):
                 os.kill(w, signal.SIGKILL)

@@ -19,6 +19,8 @@ from torchpref.errors import PoolError, UnsupportedError, ValidationError
 from torchpref.learner import ActiveLearner, load_checkpoint, read_checkpoint
 from torchpref.objectives import VolumeRemoval
 
+from .conftest import forked
+
 W_TRUE = [0.3, -0.5, 0.2, 0.7]
 SMALL_RUN = ["--task", "lds", "--pool-size", "500", "--samples", "100", "--holdout", "0", "--queries", "60"]
 
@@ -119,10 +121,9 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_result(tmp_path):
     whole, cut, resumed = tmp_path / "whole.json", tmp_path / "cut.json", tmp_path / "resumed.json"
     save = tmp_path / "run.safetensors"
     assert main(["run", *SMALL_RUN, "--quiet", "--out", str(whole)]) == 0  # also builds the cached pool
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    command = [sys.executable, "-m", "torchpref.cli", "run", *SMALL_RUN, "--quiet", "--save", str(save)]
-    proc = subprocess.Popen([*command, "--out", str(cut)], env=env, stdout=subprocess.DEVNULL)
-    # killed on an event, not a clock: as soon as the saved file holds two batches
+    # the run that is killed is a fork of this process (no second import of torch), the same
+    # command line; killed on an event, not a clock: as soon as the saved file holds two batches
+    proc = forked(main, ["run", *SMALL_RUN, "--quiet", "--save", str(save), "--out", str(cut)])
     deadline = time.monotonic() + 60
 
     def saved_batches() -> int:
@@ -131,11 +132,11 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_result(tmp_path):
         except (OSError, ValueError):  # not written yet
             return 0
 
-    while saved_batches() < 2 and proc.poll() is None and time.monotonic() < deadline:
+    while saved_batches() < 2 and proc.is_alive() and time.monotonic() < deadline:
         time.sleep(0.001)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL and 2 <= len(read_checkpoint(save)[0]["records"]) < 6  # mid-run
+    proc.kill()
+    proc.join(30)
+    assert proc.exitcode == -signal.SIGKILL and 2 <= len(read_checkpoint(save)[0]["records"]) < 6  # mid-run
     assert main(["run", "--resume", str(save), "--quiet", "--out", str(resumed)]) == 0
     expected, got = json.loads(whole.read_text()), json.loads(resumed.read_text())
     assert got["w_true"] == expected["w_true"] and len(got["batches"]) == 6
