@@ -70,7 +70,7 @@ def test_a_study_on_learned_features_over_http_resumes_from_its_checkpoint(tmp_p
 
 
 def test_create_refuses_unknown_features(pool_dir):
-    with pytest.raises(ValueError, match="features must be one of task, learned, got 'neural'"):
+    with pytest.raises(ValueError, match=r"features must be one of task, learned(, \w+)*, got 'neural'"):
         learned_config(pool_dir, features="neural")
 
 
