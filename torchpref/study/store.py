@@ -285,11 +285,26 @@ class Store:
         )
 
     @contextlib.contextmanager
-    def transaction(self) -> Iterator[sqlite3.Connection]:
-        """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on an exception)."""
+    def transaction(self, synced: bool = True) -> Iterator[sqlite3.Connection]:
+        """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on an exception).
+
+        Args:
+            synced: commit to disk before returning (``synchronous=FULL``). False for what may
+                be lost with the machine's power (when a query was shown, the round worker's
+                state): the commit then waits for no sync of its own (``synchronous=NORMAL``
+                for this transaction; the next synced commit syncs it too).
+        """
         if self.readonly:
             raise StudyError(f"{self.path} was opened read-only; nothing can be written to it")
         db = self.connection()
+        if not synced:
+            db.execute("PRAGMA synchronous = NORMAL")
+            try:
+                with self.transaction() as inner:
+                    yield inner
+            finally:
+                db.execute("PRAGMA synchronous = FULL")
+            return
         try:
             db.execute("BEGIN IMMEDIATE")
         except sqlite3.DatabaseError as err:
@@ -488,7 +503,7 @@ class Store:
             return None
         query = checked_query(rows[0])
         if mark_shown and query.shown_at is None:
-            with self.transaction() as db:
+            with self.transaction(synced=False) as db:  # a time for the report, not an answer
                 db.execute(
                     "UPDATE queries SET shown_at = ? WHERE id = ? AND shown_at IS NULL",
                     (time.time(), query.id),
@@ -572,13 +587,8 @@ class Store:
         It is an estimate, not an answer: its commit is not synced to disk on its own
         (``synchronous=NORMAL`` for this one transaction; the next answer's commit syncs it).
         """
-        db = self.connection()
-        db.execute("PRAGMA synchronous = NORMAL")
-        try:
-            with self.transaction() as tx:
-                self.set_meta(tx, ROUND_STATE, json.dumps(state, allow_nan=False))
-        finally:
-            db.execute("PRAGMA synchronous = FULL")
+        with self.transaction(synced=False) as db:
+            self.set_meta(db, ROUND_STATE, json.dumps(state, allow_nan=False))
 
     def record_answer(self, pid: str, query_id: str, answer: str) -> Stored:
         """Store an answer in one transaction, committed before this returns.
