@@ -189,7 +189,7 @@ def test_outcomes_are_in_the_pools_orientation():
 def test_create_refuses_what_cannot_run(tmp_path, driver_pool):
     with pytest.raises(UnsupportedError, match="nonbatch"):
         make_config(driver_pool, method="nonbatch")
-    with pytest.raises(UnsupportedError, match="volume_removal\" has no form for tie answers"):
+    with pytest.raises(UnsupportedError, match='volume_removal" has no form for tie answers'):
         make_config(driver_pool, weak=True, objective="volume_removal")
     with pytest.raises(ValidationError, match="larger than the pool"):
         Study.create(tmp_path / "a", make_config(driver_pool, batch_size=29), workers=1, progress=False)

@@ -137,13 +137,13 @@ def traced(tmp_path_factory):
 
 def test_the_request_path_has_the_documented_hops(traced):
     request, _ = traced
-    print("request path:", len(request.edges), len(request.modules), [f"{a} -> {b}" for a, b in request.edges])
+    print("request path:", len(request.edges), len(request.modules), [" -> ".join(e) for e in request.edges])
     assert (len(request.edges), len(request.modules)) == documented("request path")
     assert not request.private
 
 
 def test_the_round_path_has_the_documented_hops(traced):
     _, rounds = traced
-    print("round path:", len(rounds.edges), len(rounds.modules), [f"{a} -> {b}" for a, b in rounds.edges])
+    print("round path:", len(rounds.edges), len(rounds.modules), [" -> ".join(e) for e in rounds.edges])
     assert (len(rounds.edges), len(rounds.modules)) == documented("round path")
     assert not rounds.private, sorted(rounds.private)

@@ -79,4 +79,3 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
     assert got == expected  # every batch, side shown and learner state but its timings
     logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]
     assert any(":task_name:ask_remote" in text for text in logs)  # the draws ran on that cluster
-

@@ -207,8 +207,15 @@ def test_population_experiment_quick_mode(tmp_path, capsys):
 def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path, pool_dir, answered):
     pool = QueryPool.load(pool_dir)
     config = StudyConfig(
-        task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=9, batch_size=3,
-        samples=100, clips=False, repeats=2, frames=5,
+        task="driver",
+        pool=str(pool_dir),
+        pool_identity=pool_identity(pool),
+        queries=9,
+        batch_size=3,
+        samples=100,
+        clips=False,
+        repeats=2,
+        frames=5,
     )  # fmt: skip  (beta left out: each participant's rationality is inferred)
     study = Study.create(tmp_path / "s", config, workers=1, progress=False)[0]
     users = {}
