@@ -41,6 +41,7 @@ MIN_EXAMPLES = {
     "torchpref.posterior.nuts": 1,
     "torchpref.posterior.diagnostics": 0,
     "torchpref.study.store": 1,  # outcome_of
+    "torchpref.study.scheduler": 1,  # RoundTimes.fit
     "torchpref.study.clips": 6,
 }
 
