@@ -12,9 +12,10 @@ backend). Each example runs in a namespace of its own. Where the page
 says "It prints `...`" after an example, the last line the example printed must be that line, its
 numbers within ``PRINT_TOL``.
 
-The quickstart's ```` ```bash ```` blocks of ``torchpref`` commands run too, with the installed
-``torchpref`` command, one after the other in a fresh folder (its install block, ``make`` and
-``pip``, does not).
+The quickstart's ```` ```bash ```` blocks of ``torchpref`` commands run too, one after the other
+in a fresh folder with a user's environment (its install block, ``make`` and ``pip``, does not):
+the last command of a block with the installed ``torchpref`` command, the others with the same
+arguments in forks of that process (the console script is the same for every command).
 """
 
 import importlib
@@ -114,6 +115,8 @@ for line in sys.stdin:
             sys.stdin, sys.argv = open(os.devnull), ["-c", *job["args"]]
             exec(compile(job["runner"], "<runner>", "exec"), {"__name__": "__main__"})
             status = 0
+        except SystemExit as stop:  # a command's exit status
+            status = stop.code if isinstance(stop.code, int) else int(stop.code is not None)
         finally:
             import atexit
             atexit._run_exitfuncs()  # as at a process's end (its workers joined, files closed)
@@ -259,16 +262,33 @@ def test_the_quickstart_has_commands():
     assert shell_blocks(QUICKSTART), "the quickstart shows no torchpref command"
 
 
+# A quickstart command run in a fork of the zygote: `torchpref ARGS` as the console script runs it.
+COMMAND = "import sys\nfrom torchpref.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "block", range(len(shell_blocks(QUICKSTART))), ids=lambda i: f"quickstart.md[bash {i}]"
 )
-def test_quickstart_commands_run(block, tmp_path):
+def test_quickstart_commands_run(block, tmp_path, zygote):
+    # One after the other in one folder with a user's environment. The last command of a block
+    # runs as typed, the installed `torchpref` from PATH; the others run the same arguments in a
+    # fork of the zygote (torch imported once, not once a command); the console script is the
+    # same for every command.
     (tmp_path / "home").mkdir()
     env = user_env(tmp_path / "home")
-    for words in shell_blocks(QUICKSTART)[block]:
-        command = [installed_command(), *words[1:]]  # `torchpref` from PATH, as typed
-        done = subprocess.run(
-            command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=COMMAND_SECONDS
-        )
-        assert done.returncode == 0, f"{shlex.join(words)} failed:\n{done.stdout}\n{done.stderr}"
+    lines = shell_blocks(QUICKSTART)[block]
+    for n, words in enumerate(lines):
+        if n < len(lines) - 1:
+            out, err = tmp_path / f"stdout{n}.txt", tmp_path / f"stderr{n}.txt"
+            job = {"work": str(tmp_path), "home": str(tmp_path / "home"), "out": str(out), "err": str(err),
+                   "args": words[1:], "runner": COMMAND}  # fmt: skip
+            status = os.waitstatus_to_exitcode(zygote.run(job, COMMAND_SECONDS))
+            output = (out.read_text(), err.read_text())
+        else:
+            command = [installed_command(), *words[1:]]  # `torchpref` from PATH, as typed
+            done = subprocess.run(
+                command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=COMMAND_SECONDS
+            )
+            status, output = done.returncode, (done.stdout, done.stderr)
+        assert status == 0, f"{shlex.join(words)} failed:\n{output[0]}\n{output[1]}"
