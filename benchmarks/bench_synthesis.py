@@ -10,7 +10,7 @@ objective values default / paper-style on the same samples.
 
     python benchmarks/bench_synthesis.py                      # five tasks, 20 queries each
     python benchmarks/bench_synthesis.py --tasks tosser --queries 5
-    python benchmarks/bench_synthesis.py --quick              # tiny: two queries on Driver, Tosser
+    python benchmarks/bench_synthesis.py --quick              # tiny: one MountainCar query, capped
     python benchmarks/bench_synthesis.py --busy 1             # with one competing busy process
 
 Pools are the ones ``torchpref reproduce query-times`` uses (50 000 pairs; the simulators'
@@ -58,8 +58,10 @@ def main() -> None:
     p.add_argument("--no-paper", action="store_true", help="time the default path only")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
-    if a.quick:
-        a.tasks, a.queries, a.M = "driver,tosser", 2, 200
+    paper_caps = {}
+    if a.quick:  # the MountainCar twin simulates fast; the paper-style search gets tiny caps
+        a.tasks, a.queries, a.M = "mountain_car", 1, 100
+        paper_caps = {"num_starts": 1, "pool_starts": 1, "max_iter": 2}
 
     import multiprocessing as mp
 
@@ -73,7 +75,7 @@ def main() -> None:
         for name in a.tasks.split(","):
             size, pairs_from = POOLS[name]
             if a.quick:
-                size = 2000
+                size = 500
             opened = open_pool(run_settings(task=name, pool_size=size, pairs_from=pairs_from, pool_seed=0))
             pool, task = opened.pool, opened.task
             rows = []
@@ -84,7 +86,10 @@ def main() -> None:
                 for gradient in ("auto",) if a.no_paper else ("auto", "finite_difference"):
                     start = time.perf_counter()
                     g = torch.Generator().manual_seed(q)
-                    result = synthesize_query(task, objective, pool=pool, gradient=gradient, generator=g)
+                    caps = paper_caps if gradient == "finite_difference" else {}
+                    result = synthesize_query(
+                        task, objective, pool=pool, gradient=gradient, generator=g, **caps
+                    )
                     row[gradient] = (result, time.perf_counter() - start)
                 rows.append(row)
             default = [r["auto"] for r in rows]
