@@ -11,18 +11,13 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
 # One pip call: torch pinned beside the project, so that the CPU wheel is chosen and everything
-# is resolved and installed once. pip compiles the installed files one at a time (about half of
-# its CPU time for the dev extra's 2 GB); compileall does the same on every core afterwards
-# (-qq: a package's file that is not valid Python is skipped, as pip skips it).
-COMPILE = $(BIN)/python -m compileall -qq -j 0 $(VENV)/lib || true
+# is resolved and installed once.
 $(VENV)/.core: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q --no-compile "$(TORCH)" -e .
-	$(COMPILE)
+	$(BIN)/pip install -q "$(TORCH)" -e .
 	touch $@
 
 $(VENV)/.dev: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q --no-compile "$(TORCH)" -e ".[dev]"
-	$(COMPILE)
+	$(BIN)/pip install -q "$(TORCH)" -e ".[dev]"
 	touch $@ $(VENV)/.core
 
 demo: $(VENV)/.core
