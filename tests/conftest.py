@@ -96,6 +96,104 @@ def forked(target, *args):
     return process
 
 
+# ---- a fresh process without a second torch import: run_fresh(code, *args) ------------------
+# One process per test process (per xdist worker), started at the first call with this process's
+# environment, imports torch and nothing else; each call runs in a fork of it, with the call's
+# environment, folder, stdin from /dev/null and its output to files. A fork of it has imported
+# no torchpref module, no MuJoCo and no TensorBoard: what a new `python -c` has, less torch's import.
+_FRESH = """
+import json, os, sys
+import torch
+for line in sys.stdin:
+    job = json.loads(line)
+    pid = os.fork()
+    if pid == 0:
+        status = 1
+        try:
+            os.chdir(job["cwd"])
+            os.environ.clear()
+            os.environ.update(job["env"])
+            import tempfile
+            tempfile.tempdir = None  # from TMPDIR again
+            for fd, name in ((1, "out"), (2, "err")):
+                os.dup2(os.open(job[name], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), fd)
+            os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
+            sys.stdin, sys.argv = open(os.devnull), ["-c", *job["args"]]
+            exec(compile(job["code"], "<string>", "exec"), {"__name__": "__main__"})
+            status = 0
+        except SystemExit as stop:
+            if isinstance(stop.code, int) or stop.code is None:
+                status = stop.code or 0
+            else:
+                print(stop.code, file=sys.stderr)
+        except BaseException:
+            import traceback
+            traceback.print_exc()
+        finally:
+            import atexit
+            atexit._run_exitfuncs()  # as at a process's end
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(status)
+    _, status, usage = os.wait4(pid, 0)
+    print(json.dumps({"status": status, "cpu": usage.ru_utime + usage.ru_stime}), flush=True)
+"""
+_fresh: list = []  # the forking process, once started
+_FORKS_CPU = [0.0]  # CPU seconds of the forks, counted in the test that ran each (TORCHPREF_TEST_TIMES)
+
+
+def _close_fresh() -> None:
+    if _fresh:
+        proc = _fresh.pop()
+        proc.stdin.close()
+        proc.wait()
+
+
+def run_fresh(code: str, *args: str, env=None, cwd=None, timeout: float = 120):
+    """``python -c CODE ARGS`` as a new interpreter runs it, in a fork of a process that has only
+    imported torch: a ``subprocess.CompletedProcess`` (text ``stdout`` and ``stderr``).
+
+    For the checks that need a process of their own (import side effects, a user's environment,
+    a saved file loaded elsewhere) without paying torch's import (2 to 4 CPU s) again. ``env``
+    (default: this process's) and ``cwd`` are the new process's; variables read at torch's
+    import (``OMP_NUM_THREADS``) are the suite's. The installed command, exit codes after a
+    signal and interpreter shutdown still need ``subprocess``.
+    """
+    import json
+    import select
+    import signal
+    import subprocess
+
+    if not _fresh:
+        atexit.register(_close_fresh)  # once per process started (a timeout kills it)
+        _fresh.append(
+            subprocess.Popen(
+                [sys.executable, "-c", _FRESH],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                start_new_session=True,
+            )  # fmt: skip
+        )
+    proc = _fresh[0]
+    with tempfile.TemporaryDirectory(prefix="torchpref-fresh-") as folder:
+        out, err = Path(folder) / "out", Path(folder) / "err"
+        job = {"code": code, "args": list(args), "env": dict(os.environ if env is None else env),
+               "cwd": str(cwd or os.getcwd()), "out": str(out), "err": str(err)}  # fmt: skip
+        proc.stdin.write(json.dumps(job) + "\n")
+        proc.stdin.flush()
+        if not select.select([proc.stdout], [], [], timeout)[0]:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            _fresh.clear()
+            raise subprocess.TimeoutExpired(["python", "-c", code], timeout)
+        answer = json.loads(proc.stdout.readline())
+        _FORKS_CPU[0] += answer["cpu"]
+        status = os.waitstatus_to_exitcode(answer["status"])
+        command = ["python", "-c", code, *args]
+        return subprocess.CompletedProcess(command, status, out.read_text(), err.read_text())
+
+
 @contextlib.contextmanager
 def script_module(relative_path: str, name: str):
     """A script of the repository (``benchmarks/...``, ``experiments/...``) imported as ``name``.
@@ -153,7 +251,7 @@ def pytest_runtest_protocol(item, nextitem):
 
     def cpu() -> float:
         own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime + _FORKS_CPU[0]
 
     wall, start = time.perf_counter(), cpu()
     yield
@@ -169,6 +267,14 @@ def pytest_sessionfinish(session):
     folder = os.environ.get("TORCHPREF_TEST_TIMES")
     if folder and _TIMES:
         import json
+        import resource
+
+        if _fresh:  # run_fresh's forking process: its own CPU (its forks are counted in their tests)
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            _close_fresh()
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime - _FORKS_CPU[0]
+            _TIMES["(run_fresh's process)"] = [0, 0.0, cpu, {}]
 
         worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
         Path(folder).mkdir(parents=True, exist_ok=True)

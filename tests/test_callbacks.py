@@ -70,9 +70,9 @@ def test_objects_without_the_base_are_refused_naming_callbacks(pool):
 
 
 def test_import_of_the_learner_does_not_load_tensorboard():
-    import subprocess
-    import sys
+    from .conftest import run_fresh
 
     code = "import sys, torchpref.learner; print('tensorboard' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = run_fresh(code)  # a process that has imported torch and nothing else
+    assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"

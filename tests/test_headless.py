@@ -7,7 +7,6 @@ MUJOCO_GL must end as egl or osmesa).
 """
 
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -18,7 +17,7 @@ pytest.importorskip("gymnasium")
 
 from torchpref.envs.mujoco_util import headless_backend  # noqa: E402
 
-from .conftest import run_cli  # noqa: E402
+from .conftest import run_cli, run_fresh  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "own_task.md"
@@ -30,9 +29,13 @@ def _bare_env(tmp_path) -> dict:
     return dict(env, TORCHPREF_CACHE=str(tmp_path / "cache"), OMP_NUM_THREADS="1")
 
 
+# `python -m torchpref.cli ARGS` in a process of its own without MUJOCO_GL (a fork of one that has
+# imported torch only: MuJoCo's backend is chosen there, as in a new interpreter)
+CLI = "import runpy\nrunpy.run_module('torchpref.cli', run_name='__main__', alter_sys=True)\n"
+
+
 def _run(args, tmp_path, timeout=300):
-    out = subprocess.run(args, cwd=tmp_path, env=_bare_env(tmp_path), capture_output=True, text=True,
-                         timeout=timeout)  # fmt: skip
+    out = run_fresh(CLI, *args, cwd=tmp_path, env=_bare_env(tmp_path), timeout=timeout)
     assert out.returncode == 0, out.stderr[-3000:]
     return out.stdout
 
@@ -49,15 +52,14 @@ def test_headless_backend_prefers_egl_then_osmesa(monkeypatch):
 @pytest.mark.slow
 def test_render_and_optimize_commands_draw_a_gymnasium_task_without_mujoco_gl(tmp_path, monkeypatch):
     (tmp_path / "mytasks.py").write_text(DOC.read_text().split("```python\n")[1].split(MARKER)[0])
-    cli = [sys.executable, "-m", "torchpref.cli"]
     task = ["--task", "mytasks:make_pendulum"]
     pool = str(tmp_path / "pool")
     monkeypatch.syspath_prepend(str(tmp_path))  # the pool is only simulated: built in this process
     run_cli("pool", *task, "--size", "4", "--out", pool)
     sys.modules.pop("mytasks", None)
-    out = _run([*cli, "render", *task, "--pool", pool, "--query", "0", "--out", "q.gif", "--frames", "4"],
+    out = _run(["render", *task, "--pool", pool, "--query", "0", "--out", "q.gif", "--frames", "4"],
                tmp_path)  # fmt: skip
     assert "wrote q.gif (4 frames)" in out and (tmp_path / "q.gif").stat().st_size > 0
-    optimize = [*cli, "optimize", *task, "--w=1,-0.3,-0.3,-0.5", "--pool", pool, "--out", "best.gif"]
+    optimize = ["optimize", *task, "--w=1,-0.3,-0.3,-0.5", "--pool", pool, "--out", "best.gif"]
     out = _run(optimize, tmp_path)
     assert "wrote best.gif" in out and (tmp_path / "best.gif").stat().st_size > 0

@@ -2,10 +2,7 @@
 
 import functools
 import json
-import os
 import signal
-import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
@@ -19,7 +16,7 @@ from torchpref.errors import PoolError, UnsupportedError, ValidationError
 from torchpref.learner import ActiveLearner, load_checkpoint, read_checkpoint
 from torchpref.objectives import VolumeRemoval
 
-from .conftest import forked
+from .conftest import forked, run_fresh
 
 W_TRUE = [0.3, -0.5, 0.2, 0.7]
 SMALL_RUN = ["--task", "lds", "--pool-size", "500", "--samples", "100", "--holdout", "0", "--queries", "60"]
@@ -65,8 +62,8 @@ def test_five_batches_saved_and_loaded_in_a_new_process_continue_exactly(tmp_pat
         json.dump([r.to_json() for r in saved.records + rest], open({str(out)!r}, "w"))
         """
     )
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    subprocess.run([sys.executable, "-c", script], check=True, env=env, timeout=120)
+    done = run_fresh(script)  # elsewhere: a process that has imported torch and nothing else
+    assert done.returncode == 0, done.stderr
     assert numbers(json.loads(out.read_text())) == numbers(whole)
 
 

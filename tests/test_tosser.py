@@ -2,7 +2,6 @@
 basket, input checks, shapes and rendering."""
 
 import math
-import subprocess
 import sys
 
 import mujoco  # the envs extra: a missing package fails, never skips
@@ -11,6 +10,8 @@ import pytest
 import torch
 
 from torchpref.envs import make
+
+from .conftest import run_fresh
 
 REFERENCE = [
     ([0, 0, 0, -0.085, 0, 1, 1, -1, -1], [0.750507, -0.487036, 0.623300, 0.415435]),
@@ -140,6 +141,6 @@ def test_headless_backend_is_chosen_before_mujoco_is_imported():
         "import os, sys; os.environ.pop('MUJOCO_GL', None); from torchpref.envs import make; "
         "t = make('tosser'); assert 'mujoco' not in sys.modules; t.model; print(os.environ['MUJOCO_GL'])"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = run_fresh(code)  # a process of its own that has imported torch only
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "egl"
