@@ -1,7 +1,8 @@
 """Headless MuJoCo rendering without MUJOCO_GL: the backend's choice and the CLI's drawing commands.
 
-tests/conftest.py sets MUJOCO_GL for the suite, so the commands run in subprocesses whose
-environment has it removed, as a new user's shell would. The own_task walk-through, which renders
+tests/conftest.py sets MUJOCO_GL for the suite, so the commands run in processes of their own
+(conftest.run_fresh: forks of one that has imported torch and nothing else) whose environment
+has it removed, as a new user's shell would. The own_task walk-through, which renders
 a clip the same way, runs in such a process in tests/test_docs_examples.py (own_task.md[0], where
 MUJOCO_GL must end as egl or osmesa).
 """
