@@ -40,12 +40,10 @@ SETTINGS: dict[str, Any] = {
     "delta": 1.0, "queries": 100, "batch_size": None, "prefilter": None, "scoring": "exact",
     "pool_size": None, "pool_seed": None, "pool": None, "pairs_from": None, "samples": 1000,
     "sampler": "adaptive_metropolis", "prior": None, "user": "softmax", "user_beta": 1.0,
-    "user_agreement": None, "holdout": 1000, "w_true": None, "allow_repeats": False, "seed": 0,
-    "synthesis": "auto",
-    "features": "task", "ensemble": 3, "feature_net": "mlp", "feature_dim": 4, "pretrain": False,
-    "true_features": None,
-    "device": "cpu", "threads": None, "logdir": None, "out": None, "quiet": False, "save": None,
-    "resume": None, "yes": False,
+    "user_agreement": None, "holdout": 1000, "w_true": None, "true_features": None,
+    "allow_repeats": False, "synthesis": "auto", "seed": 0, "features": "task", "ensemble": 3,
+    "feature_net": "mlp", "feature_dim": 4, "pretrain": False, "device": "cpu", "threads": None,
+    "logdir": None, "out": None, "quiet": False, "save": None, "resume": None, "yes": False,
 }  # fmt: skip
 
 
