@@ -214,16 +214,18 @@ def script_module(relative_path: str, name: str):
 # started last would leave one core idle while it runs). Measured with TORCHPREF_TEST_TIMES
 # (benchmarks/suite_times.py), wall seconds under two workers; order within a file is kept.
 LONGEST_FIRST = (
+    "test_features.py",
     "test_posterior.py",
     "test_reproduce.py",
     "test_docs_examples.py",
-    "test_features.py",
     "test_person_model.py",
+    "test_optim.py",
     "test_pool_integrity.py",
-    "test_resume.py",
     "test_pool.py",
-    "test_cli_interrupt.py",
-    "test_study.py",
+    "test_study_clips.py",
+    "test_doctests.py",
+    "test_cli.py",
+    "test_study_page.py",
 )
 
 
