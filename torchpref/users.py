@@ -296,7 +296,10 @@ class TrueFeaturesUser(SimulatedUser):
     Args:
         w_true: ``[d']`` true weights over the true features.
         psi_true: ``[K, d']`` the true feature differences of the pool's K queries.
-        kind, beta, seed, delta: as :class:`SimulatedUser`.
+        kind: the answer model, as :class:`SimulatedUser`.
+        beta: the user's rationality, as :class:`SimulatedUser`.
+        seed: its answers' seed, as :class:`SimulatedUser`.
+        delta: the tie threshold of weak answers, as :class:`SimulatedUser`.
 
     Raises:
         ValidationError: ``psi_true`` of another width than ``w_true``.
