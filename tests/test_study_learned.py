@@ -7,6 +7,8 @@ batched with others'), checkpointed after every batch and restored after a resta
 
 from __future__ import annotations
 
+import time
+
 import pytest
 import torch
 
@@ -17,6 +19,7 @@ from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.features import NeuralActiveLearner  # noqa: E402
 from torchpref.learner import Learner  # noqa: E402
 from torchpref.study import Study  # noqa: E402
+from torchpref.study.rounds import is_idle  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.server import create_app  # noqa: E402
 
@@ -116,6 +119,11 @@ def test_a_participant_answers_a_learned_features_study_in_the_browser(study, se
     assert not errors, errors
     page.close()
     again = Study(folder)
+    # the final checkpoint (the learner told the last answers) is stored by the server's round
+    # worker after the page says done: wait for it, boundedly
+    deadline = time.monotonic() + 60
+    while not is_idle(again.store, again.config.queries) and time.monotonic() < deadline:
+        time.sleep(0.05)
     p = again.store.participants()[0]
     queries = again.store.queries(p.id)
     assert sorted(q.id for q in queries) == sorted(asked) and all(q.answer is not None for q in queries)
