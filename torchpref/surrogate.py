@@ -26,6 +26,7 @@ from .errors import ValidationError
 
 if TYPE_CHECKING:
     from .envs import Task
+    from .pool import QueryPool
 
 MIN_TRAJECTORIES = 2048  # simulated when the pool has fewer distinct trajectories
 MAX_TRAJECTORIES = 8192  # a random subset of larger pools (more barely changes the fit)
@@ -155,8 +156,14 @@ def _fit(task: Task, x: Tensor, y: Tensor, hidden: int, steps: int, seed: int) -
     return surrogate.eval().requires_grad_(False)
 
 
-def training_rows(task: Task, pool=None, *, minimum: int = MIN_TRAJECTORIES, maximum: int = MAX_TRAJECTORIES,
-                  seed: int = 0) -> tuple[Tensor, Tensor]:  # fmt: skip
+def training_rows(
+    task: Task,
+    pool: QueryPool | None = None,
+    *,
+    minimum: int = MIN_TRAJECTORIES,
+    maximum: int = MAX_TRAJECTORIES,
+    seed: int = 0,
+) -> tuple[Tensor, Tensor]:
     """``(inputs [n, z], features [n, d])`` float64 to fit a surrogate on.
 
     The pool's distinct trajectories (a random ``maximum`` of them when there are more), topped
@@ -187,7 +194,7 @@ def _distinct_rows(x: Tensor) -> tuple[Tensor, Tensor]:
     return x[first], first
 
 
-def surrogate_for(task: Task, pool=None, *, seed: int = 0) -> FeatureSurrogate:
+def surrogate_for(task: Task, pool: QueryPool | None = None, *, seed: int = 0) -> FeatureSurrogate:
     """The surrogate of ``task`` fitted to ``pool``'s trajectories, fitted once per pool and task.
 
     Args:
