@@ -20,7 +20,7 @@ from torchpref.features import (
 )
 from torchpref.features.training import Member, TrainConfig, exact_head, train_member
 from torchpref.features.trajectories import RawTrajectories, TrajectorySource
-from torchpref.learner.neural import _entropy, ensemble_disagreement
+from torchpref.learner.ensemble import binary_entropy, ensemble_disagreement
 from torchpref.objectives import InformationGain
 from torchpref.users import TrueFeaturesUser, load_true_features
 
@@ -88,7 +88,7 @@ def test_the_disagreement_term_makes_the_ensembles_information_gain():
     samples = torch.nn.functional.normalize(torch.randn(2, 40, 3, generator=g), dim=-1)
     beta = 2.0
     p = torch.sigmoid(beta * torch.einsum("ekd,emd->ekm", psi, samples)).double()  # [E, K, M]
-    whole = _entropy(p.mean((0, 2))) - _entropy(p).mean((0, 2))  # H[E_e E_w p] - E_e E_w H[p]
+    whole = binary_entropy(p.mean((0, 2))) - binary_entropy(p).mean((0, 2))  # H[E_e E_w p] - E_e E_w H[p]
     own = torch.stack([InformationGain(s, beta=beta)(x) for x, s in zip(psi, samples)]).mean(0)
     torch.testing.assert_close(
         own + ensemble_disagreement(psi, samples, beta), whole.float(), atol=1e-5, rtol=0

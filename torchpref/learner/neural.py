@@ -32,7 +32,6 @@ import functools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -45,17 +44,16 @@ from ..errors import UnsupportedError, ValidationError
 from ..features.maps import (
     FEATURE_NETS,
     Normaliser,
-    ResidualFeatures,
     TaskFeatures,
-    make_feature_net,
     step_mask,
 )
-from ..features.training import Member, TrainConfig, embed_many, extend_roles, train_member
+from ..features.training import TrainConfig, embed_many, extend_roles, train_member
 from ..features.training import pretrain as pretrain_net
 from ..features.trajectories import RawTrajectories, TrajectorySource
 from ..objectives import objective_factory, objective_name
 from ..parallel import run_tasks
 from ..posterior import make_sampler
+from .ensemble import HeldOut, binary_entropy, ensemble_disagreement, seeded_member, spearman  # noqa: F401
 from .loop import run_batches
 from .neural_state import NeuralSaving
 from .options import default_batch_size, default_objective, derive_seed, resolve_noise, resolve_selector
@@ -65,82 +63,6 @@ if TYPE_CHECKING:
     from ..envs import Task
     from ..pool import QueryPool
     from ..users import User
-
-
-@dataclass(frozen=True)
-class HeldOut:
-    """Held-out pairs (not in the pool) to measure the learned reward on.
-
-    Attributes:
-        source: their trajectories; pair ``h`` is rows ``(2 h, 2 h + 1)``.
-        psi: ``[H, d]`` the pairs' true feature differences (the task's features).
-        phi: ``[2 H, d]`` each trajectory's true features (for rank correlation).
-    """
-
-    source: TrajectorySource
-    psi: Tensor
-    phi: Tensor
-
-    @classmethod
-    def sample(cls, task: Task, size: int, seed: int, chunk: int = 8192, true_features=None) -> HeldOut:
-        """``size`` independent pairs of ``task`` drawn from ``seed``.
-
-        ``true_features``: a function ``(states, actions, lengths) -> [N, d']`` whose values
-        replace the task's features in ``psi`` and ``phi`` (None: the task's features).
-        """
-        g = torch.Generator().manual_seed(int(seed))
-        inputs = task.sample_inputs(2 * size, generator=g)
-        pairs = torch.arange(2 * size).reshape(size, 2)
-        source = TrajectorySource(inputs, pairs, task, chunk=chunk)
-        if true_features is None:
-            phi = task.features(inputs).float()
-        else:
-            phi = torch.cat([true_features(*batch).float() for _, batch in source.chunks("cpu")])
-        return cls(source, phi[0::2] - phi[1::2], phi)
-
-
-def _seeded_member(net_name, in_dim, dim, normaliser, options, seed, residual=None) -> Member:
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        net = make_feature_net(net_name, in_dim, dim, normaliser=normaliser, **options)
-        if residual is not None:
-            net = ResidualFeatures(residual[0], net, residual[1], residual[2])
-        return Member(net)
-
-
-def _entropy(p: Tensor) -> Tensor:
-    """Binary entropy (nats) of ``p``, elementwise."""
-    q = p.double().clamp(1e-12, 1 - 1e-12)
-    return -(q * q.log() + (1 - q) * (1 - q).log())
-
-
-def ensemble_disagreement(psi_members: Tensor, samples: Tensor, beta: float, chunk: int = 8192) -> Tensor:
-    """``[K]`` how much the members disagree on ``P(A over B)``: ``H[E_e pbar_e] - E_e H[pbar_e]``.
-
-    ``pbar_e = E_w sigmoid(beta w . psi_e)`` over member e's samples. Added to the mean of the
-    members' own information gains it gives the ensemble's information gain
-    ``H[E_e E_w p] - E_e E_w H[p]``.
-
-    Args:
-        psi_members: ``[E, K, d]`` each member's psi.
-        samples: ``[E, M, d]`` each member's weight samples.
-        beta: the rationality.
-        chunk: rows scored at once.
-    """
-    out = []
-    for start in range(0, psi_members.shape[1], chunk):
-        part = psi_members[:, start : start + chunk]
-        pbar = torch.sigmoid(beta * torch.einsum("ekd,emd->ekm", part, samples.to(part))).mean(-1)  # [E, k]
-        out.append(_entropy(pbar.mean(0)) - _entropy(pbar).mean(0))
-    return torch.cat(out).to(psi_members.dtype)
-
-
-def spearman(a: Tensor, b: Tensor) -> float:
-    """Spearman rank correlation of two ``[n]`` vectors (no tie correction)."""
-    ra = a.argsort().argsort().double()
-    rb = b.argsort().argsort().double()
-    ra, rb = ra - ra.mean(), rb - rb.mean()
-    return float((ra @ rb) / (ra.norm() * rb.norm()).clamp_min(1e-12))
 
 
 class NeuralActiveLearner(NeuralSaving):
@@ -290,7 +212,7 @@ class NeuralActiveLearner(NeuralSaving):
             phi = task_map(states, actions, lengths).float()
             residual_parts = (task_map, phi.mean(0), phi.std(0))
         self.members = [
-            _seeded_member(
+            seeded_member(
                 net,
                 self.in_dim,
                 feature_dim,
