@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from .checks import check_finite
 from .errors import ValidationError
+from .maximise import to_unit
 
 if TYPE_CHECKING:
     from .envs import Task
@@ -54,7 +55,7 @@ class FeatureSurrogate(nn.Module):
         super().__init__()
         z, d = low.numel(), mean.numel()
         self.register_buffer("low", low.double())
-        self.register_buffer("span", (high - low).double())
+        self.register_buffer("high", high.double())
         self.register_buffer("mean", mean.double())
         self.register_buffer("std", std.double())
         self.net = nn.Sequential(
@@ -62,10 +63,13 @@ class FeatureSurrogate(nn.Module):
         ).double()
         self.r2: list[float] = []  # held-out R^2 per feature, set by fit_surrogate
 
+    def net_inputs(self, inputs: Tensor) -> Tensor:
+        """``[N, z]`` inputs mapped into ``[-1, 1]`` (a zero-width coordinate to 0), float64."""
+        return 2 * to_unit(inputs.to(self.low.dtype), self.low, self.high) - 1
+
     def standardised(self, inputs: Tensor) -> Tensor:
         """``[N, d]`` standardised feature predictions for ``[N, z]`` inputs."""
-        u = (inputs.to(self.low.dtype) - self.low) / self.span
-        return self.net(2 * u - 1)
+        return self.net(self.net_inputs(inputs))
 
     def features(self, inputs: Tensor) -> Tensor:
         """``[N, d]`` predicted features of ``[N, z]`` inputs, in their dtype (differentiable)."""
@@ -135,14 +139,11 @@ def fit_surrogate(
 def _fit(task: Task, x: Tensor, y: Tensor, hidden: int, steps: int, seed: int) -> FeatureSurrogate:
     low, high = task.bounds(torch.float64)
     mean, std = y.mean(0), y.std(0).clamp_min(1e-8)
-    torch.manual_seed(seed)  # the initialisation; restored below so callers' global stream is kept
-    state = torch.random.get_rng_state()
-    try:
+    with torch.random.fork_rng(devices=[]):  # the initialisation; the caller's stream is kept
+        torch.manual_seed(seed)
         surrogate = FeatureSurrogate(low, high, mean, std, hidden)
-    finally:
-        torch.random.set_rng_state(state)
     net = surrogate.net.float()
-    u = (2 * (x - surrogate.low) / surrogate.span - 1).float()
+    u = surrogate.net_inputs(x).float()
     target = ((y - mean) / std).float()
     optimiser = torch.optim.Adam(net.parameters(), lr=3e-3)
     for step in range(steps):
