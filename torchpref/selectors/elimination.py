@@ -22,9 +22,10 @@ def eliminate(distances: Tensor, b: int, *, backend: str = "auto") -> Tensor:
     point's row and column are masked to ``+inf``; nothing is recomputed. Position 0 (the top
     query) is never the later one of a pair, so it always survives.
 
-    On the CPU the loop runs in NumPy (several times faster than the same loop in torch ops
-    for shortlists of a few hundred; timings in ``docs/results.md``); elsewhere it is a torch loop
-    of one argmin and two fills per step, with no host synchronisation until the end.
+    On the CPU it sorts the pairs once (NumPy) and walks them in order, dropping the later
+    point of each pair whose points both remain (the same choices; about half the time of a
+    full search per step at B = 200); elsewhere it is a torch loop of one argmin and two fills
+    per step, with no host synchronisation until the end.
 
     Args:
         distances: ``[B, B]`` symmetric distances (a zero or any diagonal; it is ignored).
@@ -39,16 +40,7 @@ def eliminate(distances: Tensor, b: int, *, backend: str = "auto") -> Tensor:
     if backend not in ("auto", "numpy", "torch"):
         raise UnknownNameError(f"unknown elimination backend {backend!r}; known: auto, numpy, torch")
     if backend == "numpy" or (backend == "auto" and distances.device.type == "cpu"):
-        work = distances.detach().to("cpu", torch.float64).numpy().copy()
-        np.fill_diagonal(work, np.inf)
-        flat = work.reshape(-1)
-        alive = np.ones(B, dtype=bool)
-        for _ in range(B - b):
-            drop = int(np.argmin(flat)) % B  # column of the first minimum: the later position
-            work[drop, :] = np.inf
-            work[:, drop] = np.inf
-            alive[drop] = False
-        return torch.from_numpy(np.flatnonzero(alive)).to(device=distances.device, dtype=torch.long)
+        return torch.from_numpy(_eliminate_numpy(distances, b)).to(device=distances.device, dtype=torch.long)
     work = distances.detach().to(torch.float64).clone()
     work.fill_diagonal_(float("inf"))
     flat = work.view(-1)
@@ -59,6 +51,39 @@ def eliminate(distances: Tensor, b: int, *, backend: str = "auto") -> Tensor:
         work.index_fill_(1, drop, float("inf"))
         alive.index_fill_(0, drop, False)
     return torch.nonzero(alive).squeeze(1)
+
+
+def _eliminate_numpy(distances: Tensor, b: int) -> np.ndarray:
+    """:func:`eliminate` on the host, from the pairs sorted once instead of a search per step.
+
+    Dropping a point only removes pairs, so each step's closest remaining pair (first in
+    row-major order among equals) is the next pair, in the order of (distance, first
+    position, second position), whose points both remain: one stable sort of the ``B (B - 1)
+    / 2`` pairs and a walk along it make the very same choices as searching the masked
+    matrix at every step.
+    """
+    work = distances.detach().to("cpu", torch.float64).numpy()
+    B = work.shape[0]
+    first, second = np.triu_indices(B, 1)  # row-major order of the upper triangle
+    pairs = work[first, second]
+    order = np.argsort(pairs)  # the fast sort; equal distances need the stable one
+    ranked = pairs[order]
+    if (ranked[1:] == ranked[:-1]).any():
+        order = np.argsort(pairs, kind="stable")
+    alive = [True] * B
+    drops = B - b
+    for start in range(0, len(order) if drops else 0, _WALK):  # a block at a time: most walks end early
+        block = order[start : start + _WALK]
+        for i, j in zip(first[block].tolist(), second[block].tolist()):
+            if alive[i] and alive[j]:
+                alive[j] = False  # the later position of the pair
+                drops -= 1
+                if drops == 0:
+                    return np.flatnonzero(alive)
+    return np.flatnonzero(alive)
+
+
+_WALK = 2048  # pairs converted to Python integers at a time
 
 
 @SELECTORS.register("successive_elimination")
