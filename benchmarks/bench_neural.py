@@ -15,9 +15,11 @@ Two updates are timed, as a run makes them:
 The one-minute load average of the machine is printed with each line (other work slows it).
 
 Each prints one JSON line: seconds of each stage and of the whole update (train, embed,
-sample, score, select), with the torch threads and the number of busy competing processes
-(``--busy``: pure-Python spin loops this script starts, so the CPU is shared as on a
-workstation doing other work). Goal: under 10 s at E = 5 and 50 000 pool trajectories.
+sample, score, select), the CPU seconds of the whole update (``cpu_seconds``: every thread
+of this process; on a shared machine the wall time grows with the load, the CPU time far
+less), with the torch threads and the number of busy competing processes (``--busy``:
+pure-Python spin loops this script starts, so the CPU is shared as on a workstation doing
+other work). Goal: under 10 s at E = 5 and 50 000 pool trajectories.
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ def main() -> None:
     learner.tell(batch.ids, user.answer(batch.psi))
     with competitors(args.busy):
         for stage in ("first", "next"):
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             learner.update()
             t_update = time.perf_counter() - start
             t0 = time.perf_counter()
@@ -89,6 +91,7 @@ def main() -> None:
             idx = learner.selector(learner.psi, values, 10, generator=torch.Generator().manual_seed(0))
             t_select = time.perf_counter() - t0
             total = time.perf_counter() - start
+            cpu = time.process_time() - cpu
             emit(
                 {
                     "bench": "neural_update",
@@ -108,6 +111,7 @@ def main() -> None:
                     "select_seconds": round(t_select, 3),
                     "update_seconds": round(t_update, 3),
                     "total_seconds": round(total, 3),
+                    "cpu_seconds": round(cpu, 3),
                     "goal_seconds": 10.0,
                     "interop_threads": torch.get_num_interop_threads(),
                     "cpus": os.cpu_count(),

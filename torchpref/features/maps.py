@@ -165,6 +165,40 @@ def _inputs(states: Tensor, actions: Tensor | None) -> Tensor:
     return states.float() if actions is None else torch.cat([states.float(), actions.float()], -1)
 
 
+class _LogisticTanh(torch.autograd.Function):
+    """``tanh(x) = 2 sigmoid(2 x) - 1``, with tanh's own backward ``grad (1 - t^2)``."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        t = torch.sigmoid(x * 2).mul_(2).sub_(1)
+        ctx.save_for_backward(t)
+        return t
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (t,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, t)
+
+
+class Tanh(nn.Module):
+    """The hyperbolic tangent computed as ``2 sigmoid(2 x) - 1`` (the learned maps' activation).
+
+    The same function as :class:`torch.nn.Tanh` (to float32 rounding: within ``1e-7`` of it),
+    about three times faster on the CPU, where torch's ``tanh`` kernel is several times slower
+    than its ``sigmoid``; most of the time of embedding a pool is spent in the activations.
+
+    >>> x = torch.linspace(-5, 5, 11)
+    >>> bool((Tanh()(x) - torch.tanh(x)).abs().max() < 1e-6)
+    True
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``tanh(x)``, elementwise."""
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _LogisticTanh.apply(x)
+        return torch.sigmoid(x * 2).mul_(2).sub_(1)
+
+
 class LearnedFeatures(FeatureMap):
     """A learned map's shared parts: the input normaliser and the input width check.
 
@@ -226,7 +260,7 @@ class MLPFeatures(LearnedFeatures):
         mods: list[nn.Module] = []
         width = in_dim
         for _ in range(layers):
-            mods += [nn.Linear(width, hidden), nn.Tanh()]
+            mods += [nn.Linear(width, hidden), Tanh()]
             width = hidden
         mods.append(nn.Linear(width, feature_dim))
         self.net = nn.Sequential(*mods)
@@ -234,8 +268,12 @@ class MLPFeatures(LearnedFeatures):
     def forward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
         """``[N, d]`` float32 features of ``states [N, T, s]`` (masked mean over time)."""
         x, mask = self.prepare_inputs(states, actions, lengths)
-        g = self.net(x)  # [N, T, d]
-        return (g * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp_min(1.0)
+        h = self.net[:-1](x)  # [N, T, hidden]: the last layer is linear, so it goes after the mean
+        if lengths is None or bool((lengths == x.shape[1]).all()):
+            mean = h.mean(1)
+        else:
+            mean = (h * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp_min(1.0)
+        return self.net[-1](mean)
 
 
 class ConvFeatures(LearnedFeatures):
@@ -266,7 +304,7 @@ class ConvFeatures(LearnedFeatures):
         mods: list[nn.Module] = []
         width = in_dim
         for _ in range(layers):
-            mods += [nn.Conv1d(width, hidden, kernel, padding=kernel // 2), nn.Tanh()]
+            mods += [nn.Conv1d(width, hidden, kernel, padding=kernel // 2), Tanh()]
             width = hidden
         self.conv = nn.Sequential(*mods)
         self.head = nn.Linear(2 * hidden, feature_dim)

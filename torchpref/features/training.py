@@ -318,13 +318,25 @@ def _adam(member, batch, data, train, config, steps, decay, val):
     total = tw.sum().clamp_min(1.0)
     losses, accs = [], []
     patience = max(1, math.ceil(config.patience / CHECK_EVERY))
+    # between the checks, a fold's steps need the trajectories of its training answers only
+    part = None
+    if val is not None:
+        used, inverse = torch.unique(torch.cat([ta, tb]), return_inverse=True)
+        if used.numel() < states.shape[0]:
+            rows = (states[used], None if actions is None else actions[used], lengths[used])
+            part = (rows, inverse[: ta.numel()], inverse[ta.numel() :])
     member.train()
     for step in range(steps + 1):
-        f = member.net(states, actions, lengths)
+        check = val is not None and step % CHECK_EVERY == 0
+        if part is None or check:
+            f = member.net(states, actions, lengths)
+            x = f[ta] - f[tb]
+        else:
+            g = member.net(*part[0])
+            x = g[part[1]] - g[part[2]]
         w = member.log_scale.exp() * member.head.weight[0]
-        x = f[ta] - f[tb]
         lam = decay * relative(x.detach())
-        if val is not None and step % CHECK_EVERY == 0:
+        if check:
             with torch.no_grad():  # the held-out score of these features with the exact head
                 fd = f.detach()
                 head = exact_head(x.detach(), ty, tw, lam).to(fd)

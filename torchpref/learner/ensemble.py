@@ -89,6 +89,61 @@ def ensemble_disagreement(psi_members: Tensor, samples: Tensor, beta: float, chu
     return torch.cat(out).to(psi_members.dtype)
 
 
+def ensemble_information_gain(
+    psi_members: Tensor,
+    samples: Tensor,
+    beta: float,
+    disagreement: bool = True,
+    chunk: int = 1024,
+    workers: int | None = None,
+) -> Tensor:
+    """``[K]`` information gain about the answer under the softmax model, in one pass over the samples.
+
+    With ``disagreement``, the ensemble's own information gain ``H[E_e pbar_e] - E_e E_w H[p]``
+    (``p = sigmoid(beta w . psi_e)``, ``pbar_e = E_w p`` over member e's samples): the mean of
+    the members' own information gains plus :func:`ensemble_disagreement`. Without it, the mean
+    of the members' own gains ``E_e (H[pbar_e] - E_w H[p])``. Both come from the same two sums
+    per member and query, ``sum_w p`` and ``sum_w H[p]``, so the members' products
+    ``beta w . psi_e`` are formed once.
+
+    Args:
+        psi_members: ``[E, K, d]`` float each member's psi.
+        samples: ``[E, M, d]`` each member's weight samples.
+        beta: the rationality.
+        disagreement: add the members' disagreement (the ensemble's information gain).
+        chunk: rows scored at once.
+        workers: threads (chunks run side by side, each single-threaded).
+    """
+    from ..parallel import run_tasks
+
+    E, K, _ = psi_members.shape
+    weights = (beta * samples.to(psi_members)).transpose(1, 2).contiguous()  # [E, d, M]
+    M = weights.shape[2]
+
+    def part(start: int) -> Tensor:
+        rows = psi_members[:, start : start + chunk]
+        y = torch.empty(rows.shape[1], M, dtype=rows.dtype, device=rows.device)
+        u = torch.empty_like(y)
+        stats = torch.empty(2, E, rows.shape[1], dtype=torch.float64, device=rows.device)
+        for e in range(E):
+            torch.matmul(rows[e], weights[e], out=y)
+            stats[0, e] = torch.sigmoid(y, out=u).sum(-1)
+            # H(sigmoid(y)) = |y| s - log(1 - s) with s = sigmoid(-|y|) <= 1/2 (no cancellation)
+            torch.sigmoid(y.abs_().neg_(), out=u)
+            entropy = torch.mul(y, u).sum(-1).neg_()  # y holds -|y| here
+            stats[1, e] = entropy.sub_(u.neg_().log1p_().sum(-1))
+        return stats
+
+    with torch.no_grad():
+        stats = torch.cat(
+            run_tasks([lambda s=s: part(s) for s in range(0, K, chunk)], workers, psi_members.device), -1
+        )
+    pbar = stats[0] / M  # [E, K]
+    conditional = (stats[1] / M).mean(0)
+    first = binary_entropy(pbar.mean(0)) if disagreement else binary_entropy(pbar).mean(0)
+    return (first - conditional).to(psi_members.dtype)
+
+
 def spearman(a: Tensor, b: Tensor) -> float:
     """Spearman rank correlation of two ``[n]`` vectors (no tie correction)."""
     ra = a.argsort().argsort().double()
@@ -97,4 +152,11 @@ def spearman(a: Tensor, b: Tensor) -> float:
     return float((ra @ rb) / (ra.norm() * rb.norm()).clamp_min(1e-12))
 
 
-__all__ = ["HeldOut", "binary_entropy", "ensemble_disagreement", "seeded_member", "spearman"]
+__all__ = [
+    "HeldOut",
+    "binary_entropy",
+    "ensemble_disagreement",
+    "ensemble_information_gain",
+    "seeded_member",
+    "spearman",
+]

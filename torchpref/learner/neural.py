@@ -53,7 +53,14 @@ from ..features.trajectories import RawTrajectories, TrajectorySource
 from ..objectives import objective_factory, objective_name
 from ..parallel import run_tasks
 from ..posterior import make_sampler
-from .ensemble import HeldOut, binary_entropy, ensemble_disagreement, seeded_member, spearman  # noqa: F401
+from .ensemble import (  # noqa: F401
+    HeldOut,
+    binary_entropy,
+    ensemble_disagreement,
+    ensemble_information_gain,
+    seeded_member,
+    spearman,
+)
 from .loop import run_batches
 from .neural_state import NeuralSaving
 from .options import default_batch_size, default_objective, derive_seed, resolve_noise, resolve_selector
@@ -425,6 +432,10 @@ class NeuralActiveLearner(NeuralSaving):
         :func:`ensemble_disagreement` is added, which makes it the ensemble's information gain.
         """
         self.update()
+        if self.objective_name == "information_gain" and self.likelihood == "softmax":
+            return ensemble_information_gain(
+                self.psi_members, self.samples, self.beta, self.disagreement, workers=self.workers
+            )
         options = dict(
             likelihood=self.likelihood, beta=self.beta, workers=self.workers, **self.noise.options()
         )
