@@ -5,13 +5,18 @@ import math
 
 import numpy as np
 import pytest
-import pytorch_kinematics  # noqa: F401  (the envs extra: a missing package fails, never skips)
 import torch
 
 from torchpref.envs import make
 
 LENGTHS = (0.375, 0.375, 0.25)  # upper arm, forearm, hand; the column is 0.25 m high
 TARGET = np.array([0.5, 0.3, 0.4])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def envs_extra():
+    # imported by the tests that run, not at collection (1.9 CPU s in every xdist worker)
+    import pytorch_kinematics  # noqa: F401  (the envs extra: a missing package fails, never skips)
 
 
 def fingertip_numpy(q: np.ndarray) -> np.ndarray:

@@ -5,7 +5,6 @@ from types import SimpleNamespace
 import pytest
 
 pytest.importorskip("matplotlib")
-import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
 from torchpref import reproduce  # noqa: E402
@@ -25,6 +24,8 @@ def _curves(labels=("greedy", "dpp_ig"), seeds=2, batch=1, n=10):
 
 @pytest.fixture
 def figures(monkeypatch):
+    import matplotlib.pyplot as plt  # here, not at collection (every xdist worker collects every file)
+
     kept = []
     monkeypatch.setattr(plt, "close", lambda fig=None: kept.append(fig))
     return kept

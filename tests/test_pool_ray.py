@@ -4,7 +4,6 @@ The file's tests share one local Ray: the first build starts it, the module's en
 """
 
 import pytest
-import ray  # the ray extra: a missing package fails, never skips
 import torch
 
 from torchpref import envs
@@ -15,8 +14,11 @@ from .test_pool_trajectories import assert_worker_built_chunks_carry_the_traject
 
 @pytest.fixture(scope="module")
 def local_ray():
+    """The ray module (imported here, not at collection); Ray is shut down at the module's end."""
+    import ray  # the ray extra: a missing package fails, never skips
+
     assert not ray.is_initialized()
-    yield
+    yield ray
     ray.shutdown()
 
 
@@ -27,7 +29,7 @@ def test_ray_backend_gives_the_same_pool(tmp_path, local_ray):
     remote = QueryPool.build(
         task, tmp_path / "ray", 90, seed=4, chunk_size=30, workers=2, backend="ray", progress=False
     )
-    assert ray.is_initialized()  # the build started the Ray it ran on
+    assert local_ray.is_initialized()  # the build started the Ray it ran on
     assert torch.equal(local.inputs, remote.inputs) and torch.equal(local.features, remote.features)
 
 

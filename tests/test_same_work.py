@@ -6,7 +6,6 @@ import json
 import math
 
 import pytest
-from scipy.stats import wilcoxon
 
 from .conftest import script_module
 
@@ -72,6 +71,8 @@ def test_runs_write_json_and_resume(swept):
 
 
 def test_paired_table_and_report(swept, tmp_path):
+    from scipy.stats import wilcoxon  # here, not at collection (1.6 CPU s in every worker)
+
     sw, out, _ = swept
     runs = sw.load_runs(out)["T"]
     table = sw.summary(runs, [10, 20])

@@ -12,7 +12,6 @@ import shutil
 import pytest
 
 pytest.importorskip("starlette")
-import ray  # noqa: E402  (the ray extra: a missing package fails, never skips)
 
 from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.learner.files import DIGESTS_KEY  # noqa: E402
@@ -58,6 +57,8 @@ def timeless(state):
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch):  # noqa: F811
+    import ray  # the ray extra (here, not at collection): a missing package fails, never skips
+
     address, head, temp = ray_head
     QueryPool.build(envs.make("driver"), tmp_path / "pool", pairs_from=8, seed=0)
     config = make_config(tmp_path / "pool", queries=6, batch_size=2, clips=False)
