@@ -95,10 +95,15 @@ def answer_for(query: str) -> str:
 
 # ---- the server ----------------------------------------------------------------------------
 class Server:
-    """``torchpref study serve DIR --port 0`` as a subprocess (stderr appended to ``log_path``)."""
+    """``torchpref study serve DIR --port 0`` as a subprocess (stderr appended to ``log_path``).
 
-    def __init__(self, study: Path, log_path: Path):
+    ``start_command(args, log_path)``, if given, starts ``torchpref ARGS`` instead and returns a
+    ``Popen``-like handle with a text ``stdout`` (the suite forks its own process for it).
+    """
+
+    def __init__(self, study: Path, log_path: Path, start_command=None):
         self.study, self.log_path = study, log_path
+        self.start_command = start_command
         self.proc: subprocess.Popen | None = None
         self.port: int | None = None
 
@@ -106,11 +111,14 @@ class Server:
         """Start it and wait until it prints its port; returns the seconds that took."""
         assert self.proc is None
         start = time.perf_counter()
-        with self.log_path.open("a") as err:
-            self.proc = subprocess.Popen(
-                [*CLI, "study", "serve", str(self.study), "--port", "0"],
-                stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL, text=True,
-            )  # fmt: skip
+        args = ["study", "serve", str(self.study), "--port", "0"]
+        if self.start_command is not None:
+            self.proc = self.start_command(args, self.log_path)
+        else:
+            with self.log_path.open("a") as err:
+                self.proc = subprocess.Popen(
+                    [*CLI, *args], stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL, text=True
+                )
         lines: queue.Queue = queue.Queue()
         proc = self.proc
 
@@ -196,14 +204,15 @@ class Harness:
     def __init__(self, study: Path, workdir: Path, queries: int, batch_size: int, seed: int,
                  max_delay: float = 0.3, post_fraction: float = 0.4, post_wait: float = 2.0,
                  damage_fraction: float = 0.0, schedule: list[str] | None = None,
-                 damage_at: set[int] | None = None):  # fmt: skip
+                 damage_at: set[int] | None = None, start_command=None):  # fmt: skip
         """Kill moments and damage are drawn from ``seed`` unless given.
 
         ``schedule`` names each kill's moment in turn instead ("after_post": as a POST's bytes
         are written, "after_post_delayed": 5 ms after, "timed": ``max_delay / 2`` after the
         restart is ready); ``damage_at`` holds the restarts (1 for the first) before which a
         checkpoint is damaged instead of a ``damage_fraction`` of them. The suite's test uses
-        both: a few chosen kills rather than many random ones.
+        both: a few chosen kills rather than many random ones. ``start_command`` is the
+        :class:`Server`'s (default: a new interpreter at each start).
         """
         self.study, self.queries, self.batch_size = study, queries, batch_size
         self.rng = random.Random(seed)
@@ -213,7 +222,7 @@ class Harness:
         self.kills_started = 0
         self.damaged: list[dict] = []
         self.max_delay, self.post_fraction, self.post_wait = max_delay, post_fraction, post_wait
-        self.server = Server(study, workdir / "server.log")
+        self.server = Server(study, workdir / "server.log", start_command)
         self.cond = threading.Condition()
         self.port: int | None = None
         self.gen = 0  # bumped at every start and kill

@@ -96,6 +96,73 @@ def forked(target, *args):
     return process
 
 
+def _command_in_fork(args: list[str], out_fd: int, read_fd: int, err_path: str | None) -> None:
+    os.close(read_fd)
+    os.dup2(out_fd, 1)
+    os.close(out_fd)
+    os.dup2(os.open(err_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600), 2)
+    sys.stdout = io.TextIOWrapper(io.FileIO(1, "w", closefd=False), line_buffering=True)
+    sys.stderr = io.TextIOWrapper(io.FileIO(2, "w", closefd=False), line_buffering=True)
+    from torchpref.cli import main
+
+    try:
+        status = main(args)
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    sys.exit(status)
+
+
+class CommandFork:
+    """``torchpref ARGS`` (``torchpref.cli.main``) in a fork of this test process, read like a
+    ``subprocess.Popen`` started with ``stdout=PIPE, text=True``.
+
+    For a server a test talks to, stops or SIGKILLs (``torchpref study serve``): the fork has
+    imported torch and torchpref already, so each start costs no interpreter start or torch
+    import (2 to 3 CPU s). ``stdout`` is a text pipe of what the command prints; its stderr is
+    appended to ``stderr`` (a path; default ``/dev/null``); ``pid``, ``poll()``, ``wait(timeout)``
+    (``subprocess.TimeoutExpired`` after ``timeout``), ``send_signal``, ``terminate``, ``kill``
+    and ``returncode`` are a ``Popen``'s (``-N`` after signal N). A test of the installed
+    command, of its interpreter's start or of its imports starts a real subprocess instead.
+    """
+
+    def __init__(self, args, stderr=None):
+        read_fd, write_fd = os.pipe()
+        self.args = ["torchpref", *map(str, args)]
+        self._process = forked(_command_in_fork, self.args[1:], write_fd, read_fd, stderr and str(stderr))
+        os.close(write_fd)
+        self.pid = self._process.pid
+        self.stdout = io.TextIOWrapper(io.FileIO(read_fd, "r"))
+        self.returncode = None
+
+    def poll(self):
+        if self.returncode is None and not self._process.is_alive():
+            self.returncode = self._process.exitcode
+        return self.returncode
+
+    def wait(self, timeout=None):
+        import subprocess
+
+        self._process.join(timeout)
+        if self.poll() is None:
+            raise subprocess.TimeoutExpired(self.args, timeout)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        import signal
+
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        import signal
+
+        self.send_signal(signal.SIGKILL)
+
+
 # ---- a fresh process without a second torch import: run_fresh(code, *args) ------------------
 # One process per test process (per xdist worker), started at the first call with this process's
 # environment, imports torch and nothing else; each call runs in a fork of it, with the call's
@@ -232,6 +299,77 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+# ---- files that share a costly thing run on one worker, one after the other -----------------
+# `--dist loadfile` hands each file to one xdist worker; the files of a group below go to one
+# worker together (in LONGEST_FIRST's order), so that what they share is started once there.
+GROUPS = {
+    name: "browser" for name in ("test_study_browser.py", "test_study_page.py", "test_study_learned.py")
+}
+
+
+def pytest_xdist_make_scheduler(config, log):
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class GroupedFileScheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            path = nodeid.split("::", 1)[0]
+            return GROUPS.get(path.rsplit("/", 1)[-1], path)
+
+    return GroupedFileScheduling(config, log)
+
+
+# ---- one Chromium for the browser files: the `browser` fixture ------------------------------
+BROWSER_ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+    "--disable-sync", "--no-first-run", "--disable-quic",
+]  # fmt: skip
+_chromium: list = []  # (Playwright, Browser) while the browser files run
+
+
+def chromium_path() -> str | None:
+    """Debian's ``chromium`` (``.ci/run`` installs it; never ``playwright install``), or None."""
+    return "/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else shutil.which("chromium")
+
+
+@pytest.fixture
+def browser():
+    """A headless Chromium (Playwright's ``Browser``) that the browser files share: started at the
+    first test that asks for it, closed after the last test of the browser group (``GROUPS``).
+
+    Each test opens its own pages with ``browser.new_page()`` (each a fresh context: no cookies
+    or storage from another test).
+    """
+    if not _chromium:
+        sync_api = pytest.importorskip("playwright.sync_api", reason="the browser tests need playwright")
+        playwright = sync_api.sync_playwright().start()
+        try:
+            launched = playwright.chromium.launch(
+                executable_path=chromium_path(), headless=True, args=BROWSER_ARGS, timeout=30_000
+            )
+        except BaseException:
+            playwright.stop()
+            raise
+        _chromium.append((playwright, launched))
+    return _chromium[0][1]
+
+
+def _close_browser() -> None:
+    playwright, launched = _chromium.pop()
+    try:
+        launched.close()
+    finally:
+        playwright.stop()
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item, nextitem):
+    # after the module fixtures of the last browser test (its server) are torn down
+    if _chromium and (nextitem is None or GROUPS.get(nextitem.path.name) != "browser"):
+        _close_browser()
 
 
 # ---- per-file times: TORCHPREF_TEST_TIMES=FOLDER --------------------------------------------

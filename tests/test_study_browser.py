@@ -12,10 +12,8 @@ from __future__ import annotations
 import os
 import re
 import selectors
-import shutil
 import sqlite3
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,22 +21,16 @@ import pytest
 
 pytest.importorskip("starlette", reason="the study server needs starlette (pip install 'torchpref[study]')")
 pytest.importorskip("uvicorn", reason="the study server needs uvicorn (pip install 'torchpref[study]')")
-sync_api = pytest.importorskip("playwright.sync_api", reason="the browser test needs the playwright package")
 
-from .conftest import run_cli  # noqa: E402
+from .conftest import CommandFork, chromium_path, run_cli  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else shutil.which("chromium")
-if CHROMIUM is None:
+if chromium_path() is None:
     pytest.skip("no chromium (apt-get install chromium): skipping the browser test", allow_module_level=True)
 
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 SCREENSHOT = ROOT / "docs" / "images" / "study_page.png"
-BROWSER_ARGS = [
-    "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-    "--disable-sync", "--no-first-run", "--disable-quic",
-]  # fmt: skip
 QUERIES = 6
 WAIT_MS = 20_000  # for any one thing the page does
 
@@ -64,9 +56,10 @@ def study(tmp_path_factory):
 def server(study):
     """``http://127.0.0.1:PORT`` of ``torchpref study serve`` on the study (stopped afterwards)."""
     folder, _ = study
-    log = open(folder.parent / "serve.log", "w+")  # noqa: SIM115 (closed in the teardown)
-    cmd = [sys.executable, "-m", "torchpref.cli", "study", "serve", str(folder), "--host", "127.0.0.1"]
-    proc = subprocess.Popen([*cmd, "--port", "0"], stdout=subprocess.PIPE, stderr=log, text=True, cwd=ROOT)
+    log = folder.parent / "serve.log"
+    # a fork of this process (torch imported already), SIGTERMed as a real server; the installed
+    # command's own start is tests/test_cli_study_links.py's
+    proc = CommandFork(["study", "serve", str(folder), "--host", "127.0.0.1", "--port", "0"], stderr=log)
     try:
         line, deadline = "", time.monotonic() + 60
         with selectors.DefaultSelector() as sel:
@@ -76,8 +69,7 @@ def server(study):
                     line = proc.stdout.readline()
         match = re.search(r"on (http://127\.0\.0\.1:\d+)", line)
         if match is None:
-            log.seek(0)
-            pytest.fail(f"the server did not start (first line {line!r}):\n{log.read()}")
+            pytest.fail(f"the server did not start (first line {line!r}):\n{log.read_text()}")
         yield match.group(1)
     finally:
         proc.terminate()
@@ -87,17 +79,6 @@ def server(study):
             proc.kill()
             proc.wait(timeout=15)
         proc.stdout.close()
-        log.close()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=BROWSER_ARGS, timeout=30_000)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def state(page) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from .conftest import script_module
+from .conftest import CommandFork, script_module
 
 pytest.importorskip("starlette")
 pytest.importorskip("uvicorn")
@@ -34,9 +34,12 @@ DAMAGE_AT = {2, 3}
 def test_chosen_kills_lose_nothing(crash, tmp_path):
     queries, batch_size = 10, 3
     study = crash.make_study(tmp_path, queries, batch_size, samples=100, seed=0)
+    # each (re)start of the server is a fork of this process, SIGKILLed as a real server (no
+    # interpreter start and torch import per restart); benchmarks/study_crash.py starts new ones
     harness = crash.Harness(
-        study, tmp_path, queries, batch_size, seed=0, post_wait=60.0, schedule=SCHEDULE, damage_at=DAMAGE_AT
-    )
+        study, tmp_path, queries, batch_size, seed=0, post_wait=60.0, schedule=SCHEDULE, damage_at=DAMAGE_AT,
+        start_command=CommandFork,
+    )  # fmt: skip
     try:
         summary = harness.run(participants=2, kills=len(SCHEDULE))
     finally:

@@ -25,9 +25,8 @@ from torchpref.study.server import create_app  # noqa: E402
 
 from .test_study import answer_all, make_config  # noqa: E402
 
-pytest.importorskip("playwright.sync_api", reason="the browser test needs the playwright package")
-# the browser test's fixtures: its server serves this module's `study` fixture
-from .test_study_browser import browser, server  # noqa: E402, F401
+# the browser test's server serves this module's `study` fixture (`browser` is conftest's)
+from .test_study_browser import server  # noqa: E402, F401
 
 
 @pytest.fixture(scope="module")

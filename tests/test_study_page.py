@@ -7,9 +7,6 @@ Drives Debian's chromium through Playwright (never ``playwright install``). With
 
 import os
 import re
-import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,20 +14,17 @@ import pytest
 
 pytest.importorskip("starlette")
 pytest.importorskip("uvicorn")
-sync_api = pytest.importorskip("playwright.sync_api", reason="the browser test needs the playwright package")
 
 from torchpref.study.instructions import default_instructions, render_markdown  # noqa: E402
 
-from .conftest import run_cli  # noqa: E402
+from .conftest import CommandFork, chromium_path, run_cli  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else shutil.which("chromium")
-if CHROMIUM is None:
+if chromium_path() is None:
     pytest.skip("no chromium (apt-get install chromium): skipping the browser test", allow_module_level=True)
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 IMAGES = ROOT / "docs" / "images"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
 WAIT_MS = 20_000
 CUSTOM = "# Our study\n\nPick the **calmer** drive. By answering you agree to take part (consent form A).\n"
 
@@ -60,24 +54,15 @@ def _serve(folder):
     import json
 
     token = json.loads(_cli("study", "add-participant", str(folder)))["token"]
-    serve = [sys.executable, "-m", "torchpref.cli", "study", "serve", str(folder), "--port", "0"]
-    proc = subprocess.Popen(serve, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
+    # a fork of this process (torch imported already): the installed command's own start is
+    # tests/test_cli_study_links.py's
+    proc = CommandFork(["study", "serve", str(folder), "--port", "0"])
     line, deadline = "", time.monotonic() + 60
     while not line and time.monotonic() < deadline and proc.poll() is None:
         line = proc.stdout.readline()
     match = re.search(r"on (http://127\.0\.0\.1:\d+)", line)
     assert match, line
     return proc, f"{match.group(1)}/?token={token}"
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS, timeout=30_000)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def _shot(page, name):
