@@ -303,10 +303,12 @@ def pytest_collection_modifyitems(config, items):
 
 # ---- files that share a costly thing run on one worker, one after the other -----------------
 # `--dist loadfile` hands each file to one xdist worker; the files of a group below go to one
-# worker together (in LONGEST_FIRST's order), so that what they share is started once there.
+# worker together (in LONGEST_FIRST's order), so that what they share (one Chromium, one Ray
+# head) is started once there and stopped after the group's last test (`group_resource`).
 GROUPS = {
-    name: "browser" for name in ("test_study_browser.py", "test_study_page.py", "test_study_learned.py")
-}
+    "test_study_browser.py": "browser", "test_study_page.py": "browser", "test_study_learned.py": "browser",
+    "test_reproduce.py": "ray", "test_study_ray.py": "ray",
+}  # fmt: skip
 
 
 def pytest_xdist_make_scheduler(config, log):
@@ -322,12 +324,30 @@ def pytest_xdist_make_scheduler(config, log):
     return GroupedFileScheduling(config, log)
 
 
+_GROUP_RESOURCES: dict[str, tuple] = {}  # group -> (value, stop)
+
+
+def group_resource(group: str, start):
+    """``start()``'s value, started at the first call in this test process and kept for the
+    group's files; ``start`` returns ``(value, stop)`` and ``stop()`` runs after the group's
+    last test (once its module fixtures are torn down), or at the session's end."""
+    if group not in _GROUP_RESOURCES:
+        _GROUP_RESOURCES[group] = start()
+    return _GROUP_RESOURCES[group][0]
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item, nextitem):
+    for group in list(_GROUP_RESOURCES):
+        if nextitem is None or GROUPS.get(nextitem.path.name) != group:
+            _GROUP_RESOURCES.pop(group)[1]()
+
+
 # ---- one Chromium for the browser files: the `browser` fixture ------------------------------
 BROWSER_ARGS = [
     "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
     "--disable-sync", "--no-first-run", "--disable-quic",
 ]  # fmt: skip
-_chromium: list = []  # (Playwright, Browser) while the browser files run
 
 
 def chromium_path() -> str | None:
@@ -335,41 +355,112 @@ def chromium_path() -> str | None:
     return "/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else shutil.which("chromium")
 
 
+def _start_chromium():
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the browser tests need playwright")
+    playwright = sync_api.sync_playwright().start()
+    try:
+        launched = playwright.chromium.launch(
+            executable_path=chromium_path(), headless=True, args=BROWSER_ARGS, timeout=30_000
+        )
+    except BaseException:
+        playwright.stop()
+        raise
+
+    def stop():
+        try:
+            launched.close()
+        finally:
+            playwright.stop()
+
+    return launched, stop
+
+
 @pytest.fixture
 def browser():
     """A headless Chromium (Playwright's ``Browser``) that the browser files share: started at the
-    first test that asks for it, closed after the last test of the browser group (``GROUPS``).
+    first test that asks for it, closed after the last test of the "browser" group (``GROUPS``).
 
     Each test opens its own pages with ``browser.new_page()`` (each a fresh context: no cookies
     or storage from another test).
     """
-    if not _chromium:
-        sync_api = pytest.importorskip("playwright.sync_api", reason="the browser tests need playwright")
-        playwright = sync_api.sync_playwright().start()
+    return group_resource("browser", _start_chromium)
+
+
+# ---- one Ray head for the Ray files: the `ray_head` fixture ---------------------------------
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that the system reports free."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _session_members(sid: int) -> list[int]:
+    """The processes in session ``sid`` (the head's own session: what it started)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            launched = playwright.chromium.launch(
-                executable_path=chromium_path(), headless=True, args=BROWSER_ARGS, timeout=30_000
-            )
-        except BaseException:
-            playwright.stop()
-            raise
-        _chromium.append((playwright, launched))
-    return _chromium[0][1]
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid:  # after the command: state, ppid, pgrp, session
+            pids.append(int(stat.parent.name))
+    return pids
 
 
-def _close_browser() -> None:
-    playwright, launched = _chromium.pop()
-    try:
-        launched.close()
-    finally:
-        playwright.stop()
+def _start_ray_head():
+    import signal
+    import subprocess
+    import time
+
+    exe = Path(sys.executable).with_name("ray")  # the ray extra installs the command beside python
+    assert exe.exists(), f"no {exe}: install the ray extra"
+    temp = tempfile.mkdtemp(prefix="tpray", dir="/tmp")  # short: Ray's socket paths have a limit
+    port = free_port()
+    ports = {p: free_port() for p in ("ray-client-server", "dashboard", "dashboard-agent-listen")}
+    log = os.path.join(temp, "start.log")
+    with open(log, "w") as out:  # the head keeps its own copy of the file
+        head = subprocess.Popen(
+            [str(exe), "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
+             "--num-cpus=1", "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}",
+             "--object-store-memory=100000000", *(f"--{p}-port={n}" for p, n in ports.items())],
+            env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),  # with the first user's TORCHPREF_CACHE
+            stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
+
+    def stop():
+        head.send_signal(signal.SIGTERM)  # --block: it stops what it started
+        try:
+            head.wait(30)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait()
+        for pid in _session_members(head.pid):  # anything left of that cluster
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        shutil.rmtree(temp, ignore_errors=True)
+
+    deadline = time.monotonic() + 60
+    while not os.path.exists(os.path.join(temp, "ray_current_cluster")):
+        if head.poll() is not None or time.monotonic() > deadline:
+            stop()
+            pytest.fail("ray start --head did not come up:\n" + Path(log).read_text()[-3000:])
+        time.sleep(0.2)
+    return (f"127.0.0.1:{port}", head, Path(temp)), stop
 
 
-@pytest.hookimpl(trylast=True)
-def pytest_runtest_teardown(item, nextitem):
-    # after the module fixtures of the last browser test (its server) are torn down
-    if _chromium and (nextitem is None or GROUPS.get(nextitem.path.name) != "browser"):
-        _close_browser()
+@pytest.fixture
+def ray_head():
+    """A Ray head (``ray start --head`` on 127.0.0.1, one CPU, in its own session and temp dir)
+    that the Ray files share: ``(address, its ray start --block process, its temp dir)``.
+
+    Started at the first test that asks for it with that test's environment (its
+    ``TORCHPREF_CACHE``: the cluster's workers read pools from there) and stopped after the
+    last test of the "ray" group (``GROUPS``) by signalling its session only (``ray stop``
+    would stop every Ray of this user). Tests join it with ``address=`` and leave it running.
+    """
+    return group_resource("ray", _start_ray_head)
 
 
 # ---- per-file times: TORCHPREF_TEST_TIMES=FOLDER --------------------------------------------

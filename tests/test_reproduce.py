@@ -1,16 +1,8 @@
 """`torchpref reproduce` and `torchpref plot`: every experiment's quick mode, resume, configs, Ray."""
 
-import contextlib
 import json
-import os
 import shutil
-import signal
 import socket
-import subprocess
-import sys
-import tempfile
-import time
-from pathlib import Path
 
 import pytest
 
@@ -179,9 +171,12 @@ def test_plot_reads_run_json_against_queries_and_seconds(tmp_path, batch_size_ru
 
 
 @pytest.mark.slow
-def test_the_ray_backend_gives_the_same_runs_as_processes(tmp_path):
+def test_the_ray_backend_gives_the_same_runs_as_processes(tmp_path, ray_head, monkeypatch):
+    # on the Ray head the Ray files share (tests/conftest.py): a Ray start each costs seconds; a
+    # local Ray that a build starts for itself is tests/test_pool_ray.py's
     import ray  # the ray extra: a missing package fails, never skips
 
+    address = ray_head[0]
     config = tmp_path / "tiny.toml"
     text = config_path("batch-size").read_text()
     config.write_text(text.replace('keep = ["b1", "b5", "b10", "b20"]', 'keep = ["b5", "b10"]'))
@@ -191,77 +186,17 @@ def test_the_ray_backend_gives_the_same_runs_as_processes(tmp_path):
 
     prebuild_pools(exp, progress=False)
     local = sweep(runs, tmp_path / "processes", workers=2, progress=False)  # spawned processes
+    monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
     try:
-        remote = sweep(runs, tmp_path / "ray", workers=1, backend="ray", progress=False)
+        remote = sweep(runs, tmp_path / "ray", workers=1, backend="ray", address=address, progress=False)
+        assert not ray.is_initialized()  # the sweep closed the connection it opened
     finally:
         ray.shutdown()
     assert local["failed"] == remote["failed"] == [] and local["ran"] == remote["ran"] == 2
-    assert not ray.is_initialized()  # the sweep shut down the Ray it started
     for run in runs:
         a, b = (json.loads((tmp_path / d / run.path).read_text()) for d in ("processes", "ray"))
         strip = lambda r: [{k: v for k, v in x.items() if "seconds" not in k} for x in r["batches"]]  # noqa: E731
         assert strip(a) == strip(b) and a["reproduce"]["command"] == b["reproduce"]["command"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _session_members(sid: int) -> list[int]:
-    """The processes in session ``sid`` (the head's own session: what it started)."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[3]) == sid:  # after the command: state, ppid, pgrp, session
-            pids.append(int(stat.parent.name))
-    return pids
-
-
-@pytest.fixture
-def ray_head():
-    """A Ray head started by ``ray start --head`` in its own session and temp dir.
-
-    Yields its address, its ``ray start --block`` process and its temp dir.
-
-    Stopped by signalling that session only: ``ray stop`` would stop every Ray of this user.
-    """
-    exe = Path(sys.executable).with_name("ray")  # the ray extra installs the command beside python
-    assert exe.exists(), f"no {exe}: install the ray extra"
-    temp = tempfile.mkdtemp(prefix="tpray", dir="/tmp")  # short: Ray's socket paths have a limit
-    port = _free_port()
-    ports = {p: _free_port() for p in ("ray-client-server", "dashboard", "dashboard-agent-listen")}
-    log = os.path.join(temp, "start.log")
-    with open(log, "w") as out:  # the head keeps its own copy of the file
-        head = subprocess.Popen(
-            [str(exe), "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
-             "--num-cpus=1", "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}",
-             "--object-store-memory=100000000", *(f"--{p}-port={n}" for p, n in ports.items())],
-            env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),  # with this module's TORCHPREF_CACHE
-            stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
-        )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 60
-        while not os.path.exists(os.path.join(temp, "ray_current_cluster")):
-            if head.poll() is not None or time.monotonic() > deadline:
-                pytest.fail("ray start --head did not come up:\n" + Path(log).read_text()[-3000:])
-            time.sleep(0.2)
-        yield f"127.0.0.1:{port}", head, Path(temp)
-    finally:
-        head.send_signal(signal.SIGTERM)  # --block: it stops what it started
-        try:
-            head.wait(30)
-        except subprocess.TimeoutExpired:
-            head.kill()
-            head.wait()
-        for pid in _session_members(head.pid):  # anything left of that cluster
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-        shutil.rmtree(temp, ignore_errors=True)
 
 
 @pytest.mark.slow

@@ -1,7 +1,7 @@
 """Rounds on a Ray cluster: the draws and scoring as Ray tasks give the local path's queries.
 
 The cluster is a Ray head started by the test on 127.0.0.1 (``ray start --head``, the fixture
-of test_reproduce), stopped by signalling its own session only.
+that the Ray files share, tests/conftest.py), stopped by signalling its own session only.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from torchpref.learner.files import DIGESTS_KEY  # noqa: E402
 from torchpref.study import Study  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 
-from .test_reproduce import ray_head  # noqa: E402, F401  (the fixture)
 from .test_study import make_config  # noqa: E402
 
 
@@ -56,7 +55,7 @@ def timeless(state):
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch):  # noqa: F811
+def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch):
     import ray  # the ray extra (here, not at collection): a missing package fails, never skips
 
     address, head, temp = ray_head
