@@ -123,6 +123,29 @@ class Objective(nn.Module, ABC):
         values = self._score_groups([psi] * self.num_participants)
         return values if self.batched else values[0]
 
+    def score_each(self, psis: Sequence[Tensor]) -> Tensor:
+        """Each participant's own queries: ``psis[p] [n, d]`` under ``samples[p]``, no gradients.
+
+        Args:
+            psis: ``P`` tensors of ``n`` rows each (the same ``n``; any float dtype, scored in
+                the samples' dtype), one per participant (``P = 1`` for ``[M, d]`` samples).
+
+        Returns:
+            ``[P, n]`` values in the samples' dtype (row p as ``forward`` over ``samples[p]``
+            alone would give for ``psis[p]``).
+
+        Raises:
+            ValidationError: not one tensor per participant, rows that differ, or a bad width.
+        """
+        psis = [_check_psi(psi, self.samples) for psi in psis]
+        if len(psis) != self.num_participants or len({psi.shape[0] for psi in psis}) > 1:
+            raise ValidationError(
+                f"score_each needs one [n, d] tensor per participant ({self.num_participants}) with the "
+                f"same n; got {len(psis)} of {sorted({psi.shape[0] for psi in psis})} rows"
+            )
+        with torch.no_grad():
+            return self._score_groups(psis)
+
     def _score_groups(self, psis: list[Tensor]) -> Tensor:
         """``[P, n]`` values of ``psis[p] [n, d]`` under participant p's samples (n shared)."""
         psis = [psi.to(self.samples) for psi in psis]
