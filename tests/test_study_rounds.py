@@ -1,8 +1,9 @@
 """The rounds out of the server's process: the worker starts, stops, dies and restarts with it.
 
-The server (``torchpref study serve``, a subprocess on 127.0.0.1) and its round worker share
-only the database; the worker is SIGKILLed while its published state says a round is running,
-and the study must still finish with every answer stored once and each log replaying.
+The server (``torchpref study serve`` on 127.0.0.1, in a fork of the test process) and its round
+worker (a spawned process, as a participant meets it) share only the database; the worker is
+SIGKILLed while its published state says a round is running, and the study must still finish
+with every answer stored once and each log replaying.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import time
 
 import pytest
 
-from .conftest import script_module
+from .conftest import CommandFork, script_module
 
 pytest.importorskip("starlette")
 pytest.importorskip("uvicorn")
@@ -65,7 +66,7 @@ def test_a_round_worker_killed_mid_round_loses_nothing(crash, tmp_path):
     study_dir = crash.make_study(tmp_path, queries, batch_size, samples=100, seed=0)
     study = Study(study_dir)
     people = [study.add_participant(f"P{i}") for i in range(2)]
-    server = crash.Server(study_dir, tmp_path / "server.log")
+    server = crash.Server(study_dir, tmp_path / "server.log", CommandFork)  # no torch import per start
     db = sqlite3.connect(study_dir / "study.sqlite", timeout=30, isolation_level=None)
     acked: dict[str, str] = {}
     try:
