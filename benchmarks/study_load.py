@@ -216,11 +216,11 @@ class Load:
 
     def __init__(self, study: Path, workdir: Path, participants: int, mode: str, batch_size: int,
                  think_ms: float, duration_s: float, seed: int, retry_fraction: float = 0.1,
-                 reload_fraction: float = 0.1, fresh: bool = False):  # fmt: skip
+                 reload_fraction: float = 0.1, fresh: bool = False, start_command=None):  # fmt: skip
         self.fresh = fresh
         self.study, self.mode, self.batch_size = study, mode, batch_size
         self.think_ms, self.duration_s = think_ms, duration_s
-        self.server = Server(study, workdir / f"server_{mode}_{participants}.log")
+        self.server = Server(study, workdir / f"server_{mode}_{participants}.log", start_command)
         self.lock = threading.Lock()
         self.stop = threading.Event()
         self.problems: list[str] = []
@@ -542,12 +542,16 @@ def make_study(directory: Path, pool: Path, queries: int, batch_size: int, sampl
 def run_config(workdir: Path, pool: Path, participants: int, mode: str, queries: int, batch_size: int,
                samples: int, seed: int, think_ms: float = 3000, duration_s: float | None = None,
                retry_fraction: float = 0.1, reload_fraction: float = 0.1,
-               fresh: bool = False) -> dict:  # fmt: skip
-    """One configuration in a fresh study under ``workdir``: its JSON-ready figures."""
+               fresh: bool = False, start_command=None) -> dict:  # fmt: skip
+    """One configuration in a fresh study under ``workdir``: its JSON-ready figures.
+
+    ``start_command`` starts the server (``study_crash.Server``'s; default a new interpreter).
+    """
     duration = duration_s if duration_s is not None else (60.0 if mode == "human" else 300.0)
     study = make_study(workdir / f"study_{mode}_{participants}", pool, queries, batch_size, samples, seed)
     load = Load(study, workdir, participants, mode, batch_size, think_ms, duration, seed,
-                retry_fraction=retry_fraction, reload_fraction=reload_fraction, fresh=fresh)  # fmt: skip
+                retry_fraction=retry_fraction, reload_fraction=reload_fraction, fresh=fresh,
+                start_command=start_command)  # fmt: skip
     out = load.run()
     config = {"queries": queries, "batch_size": batch_size, "samples": samples, "seed": seed,
               "think_ms": think_ms if mode == "human" else 0, "duration_cap_s": duration,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from .conftest import script_module
+from .conftest import CommandFork, script_module
 
 pytest.importorskip("starlette")
 pytest.importorskip("uvicorn")
@@ -27,8 +27,10 @@ def test_percentile_is_nearest_rank(load):
 @pytest.mark.timeout(120)
 def test_three_fast_participants_lose_nothing(load, tmp_path):
     pool = load.make_pool(tmp_path, trajectories=8, size=None, seed=0)
+    # the server is a fork of this process (CommandFork): no interpreter start or torch import
     r = load.run_config(tmp_path, pool, participants=3, mode="fast", queries=6, batch_size=3, samples=100,
-                        seed=0, duration_s=60, retry_fraction=0.34, reload_fraction=0.34)  # fmt: skip
+                        seed=0, duration_s=60, retry_fraction=0.34, reload_fraction=0.34,
+                        start_command=CommandFork)  # fmt: skip
     assert r["problems"] == [] and r["ok"]
     assert r["participants_done"] == 3 and not r["truncated_by_duration"]
     assert r["answers_acknowledged"] == 3 * 6 == r["answers_in_db"]
