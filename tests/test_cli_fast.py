@@ -11,6 +11,8 @@ import pytest
 
 from torchpref.cli import names
 
+from .conftest import run_fresh
+
 REGISTRIES = {
     "TASKS": "torchpref.envs", "NOISE_MODELS": "torchpref.likelihood", "OBJECTIVES": "torchpref.objectives",
     "SAMPLERS": "torchpref.posterior", "SELECTORS": "torchpref.selectors", "USERS": "torchpref.users",
@@ -29,7 +31,7 @@ def test_each_listed_name_is_its_registry_s():
         + "\nfrom torchpref.envs import VARIABLE_DIM\nfrom torchpref.posterior.base import PRIORS\n"
     )
     code += "print(json.dumps(['VARIABLE_DIM', VARIABLE_DIM]))\nprint(json.dumps(['PRIORS', list(PRIORS)]))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = run_fresh(code)  # a fork of a process that has imported torch only: no test registrations
     assert out.returncode == 0, out.stderr
     for line in out.stdout.splitlines():
         name, registered = json.loads(line)
