@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import run_fresh
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -22,8 +24,8 @@ def test_import_is_light():
         "import sys, torchpref, torchpref.envs, torchpref.objectives, torchpref.selectors; "
         "print([m for m in ('pyro', 'mujoco', 'gymnasium', 'tensorboard', 'Box2D') if m in sys.modules])"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    out = run_fresh(code)  # a fork of a process that has imported torch and nothing else
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stderr
 
 
 @pytest.mark.slow
