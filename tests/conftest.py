@@ -279,20 +279,29 @@ def script_module(relative_path: str, name: str):
 
 # The files that take longest run first, so that the xdist workers finish together (a long file
 # started last would leave one core idle while it runs). Measured with TORCHPREF_TEST_TIMES
-# (benchmarks/suite_times.py), wall seconds under two workers; order within a file is kept.
+# (benchmarks/suite_times.py), wall seconds under two workers; order within a file is kept. A
+# group (GROUPS below) runs where its first file stands: the Ray group at test_reproduce.py,
+# the browser group at test_study_page.py.
 LONGEST_FIRST = (
     "test_features.py",
     "test_posterior.py",
     "test_reproduce.py",
+    "test_study_page.py",
     "test_docs_examples.py",
     "test_person_model.py",
     "test_optim.py",
     "test_pool_integrity.py",
+    "test_cli_interrupt.py",
+    "test_study_report.py",
+    "test_posterior_population.py",
+    "test_readme.py",
+    "test_envs.py",
+    "test_docs_site.py",
     "test_pool.py",
     "test_study_clips.py",
+    "test_packaging.py",
     "test_doctests.py",
     "test_cli.py",
-    "test_study_page.py",
 )
 
 
