@@ -60,7 +60,9 @@ def test_with_the_tasks_features_the_default_training_is_the_exact_penalised_fit
     want = exact_head(psi, y.float(), torch.ones(len(y)), decay)
     torch.testing.assert_close(member.weight.double(), want, rtol=1e-4, atol=1e-4)
     assert stats["epochs"] == 0  # no net parameters: nothing but the head to fit
-    old = Member(TaskFeatures(task))
+    with torch.random.fork_rng(devices=[]):  # the early-stopped fit depends on the head's initialisation
+        torch.manual_seed(0)
+        old = Member(TaskFeatures(task))
     train_member(old, source, pairs, y, TrainConfig.legacy(), torch.Generator().manual_seed(0))
     assert (old.weight - member.weight).norm() > 0.1 * member.weight.norm()
 

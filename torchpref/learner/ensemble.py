@@ -1,7 +1,8 @@
-"""The ensemble's parts that need no learner: members, held-out pairs, disagreement, ranks."""
+"""The ensemble's parts that need no learner: members and their training, held-out pairs, scales, scores."""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -9,8 +10,9 @@ import torch
 from torch import Tensor
 
 from ..features.maps import ResidualFeatures, make_feature_net
-from ..features.training import Member
+from ..features.training import Member, TrainConfig, extend_roles, train_member
 from ..features.trajectories import TrajectorySource
+from ..parallel import run_tasks
 
 if TYPE_CHECKING:
     from ..envs import Task
@@ -60,6 +62,120 @@ def seeded_member(net_name, in_dim, dim, normaliser, options, seed, residual=Non
         if residual is not None:
             net = ResidualFeatures(residual[0], net, residual[1], residual[2])
         return Member(net)
+
+
+def train_members(
+    members: list[Member],
+    answered: TrajectorySource,
+    pairs: Tensor,
+    answers: Tensor,
+    config: TrainConfig,
+    device: str | torch.device,
+    workers: int | None,
+    *,
+    streams: list[torch.Generator],
+    roles: list,
+    initial: list[dict[str, Tensor]],
+    steps: list[int | None],
+    steps_n: list[int],
+    cv_stats: list[dict[str, float]],
+) -> list[dict[str, float]]:
+    """Fit every member to the answers so far, side by side on the worker threads.
+
+    Each member is trained by :func:`~torchpref.features.training.train_member` (single-threaded,
+    so results do not depend on ``workers``). With every answer training every member
+    (``config.holdout = 0``), member e's number of steps is chosen again by K-fold only when
+    there are none yet or the answers have grown by ``config.reselect`` since ``steps_n[e]``;
+    otherwise it is refitted for ``steps[e]`` steps from ``initial[e]``. The lists after
+    ``workers`` are the learner's per-member state, updated in place.
+
+    Args:
+        members: the E members, trained in place.
+        answered: the answered queries' trajectories.
+        pairs: ``[n, 2]`` int64 rows of ``answered`` of each answered query (A, B).
+        answers: ``[n]`` +1 / -1.
+        config: the fitting options.
+        device: where the members compute.
+        workers: threads.
+        streams: each member's training stream (folds; split and bootstrap).
+        roles: each member's fixed held-out answers and weights (:func:`extend_roles`), or None.
+        initial: each member's initial ``state_dict`` (refits start from it).
+        steps: each member's chosen number of Adam steps (None: not chosen yet).
+        steps_n: the answers there were when each member's steps were chosen.
+        cv_stats: each member's cross-validated loss and accuracy at that choice.
+
+    Returns:
+        Each member's training statistics (those of :func:`train_member`).
+    """
+    n = answers.numel()
+    for e, g in enumerate(streams):
+        roles[e] = extend_roles(roles[e], n, config, g)
+    every = config.holdout == 0
+    choose = [every and (s is None or n >= config.reselect * max(m, 1)) for s, m in zip(steps, steps_n)]
+    calls = []
+    for e, (member, g) in enumerate(zip(members, streams)):
+        extra = {"initial": initial[e], "steps": None if choose[e] else steps[e]} if every else {}
+        calls.append(
+            functools.partial(
+                train_member, member, answered, pairs, answers, config, g, device, roles[e], **extra
+            )
+        )
+    stats = run_tasks(calls, workers, device)
+    if every:
+        for e, row in enumerate(stats):
+            steps[e] = int(row["epochs"])
+            if choose[e]:
+                steps_n[e] = n
+                cv_stats[e] = {k: row[k] for k in ("val_loss", "val_accuracy")}
+            else:
+                row.update(cv_stats[e])
+    return stats
+
+
+def column_scales(diff: Tensor, learned: int, ratio: float) -> Tensor:
+    """``[E, d]`` how each member's psi columns are scaled for the sampler's unit-ball prior.
+
+    All 1, except for residual features' last ``learned`` (learned) columns: scaled to
+    ``ratio`` (``sqrt(head_decay / learned_decay)``) times the task columns' mean
+    root-mean-square over the pool's pairs, so that the posterior has the tighter prior on the
+    learned part that training has.
+
+    Args:
+        diff: ``[E, K, d]`` each member's feature differences over the pool's pairs.
+        learned: columns of the learned part (0: none, all 1).
+        ratio: the learned part's prior standard deviation relative to the task features'.
+    """
+    col = torch.ones(diff.shape[0], diff.shape[2], device=diff.device)
+    if learned:
+        dt = diff.shape[2] - learned
+        rms = diff.pow(2).mean(1).sqrt().clamp_min(1e-12)  # [E, d]
+        col[:, dt:] = ratio * rms[:, :dt].mean(1, keepdim=True) / rms[:, dt:]
+    return col
+
+
+def reward_spread(f: Tensor, w: Tensor, learned: int = 0) -> tuple[Tensor, float | None]:
+    """Each member's reward spread over trajectories, and the learned part's share of its variance.
+
+    The spread is the common scale of the members' rewards. With residual features (``learned``
+    learned columns last), the share is ``Var(w_g . g) / (Var(w_phi . phi) + Var(w_g . g))``
+    averaged over the members.
+
+    Args:
+        f: ``[E, N, d]`` each member's features of N trajectories.
+        w: ``[E, d]`` each member's head.
+        learned: columns of the learned part (0: none, share None).
+
+    Returns:
+        ``(std [E], share)``.
+    """
+    r = torch.einsum("end,ed->en", f, w)
+    std = r.std(1).clamp_min(1e-12)
+    if not learned:
+        return std, None
+    dt = f.shape[2] - learned
+    task = torch.einsum("end,ed->en", f[..., :dt], w[:, :dt]).var(1)
+    part = torch.einsum("end,ed->en", f[..., dt:], w[:, dt:]).var(1)
+    return std, float((part / (task + part).clamp_min(1e-12)).mean())
 
 
 def binary_entropy(p: Tensor) -> Tensor:
@@ -114,8 +230,6 @@ def ensemble_information_gain(
         chunk: rows scored at once.
         workers: threads (chunks run side by side, each single-threaded).
     """
-    from ..parallel import run_tasks
-
     E, K, _ = psi_members.shape
     weights = (beta * samples.to(psi_members)).transpose(1, 2).contiguous()  # [E, d, M]
     M = weights.shape[2]
@@ -155,8 +269,11 @@ def spearman(a: Tensor, b: Tensor) -> float:
 __all__ = [
     "HeldOut",
     "binary_entropy",
+    "column_scales",
     "ensemble_disagreement",
     "ensemble_information_gain",
+    "reward_spread",
     "seeded_member",
     "spearman",
+    "train_members",
 ]

@@ -3,15 +3,12 @@
 :class:`NeuralActiveLearner` has :class:`~torchpref.ActiveLearner`'s ``ask`` / ``tell`` /
 ``run`` / ``record`` API. After each batch of answers it
 
-1. trains each of E ensemble members (a feature map plus a reward head) on every answer:
-   different initialisations and fold orders of the answers, the number of steps chosen by
-   K-fold cross-validation and refitted on all of them, the head then fitted exactly
-   (:func:`~torchpref.features.training.train_member`),
-2. re-embeds the pool's trajectories with every member (chunked, on the learner's device):
-   member e's learned ``psi_e [K, d]`` is ``f_e(A) - f_e(B)`` scaled by ``|w_e| / beta``, where
-   ``w_e`` is its fitted head, so a unit-length weight with the run's rationality reproduces
-   the fitted reward (the unit-ball prior then means the same rationality as with
-   hand-crafted features: "beta fitted"),
+1. trains each of E ensemble members (a feature map plus a reward head) on every answer
+   (:func:`~torchpref.learner.ensemble.train_members`: different initialisations and fold
+   orders, the number of steps chosen by K-fold and refitted on all, the head fitted exactly),
+2. re-embeds the pool's trajectories with every member: member e's learned ``psi_e [K, d]`` is
+   ``f_e(A) - f_e(B)`` scaled by ``|w_e| / beta``, where ``w_e`` is its fitted head, so a
+   unit-length weight with the run's rationality reproduces the fitted reward ("beta fitted"),
 3. draws M posterior samples per member in that member's space with the core sampler's
    ``sample_many`` (members play the role of participants),
 4. scores the pool with the whole ensemble's information gain about the answer,
@@ -28,7 +25,6 @@ with); the learned ``psi`` drive the choice only.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Sequence
@@ -47,19 +43,21 @@ from ..features.maps import (
     TaskFeatures,
     step_mask,
 )
-from ..features.training import TrainConfig, embed_many, extend_roles, train_member
+from ..features.training import TrainConfig, embed_many
 from ..features.training import pretrain as pretrain_net
 from ..features.trajectories import RawTrajectories, TrajectorySource
 from ..objectives import objective_factory, objective_name
-from ..parallel import run_tasks
 from ..posterior import make_sampler
 from .ensemble import (  # noqa: F401
     HeldOut,
     binary_entropy,
+    column_scales,
     ensemble_disagreement,
     ensemble_information_gain,
+    reward_spread,
     seeded_member,
     spearman,
+    train_members,
 )
 from .loop import run_batches
 from .neural_state import NeuralSaving
@@ -315,47 +313,24 @@ class NeuralActiveLearner(NeuralSaving):
         if self.num_answered:
             # the answered trajectories, simulated (or read) once for all members
             rows, inverse = torch.unique(pairs.reshape(-1), return_inverse=True)
-            answered = TrajectorySource(None, pairs, raw=RawTrajectories.from_rollout(*self._take(rows)))
+            states, actions, lengths = self.source.take(rows, self.device)
+            answered = TrajectorySource(
+                None, pairs, raw=RawTrajectories.from_rollout(states, lengths, actions)
+            )
             local = inverse.reshape(-1, 2)
-            n = answers.numel()
-            for e, g in enumerate(self.train_streams):
-                self.roles[e] = extend_roles(self.roles[e], n, self.train_config, g)
-            every = self.train_config.holdout == 0
-            # the number of steps is chosen again (K-fold) once the answers have grown enough
-            choose = [
-                every and (s is None or n >= self.train_config.reselect * max(m, 1))
-                for s, m in zip(self.steps, self.steps_n)
-            ]
-            # members train side by side on the worker threads, each single-threaded
-            calls = []
-            for e, (m, g, roles) in enumerate(zip(self.members, self.train_streams, self.roles)):
-                extra = (
-                    {"initial": self.initial[e], "steps": None if choose[e] else self.steps[e]}
-                    if every
-                    else {}
-                )
-                calls.append(
-                    functools.partial(
-                        train_member, m, answered, local, answers, self.train_config, g, self.device, roles,
-                        **extra,
-                    )
-                )  # fmt: skip
-            self.train_stats = run_tasks(calls, self.workers, self.device)
-            if every:
-                for e, stats in enumerate(self.train_stats):
-                    self.steps[e] = int(stats["epochs"])
-                    if choose[e]:
-                        self.steps_n[e] = n
-                        self.cv_stats[e] = {k: stats[k] for k in ("val_loss", "val_accuracy")}
-                    else:
-                        stats.update(self.cv_stats[e])
+            self.train_stats = train_members(
+                self.members, answered, local, answers, self.train_config, self.device, self.workers,
+                streams=self.train_streams, roles=self.roles, initial=self.initial, steps=self.steps,
+                steps_n=self.steps_n, cv_stats=self.cv_stats,
+            )  # fmt: skip
         t1 = time.perf_counter()
         all_pairs = self.source.pairs.to(self.device)
         f = embed_many(
             [m.net for m in self.members], self.source, self.device, self.chunk, self.workers
         )  # [E, N, d]
         diff = f[:, all_pairs[:, 0]] - f[:, all_pairs[:, 1]]  # [E, K, d]
-        self.col_scale = self._column_scales(diff)
+        ratio = math.sqrt(self.train_config.head_decay / self.train_config.learned_decay)
+        self.col_scale = column_scales(diff, self.feature_dim if self.residual else 0, ratio)
         scale = self._scales()
         self.psi_members = diff * (self.col_scale * scale[:, None])[:, None, :]
         if self.device.type == "cuda":
@@ -379,21 +354,6 @@ class NeuralActiveLearner(NeuralSaving):
         self._timings = {"train_seconds": t1 - t0, "embed_seconds": t2 - t1, "sample_seconds": t3 - t2}
         self._state_n = self.num_answered
 
-    def _column_scales(self, diff: Tensor) -> Tensor:
-        """``[E, d]`` how each member's psi columns are scaled for the sampler's unit-ball prior.
-
-        All 1, except for residual features' learned columns: scaled to ``sqrt(head_decay /
-        learned_decay)`` times the task columns' mean root-mean-square over the pool's pairs, so
-        that the posterior has the tighter prior on the learned part that training has.
-        """
-        col = torch.ones(diff.shape[0], diff.shape[2], device=diff.device)
-        if self.residual:
-            dt = self.member_dim - self.feature_dim
-            rms = diff.pow(2).mean(1).sqrt().clamp_min(1e-12)  # [E, d]
-            ratio = math.sqrt(self.train_config.head_decay / self.train_config.learned_decay)
-            col[:, dt:] = ratio * rms[:, :dt].mean(1, keepdim=True) / rms[:, dt:]
-        return col
-
     def _scales(self) -> Tensor:
         """``[E]`` each member's psi scale: the length of its head in the sampler's coordinates over beta."""
         col = self.col_scale.to(self.device)
@@ -406,30 +366,18 @@ class NeuralActiveLearner(NeuralSaving):
         return self.samples.mean(1).float() * scale[:, None] * self.col_scale.to(self.samples.device)
 
     def _reward_spread(self, f: Tensor) -> None:
-        """Each member's reward spread over the pool's trajectories ``f [E, N, d]``.
-
-        That is the common scale of :meth:`reward`; with residual features, also the share of
-        the reward's variance over the pool that the learned part carries (``learned_share``:
-        ``Var(w_g . g) / (Var(w_phi . phi) + Var(w_g . g))``, averaged over the members).
-        """
-        w = self._head_means().to(f)
-        r = torch.einsum("end,ed->en", f, w)
-        self.reward_std = r.std(1).clamp_min(1e-12)
+        """Each member's reward spread over the pool's ``f [E, N, d]`` (:func:`reward_spread`)."""
+        learned = self.feature_dim if self.residual else 0
+        self.reward_std, share = reward_spread(f, self._head_means().to(f), learned)
         if self.residual:
-            dt = self.member_dim - self.feature_dim
-            task = torch.einsum("end,ed->en", f[..., :dt], w[:, :dt]).var(1)
-            learned = torch.einsum("end,ed->en", f[..., dt:], w[:, dt:]).var(1)
-            self.learned_share = float((learned / (task + learned).clamp_min(1e-12)).mean())
-
-    def _take(self, rows: Tensor):
-        states, actions, lengths = self.source.take(rows, self.device)
-        return states, lengths, actions
+            self.learned_share = share
 
     def score(self) -> Tensor:
-        """``[K]`` objective values: the members' own values, averaged, plus their disagreement.
+        """``[K]`` objective values: the members' own values averaged, or the ensemble's information gain.
 
-        Each member scores with its own samples over its own psi; with ``disagreement`` on,
-        :func:`ensemble_disagreement` is added, which makes it the ensemble's information gain.
+        Under the softmax model, information gain is :func:`ensemble_information_gain` (with
+        ``disagreement``: the members' disagreement added, the ensemble's own information gain);
+        other objectives average the members' values, each with its own samples over its psi.
         """
         self.update()
         if self.objective_name == "information_gain" and self.likelihood == "softmax":
@@ -440,10 +388,7 @@ class NeuralActiveLearner(NeuralSaving):
             likelihood=self.likelihood, beta=self.beta, workers=self.workers, **self.noise.options()
         )
         values = [self._objective(s, **options)(psi) for psi, s in zip(self.psi_members, self.samples)]
-        mean = torch.stack(values).mean(0)
-        if self.disagreement:
-            mean = mean + ensemble_disagreement(self.psi_members, self.samples, self.beta).to(mean)
-        return mean
+        return torch.stack(values).mean(0)
 
     def reward(self, source: TrajectorySource) -> Tensor:
         """``[N]`` learned reward of ``source``'s trajectories.
