@@ -76,12 +76,25 @@ def _resolve(module: str, is_package: bool, node: ast.ImportFrom) -> str:
     return ".".join([*base, *([node.module] if node.module else [])])
 
 
+_PARSED: dict[Path, ast.Module] = {}
+
+
+def parse(path: Path) -> ast.Module:
+    """The module's syntax tree; the package's own files are parsed once for this module's tests
+    (they only read the trees), a test's fake package each time."""
+    if not any(path.is_relative_to(root) for root in PACKAGES):
+        return ast.parse(path.read_text(), filename=str(path))
+    if path not in _PARSED:
+        _PARSED[path] = ast.parse(path.read_text(), filename=str(path))
+    return _PARSED[path]
+
+
 def import_graph(packages: dict[Path, str]) -> dict[str, set[str]]:
     """``module -> the modules of the graph it imports`` (see the module docstring for the rules)."""
     modules = module_files(packages)
     graph: dict[str, set[str]] = {name: set() for name in modules}
     for name, (path, is_package) in modules.items():
-        tree = ast.parse(path.read_text(), filename=str(path))
+        tree = parse(path)
         for node in _imports(tree):
             if isinstance(node, ast.Import):
                 targets = [alias.name for alias in node.names]
@@ -93,6 +106,16 @@ def import_graph(packages: dict[Path, str]) -> dict[str, set[str]]:
                 ]
             graph[name].update(t for t in targets if t in modules)
     return graph
+
+
+_PACKAGE_GRAPH: dict[str, set[str]] = {}
+
+
+def package_graph() -> dict[str, set[str]]:
+    """``import_graph(PACKAGES)``, parsed once for this module's tests (they only read it)."""
+    if not _PACKAGE_GRAPH:
+        _PACKAGE_GRAPH.update(import_graph(PACKAGES))
+    return _PACKAGE_GRAPH
 
 
 def circles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -136,13 +159,13 @@ def _describe(graph: dict[str, set[str]], component: list[str]) -> str:
 
 
 def test_the_package_has_no_import_circles():
-    graph = import_graph(PACKAGES)
+    graph = package_graph()
     found = circles(graph)
     assert not found, "import circles:\n" + "\n".join(_describe(graph, c) for c in found)
 
 
 def test_the_graph_covers_both_folders_and_resolves_relative_imports():
-    graph = import_graph(PACKAGES)
+    graph = package_graph()
     assert "torchpref.envs.render" in graph and "torchpref.cli.run" in graph
     assert "torchpref.envs.render" in graph["torchpref.envs.driver"]  # from .render import ...
     assert "torchpref.errors" in graph["torchpref.envs.driver"]  # from torchpref.errors import ...
@@ -248,7 +271,7 @@ def learner_modules(graph: dict[str, set[str]]) -> list[str]:
 
 
 def test_the_learner_never_imports_the_study_the_command_line_or_reproduce():
-    graph = import_graph(PACKAGES)
+    graph = package_graph()
     modules = learner_modules(graph)
     assert {"torchpref.learner.active", "torchpref.learner.neural", "torchpref.population"} <= set(modules)
     bad = []
@@ -260,7 +283,7 @@ def test_the_learner_never_imports_the_study_the_command_line_or_reproduce():
 
 
 def test_only_the_command_line_imports_the_command_line():
-    graph = import_graph(PACKAGES)
+    graph = package_graph()
     bad = [
         f"{m} -> {n}"
         for m in sorted(graph)
@@ -300,7 +323,7 @@ READS_EXPERIMENTS: dict[str, str] = {}
 
 def test_the_library_never_reads_the_experiments_folder():
     found = {
-        name: experiments_paths(ast.parse(path.read_text()))
+        name: experiments_paths(parse(path))
         for name, (path, _) in module_files(PACKAGES).items()
         if not under(name, COMMAND_LINE)
     }
@@ -378,7 +401,7 @@ def private_crossings(packages: dict[Path, str]) -> dict[str, set[str]]:
     found: dict[str, set[str]] = {}
     roots = {name.split(".")[0] for name in packages.values()}
     for name, (path, is_package) in module_files(packages).items():
-        tree = ast.parse(path.read_text(), filename=str(path))
+        tree = parse(path)
         own = _own_names(tree)
         hits = set()
         for node in ast.walk(tree):
