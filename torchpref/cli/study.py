@@ -14,7 +14,7 @@ NAME = "study"
 CREATE_GROUPS = {  # study create --help's sections: dests in order
     "task and pool": ["task", "pool"],
     "the learner": ["method", "queries", "batch_size", "weak", "delta", "seed", "objective", "likelihood",
-                    "beta", "samples", "prefilter", "sampler", "prior", "features", "workers"],
+                    "beta", "samples", "prefilter", "population", "sampler", "prior", "features", "workers"],
     "what participants see": ["repeats", "frames", "fps", "no_clips", "public_url", "instructions"],
     "output": ["quiet", "debug"],
 }  # fmt: skip
@@ -87,6 +87,11 @@ def add_parser(sub) -> None:
     create.add_argument(
         "--prefilter", type=int, default=None, help="B, candidates a diversity method keeps (default 20 b)"
     )
+    create.add_argument(
+        "--population", default=None,
+        help="how much a round computes per participant: exact, or e.g. samples=200,candidates=2000 "
+        "(default: the study default, torchpref.study.config.POPULATION)",
+    )  # fmt: skip
     create.add_argument(
         "--sampler", default=learner["sampler"], type=registry_choice(SAMPLERS.names(), "sampler"),
         help=f"{', '.join(SAMPLERS.names())} (default %(default)s)",
@@ -236,6 +241,7 @@ def execute_create(args) -> int:
         fps=args.fps,
         public_url=args.public_url,
         versions=versions(),
+        **({} if args.population is None else {"population": args.population}),
     )
     study, admin = Study.create(args.dir, config, workers=args.workers, progress=not args.quiet)
     if instructions is not None:

@@ -13,6 +13,10 @@ from ..spec import LearnerSpec
 
 ANSWERS = ("left", "right")
 SAME = "same"
+POPULATION = "samples=200,candidates=2000"
+"""A new study's round scoring (:class:`~torchpref.population.PopulationScoring` text): the
+fastest setting measured within 0.005 alignment of exact scoring at N = 30
+(``benchmarks/bench_population_quality.py``). A study stored without one scores exactly."""
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,9 @@ class StudyConfig:
             consistency, one per batch after the first; they are not told to the learner.
         frames, fps: at most ``frames`` frames per clip, played at ``fps``.
         public_url: the base of participant links (``http://127.0.0.1:8000`` by default).
+        population: how much the rounds compute per participant, as
+            :class:`~torchpref.population.PopulationScoring` text (``"exact"``, or e.g.
+            ``"samples=200,candidates=2000"``; default :data:`POPULATION`).
     """
 
     task: str
@@ -63,6 +70,7 @@ class StudyConfig:
     fps: int = 15
     public_url: str = "http://127.0.0.1:8000"
     versions: dict[str, str] = field(default_factory=dict)
+    population: str = POPULATION
 
     def __post_init__(self):
         check_integer(self.queries, "queries")
@@ -75,6 +83,17 @@ class StudyConfig:
         self.learner_spec().check_study()  # every rule of the learner's options, and a study's own
         if not self.public_url.startswith(("http://", "https://")):
             raise ValidationError(f"public_url must start with http:// or https://, got {self.public_url!r}")
+        self.population_scoring()  # a bad setting: one line naming it
+
+    def population_scoring(self):
+        """The rounds' :class:`~torchpref.population.PopulationScoring` (from :attr:`population`).
+
+        Raises:
+            ValidationError: text that is no setting.
+        """
+        from ..learner.batched import PopulationScoring
+
+        return PopulationScoring.from_text(self.population)
 
     @property
     def answers(self) -> tuple[str, ...]:
@@ -134,6 +153,7 @@ class StudyConfig:
         if not isinstance(data, dict):
             raise StudyError("the study's stored configuration is not a JSON object (table meta is damaged)")
         fields = {f.name: f for f in dataclasses.fields(cls)}
+        data.setdefault("population", "exact")  # stored before the setting existed: exact rounds
         for name, value in data.items():
             if name in fields and not _has_type(value, fields[name].type):
                 raise StudyError(

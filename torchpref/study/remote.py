@@ -56,7 +56,7 @@ def ask_remote(config_json: str, device: str, states: list[tuple[int, str, str, 
         load_checkpoint(seeded_learner(config, pool, seed, device), meta, tensors, where)
         for seed, where, meta, tensors in states
     ]
-    batches = ask_together(learners, sizes)
+    batches = ask_together(learners, sizes, config.population_scoring())
     return [
         (batch.ids.tolist(), batch.indices.tolist(), learner_checkpoint(learner))
         for learner, batch in zip(learners, batches)

@@ -94,6 +94,7 @@ class Scheduler:
         self.times = RoundTimes()
         self.rounds_run = 0
         self.planted_repeats = study.config.planted_repeats  # fixed for the study's life
+        self.population = study.config.population_scoring()  # how much each round computes
 
     # ---- the round loop ----------------------------------------------------------------------
     def due(self) -> list[str]:
@@ -281,7 +282,7 @@ class Scheduler:
             return ask_on_ray(self.study, [r[0] for r in ready], learners, sizes, self.ray_address)
         from ..learner.batched import ask_together
 
-        batches = ask_together(learners, sizes)
+        batches = ask_together(learners, sizes, self.population)
         return [(b.ids.tolist(), b.indices.tolist(), learner) for b, learner in zip(batches, learners)]
 
     def _store_batch(self, participant: Participant, learner, learning, queries, ids, indices) -> list[Query]:

@@ -237,7 +237,7 @@ class Study:
                     f"the answer log of {participant.id} does not replay: batch {number} follows an "
                     "unanswered one"
                 )
-            batch = ask_together([learner], [len(group)])[0]
+            batch = ask_together([learner], [len(group)], self.config.population_scoring())[0]
             if batch.ids.tolist() != [q.learner_id for q in group] or batch.indices.tolist() != [
                 q.pool_index for q in group
             ]:
