@@ -26,8 +26,12 @@ demo: $(VENV)/.core
 # The suite on every core (pytest-xdist): one worker per CPU, each test file on one worker, the
 # longest files first (tests/conftest.py). `make test WORKERS=0` runs it in this process alone.
 WORKERS ?= auto
+# compileall: the project's own modules are imported by every worker and every process a test
+# starts; compiled once here (0.3 CPU s), none of them compiles them again (with
+# PYTHONDONTWRITEBYTECODE set, each would, every time).
 test: $(VENV)/.dev
 	$(BIN)/ruff check .
+	$(BIN)/python -m compileall -q torchpref envs
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 # The CUDA tests (each compares its results with the CPU's) on a machine with an NVIDIA GPU: the
