@@ -1,4 +1,7 @@
-"""The README's and the docs' examples run as a user runs them, and print what the docs say.
+"""The docs' examples run as a user runs them, and print what the docs say.
+
+(The README's example runs in ``tests/test_readme.py``, in the same way: a fresh process with a
+user's environment, its printed line checked, and its queries compared with ``torchpref run``'s.)
 
 A ```` ```python ```` block counts as an example when it starts with an import; the other blocks
 are signatures (``fn(psi: Tensor [K, d], ...) -> ...``) and are only listed. Each page's examples
@@ -34,7 +37,7 @@ import pytest
 from .conftest import installed_command
 
 ROOT = Path(__file__).resolve().parents[1]
-FILES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+FILES = sorted((ROOT / "docs").glob("*.md"))  # the README's example: tests/test_readme.py
 NEEDS = {"tasks_mujoco.md": "mujoco"}  # the envs extra: imported here, so a missing one fails
 QUICKSTART = ROOT / "docs" / "quickstart.md"
 COMMAND_SECONDS = 240  # per command of the quickstart (each takes a few seconds)
@@ -214,9 +217,9 @@ def same_line(printed: str, documented: str) -> bool:
 
 def test_the_readme_and_the_docs_have_examples():
     names = {p.values[0].name for p in EXAMPLES}
-    assert {"README.md", "nonbatch.md", "selectors.md", "tasks.md", "quickstart.md"} <= names
+    assert {"nonbatch.md", "selectors.md", "tasks.md", "quickstart.md"} <= names
     documented = {p.values[0].name for p in EXAMPLES if p.values[2]}
-    assert {"README.md", "own_data.md"} <= documented  # the pages that state a printed line
+    assert {"own_data.md"} <= documented  # the pages that state a printed line
 
 
 def test_a_printed_line_is_compared_word_for_word_and_figure_by_figure():
