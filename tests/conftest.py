@@ -320,6 +320,7 @@ GROUPS = {
 }  # fmt: skip
 
 
+@pytest.hookimpl(optionalhook=True)  # a hook of pytest-xdist: no error when it is not loaded
 def pytest_xdist_make_scheduler(config, log):
     if config.getvalue("dist") != "loadfile":
         return None
