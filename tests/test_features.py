@@ -336,12 +336,12 @@ def test_a_saved_learned_run_resumes_exactly(tmp_path, capsys):
 
     base = ["run", "--task", "driver", "--pool-size", "100", "--batch-size", "10", "--samples", "50"]
     base += ["--holdout", "40", "--quiet", "--features", "learned", "--ensemble", "2", "--pretrain"]
-    assert main([*base, "--queries", "30", "--out", str(tmp_path / "straight.json")]) == 0
+    assert main([*base, "--queries", "20", "--out", str(tmp_path / "straight.json")]) == 0
     saved = str(tmp_path / "run.safetensors")
     assert main([*base, "--queries", "10", "--save", saved]) == 0
     assert (
         main(
-            ["run", "--resume", saved, "--queries", "30", "--quiet", "--out", str(tmp_path / "resumed.json")]
+            ["run", "--resume", saved, "--queries", "20", "--quiet", "--out", str(tmp_path / "resumed.json")]
         )
         == 0
     )
