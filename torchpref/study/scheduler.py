@@ -3,13 +3,15 @@
 A round takes every participant whose batch is due at its start (a batch is due when all the
 participant's queries are answered and fewer than N were asked, or the last answers are not
 yet in a checkpoint) and, for each, tells the learner the new answers, asks the next batches
-of all of them together, renders any clips they lack and stores each participant's queries
-with their learner's checkpoint in one transaction. :meth:`Scheduler.run_rounds` runs rounds
-back to back for as long as anyone is due (continuous batching) and otherwise waits for
-another connection's commit (``PRAGMA data_version``): it learns of answers from the database
-alone, so it can run in a process of its own (:mod:`torchpref.study.rounds`). It publishes its
-state in the database (the round running, the measured round times, the back-offs), from
-which the server tells a waiting page when to ask again.
+of all of them together (computing as much as the study's ``population`` setting says:
+:class:`~torchpref.population.PopulationScoring`), renders any clips they lack and stores each
+participant's queries with their learner's checkpoint in one transaction.
+:meth:`Scheduler.run_rounds` runs rounds back to back for as long as anyone is due (continuous
+batching) and otherwise waits for another connection's commit (``PRAGMA data_version``): it
+learns of answers from the database alone, so it can run in a process of its own
+(:mod:`torchpref.study.rounds`). It publishes its state in the database (the round running,
+the measured round times, the back-offs), from which the server tells a waiting page when to
+ask again.
 
 A learner is kept in memory between batches; after a restart it is restored from its latest
 checkpoint (its content digests checked, and checked against the answer log) and told the
