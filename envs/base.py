@@ -44,6 +44,9 @@ class Task(ABC):
     # False where autograd through the rollout costs more than the features surrogate
     # (torchpref.surrogate): non-batch synthesis then optimises through the surrogate.
     cheap_gradients: bool = True
+    # True where the surrogate (polished through autograd when the gradients are cheap) finds
+    # as good a query faster than autograd alone (Driver: measured in benchmarks/bench_synthesis.py).
+    surrogate_synthesis: bool = False
     version: int = 1
     pool_chunk: int = 10_000  # pairs per pool chunk: smaller for slow simulators (resume granularity)
 

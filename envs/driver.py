@@ -71,6 +71,7 @@ class Driver(Task):
     name = "driver"
     feature_names = ("staying_in_lane", "keeping_speed", "heading", "collision_avoidance")
     differentiable = True
+    surrogate_synthesis = True  # the polished surrogate: ~3x quicker than autograd, same queries
     version = 1
     horizon = HORIZON
 

@@ -318,6 +318,25 @@ def test_black_box_task_optimises_through_a_surrogate_and_asks_an_exact_query():
     assert result.value >= 0.98 * fd.value
 
 
+def test_a_differentiable_task_that_asks_for_the_surrogate_gets_it_polished_through_autograd():
+    task = SmoothTask(differentiable=True)
+    task.surrogate_synthesis = True
+    objective = objectives(3, seed=31)["info_gain"]
+    pool = random_pool(task, 200, seed=32)
+    polished = synthesize_query(task, objective, pool=pool, generator=gen(33))
+    assert polished.gradient == "surrogate"
+    raw = synthesize_query(task, objective, pool=pool, generator=gen(33), polish=0)
+    exact = synthesize_query(task, objective, pool=pool, generator=gen(33), gradient="autograd")
+    # the polish starts from the surrogate's best candidates, so it only adds better ones
+    assert polished.value >= raw.value - 1e-12 and polished.value >= 0.999 * exact.value
+    phi = task.features(polished.inputs)
+    torch.testing.assert_close(polished.psi, phi[0] - phi[1], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="polish refines surrogate candidates"):
+        synthesize_query(task, objective, pool=pool, gradient="autograd", polish=2)
+    with pytest.raises(ValueError, match="polish refines surrogate candidates"):
+        synthesize_query(SmoothTask(differentiable=False), objective, pool=pool, polish=1)
+
+
 def test_surrogate_fit_checks_its_rows():
     task = SmoothTask(differentiable=False)
     x = task.sample_inputs(30, generator=gen(27), dtype=torch.float64)

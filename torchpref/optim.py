@@ -207,6 +207,7 @@ def synthesize_query(
     generator: torch.Generator | None = None,
     min_separation: float = 1e-3,
     gradient: str = "auto",
+    polish: int | None = None,
     max_evals: int | None = None,
     fd_step: float = 1e-6,
     dtype: torch.dtype = torch.float64,
@@ -233,8 +234,14 @@ def synthesize_query(
             (its fixed default seed), so calls are deterministic either way.
         min_separation: queries with ``|psi| < min_separation`` (A and B coincide) are
             penalised during the search and never returned; 0 turns the guard off.
-        gradient: ``"auto"`` (autograd when ``task.differentiable``), ``"autograd"`` or
-            ``"finite_difference"`` (forces SciPy's L-BFGS-B with finite differences).
+        gradient: ``"auto"`` (autograd where ``task.differentiable`` and its gradients are
+            cheap and the task does not ask for the surrogate, else the features surrogate),
+            ``"autograd"``, ``"surrogate"`` or ``"finite_difference"`` (forces SciPy's
+            L-BFGS-B with finite differences).
+        polish: surrogate only: how many of the best candidates (by the true objective) are
+            then optimised a few more L-BFGS iterations through the task itself with
+            autograd (default 2 where the task is differentiable with cheap gradients, else
+            0: the surrogate's optimum is near the true one, the polish closes the gap).
         max_evals: finite differences only: evaluation cap per start (default
             ``max_iter * (4 z + 2)``, about two gradients per iteration).
         fd_step: finite differences only: the step as a fraction of each input's range.
@@ -253,7 +260,8 @@ def synthesize_query(
     if gradient not in ("auto", *GRADIENTS):
         raise UnknownNameError(f"unknown gradient '{gradient}'; known: auto, {', '.join(GRADIENTS)}")
     if gradient == "auto":
-        gradient = "autograd" if task.differentiable and task.cheap_gradients else "surrogate"
+        autograd = task.differentiable and task.cheap_gradients and not task.surrogate_synthesis
+        gradient = "autograd" if autograd else "surrogate"
     if gradient == "autograd" and not task.differentiable:
         raise UnsupportedError(
             f"task '{task.name}' is not differentiable; use gradient='finite_difference' (or 'auto')"
@@ -263,6 +271,13 @@ def synthesize_query(
     pool_default = 1 if fd else 8 if gradient == "surrogate" else 4
     pool_starts = check_count(pool_starts, pool_default, "pool_starts", minimum=0)
     max_iter = check_count(max_iter, 20 if fd else 50, "max_iter", minimum=1)
+    can_polish = gradient == "surrogate" and task.differentiable
+    polish = check_count(polish, 2 if can_polish and task.cheap_gradients else 0, "polish", minimum=0)
+    if polish and not can_polish:
+        raise UnsupportedError(
+            "polish refines surrogate candidates with autograd: it needs gradient='surrogate' on a "
+            "differentiable task"
+        )
     if not (isinstance(min_separation, (int, float)) and min_separation >= 0):
         raise ValidationError(f"min_separation must be a number >= 0, got {min_separation!r}")
     if not fd_step > 0:
@@ -312,6 +327,9 @@ def synthesize_query(
             module.box.theta.copy_(theta)
             found = module.inputs()
         optimised = [found, snap_to_bounds(found, low, high)]
+    if polish:
+        found = torch.cat([init, *optimised])
+        optimised.append(_polished(task, objective, found, polish, low, high, min_separation))
 
     # Choose among the starts as given and the optimised points, by the true objective.
     candidates = torch.cat([init, *optimised])
@@ -341,6 +359,29 @@ def synthesize_query(
         starts=S,
         source=sources[i],
     )
+
+
+POLISH_ITER = 15
+
+
+def _polished(
+    task: Task, objective, candidates: Tensor, count: int, low: Tensor, high: Tensor, min_separation: float
+) -> Tensor:
+    """The ``count`` best of ``candidates [S, 2, z]`` by the true objective, optimised further.
+
+    A few L-BFGS iterations through the task itself (autograd), from the surrogate's answers:
+    ``[2 * count, 2, z]`` (each polished point and its bound-snapped copy).
+    """
+    with torch.no_grad():
+        values, psi = query_values(task, objective, candidates)
+    values = torch.where(psi.norm(dim=-1) >= min_separation, values, torch.full_like(values, -math.inf))
+    best = candidates[torch.topk(values, min(count, candidates.shape[0])).indices]
+    module = QueryModule(task, objective, best, low, high, min_separation)
+    theta, _ = maximise_lbfgs(module.values, module.box.theta, POLISH_ITER)
+    with torch.no_grad():
+        module.box.theta.copy_(theta)
+        found = module.inputs()
+    return torch.cat([found, snap_to_bounds(found, low, high)])
 
 
 def _best_pool_queries(
