@@ -130,6 +130,7 @@ BAD_CONFIGS = {
     '[[tasks]]\nname = "lunar_volcano"\n': "unknown task 'lunar_volcano'; known:",
     '[[tasks]]\nname = "lds"\n[[methods]]\nmethod = "dpp"\nobjective = "luck"\n': "unknown objective 'luck'",
     "seeds = [\n": "not valid TOML",
+    '[[tasks]]\nname = "lds"\n[[methods]]\nmethod = "dpp"\nsynthesis = "surrogate"\n': "does not apply to",
 }
 
 

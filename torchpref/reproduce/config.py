@@ -43,6 +43,8 @@ class MethodSpec:
         batch_size: b (None: the experiment's; 1 for nonbatch).
         queries: N for this method (None: the experiment's).
         seeds: at most this many seeds for this method (None: all).
+        synthesis: how the non-batch method searches for its query (``torchpref run
+            --synthesis``; None: the run's default, ``auto``).
     """
 
     label: str
@@ -52,6 +54,11 @@ class MethodSpec:
     batch_size: int | None = None
     queries: int | None = None
     seeds: int | None = None
+    synthesis: str | None = None
+
+
+# MethodSpec fields that are run settings of the method's runs, given when set
+METHOD_OPTIONS = ("objective", "likelihood", "synthesis")
 
 
 @dataclass(frozen=True)
@@ -155,6 +162,7 @@ _TYPES: dict[str, tuple[type, ...]] = {  # key -> accepted TOML types (bool is n
     "method": (str,),
     "objective": (str,),
     "likelihood": (str,),
+    "synthesis": (str,),
 }
 
 
@@ -350,7 +358,7 @@ def _check_learner(where: str, exp: Experiment, method: MethodSpec, batch_size: 
         "batch_size": batch_size,
         "samples": exp.samples,
     }
-    settings.update({k: getattr(method, k) for k in ("objective", "likelihood") if getattr(method, k)})
+    settings.update({k: getattr(method, k) for k in METHOD_OPTIONS if getattr(method, k)})
     try:
         LearnerSpec.from_settings(settings)
     except SpecError as err:  # in the config's words: its keys as written in TOML

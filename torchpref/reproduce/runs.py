@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .config import NONBATCH, ConfigError, Experiment, method_for
+from .config import METHOD_OPTIONS, NONBATCH, ConfigError, Experiment, method_for
 
 # ---- the runs ---------------------------------------------------------------------------------
 
@@ -60,7 +60,7 @@ def plan_runs(exp: Experiment, seeds: int | None = None) -> list[RunSpec]:
                     if getattr(task, key) is not None:
                         given.append(("task_dim" if key == "dim" else key, getattr(task, key)))
                 given += [("pool_seed", exp.pool_seed), ("method", m.method)]
-                given += [(k, getattr(m, k)) for k in ("objective", "likelihood") if getattr(m, k)]
+                given += [(k, getattr(m, k)) for k in METHOD_OPTIONS if getattr(m, k)]
                 given += [("batch_size", b), ("queries", queries), ("samples", exp.samples)]
                 given += [("user", exp.user), ("user_beta", float(exp.user_beta))]
                 given += [("holdout", task.holdout), ("seed", seed), *exp.settings]
