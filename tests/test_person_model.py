@@ -18,7 +18,7 @@ import torch
 
 from torchpref import ActiveLearner, QueryPool, SimulatedUser, envs
 from torchpref.errors import UnknownNameError, UnsupportedError, ValidationError
-from torchpref.likelihood import reference_beta
+from torchpref.likelihood import reference_beta, reference_metric
 from torchpref.posterior import make_sampler
 from torchpref.users import beta_for_agreement, oracle_agreement
 
@@ -41,14 +41,19 @@ def person_data(n: int = 25, beta: float = 6.0, seed: int = 0):
     return psi.float(), answers
 
 
-def grid_truth(psi, answers, median: float = MEDIAN, sigma: float = SIGMA):
-    """Grid points ``(angle [G], log beta [G])`` and their posterior weights ``[G]``."""
+def grid_truth(psi, answers, median: float = MEDIAN, sigma: float = SIGMA, metric=None):
+    """Grid points ``(angle [G], log beta [G])`` and their posterior weights ``[G]``.
+
+    ``metric`` ``[2, 2]``: the prior median of beta at direction ``u`` is ``median / sqrt(u' A u)``.
+    """
     theta = np.linspace(-math.pi, math.pi, 721)[:-1]
     log_beta = np.linspace(math.log(median) - 7 * sigma, math.log(median) + 7 * sigma + 3, 701)
     T, L = (a.ravel() for a in np.meshgrid(theta, log_beta, indexing="ij"))
     V = np.stack([np.cos(T), np.sin(T)], 1) * np.exp(L)[:, None]
     y = V @ (psi.double().numpy() * answers.double().numpy()[:, None]).T
-    log_p = -np.logaddexp(0.0, -y).sum(1) - 0.5 * ((L - math.log(median)) / sigma) ** 2
+    U = np.stack([np.cos(T), np.sin(T)], 1)
+    centre = math.log(median) - (0 if metric is None else 0.5 * np.log(((U @ metric) * U).sum(1)))
+    log_p = -np.logaddexp(0.0, -y).sum(1) - 0.5 * ((L - centre) / sigma) ** 2
     p = np.exp(log_p - log_p.max())
     return T, L, p / p.sum()
 
@@ -155,6 +160,39 @@ def test_the_joint_sampler_warm_starts_and_draws_participants_alone_or_together(
         alone = sampler.sample(x, a, 300, torch.Generator().manual_seed(p))
         assert torch.equal(together[p].beta, alone.beta) and torch.equal(together[p].samples, alone.samples)
     assert not torch.equal(together[0].beta, together[1].beta)
+
+
+def test_a_prior_median_per_direction_matches_the_grid_and_is_checked(tmp_path):
+    psi, answers = person_data(12, beta=3.0)
+    A = np.array([[1.8, 0.0], [0.0, 0.2]])  # the second feature spreads a third of the first
+    truth = grid_truth(psi, answers, metric=A)
+    options = {"prior": "scaled", "beta_median": MEDIAN, "beta_sigma": SIGMA}
+    sampler = make_sampler("adaptive_metropolis", 2, "softmax", beta_metric=A.tolist(), **options)
+    out = sampler.sample(psi, answers, 2000, torch.Generator().manual_seed(0))
+    assert_joint_matches(out.samples, out.beta, truth)
+    plain = make_sampler("adaptive_metropolis", 2, "softmax", **options)
+    out = plain.sample(psi, answers, 2000, torch.Generator().manual_seed(0))
+    with pytest.raises(AssertionError, match="log beta mean off|joint histogram off|mean direction off"):
+        assert_joint_matches(out.samples, out.beta, truth)
+    # the population path and NUTS's start use the same prior: participants drawn together match
+    data = [(psi, answers), (psi[:6], -answers[:6])]
+    together = sampler.sample_many(data, 200, [torch.Generator().manual_seed(p) for p in range(2)])
+    alone = sampler.sample(psi[:6], -answers[:6], 200, torch.Generator().manual_seed(1))
+    assert torch.equal(together[1].beta, alone.beta)
+    for bad, message in (([[1.0, 2.0], [0.0, 1.0]], "symmetric positive-definite"), ([[1.0]], "2 x 2")):
+        with pytest.raises(ValidationError, match=message):
+            make_sampler("adaptive_metropolis", 2, "softmax", beta_metric=bad, **options)
+    assert reference_metric(torch.tensor([[3.0, 0.0], [0.0, 1.0]])).trace().item() == pytest.approx(2.0)
+    # a learner with it saves and loads it
+    pool = QueryPool.sample(envs.make("lds", dim=2), 200, seed=0)
+    metric = make_sampler(
+        "adaptive_metropolis", 2, "softmax", beta_metric=reference_metric(pool.psi), **options
+    )
+    learner = ActiveLearner(pool, sampler=metric, num_samples=50, batch_size=5, seed=0)
+    learner.tell(*_answers(learner, learner.ask(), torch.tensor([0.6, 0.8])))
+    learner.save(tmp_path / "metric.safetensors")
+    again = ActiveLearner.load(tmp_path / "metric.safetensors", pool)
+    assert again.sampler.beta_metric == metric.beta_metric and again.sampler.beta_metric is not None
 
 
 def test_the_scaled_prior_refuses_a_fixed_beta_and_bad_states():

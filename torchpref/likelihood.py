@@ -276,6 +276,43 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     return 1.0 / median
 
 
+def reference_metric(psi: Tensor) -> Tensor:
+    """How the pool's answers scale with the direction of ``w``: ``A = d C / trace(C)``.
+
+    ``C`` is the pool's second moment of ``psi``, so ``u' A u`` is the mean square of
+    ``u . psi`` at a unit direction ``u`` relative to its average over directions (1 on a pool
+    whose features spread alike; far from 1 where one feature's spread dominates; ``C`` gains
+    ``1e-6`` of its mean eigenvalue on the diagonal, so a feature that never varies still
+    gives a positive-definite ``A``). The prior
+    of an inferred beta divides its median by ``sqrt(u' A u)`` (the sampler's
+    ``beta_metric``), so the prior expects one agreement with the oracle on every direction.
+    Deterministic; every row counts (one ``[d, d]`` product).
+
+    Args:
+        psi: ``[K, d]`` feature differences of the pool (any float dtype, any device).
+
+    Returns:
+        ``[d, d]`` float64 CPU tensor, symmetric positive-definite with trace ``d``.
+
+    Raises:
+        ValidationError: an empty pool, or one whose rows are all zero.
+
+    >>> reference_metric(torch.tensor([[3.0, 0.0], [0.0, 1.0]]))
+    tensor([[1.8000, 0.0000],
+            [0.0000, 0.2000]], dtype=torch.float64)
+    """
+    check_matrix(psi, "psi")
+    if psi.shape[0] == 0:
+        raise ValidationError("reference_metric needs a pool with at least one query")
+    rows = psi.detach().cpu().double()
+    C = rows.T @ rows / rows.shape[0]
+    mean = float(C.trace()) / C.shape[0]
+    if not mean > 0:
+        raise ValidationError("reference_metric needs a pool whose queries differ (every psi here is 0)")
+    C = C + 1e-6 * mean * torch.eye(C.shape[0], dtype=C.dtype)
+    return C * (C.shape[0] / C.trace())
+
+
 def answer_probability(psi: Tensor, W: Tensor, beta: float = 1.0) -> Tensor:
     """``P(I = +1 | w)`` under Bradley-Terry: ``psi [N, d]``, ``W [M, d]`` -> ``[N, M]``.
 

@@ -106,6 +106,8 @@ class Saving:
                 continue
             if key in ("beta_median", "beta_sigma") and not sampler.infers_beta:
                 continue  # the prior of an inferred beta: no option of a fixed-beta sampler's file
+            if key == "beta_metric" and sampler.beta_metric is None:
+                continue  # its default: files from before the option read the same
             if key == "dtype":
                 options[key] = str(sampler.dtype).removeprefix("torch.")
             elif key == "initial_cov":

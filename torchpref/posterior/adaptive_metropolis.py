@@ -22,6 +22,7 @@ Random numbers are drawn in blocks from a device generator seeded from the calle
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -105,6 +106,7 @@ class AdaptiveMetropolisChain(Sampler):
         prior: str = "ball",
         beta_median: float = 1.0,
         beta_sigma: float = 1.5,
+        beta_metric: Sequence[Sequence[float]] | Tensor | None = None,
         burn_in: int = 1000,
         thin: int = 50,
         initial_cov: float | Tensor = 1e-4,
@@ -123,6 +125,7 @@ class AdaptiveMetropolisChain(Sampler):
             prior=prior,
             beta_median=beta_median,
             beta_sigma=beta_sigma,
+            beta_metric=beta_metric,
         )
         self.burn_in = _check_int(burn_in, "burn_in", 0)
         self.thin = _check_int(thin, "thin", 1)
@@ -315,6 +318,7 @@ class AdaptiveMetropolis(Sampler):
         prior: str = "ball",
         beta_median: float = 1.0,
         beta_sigma: float = 1.5,
+        beta_metric: Sequence[Sequence[float]] | Tensor | None = None,
         num_chains: int = 100,
         warmup: int = 300,
         warm_warmup: int = 100,
@@ -335,6 +339,7 @@ class AdaptiveMetropolis(Sampler):
             prior=prior,
             beta_median=beta_median,
             beta_sigma=beta_sigma,
+            beta_metric=beta_metric,
         )
         self.num_chains = _check_int(num_chains, "num_chains", 2)
         self.warmup = _check_int(warmup, "warmup", 0)
@@ -456,14 +461,14 @@ class AdaptiveMetropolis(Sampler):
         rows, strict, tie = _pad_rows([self.split_rows(psi, answers) for psi, answers in data], d)
         sphere = self.prior == "sphere"
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
-        log_median, sigma = math.log(self.beta_median), self.beta_sigma
+        sigma = self.beta_sigma
 
         def log_target(X: Tensor, first: bool = False) -> Tensor:  # [G, C, D] -> [G, C]
             if self.infers_beta:
                 z, lam = X[..., :d], X[..., d]
                 sq = z.square().sum(-1)
                 W = z * (lam.exp() / sq.sqrt().clamp_min(torch.finfo(dt).tiny))[..., None]
-                log_prior = -0.5 * (sq + ((lam - log_median) / sigma).square())
+                log_prior = -0.5 * (sq + ((lam - self.log_beta_median(z)) / sigma).square())
                 return _log_lik(self.noise, W, rows, strict, tie) + log_prior
             sq = X.square().sum(-1)
             if sphere:

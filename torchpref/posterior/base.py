@@ -96,6 +96,12 @@ class Sampler(ABC):
             module docstring.
         beta_median: under ``"scaled"``, the prior median of ``beta`` (``> 0``).
         beta_sigma: under ``"scaled"``, the prior standard deviation of ``log beta`` (``> 0``).
+        beta_metric: under ``"scaled"``, optional ``[d, d]`` symmetric positive-definite
+            matrix ``A`` with trace ``d`` (nested sequences or a tensor), e.g. the pool's
+            second moment of ``psi`` rescaled: the prior median of ``beta`` at direction
+            ``u`` is then ``beta_median / sqrt(u' A u)``, so that the prior expects the same
+            agreement with the oracle whichever features the direction weighs (see
+            :meth:`log_beta_median`). ``None``: the same median on every direction.
 
     Raises:
         UnknownNameError: a ``prior`` other than ``"ball"``, ``"sphere"`` or ``"scaled"``.
@@ -117,6 +123,7 @@ class Sampler(ABC):
         prior: str = "ball",
         beta_median: float = 1.0,
         beta_sigma: float = 1.5,
+        beta_metric: Sequence[Sequence[float]] | Tensor | None = None,
     ):
         check_integer(dim, "sampler dim")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -130,6 +137,7 @@ class Sampler(ABC):
         check_positive(beta_median, "beta_median")
         check_positive(beta_sigma, "beta_sigma")
         self.beta_median, self.beta_sigma = float(beta_median), float(beta_sigma)
+        self.beta_metric, self._metric = _check_metric(beta_metric, dim)
         if self.prior == "scaled" and self.noise.name == "paper":
             raise UnsupportedError(
                 'prior "scaled" cannot infer the rationality under the paper\'s likelihood: its answer '
@@ -461,8 +469,22 @@ class Sampler(ABC):
             return torch.where(sq <= 1, torch.zeros_like(sq), torch.full_like(sq, -math.inf))
         if self.prior == "sphere":
             return -0.5 * X.square().sum(-1)
-        lam = (X[..., -1] - math.log(self.beta_median)) / self.beta_sigma
+        lam = (X[..., -1] - self.log_beta_median(X[..., :-1])) / self.beta_sigma
         return -0.5 * (X[..., :-1].square().sum(-1) + lam.square())
+
+    def log_beta_median(self, z: Tensor) -> Tensor:
+        """The prior median of ``log beta`` at directions ``z [..., d]`` -> ``[...]``.
+
+        ``log beta_median`` everywhere, or with a ``beta_metric`` ``A [d, d]`` (trace ``d``)
+        ``log beta_median - log(u' A u) / 2`` at ``u = z / |z|``: the prior then centres the
+        same agreement with the oracle on every direction, whatever its features' spread.
+        """
+        base = torch.full(z.shape[:-1], math.log(self.beta_median), device=z.device, dtype=z.dtype)
+        if self._metric is None:
+            return base
+        A = self._metric.to(device=z.device, dtype=z.dtype)
+        quad = ((z @ A) * z).sum(-1) / z.square().sum(-1).clamp_min(torch.finfo(z.dtype).tiny)
+        return base - 0.5 * quad.log()
 
     def log_density(self, X: Tensor, signed_psi: Tensor, tie_psi: Tensor | None = None) -> Tensor:
         """Unnormalised log posterior of chain states ``X [C, width]`` -> ``C``, under the prior.
@@ -482,7 +504,8 @@ class Sampler(ABC):
             return torch.randn(num, self.dim, generator=generator, device=self.device, dtype=self.dtype)
         if self.prior == "scaled":
             x = torch.randn(num, self.dim + 1, generator=generator, device=self.device, dtype=self.dtype)
-            return torch.cat([x[:, :-1], math.log(self.beta_median) + self.beta_sigma * x[:, -1:]], 1)
+            lam = self.log_beta_median(x[:, :-1])[:, None] + self.beta_sigma * x[:, -1:]
+            return torch.cat([x[:, :-1], lam], 1)
         return self.uniform_ball(num, generator)
 
     def make_samples(
@@ -554,3 +577,18 @@ def make_sampler(
             f"unknown option(s) {', '.join(unknown)} for sampler '{name}'; valid: {', '.join(valid)}"
         )
     return cls(dim, likelihood, beta, device=device, **options)
+
+
+def _check_metric(metric, dim: int) -> tuple[tuple[tuple[float, ...], ...] | None, Tensor | None]:
+    """``beta_metric`` as saved (nested tuples) and as used (a float64 tensor), or ``(None, None)``."""
+    if metric is None:
+        return None, None
+    try:
+        A = torch.as_tensor(metric, dtype=torch.float64).detach().cpu()
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValidationError(f"beta_metric must be a {dim} x {dim} matrix of numbers: {err}") from None
+    if A.shape != (dim, dim) or not bool(torch.isfinite(A).all()):
+        raise ValidationError(f"beta_metric must be a finite {dim} x {dim} matrix, got {tuple(A.shape)}")
+    if not torch.allclose(A, A.T, rtol=1e-9, atol=1e-12) or float(torch.linalg.eigvalsh(A)[0]) <= 0:
+        raise ValidationError("beta_metric must be symmetric positive-definite")
+    return tuple(tuple(float(v) for v in row) for row in A.tolist()), A

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -121,6 +122,7 @@ class NUTS(Sampler):
         prior: str = "ball",
         beta_median: float = 1.0,
         beta_sigma: float = 1.5,
+        beta_metric: Sequence[Sequence[float]] | Tensor | None = None,
         warmup: int = 300,
         target_accept: float = 0.8,
         max_tree_depth: int = 10,
@@ -140,6 +142,7 @@ class NUTS(Sampler):
             prior=prior,
             beta_median=beta_median,
             beta_sigma=beta_sigma,
+            beta_metric=beta_metric,
         )
         check_integer(warmup, "warmup", low=0)
         if not 0 < target_accept < 1:
@@ -195,7 +198,7 @@ class NUTS(Sampler):
         if sphere:
             v0 = v0 / self.init_scale  # z ~ N(0, I), from the same draw
         if self.infers_beta:  # log beta from its prior, from the same draw
-            v0[-1] = math.log(self.beta_median) + self.beta_sigma * v0[-1]
+            v0[-1] = self.log_beta_median(v0[:-1]) + self.beta_sigma * v0[-1]
         warm = self.warm_start and init is not None
         if warm:
             v0 = init.samples[-1].clone() if sphere else ball_inverse(init.samples[-1])

@@ -10,6 +10,9 @@ Every cell compares, paired (same pool, same ``w_true``, same first batch, same 
 * ``fixed1``: the old default, ``beta = 1`` fixed, prior ``ball``, information gain;
 * ``paper``: the paper's configuration (volume removal, its likelihood, ``beta = 1``, ball);
 * ``prior_<median>_<sigma>``: the default with another prior on beta (a sensitivity screen).
+* ``default_metric``: the default with the prior median of beta set per direction (the
+  sampler's ``beta_metric`` from :func:`torchpref.likelihood.reference_metric`, so that the prior
+  expects one agreement with the oracle on every direction; a screen, run by name).
 
 Users: the oracle, softmax users agreeing with the oracle on 95%, 85% and 70% of the pool's
 pairs (their beta from :func:`torchpref.users.beta_for_agreement`, so they are alike across
@@ -49,6 +52,7 @@ TASKS: dict[str, dict[str, Any]] = {
 }
 USERS = ("oracle", "agree95", "agree85", "agree70", "weak")
 LEARNERS = ("default", "default_joint", "default_vr", "informed", "fixed1", "paper")
+SCREENS = ("default_metric",)  # learners run by name only (--learners default_metric)
 ORACLE_BETAS = (10.0, 30.0, 100.0)
 BATCH, SAMPLES = 10, 1000
 CHECKPOINTS = (50, 100, 200)
@@ -80,7 +84,7 @@ def draw_w_true(dim: int, seed: int):
 def learner_options(learner: str, user: str, beta: float | None) -> dict[str, Any]:
     """``ActiveLearner`` keywords of one learner against one user."""
     weak = {"likelihood": "weak", "objective": "information_gain", "delta": 1.0} if user == "weak" else {}
-    if learner == "default":
+    if learner in ("default", "default_metric"):
         return {**weak}
     if learner.startswith("prior_"):  # prior_<median>_<sigma>: the default with another beta prior
         median, sigma = (float(v) for v in learner.split("_")[1:])
@@ -97,6 +101,24 @@ def learner_options(learner: str, user: str, beta: float | None) -> dict[str, An
     if learner == "paper":
         return {"objective": "volume_removal", "likelihood": "paper", "beta": 1.0, "prior": "ball"}
     raise ValueError(f"unknown learner {learner!r}")
+
+
+def metric_sampler(pool, user: str):
+    """The default's sampler with the prior median of beta set per direction (``beta_metric``)."""
+    from torchpref.learner import DEFAULT_BETA_PRIOR
+    from torchpref.likelihood import make_noise_model, reference_beta, reference_metric
+    from torchpref.posterior import make_sampler
+
+    median, sigma = DEFAULT_BETA_PRIOR
+    return make_sampler(
+        "adaptive_metropolis",
+        pool.dim,
+        likelihood=make_noise_model("weak", 1.0, delta=1.0) if user == "weak" else "softmax",
+        prior="scaled",
+        beta_median=median * reference_beta(pool.psi),
+        beta_sigma=sigma,
+        beta_metric=reference_metric(pool.psi),
+    )
 
 
 def _is_prior(name: str) -> bool:
@@ -172,6 +194,7 @@ def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
     )
     queries = 20 if quick else TASKS[task]["queries"]
     options = learner_options(learner, user, beta)
+    sampler = {"sampler": metric_sampler(pool, user)} if learner == "default_metric" else {}
     active = ActiveLearner(
         pool,
         batch_size=5 if quick else BATCH,
@@ -180,6 +203,7 @@ def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
         seed=seed,
         task=made,
         **options,
+        **sampler,
     )
     start = time.perf_counter()
     records = active.run(simulated, queries)
@@ -245,7 +269,7 @@ def summarise(runs: list[dict[str, Any]], checkpoints=CHECKPOINTS) -> dict[str, 
         priors = sorted(name for name in learners if name.startswith("prior_"))
         row["priors"] = priors
         row["seeds"] = len(learners.get("default", {}))
-        for name in ("default", "default_joint", "default_vr", "informed", "fixed1", "paper", *priors):
+        for name in (*LEARNERS, *SCREENS, *priors):
             for n in checkpoints:
                 values = [at(r, n) for r in learners.get(name, {}).values() if at(r, n) is not None]
                 if values:
@@ -257,6 +281,16 @@ def summarise(runs: list[dict[str, Any]], checkpoints=CHECKPOINTS) -> dict[str, 
                 diffs = [a - b for a, b in pairs if a is not None and b is not None]
                 if diffs:
                     row[f"default-{name}@{label}"] = mean_se(diffs)
+        for name in ("default", "informed", "paper"):  # the direction-aware prior against them
+            seeds = sorted(set(learners.get("default_metric", {})) & set(learners.get(name, {})))
+            diffs = [at(learners["default_metric"][s], late) - at(learners[name][s], late) for s in seeds]
+            if len(diffs) > 1:
+                row[f"default_metric-{name}@late"] = mean_se(diffs)
+        if user != "oracle" and "default_metric" in learners:
+            found = [
+                (at(r, late, "beta_interval"), r["user_beta"]) for r in learners["default_metric"].values()
+            ]
+            row["coverage_metric"] = (sum(low <= b <= high for (low, high), b in found), len(found))
         if user != "oracle" and "default" in learners:
             found = [(at(r, late, "beta_interval"), r["user_beta"]) for r in learners["default"].values()]
             covered = [low <= beta <= high for (low, high), beta in (f for f in found if f[0] is not None)]
@@ -314,6 +348,20 @@ def write_report(out: Path, checkpoints=CHECKPOINTS) -> str:
             for name in ("default", *names):
                 cols.append(f"{fmt(row.get(f'{name}@{e}'))} / {fmt(row.get(f'{name}@{n}'))}")
             lines.append("| " + " | ".join(cols) + " |")
+    metric = [row for row in summary["cells"] if row.get(f"default_metric@{n}")]
+    if metric:  # the prior median of beta per direction (beta_metric), against the default
+        head = [
+            "task", "user", f"β per direction @{e} / @{n}", f"− default @{n}", f"− informed @{n}",
+            f"− paper @{n}", f"β 90% covers true @{n}",
+        ]  # fmt: skip
+        lines += ["", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+        for row in metric:
+            cov = row.get("coverage_metric")
+            cols = [row["task"], row["user"]]
+            cols.append(f"{fmt(row.get(f'default_metric@{e}'))} / {fmt(row.get(f'default_metric@{n}'))}")
+            cols += [fmt(row.get(f"default_metric-{name}@late")) for name in ("default", "informed", "paper")]
+            cols.append("-" if not cov else f"{cov[0]}/{cov[1]}")
+            lines.append("| " + " | ".join(cols) + " |")
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(text)
@@ -328,6 +376,7 @@ LABELS = {
     "informed": "told the true β",
     "fixed1": "old default (β = 1 fixed)",
     "paper": "the paper's configuration",
+    "default_metric": "β inferred, prior median per direction",
 }
 
 
@@ -375,9 +424,10 @@ def plot_report(out: Path) -> list[Path]:
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("alignment (mean ± s.e. over seeds)")
         handles, labels = axes[0][0].get_legend_handles_labels()
-        fig.legend(
-            handles, labels, loc="upper center", ncol=len(labels), fontsize=8, bbox_to_anchor=(0.5, -0.02)
-        )
+        if labels:
+            fig.legend(
+                handles, labels, loc="upper center", ncol=len(labels), fontsize=8, bbox_to_anchor=(0.5, -0.02)
+            )
         path = out / f"alignment_{task}.png"
         fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
@@ -410,7 +460,7 @@ def plot_report(out: Path) -> list[Path]:
 
 def unknown_name(tasks, users, learners) -> str | None:
     """What is wrong with these names of tasks, users and learners (None: all known)."""
-    kinds = zip((tasks, users, learners), (TASKS, USERS, LEARNERS), ("task", "user", "learner"))
+    kinds = zip((tasks, users, learners), (TASKS, USERS, LEARNERS + SCREENS), ("task", "user", "learner"))
     for values, known, what in kinds:
         unknown = [v for v in values if v not in known and not (what == "learner" and _is_prior(v))]
         if unknown:
