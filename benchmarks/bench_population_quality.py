@@ -45,7 +45,12 @@ SETTINGS = [
     "samples=100,candidates=2000",
     "samples=100,candidates=1000",
     "samples=200,candidates=10000,coarse_samples=50,keep=1000",
-]
+    "samples=50,candidates=1000",
+    "samples=100,candidates=500",
+    "samples=50,candidates=500",
+    "samples=50,candidates=200",
+    "samples=20,candidates=500",
+]  # quality.jsonl in docs/results/population: seeds 0-99 of each, 100-249 of exact and 4 more
 
 
 def run_setting(pool, seeds: list[int], setting: str, args) -> list[dict]:

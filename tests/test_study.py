@@ -17,6 +17,7 @@ from starlette.testclient import TestClient  # noqa: E402
 
 from torchpref import ActiveLearner, QueryPool, envs  # noqa: E402
 from torchpref.errors import StudyError, UnsupportedError, ValidationError  # noqa: E402
+from torchpref.population import ask_together  # noqa: E402
 from torchpref.study import SCHEMA_VERSION, Store, Study, StudyConfig, pool_identity  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.server import create_app  # noqa: E402
@@ -446,7 +447,8 @@ def test_a_participant_over_http_learns_as_the_learner_does_in_process(tmp_path,
     learner = ActiveLearner(pool, seed=config.participant_seed(1), **config.learner_options())
     in_process = []
     while learner.num_answered < config.queries:
-        batch = learner.ask(min(config.batch_size, config.queries - learner.num_answered))
+        b = min(config.batch_size, config.queries - learner.num_answered)
+        batch = ask_together([learner], [b], config.population_scoring())[0]  # as the rounds compute it
         answers = []
         for i, index in enumerate(batch.indices.tolist()):
             a, b = pool.pairs[index].tolist()

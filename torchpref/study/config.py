@@ -13,7 +13,7 @@ from ..spec import LearnerSpec
 
 ANSWERS = ("left", "right")
 SAME = "same"
-POPULATION = "samples=200,candidates=2000"
+POPULATION = "samples=50,candidates=500"
 """A new study's round scoring (:class:`~torchpref.population.PopulationScoring` text): the
 fastest setting measured within 0.005 alignment of exact scoring at N = 30
 (``benchmarks/bench_population_quality.py``). A study stored without one scores exactly."""
