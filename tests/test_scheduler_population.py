@@ -14,10 +14,12 @@ from starlette.testclient import TestClient  # noqa: E402
 from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.errors import StudyError, ValidationError  # noqa: E402
 from torchpref.population import PopulationScoring  # noqa: E402
-from torchpref.study import Study, StudyConfig, pool_identity  # noqa: E402
+from torchpref.study import Study, StudyConfig  # noqa: E402
 from torchpref.study.config import POPULATION  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.server import create_app  # noqa: E402
+
+from .test_study import make_config  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -28,10 +30,7 @@ def pool_dir(tmp_path_factory):
 
 
 def config_of(pool_dir, **kw):
-    pool = QueryPool.load(pool_dir)
-    options = dict(queries=9, batch_size=3, samples=100, clips=False)
-    options.update(kw)
-    return StudyConfig(task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), **options)
+    return make_config(pool_dir, **{"queries": 9, "clips": False, **kw})
 
 
 def test_a_new_study_takes_the_default_and_a_stored_one_without_it_is_exact(pool_dir):
