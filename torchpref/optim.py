@@ -327,15 +327,18 @@ def synthesize_query(
             module.box.theta.copy_(theta)
             found = module.inputs()
         optimised = [found, snap_to_bounds(found, low, high)]
-    if polish:
-        found = torch.cat([init, *optimised])
-        optimised.append(_polished(task, objective, found, polish, low, high, min_separation))
 
     # Choose among the starts as given and the optimised points, by the true objective.
     candidates = torch.cat([init, *optimised])
-    sources = kinds + ["optimised"] * (candidates.shape[0] - S)
     with torch.no_grad():
         values, psi = query_values(task, objective, candidates)
+    if polish:
+        polished = _polished(task, objective, candidates, values, psi, polish, low, high, min_separation)
+        with torch.no_grad():
+            more_values, more_psi = query_values(task, objective, polished)
+        candidates = torch.cat([candidates, polished])
+        values, psi = torch.cat([values, more_values]), torch.cat([psi, more_psi])
+    sources = kinds + ["optimised"] * (candidates.shape[0] - S)
     separated = psi.norm(dim=-1) >= min_separation
     if not bool(separated.any()):
         raise ValidationError(
@@ -365,15 +368,22 @@ POLISH_ITER = 15
 
 
 def _polished(
-    task: Task, objective, candidates: Tensor, count: int, low: Tensor, high: Tensor, min_separation: float
+    task: Task,
+    objective,
+    candidates: Tensor,
+    values: Tensor,
+    psi: Tensor,
+    count: int,
+    low: Tensor,
+    high: Tensor,
+    min_separation: float,
 ) -> Tensor:
-    """The ``count`` best of ``candidates [S, 2, z]`` by the true objective, optimised further.
+    """The ``count`` best of ``candidates [S, 2, z]`` by their true ``values [S]``, optimised further.
 
-    A few L-BFGS iterations through the task itself (autograd), from the surrogate's answers:
-    ``[2 * count, 2, z]`` (each polished point and its bound-snapped copy).
+    A few L-BFGS iterations through the task itself (autograd), from the surrogate's answers
+    (``psi [S, d]`` their feature differences): ``[2 * count, 2, z]`` (each polished point and
+    its bound-snapped copy).
     """
-    with torch.no_grad():
-        values, psi = query_values(task, objective, candidates)
     values = torch.where(psi.norm(dim=-1) >= min_separation, values, torch.full_like(values, -math.inf))
     best = candidates[torch.topk(values, min(count, candidates.shape[0])).indices]
     module = QueryModule(task, objective, best, low, high, min_separation)

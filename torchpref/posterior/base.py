@@ -97,7 +97,8 @@ class Sampler(ABC):
         beta_median: under ``"scaled"``, the prior median of ``beta`` (``> 0``).
         beta_sigma: under ``"scaled"``, the prior standard deviation of ``log beta`` (``> 0``).
         beta_metric: under ``"scaled"``, optional ``[d, d]`` symmetric positive-definite
-            matrix ``A`` with trace ``d`` (nested sequences or a tensor), e.g. the pool's
+            matrix ``A`` (nested sequences or a tensor; trace ``d`` keeps ``beta_median`` the
+            median's typical value over directions), e.g. the pool's
             second moment of ``psi`` rescaled: the prior median of ``beta`` at direction
             ``u`` is then ``beta_median / sqrt(u' A u)``, so that the prior expects the same
             agreement with the oracle whichever features the direction weighs (see
@@ -475,7 +476,7 @@ class Sampler(ABC):
     def log_beta_median(self, z: Tensor) -> Tensor:
         """The prior median of ``log beta`` at directions ``z [..., d]`` -> ``[...]``.
 
-        ``log beta_median`` everywhere, or with a ``beta_metric`` ``A [d, d]`` (trace ``d``)
+        ``log beta_median`` everywhere, or with a ``beta_metric`` ``A [d, d]``
         ``log beta_median - log(u' A u) / 2`` at ``u = z / |z|``: the prior then centres the
         same agreement with the oracle on every direction, whatever its features' spread.
         """
