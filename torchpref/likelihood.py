@@ -281,9 +281,9 @@ def reference_metric(psi: Tensor) -> Tensor:
 
     ``C`` is the pool's second moment of ``psi``, so ``u' A u`` is the mean square of
     ``u . psi`` at a unit direction ``u`` relative to its average over directions (1 on a pool
-    whose features spread alike; far from 1 where one feature's spread dominates; ``C`` gains
-    ``1e-6`` of its mean eigenvalue on the diagonal, so a feature that never varies still
-    gives a positive-definite ``A``). The prior
+    whose features spread alike; far from 1 where one feature's spread dominates; where ``C`` is
+    singular, a feature that never varies, it gains ``1e-6`` of its mean eigenvalue on the
+    diagonal, so ``A`` is always positive-definite). The prior
     of an inferred beta divides its median by ``sqrt(u' A u)`` (the sampler's
     ``beta_metric``), so the prior expects one agreement with the oracle on every direction.
     Deterministic; every row counts (one ``[d, d]`` product).
@@ -309,7 +309,8 @@ def reference_metric(psi: Tensor) -> Tensor:
     mean = float(C.trace()) / C.shape[0]
     if not mean > 0:
         raise ValidationError("reference_metric needs a pool whose queries differ (every psi here is 0)")
-    C = C + 1e-6 * mean * torch.eye(C.shape[0], dtype=C.dtype)
+    if float(torch.linalg.eigvalsh(C)[0]) <= 1e-9 * mean:  # a feature that never varies
+        C = C + 1e-6 * mean * torch.eye(C.shape[0], dtype=C.dtype)
     return C * (C.shape[0] / C.trace())
 
 

@@ -103,21 +103,24 @@ def learner_options(learner: str, user: str, beta: float | None) -> dict[str, An
     raise ValueError(f"unknown learner {learner!r}")
 
 
-def metric_sampler(pool, user: str):
-    """The default's sampler with the prior median of beta set per direction (``beta_metric``)."""
-    from torchpref.learner import DEFAULT_BETA_PRIOR
-    from torchpref.likelihood import make_noise_model, reference_beta, reference_metric
+def metric_sampler(default):
+    """The sampler of learner ``default`` with the prior median of beta set per direction.
+
+    The same sampler class, noise model and prior of beta, plus ``beta_metric`` from the pool
+    (:func:`torchpref.likelihood.reference_metric`).
+    """
+    from torchpref.likelihood import reference_metric
     from torchpref.posterior import make_sampler
 
-    median, sigma = DEFAULT_BETA_PRIOR
+    given = default.sampler
     return make_sampler(
-        "adaptive_metropolis",
-        pool.dim,
-        likelihood=make_noise_model("weak", 1.0, delta=1.0) if user == "weak" else "softmax",
-        prior="scaled",
-        beta_median=median * reference_beta(pool.psi),
-        beta_sigma=sigma,
-        beta_metric=reference_metric(pool.psi),
+        given.name,
+        given.dim,
+        likelihood=given.noise,
+        prior=given.prior,
+        beta_median=given.beta_median,
+        beta_sigma=given.beta_sigma,
+        beta_metric=reference_metric(default.pool.psi),
     )
 
 
@@ -194,17 +197,17 @@ def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
     )
     queries = 20 if quick else TASKS[task]["queries"]
     options = learner_options(learner, user, beta)
-    sampler = {"sampler": metric_sampler(pool, user)} if learner == "default_metric" else {}
-    active = ActiveLearner(
-        pool,
+    kwargs = dict(
         batch_size=5 if quick else BATCH,
         num_samples=100 if quick else SAMPLES,
         w_true=simulated.w_true,
         seed=seed,
         task=made,
         **options,
-        **sampler,
     )
+    active = ActiveLearner(pool, **kwargs)
+    if learner == "default_metric":  # the same learner, its sampler given the per-direction prior
+        active = ActiveLearner(pool, sampler=metric_sampler(active), **kwargs)
     start = time.perf_counter()
     records = active.run(simulated, queries)
     result = {
