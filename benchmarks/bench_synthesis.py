@@ -92,6 +92,12 @@ def main() -> None:
                     )
                     row[gradient] = (result, time.perf_counter() - start)
                 rows.append(row)
+                print(  # per query, so that a long run that is stopped still says what it measured
+                    f"{name} query {q}: "
+                    + ", ".join(f"{k} {r.value:.6g} in {s:.1f} s" for k, (r, s) in row.items()),
+                    file=sys.stderr,
+                    flush=True,
+                )
             default = [r["auto"] for r in rows]
             record = {
                 "bench": "non-batch synthesis: default vs paper-style",

@@ -30,6 +30,7 @@ from torchpref.reproduce.person_model import (  # noqa: F401 (the experiment's n
     draw_w_true,
     fmt,
     learner_options,
+    learner_spec,
     load_runs,
     mean_se,
     plot_report,

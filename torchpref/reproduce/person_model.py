@@ -82,8 +82,13 @@ def draw_w_true(dim: int, seed: int):
 
 
 def learner_options(learner: str, user: str, beta: float | None) -> dict[str, Any]:
-    """``ActiveLearner`` keywords of one learner against one user."""
-    weak = {"likelihood": "weak", "objective": "information_gain", "delta": 1.0} if user == "weak" else {}
+    """The :class:`~torchpref.spec.LearnerSpec` fields of one learner against one user.
+
+    Against the weak user every learner models ties (``weak``, ``delta = 1``) with information
+    gain, unless the learner names its own objective; the spec refuses what has no form for
+    ties (volume removal, the paper's likelihood).
+    """
+    weak = {"weak": True, "objective": "information_gain", "delta": 1.0} if user == "weak" else {}
     if learner in ("default", "default_metric"):
         return {**weak}
     if learner.startswith("prior_"):  # prior_<median>_<sigma>: the default with another beta prior
@@ -92,15 +97,38 @@ def learner_options(learner: str, user: str, beta: float | None) -> dict[str, An
     if learner == "default_joint":
         return {**weak, "beta_scoring": "joint"}
     if learner == "default_vr":
-        return {"objective": "volume_removal"}
+        return {**weak, "objective": "volume_removal"}
     if learner.startswith("informed"):
         fixed = float(learner.split("_")[1]) if "_" in learner else beta
         return {**weak, "beta": fixed, "prior": "sphere"}
     if learner == "fixed1":
         return {**weak, "beta": 1.0, "prior": "ball"}
     if learner == "paper":
-        return {"objective": "volume_removal", "likelihood": "paper", "beta": 1.0, "prior": "ball"}
+        return {**weak, "objective": "volume_removal", "likelihood": "paper", "beta": 1.0, "prior": "ball"}
     raise ValueError(f"unknown learner {learner!r}")
+
+
+def learner_spec(learner: str, user: str, beta: float | None, quick: bool = False):
+    """The :class:`~torchpref.spec.LearnerSpec` of one learner against one user, checked.
+
+    Raises:
+        SpecError: the learner has no form for the user's answers.
+    """
+    from torchpref.spec import LearnerSpec
+
+    size = {"batch_size": 5, "samples": 100} if quick else {"batch_size": BATCH, "samples": SAMPLES}
+    return LearnerSpec(**size, **learner_options(learner, user, beta))
+
+
+def applies(learner: str, user: str) -> bool:
+    """Whether ``learner`` has a form for ``user``'s answers (the spec's rules decide)."""
+    from torchpref.spec import SpecError
+
+    try:
+        learner_spec(learner, user, 1.0)
+    except SpecError:
+        return False
+    return True
 
 
 def metric_sampler(default):
@@ -138,8 +166,8 @@ def cells(tasks, users, learners, seeds: int) -> list[tuple[str, str, str, int]]
     for task in tasks:
         for user in users:
             for learner in learners:
-                if learner in ("paper", "default_vr") and user == "weak":
-                    continue  # volume removal has no form for ties
+                if not applies(learner, user):
+                    continue  # e.g. volume removal has no form for ties
                 names = [learner]
                 if learner == "informed" and user == "oracle":
                     names = [f"informed_{b:g}" for b in ORACLE_BETAS]
@@ -197,17 +225,11 @@ def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
     )
     queries = 20 if quick else TASKS[task]["queries"]
     options = learner_options(learner, user, beta)
-    kwargs = dict(
-        batch_size=5 if quick else BATCH,
-        num_samples=100 if quick else SAMPLES,
-        w_true=simulated.w_true,
-        seed=seed,
-        task=made,
-        **options,
-    )
-    active = ActiveLearner(pool, **kwargs)
+    spec = learner_spec(learner, user, beta, quick)
+    kwargs = dict(spec.learner_kwargs(), w_true=simulated.w_true, seed=seed)
+    active = ActiveLearner(pool, **kwargs, task=made)
     if learner == "default_metric":  # the same learner, its sampler given the per-direction prior
-        active = ActiveLearner(pool, sampler=metric_sampler(active), **kwargs)
+        active = ActiveLearner(pool, **{**kwargs, "sampler": metric_sampler(active)}, task=made)
     start = time.perf_counter()
     records = active.run(simulated, queries)
     result = {
