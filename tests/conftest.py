@@ -53,6 +53,27 @@ def generator() -> torch.Generator:
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _files_of(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def driver_pool(tmp_path_factory) -> Path:
+    """The study tests' small Driver pool (8 trajectories, 28 pairs, seed 0), built once per test
+    process: its folder, READ-ONLY for every test (studies and learners load it; a test that
+    writes into a pool builds its own). Checked unchanged, file by file, after the session: a
+    test that wrote into it fails there (an error in this fixture's teardown)."""
+    from torchpref import QueryPool, envs
+
+    directory = tmp_path_factory.mktemp("shared_pool") / "driver"
+    QueryPool.build(envs.make("driver"), directory, pairs_from=8, seed=0, progress=False)
+    built = _files_of(directory)
+    yield directory
+    after = _files_of(directory)
+    changed = sorted(set(built) ^ set(after) | {name for name in built if after.get(name) != built[name]})
+    assert not changed, f"a test changed the shared driver_pool (conftest), which is read-only: {changed}"
+
+
 def installed_command() -> str:
     """The ``torchpref`` console script that pip installed beside this Python (its path).
 
@@ -164,10 +185,13 @@ class CommandFork:
 
 
 # ---- a fresh process without a second torch import: run_fresh(code, *args) ------------------
-# One process per test process (per xdist worker), started at the first call with this process's
-# environment, imports torch and nothing else; each call runs in a fork of it, with the call's
-# environment, folder, stdin from /dev/null and its output to files. A fork of it has imported
-# no torchpref module, no MuJoCo and no TensorBoard: what a new `python -c` has, less torch's import.
+# One process per test process (per xdist worker), the suite's one "zygote": started at the first
+# call with this process's environment, it imports torch and nothing else; each call runs in a
+# fork of it, with the call's environment (in place of this process's), folder, stdin from
+# /dev/null and its output to files. A fork of it has imported no torchpref module, no MuJoCo
+# and no TensorBoard: what a new `python -c` has, less torch's import. The docs' examples, the
+# quickstart's commands and the README's example run in it too, with a user's environment
+# (tests/test_docs_examples.py, tests/test_readme.py).
 _FRESH = """
 import json, os, sys
 import torch

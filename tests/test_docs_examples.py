@@ -8,33 +8,30 @@ are signatures (``fn(psi: Tensor [K, d], ...) -> ...``) and are only listed. Eac
 run in a process of their own, in a fresh folder, with a user's environment: the project's
 ``python`` first on PATH (as after ``source .venv/bin/activate``), a fresh HOME, and none of the
 suite's variables (no MUJOCO_GL, SDL_VIDEODRIVER or TORCHPREF_CACHE); only OMP_NUM_THREADS=1 is
-kept, the suite's one torch thread. That process is a fork of one started with that environment
-that has imported torch and nothing else (torch's import, 1.5 CPU seconds, once instead of once a
-page; no torchpref module, no MuJoCo: a page's own imports still choose MuJoCo's headless
-backend). Each example runs in a namespace of its own. Where the page
-says "It prints `...`" after an example, the last line the example printed must be that line, its
-numbers within ``PRINT_TOL``.
+kept, the suite's one torch thread. That process is ``conftest.run_fresh``'s: a fork of the one
+process per test process that has imported torch and nothing else (torch's import, 1.5 CPU
+seconds, once instead of once a page; no torchpref module, no MuJoCo: a page's own imports still
+choose MuJoCo's headless backend), with the page's environment in place of the suite's. Each
+example runs in a namespace of its own. Where the page says "It prints `...`" after an example,
+the last line the example printed must be that line, its numbers within ``PRINT_TOL``.
 
 The quickstart's ```` ```bash ```` blocks of ``torchpref`` commands run too, one after the other
 in a fresh folder with a user's environment (its install block, ``make`` and ``pip``, does not):
 the last command of a block with the installed ``torchpref`` command, the others with the same
-arguments in forks of that process (the console script is the same for every command).
+arguments in ``run_fresh``'s forks (the console script is the same for every command).
 """
 
 import importlib
-import json
 import os
 import re
-import select
 import shlex
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from .conftest import installed_command
+from .conftest import installed_command, run_fresh
 
 ROOT = Path(__file__).resolve().parents[1]
 FILES = sorted((ROOT / "docs").glob("*.md"))  # the README's example: tests/test_readme.py
@@ -96,86 +93,10 @@ for index, script in zip(sys.argv[1::2], sys.argv[2::2]):
         outcome = "failed"
     print(f"@@ {index} {outcome} {os.environ.get('MUJOCO_GL', '-')}", flush=True)
 """
-# The process the pages are forked from: it imports torch, then for each JSON line on stdin runs
-# RUNNER in a fork (in the page's folder, with its HOME and TMPDIR, stdout and stderr to files)
-# and answers one line when that fork has ended.
-ZYGOTE = """
-import json, os, sys
-import torch
-for line in sys.stdin:
-    job = json.loads(line)
-    pid = os.fork()
-    if pid == 0:
-        status = 1
-        try:
-            os.chdir(job["work"])
-            os.environ.update(HOME=job["home"], TMPDIR=job["work"])
-            import tempfile
-            tempfile.tempdir = None  # from TMPDIR again
-            for fd, name in ((1, "out"), (2, "err")):
-                os.dup2(os.open(job[name], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), fd)
-            os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
-            sys.stdin, sys.argv = open(os.devnull), ["-c", *job["args"]]
-            exec(compile(job["runner"], "<runner>", "exec"), {"__name__": "__main__"})
-            status = 0
-        except SystemExit as stop:  # a command's exit status
-            status = stop.code if isinstance(stop.code, int) else int(stop.code is not None)
-        finally:
-            import atexit
-            atexit._run_exitfuncs()  # as at a process's end (its workers joined, files closed)
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(status)
-    _, status = os.waitpid(pid, 0)
-    print(json.dumps({"status": status}), flush=True)
-"""
-
-
-class Zygote:
-    """ZYGOTE as a subprocess with a user's environment (its own session, killed whole on a timeout)."""
-
-    def __init__(self, folder: Path):
-        (folder / "home").mkdir()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", ZYGOTE], cwd=folder, env=user_env(folder / "home", temp=folder),
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True,
-        )  # fmt: skip
-
-    def run(self, job: dict, timeout: float) -> int:
-        """Run one page's job; the wait status of its fork."""
-        self.proc.stdin.write(json.dumps(job) + "\n")
-        self.proc.stdin.flush()
-        if not select.select([self.proc.stdout], [], [], timeout)[0]:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            raise AssertionError(f"the page's examples did not finish within {timeout} s")
-        line = self.proc.stdout.readline()
-        assert line, f"the process the pages are forked from ended (status {self.proc.wait()})"
-        return json.loads(line)["status"]
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.stdin.close()
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-        self.proc.stdout.close()
-
-
-@pytest.fixture(scope="module")
-def zygote(tmp_path_factory):
-    z = Zygote(tmp_path_factory.mktemp("zygote"))
-    try:
-        yield z
-    finally:
-        z.close()
-
-
 _pages: dict[Path, dict] = {}
 
 
-def run_page(path: Path, tmp_path_factory, zygote: Zygote) -> dict:
+def run_page(path: Path, tmp_path_factory) -> dict:
     """Each example's printed lines and outcome, the page's examples run once in one process."""
     if path not in _pages:
         folder = tmp_path_factory.mktemp(path.stem)
@@ -188,13 +109,12 @@ def run_page(path: Path, tmp_path_factory, zygote: Zygote) -> dict:
                 script = folder / f"example_{i}.py"
                 script.write_text(m.group(1))
                 args += [str(i), str(script)]
-        out, err = folder / "stdout.txt", folder / "stderr.txt"
-        job = {"work": str(work), "home": str(folder / "home"), "out": str(out), "err": str(err),
-               "args": args, "runner": RUNNER}  # fmt: skip
-        status = zygote.run(job, PAGE_SECONDS)
-        stdout, stderr = out.read_text(), err.read_text()
-        if status != 0:
-            stderr += f"\n(the page's process ended with wait status {status})"
+        done = run_fresh(
+            RUNNER, *args, env=user_env(folder / "home", temp=work), cwd=work, timeout=PAGE_SECONDS
+        )
+        stdout, stderr = done.stdout, done.stderr
+        if done.returncode != 0:
+            stderr += f"\n(the page's process ended with status {done.returncode})"
         results, printed = {}, []
         for line in stdout.splitlines():
             marker = re.fullmatch(r"@@ (\d+) (ok|failed) (\S+)", line)
@@ -232,10 +152,10 @@ def test_a_printed_line_is_compared_word_for_word_and_figure_by_figure():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path, index, documented", EXAMPLES)
-def test_example_runs(path, index, documented, tmp_path_factory, zygote):
+def test_example_runs(path, index, documented, tmp_path_factory):
     if path.name in NEEDS:
         importlib.import_module(NEEDS[path.name])
-    page = run_page(path, tmp_path_factory, zygote)
+    page = run_page(path, tmp_path_factory)
     outcome, printed, mujoco_gl = page["results"].get(index, ("did not finish", [], None))
     assert outcome == "ok", f"{path.name}[{index}] {outcome}:\n{page['stderr'][-4000:]}"
     if documented:
@@ -265,7 +185,7 @@ def test_the_quickstart_has_commands():
     assert shell_blocks(QUICKSTART), "the quickstart shows no torchpref command"
 
 
-# A quickstart command run in a fork of the zygote: `torchpref ARGS` as the console script runs it.
+# A quickstart command run by run_fresh: `torchpref ARGS` as the console script runs it.
 COMMAND = "import sys\nfrom torchpref.cli import main\nsys.exit(main(sys.argv[1:]))\n"
 
 
@@ -273,21 +193,19 @@ COMMAND = "import sys\nfrom torchpref.cli import main\nsys.exit(main(sys.argv[1:
 @pytest.mark.parametrize(
     "block", range(len(shell_blocks(QUICKSTART))), ids=lambda i: f"quickstart.md[bash {i}]"
 )
-def test_quickstart_commands_run(block, tmp_path, zygote):
+def test_quickstart_commands_run(block, tmp_path):
     # One after the other in one folder with a user's environment. The last command of a block
     # runs as typed, the installed `torchpref` from PATH; the others run the same arguments in a
-    # fork of the zygote (torch imported once, not once a command); the console script is the
-    # same for every command.
+    # fork of conftest's zygote (run_fresh: torch imported once, not once a command); the console
+    # script is the same for every command.
     (tmp_path / "home").mkdir()
     env = user_env(tmp_path / "home")
     lines = shell_blocks(QUICKSTART)[block]
     for n, words in enumerate(lines):
         if n < len(lines) - 1:
-            out, err = tmp_path / f"stdout{n}.txt", tmp_path / f"stderr{n}.txt"
-            job = {"work": str(tmp_path), "home": str(tmp_path / "home"), "out": str(out), "err": str(err),
-                   "args": words[1:], "runner": COMMAND}  # fmt: skip
-            status = os.waitstatus_to_exitcode(zygote.run(job, COMMAND_SECONDS))
-            output = (out.read_text(), err.read_text())
+            forked = user_env(tmp_path / "home", temp=tmp_path)
+            done = run_fresh(COMMAND, *words[1:], env=forked, cwd=tmp_path, timeout=COMMAND_SECONDS)
+            status, output = done.returncode, (done.stdout, done.stderr)
         else:
             command = [installed_command(), *words[1:]]  # `torchpref` from PATH, as typed
             done = subprocess.run(
