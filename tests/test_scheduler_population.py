@@ -9,32 +9,22 @@ import pytest
 pytest.importorskip("starlette")
 pytest.importorskip("httpx2")
 
-from starlette.testclient import TestClient  # noqa: E402
-
-from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.errors import StudyError, ValidationError  # noqa: E402
 from torchpref.population import PopulationScoring  # noqa: E402
 from torchpref.study import Study, StudyConfig  # noqa: E402
 from torchpref.study.config import POPULATION  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
-from torchpref.study.server import create_app  # noqa: E402
 
 from .test_study import make_config  # noqa: E402
+from .test_study_heal import answer  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def pool_dir(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("pool") / "driver"
-    QueryPool.build(envs.make("driver"), directory, pairs_from=8, seed=0)
-    return directory
+def config_of(driver_pool, **kw):
+    return make_config(driver_pool, **{"queries": 9, "clips": False, **kw})
 
 
-def config_of(pool_dir, **kw):
-    return make_config(pool_dir, **{"queries": 9, "clips": False, **kw})
-
-
-def test_a_new_study_takes_the_default_and_a_stored_one_without_it_is_exact(pool_dir):
-    config = config_of(pool_dir)
+def test_a_new_study_takes_the_default_and_a_stored_one_without_it_is_exact(driver_pool):
+    config = config_of(driver_pool)
     assert config.population == POPULATION
     assert config.population_scoring() == PopulationScoring.from_text(POPULATION)
     assert not config.population_scoring().exact
@@ -44,37 +34,18 @@ def test_a_new_study_takes_the_default_and_a_stored_one_without_it_is_exact(pool
     assert StudyConfig.from_json(config.to_json()).population == POPULATION
 
 
-def test_a_bad_population_setting_is_one_line(pool_dir):
+def test_a_bad_population_setting_is_one_line(driver_pool):
     with pytest.raises(ValidationError, match="population scoring 'fast please'") as info:
-        config_of(pool_dir, population="fast please")
+        config_of(driver_pool, population="fast please")
     assert "\n" not in str(info.value)
-    stored = json.loads(config_of(pool_dir).to_json())
+    stored = json.loads(config_of(driver_pool).to_json())
     stored["population"] = 3
     with pytest.raises(StudyError, match="population is 3"):
         StudyConfig.from_json(json.dumps(stored))
 
 
-def answer(study, token):
-    headers = {"Authorization": f"Bearer {token}"}
-    with TestClient(create_app(study, "thread")) as client:
-        for _ in range(100):
-            body = client.get("/api/query", headers=headers).json()
-            if body.get("done"):
-                assert client.app.rounds.wait_idle()
-                return
-            if body.get("preparing"):
-                client.app.rounds.wait_idle()
-                continue
-            choice = "left" if body["answered"] % 3 else "right"
-            reply = client.post(
-                "/api/answer", headers=headers, json={"query": body["query"], "answer": choice}
-            )
-            assert reply.status_code == 200, reply.text
-    raise AssertionError("the study did not end")
-
-
-def test_the_rounds_use_the_setting_and_the_log_replays_under_it(pool_dir, tmp_path):
-    config = config_of(pool_dir, population="samples=50")
+def test_the_rounds_use_the_setting_and_the_log_replays_under_it(driver_pool, tmp_path):
+    config = config_of(driver_pool, population="samples=50")
     study, _ = Study.create(tmp_path / "study", config, workers=1, progress=False)
     assert Scheduler(study).population == PopulationScoring(samples=50)
     p = study.add_participant()

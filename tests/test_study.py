@@ -24,13 +24,6 @@ from torchpref.study.server import create_app  # noqa: E402
 from torchpref.study.store import hash_token, outcome_of  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def driver_pool(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("pool") / "driver"
-    QueryPool.build(envs.make("driver"), directory, pairs_from=8, seed=0)
-    return directory
-
-
 def make_config(pool_dir, **kw):
     pool = QueryPool.load(pool_dir)
     options = dict(queries=6, batch_size=3, samples=100, frames=3, fps=5)

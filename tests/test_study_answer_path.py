@@ -107,12 +107,9 @@ def documented(label: str) -> tuple[int, int]:
 
 
 @pytest.fixture(scope="module")
-def traced(tmp_path_factory):
-    from torchpref import QueryPool, envs
-
+def traced(tmp_path_factory, driver_pool):
     root = tmp_path_factory.mktemp("answer_path")
-    QueryPool.build(envs.make("driver"), root / "pool", pairs_from=8, seed=0)
-    study, _ = Study.create(root / "study", make_config(root / "pool"), workers=1, progress=False)
+    study, _ = Study.create(root / "study", make_config(driver_pool), workers=1, progress=False)
     p = study.add_participant()
     pid, token = p["participant"], p["token"]
     scheduler = Scheduler(study)

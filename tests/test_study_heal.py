@@ -16,22 +16,17 @@ pytest.importorskip("httpx2")
 
 from starlette.testclient import TestClient  # noqa: E402
 
-from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.errors import StudyError  # noqa: E402
-from torchpref.study import Study, StudyConfig, pool_identity  # noqa: E402
+from torchpref.study import Study, StudyConfig  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.server import create_app  # noqa: E402
 
+from .test_study import make_config  # noqa: E402
+
 
 @pytest.fixture(scope="module")
-def template(tmp_path_factory):
-    pool_dir = tmp_path_factory.mktemp("pool") / "driver"
-    QueryPool.build(envs.make("driver"), pool_dir, pairs_from=8, seed=0)
-    pool = QueryPool.load(pool_dir)
-    config = StudyConfig(
-        task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=9, batch_size=3,
-        samples=100, clips=False, repeats=1,
-    )  # fmt: skip
+def template(tmp_path_factory, driver_pool):
+    config = make_config(driver_pool, queries=9, batch_size=3, samples=100, clips=False, repeats=1)
     directory = tmp_path_factory.mktemp("study") / "template"
     Study.create(directory, config, workers=1, progress=False)
     return directory

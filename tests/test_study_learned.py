@@ -15,7 +15,6 @@ import torch
 pytest.importorskip("starlette", reason="the study server needs starlette (pip install 'torchpref[study]')")
 from starlette.testclient import TestClient  # noqa: E402
 
-from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.features import NeuralActiveLearner  # noqa: E402
 from torchpref.learner import Learner  # noqa: E402
 from torchpref.study import Study  # noqa: E402
@@ -29,20 +28,13 @@ from .test_study import answer_all, make_config  # noqa: E402
 from .test_study_browser import server  # noqa: E402, F401
 
 
-@pytest.fixture(scope="module")
-def pool_dir(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("pool") / "driver"
-    QueryPool.build(envs.make("driver"), directory, pairs_from=8, seed=0)
-    return directory
-
-
-def learned_config(pool_dir, **kw):
+def learned_config(driver_pool, **kw):
     """The study tests' small Driver study (``test_study.make_config``) on learned features."""
-    return make_config(pool_dir, **{"samples": 50, "features": "learned", **kw})
+    return make_config(driver_pool, **{"samples": 50, "features": "learned", **kw})
 
 
-def test_a_study_on_learned_features_over_http_resumes_from_its_checkpoint(tmp_path, pool_dir):
-    study, _ = Study.create(tmp_path / "s", learned_config(pool_dir), workers=1, progress=False)
+def test_a_study_on_learned_features_over_http_resumes_from_its_checkpoint(tmp_path, driver_pool):
+    study, _ = Study.create(tmp_path / "s", learned_config(driver_pool), workers=1, progress=False)
     assert study.config.learner_options()["features"] == "learned"
     people = [study.add_participant() for _ in range(2)]
     # two participants: one batches alone beside the other
@@ -71,9 +63,9 @@ def test_a_study_on_learned_features_over_http_resumes_from_its_checkpoint(tmp_p
     assert Scheduler(again)._learner(participant, again.store.queries(participant.id)).num_answered == 6
 
 
-def test_create_refuses_unknown_features(pool_dir):
+def test_create_refuses_unknown_features(driver_pool):
     with pytest.raises(ValueError, match=r"features must be one of task, learned(, \w+)*, got 'neural'"):
-        learned_config(pool_dir, features="neural")
+        learned_config(driver_pool, features="neural")
 
 
 # ---- in a real browser: `torchpref study create --features learned`, then `study serve` --------

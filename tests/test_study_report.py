@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from torchpref import QueryPool, SimulatedUser, envs  # noqa: E402
+from torchpref import QueryPool, SimulatedUser  # noqa: E402
 from torchpref.cli import main  # noqa: E402
 from torchpref.errors import StudyError, ValidationError  # noqa: E402
 from torchpref.study import Study, StudyConfig, pool_identity  # noqa: E402
@@ -27,26 +27,19 @@ def load_experiment():
         return module
 
 
-@pytest.fixture(scope="module")
-def pool_dir(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("pool") / "driver"
-    QueryPool.build(envs.make("driver"), directory, pairs_from=8, seed=0, progress=False)
-    return directory
-
-
-def new_study(root: Path, pool_dir: Path) -> Study:
-    pool = QueryPool.load(pool_dir)
+def new_study(root: Path, driver_pool: Path) -> Study:
+    pool = QueryPool.load(driver_pool)
     config = StudyConfig(
-        task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=6, batch_size=3,
+        task="driver", pool=str(driver_pool), pool_identity=pool_identity(pool), queries=6, batch_size=3,
         samples=100, clips=False, repeats=1, beta=5.0, frames=5,
     )  # fmt: skip
     return Study.create(root, config, workers=1, progress=False)[0]
 
 
 @pytest.fixture(scope="module")
-def answered(tmp_path_factory, pool_dir):
+def answered(tmp_path_factory, driver_pool):
     """A finished study: three simulated participants; ``(study, truth by name)``."""
-    study = new_study(tmp_path_factory.mktemp("study") / "s", pool_dir)
+    study = new_study(tmp_path_factory.mktemp("study") / "s", driver_pool)
     users, truth = {}, {}
     for k in (1, 2, 3):
         pid = study.add_participant(f"sim-{k:02d}")["participant"]
@@ -85,10 +78,10 @@ def test_truth_by_id_equals_truth_by_name(answered):
     assert by_name[0].alignment is None and by_name[1].alignment is not None
 
 
-def test_a_repeat_answered_with_the_same_side_is_inconsistent(tmp_path, pool_dir):
+def test_a_repeat_answered_with_the_same_side_is_inconsistent(tmp_path, driver_pool):
     # The repeat shows its pool query with the sides swapped: clicking "left" both times picks
     # the other trajectory the second time, so it must count as inconsistent.
-    study = new_study(tmp_path / "s", pool_dir)
+    study = new_study(tmp_path / "s", driver_pool)
     always_left = study.add_participant("always-left")["participant"]
     truthful = study.add_participant("truthful")["participant"]
     user = SimulatedUser(random_w_true(4, seed=5), kind="oracle")
@@ -183,8 +176,8 @@ def test_cli_report_and_clean_truth_errors(answered, tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
-def test_a_study_without_answers_is_a_clear_error(tmp_path, pool_dir, capsys):
-    study = new_study(tmp_path / "s", pool_dir)
+def test_a_study_without_answers_is_a_clear_error(tmp_path, driver_pool, capsys):
+    study = new_study(tmp_path / "s", driver_pool)
     study.add_participant("P01")
     with pytest.raises(StudyError, match="has answered yet"):
         write_report(study, tmp_path / "r")
@@ -204,11 +197,11 @@ def test_population_experiment_quick_mode(tmp_path, capsys):
     assert (tmp_path / "report" / "report.md").is_file() and (tmp_path / "truth.json").is_file()
 
 
-def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path, pool_dir, answered):
-    pool = QueryPool.load(pool_dir)
+def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path, driver_pool, answered):
+    pool = QueryPool.load(driver_pool)
     config = StudyConfig(
         task="driver",
-        pool=str(pool_dir),
+        pool=str(driver_pool),
         pool_identity=pool_identity(pool),
         queries=9,
         batch_size=3,
