@@ -16,10 +16,14 @@ the page moves out of the address bar at once; the admin token only in the heade
   behind the page's help button, and a line under the clips that says what they show;
 - ``GET /api/admin/status`` and ``GET /api/admin/export``: need the admin token.
 
-Handlers are plain functions, which Starlette runs in its thread pool, so a commit's fsync
-never blocks the event loop. Batches are computed in rounds by a worker process started and
-stopped with the app (:class:`~torchpref.study.rounds.RoundProcess`), which learns of answers
-from the database: a POST stores its answer and replies, nothing more.
+The two routes a participant calls all the time run on the event loop: they read the database
+there (reads in WAL mode wait for no writer) and queue their writes for the store's committing
+thread (:meth:`~torchpref.study.store.Store.submit`), which commits the answers that arrive
+together in one transaction with one sync to disk, so a commit's fsync never blocks the event
+loop and a POST is answered once its answer is committed. The other handlers are plain
+functions, which Starlette runs in its thread pool. Batches are computed in rounds by a worker
+process started and stopped with the app (:class:`~torchpref.study.rounds.RoundProcess`),
+which learns of answers from the database: a POST stores its answer and replies, nothing more.
 
 :func:`serve` bounds what a slow or idle client can hold: a request's headers must arrive
 within :data:`HEADER_TIMEOUT_S` of the connection (or of the previous reply), a POST body within
@@ -144,11 +148,11 @@ def create_app(study: Study, rounds=None):
     def get_instructions(request: Request) -> Response:
         return ok({"html": instructions, "legend": LEGENDS.get(config.task, "")})
 
-    def get_query(request: Request) -> Response:
+    async def get_query(request: Request) -> Response:
         participant, err = participant_of(request)
         if err is not None:
             return err
-        query = store.current_query(participant.id)
+        query = store.current_query(participant.id, wait=False)  # the shown mark is queued, not awaited
         answered, _ = store.counts(participant.id)
         if query is not None:
             return ok(describe(query, answered))
@@ -190,10 +194,8 @@ def create_app(study: Study, rounds=None):
             return error(404, "unknown query")
         if answer not in answers:
             return error(422, f"answer must be one of {', '.join(answers)}")
-        from starlette.concurrency import run_in_threadpool
-
-        try:
-            stored = await run_in_threadpool(store.record_answer, participant.id, query_id, answer)
+        try:  # committed by the store's committing thread (with any answers queued beside it)
+            stored = await asyncio.wrap_future(store.submit_answer(participant.id, query_id, answer))
         except UnknownQuery:
             return error(404, "unknown query")
         except AnswerConflict as conflict:

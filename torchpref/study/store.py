@@ -6,6 +6,14 @@ is set on each) and a busy timeout; transactions are explicit (``isolation_level
 and on disk, before the server replies. WAL needs a local filesystem: do not put a study on
 a network share.
 
+Writers queue rather than poll: every write transaction first takes an exclusive ``flock`` on
+``study.sqlite-lock`` (:data:`LOCK_SUFFIX`), which the kernel hands to the next writer of any
+process the moment it is released (SQLite's busy timeout sleeps between attempts instead, up
+to 100 ms at a time, and under a stream of short writes let some writers wait for seconds).
+Within one process, answers and other small writes go through :meth:`Store.submit`: one
+thread commits those queued meanwhile in one transaction (a group commit), so answers arriving
+together share one sync to disk and each is acknowledged only once it is committed.
+
 Tables (schema version :data:`SCHEMA_VERSION`):
 
 - ``meta``: the schema version, the configuration (JSON), the admin token's hash and what
@@ -21,7 +29,9 @@ Tables (schema version :data:`SCHEMA_VERSION`):
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
+import fcntl
 import hashlib
 import json
 import math
@@ -42,6 +52,8 @@ SCHEMA_VERSION = 3
 BUSY_TIMEOUT_MS = 30_000
 DATABASE = "study.sqlite"
 ROUND_STATE = "round_state"  # the meta key under which the round worker publishes its state
+COMMITTER_IDLE_S = 2.0  # a process's committing thread ends after this long without a write
+LOCK_SUFFIX = "-lock"  # beside the database: the file whose flock queues its writers (Store._writer)
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -218,6 +230,10 @@ class Store:
         if not create and not self.path.is_file():
             raise StudyError(f"no study at {self.path.parent} (no {self.path.name}); create one first")
         self._local = threading.local()
+        self._queued = threading.Condition()  # guards the three below (group commits, :meth:`submit`)
+        self._queue: list[_Write] = []  # writes waiting for the next group commit
+        self._committing = False  # whether this process's committing thread runs
+        self._queue_pid = os.getpid()  # the process the queue belongs to (a fork starts its own)
         if create:
             os.close(os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))  # WAL files follow
             version = f"INSERT INTO meta VALUES ('schema_version', '{SCHEMA_VERSION}');"
@@ -305,22 +321,140 @@ class Store:
             finally:
                 db.execute("PRAGMA synchronous = FULL")
             return
-        try:
-            db.execute("BEGIN IMMEDIATE")
-        except sqlite3.DatabaseError as err:
-            raise self._damaged(err) from err
-        try:
-            yield db
-        except BaseException as err:
-            with contextlib.suppress(sqlite3.Error):
-                db.execute("ROLLBACK")
-            if _is_damage(err):
+        with self._writer():
+            try:
+                db.execute("BEGIN IMMEDIATE")
+            except sqlite3.DatabaseError as err:
                 raise self._damaged(err) from err
-            raise
+            try:
+                yield db
+            except BaseException as err:
+                with contextlib.suppress(sqlite3.Error):
+                    db.execute("ROLLBACK")
+                if _is_damage(err):
+                    raise self._damaged(err) from err
+                raise
+            try:
+                db.execute("COMMIT")
+            except sqlite3.DatabaseError as err:
+                raise self._damaged(err) from err
+
+    def submit(self, op, synced: bool = True) -> concurrent.futures.Future:
+        """Queue the write ``op(db)`` for this process's next group commit; its future.
+
+        One thread of the process (started when a write is queued, ended after
+        :data:`COMMITTER_IDLE_S` without one) commits the writes queued meanwhile together, in
+        the order they were queued: one ``BEGIN IMMEDIATE``, the writes, one ``COMMIT``, so the
+        answers of many participants share one sync to disk. A write that raises has its
+        exception set on its future and the others are kept, so ``op`` must leave nothing
+        written when it raises: it raises before it writes, or its one write is its last
+        statement (SQLite undoes a failed statement alone). Each statement of ``op`` waits for
+        this process's interpreter lock again while the transaction holds the database's write
+        lock, so an ``op`` is a few statements. The future is done only after that ``COMMIT``
+        (on disk when any write of the group is ``synced``); a write that was queued before
+        another is committed no later than it.
+
+        Args:
+            op (Callable[[sqlite3.Connection], T]): the write; it runs in the committing
+                thread, on that thread's connection, and touches nothing but ``db``.
+            synced: whether the write must be on disk when its future is done (see
+                :meth:`transaction`).
+
+        Returns:
+            concurrent.futures.Future[T]: what ``op`` returned, or raised (or the commit's error).
+        """
+        if self.readonly:
+            raise StudyError(f"{self.path} was opened read-only; nothing can be written to it")
+        write = _Write(op, synced)
+        with self._queued:
+            if self._queue_pid != os.getpid():  # a forked child: the parent's queue and thread are not here
+                self._queue, self._committing, self._queue_pid = [], False, os.getpid()
+            self._queue.append(write)
+            if self._committing:
+                self._queued.notify()
+            else:
+                self._committing = True
+                threading.Thread(target=self._commit_loop, name="torchpref-commits", daemon=True).start()
+        return write.future
+
+    def grouped(self, op, synced: bool = True):
+        """``op(db)`` in this process's next group commit (:meth:`submit`), waited for: its result."""
+        return self.submit(op, synced).result()
+
+    def _commit_loop(self) -> None:
         try:
-            db.execute("COMMIT")
-        except sqlite3.DatabaseError as err:
-            raise self._damaged(err) from err
+            while True:
+                with self._queued:
+                    if not self._queue:
+                        self._queued.wait(COMMITTER_IDLE_S)
+                    if not self._queue:
+                        self._committing = False
+                        return
+                    group, self._queue = self._queue, []
+                self._commit_group(group)
+        finally:
+            self.close()  # this thread's connection and lock file
+            with self._queued:
+                if self._committing and self._queue_pid == os.getpid():  # ended by an error: go on
+                    threading.Thread(target=self._commit_loop, name="torchpref-commits", daemon=True).start()
+
+    def _commit_group(self, group: list[_Write]) -> None:
+        group = [w for w in group if w.future.set_running_or_notify_cancel()]  # cancelled: not written
+        if not group:
+            return
+        try:
+            with self.transaction(synced=any(w.synced for w in group)) as db:
+                for write in group:
+                    try:
+                        write.result = write.op(db)
+                    except Exception as err:
+                        if _is_damage(err):
+                            raise  # the file, not this write: the transaction names it
+                        write.error = err
+        except BaseException as err:  # the transaction failed: none of the group was stored
+            failed = err if isinstance(err, Exception) else StudyError(f"the commit failed ({err!r})")
+            for write in group:
+                write.future.set_exception(failed)
+            if not isinstance(err, Exception):
+                raise
+            return
+        for write in group:
+            if write.error is not None:
+                write.future.set_exception(write.error)
+            else:
+                write.future.set_result(write.result)
+
+    @contextlib.contextmanager
+    def _writer(self) -> Iterator[None]:
+        """Hold the writers' lock (:data:`LOCK_SUFFIX`) while inside: writers queue in the kernel.
+
+        SQLite's own wait for its write lock (the busy timeout) sleeps between attempts, up to
+        100 ms at a time, and lets a newcomer in before a writer that has waited long: under a
+        stream of short writes from several threads and processes a few writers waited for
+        seconds. This ``flock`` is taken before ``BEGIN IMMEDIATE`` by every writer of this
+        class, and the kernel wakes a waiter the moment it is released, so a writer waits only
+        for the transactions ahead of it. It is a queue, not the guarantee: SQLite's lock still
+        keeps one writer at a time (and the busy timeout still covers a writer outside this
+        class). It is released with its process, however that ends.
+        """
+        local = self._local
+        if getattr(local, "writing", False):  # nested in this thread's own transaction
+            yield
+            return
+        lock = getattr(local, "lock", None)
+        if lock is None or local.lock_pid != os.getpid():  # a forked child opens its own
+            lock = open(  # noqa: SIM115 (kept open for the thread's transactions; closed with it)
+                str(self.path) + LOCK_SUFFIX, "ab", buffering=0,
+                opener=lambda path, flags: os.open(path, flags | os.O_CLOEXEC, 0o600),
+            )  # fmt: skip
+            local.lock, local.lock_pid = lock, os.getpid()
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+        local.writing = True
+        try:
+            yield
+        finally:
+            local.writing = False
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
 
     def read(self, sql: str, params: tuple = ()) -> list[tuple]:
         """Rows of one read-only statement (its own snapshot)."""
@@ -380,6 +514,10 @@ class Store:
         if db is not None:
             db.close()
             self._local.db = None
+        lock = getattr(self._local, "lock", None)
+        if lock is not None:
+            lock.close()
+            self._local.lock = None
 
     def _migrate(self) -> None:
         try:
@@ -492,8 +630,16 @@ class Store:
         )
         return [checked_query(row) for row in rows]
 
-    def current_query(self, pid: str, mark_shown: bool = True) -> Query | None:
-        """The participant's first unanswered query (marked shown), or None when there is none."""
+    def current_query(self, pid: str, mark_shown: bool = True, wait: bool = True) -> Query | None:
+        """The participant's first unanswered query (marked shown), or None when there is none.
+
+        Args:
+            pid: the participant.
+            mark_shown: record when the query was first shown (for answer times).
+            wait: wait until that mark is committed; False queues it (:meth:`submit`) and returns
+                at once (the server's way): it is committed within moments, and before any write
+                queued after it, such as this participant's answer.
+        """
         rows = self.read(
             f"SELECT {_QUERY_COLUMNS} FROM queries q LEFT JOIN answers a ON a.query = q.id "
             "WHERE q.participant = ? AND a.query IS NULL ORDER BY q.seq LIMIT 1",
@@ -503,11 +649,14 @@ class Store:
             return None
         query = checked_query(rows[0])
         if mark_shown and query.shown_at is None:
-            with self.transaction(synced=False) as db:  # a time for the report, not an answer
-                db.execute(
-                    "UPDATE queries SET shown_at = ? WHERE id = ? AND shown_at IS NULL",
-                    (time.time(), query.id),
-                )
+            now = time.time()
+            marked = self.submit(  # a time for the report, not an answer: not synced on its own
+                lambda db: db.execute("UPDATE queries SET shown_at = ? WHERE id = ? AND shown_at IS NULL",
+                                      (now, query.id)).rowcount,
+                synced=False,
+            )  # fmt: skip
+            if wait:
+                marked.result()
         return query
 
     def progress(self) -> list[tuple[Participant, int, int, float | None]]:
@@ -591,23 +740,35 @@ class Store:
             self.set_meta(db, ROUND_STATE, json.dumps(state, allow_nan=False))
 
     def record_answer(self, pid: str, query_id: str, answer: str) -> Stored:
-        """Store an answer in one transaction, committed before this returns.
+        """Store an answer, committed (and synced to disk) before this returns.
 
         The same answer again is a duplicate (nothing new stored); a different one raises
-        :class:`AnswerConflict`; a query of someone else (or none) raises :class:`UnknownQuery`.
+        :class:`AnswerConflict`; a query of someone else (or none) raises :class:`UnknownQuery`;
+        a revoked participant's raises :class:`Revoked`.
         """
-        with self.transaction() as db:
+        return self.submit_answer(pid, query_id, answer).result()
+
+    def submit_answer(self, pid: str, query_id: str, answer: str) -> concurrent.futures.Future:
+        """:meth:`record_answer` as a future of the :class:`Stored` (the server awaits it).
+
+        The answer goes into the next group commit (:meth:`submit`); the future is done once
+        it is committed and synced, or holds the error :meth:`record_answer` would raise.
+        """
+
+        def store(db: sqlite3.Connection) -> Stored:  # two statements: the write is the last
             rows = db.execute(
-                f"SELECT {_QUERY_COLUMNS} FROM queries q LEFT JOIN answers a ON a.query = q.id "
-                "WHERE q.id = ? AND q.participant = ?",
+                f"SELECT {_QUERY_COLUMNS}, p.revoked_at, "
+                "(SELECT COUNT(*) FROM answers WHERE participant = p.id) "
+                "FROM queries q JOIN participants p ON p.id = q.participant "
+                "LEFT JOIN answers a ON a.query = q.id WHERE q.id = ? AND q.participant = ?",
                 (query_id, pid),
             ).fetchall()
             if not rows:
                 raise UnknownQuery(f"unknown query {query_id!r}")
-            revoked = db.execute("SELECT revoked_at FROM participants WHERE id = ?", (pid,)).fetchone()[0]
+            *row, revoked, answered = rows[0]
             if revoked is not None:
                 raise Revoked(f"participant {pid} was revoked; the answer is not stored")
-            query = checked_query(rows[0])
+            query = checked_query(tuple(row))
             duplicate = query.answer is not None
             if duplicate and query.answer != answer:
                 raise AnswerConflict(
@@ -619,9 +780,10 @@ class Store:
                 db.execute(
                     "INSERT INTO answers VALUES (?, ?, ?, ?, ?)", (query_id, pid, answer, outcome, now)
                 )
-                query = Query(*rows[0][:10], answer, outcome, now)
-            answered = db.execute("SELECT COUNT(*) FROM answers WHERE participant = ?", (pid,)).fetchone()[0]
-        return Stored(query, duplicate, int(answered))
+                query, answered = Query(*row[:10], answer, outcome, now), answered + 1
+            return Stored(query, duplicate, int(answered))
+
+        return self.submit(store)
 
     def add_batch(
         self,
@@ -694,6 +856,18 @@ class Store:
     def integrity_check(self) -> str:
         """``PRAGMA integrity_check``'s verdict: ``"ok"``, or one line naming the damaged tables."""
         return self.check() or "ok"
+
+
+class _Write:
+    """One write of a group commit (:meth:`Store.submit`): the operation and its future."""
+
+    __slots__ = ("op", "synced", "future", "result", "error")
+
+    def __init__(self, op, synced: bool):
+        self.op, self.synced = op, synced
+        self.future: concurrent.futures.Future = concurrent.futures.Future()
+        self.result: Any = None
+        self.error: Exception | None = None
 
 
 def _is_damage(err: BaseException) -> bool:
