@@ -59,13 +59,16 @@ simulate, and with ``--no-clips`` no clip is rendered). Prints one JSON line per
 and a final summary line on stdout (progress on stderr); ``--out`` writes them all as one JSON
 document. ``--serve-args`` adds arguments to every ``study serve`` (``--rounds thread``: the
 rounds in the server's process; ``--ray-address ADDR``: their draws and scoring on a Ray
-cluster). Exits 1 when an answer is lost or duplicated, a check fails or a participant of a
-fast run does not finish; a goal not met is reported, not an exit status.
+cluster; ``--ray-head``: start a Ray head on 127.0.0.1 with ``--ray-cpus`` CPUs for the run,
+serve every configuration with ``--ray-address`` at it and stop it at the end). Exits 1 when
+an answer is lost or duplicated, a check fails or a participant of a fast run does not finish;
+a goal not met is reported, not an exit status.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import http.client
 import json
 import math
@@ -576,6 +579,71 @@ def summarise(results: list[dict], wall: float) -> dict:
     }
 
 
+class RayHead:
+    """A Ray head of our own on 127.0.0.1 for the run (``ray start --head --block``).
+
+    It runs in a session of its own and is stopped by signalling that session's processes
+    only (``ray stop`` would stop every Ray of this user).
+    """
+
+    def __init__(self, cpus: int):
+        import socket
+        import subprocess
+
+        def free_port() -> int:
+            with socket.socket() as sock:
+                sock.bind((HOST, 0))
+                return sock.getsockname()[1]
+
+        exe = Path(sys.executable).with_name("ray")
+        if not exe.exists():
+            raise SystemExit(f"--ray-head needs the ray command beside python ({exe}): install the ray extra")
+        self.temp = tempfile.mkdtemp(prefix="tpray", dir="/tmp")  # short: Ray's socket paths have a limit
+        port = free_port()
+        ports = {p: free_port() for p in ("ray-client-server", "dashboard", "dashboard-agent-listen")}
+        self.address = f"{HOST}:{port}"
+        self.log_path = Path(self.temp) / "start.log"
+        with open(self.log_path, "w") as out:
+            self.proc = subprocess.Popen(
+                [str(exe), "start", "--head", "--block", f"--node-ip-address={HOST}", f"--port={port}",
+                 f"--num-cpus={cpus}", "--include-dashboard=false", "--disable-usage-stats",
+                 f"--temp-dir={self.temp}", "--object-store-memory=200000000",
+                 *(f"--{p}-port={n}" for p, n in ports.items())],
+                env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
+                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+            )  # fmt: skip
+        deadline = time.monotonic() + 120
+        while not (Path(self.temp) / "ray_current_cluster").exists():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise SystemExit("ray start --head did not come up:\n" + self.log_path.read_text()[-3000:])
+            time.sleep(0.2)
+        log(f"Ray head at {self.address} ({cpus} CPUs)")
+
+    def tasks_ran(self) -> bool:
+        """Whether the head's workers have run a round's task (``ask_remote``) so far."""
+        logs = Path(self.temp).glob("session_latest/logs/worker-*")
+        return any(":task_name:ask_remote" in p.read_text(errors="replace") for p in logs)
+
+    def stop(self) -> None:
+        import shutil
+        import subprocess
+
+        self.proc.send_signal(signal.SIGTERM)  # --block: it stops what it started
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        for stat in Path("/proc").glob("[0-9]*/stat"):  # anything left of that session
+            try:
+                if int(stat.read_text().rsplit(")", 1)[1].split()[3]) == self.proc.pid:
+                    os.kill(int(stat.parent.name), signal.SIGKILL)
+            except (OSError, ValueError, IndexError):
+                continue
+        shutil.rmtree(self.temp, ignore_errors=True)
+
+
 def serve_with(extra: list[str]) -> None:
     """Start every server of this run with ``extra`` after ``study serve DIR --port 0``."""
     import study_crash
@@ -602,17 +670,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--serve-args", default="",
                         help='more arguments of torchpref study serve, e.g. "--rounds thread" or '
                         '"--ray-address 127.0.0.1:6379"')  # fmt: skip
+    parser.add_argument("--ray-head", action="store_true",
+                        help="start a Ray head on 127.0.0.1 and serve with --ray-address at it")  # fmt: skip
+    parser.add_argument("--ray-cpus", type=int, default=os.cpu_count() or 1,
+                        help="CPUs of that head (default: this machine's)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workdir", default=None, help="keep the studies here (default: a temporary folder)")
     parser.add_argument("--out", default=None, help="also write every line as one JSON document here")
     args = parser.parse_args(argv)
-    if args.serve_args:
-        serve_with(args.serve_args.split())
+    serve_args = args.serve_args.split()
+    if args.ray_head and "--ray-address" in serve_args:
+        parser.error("--ray-head starts its own cluster: leave --ray-address out of --serve-args")
     counts = [int(p) for p in args.participants.split(",") if p.strip()]
     modes = ["human", "fast"] if args.mode == "both" else [args.mode]
     start = time.perf_counter()
     results = []
-    with tempfile.TemporaryDirectory(prefix="study_load_") as tmp:
+    head = RayHead(args.ray_cpus) if args.ray_head else None
+    if head is not None:
+        serve_args += ["--ray-address", head.address]
+    if serve_args:
+        serve_with(serve_args)
+    with contextlib.ExitStack() as stack, tempfile.TemporaryDirectory(prefix="study_load_") as tmp:
+        if head is not None:
+            stack.callback(head.stop)
         workdir = Path(args.workdir) if args.workdir else Path(tmp)
         workdir.mkdir(parents=True, exist_ok=True)
         pool = make_pool(workdir, args.pool_trajectories, args.pool_size, args.seed)
@@ -625,6 +705,9 @@ def main(argv: list[str] | None = None) -> int:
                     retry_fraction=args.retry_fraction, reload_fraction=args.reload_fraction,
                     fresh=args.fresh_connections,
                 )  # fmt: skip
+                if head is not None:
+                    r["ray_address"] = head.address
+                    r["ray_tasks_ran"] = head.tasks_ran()
                 results.append(r)
                 print(json.dumps(r), flush=True)
     summary = summarise(results, time.perf_counter() - start)
