@@ -172,48 +172,23 @@ def test_plot_reads_run_json_against_queries_and_seconds(tmp_path, batch_size_ru
 
 
 @pytest.mark.slow
-def test_the_ray_backend_gives_the_same_runs_as_processes(tmp_path, ray_head, monkeypatch):
+def test_the_ray_backend_runs_on_a_cluster_at_an_address_and_gives_the_runs_of_processes(
+    tmp_path, ray_head, monkeypatch
+):
     # on the Ray head the Ray files share (tests/conftest.py): a Ray start each costs seconds; a
     # local Ray that a build starts for itself is tests/test_pool_ray.py's
     import ray  # the ray extra: a missing package fails, never skips
-
-    address = ray_head[0]
-    config = tmp_path / "tiny.toml"
-    text = config_path("batch-size").read_text()
-    config.write_text(text.replace('keep = ["b1", "b5", "b10", "b20"]', 'keep = ["b5", "b10"]'))
-    exp = load_config(config, quick=True)
-    runs = plan_runs(exp, seeds=1)
-    from torchpref.reproduce import prebuild_pools, sweep
-
-    prebuild_pools(exp, progress=False)
-    local = sweep(runs, tmp_path / "processes", workers=2, progress=False)  # spawned processes
-    monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
-    try:
-        remote = sweep(runs, tmp_path / "ray", workers=1, backend="ray", address=address, progress=False)
-        assert not ray.is_initialized()  # the sweep closed the connection it opened
-    finally:
-        ray.shutdown()
-    assert local["failed"] == remote["failed"] == [] and local["ran"] == remote["ran"] == 2
-    for run in runs:
-        a, b = (json.loads((tmp_path / d / run.path).read_text()) for d in ("processes", "ray"))
-        strip = lambda r: [{k: v for k, v in x.items() if "seconds" not in k} for x in r["batches"]]  # noqa: E731
-        assert strip(a) == strip(b) and a["reproduce"]["command"] == b["reproduce"]["command"]
-
-
-@pytest.mark.slow
-def test_the_ray_backend_runs_on_a_cluster_at_an_address(tmp_path, ray_head, monkeypatch):
-    import ray
 
     from torchpref.reproduce import prebuild_pools, sweep
 
     address, head, temp = ray_head
     config = tmp_path / "tiny.toml"
     text = config_path("batch-size").read_text()
-    config.write_text(text.replace('keep = ["b1", "b5", "b10", "b20"]', 'keep = ["b5"]'))
+    config.write_text(text.replace('keep = ["b1", "b5", "b10", "b20"]', 'keep = ["b5", "b10"]'))
     exp = load_config(config, quick=True)
     runs = plan_runs(exp, seeds=1)
     prebuild_pools(exp, progress=False)  # into the module's cache, which the cluster shares
-    local = sweep(runs, tmp_path / "processes", workers=1, progress=False)
+    local = sweep(runs, tmp_path / "processes", workers=2, progress=False)  # spawned processes
     monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
     assert not ray.is_initialized()
     try:
@@ -226,7 +201,7 @@ def test_the_ray_backend_runs_on_a_cluster_at_an_address(tmp_path, ray_head, mon
         pass  # its GCS still answers
     logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]
     assert any(":task_name:_safe_run" in text for text in logs)  # the runs ran on that cluster
-    assert local["failed"] == remote["failed"] == [] and local["ran"] == remote["ran"] == len(runs) == 1
+    assert local["failed"] == remote["failed"] == [] and local["ran"] == remote["ran"] == len(runs) == 2
     for run in runs:
         a, b = (json.loads((tmp_path / d / run.path).read_text()) for d in ("processes", "ray"))
         strip = lambda r: [{k: v for k, v in x.items() if "seconds" not in k} for x in r["batches"]]  # noqa: E731
