@@ -189,6 +189,8 @@ def test_the_ray_backend_runs_on_a_cluster_at_an_address_and_gives_the_runs_of_p
     runs = plan_runs(exp, seeds=1)
     prebuild_pools(exp, progress=False)  # into the module's cache, which the cluster shares
     local = sweep(runs, tmp_path / "processes", workers=2, progress=False)  # spawned processes
+    alone = sweep(runs[:1], tmp_path / "in_process", workers=1, progress=False)  # this process
+    assert alone["failed"] == [] and alone["ran"] == 1
     monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
     assert not ray.is_initialized()
     try:
@@ -202,12 +204,15 @@ def test_the_ray_backend_runs_on_a_cluster_at_an_address_and_gives_the_runs_of_p
     logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]
     assert any(":task_name:_safe_run" in text for text in logs)  # the runs ran on that cluster
     assert local["failed"] == remote["failed"] == [] and local["ran"] == remote["ran"] == len(runs) == 2
-    for run in runs:
-        a, b = (json.loads((tmp_path / d / run.path).read_text()) for d in ("processes", "ray"))
+    for i, run in enumerate(runs):
+        folders = ("processes", "ray", "in_process")[: 3 if i == 0 else 2]
+        a, *others = (json.loads((tmp_path / d / run.path).read_text()) for d in folders)
         strip = lambda r: [{k: v for k, v in x.items() if "seconds" not in k} for x in r["batches"]]  # noqa: E731
-        assert strip(a) == strip(b) and a["reproduce"]["command"] == b["reproduce"]["command"]
-        for r in (a, b):
+        for b in others:
+            assert strip(a) == strip(b) and a["reproduce"]["command"] == b["reproduce"]["command"]
+        for r in (a, *others):
             del r["batches"], r["reproduce"], r["config"]["out"]  # out: each run's own temporary file
-        assert {k: v for k, v in a.items() if "seconds" not in k} == {
-            k: v for k, v in b.items() if "seconds" not in k
-        }
+        for b in others:
+            assert {k: v for k, v in a.items() if "seconds" not in k} == {
+                k: v for k, v in b.items() if "seconds" not in k
+            }
