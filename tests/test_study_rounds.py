@@ -154,6 +154,11 @@ def test_retry_after_comes_from_the_measured_rounds(tmp_path, crash):
     p = study.add_participant()
     participant = study.store.participant(p["participant"])
     assert preparing(study.store, participant)["retry_after_ms"] == 500  # nothing measured yet
+    first = {"started": 100.0, "participants": 500, "expected_s": None}  # the first round, unmeasured
+    study.store.set_round_state({"round": first, "fixed_s": None, "per_participant_s": None})
+    assert preparing(study.store, participant, now=100.4)["retry_after_ms"] == 500
+    assert preparing(study.store, participant, now=103.0)["retry_after_ms"] == 1500 + 20  # half of 3 s so far
+    assert preparing(study.store, participant, now=160.0)["retry_after_ms"] == 2000 + 20  # at most 2 s
     times = RoundTimes()
     for n, s in ((1, 0.3), (4, 0.6), (8, 1.0)):
         times.add(n, s)

@@ -39,6 +39,7 @@ from typing import Any
 from .store import Participant, Store
 
 DEFAULT_RETRY_MS = 500  # before any round was measured
+UNMEASURED_MAX_S = 2.0  # the longest wait asked for while the first measured round is still to come
 MIN_RETRY_MS, MAX_RETRY_MS = 100, 10_000
 STOP_TIMEOUT_S = 10.0  # a stopping worker's round may take this long before it is killed
 MAX_RESTART_DELAY_S = 60.0
@@ -49,7 +50,11 @@ WORKER_NICE = 5  # the worker's CPU priority below the server's (added to its ni
 def preparing(store: Store, participant: Participant, now: float | None = None) -> dict[str, Any]:
     """``{"retry_after_ms"}`` (and ``"problem"`` while a failing batch backs off) for ``participant``.
 
-    Before any round was measured it is :data:`DEFAULT_RETRY_MS`. Then the published state gives
+    Before any round was measured it is :data:`DEFAULT_RETRY_MS`, or, while a round has been
+    running for longer than twice that, half the time it has run so far (at most
+    :data:`UNMEASURED_MAX_S`): nothing tells how long it takes, and hundreds of pages asking
+    every half second for a minute-long first round would take the CPU it needs. Then the
+    published state gives
     the time left until the participant's batch is stored: the rest of the round running when
     the participant was due before it started, else that and one more round of its size; with
     no round running, one round of the last one's size. A page is asked back after half of it
@@ -65,8 +70,10 @@ def preparing(store: Store, participant: Participant, now: float | None = None) 
     if backing:
         reply["problem"] = "the next queries could not be prepared yet; retrying"
         wait_s = backing[0] - now
-    elif fixed is None or per is None:
-        wait_s = (DEFAULT_RETRY_MS - 20) / 1000
+    elif fixed is None or per is None:  # nothing measured yet: back off as the running round goes on
+        running = state.get("round")
+        ran_s = now - running["started"] if running else 0.0
+        wait_s = max((DEFAULT_RETRY_MS - 20) / 1000, min(UNMEASURED_MAX_S, ran_s / 2))
     else:
         running = state.get("round")
         if running:
