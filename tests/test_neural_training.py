@@ -18,9 +18,18 @@ from torchpref.features import (
     ResidualFeatures,
     TaskFeatures,
 )
-from torchpref.features.training import Member, TrainConfig, exact_head, train_member
+from torchpref.features.training import (
+    Adam,
+    Member,
+    TrainConfig,
+    choose_steps,
+    exact_head,
+    extend_roles,
+    fold_curves,
+    train_member,
+)
 from torchpref.features.trajectories import RawTrajectories, TrajectorySource
-from torchpref.learner.ensemble import binary_entropy, ensemble_disagreement
+from torchpref.learner.ensemble import binary_entropy, ensemble_disagreement, train_members
 from torchpref.objectives import InformationGain
 from torchpref.users import TrueFeaturesUser, load_true_features
 
@@ -82,6 +91,61 @@ def test_steps_are_chosen_by_k_fold_at_least_the_minimum_and_refits_start_from_t
         train_member(m, source, pairs, y, config, torch.Generator(), initial=initial, steps=7)
     for a, b in zip(member.state_dict().values(), again.state_dict().values()):
         torch.testing.assert_close(a, b)
+
+
+def test_the_ensemble_chooses_its_steps_once_from_one_fold_fit_per_member():
+    task, inputs, source = lds_source(60, 2)
+    pairs, _, y = answered(task, inputs, torch.tensor([1.0, 0.0]), 3)
+    norm = Normaliser.fit(source.take(torch.arange(60))[0])
+    members = []
+    for seed in (0, 1):  # two members, three folds: member 0 fits folds 0 and 2, member 1 fold 1
+        torch.manual_seed(seed)
+        members.append(Member(MLPFeatures(2, 2, hidden=4, normaliser=norm)))
+    initial = [{k: v.clone() for k, v in m.state_dict().items()} for m in members]
+    config = TrainConfig(epochs=30, min_steps=5)
+    steps, steps_n, cv = [None, None], [0, 0], [{}, {}]
+    streams = [torch.Generator().manual_seed(s) for s in (7, 8)]
+    stats = train_members(
+        members, source, pairs, y, config, "cpu", 1, streams=streams, roles=[None, None],
+        initial=initial, steps=steps, steps_n=steps_n, cv_stats=cv,
+    )  # fmt: skip
+    g = torch.Generator().manual_seed(7)
+    extend_roles(None, len(y), config, g)  # each member's roles are drawn first, then member 0's split
+    order = torch.randperm(len(y), generator=g)
+    curves = [*fold_curves(members[0], source, pairs, y, config, order, [0, 2], initial=initial[0]),
+              *fold_curves(members[1], source, pairs, y, config, order, [1], initial=initial[1])]  # fmt: skip
+    want, want_stats = choose_steps(curves, config)
+    assert steps == [want, want] and steps_n == [30, 30] and cv == [want_stats, want_stats]
+    assert [s["epochs"] for s in stats] == [want, want] and stats[0]["val_loss"] == want_stats["val_loss"]
+    # a file saved before the shared choice keeps each member's own
+    assert not TrainConfig.from_saved({"epochs": 150}).shared_folds and TrainConfig().shared_folds
+
+
+def test_adam_takes_the_textbook_steps():
+    w = torch.tensor([1.0, -2.0], dtype=torch.float64, requires_grad=True)
+    opt = Adam([{"params": [w], "weight_decay": 0.1}], lr=0.01)
+    m = v = torch.zeros(2, dtype=torch.float64)
+    want = w.detach().clone()
+    for t in (1, 2):
+        loss = (w**3).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        g = 3 * want**2 + 0.1 * want
+        m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g * g
+        want = want - 0.01 * (m / (1 - 0.9**t)) / ((v / (1 - 0.999**t)).sqrt() + 1e-8)
+        assert float((w.detach() - want).abs().max()) < 1e-12
+
+
+def test_the_mlp_without_gradients_is_the_same_function():
+    net = MLPFeatures(
+        3, 2, hidden=5, layers=3, normaliser=Normaliser(torch.tensor([1.0, 0, -1]), torch.rand(3) + 0.5)
+    )
+    states = torch.randn(7, 6, 3, generator=torch.Generator().manual_seed(0))
+    for lengths in (None, torch.tensor([6, 1, 3, 6, 2, 5, 4])):
+        with_grad = net(states, None, lengths)
+        with torch.no_grad():
+            assert float((net(states, None, lengths) - with_grad).abs().max()) < 1e-6
 
 
 def test_the_disagreement_term_makes_the_ensembles_information_gain():

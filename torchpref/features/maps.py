@@ -7,6 +7,7 @@ from preference answers (:mod:`torchpref.features.training`).
 
 from __future__ import annotations
 
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -199,6 +200,26 @@ class Tanh(nn.Module):
         return torch.sigmoid(x * 2).mul_(2).sub_(1)
 
 
+# per-thread scratch buffers of the gradient-free MLP forward (at most _BUFFER_FLOATS floats each)
+_BUFFERS = threading.local()
+_BUFFER_FLOATS = 1 << 22
+
+
+def _buffer(slot: int, shape: tuple[int, int], device) -> Tensor:
+    """A ``shape`` float32 scratch tensor: a reused per-thread buffer when small, else a fresh one."""
+    numel = shape[0] * shape[1]
+    if numel > _BUFFER_FLOATS:
+        return torch.empty(shape, device=device)
+    cache = getattr(_BUFFERS, "tensors", None)
+    if cache is None:
+        cache = _BUFFERS.tensors = {}
+    key = (slot, str(device))
+    buf = cache.get(key)
+    if buf is None or buf.numel() < numel:
+        buf = cache[key] = torch.empty(max(numel, 1 << 16), device=device)
+    return buf[:numel].view(shape)
+
+
 class LearnedFeatures(FeatureMap):
     """A learned map's shared parts: the input normaliser and the input width check.
 
@@ -267,6 +288,8 @@ class MLPFeatures(LearnedFeatures):
 
     def forward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
         """``[N, d]`` float32 features of ``states [N, T, s]`` (masked mean over time)."""
+        if not torch.is_grad_enabled() and len(self.net) > 1:
+            return self._forward_folded(states, actions, lengths)
         x, mask = self.prepare_inputs(states, actions, lengths)
         h = self.net[:-1](x)  # [N, T, hidden]: the last layer is linear, so it goes after the mean
         if lengths is None or bool((lengths == x.shape[1]).all()):
@@ -274,6 +297,39 @@ class MLPFeatures(LearnedFeatures):
         else:
             mean = (h * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp_min(1.0)
         return self.net[-1](mean)
+
+    def _forward_folded(self, states: Tensor, actions: Tensor | None, lengths: Tensor | None) -> Tensor:
+        """The same function without gradients, with the elementwise work folded into the layers.
+
+        With ``tanh(z) = 2 sigmoid(2 z) - 1``, the normaliser, the factors 2 and the shifts are
+        folded into the layers' weights and biases, so that a step's work is the matrix products
+        and one sigmoid per unit; the per-step activations go into per-thread buffers reused
+        from call to call (fresh ones cost page faults). Equal to the layered forward to
+        float32 rounding.
+        """
+        _check_states(states, actions, lengths)
+        x = _inputs(states, actions)
+        if x.shape[-1] != self.in_dim:
+            raise ValidationError(f"the map takes {self.in_dim} channels per step, got {x.shape[-1]}")
+        n, t = x.shape[:2]
+        linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        first, last = linears[0], linears[-1]
+        scale = 1 / self.normaliser.std
+        weight = 2 * first.weight * scale
+        bias = 2 * (first.bias - first.weight @ (self.normaliser.mean * scale))
+        h = x.reshape(n * t, -1)
+        for i, layer in enumerate(linears[:-1]):
+            if i > 0:  # the input is s = (t + 1) / 2
+                weight, bias = 4 * layer.weight, 2 * (layer.bias - layer.weight.sum(1))
+            out = _buffer(i % 2, (n * t, layer.out_features), h.device)
+            h = torch.sigmoid(torch.addmm(bias, h, weight.T, out=out), out=out)
+        h = h.view(n, t, -1)
+        if lengths is None or bool((lengths == t).all()):
+            mean = h.mean(1)
+        else:
+            mask = step_mask(lengths, t, n, h.device)
+            mean = (h * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp_min(1.0)
+        return torch.addmm(last.bias - last.weight.sum(1), mean, 2 * last.weight.T)
 
 
 class ConvFeatures(LearnedFeatures):

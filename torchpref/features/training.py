@@ -58,6 +58,11 @@ class TrainConfig:
             (tighter: the learner falls back to the task features when the learned part is
             of no use).
         reselect: the number of steps is chosen again once the answers have grown by this factor.
+        shared_folds: in an ensemble (:func:`~torchpref.learner.ensemble.train_members`), the
+            number of steps is chosen once for all the members: one K-fold split of the
+            answers, member ``e`` fits fold ``e mod K`` from its own initialisation (``K`` fits
+            in all when there are fewer members), and every member takes the steps of the mean
+            curve. False: each member makes its own K-fold choice (K fits per member).
     """
 
     epochs: int = 150
@@ -73,6 +78,7 @@ class TrainConfig:
     head_decay: float = 0.1
     learned_decay: float = 1.0
     reselect: float = 1.5
+    shared_folds: bool = True
 
     @classmethod
     def legacy(cls) -> TrainConfig:
@@ -83,6 +89,8 @@ class TrainConfig:
     def from_saved(cls, saved: dict) -> TrainConfig:
         """The config a saved learner file names; fields it predates take their earlier meaning."""
         before = {"epochs": 200, "folds": 0, "min_steps": 0, "exact_head": False}
+        if "shared_folds" not in saved:  # files saved before it made each member's own choice
+            before["shared_folds"] = False
         return cls(**{**before, **saved})
 
 
@@ -111,6 +119,59 @@ class Member(nn.Module):
     def reward(self, states: Tensor, actions: Tensor | None = None, lengths: Tensor | None = None) -> Tensor:
         """``[N]`` float32 rewards of the trajectories ``states [N, T, s]``."""
         return self.log_scale.exp() * self.head(self.net(states, actions, lengths))[:, 0]
+
+
+class Adam:
+    """Adam (Kingma & Ba) with the arithmetic of ``torch.optim.Adam``'s single-tensor path.
+
+    ``torch.optim``'s optimisers import ``torch._dynamo`` at their first step (about 2 CPU
+    seconds in a fresh process); this one does not, and has less overhead per step.
+
+    Args:
+        groups: ``[{"params": [...], "lr": float (optional), "weight_decay": float (optional)}]``,
+            or a list of parameters.
+        lr: the default learning rate.
+        betas: the moments' decay rates.
+        eps: added to the denominator.
+    """
+
+    def __init__(self, groups: list, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        if groups and not isinstance(groups[0], dict):
+            groups = [{"params": list(groups)}]
+        self.groups = [
+            (list(g["params"]), float(g.get("lr", lr)), float(g.get("weight_decay", 0.0))) for g in groups
+        ]
+        self.betas, self.eps = betas, eps
+        self.state: dict[int, tuple[Tensor, Tensor]] = {}
+        self.steps = 0
+
+    def zero_grad(self) -> None:
+        """Drop the parameters' gradients."""
+        for params, _, _ in self.groups:
+            for p in params:
+                p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam step of every parameter that has a gradient."""
+        beta1, beta2 = self.betas
+        self.steps += 1
+        step = float(self.steps)
+        bias1, bias2_sqrt = 1 - beta1**step, (1 - beta2**step) ** 0.5
+        for params, lr, decay in self.groups:
+            for p in params:
+                grad = p.grad
+                if grad is None:
+                    continue
+                if decay != 0:
+                    grad = grad.add(p, alpha=decay)
+                if id(p) not in self.state:
+                    self.state[id(p)] = (torch.zeros_like(p), torch.zeros_like(p))
+                m, v = self.state[id(p)]
+                m.lerp_(grad, 1 - beta1)
+                v.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+                denom = (v.sqrt() / bias2_sqrt).add_(self.eps)
+                p.addcdiv_(m, denom, value=-(lr / bias1))
 
 
 def bradley_terry_loss(diff: Tensor, answers: Tensor, weights: Tensor | None = None) -> Tensor:
@@ -215,6 +276,38 @@ def train_member(
     """
     if config.holdout > 0:
         return _train_early_stopping(member, source, pairs, answers, config, generator, device, roles)
+    fit = _prepare(member, source, pairs, answers, config, generator, device, roles)
+    start = copy.deepcopy(member.state_dict() if initial is None else initial)
+    stats = {"val_loss": math.nan, "val_accuracy": math.nan}
+    n = answers.numel()
+    if not fit.trainable:
+        steps = 0
+    elif steps is None:
+        if config.folds >= 2 and n >= 2 * config.folds:
+            order = torch.randperm(n, generator=generator)
+            curves = []
+            for k in range(config.folds):
+                member.load_state_dict(start)
+                curves.append((k, *_fold_fit(member, fit, order, k, config)))
+            steps, stats = choose_steps(curves, config)
+        else:
+            steps = config.min_steps
+    member.load_state_dict(start)
+    return _refit(member, fit, config, int(steps), stats)
+
+
+@dataclass
+class _Fit:
+    """One member's answered data, on the member's device (:func:`_prepare`)."""
+
+    batch: tuple  # (states, actions, lengths) of the answered trajectories
+    data: tuple  # (ia [n], ib [n], y [n] float32, weight [n]) rows of A and B, answers, weights
+    decay: Tensor  # [d] the head's prior precisions
+    trainable: bool
+
+
+def _prepare(member, source, pairs, answers, config, generator, device, roles) -> _Fit:
+    """The answered trajectories and answers as :func:`_adam` takes them."""
     if roles is None:
         roles = extend_roles(None, answers.numel(), config, generator)
     weight = roles[1] if config.bootstrap else torch.ones(answers.numel())
@@ -222,53 +315,115 @@ def train_member(
     inverse = inverse.reshape(-1, 2)
     states, actions, lengths = source.take(rows, device)
     dev = states.device
-    batch = (states, actions, lengths)
     y = answers.cpu().to(torch.float32).to(dev)
-    ia, ib, weight = inverse[:, 0].to(dev), inverse[:, 1].to(dev), weight.to(dev)
-    decay = head_decays(member, config).to(dev)
-    start = copy.deepcopy(member.state_dict() if initial is None else initial)
-    stats = {"val_loss": math.nan, "val_accuracy": math.nan}
+    data = (inverse[:, 0].to(dev), inverse[:, 1].to(dev), y, weight.to(dev))
     trainable = any(p.requires_grad for p in member.net.parameters())
-    n = answers.numel()
-    if not trainable:
-        steps = 0
-    elif steps is None:
-        if config.folds >= 2 and n >= 2 * config.folds:
-            order = torch.randperm(n, generator=generator).to(dev)
-            curves, accs = [], []
-            for k in range(config.folds):
-                val = order[k :: config.folds]
-                train = torch.ones(n, dtype=torch.bool, device=dev)
-                train[val] = False
-                member.load_state_dict(start)
-                loss_curve, acc_curve = _adam(
-                    member, batch, (ia, ib, y, weight), train, config, config.epochs, decay, val
-                )
-                curves.append(loss_curve)
-                accs.append(acc_curve)
-            points = config.epochs // CHECK_EVERY + 1  # a fold that stopped early stays at its last value
-            curves = [torch.cat([c, c[-1:].expand(points - c.numel())]) for c in curves]
-            accs = [torch.cat([a, a[-1:].expand(points - a.numel())]) for a in accs]
-            curve = torch.stack(curves).mean(0)  # mean held-out loss after 0, CHECK_EVERY, ... steps
-            best = int(curve.argmin())
-            steps = max(best * CHECK_EVERY, config.min_steps)
-            at = min(steps // CHECK_EVERY, curve.numel() - 1)
-            stats = {"val_loss": float(curve[at]), "val_accuracy": float(torch.stack(accs).mean(0)[at])}
-        else:
-            steps = config.min_steps
-    all_answers = torch.ones(n, dtype=torch.bool, device=dev)
-    member.load_state_dict(start)
-    _adam(member, batch, (ia, ib, y, weight), all_answers, config, int(steps), decay, None)
+    return _Fit((states, actions, lengths), data, head_decays(member, config).to(dev), trainable)
+
+
+def _fold_fit(member: Member, fit: _Fit, order: Tensor, k: int, config: TrainConfig) -> tuple[Tensor, Tensor]:
+    """Fit ``member`` (from its current parameters) on all folds but ``k`` of ``order``.
+
+    Returns the held-out loss and accuracy on fold ``k`` (answers ``order[k::folds]``) after
+    0, ``CHECK_EVERY``, ... steps (:func:`_adam`).
+    """
+    dev = fit.data[0].device
+    n = fit.data[0].numel()
+    val = order.to(dev)[k :: config.folds]
+    train = torch.ones(n, dtype=torch.bool, device=dev)
+    train[val] = False
+    return _adam(member, fit.batch, fit.data, train, config, config.epochs, fit.decay, val)
+
+
+def choose_steps(
+    curves: list[tuple[int, Tensor, Tensor]], config: TrainConfig
+) -> tuple[int, dict[str, float]]:
+    """The number of Adam steps from K-fold curves: the lowest mean held-out loss, at least ``min_steps``.
+
+    Args:
+        curves: ``(fold, loss [c], accuracy [c])`` of each fold fit, scored after 0,
+            ``CHECK_EVERY``, ... steps; a fit that stopped early stays at its last value. Fits of
+            the same fold (from different initialisations) are averaged first, then the folds.
+        config: the fitting options.
+
+    Returns:
+        ``(steps, {"val_loss", "val_accuracy"})``, the mean held-out values at those steps.
+    """
+    points = config.epochs // CHECK_EVERY + 1
+
+    def pad(c: Tensor) -> Tensor:
+        return torch.cat([c, c[-1:].expand(points - c.numel())])
+
+    folds = sorted({k for k, _, _ in curves})
+    loss = torch.stack([torch.stack([pad(c) for k, c, _ in curves if k == j]).mean(0) for j in folds]).mean(0)
+    acc = torch.stack([torch.stack([pad(a) for k, _, a in curves if k == j]).mean(0) for j in folds]).mean(0)
+    best = int(loss.argmin())
+    steps = max(best * CHECK_EVERY, config.min_steps)
+    at = min(steps // CHECK_EVERY, loss.numel() - 1)
+    return steps, {"val_loss": float(loss[at]), "val_accuracy": float(acc[at])}
+
+
+def _refit(member: Member, fit: _Fit, config: TrainConfig, steps: int, stats: dict) -> dict[str, float]:
+    """``steps`` Adam steps on every answer from the current parameters, then the exact head."""
+    states, actions, lengths = fit.batch
+    ia, ib, y, weight = fit.data
+    every = torch.ones(ia.numel(), dtype=torch.bool, device=ia.device)
+    _adam(member, fit.batch, fit.data, every, config, int(steps), fit.decay, None)
     if config.exact_head:
         with torch.no_grad():
             f = member.net(states, actions, lengths)
         x = f[ia] - f[ib]
-        fit_head(member, x, y, weight, decay * relative(x[(y != 0) & (weight > 0)]))
+        fit_head(member, x, y, weight, fit.decay * relative(x[(y != 0) & (weight > 0)]))
     with torch.no_grad():
         r = member.reward(states, actions, lengths)
         loss = float(bradley_terry_loss(r[ia] - r[ib], y, weight))
     member.eval()
     return {"loss": loss, **stats, "epochs": float(steps)}
+
+
+def fold_curves(
+    member: Member,
+    source: TrajectorySource,
+    pairs: Tensor,
+    answers: Tensor,
+    config: TrainConfig,
+    order: Tensor,
+    folds: list[int],
+    device: str | torch.device | None = None,
+    initial: dict[str, Tensor] | None = None,
+    roles: tuple[Tensor, Tensor] | None = None,
+) -> list[tuple[int, Tensor, Tensor]]:
+    """Fold fits of the K-fold choice of the number of steps, one after the other, in place.
+
+    Each fit starts from ``initial`` and leaves ``member`` where it ended (a refit starts again
+    from the initialisation).
+
+    Args:
+        member: the member fitted.
+        source: the (answered) trajectories.
+        pairs: ``[n, 2]`` int64 trajectory rows of the answered queries (A, B).
+        answers: ``[n]`` +1 / -1.
+        config: the fitting options (``holdout = 0``).
+        order: ``[n]`` int64 a permutation of the answers: fold ``k`` is ``order[k::config.folds]``.
+        folds: the folds held out, one fit each.
+        device: where the trajectories are put.
+        initial: the fits' initial ``state_dict`` (None: the member's current parameters).
+        roles: the member's ``(held [n], weight [n])`` (:func:`extend_roles`; the weights count
+            with ``config.bootstrap``), or None (every answer weight 1).
+
+    Returns:
+        ``(fold, loss [c], accuracy [c])`` per fit, for :func:`choose_steps`.
+    """
+    start = copy.deepcopy(member.state_dict() if initial is None else initial)
+    n = answers.numel()
+    if roles is None:
+        roles = (torch.zeros(n, dtype=torch.bool), torch.ones(n))
+    fit = _prepare(member, source, pairs, answers, config, None, device, roles)
+    out = []
+    for k in folds:
+        member.load_state_dict(start)
+        out.append((k, *_fold_fit(member, fit, order, k, config)))
+    return out
 
 
 def relative(x: Tensor) -> Tensor:
@@ -312,7 +467,7 @@ def _adam(member, batch, data, train, config, steps, decay, val):
     ]
     if rest:
         groups.append({"params": rest, "weight_decay": config.weight_decay})
-    opt = torch.optim.Adam(groups, lr=config.lr)
+    opt = Adam(groups, lr=config.lr)
     keep = train & (y != 0) & (weight > 0)
     ta, tb, ty, tw = ia[keep], ib[keep], y[keep], weight[keep]
     total = tw.sum().clamp_min(1.0)
@@ -444,7 +599,7 @@ def _train_early_stopping(
     va, vb, yv = inverse[val, 0].to(dev), inverse[val, 1].to(dev), y[val].to(dev)
     wt = weights.to(dev)
     rest = [p for name, p in member.named_parameters() if name != "log_scale"]
-    opt = torch.optim.Adam(
+    opt = Adam(
         [
             {"params": rest, "weight_decay": config.weight_decay},
             {"params": [member.log_scale], "lr": config.scale_lr, "weight_decay": 0.0},
@@ -514,7 +669,7 @@ def pretrain(
     with torch.random.fork_rng(devices=[]):  # the decoder's initialisation from `generator` too
         torch.manual_seed(int(torch.randint(2**62, (1,), generator=generator)))
         decoder = nn.Linear(net.feature_dim, target.shape[1]).to(x.device)
-    opt = torch.optim.Adam([*net.parameters(), *decoder.parameters()], lr=lr)
+    opt = Adam([*net.parameters(), *decoder.parameters()], lr=lr)
     loss = torch.zeros(())
     for _ in range(epochs):
         loss = F.mse_loss(decoder(net(states, actions, lengths)), target)
@@ -576,14 +731,17 @@ def embed(
 
 
 __all__ = [
+    "Adam",
     "Member",
     "TrainConfig",
     "bradley_terry_loss",
+    "choose_steps",
     "embed",
     "embed_many",
     "extend_roles",
     "exact_head",
     "fit_head",
+    "fold_curves",
     "head_decays",
     "pretrain",
     "step_mask",

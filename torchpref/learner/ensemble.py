@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -10,7 +11,7 @@ import torch
 from torch import Tensor
 
 from ..features.maps import ResidualFeatures, make_feature_net
-from ..features.training import Member, TrainConfig, extend_roles, train_member
+from ..features.training import Member, TrainConfig, choose_steps, extend_roles, fold_curves, train_member
 from ..features.trajectories import TrajectorySource
 from ..parallel import run_tasks
 
@@ -84,10 +85,15 @@ def train_members(
 
     Each member is trained by :func:`~torchpref.features.training.train_member` (single-threaded,
     so results do not depend on ``workers``). With every answer training every member
-    (``config.holdout = 0``), member e's number of steps is chosen again by K-fold only when
-    there are none yet or the answers have grown by ``config.reselect`` since ``steps_n[e]``;
-    otherwise it is refitted for ``steps[e]`` steps from ``initial[e]``. The lists after
-    ``workers`` are the learner's per-member state, updated in place.
+    (``config.holdout = 0``), the number of steps is chosen again by K-fold only when there are
+    none yet or the answers have grown by ``config.reselect`` since ``steps_n[e]``; otherwise
+    member e is refitted for ``steps[e]`` steps from ``initial[e]``. With
+    ``config.shared_folds`` (the default) the choice is made once for the ensemble: one K-fold
+    split of the answers (drawn from ``streams[0]``), fold ``j mod K`` fitted by member
+    ``j mod E`` from its initialisation for ``j < max(E, K)``, all side by side, and every
+    member refitted for the steps of the mean curve (:func:`~torchpref.features.training.choose_steps`);
+    otherwise each member makes its own K-fold choice. The lists after ``workers`` are the
+    learner's per-member state, updated in place.
 
     Args:
         members: the E members, trained in place.
@@ -112,15 +118,35 @@ def train_members(
         roles[e] = extend_roles(roles[e], n, config, g)
     every = config.holdout == 0
     choose = [every and (s is None or n >= config.reselect * max(m, 1)) for s, m in zip(steps, steps_n)]
+    shared = None  # (steps, cross-validated stats) chosen once for every member
+    trainable = any(p.requires_grad for p in members[0].net.parameters())
+    if every and config.shared_folds and any(choose) and trainable:
+        choose = [True] * len(members)
+        shared = (config.min_steps, {"val_loss": math.nan, "val_accuracy": math.nan})
+        k = config.folds
+        if k >= 2 and n >= 2 * k:
+            order = torch.randperm(n, generator=streams[0])  # one split for the whole ensemble
+            fits, count = [], max(len(members), k)  # fold j mod k by member j mod E, for j < count
+            for e, m in enumerate(members):
+                folds = [j % k for j in range(e, count, len(members))]
+                args = (m, answered, pairs, answers, config, order, folds, device, initial[e], roles[e])
+                fits.append(functools.partial(fold_curves, *args))
+            shared = choose_steps([c for done in run_tasks(fits, workers, device) for c in done], config)
     calls = []
     for e, (member, g) in enumerate(zip(members, streams)):
-        extra = {"initial": initial[e], "steps": None if choose[e] else steps[e]} if every else {}
+        if shared is not None:
+            extra = {"initial": initial[e], "steps": shared[0]}
+        else:
+            extra = {"initial": initial[e], "steps": None if choose[e] else steps[e]} if every else {}
         calls.append(
             functools.partial(
                 train_member, member, answered, pairs, answers, config, g, device, roles[e], **extra
             )
         )
     stats = run_tasks(calls, workers, device)
+    if shared is not None:
+        for row in stats:
+            row.update(shared[1])
     if every:
         for e, row in enumerate(stats):
             steps[e] = int(row["epochs"])
