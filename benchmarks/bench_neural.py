@@ -3,8 +3,9 @@
     python benchmarks/bench_neural.py [--features learned|residual] [--ensemble 5] [--trajectories 50000]
         [--answers 100] [--busy 1]
 
-The training is the default: every answer, the number of steps chosen by 3-fold
-cross-validation, each member refitted from its initialisation and its head fitted exactly.
+The training is the default: every answer, the number of steps chosen once for the ensemble by
+3-fold cross-validation (one fold fit per member), each member refitted from its initialisation
+and its head fitted exactly.
 Two updates are timed, as a run makes them:
 
 - ``first``: the update after ``--answers`` answers arrive at once (the K-fold choice of the

@@ -234,23 +234,17 @@ def run_learner(seed: int, pool_size: int = 300, **options):
     return learner, records
 
 
-def test_seeded_runs_repeat_and_records_carry_the_learning_scalars():
-    a, ra = run_learner(3)
-    b, rb = run_learner(3)
+def test_seeded_runs_repeat_on_any_number_of_workers_and_records_carry_the_learning_scalars():
+    # the same seed twice, once on one worker thread and once on two: the same run
+    a, ra = run_learner(3, workers=1)
+    b, rb = run_learner(3, workers=2)
     assert [r.indices for r in ra] == [r.indices for r in rb]
-    torch.testing.assert_close(a.psi, b.psi)
+    assert torch.equal(a.psi, b.psi) and torch.equal(a.samples, b.samples)
     scalars = ra[-1].extra["scalars"]
     assert {"features/train_loss", "features/val_accuracy", "features/spearman"} <= set(scalars)
     assert 0.0 <= ra[-1].holdout_accuracy <= 1.0
     assert a.psi.shape == (300, 2 * 4) and a.samples.shape == (2, 50, 4)
     json.dumps([r.to_json() for r in ra])
-
-
-def test_members_train_and_embed_the_same_on_any_number_of_workers():
-    a, ra = run_learner(4, workers=1)
-    b, rb = run_learner(4, workers=2)
-    assert [r.indices for r in ra] == [r.indices for r in rb]
-    assert torch.equal(a.psi, b.psi) and torch.equal(a.samples, b.samples)
 
 
 def test_active_learner_with_learned_features_is_the_neural_learner():
