@@ -377,10 +377,6 @@ class Store:
                 threading.Thread(target=self._commit_loop, name="torchpref-commits", daemon=True).start()
         return write.future
 
-    def grouped(self, op, synced: bool = True):
-        """``op(db)`` in this process's next group commit (:meth:`submit`), waited for: its result."""
-        return self.submit(op, synced).result()
-
     def _commit_loop(self) -> None:
         try:
             while True:
