@@ -13,7 +13,6 @@ import pytest
 
 pytest.importorskip("starlette")
 
-from torchpref import QueryPool, envs  # noqa: E402
 from torchpref.learner.files import DIGESTS_KEY  # noqa: E402
 from torchpref.study import Study  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
@@ -55,12 +54,11 @@ def timeless(state):
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch):
+def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch, driver_pool):
     import ray  # the ray extra (here, not at collection): a missing package fails, never skips
 
     address, head, temp = ray_head
-    QueryPool.build(envs.make("driver"), tmp_path / "pool", pairs_from=8, seed=0)
-    config = make_config(tmp_path / "pool", queries=6, batch_size=2, clips=False)
+    config = make_config(driver_pool, queries=6, batch_size=2, clips=False)  # conftest's pool, read-only
     local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
     for i in range(3):
         local.add_participant(f"P{i}")

@@ -18,7 +18,7 @@ pytest.importorskip("httpx2")
 
 from starlette.testclient import TestClient  # noqa: E402
 
-from torchpref import QueryPool, envs  # noqa: E402
+from torchpref import QueryPool  # noqa: E402
 from torchpref.study import Study, StudyConfig, pool_identity  # noqa: E402
 from torchpref.study import server as server_module  # noqa: E402
 from torchpref.study.server import SECURITY_HEADERS, create_app, uvicorn_config  # noqa: E402
@@ -28,9 +28,8 @@ SLACK = 2.0  # seconds beyond a timeout within which the server must have acted
 
 
 @pytest.fixture(scope="module")
-def template(tmp_path_factory):
-    pool_dir = tmp_path_factory.mktemp("pool") / "driver"
-    QueryPool.build(envs.make("driver"), pool_dir, pairs_from=8, seed=0)
+def template(tmp_path_factory, driver_pool):
+    pool_dir = driver_pool  # conftest's, read-only
     pool = QueryPool.load(pool_dir)
     config = StudyConfig(task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), queries=6,
                          batch_size=3, samples=100, clips=False)  # fmt: skip
