@@ -60,6 +60,7 @@ and a final summary line on stdout (progress on stderr); ``--out`` writes them a
 document. ``--serve-args`` adds arguments to every ``study serve`` (``--rounds thread``: the
 rounds in the server's process; ``--ray-address ADDR``: their draws and scoring on a Ray
 cluster; ``--ray-head``: start a Ray head on 127.0.0.1 with ``--ray-cpus`` CPUs for the run,
+at nice ``+--ray-nice`` like the round worker, since here its workers share the server's CPU,
 serve every configuration with ``--ray-address`` at it and stop it at the end). Exits 1 when
 an answer is lost or duplicated, a check fails or a participant of a fast run does not finish;
 a goal not met is reported, not an exit status.
@@ -586,7 +587,7 @@ class RayHead:
     only (``ray stop`` would stop every Ray of this user).
     """
 
-    def __init__(self, cpus: int):
+    def __init__(self, cpus: int, nice: int = 5):
         import socket
         import subprocess
 
@@ -611,6 +612,7 @@ class RayHead:
                  *(f"--{p}-port={n}" for p, n in ports.items())],
                 env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),
                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                preexec_fn=lambda: os.nice(nice),  # its workers as the round worker: requests first
             )  # fmt: skip
         deadline = time.monotonic() + 120
         while not (Path(self.temp) / "ray_current_cluster").exists():
@@ -618,7 +620,7 @@ class RayHead:
                 self.stop()
                 raise SystemExit("ray start --head did not come up:\n" + self.log_path.read_text()[-3000:])
             time.sleep(0.2)
-        log(f"Ray head at {self.address} ({cpus} CPUs)")
+        log(f"Ray head at {self.address} ({cpus} CPUs, nice +{nice})")
 
     def tasks_ran(self) -> bool:
         """Whether the head's workers have run a round's task (``ask_remote``) so far."""
@@ -674,6 +676,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="start a Ray head on 127.0.0.1 and serve with --ray-address at it")  # fmt: skip
     parser.add_argument("--ray-cpus", type=int, default=os.cpu_count() or 1,
                         help="CPUs of that head (default: this machine's)")  # fmt: skip
+    parser.add_argument("--ray-nice", type=int, default=5,
+                        help="its processes' nice increment (default 5, the round worker's)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workdir", default=None, help="keep the studies here (default: a temporary folder)")
     parser.add_argument("--out", default=None, help="also write every line as one JSON document here")
@@ -685,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
     modes = ["human", "fast"] if args.mode == "both" else [args.mode]
     start = time.perf_counter()
     results = []
-    head = RayHead(args.ray_cpus) if args.ray_head else None
+    head = RayHead(args.ray_cpus, args.ray_nice) if args.ray_head else None
     if head is not None:
         serve_args += ["--ray-address", head.address]
     if serve_args:
