@@ -424,3 +424,29 @@ def test_bad_inputs_are_named():
         synthesize_query(lds, objective, gradient="exact")
     with pytest.raises(ValueError, match="pool inputs must be K x 2 x 4"):
         synthesize_query(lds, objective, pool=random_pool(envs.make("lds", dim=3), 5, seed=0))
+
+
+def test_the_surrogates_adam_steps_as_torch_optim_adam_does_under_a_schedule():
+    from torchpref.adam import Adam
+
+    def fit(make, set_lr):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.SiLU(), torch.nn.Linear(8, 2))
+        x, y = torch.randn(40, 3), torch.randn(40, 2)
+        opt = make(list(net.parameters()))
+        for step in range(25):
+            set_lr(opt, 1e-2 * 0.5 * (1 + math.cos(math.pi * step / 25)))
+            opt.zero_grad()
+            (net(x) - y).pow(2).mean().backward()
+            opt.step()
+        return [p.detach() for p in net.parameters()]
+
+    def torch_lr(opt, lr):
+        for group in opt.param_groups:
+            group["lr"] = lr
+
+    ours = fit(lambda p: Adam(p, lr=1e-2), Adam.set_lr)
+    theirs = fit(lambda p: torch.optim.Adam(p, lr=1e-2), torch_lr)
+    assert all(torch.equal(a, b) for a, b in zip(ours, theirs))  # the same arithmetic, bit for bit
+    constant = fit(lambda p: Adam(p, lr=1e-2), lambda opt, lr: None)
+    assert not torch.equal(ours[0], constant[0])  # the schedule acts

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
+from .adam import Adam
 from .checks import check_finite
 from .errors import ValidationError
 from .maximise import to_unit
@@ -145,10 +146,9 @@ def _fit(task: Task, x: Tensor, y: Tensor, hidden: int, steps: int, seed: int) -
     net = surrogate.net.float()
     u = surrogate.net_inputs(x).float()
     target = ((y - mean) / std).float()
-    optimiser = torch.optim.Adam(net.parameters(), lr=3e-3)
+    optimiser = Adam(list(net.parameters()), lr=3e-3)
     for step in range(steps):
-        for group in optimiser.param_groups:
-            group["lr"] = 3e-3 * 0.5 * (1 + math.cos(math.pi * step / steps))
+        optimiser.set_lr(3e-3 * 0.5 * (1 + math.cos(math.pi * step / steps)))
         optimiser.zero_grad()
         loss = (net(u) - target).pow(2).mean()
         loss.backward()
