@@ -88,6 +88,7 @@ def run_person_model(
 ) -> dict[str, Any]:
     """The person-model grid and report (:mod:`.person_model`) with the config's tasks, users and learners."""
     from . import person_model as pm
+    from . import person_model_report as report
 
     cfg = dict(exp.person_model)
     unknown = sorted(set(cfg) - {"tasks", "users", "learners", "checkpoints", "quick"})
@@ -115,9 +116,9 @@ def run_person_model(
         pm.sweep(*grid, count, folder, quick=quick, workers=workers)
     default = (10, 20) if quick else pm.CHECKPOINTS
     checkpoints = tuple(int(n) for n in cfg["checkpoints"]) if "checkpoints" in cfg else default
-    print(pm.write_report(folder, checkpoints))
+    print(report.write_report(folder, checkpoints))
     if not quick:
-        for path in pm.plot_report(folder):
+        for path in report.plot_report(folder):
             print(f"wrote {path}", file=sys.stderr)
     return {"ran": finished() - before, "existing": before, "failed": [], "report": folder / "table.md"}
 
