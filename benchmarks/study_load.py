@@ -623,9 +623,9 @@ class RayHead:
         log(f"Ray head at {self.address} ({cpus} CPUs, nice +{nice})")
 
     def tasks_ran(self) -> bool:
-        """Whether the head's workers have run a round's task (``ask_remote``) so far."""
+        """Whether the head's workers have run the rounds' shards (``RoundShard`` actors) so far."""
         logs = Path(self.temp).glob("session_latest/logs/worker-*")
-        return any(":task_name:ask_remote" in p.read_text(errors="replace") for p in logs)
+        return any(":actor_name:RoundShard" in p.read_text(errors="replace") for p in logs)
 
     def stop(self) -> None:
         import shutil

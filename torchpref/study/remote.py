@@ -1,24 +1,37 @@
-"""A round's posterior draws and scoring as Ray tasks on an existing cluster.
+"""A round's posterior draws and scoring on an existing Ray cluster, the learners kept there.
 
-With ``torchpref study serve --ray-address ADDR`` the round worker tells each due learner its
-new answers as usual, then sends the learners' states (:func:`learner_checkpoint`, a few tens
-of KB each) to Ray in at most as many tasks as the cluster has CPUs. Each task restores its
-learners (:func:`load_checkpoint`, digests checked), asks their next batches together
-(:func:`~torchpref.learner.batched.ask_together`: the posteriors drawn and the pool scored)
-and returns each batch with the learner's state after it; the worker restores the learners
-from those states and stores the batches as it would its own. A learner's random streams
-travel in its state, so every participant gets the very queries the local path gives.
+With ``torchpref study serve --ray-address ADDR`` the round worker starts one Ray actor per CPU
+of the cluster (:class:`RoundShard`), each holding the learners of a share of the participants
+(:class:`RayRounds`). A participant's learner lives in one shard from their first batch on, so a
+round sends each due participant's shard only the answers that participant gave since their
+last batch; the shard tells its learner those answers, asks the next batches of all its due
+learners together (:func:`~torchpref.learner.batched.ask_together`: the posteriors drawn and the
+pool scored) and returns each batch with the learner's state after it
+(:func:`~torchpref.study.study.learner_checkpoint`). The worker stores those very states with
+the batches, and loads them into its own copy of each learner (digests checked), which it keeps
+as the local path does: for telling answers, a study's last checkpoint, and whenever a shard
+must be sent a whole state.
 
-A task opens the study's pool by its path: the cluster's nodes must see the pool folder at the
-same path (the machine itself, or a shared filesystem). Each Ray worker process keeps the pools
-it loaded.
+A whole state (instead of the new answers) goes to a shard for a learner that the worker
+restored or rebuilt (after a restart, a failed round, a batch refused as stale), and when a
+shard was lost (a new actor then takes its place). A participant's first batch needs no state
+at all: the shard builds the learner from the participant's seed, as the worker does, and
+shards build the learners of a round's new participants while the worker prepares the round.
+A learner's random streams live in the learner, so every participant gets the very queries and
+states the local path gives.
+
+A shard opens the study's pool by its path: the cluster's nodes must see the pool folder at the
+same path (the machine itself, or a shared filesystem).
 """
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 _OPENED: dict[tuple[str, str], tuple[Any, Any]] = {}  # (config JSON, device) -> (config, pool)
+FRESH, TOLD, STATE = "fresh", "told", "state"  # what a request sends: nothing, new answers, a state
+MISS = "miss"  # a shard's reply for a learner it does not hold in the state named
 
 
 def _opened(config_json: str, device: str):
@@ -32,83 +45,251 @@ def _opened(config_json: str, device: str):
     return _OPENED[key]
 
 
-def ask_remote(config_json: str, device: str, states: list[tuple[int, str, str, bytes]], sizes: list[int]):
-    """The Ray task: restore the learners, ask their next batches together, return them.
+def state_key(meta: str) -> str:
+    """The name of a learner state: SHA-256 of its checkpoint JSON (which holds its tensors' digests)."""
+    return hashlib.sha256(meta.encode()).hexdigest()
+
+
+class RoundShard:
+    """The learners of a share of the participants, on a Ray worker (one actor per shard).
 
     Args:
         config_json: the study's configuration (:meth:`StudyConfig.to_json`).
         device: where the learners compute.
-        states: per learner ``(seed, where, meta JSON, safetensors bytes)``.
-        sizes: the batch size each learner owes.
-
-    Returns:
-        Per learner ``(learner ids, pool indices, (answered, meta JSON, safetensors bytes))``:
-        the batch and the learner's state after asking it.
     """
-    import torch
 
-    from ..learner.batched import ask_together
-    from .study import learner_checkpoint, load_checkpoint, seeded_learner
+    def __init__(self, config_json: str, device: str):
+        import torch
 
-    torch.set_num_threads(1)
-    config, pool = _opened(config_json, device)
-    learners = [
-        load_checkpoint(seeded_learner(config, pool, seed, device), meta, tensors, where)
-        for seed, where, meta, tensors in states
-    ]
-    batches = ask_together(learners, sizes, config.population_scoring())
-    return [
-        (batch.ids.tolist(), batch.indices.tolist(), learner_checkpoint(learner))
-        for learner, batch in zip(learners, batches)
-    ]
+        torch.set_num_threads(1)
+        self.config, self.pool = _opened(config_json, device)
+        self.device = device
+        self.held: dict[str, tuple[str, Any]] = {}  # participant -> (state key, learner)
+        self.spare: dict[str, Any] = {}  # participant -> a fresh learner of their seed, unused
+
+    def _fresh(self, pid: str, seed: int):
+        from .study import seeded_learner
+
+        learner = self.spare.pop(pid, None)
+        return seeded_learner(self.config, self.pool, seed, self.device) if learner is None else learner
+
+    def warm(self, people: list[tuple[str, int]]) -> int:
+        """Build fresh learners for ``(participant, seed)`` pairs not held here; how many are spare."""
+        from .study import seeded_learner
+
+        for pid, seed in people:
+            if pid not in self.held and pid not in self.spare:
+                self.spare[pid] = seeded_learner(self.config, self.pool, seed, self.device)
+        return len(self.spare)
+
+    def ask(self, requests: list[tuple], drop: list[str] = ()) -> list:
+        """Tell each request's learner its new answers and ask the next batches together.
+
+        Args:
+            requests: per learner ``(participant, seed, kind, payload, b)``: kind
+                :data:`FRESH` (payload None: a new learner of that seed), :data:`TOLD`
+                (payload ``(state key, learner ids, outcomes)``: the answers to tell the
+                learner held here in that state) or :data:`STATE` (payload ``(meta JSON,
+                safetensors bytes)``: the learner's whole state, answers told); ``b`` the
+                batch size owed.
+            drop: participants whose learners are no longer needed here.
+
+        Returns:
+            Per request :data:`MISS` (a :data:`TOLD` one whose learner is not held here in
+            that state: nothing was done for it) or ``(learner ids, pool indices, (answered,
+            meta JSON, safetensors bytes))``, the batch and the learner's state after it.
+        """
+        from ..learner.batched import ask_together
+        from .study import learner_checkpoint, load_checkpoint
+
+        for pid in drop:
+            self.held.pop(pid, None)
+            self.spare.pop(pid, None)
+        out: list = [MISS] * len(requests)
+        chosen, learners, sizes = [], [], []
+        try:
+            for i, (pid, seed, kind, payload, b) in enumerate(requests):
+                if kind == TOLD:
+                    key, ids, outcomes = payload
+                    held = self.held.get(pid)
+                    if held is None or held[0] != key:
+                        continue
+                    learner = held[1]
+                    self.held.pop(pid)  # held again only in the state after this batch
+                    if ids:
+                        learner.tell(ids, outcomes)
+                else:
+                    self.held.pop(pid, None)
+                    learner = self._fresh(pid, seed)
+                    if kind == STATE:
+                        load_checkpoint(learner, payload[0], payload[1], f"the learner state of {pid}")
+                chosen.append(i)
+                learners.append(learner)
+                sizes.append(b)
+            batches = ask_together(learners, sizes, self.config.population_scoring()) if learners else []
+        except Exception:
+            for i in chosen:  # told or loaded, not asked: none of them is in a state named any more
+                self.held.pop(requests[i][0], None)
+            raise
+        for i, learner, batch in zip(chosen, learners, batches):
+            checkpoint = learner_checkpoint(learner)
+            self.held[requests[i][0]] = (state_key(checkpoint[1]), learner)
+            out[i] = (batch.ids.tolist(), batch.indices.tolist(), checkpoint)
+        return out
 
 
-def ask_on_ray(study, participants, learners, sizes, address: str, tasks: int | None = None):
-    """The next batches of ``learners`` (told every answer), asked as Ray tasks.
+class RayRounds:
+    """The round worker's side of the shards: which learner lives where, and what each holds.
 
     Args:
         study: the open study.
-        participants: each learner's participant.
-        learners: the learners, told their answers.
-        sizes: the batch size each owes.
         address: the Ray cluster (``host:port`` of its head).
-        tasks: the most tasks of one round (default: the cluster's CPUs).
-
-    Returns:
-        Per learner ``(learner ids, pool indices, learner)``: the batch and the learner in its
-        state after asking it (restored from the task's state, digests checked).
+        shards: how many shards (actors of one CPU each; default: the cluster's CPUs).
     """
-    from ..workers import run_ray
-    from .study import learner_checkpoint
 
-    if tasks is None:
-        tasks = _cluster_cpus(address)
-    n = len(learners)
-    tasks = max(1, min(tasks, n))
-    bounds = [round(i * n / tasks) for i in range(tasks + 1)]
-    config_json, device = study.config.to_json(), str(study.device)
-    calls = []
-    for lo, hi in zip(bounds, bounds[1:]):
-        states = []
-        for participant, learner in zip(participants[lo:hi], learners[lo:hi]):
-            _, meta, tensors = learner_checkpoint(learner)
-            states.append((participant.seed, f"the learner state of {participant.id}", meta, tensors))
-        calls.append((config_json, device, states, list(sizes[lo:hi])))
-    results: dict[int, list] = {}
-    run_ray(ask_remote, calls, tasks, results.__setitem__, address=address)
-    out = []
-    for i, (lo, hi) in enumerate(zip(bounds, bounds[1:])):
-        for participant, (ids, indices, (_, meta, tensors)) in zip(participants[lo:hi], results[i]):
-            out.append((ids, indices, study.restore_learner(participant, meta, tensors)))
-    return out
+    def __init__(self, study, address: str, shards: int | None = None):
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=address, log_to_driver=False)
+        self.study = study
+        self.config_json, self.device = study.config.to_json(), str(study.device)
+        count = max(1, int(ray.cluster_resources().get("CPU", 1))) if shards is None else shards
+        self._actor = ray.remote(num_cpus=1)(RoundShard)
+        self.shards = [self._new_shard() for _ in range(max(1, count))]  # they open the pool meanwhile
+        self.home: dict[str, int] = {}  # participant -> the shard their learner lives on
+        self.resident: dict[str, tuple[str, Any]] = {}  # participant -> (state key, our learner)
+        self.drops: dict[int, list[str]] = {}  # shard -> participants to forget at its next call
+        self.replaced = 0  # shards lost and started again
+        self.sent = {FRESH: 0, TOLD: 0, STATE: 0}  # requests sent, by kind
+        self.misses = 0  # TOLD requests a shard could not serve (sent again whole)
+
+    def _new_shard(self):
+        return self._actor.remote(self.config_json, self.device)
+
+    def _place(self, pid: str) -> int:
+        if pid not in self.home:
+            load = [0] * len(self.shards)
+            for shard in self.home.values():
+                load[shard] += 1
+            self.home[pid] = min(range(len(self.shards)), key=load.__getitem__)
+        return self.home[pid]
+
+    def warm(self, people: list[tuple[str, int]]) -> None:
+        """Have the shards build fresh learners for new ``(participant, seed)`` pairs (no wait)."""
+        todo: dict[int, list[tuple[str, int]]] = {}
+        for pid, seed in people:
+            if pid not in self.home:
+                todo.setdefault(self._place(pid), []).append((pid, seed))
+        for shard, group in todo.items():
+            self.shards[shard].warm.remote(group)  # runs before the shard's next ask
+
+    def forget(self, pid: str) -> None:
+        """The participant's learner is no longer needed on the cluster (they are done)."""
+        self.resident.pop(pid, None)
+        shard = self.home.pop(pid, None)
+        if shard is not None:
+            self.drops.setdefault(shard, []).append(pid)
+
+    def _request(self, participant, learner, told, b: int, whole: bool = False) -> tuple:
+        from .study import learner_checkpoint
+
+        resident = self.resident.get(participant.id)
+        if not whole and resident is not None and resident[1] is learner:
+            ids = [q.learner_id for q in told]
+            return (participant.id, participant.seed, TOLD, (resident[0], ids, [q.outcome for q in told]), b)
+        if learner.num_answered == 0 and learner.num_pending == 0:
+            return (participant.id, participant.seed, FRESH, None, b)
+        _, meta, tensors = learner_checkpoint(learner)
+        return (participant.id, participant.seed, STATE, (meta, tensors), b)
+
+    def ask(self, participants, learners, sizes, told) -> list[tuple[list[int], list[int], Any, tuple]]:
+        """The next batches of ``learners`` (each told its answers, ``told[i]`` the latest), on the shards.
+
+        Args:
+            participants: each learner's participant.
+            learners: the worker's learners, told every answer.
+            sizes: the batch size each owes.
+            told: the queries whose answers each learner was told for this batch.
+
+        Returns:
+            Per learner ``(learner ids, pool indices, learner, checkpoint)``: the batch, the
+            worker's learner loaded with the state after it (digests checked) and that state
+            (:func:`~torchpref.study.study.learner_checkpoint`'s triple).
+        """
+        import ray
+
+        from .study import load_checkpoint
+
+        n = len(learners)
+        results: list = [None] * n
+        todo = list(range(n))
+        whole: set[int] = set()
+        for attempt in range(3):
+            groups: dict[int, list[int]] = {}
+            for i in todo:
+                groups.setdefault(self._place(participants[i].id), []).append(i)
+            calls = {}
+            for shard, group in groups.items():
+                requests = [
+                    self._request(participants[i], learners[i], told[i], sizes[i], i in whole) for i in group
+                ]
+                for request in requests:
+                    self.sent[request[2]] += 1
+                calls[shard] = self.shards[shard].ask.remote(requests, self.drops.pop(shard, []))
+            todo = []
+            for shard, ref in calls.items():
+                try:
+                    replies = ray.get(ref)
+                except ray.exceptions.RayActorError:  # the shard is gone: a new one, sent whole states
+                    if attempt == 2:
+                        raise
+                    self._replace(shard)
+                    todo += groups[shard]
+                    whole.update(groups[shard])
+                    continue
+                for i, reply in zip(groups[shard], replies):
+                    if reply == MISS:  # not held as we thought: send the whole state
+                        self.misses += 1
+                        todo.append(i)
+                        whole.add(i)
+                    else:
+                        results[i] = reply
+            if not todo:
+                break
+        else:
+            raise RuntimeError(f"the Ray shards did not take the batches of {len(todo)} participants")
+        out = []
+        for participant, learner, (ids, indices, checkpoint) in zip(participants, learners, results):
+            _, meta, tensors = checkpoint
+            load_checkpoint(learner, meta, tensors, f"the learner state of {participant.id}")
+            self.resident[participant.id] = (state_key(meta), learner)
+            out.append((ids, indices, learner, checkpoint))
+        return out
+
+    def close(self) -> None:
+        """Stop the shards (their learners go with them); the cluster itself keeps running."""
+        import contextlib
+
+        import ray
+
+        for actor in self.shards:
+            with contextlib.suppress(Exception):
+                ray.kill(actor, no_restart=True)
+        self.shards, self.home, self.resident, self.drops = [], {}, {}, {}
+
+    def _replace(self, shard: int) -> None:
+        import contextlib
+
+        import ray
+
+        with contextlib.suppress(Exception):  # gone already, as a rule
+            ray.kill(self.shards[shard], no_restart=True)
+        self.shards[shard] = self._new_shard()
+        self.replaced += 1
+        self.drops.pop(shard, None)
+        for pid in [p for p, s in self.home.items() if s == shard]:
+            self.resident.pop(pid, None)
 
 
-def _cluster_cpus(address: str) -> int:
-    import ray
-
-    if not ray.is_initialized():
-        ray.init(address=address, log_to_driver=False)
-    return max(1, int(ray.cluster_resources().get("CPU", 1)))
-
-
-__all__ = ["ask_on_ray", "ask_remote"]
+__all__ = ["FRESH", "MISS", "STATE", "TOLD", "RayRounds", "RoundShard", "state_key"]

@@ -82,8 +82,9 @@ class Scheduler:
 
     Args:
         study: the open study.
-        ray_address: draw the posteriors and score the pool as Ray tasks on the cluster at
-            this address (:mod:`torchpref.study.remote`); None: here.
+        ray_address: draw the posteriors and score the pool on the Ray cluster at this
+            address, the learners kept there between batches (:mod:`torchpref.study.remote`);
+            None: here.
     """
 
     def __init__(self, study: Study, ray_address: str | None = None):
@@ -97,6 +98,7 @@ class Scheduler:
         self.rounds_run = 0
         self.planted_repeats = study.config.planted_repeats  # fixed for the study's life
         self.population = study.config.population_scoring()  # how much each round computes
+        self.remote = None  # the Ray shards (remote.RayRounds), started at the first round
 
     # ---- the round loop ----------------------------------------------------------------------
     def due(self) -> list[str]:
@@ -120,17 +122,31 @@ class Scheduler:
         """
         store = self.study.store
         self.publish(None)
-        while not stop.is_set():
-            version = store.data_version()
-            due = self.due()
-            if due:
-                self.round(due)
-                continue
-            now = time.monotonic()
-            wake = min((t for t, _ in self._retry_at.values() if t > now), default=None)
-            while not stop.wait(POLL_S):
-                if store.data_version() != version or (wake is not None and time.monotonic() >= wake):
-                    break
+        try:
+            try:
+                self.shards()  # on a Ray cluster: its actors start (and open the pool) before any round
+            except Exception as err:  # the first round tries again, and logs what fails then
+                print(f"torchpref study: the Ray cluster at {self.ray_address}: {type(err).__name__}: {err}",
+                      file=sys.stderr, flush=True)  # fmt: skip
+            while not stop.is_set():
+                version = store.data_version()
+                due = self.due()
+                if due:
+                    self.round(due)
+                    continue
+                now = time.monotonic()
+                wake = min((t for t, _ in self._retry_at.values() if t > now), default=None)
+                while not stop.wait(POLL_S):
+                    if store.data_version() != version or (wake is not None and time.monotonic() >= wake):
+                        break
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop the Ray shards, if any (the learners here stay; shards start again when needed)."""
+        if self.remote is not None:
+            self.remote.close()
+            self.remote = None
 
     def round(self, due: list[str]) -> None:
         """One round: the next batches of ``due``, chosen together and stored; its time recorded."""
@@ -154,6 +170,14 @@ class Scheduler:
         for pid in stuck:  # nothing stored and no error: do not spin on them
             self._back_off(pid)
         self.publish(None)
+
+    def shards(self):
+        """The Ray shards that hold the learners (:class:`~torchpref.study.remote.RayRounds`); None: here."""
+        if self.ray_address is not None and self.remote is None:
+            from .remote import RayRounds
+
+            self.remote = RayRounds(self.study, self.ray_address)
+        return self.remote
 
     def publish(self, running: dict | None) -> None:
         """Store the loop's state in the database (:meth:`Store.round_state` reads it).
@@ -200,7 +224,11 @@ class Scheduler:
         Returns:
             The queries handed out, by participant (those with none are left out).
         """
-        ready = []  # (participant, learner, learning queries, all queries, b)
+        ready = []  # (participant, learner, learning queries, all queries, b, queries just told)
+        remote = self.shards()
+        if remote is not None:  # the shards build new participants' learners while we prepare
+            people = [self.study.store.participant(pid) for pid in pids if pid not in remote.home]
+            remote.warm([(p.id, p.seed) for p in people if p is not None and not p.revoked])
         for pid in pids:
             try:
                 step = self._prepare(pid)
@@ -212,9 +240,11 @@ class Scheduler:
         out: dict[str, list[Query]] = {}
         if not ready:
             return out
-        for (participant, _, learning, queries, _), (ids, indices, learner) in zip(ready, self._ask(ready)):
+        for (participant, _, learning, queries, *_), (ids, indices, learner, checkpoint) in zip(
+            ready, self._ask(ready)
+        ):
             try:
-                added = self._store_batch(participant, learner, learning, queries, ids, indices)
+                added = self._store_batch(participant, learner, learning, queries, ids, indices, checkpoint)
             except Exception as err:
                 self._fail(participant.id, err, errors)
                 continue
@@ -257,6 +287,8 @@ class Scheduler:
         store, config = self.study.store, self.study.config
         participant = store.participant(pid)
         if participant is None or participant.revoked:
+            if self.remote is not None:
+                self.remote.forget(pid)
             return None
         queries = store.queries(pid)
         if any(q.answer is None for q in queries):
@@ -272,22 +304,29 @@ class Scheduler:
                 batch_no = queries[-1].batch + 1 if queries else 0
                 store.put_checkpoint(pid, batch_no, learner_checkpoint(learner))
             self.learners.pop(pid, None)
+            if self.remote is not None:
+                self.remote.forget(pid)
             return None
-        return participant, learner, learning, queries, b
+        return participant, learner, learning, queries, b, untold
 
-    def _ask(self, ready) -> list[tuple[list[int], list[int], object]]:
-        """``(learner ids, pool indices, learner)`` of each ready participant's next batch."""
+    def _ask(self, ready) -> list[tuple[list[int], list[int], object, tuple | None]]:
+        """``(learner ids, pool indices, learner, checkpoint)`` of each ready participant's next batch.
+
+        The checkpoint is the learner's state after the batch when the Ray shards computed it
+        (None here: it is taken when the batch is stored).
+        """
         learners, sizes = [r[1] for r in ready], [r[4] for r in ready]
-        if self.ray_address is not None:
-            from .remote import ask_on_ray
-
-            return ask_on_ray(self.study, [r[0] for r in ready], learners, sizes, self.ray_address)
+        remote = self.shards()
+        if remote is not None:
+            return remote.ask([r[0] for r in ready], learners, sizes, [r[5] for r in ready])
         from ..learner.batched import ask_together
 
         batches = ask_together(learners, sizes, self.population)
-        return [(b.ids.tolist(), b.indices.tolist(), learner) for b, learner in zip(batches, learners)]
+        return [(b.ids.tolist(), b.indices.tolist(), learner, None) for b, learner in zip(batches, learners)]
 
-    def _store_batch(self, participant: Participant, learner, learning, queries, ids, indices) -> list[Query]:
+    def _store_batch(
+        self, participant: Participant, learner, learning, queries, ids, indices, checkpoint=None
+    ) -> list[Query]:
         config = self.study.config
         batch_no = queries[-1].batch + 1 if queries else 0
         rows = [{"learner_id": q, "pool_index": i} for q, i in zip(ids, indices)]
@@ -298,10 +337,9 @@ class Scheduler:
             row.setdefault("left_side", left_side(config.seed, participant.number, len(queries) + i))
         if config.clips:
             self._ensure_clips([row["pool_index"] for row in rows])
+        checkpoint, store = checkpoint or learner_checkpoint(learner), self.study.store
         try:
-            added = self.study.store.add_batch(
-                participant.id, batch_no, rows, learner_checkpoint(learner), expected=len(queries)
-            )
+            added = store.add_batch(participant.id, batch_no, rows, checkpoint, expected=len(queries))
         except StaleBatch:
             self.learners.pop(participant.id, None)  # the next attempt rebuilds it from the database
             return []
