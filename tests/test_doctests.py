@@ -40,7 +40,8 @@ MIN_EXAMPLES = {
     "torchpref.posterior.adaptive_metropolis": 2,
     "torchpref.posterior.nuts": 1,
     "torchpref.posterior.diagnostics": 0,
-    "torchpref.study.store": 1,  # outcome_of
+    "torchpref.study.schema": 1,  # outcome_of
+    "torchpref.study.store": 1,  # Store
     "torchpref.study.scheduler": 1,  # RoundTimes.fit
     "torchpref.study.clips": 6,
 }

@@ -6,7 +6,9 @@ looked through to the torchpref caller below them), each ordered pair of modules
 along the path. Two paths, since the rounds run apart from the server:
 
 - the request path: ``POST /api/answer`` until its reply, then ``GET /api/query`` answered
-  ``preparing`` and, once the batch is stored, ``GET /api/query`` with the next query;
+  ``preparing`` and, once the batch is stored, ``GET /api/query`` with the next query; with
+  the process's committing thread, which commits the answer (and the query's shown mark) while
+  the request waits (it is started inside the trace, so the profiler follows it too);
 - the round path: one round of the round loop for the participant whose batch the answer
   completed (their learner in memory: the common case), from finding them due to their next
   batch and checkpoint stored.
@@ -19,13 +21,14 @@ import json
 import re
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("starlette")
 
-from torchpref.study import Study  # noqa: E402
+from torchpref.study import Study, database  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.server import create_app  # noqa: E402
 
@@ -106,8 +109,26 @@ def documented(label: str) -> tuple[int, int]:
     return int(match.group(1)), int(match.group(2))
 
 
+def committers_ended(timeout: float = 10.0) -> None:
+    """Wait until no committing thread runs, so that the next write starts one the trace sees.
+
+    The profiler follows only the threads started while it is set; the committing thread of
+    earlier writes would commit the traced answer unseen.
+    """
+    deadline = time.monotonic() + timeout
+    while any(t.name == "torchpref-commits" and t.is_alive() for t in threading.enumerate()):
+        assert time.monotonic() < deadline, "the committing thread did not end"
+        time.sleep(0.01)
+
+
 @pytest.fixture(scope="module")
 def traced(tmp_path_factory, driver_pool):
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(database, "COMMITTER_IDLE_S", 0.05)  # it ends soon after each write
+        yield trace_one_answer(tmp_path_factory, driver_pool)
+
+
+def trace_one_answer(tmp_path_factory, driver_pool) -> tuple[Hops, Hops]:
     root = tmp_path_factory.mktemp("answer_path")
     study, _ = Study.create(root / "study", make_config(driver_pool), workers=1, progress=False)
     p = study.add_participant()
@@ -118,6 +139,7 @@ def traced(tmp_path_factory, driver_pool):
     queries = study.store.queries(pid)
     for q in queries[:-1]:
         study.store.record_answer(pid, q.id, "left")
+    committers_ended()
     with Hops() as request:
         reply = asgi(app, "POST", "/api/answer", token, {"query": queries[-1].id, "answer": "left"})
         assert reply["stored"] and not reply["duplicate"]
@@ -126,6 +148,7 @@ def traced(tmp_path_factory, driver_pool):
         due = scheduler.due()
         assert due == [pid]
         scheduler.round(due)
+    committers_ended()
     with request:
         assert "query" in asgi(app, "GET", "/api/query", token)
     assert len(study.store.queries(pid)) == 2 * len(queries)

@@ -19,7 +19,7 @@ import time
 import pytest
 
 from torchpref.errors import StudyError
-from torchpref.study import store as store_module
+from torchpref.study import database
 from torchpref.study.store import LOCK_SUFFIX, AnswerConflict, Store, UnknownQuery
 
 
@@ -148,7 +148,7 @@ def test_the_queue_is_a_file_of_the_owner_alone_and_a_read_only_store_makes_none
 
 
 def test_the_committing_thread_ends_when_idle_and_comes_back(tmp_path, monkeypatch):
-    monkeypatch.setattr(store_module, "COMMITTER_IDLE_S", 0.05)
+    monkeypatch.setattr(database, "COMMITTER_IDLE_S", 0.05)
     store, asked = make_store(tmp_path, participants=1)
     ((pid, qids),) = asked.items()
 
