@@ -87,6 +87,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from study_crash import HOST, NO_REPLY, REQUEST_TIMEOUT, Server, answer_for, cli, log  # noqa: E402
 
+from torchpref.study.scheduler import ROUND_LOG_ENV  # noqa: E402
+
 IDLE_REOPEN = 4.0  # s: reopen a connection idle this long (uvicorn closes idle ones after 5 s)
 THINK_SIGMA = 0.5  # of the lognormal think time
 STUCK_S = 120.0  # s of preparing replies in a row before a participant counts as stuck
@@ -556,11 +558,52 @@ def run_config(workdir: Path, pool: Path, participants: int, mode: str, queries:
     load = Load(study, workdir, participants, mode, batch_size, think_ms, duration, seed,
                 retry_fraction=retry_fraction, reload_fraction=reload_fraction, fresh=fresh,
                 start_command=start_command)  # fmt: skip
-    out = load.run()
+    round_log = workdir / f"rounds_{mode}_{participants}.jsonl"
+    round_log.unlink(missing_ok=True)
+    before = os.environ.get(ROUND_LOG_ENV)
+    os.environ[ROUND_LOG_ENV] = str(round_log)  # the server's round worker inherits it
+    try:
+        out = load.run()
+    finally:
+        if before is None:
+            os.environ.pop(ROUND_LOG_ENV, None)
+        else:
+            os.environ[ROUND_LOG_ENV] = before
+    out["rounds"] = round_figures(round_log)
     config = {"queries": queries, "batch_size": batch_size, "samples": samples, "seed": seed,
               "think_ms": think_ms if mode == "human" else 0, "duration_cap_s": duration,
               "connections": "fresh" if fresh else "keep-alive"}  # fmt: skip
     return {**{"mode": mode, "participants": participants}, **config, **out}
+
+
+def round_figures(path: Path) -> dict:
+    """The round worker's rounds (its ``ROUND_LOG_ENV`` lines): sizes, seconds, where they went.
+
+    ``first_s`` is the first round (every participant's first batch, learners built);
+    ``seconds`` and ``participants`` are over the later ones, ``per_participant_ms`` their
+    seconds over their participants, and ``phases_s`` the later rounds' seconds summed by part
+    (``prepare``: reading the answers and telling the learners; ``ask``: choosing the batches,
+    on Ray ``send`` + ``wait`` + ``load``, the shards' own ``shard_*`` parts within ``wait``;
+    ``store``: the batches and checkpoints written).
+    """
+    try:
+        rounds = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except OSError:
+        return {"count": 0}
+    if not rounds:
+        return {"count": 0}
+    later = rounds[1:]
+    sizes = [r["participants"] for r in later]
+    parts = sorted({k for r in later for k, v in r.items() if isinstance(v, float)} - {"at", "seconds"})
+    return {
+        "count": len(rounds),
+        "first_s": rounds[0]["seconds"],
+        "first_participants": rounds[0]["participants"],
+        "seconds": figures([r["seconds"] for r in later]),
+        "participants": figures([float(n) for n in sizes]),
+        "per_participant_ms": round(1000 * sum(r["seconds"] for r in later) / max(1, sum(sizes)), 2),
+        "phases_s": {k: round(sum(r.get(k, 0.0) for r in later), 2) for k in parts},
+    }
 
 
 def summarise(results: list[dict], wall: float) -> dict:

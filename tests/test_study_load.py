@@ -41,3 +41,7 @@ def test_three_fast_participants_lose_nothing(load, tmp_path):
     assert r["post_answer_ms"]["n"] == 18
     assert r["next_query_ready_ms"]["after_batch"]["n"] == 3  # one boundary (after 3 of 6) each
     assert r["server_cpu_s"] is not None and r["server_cpu_s"] > 0
+    rounds = r["rounds"]  # the round worker's log: the first batches, then at least the second ones
+    assert rounds["count"] >= 2 and rounds["first_participants"] == 3
+    assert rounds["participants"]["n"] == rounds["count"] - 1
+    assert {"prepare", "ask", "store"} <= set(rounds["phases_s"])

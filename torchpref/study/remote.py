@@ -27,6 +27,7 @@ same path (the machine itself, or a shared filesystem).
 from __future__ import annotations
 
 import hashlib
+import time
 from typing import Any
 
 _OPENED: dict[tuple[str, str], tuple[Any, Any]] = {}  # (config JSON, device) -> (config, pool)
@@ -82,7 +83,7 @@ class RoundShard:
                 self.spare[pid] = seeded_learner(self.config, self.pool, seed, self.device)
         return len(self.spare)
 
-    def ask(self, requests: list[tuple], drop: list[str] = ()) -> list:
+    def ask(self, requests: list[tuple], drop: list[str] = ()) -> tuple[list, dict[str, float]]:
         """Tell each request's learner its new answers and ask the next batches together.
 
         Args:
@@ -97,7 +98,9 @@ class RoundShard:
         Returns:
             Per request :data:`MISS` (a :data:`TOLD` one whose learner is not held here in
             that state: nothing was done for it) or ``(learner ids, pool indices, (answered,
-            meta JSON, safetensors bytes))``, the batch and the learner's state after it.
+            meta JSON, safetensors bytes))``, the batch and the learner's state after it; and
+            the seconds spent here (``tell``: telling or loading the learners, ``ask``,
+            ``checkpoint``).
         """
         from ..learner.batched import ask_together
         from .study import learner_checkpoint, load_checkpoint
@@ -107,6 +110,7 @@ class RoundShard:
             self.spare.pop(pid, None)
         out: list = [MISS] * len(requests)
         chosen, learners, sizes = [], [], []
+        began = time.perf_counter()
         try:
             for i, (pid, seed, kind, payload, b) in enumerate(requests):
                 if kind == TOLD:
@@ -126,16 +130,19 @@ class RoundShard:
                 chosen.append(i)
                 learners.append(learner)
                 sizes.append(b)
+            told = time.perf_counter()
             batches = ask_together(learners, sizes, self.config.population_scoring()) if learners else []
         except Exception:
             for i in chosen:  # told or loaded, not asked: none of them is in a state named any more
                 self.held.pop(requests[i][0], None)
             raise
+        asked = time.perf_counter()
         for i, learner, batch in zip(chosen, learners, batches):
             checkpoint = learner_checkpoint(learner)
             self.held[requests[i][0]] = (state_key(checkpoint[1]), learner)
             out[i] = (batch.ids.tolist(), batch.indices.tolist(), checkpoint)
-        return out
+        times = {"tell": told - began, "ask": asked - told, "checkpoint": time.perf_counter() - asked}
+        return out, times
 
 
 class RayRounds:
@@ -163,6 +170,7 @@ class RayRounds:
         self.replaced = 0  # shards lost and started again
         self.sent = {FRESH: 0, TOLD: 0, STATE: 0}  # requests sent, by kind
         self.misses = 0  # TOLD requests a shard could not serve (sent again whole)
+        self.last: dict[str, float | int] = {}  # where the last ask's time went
 
     def _new_shard(self):
         return self._actor.remote(self.config_json, self.device)
@@ -225,7 +233,10 @@ class RayRounds:
         results: list = [None] * n
         todo = list(range(n))
         whole: set[int] = set()
+        clock = time.perf_counter
+        spent = dict.fromkeys(("send", "wait", "load", "shard_tell", "shard_ask", "shard_checkpoint"), 0.0)
         for attempt in range(3):
+            began = clock()
             groups: dict[int, list[int]] = {}
             for i in todo:
                 groups.setdefault(self._place(participants[i].id), []).append(i)
@@ -237,10 +248,14 @@ class RayRounds:
                 for request in requests:
                     self.sent[request[2]] += 1
                 calls[shard] = self.shards[shard].ask.remote(requests, self.drops.pop(shard, []))
+            sent = clock()
+            spent["send"] += sent - began
             todo = []
             for shard, ref in calls.items():
                 try:
-                    replies = ray.get(ref)
+                    replies, times = ray.get(ref)
+                    for k, v in times.items():
+                        spent[f"shard_{k}"] = max(spent[f"shard_{k}"], v)  # the slowest shard's
                 except ray.exceptions.RayActorError:  # the shard is gone: a new one, sent whole states
                     if attempt == 2:
                         raise
@@ -255,16 +270,20 @@ class RayRounds:
                         whole.add(i)
                     else:
                         results[i] = reply
+            spent["wait"] += clock() - sent
             if not todo:
                 break
         else:
             raise RuntimeError(f"the Ray shards did not take the batches of {len(todo)} participants")
+        began = clock()
         out = []
         for participant, learner, (ids, indices, checkpoint) in zip(participants, learners, results):
             _, meta, tensors = checkpoint
             load_checkpoint(learner, meta, tensors, f"the learner state of {participant.id}")
             self.resident[participant.id] = (state_key(meta), learner)
             out.append((ids, indices, learner, checkpoint))
+        spent["load"] = clock() - began
+        self.last = {**spent, "shards_used": len(calls), "attempts": attempt + 1}
         return out
 
     def close(self) -> None:

@@ -22,6 +22,8 @@ seed, which gives the very learner an uninterrupted run would have.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import random
 import sys
@@ -35,6 +37,9 @@ from .study import Study, learner_checkpoint, left_side
 
 MAX_BACKOFF_S = 60.0  # the longest wait between two attempts at a participant's failing batch
 POLL_S = 0.02  # how often an idle round loop looks for another connection's commit
+ROUND_LOG_ENV = "TORCHPREF_STUDY_ROUND_LOG"
+"""An environment variable: a file to which every round appends one JSON line (its size, its
+seconds and where they went: ``prepare``, ``ask``, ``store``; on Ray the ask's parts too)."""
 
 
 class RoundTimes:
@@ -99,6 +104,7 @@ class Scheduler:
         self.planted_repeats = study.config.planted_repeats  # fixed for the study's life
         self.population = study.config.population_scoring()  # how much each round computes
         self.remote = None  # the Ray shards (remote.RayRounds), started at the first round
+        self.phases: dict = {}  # where the last round's time went (ROUND_LOG_ENV)
 
     # ---- the round loop ----------------------------------------------------------------------
     def due(self) -> list[str]:
@@ -154,6 +160,7 @@ class Scheduler:
         expected = None if fit is None else fit[0] + fit[1] * len(due)
         self.publish({"started": time.time(), "participants": len(due), "expected_s": expected})
         start = time.perf_counter()
+        self.phases = {}
         try:
             self.advance_many(due)
         except Exception:  # a bug, not one participant's problem: log it, retry after a back-off
@@ -163,13 +170,24 @@ class Scheduler:
                 self._failed[pid] = "internal error"
                 self.learners.pop(pid, None)
                 self._back_off(pid)
+        seconds = time.perf_counter() - start
         if self.rounds_run:  # the first round of a loop pays for warming up: not a measure
-            self.times.add(len(due), time.perf_counter() - start)
+            self.times.add(len(due), seconds)
         self.rounds_run += 1
+        self._log_round(len(due), seconds)
         stuck = set(due) & set(self.due()) - set(self._failed)
         for pid in stuck:  # nothing stored and no error: do not spin on them
             self._back_off(pid)
         self.publish(None)
+
+    def _log_round(self, participants: int, seconds: float) -> None:
+        path = os.environ.get(ROUND_LOG_ENV)
+        if not path:
+            return
+        line = {"at": time.time(), "participants": participants, "seconds": round(seconds, 4)}
+        line.update({k: round(v, 4) if isinstance(v, float) else v for k, v in self.phases.items()})
+        with contextlib.suppress(OSError), open(path, "a") as out:
+            out.write(json.dumps(line) + "\n")
 
     def shards(self):
         """The Ray shards that hold the learners (:class:`~torchpref.study.remote.RayRounds`); None: here."""
@@ -225,6 +243,7 @@ class Scheduler:
             The queries handed out, by participant (those with none are left out).
         """
         ready = []  # (participant, learner, learning queries, all queries, b, queries just told)
+        began = time.perf_counter()
         remote = self.shards()
         if remote is not None:  # the shards build new participants' learners while we prepare
             people = [self.study.store.participant(pid) for pid in pids if pid not in remote.home]
@@ -240,8 +259,14 @@ class Scheduler:
         out: dict[str, list[Query]] = {}
         if not ready:
             return out
+        asked = time.perf_counter()
+        batches = self._ask(ready)
+        stored = time.perf_counter()
+        self.phases = {"prepare": asked - began, "ask": stored - asked, "asked": len(ready)}
+        if self.remote is not None:
+            self.phases.update(self.remote.last)
         for (participant, _, learning, queries, *_), (ids, indices, learner, checkpoint) in zip(
-            ready, self._ask(ready)
+            ready, batches
         ):
             try:
                 added = self._store_batch(participant, learner, learning, queries, ids, indices, checkpoint)
@@ -251,6 +276,7 @@ class Scheduler:
             self._succeeded(participant.id)
             if added:
                 out[participant.id] = added
+        self.phases["store"] = time.perf_counter() - stored
         return out
 
     def _fail(self, pid: str, err: Exception, errors: str) -> None:
