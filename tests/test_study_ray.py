@@ -21,10 +21,13 @@ from torchpref.study.scheduler import Scheduler  # noqa: E402
 from .test_study import make_config  # noqa: E402
 
 
-def run_study(study: Study, scheduler: Scheduler, rounds: int = 10, before=None) -> dict[str, list[tuple]]:
+def run_study(
+    study: Study, scheduler: Scheduler, rounds: int = 12, before=None, skip=None
+) -> dict[str, list[tuple]]:
     """Every participant to the end, a round at a time: each one's queries and final state.
 
-    ``before(r, scheduler)`` runs before round ``r`` and may return the scheduler to go on with.
+    ``before(r, scheduler)`` runs before round ``r`` and may return the scheduler to go on with;
+    ``skip(r)`` names the participants (by number) who answer nothing after round ``r``.
     """
     pids = [p.id for p in study.store.participants()]
     for r in range(rounds):
@@ -34,7 +37,9 @@ def run_study(study: Study, scheduler: Scheduler, rounds: int = 10, before=None)
         if not due:
             break
         scheduler.round(due)
-        for pid in pids:
+        for n, pid in enumerate(pids):
+            if skip is not None and n in skip(r):
+                continue
             for q in study.store.queries(pid):
                 if q.answer is None:  # a fixed rule of the pool index: the same answers both ways
                     study.store.record_answer(pid, q.id, "left" if q.pool_index % 3 else "right")
@@ -61,17 +66,23 @@ def timeless(state):
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch, driver_pool):
-    """Whatever a shard holds or loses, every batch and state is the local path's.
+    """Whatever the shards hold, lose or pass on, every batch and state is the local path's.
 
-    Round 0 builds the learners on the shard from the seeds; round 1 tells them their answers,
-    but the shard has forgotten one learner (it is sent whole); before round 2 the shard is
-    killed (a new one is sent every state); round 3 is a new scheduler (a restarted worker:
-    its learners restored from the database, sent whole) on the same shards.
+    Two shards of half the head's CPU, a shard taking at most 2 participants a round: round 0
+    builds the learners there from the seeds (P0, P2 on shard 0, P1 on shard 1); round 1 tells
+    them their answers, but shard 0 has forgotten P0's learner (sent whole); P2 skips an answer,
+    so round 1 of P0 and P1 goes to one shard (P1's learner sent to shard 0); before round 3
+    shard 0 is killed (a new one is sent its states) and 3 participants take both shards again
+    (P2 sent to shard 1); round 4 is a new scheduler (a restarted worker: its learners
+    restored from the database, sent whole into the shards' learners) on the same shards, and
+    round 5 (P2's last batch) is told again.
     """
     import ray  # the ray extra (here, not at collection): a missing package fails, never skips
 
+    from torchpref.study.remote import RayRounds
+
     address, head, temp = ray_head
-    config = make_config(driver_pool, queries=8, batch_size=2, clips=False)  # conftest's pool, read-only
+    config = make_config(driver_pool, queries=10, batch_size=2, clips=False)  # conftest's pool, read-only
     local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
     for i in range(3):
         local.add_participant(f"P{i}")
@@ -81,35 +92,40 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
     expected = run_study(local, Scheduler(local))
     monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
     assert not ray.is_initialized()
-    first = remote.store.participants()[0].id
+    p0, p1, p2 = (p.id for p in remote.store.participants())
     seen = {}
 
     def upset(r: int, scheduler: Scheduler):
-        shards = scheduler.shards()
-        seen[r] = (dict(shards.sent), shards.misses, shards.replaced)
+        shards = scheduler.remote
+        seen[r] = (dict(shards.sent), shards.misses, shards.moved, shards.replaced, dict(shards.home))
         if r == 1:  # the shard forgets a learner the worker thinks it holds
-            ray.get(shards.shards[shards.home[first]].ask.remote([], [first]))
-        elif r == 2:
-            ray.kill(shards.shards[0], no_restart=True)
+            ray.get(shards.shards[shards.home[p0]].ask.remote([], [p0]))
         elif r == 3:
+            ray.kill(shards.shards[0], no_restart=True)
+        elif r == 4:
             restarted = Scheduler(remote, ray_address=address)
             restarted.remote = shards  # the same cluster's shards, the worker's learners new
             return restarted
 
     scheduler = Scheduler(remote, ray_address=address)
     try:
-        got = run_study(remote, scheduler, before=upset)
+        scheduler.remote = RayRounds(remote, address, shards=2, cpus=0.5, per_shard=2)
+        got = run_study(remote, scheduler, before=upset, skip=lambda r: {2} if r == 1 else set())
         assert ray.cluster_resources().get("CPU") == 1  # the head's, joined at its address
         shards = scheduler.remote
-        assert len(shards.shards) == 1  # one per CPU of the cluster
-        final = (dict(shards.sent), shards.misses, shards.replaced)
+        final = (dict(shards.sent), shards.misses, shards.moved, shards.replaced)
         scheduler.close()
     finally:
         ray.shutdown()
-    assert seen[1] == ({FRESH: 3, TOLD: 0, STATE: 0}, 0, 0)  # round 0: built from the seeds
-    assert seen[2] == ({FRESH: 3, TOLD: 3, STATE: 1}, 1, 0)  # round 1: told, one sent again whole
-    assert seen[3] == ({FRESH: 3, TOLD: 6, STATE: 4}, 1, 1)  # round 2: told the lost shard, then whole
-    assert final == ({FRESH: 3, TOLD: 6, STATE: 7}, 1, 1)  # round 3: the restarted worker's states
+    assert seen[1][:4] == ({FRESH: 3, TOLD: 0, STATE: 0}, 0, 0, 0)  # round 0: built from the seeds
+    assert seen[1][4] == {p0: 0, p1: 1, p2: 0}
+    assert seen[2][:4] == ({FRESH: 3, TOLD: 3, STATE: 1}, 1, 0, 0)  # round 1: told, P0 sent again whole
+    assert seen[3][:4] == ({FRESH: 3, TOLD: 4, STATE: 2}, 1, 1, 0)  # round 2: P1 moved to shard 0
+    assert seen[3][4] == {p0: 0, p1: 0, p2: 0}
+    # round 3: told the lost shard 0 (P0, P1), then whole; P2 moved to shard 1
+    assert seen[4][:4] == ({FRESH: 3, TOLD: 6, STATE: 5}, 1, 2, 1)
+    assert seen[4][4] == {p0: 0, p1: 0, p2: 1}
+    assert final == ({FRESH: 3, TOLD: 7, STATE: 8}, 1, 2, 1)  # round 4 whole, round 5 (P2's last) told
     assert head.poll() is None  # the cluster it joined is left running
     assert got == expected  # every batch, side shown and learner state but its timings
     logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]

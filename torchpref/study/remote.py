@@ -33,6 +33,9 @@ from typing import Any
 _OPENED: dict[tuple[str, str], tuple[Any, Any]] = {}  # (config JSON, device) -> (config, pool)
 FRESH, TOLD, STATE = "fresh", "told", "state"  # what a request sends: nothing, new answers, a state
 MISS = "miss"  # a shard's reply for a learner it does not hold in the state named
+PER_SHARD = 32
+"""Participants per shard before a round uses one more: a shard's posterior draw has a fixed
+cost (its sampler's steps) of about as much as scoring this many participants."""
 
 
 def _opened(config_json: str, device: str):
@@ -54,6 +57,9 @@ def state_key(meta: str) -> str:
 class RoundShard:
     """The learners of a share of the participants, on a Ray worker (one actor per shard).
 
+    Each participant's learner object here is built once from their seed; a state sent whole
+    is loaded into it (a learner's :meth:`load_state_dict` replaces all of its state).
+
     Args:
         config_json: the study's configuration (:meth:`StudyConfig.to_json`).
         device: where the learners compute.
@@ -65,23 +71,23 @@ class RoundShard:
         torch.set_num_threads(1)
         self.config, self.pool = _opened(config_json, device)
         self.device = device
-        self.held: dict[str, tuple[str, Any]] = {}  # participant -> (state key, learner)
-        self.spare: dict[str, Any] = {}  # participant -> a fresh learner of their seed, unused
+        self.learners: dict[str, Any] = {}  # participant -> their learner object here
+        self.keys: dict[str, str] = {}  # participant -> the state key their learner is in
+        self.unused: set[str] = set()  # participants whose learner here was never asked
 
-    def _fresh(self, pid: str, seed: int):
+    def _learner(self, pid: str, seed: int, fresh: bool):
         from .study import seeded_learner
 
-        learner = self.spare.pop(pid, None)
-        return seeded_learner(self.config, self.pool, seed, self.device) if learner is None else learner
+        if pid not in self.learners or (fresh and pid not in self.unused):
+            self.learners[pid] = seeded_learner(self.config, self.pool, seed, self.device)
+            self.unused.add(pid)
+        return self.learners[pid]
 
     def warm(self, people: list[tuple[str, int]]) -> int:
-        """Build fresh learners for ``(participant, seed)`` pairs not held here; how many are spare."""
-        from .study import seeded_learner
-
+        """Build the learners of ``(participant, seed)`` pairs that have none here; how many are unused."""
         for pid, seed in people:
-            if pid not in self.held and pid not in self.spare:
-                self.spare[pid] = seeded_learner(self.config, self.pool, seed, self.device)
-        return len(self.spare)
+            self._learner(pid, seed, fresh=False)
+        return len(self.unused)
 
     def ask(self, requests: list[tuple], drop: list[str] = ()) -> tuple[list, dict[str, float]]:
         """Tell each request's learner its new answers and ask the next batches together.
@@ -106,8 +112,9 @@ class RoundShard:
         from .study import learner_checkpoint, load_checkpoint
 
         for pid in drop:
-            self.held.pop(pid, None)
-            self.spare.pop(pid, None)
+            self.learners.pop(pid, None)
+            self.keys.pop(pid, None)
+            self.unused.discard(pid)
         out: list = [MISS] * len(requests)
         chosen, learners, sizes = [], [], []
         began = time.perf_counter()
@@ -115,18 +122,18 @@ class RoundShard:
             for i, (pid, seed, kind, payload, b) in enumerate(requests):
                 if kind == TOLD:
                     key, ids, outcomes = payload
-                    held = self.held.get(pid)
-                    if held is None or held[0] != key:
+                    if self.keys.get(pid) != key:
                         continue
-                    learner = held[1]
-                    self.held.pop(pid)  # held again only in the state after this batch
+                    learner = self.learners[pid]
+                    del self.keys[pid]  # named again only in the state after this batch
                     if ids:
                         learner.tell(ids, outcomes)
                 else:
-                    self.held.pop(pid, None)
-                    learner = self._fresh(pid, seed)
+                    self.keys.pop(pid, None)
+                    learner = self._learner(pid, seed, fresh=kind == FRESH)
                     if kind == STATE:
                         load_checkpoint(learner, payload[0], payload[1], f"the learner state of {pid}")
+                self.unused.discard(pid)
                 chosen.append(i)
                 learners.append(learner)
                 sizes.append(b)
@@ -134,12 +141,12 @@ class RoundShard:
             batches = ask_together(learners, sizes, self.config.population_scoring()) if learners else []
         except Exception:
             for i in chosen:  # told or loaded, not asked: none of them is in a state named any more
-                self.held.pop(requests[i][0], None)
+                self.keys.pop(requests[i][0], None)
             raise
         asked = time.perf_counter()
         for i, learner, batch in zip(chosen, learners, batches):
             checkpoint = learner_checkpoint(learner)
-            self.held[requests[i][0]] = (state_key(checkpoint[1]), learner)
+            self.keys[requests[i][0]] = state_key(checkpoint[1])
             out[i] = (batch.ids.tolist(), batch.indices.tolist(), checkpoint)
         times = {"tell": told - began, "ask": asked - told, "checkpoint": time.perf_counter() - asked}
         return out, times
@@ -148,26 +155,39 @@ class RoundShard:
 class RayRounds:
     """The round worker's side of the shards: which learner lives where, and what each holds.
 
+    A round of ``n`` participants uses ``ceil(n / per_shard)`` shards (at most all of them):
+    a shard's draw costs about as much for one participant as for tens, so a small round goes
+    to one shard, the one that holds most of its participants' learners, and the others' are
+    sent to it whole (each shard keeps its learner objects, so that costs a state's load, not a
+    learner's build); a large round is shared out evenly.
+
     Args:
         study: the open study.
         address: the Ray cluster (``host:port`` of its head).
-        shards: how many shards (actors of one CPU each; default: the cluster's CPUs).
+        shards: how many shards (default: the cluster's CPUs over ``cpus``).
+        cpus: the CPUs each shard (a Ray actor) holds.
+        per_shard: participants per shard before a round uses one more (:data:`PER_SHARD`).
     """
 
-    def __init__(self, study, address: str, shards: int | None = None):
+    def __init__(
+        self, study, address: str, shards: int | None = None, cpus: float = 1.0, per_shard: int = PER_SHARD
+    ):
         import ray
 
         if not ray.is_initialized():
             ray.init(address=address, log_to_driver=False)
         self.study = study
         self.config_json, self.device = study.config.to_json(), str(study.device)
-        count = max(1, int(ray.cluster_resources().get("CPU", 1))) if shards is None else shards
-        self._actor = ray.remote(num_cpus=1)(RoundShard)
-        self.shards = [self._new_shard() for _ in range(max(1, count))]  # they open the pool meanwhile
-        self.home: dict[str, int] = {}  # participant -> the shard their learner lives on
+        if shards is None:
+            shards = int(ray.cluster_resources().get("CPU", 1) // cpus)
+        self.per_shard = max(1, int(per_shard))
+        self._actor = ray.remote(num_cpus=cpus)(RoundShard)
+        self.shards = [self._new_shard() for _ in range(max(1, shards))]  # they open the pool meanwhile
+        self.home: dict[str, int] = {}  # participant -> the shard whose learner is their latest
         self.resident: dict[str, tuple[str, Any]] = {}  # participant -> (state key, our learner)
         self.drops: dict[int, list[str]] = {}  # shard -> participants to forget at its next call
         self.replaced = 0  # shards lost and started again
+        self.moved = 0  # learners sent whole to another shard than their latest's
         self.sent = {FRESH: 0, TOLD: 0, STATE: 0}  # requests sent, by kind
         self.misses = 0  # TOLD requests a shard could not serve (sent again whole)
         self.last: dict[str, float | int] = {}  # where the last ask's time went
@@ -175,39 +195,67 @@ class RayRounds:
     def _new_shard(self):
         return self._actor.remote(self.config_json, self.device)
 
-    def _place(self, pid: str) -> int:
-        if pid not in self.home:
-            load = [0] * len(self.shards)
-            for shard in self.home.values():
+    def route(self, pids: list[str]) -> dict[str, int]:
+        """The shard each of a round's participants goes to (new ones get their home here).
+
+        ``k = ceil(n / per_shard)`` shards, those holding most of the round's learners; each
+        takes at most ``ceil(n / k)``, keeping the learners it holds first.
+        """
+        n, count = len(pids), [0] * len(self.shards)
+        k = max(1, min(len(self.shards), -(-n // self.per_shard)))
+        for pid in pids:
+            if pid in self.home:
+                count[self.home[pid]] += 1
+        chosen = sorted(range(len(self.shards)), key=lambda s: (-count[s], s))[:k]
+        target, load = -(-n // k), dict.fromkeys(chosen, 0)
+        out, rest = {}, []
+        for pid in pids:
+            shard = self.home.get(pid)
+            if shard in load and load[shard] < target:
+                out[pid] = shard
                 load[shard] += 1
-            self.home[pid] = min(range(len(self.shards)), key=load.__getitem__)
-        return self.home[pid]
+            else:
+                rest.append(pid)
+        for pid in rest:
+            out[pid] = min(chosen, key=lambda s: (load[s], s))
+            load[out[pid]] += 1
+            self.home.setdefault(pid, out[pid])
+        return out
 
     def warm(self, people: list[tuple[str, int]]) -> None:
-        """Have the shards build fresh learners for new ``(participant, seed)`` pairs (no wait)."""
+        """Have the shards build the learners of a round's new ``(participant, seed)`` pairs (no wait)."""
+        new = {pid for pid, _ in people if pid not in self.home}
+        route = self.route([pid for pid, _ in people])
         todo: dict[int, list[tuple[str, int]]] = {}
         for pid, seed in people:
-            if pid not in self.home:
-                todo.setdefault(self._place(pid), []).append((pid, seed))
+            if pid in new:
+                todo.setdefault(route[pid], []).append((pid, seed))
         for shard, group in todo.items():
             self.shards[shard].warm.remote(group)  # runs before the shard's next ask
 
     def forget(self, pid: str) -> None:
         """The participant's learner is no longer needed on the cluster (they are done)."""
         self.resident.pop(pid, None)
-        shard = self.home.pop(pid, None)
-        if shard is not None:
-            self.drops.setdefault(shard, []).append(pid)
+        if self.home.pop(pid, None) is not None:
+            for shard in range(len(self.shards)):  # any shard may hold an older learner of theirs
+                self.drops.setdefault(shard, []).append(pid)
 
-    def _request(self, participant, learner, told, b: int, whole: bool = False) -> tuple:
+    def _request(self, participant, learner, told, b: int, shard: int, whole: bool = False) -> tuple:
         from .study import learner_checkpoint
 
         resident = self.resident.get(participant.id)
-        if not whole and resident is not None and resident[1] is learner:
+        if (
+            not whole
+            and resident is not None
+            and resident[1] is learner
+            and self.home[participant.id] == shard
+        ):
             ids = [q.learner_id for q in told]
             return (participant.id, participant.seed, TOLD, (resident[0], ids, [q.outcome for q in told]), b)
         if learner.num_answered == 0 and learner.num_pending == 0:
             return (participant.id, participant.seed, FRESH, None, b)
+        if self.home.get(participant.id, shard) != shard:
+            self.moved += 1
         _, meta, tensors = learner_checkpoint(learner)
         return (participant.id, participant.seed, STATE, (meta, tensors), b)
 
@@ -235,15 +283,17 @@ class RayRounds:
         whole: set[int] = set()
         clock = time.perf_counter
         spent = dict.fromkeys(("send", "wait", "load", "shard_tell", "shard_ask", "shard_checkpoint"), 0.0)
+        route = self.route([p.id for p in participants])
         for attempt in range(3):
             began = clock()
             groups: dict[int, list[int]] = {}
             for i in todo:
-                groups.setdefault(self._place(participants[i].id), []).append(i)
+                groups.setdefault(route[participants[i].id], []).append(i)
             calls = {}
             for shard, group in groups.items():
                 requests = [
-                    self._request(participants[i], learners[i], told[i], sizes[i], i in whole) for i in group
+                    self._request(participants[i], learners[i], told[i], sizes[i], shard, i in whole)
+                    for i in group
                 ]
                 for request in requests:
                     self.sent[request[2]] += 1
@@ -281,6 +331,7 @@ class RayRounds:
             _, meta, tensors = checkpoint
             load_checkpoint(learner, meta, tensors, f"the learner state of {participant.id}")
             self.resident[participant.id] = (state_key(meta), learner)
+            self.home[participant.id] = route[participant.id]
             out.append((ids, indices, learner, checkpoint))
         spent["load"] = clock() - began
         self.last = {**spent, "shards_used": len(calls), "attempts": attempt + 1}
