@@ -344,6 +344,20 @@ def test_reference_beta_follows_the_scale_of_the_features():
         reference_beta(torch.zeros(4, 2))
 
 
+def test_reference_beta_is_remembered_per_tensor_until_it_changes_or_is_freed():
+    from torchpref import likelihood
+
+    psi = torch.randn(500, 3, generator=torch.Generator().manual_seed(0))
+    first = reference_beta(psi)
+    assert reference_beta(psi) == first == reference_beta(psi.clone())
+    assert reference_beta(psi, num_directions=64) != first  # other settings: computed anew
+    psi.mul_(2.0)  # changed in place: not the remembered value
+    assert reference_beta(psi) == pytest.approx(first / 2)
+    key = id(psi)
+    del psi
+    assert key not in likelihood._REFERENCE_BETAS
+
+
 def test_agreement_users_are_alike_across_feature_scales():
     w = torch.tensor([0.6, -0.8])
     psi = torch.randn(2000, 2, generator=torch.Generator().manual_seed(1))

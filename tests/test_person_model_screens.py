@@ -35,7 +35,8 @@ def _run(learner: str, seed: int, alignment: float) -> dict:
 
 
 def test_the_screens_are_paired_against_the_informed_learner(tmp_path):
-    values = {"informed": (0.9, 0.8), "default": (0.7, 0.7), "told_0.5": (0.85, 0.6), "centred_0.1": (0.9, 0.9)}
+    values = {"informed": (0.9, 0.8), "default": (0.7, 0.7)}
+    values.update({"told_0.5": (0.85, 0.6), "centred_0.1": (0.9, 0.9)})
     for learner, per_seed in values.items():
         for seed, alignment in enumerate(per_seed):
             path = tmp_path / "runs" / "lds4" / "agree70" / learner / f"seed_{seed}.json"

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import weakref
 
 import torch
 import torch.nn.functional as F
@@ -247,6 +248,8 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     direction, whatever the scale of the task's features; the prior of an inferred beta is
     set relative to it, so that one default means the same on every task. Deterministic: up
     to ``max_rows`` evenly spaced rows and ``num_directions`` directions from a fixed seed.
+    Remembered per tensor (until it is freed or changed in place): a study builds a learner per
+    participant on one pool, and the median costs about 30 ms at K = 50 000.
 
     Args:
         psi: ``[K, d]`` feature differences of the pool (any float dtype, any device).
@@ -265,6 +268,10 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     check_matrix(psi, "psi")
     if psi.shape[0] == 0:
         raise ValidationError("reference_beta needs a pool with at least one query")
+    key, settings = id(psi), (num_directions, max_rows, psi._version)
+    known = _REFERENCE_BETAS.get(key)
+    if known is not None and known[0]() is psi and known[1] == settings:
+        return known[2]
     rows = psi[torch.linspace(0, psi.shape[0] - 1, min(max_rows, psi.shape[0])).long()]
     u = torch.randn(
         num_directions, psi.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64
@@ -273,7 +280,13 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     median = float((rows.detach().cpu().double() @ u.T).abs().median())
     if not median > 0:
         raise ValidationError("reference_beta needs a pool whose queries differ (every psi here is 0)")
+    forget = weakref.ref(psi, lambda _, key=key: _REFERENCE_BETAS.pop(key, None))
+    _REFERENCE_BETAS[key] = (forget, settings, 1.0 / median)
     return 1.0 / median
+
+
+# id(psi) -> (weak reference to psi, (num_directions, max_rows, psi's version), reference beta)
+_REFERENCE_BETAS: dict[int, tuple[weakref.ref, tuple[int, int, int], float]] = {}
 
 
 def reference_metric(psi: Tensor) -> Tensor:
