@@ -68,12 +68,17 @@ class RoundShard:
     def __init__(self, config_json: str, device: str):
         import torch
 
+        from ..learner.batched import ask_together
+        from .study import seeded_learner
+
         torch.set_num_threads(1)
         self.config, self.pool = _opened(config_json, device)
         self.device = device
         self.learners: dict[str, Any] = {}  # participant -> their learner object here
         self.keys: dict[str, str] = {}  # participant -> the state key their learner is in
         self.unused: set[str] = set()  # participants whose learner here was never asked
+        # warm up before the first round: the pool's first learner, torch's first scoring
+        ask_together([seeded_learner(self.config, self.pool, 0, device)], [1], self.config.population)
 
     def _learner(self, pid: str, seed: int, fresh: bool):
         from .study import seeded_learner
@@ -164,7 +169,7 @@ class RayRounds:
     Args:
         study: the open study.
         address: the Ray cluster (``host:port`` of its head).
-        shards: how many shards (default: the cluster's CPUs over ``cpus``).
+        shards: how many shards (default: the cluster's free CPUs over ``cpus``, at least 1).
         cpus: the CPUs each shard (a Ray actor) holds.
         per_shard: participants per shard before a round uses one more (:data:`PER_SHARD`).
     """
@@ -178,8 +183,8 @@ class RayRounds:
             ray.init(address=address, log_to_driver=False)
         self.study = study
         self.config_json, self.device = study.config.to_json(), str(study.device)
-        if shards is None:
-            shards = int(ray.cluster_resources().get("CPU", 1) // cpus)
+        if shards is None:  # the CPUs free now (another job's tasks may hold some)
+            shards = int(ray.available_resources().get("CPU", 0) // cpus)
         self.per_shard = max(1, int(per_shard))
         self._actor = ray.remote(num_cpus=cpus)(RoundShard)
         self.shards = [self._new_shard() for _ in range(max(1, shards))]  # they open the pool meanwhile
