@@ -87,7 +87,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from study_crash import HOST, NO_REPLY, REQUEST_TIMEOUT, Server, answer_for, cli, log  # noqa: E402
 
-from torchpref.study.scheduler import ROUND_LOG_ENV  # noqa: E402
+# torchpref.study.scheduler.ROUND_LOG_ENV, spelled out: this script also runs older versions
+ROUND_LOG_ENV = "TORCHPREF_STUDY_ROUND_LOG"
 
 IDLE_REOPEN = 4.0  # s: reopen a connection idle this long (uvicorn closes idle ones after 5 s)
 THINK_SIGMA = 0.5  # of the lognormal think time

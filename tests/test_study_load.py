@@ -45,3 +45,17 @@ def test_three_fast_participants_lose_nothing(load, tmp_path):
     assert rounds["count"] >= 2 and rounds["first_participants"] == 3
     assert rounds["participants"]["n"] == rounds["count"] - 1
     assert {"prepare", "ask", "store"} <= set(rounds["phases_s"])
+
+
+def test_study_rounds_quick_mode_prints_each_round(capsys):
+    """benchmarks/study_rounds.py in this process: one JSON line a round, with where its time went."""
+    import json
+
+    with script_module("benchmarks/study_rounds.py", "study_rounds_bench") as bench:
+        code = bench.main(["--participants", "2", "--rounds", "3", "--queries", "4", "--batch-size", "2",
+                           "--samples", "50", "--pool-trajectories", "6"])  # fmt: skip
+    assert code == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["round"] for r in lines] == [0, 1, 2] and [r["participants"] for r in lines] == [2, 2, 2]
+    assert all(r["asked"] == 2 for r in lines[:2]) and "asked" not in lines[2]  # round 2: last checkpoints
+    assert all({"prepare", "ask", "store"} <= set(r) for r in lines[:2])
