@@ -77,8 +77,12 @@ class RoundShard:
         self.learners: dict[str, Any] = {}  # participant -> their learner object here
         self.keys: dict[str, str] = {}  # participant -> the state key their learner is in
         self.unused: set[str] = set()  # participants whose learner here was never asked
-        # warm up before the first round: the pool's first learner, torch's first scoring
-        ask_together([seeded_learner(self.config, self.pool, 0, device)], [1], self.config.population)
+        # warm up before the first round: the pool's first learner, its first batch, then a
+        # posterior draw and scoring (their first calls in a process are the slowest)
+        learner = seeded_learner(self.config, self.pool, 0, device)
+        for _ in range(2):
+            (batch,) = ask_together([learner], [1], self.config.population)
+            learner.tell(batch.ids, [1])
 
     def _learner(self, pid: str, seed: int, fresh: bool):
         from .study import seeded_learner
