@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 
 import pytest
 
@@ -108,8 +109,10 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
             return restarted
 
     scheduler = Scheduler(remote, ray_address=address)
+    handler = signal.getsignal(signal.SIGTERM)
     try:
         scheduler.remote = RayRounds(remote, address, shards=2, cpus=0.5, per_shard=2)
+        assert signal.getsignal(signal.SIGTERM) is handler  # Ray's would end a worker mid-round
         got = run_study(remote, scheduler, before=upset, skip=lambda r: {2} if r == 1 else set())
         assert ray.cluster_resources().get("CPU") == 1  # the head's, joined at its address
         shards = scheduler.remote
