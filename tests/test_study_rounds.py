@@ -188,3 +188,21 @@ def test_retry_after_comes_from_the_measured_rounds(tmp_path, crash):
     study.store.set_round_state({**state, "round": None, "backing_off": {participant.id: [now + 30, "boom"]}})
     reply = preparing(study.store, participant, now=now)
     assert reply["problem"] and reply["retry_after_ms"] == 10_000  # at most 10 s
+
+
+def test_ray_rounds_split_where_the_shards_own_times_say():
+    """Participants per shard: PER_SHARD until the shards' calls fit a fixed and a per-participant
+    time, then their ratio (a round shares out once its participants' part passes the fixed part)."""
+    from torchpref.study.remote import PER_SHARD, RayRounds
+
+    rounds = RayRounds.__new__(RayRounds)  # its routing alone: no cluster joined
+    rounds.fixed_per_shard, rounds.shard_times = None, RoundTimes()
+    rounds.shards, rounds.home = [object(), object()], {}
+    assert rounds.per_shard == PER_SHARD
+    rounds.shard_times.add(1, 0.31)
+    assert rounds.per_shard == PER_SHARD  # one size of call: no fixed part to go on
+    rounds.shard_times.add(21, 0.51)
+    assert rounds.per_shard == pytest.approx(0.30 / 0.01)
+    assert set(rounds.route([f"p{i}" for i in range(30)]).values()) == {0}  # 30 on one shard
+    route = rounds.route([f"p{i}" for i in range(31)])  # 31: two shards of at most 16 each
+    assert [route[f"p{i}"] for i in range(31)] == [0] * 16 + [1] * 15

@@ -27,15 +27,17 @@ same path (the machine itself, or a shared filesystem).
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from typing import Any
 
 _OPENED: dict[tuple[str, str], tuple[Any, Any]] = {}  # (config JSON, device) -> (config, pool)
 FRESH, TOLD, STATE = "fresh", "told", "state"  # what a request sends: nothing, new answers, a state
 MISS = "miss"  # a shard's reply for a learner it does not hold in the state named
-PER_SHARD = 32
-"""Participants per shard before a round uses one more: a shard's posterior draw has a fixed
-cost (its sampler's steps) of about as much as scoring this many participants."""
+PER_SHARD = 16
+"""Participants per shard before a round uses one more, until the shards' own times say: a
+shard's posterior draw has a fixed cost (its sampler's steps) of about as much as this many
+participants' part of a round (measured here: 0.2 to 0.35 s fixed, 9 to 22 ms a participant)."""
 
 
 def _opened(config_json: str, device: str):
@@ -187,20 +189,25 @@ class RayRounds:
     a shard's draw costs about as much for one participant as for tens, so a small round goes
     to one shard, the one that holds most of its participants' learners, and the others' are
     sent to it whole (each shard keeps its learner objects, so that costs a state's load, not a
-    learner's build); a large round is shared out evenly.
+    learner's build); a large round is shared out evenly. Unless ``per_shard`` is given, it is
+    the shards' measured fixed time over their time per participant (a least-squares fit of
+    their recent calls, :class:`~torchpref.study.scheduler.RoundTimes`), :data:`PER_SHARD`
+    before that fit has two sizes of call to go on.
 
     Args:
         study: the open study.
         address: the Ray cluster (``host:port`` of its head).
         shards: how many shards (default: the cluster's free CPUs over ``cpus``, at least 1).
         cpus: the CPUs each shard (a Ray actor) holds.
-        per_shard: participants per shard before a round uses one more (:data:`PER_SHARD`).
+        per_shard: participants per shard before a round uses one more (None: measured).
     """
 
     def __init__(
-        self, study, address: str, shards: int | None = None, cpus: float = 1.0, per_shard: int = PER_SHARD
+        self, study, address: str, shards: int | None = None, cpus: float = 1.0, per_shard: int | None = None
     ):
         import ray
+
+        from .scheduler import RoundTimes
 
         if not ray.is_initialized():
             _join(address)
@@ -208,7 +215,8 @@ class RayRounds:
         self.config_json, self.device = study.config.to_json(), str(study.device)
         if shards is None:  # the CPUs free now (another job's tasks may hold some)
             shards = int(ray.available_resources().get("CPU", 0) // cpus)
-        self.per_shard = max(1, int(per_shard))
+        self.fixed_per_shard = None if per_shard is None else max(1, int(per_shard))
+        self.shard_times = RoundTimes(keep=64)  # the shards' calls: participants, seconds
         self._actor = ray.remote(num_cpus=cpus)(RoundShard)
         self.shards = [self._new_shard() for _ in range(max(1, shards))]  # they open the pool meanwhile
         self.home: dict[str, int] = {}  # participant -> the shard whose learner is their latest
@@ -220,6 +228,16 @@ class RayRounds:
         self.misses = 0  # TOLD requests a shard could not serve (sent again whole)
         self.last: dict[str, float | int] = {}  # where the last ask's time went
 
+    @property
+    def per_shard(self) -> float:
+        """Participants per shard before a round uses one more (see the class)."""
+        if self.fixed_per_shard is not None:
+            return self.fixed_per_shard
+        fit = self.shard_times.fit()
+        if fit is None or fit[0] <= 0 or fit[1] <= 0:
+            return PER_SHARD
+        return max(1.0, fit[0] / fit[1])
+
     def _new_shard(self):
         return self._actor.remote(self.config_json, self.device)
 
@@ -230,7 +248,7 @@ class RayRounds:
         takes at most ``ceil(n / k)``, keeping the learners it holds first.
         """
         n, count = len(pids), [0] * len(self.shards)
-        k = max(1, min(len(self.shards), -(-n // self.per_shard)))
+        k = max(1, min(len(self.shards), math.ceil(n / self.per_shard)))
         for pid in pids:
             if pid in self.home:
                 count[self.home[pid]] += 1
@@ -332,6 +350,7 @@ class RayRounds:
             for shard, ref in calls.items():
                 try:
                     replies, times = ray.get(ref)
+                    self.shard_times.add(len(groups[shard]), sum(times.values()))
                     for k, v in times.items():
                         spent[f"shard_{k}"] = max(spent[f"shard_{k}"], v)  # the slowest shard's
                 except ray.exceptions.RayActorError:  # the shard is gone: a new one, sent whole states
