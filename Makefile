@@ -7,17 +7,24 @@ TORCH ?= torch==2.13.0
 
 .PHONY: demo test test-gpu lint bench docs clean
 
+# The venv's own pip (23.2, from ensurepip) resolves the dev extra against this machine's three
+# indexes in about 45 s; a current pip takes about 20 s (measured), so it is upgraded first.
+# -qq: pip's errors only (a current pip also prints the build backend's notes at -q).
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -qq --upgrade "pip>=25"
 
 # One pip call: torch pinned beside the project, so that the CPU wheel is chosen and everything
 # is resolved and installed once.
 $(VENV)/.core: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q "$(TORCH)" -e .
+	$(BIN)/pip install -qq "$(TORCH)" -e .
 	touch $@
 
+# --no-compile: pip byte-compiles every installed file, one at a time (about 45 CPU s for the dev
+# extra's 15 000 files, 2.2 GB); the suite imports about a sixth of them, and `make test` lets
+# Python compile those at their first import and keep the result (PYTHONDONTWRITEBYTECODE= below).
 $(VENV)/.dev: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q "$(TORCH)" -e ".[dev]"
+	$(BIN)/pip install -qq --no-compile "$(TORCH)" -e ".[dev]"
 	touch $@ $(VENV)/.core
 
 demo: $(VENV)/.core
@@ -26,13 +33,13 @@ demo: $(VENV)/.core
 # The suite on every core (pytest-xdist): one worker per CPU, each test file on one worker, the
 # longest files first (tests/conftest.py). `make test WORKERS=0` runs it in this process alone.
 WORKERS ?= auto
-# compileall: the project's own modules are imported by every worker and every process a test
-# starts; compiled once here (0.3 CPU s), none of them compiles them again (with
-# PYTHONDONTWRITEBYTECODE set, each would, every time).
+# PYTHONDONTWRITEBYTECODE= (empty: unset for Python): each module the suite imports (the
+# project's and the environment's, which pip left uncompiled) is compiled once, at its first
+# import, and its .pyc kept in __pycache__; with the variable set (as some machines set it),
+# every worker and every process a test starts would compile them again, every time.
 test: $(VENV)/.dev
 	$(BIN)/ruff check .
-	$(BIN)/python -m compileall -q torchpref envs
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
+	PYTHONDONTWRITEBYTECODE= OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 # The CUDA tests (each compares its results with the CPU's) on a machine with an NVIDIA GPU: the
 # CUDA wheel of the same torch goes into its own environment, never into $(VENV).
