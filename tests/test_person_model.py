@@ -344,18 +344,16 @@ def test_reference_beta_follows_the_scale_of_the_features():
         reference_beta(torch.zeros(4, 2))
 
 
-def test_reference_beta_is_remembered_per_tensor_until_it_changes_or_is_freed():
-    from torchpref import likelihood
-
+def test_reference_beta_is_remembered_by_the_content_of_its_rows():
     psi = torch.randn(500, 3, generator=torch.Generator().manual_seed(0))
     first = reference_beta(psi)
     assert reference_beta(psi) == first == reference_beta(psi.clone())
     assert reference_beta(psi, num_directions=64) != first  # other settings: computed anew
-    psi.mul_(2.0)  # changed in place: not the remembered value
-    assert reference_beta(psi) == pytest.approx(first / 2)
-    key = id(psi)
-    del psi
-    assert key not in likelihood._REFERENCE_BETAS
+    assert reference_beta(psi.double()) == pytest.approx(first)  # another dtype: its own entry
+    psi[0, 0] += 1.0  # changed in place: not the remembered value
+    assert reference_beta(psi) != first
+    psi[0, 0] -= 1.0
+    assert reference_beta(psi) == first
 
 
 def test_agreement_users_are_alike_across_feature_scales():

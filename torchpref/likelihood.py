@@ -16,9 +16,10 @@ true gives the ties' ``log_lik_tie(u)`` (``u = w . psi``) and accepts ``0`` in `
 
 from __future__ import annotations
 
+import hashlib
 import inspect
 import math
-import weakref
+from collections import OrderedDict
 
 import torch
 import torch.nn.functional as F
@@ -248,8 +249,8 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     direction, whatever the scale of the task's features; the prior of an inferred beta is
     set relative to it, so that one default means the same on every task. Deterministic: up
     to ``max_rows`` evenly spaced rows and ``num_directions`` directions from a fixed seed.
-    Remembered per tensor (until it is freed or changed in place): a study builds a learner per
-    participant on one pool, and the median costs about 30 ms at K = 50 000.
+    Remembered by the content of the rows it uses (the last 32 pools): a study builds a learner
+    per participant on one pool, and the median costs about 30 ms at K = 50 000.
 
     Args:
         psi: ``[K, d]`` feature differences of the pool (any float dtype, any device).
@@ -268,25 +269,28 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     check_matrix(psi, "psi")
     if psi.shape[0] == 0:
         raise ValidationError("reference_beta needs a pool with at least one query")
-    key, settings = id(psi), (num_directions, max_rows, psi._version)
-    known = _REFERENCE_BETAS.get(key)
-    if known is not None and known[0]() is psi and known[1] == settings:
-        return known[2]
     rows = psi[torch.linspace(0, psi.shape[0] - 1, min(max_rows, psi.shape[0])).long()]
+    rows = rows.detach().cpu().contiguous()
+    digest = hashlib.blake2b(rows.view(torch.uint8).numpy().tobytes(), digest_size=16).digest()
+    key = (digest, str(rows.dtype), tuple(rows.shape), num_directions)
+    if key in _REFERENCE_BETAS:
+        _REFERENCE_BETAS.move_to_end(key)
+        return _REFERENCE_BETAS[key]
     u = torch.randn(
         num_directions, psi.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64
     )
     u = u / u.norm(dim=1, keepdim=True)
-    median = float((rows.detach().cpu().double() @ u.T).abs().median())
+    median = float((rows.double() @ u.T).abs().median())
     if not median > 0:
         raise ValidationError("reference_beta needs a pool whose queries differ (every psi here is 0)")
-    forget = weakref.ref(psi, lambda _, key=key: _REFERENCE_BETAS.pop(key, None))
-    _REFERENCE_BETAS[key] = (forget, settings, 1.0 / median)
+    _REFERENCE_BETAS[key] = 1.0 / median
+    if len(_REFERENCE_BETAS) > 32:
+        _REFERENCE_BETAS.popitem(last=False)
     return 1.0 / median
 
 
-# id(psi) -> (weak reference to psi, (num_directions, max_rows, psi's version), reference beta)
-_REFERENCE_BETAS: dict[int, tuple[weakref.ref, tuple[int, int, int], float]] = {}
+# (digest of the rows used, their dtype and shape, num_directions) -> reference beta, newest last
+_REFERENCE_BETAS: OrderedDict[tuple[bytes, str, tuple[int, ...], int], float] = OrderedDict()
 
 
 def reference_metric(psi: Tensor) -> Tensor:
