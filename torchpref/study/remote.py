@@ -200,14 +200,20 @@ class RayRounds:
         shards: how many shards (default: the cluster's free CPUs over ``cpus``, at least 1).
         cpus: the CPUs each shard (a Ray actor) holds.
         per_shard: participants per shard before a round uses one more (None: measured).
+        times: where the shards' call times go and are fitted (a
+            :class:`~torchpref.study.scheduler.RoundTimes`; None: :data:`PER_SHARD` throughout).
     """
 
     def __init__(
-        self, study, address: str, shards: int | None = None, cpus: float = 1.0, per_shard: int | None = None
+        self,
+        study,
+        address: str,
+        shards: int | None = None,
+        cpus: float = 1.0,
+        per_shard: int | None = None,
+        times=None,
     ):
         import ray
-
-        from .scheduler import RoundTimes
 
         if not ray.is_initialized():
             _join(address)
@@ -216,7 +222,7 @@ class RayRounds:
         if shards is None:  # the CPUs free now (another job's tasks may hold some)
             shards = int(ray.available_resources().get("CPU", 0) // cpus)
         self.fixed_per_shard = None if per_shard is None else max(1, int(per_shard))
-        self.shard_times = RoundTimes(keep=64)  # the shards' calls: participants, seconds
+        self.shard_times = times  # the shards' calls: participants, seconds
         self._actor = ray.remote(num_cpus=cpus)(RoundShard)
         self.shards = [self._new_shard() for _ in range(max(1, shards))]  # they open the pool meanwhile
         self.home: dict[str, int] = {}  # participant -> the shard whose learner is their latest
@@ -233,7 +239,7 @@ class RayRounds:
         """Participants per shard before a round uses one more (see the class)."""
         if self.fixed_per_shard is not None:
             return self.fixed_per_shard
-        fit = self.shard_times.fit()
+        fit = None if self.shard_times is None else self.shard_times.fit()
         if fit is None or fit[0] <= 0 or fit[1] <= 0:
             return PER_SHARD
         return max(1.0, fit[0] / fit[1])
@@ -350,7 +356,8 @@ class RayRounds:
             for shard, ref in calls.items():
                 try:
                     replies, times = ray.get(ref)
-                    self.shard_times.add(len(groups[shard]), sum(times.values()))
+                    if self.shard_times is not None:
+                        self.shard_times.add(len(groups[shard]), sum(times.values()))
                     for k, v in times.items():
                         spent[f"shard_{k}"] = max(spent[f"shard_{k}"], v)  # the slowest shard's
                 except ray.exceptions.RayActorError:  # the shard is gone: a new one, sent whole states

@@ -194,7 +194,7 @@ class Scheduler:
         if self.ray_address is not None and self.remote is None:
             from .remote import RayRounds
 
-            self.remote = RayRounds(self.study, self.ray_address)
+            self.remote = RayRounds(self.study, self.ray_address, times=RoundTimes(keep=64))
         return self.remote
 
     def publish(self, running: dict | None) -> None:
