@@ -79,12 +79,22 @@ class RoundShard:
         self.learners: dict[str, Any] = {}  # participant -> their learner object here
         self.keys: dict[str, str] = {}  # participant -> the state key their learner is in
         self.unused: set[str] = set()  # participants whose learner here was never asked
-        # warm up before the first round: the pool's first learner, its first batch, then a
-        # posterior draw and scoring (their first calls in a process are the slowest)
-        learner = seeded_learner(self.config, self.pool, 0, device)
-        for _ in range(2):
-            (batch,) = ask_together([learner], [1], self.config.population)
-            learner.tell(batch.ids, [1])
+        # warm up before the first round: the pool's first learner and its first batch
+        self._probe = seeded_learner(self.config, self.pool, 0, device)
+        (batch,) = ask_together([self._probe], [1], self.config.population)
+        self._probe.tell(batch.ids, [1])
+
+    def prime(self) -> None:
+        """Warm up a posterior draw and scoring (their first calls in a process are the slowest).
+
+        Sent after the first round (whose batches are drawn at random and need neither), so that
+        the shard's first real draw is as quick as the rest.
+        """
+        from ..learner.batched import ask_together
+
+        if self._probe is not None:
+            ask_together([self._probe], [1], self.config.population)
+            self._probe = None
 
     def _learner(self, pid: str, seed: int, fresh: bool):
         from .study import seeded_learner
@@ -233,6 +243,7 @@ class RayRounds:
         self.sent = {FRESH: 0, TOLD: 0, STATE: 0}  # requests sent, by kind
         self.misses = 0  # TOLD requests a shard could not serve (sent again whole)
         self.last: dict[str, float | int] = {}  # where the last ask's time went
+        self._primed: set[int] = set()  # shards sent their warm-up draw
 
     @property
     def per_shard(self) -> float:
@@ -388,6 +399,10 @@ class RayRounds:
             self.home[participant.id] = route[participant.id]
             out.append((ids, indices, learner, checkpoint))
         spent["load"] = clock() - began
+        for shard, actor in enumerate(self.shards):  # after the first round, before the next
+            if shard not in self._primed:
+                actor.prime.remote()
+                self._primed.add(shard)
         self.last = {**spent, "shards_used": len(calls), "attempts": attempt + 1}
         return out
 
@@ -400,7 +415,7 @@ class RayRounds:
         for actor in self.shards:
             with contextlib.suppress(Exception):
                 ray.kill(actor, no_restart=True)
-        self.shards, self.home, self.resident, self.drops = [], {}, {}, {}
+        self.shards, self.home, self.resident, self.drops, self._primed = [], {}, {}, {}, set()
 
     def _replace(self, shard: int) -> None:
         import contextlib
@@ -410,6 +425,7 @@ class RayRounds:
         with contextlib.suppress(Exception):  # gone already, as a rule
             ray.kill(self.shards[shard], no_restart=True)
         self.shards[shard] = self._new_shard()
+        self._primed.discard(shard)
         self.replaced += 1
         self.drops.pop(shard, None)
         for pid in [p for p, s in self.home.items() if s == shard]:
