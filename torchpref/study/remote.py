@@ -1,12 +1,13 @@
 """A round's posterior draws and scoring on an existing Ray cluster, the learners kept there.
 
 With ``torchpref study serve --ray-address ADDR`` the round worker starts one Ray actor per CPU
-of the cluster (:class:`RoundShard`), each holding the learners of a share of the participants
-(:class:`RayRounds`). A participant's learner lives in one shard from their first batch on, so a
-round sends each due participant's shard only the answers that participant gave since their
-last batch; the shard tells its learner those answers, asks the next batches of all its due
-learners together (:func:`~torchpref.learner.batched.ask_together`: the posteriors drawn and the
-pool scored) and returns each batch with the learner's state after it
+free on the cluster (:class:`RoundShard`), each holding the learners of a share of the
+participants (:class:`RayRounds`, which also decides how many shards a round uses). A
+participant's learner lives in one shard from their first batch on, so a round sends each due
+participant's shard only the answers that participant gave since their last batch; the shard
+tells its learner those answers, asks the next batches of all its due learners together
+(:func:`~torchpref.learner.batched.ask_together`: the posteriors drawn and the pool scored) and
+returns each batch with the learner's state after it
 (:func:`~torchpref.study.study.learner_checkpoint`). The worker stores those very states with
 the batches, and loads them into its own copy of each learner (digests checked), which it keeps
 as the local path does: for telling answers, a study's last checkpoint, and whenever a shard
