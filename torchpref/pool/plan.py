@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import platform
 from dataclasses import dataclass
@@ -21,7 +22,13 @@ from .simulate import trajectory_bytes
 
 
 def versions() -> dict[str, str]:
-    """Versions of the packages that can change a pool's numbers."""
+    """Versions of the packages that can change a pool's numbers (a new dict each call)."""
+    return dict(_installed_versions())
+
+
+@functools.lru_cache(maxsize=1)
+def _installed_versions() -> dict[str, str]:
+    # looked up once per process: each metadata.version() reads and parses a METADATA file again
     from importlib import metadata
 
     out = {"python": platform.python_version()}
