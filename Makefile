@@ -12,7 +12,7 @@ TORCH ?= torch==2.13.0
 # -qq: pip's errors only (a current pip also prints the build backend's notes at -q).
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -qq --upgrade "pip>=25"
+	$(BIN)/pip install -qq --upgrade "pip>=25,<27"
 
 # One pip call: torch pinned beside the project, so that the CPU wheel is chosen and everything
 # is resolved and installed once.
