@@ -16,7 +16,7 @@ pytest.importorskip("starlette")
 
 from torchpref.learner.files import DIGESTS_KEY  # noqa: E402
 from torchpref.study import Study  # noqa: E402
-from torchpref.study.remote import FRESH, STATE, TOLD  # noqa: E402
+from torchpref.study.remote import STATE, TOLD  # noqa: E402
 from torchpref.study.scheduler import Scheduler  # noqa: E402
 
 from .test_study import make_config  # noqa: E402
@@ -69,21 +69,22 @@ def timeless(state):
 def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monkeypatch, driver_pool):
     """Whatever the shards hold, lose or pass on, every batch and state is the local path's.
 
-    Two shards of half the head's CPU, a shard taking at most 2 participants a round: round 0
-    builds the learners there from the seeds (P0, P2 on shard 0, P1 on shard 1); round 1 tells
-    them their answers, but shard 0 has forgotten P0's learner (sent whole); P2 skips an answer,
-    so round 1 of P0 and P1 goes to one shard (P1's learner sent to shard 0); before round 3
+    Two shards of half the head's CPU, a shard taking at most 2 participants a round. Round 0
+    draws the first batches in the worker (at random: nothing to draw or score); round 1 sends
+    the learners to the shards whole (P0, P2 on shard 0, P1 on shard 1); round 2 tells them
+    their answers, but shard 0 has forgotten P0's learner (sent whole); P2 skips an answer, so
+    round 3 of P0 and P1 goes to one shard (P1's learner sent to shard 0); before round 4
     shard 0 is killed (a new one is sent its states) and 3 participants take both shards again
-    (P2 sent to shard 1); round 4 is a new scheduler (a restarted worker: its learners
-    restored from the database, sent whole into the shards' learners) on the same shards, and
-    round 5 (P2's last batch) is told again.
+    (P2 sent to shard 1); round 5 is a new scheduler (a restarted worker: its learners restored
+    from the database, sent whole into the shards' learners) on the same shards, and round 6
+    (P2's last batch) is told again.
     """
     import ray  # the ray extra (here, not at collection): a missing package fails, never skips
 
     from torchpref.study.remote import RayRounds
 
     address, head, temp = ray_head
-    config = make_config(driver_pool, queries=10, batch_size=2, clips=False)  # conftest's pool, read-only
+    config = make_config(driver_pool, queries=12, batch_size=2, clips=False)  # conftest's pool, read-only
     local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
     for i in range(3):
         local.add_participant(f"P{i}")
@@ -99,11 +100,11 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
     def upset(r: int, scheduler: Scheduler):
         shards = scheduler.remote
         seen[r] = (dict(shards.sent), shards.misses, shards.moved, shards.replaced, dict(shards.home))
-        if r == 1:  # the shard forgets a learner the worker thinks it holds
+        if r == 2:  # the shard forgets a learner the worker thinks it holds
             ray.get(shards.shards[shards.home[p0]].ask.remote([], [p0]))
-        elif r == 3:
-            ray.kill(shards.shards[0], no_restart=True)
         elif r == 4:
+            ray.kill(shards.shards[0], no_restart=True)
+        elif r == 5:
             restarted = Scheduler(remote, ray_address=address)
             restarted.remote = shards  # the same cluster's shards, the worker's learners new
             return restarted
@@ -113,22 +114,20 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
     try:
         scheduler.remote = RayRounds(remote, address, shards=2, cpus=0.5, per_shard=2)
         assert signal.getsignal(signal.SIGTERM) is handler  # Ray's would end a worker mid-round
-        got = run_study(remote, scheduler, before=upset, skip=lambda r: {2} if r == 1 else set())
+        got = run_study(remote, scheduler, before=upset, skip=lambda r: {2} if r == 2 else set())
         assert ray.cluster_resources().get("CPU") == 1  # the head's, joined at its address
         shards = scheduler.remote
-        final = (dict(shards.sent), shards.misses, shards.moved, shards.replaced)
+        final = (dict(shards.sent), shards.misses, shards.moved, shards.replaced, shards.local)
         scheduler.close()
     finally:
         ray.shutdown()
-    assert seen[1][:4] == ({FRESH: 3, TOLD: 0, STATE: 0}, 0, 0, 0)  # round 0: built from the seeds
-    assert seen[1][4] == {p0: 0, p1: 1, p2: 0}
-    assert seen[2][:4] == ({FRESH: 3, TOLD: 3, STATE: 1}, 1, 0, 0)  # round 1: told, P0 sent again whole
-    assert seen[3][:4] == ({FRESH: 3, TOLD: 4, STATE: 2}, 1, 1, 0)  # round 2: P1 moved to shard 0
-    assert seen[3][4] == {p0: 0, p1: 0, p2: 0}
-    # round 3: told the lost shard 0 (P0, P1), then whole; P2 moved to shard 1
-    assert seen[4][:4] == ({FRESH: 3, TOLD: 6, STATE: 5}, 1, 2, 1)
-    assert seen[4][4] == {p0: 0, p1: 0, p2: 1}
-    assert final == ({FRESH: 3, TOLD: 7, STATE: 8}, 1, 2, 1)  # round 4 whole, round 5 (P2's last) told
+    assert seen[1] == ({TOLD: 0, STATE: 0}, 0, 0, 0, {})  # round 0: the first batches drawn here
+    assert seen[2] == ({TOLD: 0, STATE: 3}, 0, 0, 0, {p0: 0, p1: 1, p2: 0})  # round 1: sent whole
+    assert seen[3][:4] == ({TOLD: 3, STATE: 4}, 1, 0, 0)  # round 2: told, P0 sent again whole
+    assert seen[4] == ({TOLD: 4, STATE: 5}, 1, 1, 0, {p0: 0, p1: 0, p2: 0})  # round 3: P1 moved to shard 0
+    # round 4: told the lost shard 0 (P0, P1), then whole; P2 moved to shard 1
+    assert seen[5] == ({TOLD: 6, STATE: 8}, 1, 2, 1, {p0: 0, p1: 0, p2: 1})
+    assert final == ({TOLD: 7, STATE: 11}, 1, 2, 1, 3)  # round 5 whole, round 6 (P2's last) told
     assert head.poll() is None  # the cluster it joined is left running
     assert got == expected  # every batch, side shown and learner state but its timings
     logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]

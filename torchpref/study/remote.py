@@ -33,7 +33,7 @@ import time
 from typing import Any
 
 _OPENED: dict[tuple[str, str], tuple[Any, Any]] = {}  # (config JSON, device) -> (config, pool)
-FRESH, TOLD, STATE = "fresh", "told", "state"  # what a request sends: nothing, new answers, a state
+TOLD, STATE = "told", "state"  # what a request sends: the new answers, or a whole state
 MISS = "miss"  # a shard's reply for a learner it does not hold in the state named
 PER_SHARD = 16
 """Participants per shard before a round uses one more, until the shards' own times say: a
@@ -79,7 +79,6 @@ class RoundShard:
         self.device = device
         self.learners: dict[str, Any] = {}  # participant -> their learner object here
         self.keys: dict[str, str] = {}  # participant -> the state key their learner is in
-        self.unused: set[str] = set()  # participants whose learner here was never asked
         # warm up before the first round: the pool's first learner and its first batch
         self._probe = seeded_learner(self.config, self.pool, 0, device)
         (batch,) = ask_together([self._probe], [1], self.config.population)
@@ -97,29 +96,22 @@ class RoundShard:
             ask_together([self._probe], [1], self.config.population)
             self._probe = None
 
-    def _learner(self, pid: str, seed: int, fresh: bool):
+    def _learner(self, pid: str, seed: int):
         from .study import seeded_learner
 
-        if pid not in self.learners or (fresh and pid not in self.unused):
+        if pid not in self.learners:
             self.learners[pid] = seeded_learner(self.config, self.pool, seed, self.device)
-            self.unused.add(pid)
         return self.learners[pid]
-
-    def warm(self, people: list[tuple[str, int]]) -> int:
-        """Build the learners of ``(participant, seed)`` pairs that have none here; how many are unused."""
-        for pid, seed in people:
-            self._learner(pid, seed, fresh=False)
-        return len(self.unused)
 
     def ask(self, requests: list[tuple], drop: list[str] = ()) -> tuple[list, dict[str, float]]:
         """Tell each request's learner its new answers and ask the next batches together.
 
         Args:
-            requests: per learner ``(participant, seed, kind, payload, b)``: kind
-                :data:`FRESH` (payload None: a new learner of that seed), :data:`TOLD`
+            requests: per learner ``(participant, seed, kind, payload, b)``: kind :data:`TOLD`
                 (payload ``(state key, learner ids, outcomes)``: the answers to tell the
                 learner held here in that state) or :data:`STATE` (payload ``(meta JSON,
-                safetensors bytes)``: the learner's whole state, answers told); ``b`` the
+                safetensors bytes)``: the learner's whole state, answers told, loaded into the
+                participant's learner here, built from their seed the first time); ``b`` the
                 batch size owed.
             drop: participants whose learners are no longer needed here.
 
@@ -136,7 +128,6 @@ class RoundShard:
         for pid in drop:
             self.learners.pop(pid, None)
             self.keys.pop(pid, None)
-            self.unused.discard(pid)
         out: list = [MISS] * len(requests)
         chosen, learners, sizes = [], [], []
         began = time.perf_counter()
@@ -152,10 +143,8 @@ class RoundShard:
                         learner.tell(ids, outcomes)
                 else:
                     self.keys.pop(pid, None)
-                    learner = self._learner(pid, seed, fresh=kind == FRESH)
-                    if kind == STATE:
-                        load_checkpoint(learner, payload[0], payload[1], f"the learner state of {pid}")
-                self.unused.discard(pid)
+                    learner = self._learner(pid, seed)
+                    load_checkpoint(learner, payload[0], payload[1], f"the learner state of {pid}")
                 chosen.append(i)
                 learners.append(learner)
                 sizes.append(b)
@@ -230,6 +219,7 @@ class RayRounds:
             _join(address)
         self.study = study
         self.config_json, self.device = study.config.to_json(), str(study.device)
+        self.population = study.config.population_scoring()
         if shards is None:  # the CPUs free now (another job's tasks may hold some)
             shards = int(ray.available_resources().get("CPU", 0) // cpus)
         self.fixed_per_shard = None if per_shard is None else max(1, int(per_shard))
@@ -241,7 +231,8 @@ class RayRounds:
         self.drops: dict[int, list[str]] = {}  # shard -> participants to forget at its next call
         self.replaced = 0  # shards lost and started again
         self.moved = 0  # learners sent whole to another shard than their latest's
-        self.sent = {FRESH: 0, TOLD: 0, STATE: 0}  # requests sent, by kind
+        self.sent = {TOLD: 0, STATE: 0}  # requests sent, by kind
+        self.local = 0  # first batches drawn here (at random: no posterior, no scoring)
         self.misses = 0  # TOLD requests a shard could not serve (sent again whole)
         self.last: dict[str, float | int] = {}  # where the last ask's time went
         self._primed: set[int] = set()  # shards sent their warm-up draw
@@ -286,17 +277,6 @@ class RayRounds:
             self.home.setdefault(pid, out[pid])
         return out
 
-    def warm(self, people: list[tuple[str, int]]) -> None:
-        """Have the shards build the learners of a round's new ``(participant, seed)`` pairs (no wait)."""
-        new = {pid for pid, _ in people if pid not in self.home}
-        route = self.route([pid for pid, _ in people])
-        todo: dict[int, list[tuple[str, int]]] = {}
-        for pid, seed in people:
-            if pid in new:
-                todo.setdefault(route[pid], []).append((pid, seed))
-        for shard, group in todo.items():
-            self.shards[shard].warm.remote(group)  # runs before the shard's next ask
-
     def forget(self, pid: str) -> None:
         """The participant's learner is no longer needed on the cluster (they are done)."""
         self.resident.pop(pid, None)
@@ -316,8 +296,6 @@ class RayRounds:
         ):
             ids = [q.learner_id for q in told]
             return (participant.id, participant.seed, TOLD, (resident[0], ids, [q.outcome for q in told]), b)
-        if learner.num_answered == 0 and learner.num_pending == 0:
-            return (participant.id, participant.seed, FRESH, None, b)
         if self.home.get(participant.id, shard) != shard:
             self.moved += 1
         _, meta, tensors = learner_checkpoint(learner)
@@ -335,20 +313,37 @@ class RayRounds:
         Returns:
             Per learner ``(learner ids, pool indices, learner, checkpoint)``: the batch, the
             worker's learner loaded with the state after it (digests checked) and that state
-            (:func:`~torchpref.study.study.learner_checkpoint`'s triple).
+            (:func:`~torchpref.study.study.learner_checkpoint`'s triple). A first batch is
+            drawn here (at random: there is nothing for a shard to draw or score), its
+            checkpoint None (it is taken when the batch is stored).
         """
         import ray
 
+        from ..learner.batched import ask_together
         from .study import load_checkpoint
 
         n = len(learners)
         results: list = [None] * n
-        todo = list(range(n))
-        whole: set[int] = set()
         clock = time.perf_counter
-        spent = dict.fromkeys(("send", "wait", "load", "shard_tell", "shard_ask", "shard_checkpoint"), 0.0)
-        route = self.route([p.id for p in participants])
-        for attempt in range(3):
+        parts = ("local", "send", "wait", "load", "shard_tell", "shard_ask", "shard_checkpoint")
+        spent = dict.fromkeys(parts, 0.0)
+        first = {i for i in range(n) if learners[i].num_answered == 0 and learners[i].num_pending == 0}
+        if first:  # a first batch is drawn at random: no posterior to draw, no pool to score
+            began = clock()
+            order = sorted(first)
+            batches = ask_together([learners[i] for i in order], [sizes[i] for i in order], self.population)
+            for i, batch in zip(order, batches):
+                results[i] = (batch.ids.tolist(), batch.indices.tolist(), None)
+            self.local += len(order)
+            spent["local"] = clock() - began
+        todo = [i for i in range(n) if i not in first]
+        route = self.route([participants[i].id for i in todo])
+        whole: set[int] = set()
+        attempt, calls = 0, {}
+        while todo:
+            if attempt == 3:
+                raise RuntimeError(f"the Ray shards did not take the batches of {len(todo)} participants")
+            attempt += 1
             began = clock()
             groups: dict[int, list[int]] = {}
             for i in todo:
@@ -373,7 +368,7 @@ class RayRounds:
                     for k, v in times.items():
                         spent[f"shard_{k}"] = max(spent[f"shard_{k}"], v)  # the slowest shard's
                 except ray.exceptions.RayActorError:  # the shard is gone: a new one, sent whole states
-                    if attempt == 2:
+                    if attempt == 3:
                         raise
                     self._replace(shard)
                     todo += groups[shard]
@@ -387,24 +382,21 @@ class RayRounds:
                     else:
                         results[i] = reply
             spent["wait"] += clock() - sent
-            if not todo:
-                break
-        else:
-            raise RuntimeError(f"the Ray shards did not take the batches of {len(todo)} participants")
         began = clock()
         out = []
         for participant, learner, (ids, indices, checkpoint) in zip(participants, learners, results):
-            _, meta, tensors = checkpoint
-            load_checkpoint(learner, meta, tensors, f"the learner state of {participant.id}")
-            self.resident[participant.id] = (state_key(meta), learner)
-            self.home[participant.id] = route[participant.id]
+            if checkpoint is not None:
+                _, meta, tensors = checkpoint
+                load_checkpoint(learner, meta, tensors, f"the learner state of {participant.id}")
+                self.resident[participant.id] = (state_key(meta), learner)
+                self.home[participant.id] = route[participant.id]
             out.append((ids, indices, learner, checkpoint))
         spent["load"] = clock() - began
         for shard, actor in enumerate(self.shards):  # after the first round, before the next
             if shard not in self._primed:
                 actor.prime.remote()
                 self._primed.add(shard)
-        self.last = {**spent, "shards_used": len(calls), "attempts": attempt + 1}
+        self.last = {**spent, "shards_used": len(calls), "attempts": attempt}
         return out
 
     def close(self) -> None:
@@ -433,4 +425,4 @@ class RayRounds:
             self.resident.pop(pid, None)
 
 
-__all__ = ["FRESH", "MISS", "STATE", "TOLD", "RayRounds", "RoundShard", "state_key"]
+__all__ = ["MISS", "STATE", "TOLD", "RayRounds", "RoundShard", "state_key"]

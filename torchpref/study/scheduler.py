@@ -244,10 +244,7 @@ class Scheduler:
         """
         ready = []  # (participant, learner, learning queries, all queries, b, queries just told)
         began = time.perf_counter()
-        remote = self.shards()
-        if remote is not None:  # the shards build new participants' learners while we prepare
-            people = [self.study.store.participant(pid) for pid in pids if pid not in remote.home]
-            remote.warm([(p.id, p.seed) for p in people if p is not None and not p.revoked])
+        self.shards()  # on Ray: the shards (a participant done is forgotten there)
         for pid in pids:
             try:
                 step = self._prepare(pid)
