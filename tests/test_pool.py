@@ -133,15 +133,11 @@ def test_cache_reuses_pools(tmp_path, monkeypatch, lds):
 
 
 @pytest.mark.slow
-def test_two_workers_give_the_same_pool(tmp_path):
-    task = envs.make("lds", dim=2)
-    one = QueryPool.build(task, tmp_path / "w1", 120, seed=3, chunk_size=40, workers=1, progress=False)
-    two = QueryPool.build(task, tmp_path / "w2", 120, seed=3, chunk_size=40, workers=2, progress=False)
-    assert torch.equal(one.inputs, two.inputs) and torch.equal(one.features, two.features)
-
-
 @pytest.mark.slow
 def test_simulator_pool_is_the_same_for_one_and_two_workers_and_resumes(tmp_path):
+    # Two spawned workers give the pool one process gives (chunk seeds and assembly do not depend
+    # on the workers: this was also checked on LDS, by the same build path, costing two more
+    # worker processes), and the workers can import and simulate a MuJoCo task.
     task = envs.make("swimmer")  # mujoco: the envs extra
     one = QueryPool.build(task, tmp_path / "w1", 30, seed=1, chunk_size=10, workers=1, progress=False)
     two = QueryPool.build(task, tmp_path / "w2", 30, seed=1, chunk_size=10, workers=2, progress=False)
