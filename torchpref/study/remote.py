@@ -13,11 +13,11 @@ the batches, and loads them into its own copy of each learner (digests checked),
 as the local path does: for telling answers, a study's last checkpoint, and whenever a shard
 must be sent a whole state.
 
-A whole state (instead of the new answers) goes to a shard for a learner that the worker
-restored or rebuilt (after a restart, a failed round, a batch refused as stale), and when a
-shard was lost (a new actor then takes its place). A participant's first batch needs no state
-at all: the shard builds the learner from the participant's seed, as the worker does, and
-shards build the learners of a round's new participants while the worker prepares the round.
+A participant's first batch is drawn at random (there is no posterior to draw, no pool to
+score), so the worker draws it itself; the learner goes to a shard with the second. A whole
+state (instead of the new answers) goes to a shard then, for a learner that the worker
+restored or rebuilt (after a restart, a failed round, a batch refused as stale), for one that
+a round moves to another shard, and when a shard was lost (a new actor then takes its place).
 A learner's random streams live in the learner, so every participant gets the very queries and
 states the local path gives.
 
