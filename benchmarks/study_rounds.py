@@ -7,7 +7,8 @@ another, every participant due in each (after a round, every pending query is an
 fixed rule of its pool index, in the database). Each round prints one JSON line: its
 participants, wall seconds and :attr:`Scheduler.phases` (``prepare``, ``ask``, ``store``; on Ray
 also ``send``, ``wait``, ``load`` and the slowest shard's ``shard_tell`` / ``shard_ask`` /
-``shard_checkpoint``). ``--ray-head`` starts a Ray head on 127.0.0.1 for the run
+``shard_checkpoint``; ``join_s``: joining the cluster, the shards' start and warm-up, before round
+0). ``--ray-head`` starts a Ray head on 127.0.0.1 for the run
 (``benchmarks/study_load.py``'s, ``--ray-cpus`` CPUs at nice ``+--ray-nice``); ``--ray-address``
 joins one.
 
@@ -74,7 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         began = time.perf_counter()
         if hasattr(scheduler, "shards"):  # (an older torchpref, for a comparison, has no shards)
             stack.callback(scheduler.close)
-            scheduler.shards()  # on Ray: joined and the shards started (they warm up meanwhile)
+            remote = scheduler.shards()  # on Ray: joined and the shards started
+            if remote is not None:  # and warmed up, as they are by a served study's second round
+                import ray
+
+                ray.get([shard.prime.remote() for shard in remote.shards])
         joined = time.perf_counter() - began
         pids = [p.id for p in study.store.participants()]
         for r in range(args.rounds):
