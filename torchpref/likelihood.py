@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import math
+import threading
 from collections import OrderedDict
 
 import torch
@@ -273,9 +274,10 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     rows = rows.detach().cpu().contiguous()
     digest = hashlib.blake2b(rows.view(torch.uint8).numpy().tobytes(), digest_size=16).digest()
     key = (digest, str(rows.dtype), tuple(rows.shape), num_directions)
-    if key in _REFERENCE_BETAS:
-        _REFERENCE_BETAS.move_to_end(key)
-        return _REFERENCE_BETAS[key]
+    with _REFERENCE_LOCK:
+        if key in _REFERENCE_BETAS:
+            _REFERENCE_BETAS.move_to_end(key)
+            return _REFERENCE_BETAS[key]
     u = torch.randn(
         num_directions, psi.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64
     )
@@ -283,14 +285,16 @@ def reference_beta(psi: Tensor, num_directions: int = 256, max_rows: int = 8192)
     median = float((rows.double() @ u.T).abs().median())
     if not median > 0:
         raise ValidationError("reference_beta needs a pool whose queries differ (every psi here is 0)")
-    _REFERENCE_BETAS[key] = 1.0 / median
-    if len(_REFERENCE_BETAS) > 32:
-        _REFERENCE_BETAS.popitem(last=False)
+    with _REFERENCE_LOCK:
+        _REFERENCE_BETAS[key] = 1.0 / median
+        if len(_REFERENCE_BETAS) > 32:
+            _REFERENCE_BETAS.popitem(last=False)
     return 1.0 / median
 
 
 # (digest of the rows used, their dtype and shape, num_directions) -> reference beta, newest last
 _REFERENCE_BETAS: OrderedDict[tuple[bytes, str, tuple[int, ...], int], float] = OrderedDict()
+_REFERENCE_LOCK = threading.Lock()  # a study's threads build learners at the same time
 
 
 def reference_metric(psi: Tensor) -> Tensor:
