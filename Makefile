@@ -8,23 +8,28 @@ TORCH ?= torch==2.13.0
 .PHONY: demo test test-gpu lint bench docs clean
 
 # The venv's own pip (23.2, from ensurepip) resolves the dev extra against this machine's three
-# indexes in about 45 s; a current pip takes about 20 s (measured), so it is upgraded first.
+# indexes in about 45 s; a current pip takes about 20 s (measured). So the venv is made without
+# ensurepip's pip and setuptools (5 s) and this Python's pip puts a current pip, setuptools and
+# wheel in it (ensurepip and an upgrade where this Python has no pip that can); the project is
+# then built with them (--no-build-isolation: no temporary build environment to install).
 # -qq: pip's errors only (a current pip also prints the build backend's notes at -q).
+BUILD_TOOLS = "pip>=25,<27" "setuptools>=77" wheel
 $(BIN)/python:
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -qq --upgrade "pip>=25,<27"
+	$(PYTHON) -m venv --without-pip $(VENV)
+	$(PYTHON) -m pip --python $(BIN)/python install -qq $(BUILD_TOOLS) 2>/dev/null || \
+	  { $(BIN)/python -m ensurepip >/dev/null && $(BIN)/python -m pip install -qq --upgrade $(BUILD_TOOLS); }
 
 # One pip call: torch pinned beside the project, so that the CPU wheel is chosen and everything
 # is resolved and installed once.
 $(VENV)/.core: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -qq "$(TORCH)" -e .
+	$(BIN)/pip install -qq --no-build-isolation "$(TORCH)" -e .
 	touch $@
 
 # --no-compile: pip byte-compiles every installed file, one at a time (about 45 CPU s for the dev
 # extra's 15 000 files, 2.2 GB); the suite imports about a sixth of them, and `make test` lets
 # Python compile those at their first import and keep the result (PYTHONDONTWRITEBYTECODE= below).
 $(VENV)/.dev: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -qq --no-compile "$(TORCH)" -e ".[dev]"
+	$(BIN)/pip install -qq --no-build-isolation --no-compile "$(TORCH)" -e ".[dev]"
 	touch $@ $(VENV)/.core
 
 demo: $(VENV)/.core
