@@ -7,7 +7,7 @@ import json
 import pytest
 
 from torchpref.reproduce.person_model import applies, learner_options, learner_spec, unknown_name
-from torchpref.reproduce.person_model_report import summarise, write_report
+from torchpref.reproduce.person_model_report import load_runs, summarise, write_report
 from torchpref.spec import SpecError
 
 
@@ -42,8 +42,6 @@ def test_the_screens_are_paired_against_the_informed_learner(tmp_path):
             path = tmp_path / "runs" / "lds4" / "agree70" / learner / f"seed_{seed}.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(_run(learner, seed, alignment)))
-    from torchpref.reproduce.person_model_report import load_runs
-
     (row,) = summarise(load_runs(tmp_path))["cells"]
     assert row["knowledge"] == ["centred_0.1", "told_0.5"]
     # per-seed differences (-0.05, -0.2) and (0.0, 0.1): mean and standard error
