@@ -12,6 +12,13 @@ objective values default / paper-style on the same samples.
     python benchmarks/bench_synthesis.py --tasks tosser --queries 5
     python benchmarks/bench_synthesis.py --quick              # tiny: one MountainCar query, capped
     python benchmarks/bench_synthesis.py --busy 1             # with one competing busy process
+    python benchmarks/bench_synthesis.py --tasks lunar_lander --rows rows.jsonl   # resumable
+
+With ``--rows FILE`` every query's figures are appended to FILE (JSON lines) as soon as both paths
+have run it, queries already in FILE are not run again, and the summary is computed over all of
+FILE's queries below ``--queries``: a long comparison can be stopped and resumed, or split over
+processes with ``--only A:B``. A row's ``first_in_process`` marks the default's first call in its
+process, which includes fitting the surrogate; the default's median leaves those rows out.
 
 Pools are the ones ``torchpref reproduce query-times`` uses (50 000 pairs; the simulators'
 are pairs of 317 trajectories), from the torchpref cache (built the first time).
@@ -20,6 +27,8 @@ are pairs of 317 trajectories), from the torchpref cache (built the first time).
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
 import sys
 import time
@@ -45,6 +54,15 @@ def busy_loop() -> None:
         sum(i * i for i in range(10_000))
 
 
+def read_rows(path: Path, task: str, objective: str, M: int, quick: bool) -> dict[int, dict]:
+    """The queries already in ``path`` for this task and setting, by query index."""
+    if not path.exists():
+        return {}
+    rows = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
+    same = (task, objective, M, quick)
+    return {r["query"]: r for r in rows if (r["task"], r["objective"], r["M"], r["quick"]) == same}
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--tasks", default=",".join(POOLS))
@@ -56,6 +74,8 @@ def main() -> None:
     p.add_argument("--busy", type=int, default=0, help="competing busy processes")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--no-paper", action="store_true", help="time the default path only")
+    p.add_argument("--rows", type=Path, help="JSON lines of per-query figures: appended, resumed")
+    p.add_argument("--only", help="A:B: run queries A to B-1 only (with --rows, to split a run)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     paper_caps = {}
@@ -78,8 +98,12 @@ def main() -> None:
                 size = 500
             opened = open_pool(run_settings(task=name, pool_size=size, pairs_from=pairs_from, pool_seed=0))
             pool, task = opened.pool, opened.task
-            rows = []
-            for q in range(a.queries):
+            done = read_rows(a.rows, name, a.objective, a.M, a.quick) if a.rows else {}
+            first, stop = (int(x) for x in a.only.split(":")) if a.only else (0, a.queries)
+            first_default_call = True
+            for q in range(first, min(stop, a.queries)):
+                if q in done:
+                    continue
                 g = torch.Generator().manual_seed(q)
                 objective = make_objective(a.objective, posterior_samples(pool, a.M, 5 + q, g))
                 row = {}
@@ -91,39 +115,58 @@ def main() -> None:
                         task, objective, pool=pool, gradient=gradient, generator=g, **caps
                     )
                     row[gradient] = (result, time.perf_counter() - start)
-                rows.append(row)
+                figures = {
+                    "task": name, "objective": a.objective, "M": a.M, "quick": a.quick, "query": q,
+                    "first_in_process": first_default_call, "load": os.getloadavg()[0],
+                }
+                first_default_call = False
+                for gradient, (result, seconds) in row.items():
+                    figures[gradient] = {
+                        "value": result.value, "pool_value": result.pool_value, "seconds": seconds,
+                        "gradient": result.gradient, "source": result.source,
+                    }
+                done[q] = figures
+                if a.rows:
+                    with a.rows.open("a") as f:
+                        f.write(json.dumps(figures) + "\n")
                 print(  # per query, so that a long run that is stopped still says what it measured
                     f"{name} query {q}: "
                     + ", ".join(f"{k} {r.value:.6g} in {s:.1f} s" for k, (r, s) in row.items()),
                     file=sys.stderr,
                     flush=True,
                 )
+            rows = [done[q] for q in sorted(done) if q < a.queries]
+            if not rows:
+                continue
             default = [r["auto"] for r in rows]
+            timed = [r["auto"]["seconds"] for r in rows if not r["first_in_process"]]
             record = {
                 "bench": "non-batch synthesis: default vs paper-style",
                 "task": name,
                 "K": len(pool),
                 "M": a.M,
                 "objective": a.objective,
-                "queries": a.queries,
+                "queries": len(rows),
                 "busy": a.busy,
-                "default_gradient": default[0][0].gradient,
-                "default_first_s": round(default[0][1], 3),
-                "default_median_s": round(statistics.median(s for _, s in default[1:] or default), 3),
-                "default_mean_value": statistics.fmean(r.value for r, _ in default),
-                "default_sources": sorted({r.source for r, _ in default}),
+                "load": [min(r["load"] for r in rows), max(r["load"] for r in rows)],
+                "default_gradient": default[0]["gradient"],
+                "default_first_s": [round(r["auto"]["seconds"], 3) for r in rows if r["first_in_process"]],
+                "default_median_s": round(statistics.median(timed or [d["seconds"] for d in default]), 3),
+                "default_mean_value": statistics.fmean(d["value"] for d in default),
+                "default_sources": sorted({d["source"] for d in default}),
             }
-            if not a.no_paper:
-                paper = [r["finite_difference"] for r in rows]
-                ratios = [d.value / f.value for (d, _), (f, _) in zip(default, paper) if f.value > 0]
-                paper_s = statistics.median(s for _, s in paper)
+            paper = [r["finite_difference"] for r in rows if "finite_difference" in r]
+            if paper and len(paper) == len(rows):
+                ratios = [r["auto"]["value"] / r["finite_difference"]["value"] for r in rows
+                          if r["finite_difference"]["value"] > 0]
+                paper_s = statistics.median(f["seconds"] for f in paper)
                 record.update(
                     paper_median_s=round(paper_s, 3),
                     speedup=round(paper_s / record["default_median_s"], 1),
                     value_ratio_median=round(statistics.median(ratios), 4),
                     value_ratio_min=round(min(ratios), 4),
-                    paper_mean_value=statistics.fmean(r.value for r, _ in paper),
-                    pool_mean_value=statistics.fmean(r.pool_value for r, _ in paper),
+                    paper_mean_value=statistics.fmean(f["value"] for f in paper),
+                    pool_mean_value=statistics.fmean(f["pool_value"] for f in paper),
                 )
             emit(record)
     finally:
