@@ -1,4 +1,5 @@
-"""Rounds on a Ray cluster: the learners kept on its shards give the local path's queries.
+"""On a Ray cluster: the rounds' learners kept on its shards give the local path's queries, and
+every command that joins it keeps its own Ctrl-C and SIGTERM behaviour.
 
 The cluster is a Ray head started by the test on 127.0.0.1 (``ray start --head``, the fixture
 that the Ray files share, tests/conftest.py), stopped by signalling its own session only.
@@ -7,8 +8,12 @@ that the Ray files share, tests/conftest.py), stopped by signalling its own sess
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -132,3 +137,76 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
     assert got == expected  # every batch, side shown and learner state but its timings
     logs = [p.read_text() for p in temp.glob("session_latest/logs/worker-*")]
     assert any(":actor_name:RoundShard" in text for text in logs)  # the draws ran on that cluster
+
+
+def _signalled_when(command, ready, sig, cwd, env=None) -> tuple[int, str]:
+    """Run ``command`` (its Ctrl-C left at the default), send ``sig`` once ``ready()``, and wait.
+
+    Returns its exit status and stderr; fails if it is not ready within 120 s or takes more
+    than 60 s to stop.
+    """
+    proc = subprocess.Popen(
+        command, cwd=cwd, env=dict(os.environ, OMP_NUM_THREADS="1", **(env or {})),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # a background runner ignores it
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while not ready():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "not ready within 120 s"
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        proc.wait()
+    return proc.returncode, stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_reproduce_on_a_ray_cluster_ends_with_143_on_sigterm_keeping_the_runs_done(tmp_path, ray_head):
+    """SIGTERM while the runs are out on the cluster: exit 143 like the process backend, at once.
+
+    (Ray's own handler would exit with 15 after its native stack dump.) The runs finished are
+    kept whole, and the cluster it joined is left running.
+    """
+    from torchpref.reproduce.config import config_path
+
+    address, head, _ = ray_head
+    config = tmp_path / "tiny.toml"
+    text = config_path("batch-size").read_text()
+    config.write_text(text.replace('keep = ["b1", "b5", "b10", "b20"]', 'keep = ["b5", "b10"]'))
+    out = tmp_path / "out"
+    done = lambda: list(out.glob("*/*/seed_*.json"))  # noqa: E731
+    status, stderr = _signalled_when(
+        [sys.executable, "-m", "torchpref.cli", "reproduce", str(config), "--quick", "--seeds", "3",
+         "--backend", "ray", "--address", address, "--out", str(out), "--no-progress"],
+        done, signal.SIGTERM, cwd=tmp_path,  # the cluster's workers import the installed torchpref
+    )  # fmt: skip
+    assert status == 128 + signal.SIGTERM, stderr
+    assert "SIGTERM received" not in stderr and "Traceback" not in stderr, stderr
+    assert 1 <= len(done()) < 6 and not list(out.rglob("*.tmp"))  # stopped early, nothing half-written
+    for path in done():
+        assert json.loads(path.read_text())["batches"]
+    assert head.poll() is None
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_pool_build_on_the_ray_cluster_at_ray_address_stops_on_ctrl_c_keeping_its_chunks(tmp_path, ray_head):
+    """``pool --backend ray`` joins the cluster that ``RAY_ADDRESS`` names, as ``ray.init`` does;
+    Ctrl-C then gives 130 and one line, the chunks written so far kept and no temporary file."""
+    address, head, _ = ray_head
+    out = tmp_path / "pool"
+    chunks = lambda: list(out.glob("chunk_*.safetensors"))  # noqa: E731
+    status, stderr = _signalled_when(
+        [sys.executable, "-m", "torchpref.cli", "pool", "--task", "lds", "--size", "400000",
+         "--chunk-size", "1000", "--out", str(out), "--backend", "ray"],
+        chunks, signal.SIGINT, cwd=tmp_path, env={"RAY_ADDRESS": address},
+    )  # fmt: skip
+    assert status == 130, stderr
+    assert stderr.strip().splitlines()[-1] == "error: interrupted", stderr
+    assert 1 <= len(chunks()) < 400 and not list(out.glob("*.tmp"))
+    assert head.poll() is None
