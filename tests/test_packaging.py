@@ -13,6 +13,25 @@ from .conftest import run_fresh
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def tree_packages() -> set[str]:
+    """Every folder of the package as an importable name: envs/ is torchpref.envs."""
+    names = set()
+    for base, prefix in ((ROOT / "torchpref", "torchpref"), (ROOT / "envs", "torchpref.envs")):
+        for folder in [base, *base.rglob("*")]:
+            if folder.is_dir() and folder.name != "__pycache__" and any(folder.iterdir()):
+                names.add(".".join([prefix, *folder.relative_to(base).parts]))
+    return names
+
+
+def test_pyproject_lists_every_folder_of_the_package():
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    listed = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    assert set(listed) == tree_packages()  # a folder left out is missing from a wheel install
+
+
 def test_editable_install_maps_envs():
     import torchpref.envs
 
@@ -52,13 +71,18 @@ def test_wheel_contains_envs_and_imports(tmp_path):
     assert "torchpref/envs/__init__.py" in names and "torchpref/envs/lds.py" in names
     assert "torchpref/py.typed" in names  # PEP 561: the type hints ship
     assert not any(n.startswith("envs/") for n in names)
+    folders = {n.rsplit("/", 1)[0].replace("/", ".") for n in names if n.startswith("torchpref/")}
+    assert folders == tree_packages()
     target = tmp_path / "site"
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
         check=True,
         capture_output=True,
     )
-    code = "import torchpref.envs as e; print(e.__file__); print(e.make('lds', dim=2).feature_dim)"
+    code = (
+        "import torchpref.envs as e; from torchpref.learner import ActiveLearner; "
+        "print(e.__file__); print(e.make('lds', dim=2).feature_dim)"
+    )
     out = subprocess.run(
         [sys.executable, "-c", code],
         capture_output=True,
