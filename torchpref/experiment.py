@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ValidationError
-from .spec import NONBATCH, LearnerSpec, default_batch_size
+from .spec import LEARNED_OPTIONS, NONBATCH, LearnerSpec, default_batch_size
 
 # the task and pool when the settings leave them out
 RUN_DEFAULTS = {"task": "lds", "task_dim": 4, "pool_size": 50_000, "pool_seed": 0}
@@ -42,9 +42,19 @@ SETTINGS: dict[str, Any] = {
     "sampler": "adaptive_metropolis", "prior": None, "user": "softmax", "user_beta": 1.0,
     "user_agreement": None, "holdout": 1000, "w_true": None, "true_features": None,
     "allow_repeats": False, "synthesis": "auto", "seed": 0, "features": "task", "ensemble": 3,
-    "feature_net": "mlp", "feature_dim": 4, "pretrain": False, "device": "cpu", "threads": None,
+    "feature_net": "mlp", "feature_dim": 4, "pretrain": False, "feature_net_options": None,
+    "disagreement": None, "bayesian_head": None, "train": None, "device": "cpu", "threads": None,
     "logdir": None, "out": None, "quiet": False, "save": None, "resume": None, "yes": False,
 }  # fmt: skip
+
+
+def recorded(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The settings as a run records them (the run JSON's ``config``, a saved run's flags).
+
+    Learned features' own options (:data:`~torchpref.spec.LEARNED_OPTIONS`) left at None, their
+    default, are left out, so a run that does not set them reads as a run made before they existed.
+    """
+    return {k: v for k, v in settings.items() if not (k in LEARNED_OPTIONS and v is None)}
 
 
 def run_settings(**given: Any) -> dict[str, Any]:
@@ -317,22 +327,22 @@ def make_learner(
         SpecError: the settings' learner options do not fit together, or learned features over
             a pool without a task.
     """
-    from torchpref.learner import ActiveLearner
+    from torchpref.learner import make_learner as learner_of
 
     spec = learner_spec(settings)
     spec.check_pool(opened.task is not None)
     # with true features of their own, the task-features learner has no w_true in its space
     own = settings.get("true_features") and spec.features == "task"
-    return ActiveLearner(
+    return learner_of(
+        spec,
         opened.pool,
-        **spec.learner_kwargs(),
-        w_true=None if own else user.w_true,
-        callbacks=list(callbacks),
+        task=opened.task,
         seed=settings["seed"],
+        w_true=None if own else user.w_true,
+        holdout=holdout,
+        callbacks=list(callbacks),
         device=device,
         workers=workers,
-        holdout=holdout,
-        task=opened.task,
     )
 
 
@@ -381,7 +391,7 @@ class Experiment:
         from torchpref.pool import versions
 
         learner, pool, task = self.learner, self.opened.pool, self.opened.task
-        config = dict(self.settings)
+        config = recorded(self.settings)
         config.update(
             task=None if task is None else task.name,
             task_options=None if task is None else task.options,

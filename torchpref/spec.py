@@ -1,34 +1,20 @@
-"""A learner's recipe: :class:`LearnerSpec`, its names and plain options, and every rule they must fit.
+"""A learner's recipe: :class:`LearnerSpec`, its names and plain options, checked by every rule.
 
 Like Gymnasium's ``EnvSpec``, a spec is frozen, compares by value and round-trips through a
 dict and JSON; ``torchpref run``, studies, ``torchpref reproduce``, :mod:`torchpref.experiment`
-and saved learner files all build their learner from one (:meth:`LearnerSpec.learner_kwargs`).
+and saved learner files all build their learner from one
+(:func:`torchpref.learner.make_learner`), whether over the task's features or learned ones.
 
-Each rule of a learner's configuration is stated once, here, as a ``check_*`` function that
-raises :class:`SpecError`. :class:`LearnerSpec` runs them all when it is made; the learners
-run the same functions on what they are given directly (names or objects). An error names
-the options it is about as terms, so each caller words it in its own terms: the library as
-keywords (``objective="volume_removal"``), the command line as flags
-(``--objective volume_removal``, :meth:`SpecError.worded`).
+Each rule of a learner's configuration is stated once, in :mod:`torchpref.spec_rules`, as a
+``check_*`` function that raises :class:`SpecError` (its names are importable from here too).
+:class:`LearnerSpec` runs them all when it is made; the learners run the same functions on what
+they are given directly (names or objects). An error names the options it is about as terms, so
+each caller words it in its own terms: the library as keywords (``objective="volume_removal"``),
+the command line as flags (``--objective volume_removal``, :meth:`SpecError.worded`).
 
-The rules:
-
-- an objective is defined for some likelihoods only (information gain needs probabilities that
-  sum to 1 over the answers, so not the paper's likelihood; volume removal has no form for tie
-  answers): :func:`check_objective_likelihood`;
-- tie answers (``weak``) need the weak likelihood, and its tie threshold ``delta`` goes with it
-  alone: :func:`check_ties`, :func:`check_delta`; the non-batch method has no tie answers;
-- an inferred rationality (``beta`` left out) is what ``prior="scaled"`` and ``beta_prior``
-  are about: :func:`check_person_model`;
-- the non-batch method asks one query at a time, and only it synthesises queries (``synthesis``):
-  :func:`check_batch_size`, :func:`check_synthesis`;
-- learned features choose from the pool, score exactly and re-simulate a task's trajectories:
-  :func:`check_features`, :meth:`LearnerSpec.check_pool`;
-- a study shows pre-rendered pairs, offers "about the same" exactly when the model has ties:
-  :meth:`LearnerSpec.check_study`.
-
-Registry names (selectors, objectives, samplers, ...) are checked by their registries when the
-learner is built. Nothing here imports torch, so the command line checks a spec before it loads.
+Registry names (selectors, objectives, samplers, feature nets, a net's options) are checked by
+their registries when the learner is built. Nothing here imports torch, so the command line
+checks a spec before it loads.
 
 >>> spec = LearnerSpec(method="dpp", samples=200, weak=True)
 >>> spec.likelihood, LearnerSpec.from_json(spec.to_json()) == spec
@@ -40,351 +26,52 @@ learner is built. Nothing here imports torch, so the command line checks a spec 
 ...     print(err.worded(lambda name, value: f"--{name}" + ("" if value in (None, True) else f" {value}")))
 objective="volume_removal" has no form for tie answers (weak=True); use ... or leave objective out
 --objective volume_removal has no form for tie answers (--weak); use ... or leave --objective out
+>>> LearnerSpec(features="residual", train="legacy,epochs=300", disagreement=False).train
+'legacy,epochs=300'
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from .errors import UnsupportedError, ValidationError
-
-NONBATCH = "nonbatch"  # the method that synthesises each query instead of choosing from the pool
-SCORING = ("exact", "two_stage")
-BETA_SCORING = ("median", "joint")
-FEATURES = ("task", "learned", "residual")  # the task's own, learned from the answers, or both
-DEFAULT_DELTA = 1.0  # the weak likelihood's tie threshold when none is given
-# the likelihoods each built-in objective is defined for (its class's ``likelihoods``; a test
-# checks they agree; an objective registered at run time is asked itself)
-OBJECTIVE_LIKELIHOODS = {"information_gain": ("softmax", "weak"), "volume_removal": ("paper", "softmax")}
-TIES = ("weak",)  # the likelihoods with tie answers ("about the same")
-# how the non-batch method searches for its query (torchpref.optim's gradients, and "auto")
-SYNTHESIS = ("auto", "autograd", "finite_difference", "surrogate")
-
-
-# ---- errors worded by the caller --------------------------------------------------------------
-class SpecError(UnsupportedError, ValidationError):
-    """A learner configuration that cannot work, in one line naming the options involved.
-
-    Attributes:
-        template: the message with ``{name}`` fields for the options (see :meth:`worded`).
-        terms: the options' names and given values.
-    """
-
-    def __init__(self, template: str, **terms: Any):
-        """An error whose message is ``template`` with the options ``terms`` written as keywords.
-
-        The fields of ``template`` name ``terms``: ``{x}`` is the option with its value,
-        ``{x:name}`` the option alone, ``{x:value}`` its value alone (``{x:repr}``: as Python
-        writes it) and ``{x:=v}`` the option with the value ``v`` (JSON, else text).
-        """
-        self.template, self.terms = template, terms
-        super().__init__(self.worded(keyword))
-
-    def worded(self, word: Callable[[str, Any], str], name: Callable[[str], str] | None = None) -> str:
-        """The message with each option written by ``word(name, value)`` (and ``name(name)``).
-
-        ``name`` defaults to ``word(name, None)``. The library writes keywords
-        (:func:`keyword`); the command line writes flags.
-        """
-        name = name or (lambda n: word(n, None))
-        return self.template.format(**{k: _Term(k, v, word, name) for k, v in self.terms.items()})
-
-    def __reduce__(self):
-        """Pickled as its template and terms (it crosses to and from worker processes)."""
-        return _spec_error, (type(self), self.template, self.terms)
-
-
-def _spec_error(cls: type, template: str, terms: dict[str, Any]) -> SpecError:
-    return cls(template, **terms)
-
-
-def keyword(name: str, value: Any) -> str:
-    """An option as a keyword argument: ``objective="volume_removal"`` (the name alone for None)."""
-    if value is None:
-        return name
-    text = json.dumps(value) if isinstance(value, str) else repr(value)
-    return f"{name}={text}"
-
-
-class _Term:
-    def __init__(self, name: str, value: Any, word: Callable[[str, Any], str], bare: Callable[[str], str]):
-        self.name, self.value, self.word, self.bare = name, value, word, bare
-
-    def __format__(self, spec: str) -> str:
-        if spec == "name":
-            return self.bare(self.name)
-        if spec == "repr":
-            return repr(self.value)
-        if spec == "value":
-            value = self.value
-            return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
-        if spec.startswith("="):
-            return self.word(self.name, _literal(spec[1:]))
-        return self.word(self.name, self.value)
-
-
-def _literal(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except ValueError:
-        return text
-
-
-# ---- the rules --------------------------------------------------------------------------------
-def likelihoods_of(objective: str) -> tuple[str, ...] | None:
-    """The likelihoods the objective named ``objective`` is defined for (None: unknown here).
-
-    The live registry answers when :mod:`torchpref.objectives` is loaded (so an objective
-    registered at run time is asked itself), else the built-in table.
-    """
-    registry = getattr(sys.modules.get("torchpref.objectives"), "OBJECTIVES", None)
-    if registry is not None and objective in registry:
-        return tuple(getattr(registry.get(objective), "likelihoods", ()) or ()) or None
-    return OBJECTIVE_LIKELIHOODS.get(objective)
-
-
-def default_objective(likelihood: str | None) -> str:
-    """The objective a learner uses unless given: volume removal for the paper's likelihood.
-
-    >>> default_objective(None), default_objective("weak"), default_objective("paper")
-    ('information_gain', 'information_gain', 'volume_removal')
-    """
-    return "volume_removal" if likelihood == "paper" else "information_gain"
-
-
-def default_batch_size(method: object) -> int:
-    """``b`` when none is given: 1 for the non-batch method, else 10 (the paper's).
-
-    >>> default_batch_size("nonbatch"), default_batch_size("greedy")
-    (1, 10)
-    """
-    return 1 if method == NONBATCH else 10
-
-
-def check_objective_likelihood(
-    objective: str, likelihood: str, supported: tuple[str, ...] | None, *, weak: bool = False
-) -> None:
-    """The rule of likelihood with objective: the objective is defined for ``supported`` only.
-
-    Args:
-        objective: the objective's name.
-        likelihood: the noise model's name.
-        supported: the likelihoods the objective is defined for (None: any).
-        weak: the tie answers were asked for as ``weak`` (named so in the error).
-    """
-    if supported is None or likelihood in supported:
-        return
-    if likelihood in TIES:
-        ties = "weak" if weak else "likelihood"
-        raise SpecError(
-            "{objective} has no form for tie answers ({" + ties + "}); "
-            "use {objective:=information_gain} or leave {objective:name} out",
-            objective=objective, **{ties: True if weak else likelihood},
-        )  # fmt: skip
-    why = ": the paper's likelihood does not sum to 1 over the answers" if likelihood == "paper" else ""
-    alternatives = " or ".join("{likelihood:=" + json.dumps(n) + "}" for n in supported)
-    raise SpecError(
-        "{objective} needs " + alternatives + ", not {likelihood}" + why
-        + "; use one of those or leave {likelihood:name} out",
-        objective=objective, likelihood=likelihood,
-    )  # fmt: skip
-
-
-def check_ties(weak: bool, likelihood: str | None, method: str | None = None) -> str | None:
-    """Tie answers (``weak``) need the weak likelihood, and a batch method.
-
-    Returns:
-        The likelihood the answers need: ``"weak"`` with ``weak``, else ``likelihood``.
-    """
-    if weak and likelihood not in (None, *TIES):
-        raise SpecError(
-            "{weak} answers need the weak likelihood, not {likelihood}; leave {likelihood:name} out",
-            weak=True, likelihood=likelihood,
-        )  # fmt: skip
-    if weak and method == NONBATCH:
-        raise SpecError("{weak} does not work with {method}; choose a batch method", weak=True, method=method)
-    return "weak" if weak else likelihood
-
-
-def check_delta(delta: float | None, likelihood: Any) -> None:
-    """``delta`` is the tie threshold of the weak likelihood given by name, and a positive number.
-
-    ``likelihood``: a name, None, or a noise model object (which carries its own ``delta``).
-    """
-    if delta is None:
-        return
-    _check_positive_number(delta, "delta")
-    if likelihood is None or isinstance(likelihood, str):
-        if likelihood not in TIES:
-            raise SpecError(
-                "{delta} is the tie threshold of {likelihood:=weak}; add that or leave {delta:name} out",
-                delta=delta, likelihood=likelihood,
-            )  # fmt: skip
-    else:
-        raise SpecError(
-            "{delta} is given beside a noise model object; set it there (WeakPreference(delta=...))",
-            delta=delta,
-        )
-
-
-def infers_beta(beta: float | None, prior: str | None, likelihood: str | None) -> bool:
-    """Whether a learner of these options infers the rationality with the weights.
-
-    It does when ``beta`` is left out, unless a fixed-direction prior (``"ball"``,
-    ``"sphere"``) or the paper's likelihood (whose answer probabilities do not sum to 1, so it
-    cannot carry an inferred beta: the paper's fixed 1) is asked for.
-    """
-    return beta is None and prior in (None, "scaled") and likelihood != "paper"
-
-
-def check_person_model(
-    beta: float | None,
-    beta_prior: Any,
-    prior: str | None,
-    likelihood: str | None,
-    *,
-    inferred: bool | None = None,
-) -> tuple[float, float] | None:
-    """``beta``, ``beta_prior`` and ``prior`` fit together; ``beta`` and ``beta_prior`` are numbers.
-
-    Args:
-        beta: the fixed rationality, or None.
-        beta_prior: ``(median, sigma)`` of an inferred one, or None.
-        prior: the sampler's prior by name, or None.
-        likelihood: the noise model by name, or None.
-        inferred: whether the learner infers beta, where its objects decided it (default
-            :func:`infers_beta` of the names).
-
-    Returns:
-        ``beta_prior`` as ``(median, sigma)`` floats, or None.
-    """
-    if beta is not None:
-        _check_positive_number(beta, "beta")
-    if prior == "scaled" and beta is not None:
-        raise SpecError("{prior} infers the rationality; leave {beta:name} out", prior=prior, beta=beta)
-    if prior == "scaled" and likelihood == "paper":
-        raise SpecError(
-            "{prior} infers the rationality, which {likelihood} cannot carry (its answer probabilities "
-            "do not sum to 1); use {likelihood:=softmax} or leave {prior:name} out",
-            prior=prior, likelihood=likelihood,
-        )  # fmt: skip
-    if beta_prior is None:
-        return None
-    if (
-        isinstance(beta_prior, (str, bytes))
-        or not hasattr(beta_prior, "__len__")
-        or len(beta_prior) != 2
-        or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-            for v in beta_prior
-        )
-    ):
-        raise SpecError(
-            "{beta_prior:name} must be a pair of positive numbers (median, sigma), got {beta_prior:value}",
-            beta_prior=list(beta_prior) if isinstance(beta_prior, (list, tuple)) else beta_prior,
-        )
-    beta_prior = (float(beta_prior[0]), float(beta_prior[1]))
-    if not (infers_beta(beta, prior, likelihood) if inferred is None else inferred):
-        terms = {"beta_prior": list(beta_prior)}
-        if beta is not None:
-            terms["beta"] = beta
-        elif prior not in (None, "scaled"):
-            terms["prior"] = prior
-        elif likelihood == "paper":
-            terms["likelihood"] = likelihood
-        else:
-            raise SpecError(
-                "{beta_prior:name} is the prior of an inferred rationality, but the sampler or noise "
-                "model object given fixes it",
-                **terms,
-            )
-        fixes = next(k for k in terms if k != "beta_prior")
-        raise SpecError(
-            "{beta_prior:name} is the prior of an inferred rationality; it does not go with {" + fixes + "}",
-            **terms,
-        )
-    return beta_prior
-
-
-def check_batch_size(method: str, batch_size: int | None) -> int:
-    """``batch_size`` is a positive integer, and 1 for the non-batch method.
-
-    Returns:
-        The batch size, its default (:func:`default_batch_size`) when None.
-    """
-    if batch_size is None:
-        return default_batch_size(method)
-    _check_count(batch_size, "batch_size")
-    if method == NONBATCH and batch_size != 1:
-        raise SpecError(
-            "the {method:value} method asks one query at a time; got {batch_size}",
-            method=method, batch_size=batch_size,
-        )  # fmt: skip
-    return batch_size
-
-
-def check_synthesis(method: str, synthesis: str) -> None:
-    """``synthesis`` is a known search, and how the non-batch method searches: it goes with it only."""
-    _check_name(synthesis, "synthesis", SYNTHESIS)
-    if synthesis != "auto" and method != NONBATCH:
-        raise SpecError(
-            "{synthesis} is how the non-batch method searches for its query; it does not apply to {method}",
-            synthesis=synthesis, method=method,
-        )  # fmt: skip
-
-
-def check_features(features: str, method: str | None = None, scoring: str = "exact") -> None:
-    """Learned features choose from the pool and score exactly."""
-    if features not in FEATURES:
-        raise SpecError(
-            "{features:name} must be one of " + ", ".join(FEATURES) + ", got {features:repr}",
-            features=features,
-        )
-    if features == "task":
-        return
-    if method == NONBATCH:
-        raise SpecError(
-            "{features} choose from the pool; {method} is not supported", features=features, method=method
-        )
-    if scoring != "exact":
-        raise SpecError(
-            "{features} score exactly; {scoring} is not supported", features=features, scoring=scoring
-        )
-
-
-def _check_count(value: Any, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise SpecError("{" + name + ":name} must be an integer, got {" + name + ":repr}", **{name: value})
-    if value < 1:
-        raise SpecError("{" + name + ":name} must be positive, got {" + name + ":value}", **{name: value})
-
-
-def _check_positive_number(value: Any, name: str) -> None:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, float))
-        or not (math.isfinite(value) and value > 0)
-    ):
-        raise SpecError(
-            "{" + name + ":name} must be a positive finite number, got {" + name + ":value}", **{name: value}
-        )
-
-
-def _check_name(
-    value: Any, name: str, known: tuple[str, ...] | None = None, *, optional: bool = False
-) -> None:
-    if value is None and optional:
-        return
-    if not isinstance(value, str):
-        raise SpecError("{" + name + ":name} must be a name, got {" + name + ":value}", **{name: value})
-    if known is not None and value not in known:
-        raise SpecError("unknown {" + name + "}; known: " + ", ".join(known), **{name: value})
+from .spec_rules import (
+    BETA_SCORING,
+    DEFAULT_DELTA,
+    FEATURES,
+    LEARNED_OPTIONS,
+    NONBATCH,
+    OBJECTIVE_LIKELIHOODS,
+    SCORING,
+    SYNTHESIS,
+    TIES,
+    TRAIN_OPTIONS,
+    TRAIN_PRESETS,
+    SpecError,
+    check_batch_size,
+    check_count,
+    check_delta,
+    check_disagreement,
+    check_features,
+    check_learned_options,
+    check_name,
+    check_net_options,
+    check_objective_likelihood,
+    check_person_model,
+    check_synthesis,
+    check_ties,
+    check_train,
+    default_batch_size,
+    default_objective,
+    infers_beta,
+    keyword,
+    likelihoods_of,
+    options_text,
+    parse_options,
+)
 
 
 # ---- the spec ---------------------------------------------------------------------------------
@@ -414,9 +101,21 @@ class LearnerSpec:
         synthesis: how the non-batch method searches for its query: ``"auto"`` (autograd where
             the task has cheap gradients, else a surrogate), ``"autograd"``, ``"surrogate"`` or
             ``"finite_difference"`` (the paper's).
-        features: ``"task"`` (the pool's) or ``"learned"``.
+        features: ``"task"`` (the pool's), ``"learned"`` or ``"residual"`` (the task's,
+            standardised, plus a small learned part).
         feature_net, feature_dim, ensemble, pretrain: the learned features' net, ``d`` per
             member (None: the kind's default), members and self-supervised pre-training.
+        feature_net_options: the net's keyword options as text, ``"hidden=16,layers=1"``
+            (None: the kind's default).
+        disagreement: score by the whole ensemble's information gain, which adds how much the
+            members disagree (None: exactly where it applies, information gain under softmax).
+        bayesian_head: sample each member's head from its posterior (None: True); False:
+            each member's fitted head alone.
+        train: how each member is fitted, as text: ``"legacy"`` (the earlier scheme) and/or
+            ``key=value`` pairs of ``TrainConfig``'s fields, ``"epochs=200,lr=0.005"``
+            (None: ``TrainConfig()``).
+
+    The last four are learned features' own (None with the task's).
     """
 
     method: str = "successive_elimination"
@@ -440,26 +139,31 @@ class LearnerSpec:
     feature_dim: int | None = None
     ensemble: int = 3
     pretrain: bool = False
+    feature_net_options: str | None = None
+    disagreement: bool | None = None
+    bayesian_head: bool | None = None
+    train: str | None = None
 
     def __post_init__(self):
-        for name in ("weak", "allow_repeats", "pretrain"):
-            if not isinstance(getattr(self, name), bool):
+        for name in ("weak", "allow_repeats", "pretrain", "disagreement", "bayesian_head"):
+            value = getattr(self, name)
+            if not isinstance(value, bool) and not (value is None and name in LEARNED_OPTIONS):
                 raise SpecError("{" + name + ":name} must be True or False, got {" + name + ":value}",
-                                **{name: getattr(self, name)})  # fmt: skip
-        _check_name(self.method, "method")
-        _check_name(self.objective, "objective", optional=True)
-        _check_name(self.likelihood, "likelihood", optional=True)
-        _check_name(self.sampler, "sampler")
-        _check_name(self.prior, "prior", optional=True)
-        _check_name(self.scoring, "scoring", SCORING)
-        _check_name(self.beta_scoring, "beta_scoring", BETA_SCORING)
-        _check_name(self.feature_net, "feature_net")
-        _check_count(self.samples, "samples")
+                                **{name: value})  # fmt: skip
+        check_name(self.method, "method")
+        check_name(self.objective, "objective", optional=True)
+        check_name(self.likelihood, "likelihood", optional=True)
+        check_name(self.sampler, "sampler")
+        check_name(self.prior, "prior", optional=True)
+        check_name(self.scoring, "scoring", SCORING)
+        check_name(self.beta_scoring, "beta_scoring", BETA_SCORING)
+        check_name(self.feature_net, "feature_net")
+        check_count(self.samples, "samples")
         if self.prefilter is not None:
-            _check_count(self.prefilter, "prefilter")
-        _check_count(self.ensemble, "ensemble")
+            check_count(self.prefilter, "prefilter")
+        check_count(self.ensemble, "ensemble")
         if self.feature_dim is not None:
-            _check_count(self.feature_dim, "feature_dim")
+            check_count(self.feature_dim, "feature_dim")
         check_batch_size(self.method, self.batch_size)
         likelihood = check_ties(self.weak, self.likelihood, self.method)
         object.__setattr__(self, "likelihood", likelihood)
@@ -469,12 +173,20 @@ class LearnerSpec:
         if self.objective is not None and likelihood is not None:
             supported = likelihoods_of(self.objective)
             check_objective_likelihood(self.objective, likelihood, supported, weak=self.weak)
+        check_features(
+            self.features, self.method, self.scoring,
+            beta_prior=self.beta_prior, prior=self.prior, beta_scoring=self.beta_scoring,
+        )  # fmt: skip
         beta_prior = check_person_model(self.beta, self.beta_prior, self.prior, likelihood)
         object.__setattr__(self, "beta_prior", beta_prior)
         if self.beta is not None:
             object.__setattr__(self, "beta", float(self.beta))
         check_synthesis(self.method, self.synthesis)
-        check_features(self.features, self.method, self.scoring)
+        object.__setattr__(self, "train", check_train(self.train))
+        object.__setattr__(self, "feature_net_options", check_net_options(self.feature_net_options))
+        check_learned_options(self.features, **{name: getattr(self, name) for name in LEARNED_OPTIONS})
+        if self.features != "task":
+            check_disagreement(self.disagreement, self.objective, likelihood)
 
     # ---- what the spec says ---------------------------------------------------------------
     @property
@@ -484,8 +196,8 @@ class LearnerSpec:
 
     @property
     def infers_beta(self) -> bool:
-        """Whether the learner infers the rationality (:func:`infers_beta`)."""
-        return infers_beta(self.beta, self.prior, self.likelihood)
+        """Whether the learner infers the rationality (:func:`infers_beta`; never with learned features)."""
+        return self.features == "task" and infers_beta(self.beta, self.prior, self.likelihood)
 
     def check_pool(self, has_task: bool) -> None:
         """The spec against its pool: learned features re-simulate a task's trajectories."""
@@ -511,21 +223,38 @@ class LearnerSpec:
 
     # ---- building -------------------------------------------------------------------------
     def features_object(self) -> Any:
-        """The learned features' :class:`~torchpref.features.Learned` (None for the task's)."""
+        """The learned features' :class:`~torchpref.features.Learned` (None for the task's).
+
+        Its :meth:`~torchpref.features.Learned.options` are the keyword arguments of
+        :class:`~torchpref.features.NeuralActiveLearner` about the features; options left
+        None take the kind's defaults.
+        """
         if self.features == "task":
             return None
         from .features.spec import Learned, Residual
+        from .features.training import TrainConfig
 
-        options = {"net": self.feature_net, "ensemble": self.ensemble, "pretrain": self.pretrain}
+        options: dict[str, Any] = dict(net=self.feature_net, ensemble=self.ensemble, pretrain=self.pretrain)
         if self.feature_dim is not None:
             options["feature_dim"] = self.feature_dim
+        if self.feature_net_options is not None:
+            options["net_options"] = parse_options(self.feature_net_options, "feature_net_options")[1]
+        if self.train is not None:
+            options["train"] = TrainConfig.from_text(self.train)
+        if self.disagreement is not None:
+            options["disagreement"] = self.disagreement
+        if self.bayesian_head is not None:
+            options["bayesian_head"] = self.bayesian_head
         return (Residual if self.features == "residual" else Learned)(**options)
 
     def learner_kwargs(self) -> dict[str, Any]:
         """The keyword arguments of :class:`~torchpref.ActiveLearner` this spec makes.
 
         All but the run's own (``pool``, ``seed``, ``w_true``, ``holdout``, ``callbacks``,
-        ``device``, ``workers``, ``task``).
+        ``device``, ``workers``, ``task``). With learned features, ``features`` is the
+        :meth:`features_object` (or its kind's name for the defaults), which makes
+        ``ActiveLearner`` a :class:`~torchpref.features.NeuralActiveLearner`;
+        :func:`torchpref.learner.make_learner` builds either class from the spec directly.
         """
         kwargs: dict[str, Any] = dict(
             selector=self.method,
@@ -636,23 +365,37 @@ FIELDS = tuple(f.name for f in dataclasses.fields(LearnerSpec))
 
 __all__ = [
     "BETA_SCORING",
+    "DEFAULT_DELTA",
     "FEATURES",
     "FIELDS",
+    "LEARNED_OPTIONS",
     "NONBATCH",
+    "OBJECTIVE_LIKELIHOODS",
     "SCORING",
     "SYNTHESIS",
+    "TIES",
+    "TRAIN_OPTIONS",
+    "TRAIN_PRESETS",
     "LearnerSpec",
     "SpecError",
     "check_batch_size",
+    "check_count",
     "check_delta",
+    "check_disagreement",
     "check_features",
+    "check_learned_options",
+    "check_name",
+    "check_net_options",
     "check_objective_likelihood",
     "check_person_model",
     "check_synthesis",
     "check_ties",
+    "check_train",
     "default_batch_size",
     "default_objective",
     "infers_beta",
     "keyword",
     "likelihoods_of",
+    "options_text",
+    "parse_options",
 ]

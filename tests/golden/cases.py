@@ -41,8 +41,17 @@ RUNS: dict[str, list[str]] = {
 # runs whose --save file is kept as a fixture of its format
 SAVES = {
     "run_successive_elimination": "learner_active.safetensors",  # torchpref.learner/1
-    "run_learned": "learner_neural.safetensors",  # the learned-features learner's format
+    "run_learned": "learner_neural_spec.safetensors",  # the learned-features learner's, with its spec
 }
+# files of earlier writers, kept to show they still load (not regenerated): the learned-features
+# learner's file before it carried its spec as "config" (the same tensors as the one above) and
+# before the K-fold training's options (the bootstrap scheme), and an active learner's file
+# before joint beta scoring
+LOAD_ONLY = (
+    "learner_neural.safetensors",
+    "learner_neural_bootstrap.safetensors",
+    "learner_active_joint_scoring.safetensors",
+)
 STRIPPED_CONFIG = ("git", "pool_dir", "out", "save")
 
 

@@ -111,6 +111,9 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+NEGATABLE = ("allow_repeats", "disagreement", "bayesian_head")  # flags with a --no- form
+
+
 def flag_words(args):
     """How a spec error names an option on this command line: ``(name, value) -> "--name value"``.
 
@@ -123,6 +126,8 @@ def flag_words(args):
             return "--likelihood weak" if args.likelihood == "weak" and not args.weak else "--weak"
         if value is None or value is True:
             return flag(name)
+        if value is False and name in NEGATABLE:
+            return "--no-" + flag(name)[2:]
         if isinstance(value, (list, tuple)):
             return f"{flag(name)} {','.join(map(str, value))}"
         return f"{flag(name)} {value}"

@@ -21,6 +21,7 @@ from torchpref.spec import (  # noqa: F401 (the learner's names and defaults, to
     NONBATCH,
     SCORING,
     SYNTHESIS,
+    TRAIN_OPTIONS,
     default_batch_size,
     default_objective,
 )

@@ -95,9 +95,8 @@ def execute(args) -> int:
             TensorBoardCallback(args.logdir, list(task.feature_names if task else pool.spec["feature_names"]))
         )
     if args.save:
-        saver = save_callback(
-            args.save, {"args": {k: v for k, v in vars(args).items() if k not in ("command", "func")}}
-        )
+        flags = {k: v for k, v in vars(args).items() if k not in ("command", "func")}
+        saver = save_callback(args.save, {"args": experiment.recorded(flags)})  # as the run JSON's config
         callbacks.append(saver)
     collected = collector()  # the batches so far, written if the run is interrupted
     callbacks.append(collected)

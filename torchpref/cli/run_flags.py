@@ -19,7 +19,8 @@ RUN_GROUPS = {  # run --help's sections: dests in order
     "task and pool": ["task", "task_dim", "pool", "pool_size", "pool_seed", "pairs_from", "holdout", "yes"],
     "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
                     "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats", "synthesis"],
-    "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain"],
+    "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain",
+                         "feature_net_options", "disagreement", "bayesian_head", "train"],
     "queries and the simulated user": [
         "queries", "seed", "user", "user_beta", "user_agreement", "w_true", "true_features",
     ],
@@ -227,6 +228,7 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     run.add_argument(
         "--pretrain", action="store_true", help="self-supervised pre-training of the learned features"
     )
+    add_learned_flags(run)
     run.add_argument(
         "--device", default="cpu", help="where the posterior and the scoring compute: cpu, cuda, cuda:N, mps"
     )
@@ -260,3 +262,40 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     )
     group_options(run, RUN_GROUPS)
     PARSER_DEFAULTS.update({dest: run.get_default(dest) for dests in RUN_GROUPS.values() for dest in dests})
+
+
+def add_learned_flags(parser: argparse.ArgumentParser) -> None:
+    """The options only learned features have (the learner spec's ``LEARNED_OPTIONS``), default None.
+
+    ``torchpref run`` and ``torchpref study create`` both take them; their rules are the spec's.
+    """
+    from .names import TRAIN_OPTIONS
+
+    parser.add_argument(
+        "--feature-net-options",
+        default=None,
+        metavar="KEY=VALUE,...",
+        help="the learned net's options, e.g. hidden=16,layers=1 (default: the net's; residual: "
+        "hidden=16,layers=1)",
+    )
+    parser.add_argument(
+        "--disagreement",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="score by the whole ensemble's information gain, adding how much the members disagree "
+        "(default: with information gain under the softmax model)",
+    )
+    parser.add_argument(
+        "--bayesian-head",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="sample each member's head weights from their posterior (default); --no-bayesian-head: "
+        "each member's fitted head alone",
+    )
+    parser.add_argument(
+        "--train",
+        default=None,
+        metavar="[legacy,]KEY=VALUE,...",
+        help="how each member is fitted: legacy (the earlier scheme: bootstrap, a held-out fifth, "
+        f"early stopping) and/or fields of {', '.join(TRAIN_OPTIONS)}, e.g. epochs=200,lr=0.005",
+    )

@@ -17,6 +17,7 @@ fifth of them, warm-started from the previous fit.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -93,6 +94,37 @@ class TrainConfig:
         if "shared_folds" not in saved:  # files saved before it made each member's own choice
             before["shared_folds"] = False
         return cls(**{**before, **saved})
+
+    @classmethod
+    def from_text(cls, text: str) -> TrainConfig:
+        """The config of a learner spec's ``train`` text: ``"legacy"`` and/or ``key=value`` fields.
+
+        The text is checked by :func:`torchpref.spec_rules.check_train`; fields it leaves out
+        are those of the preset (:meth:`legacy`) or of the default.
+
+        >>> TrainConfig.from_text("legacy,epochs=300").epochs, TrainConfig.from_text("lr=0.05").folds
+        (300, 3)
+        """
+        from ..spec_rules import TRAIN_PRESETS, check_train, parse_options
+
+        preset, options = parse_options(check_train(text), "train", TRAIN_PRESETS)
+        return dataclasses.replace(cls.legacy() if preset == "legacy" else cls(), **options)
+
+    def text(self) -> str | None:
+        """This config as a learner spec's ``train`` text: the fields unlike the default's (None: none).
+
+        >>> TrainConfig.legacy().text()
+        'bootstrap=true,epochs=200,exact_head=false,folds=0,holdout=0.2,min_steps=0'
+        """
+        from ..spec_rules import options_text
+
+        default = TrainConfig()
+        changed = {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if getattr(self, f.name) != getattr(default, f.name)
+        }
+        return options_text(None, changed)
 
 
 class Member(nn.Module):

@@ -2,7 +2,8 @@
 
 - :class:`ActiveLearner` learns ``w`` over the task's features (:mod:`.active`, saving in
   :mod:`.active_state`); :class:`~torchpref.features.NeuralActiveLearner` learns features too
-  (:mod:`.neural`). ``ActiveLearner(pool, features=...)`` picks between them.
+  (:mod:`.neural`). :func:`make_learner` builds either from one recipe, a
+  :class:`~torchpref.spec.LearnerSpec` (``ActiveLearner(pool, features=...)`` picks too).
 - Both take their defaults and resolve their options in :mod:`.options`, hand out
   :class:`Batch` es and emit :class:`BatchRecord` s (:mod:`.records`), run one loop
   (:mod:`.loop`) and write and read self-checking files (:mod:`.files`; :func:`load_learner`
@@ -12,7 +13,7 @@
 
 from .active import ActiveLearner, load_checkpoint
 from .active_state import SAVE_FORMAT, Checkpoint, read_checkpoint
-from .factory import load_learner, read_learner
+from .factory import load_learner, make_learner, read_learner
 from .files import file_format, read_learner_file, saved_user, write_learner_file
 from .loop import run_batches
 from .options import (
@@ -52,6 +53,7 @@ __all__ = [
     "file_format",
     "load_checkpoint",
     "load_learner",
+    "make_learner",
     "read_checkpoint",
     "read_learner",
     "read_learner_file",

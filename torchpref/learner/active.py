@@ -174,16 +174,17 @@ class ActiveLearner(Saving, Asking):
             raise ValidationError(
                 "with learned features give the learner's options by keyword (after the pool)"
             )
-        selector = kwargs.get("selector")
+        named = {k: v for k, v in kwargs.items() if k in ("selector", "prior") and isinstance(v, str)}
         check_features(
-            "learned", selector if isinstance(selector, str) else None, kwargs.get("scoring", "exact")
-        )
+            "learned", named.get("selector"), kwargs.pop("scoring", "exact"), prior=named.get("prior"),
+            beta_prior=kwargs.pop("beta_prior", None), beta_scoring=kwargs.pop("beta_scoring", "median"),
+        )  # fmt: skip
+        check_synthesis(named.get("selector") or "", kwargs.pop("synthesis", "auto"))
         if isinstance(kwargs.get("holdout"), Tensor):
             raise UnsupportedError(
                 "learned features measure held-out accuracy on held-out trajectories: give "
                 "holdout=torchpref.features.HeldOut.sample(task, size, seed), not a psi tensor"
             )
-        kwargs.pop("scoring", None)
         return NeuralActiveLearner(*args, **kwargs, **spec.options())
 
     def __init__(

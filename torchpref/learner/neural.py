@@ -36,7 +36,7 @@ from torch import Tensor
 from .. import selectors
 from ..callbacks import Callback, check_callbacks
 from ..checks import as_float32, as_unit, check_answer_values, check_batch, check_ids, check_integer
-from ..errors import UnsupportedError, ValidationError
+from ..errors import ValidationError
 from ..features.maps import (
     FEATURE_NETS,
     Normaliser,
@@ -48,6 +48,7 @@ from ..features.training import pretrain as pretrain_net
 from ..features.trajectories import RawTrajectories, TrajectorySource
 from ..objectives import objective_factory, objective_name
 from ..posterior import make_sampler
+from ..spec import check_disagreement
 from .ensemble import (  # noqa: F401
     HeldOut,
     binary_entropy,
@@ -166,15 +167,9 @@ class NeuralActiveLearner(NeuralSaving):
         beta = 1.0 if beta is None else beta
         self.noise = resolve_noise(likelihood, beta, delta, sampler, objective, objective_class)
         self.likelihood, self.beta = self.noise.name, self.noise.beta
+        check_disagreement(disagreement, self.objective_name, self.likelihood)  # the rule, in spec_rules
         if disagreement is None:
             disagreement = self.objective_name == "information_gain" and self.likelihood == "softmax"
-        elif disagreement and not (
-            self.objective_name == "information_gain" and self.likelihood == "softmax"
-        ):
-            raise UnsupportedError(
-                "the ensemble's disagreement term is part of information gain under the softmax model; "
-                f"not of {self.objective_name} with likelihood {self.likelihood!r}"
-            )
         self.residual, self.disagreement, self.bayesian_head = (
             bool(residual),
             bool(disagreement),

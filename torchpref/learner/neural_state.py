@@ -10,8 +10,9 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
-from ..errors import ValidationError
+from ..errors import UnsupportedError, ValidationError
 from ..features.training import TrainConfig
+from ..spec import LearnerSpec, SpecError, options_text
 from .files import read_learner_file, saved_user, write_learner_file
 from .records import BatchRecord
 
@@ -51,8 +52,60 @@ def _check_answered_indices(tensors: dict[str, Tensor], size: int) -> None:
         )
 
 
+def neural_kwargs(spec: LearnerSpec) -> dict[str, Any]:
+    """The keyword arguments of :class:`~torchpref.features.NeuralActiveLearner` a spec makes.
+
+    All but the run's own (``pool``, ``task``, ``seed``, ``w_true``, ``holdout``, ``callbacks``,
+    ``device``, ``workers``); ``spec`` is one of learned features.
+    """
+    kwargs = spec.learner_kwargs()
+    kwargs.pop("features")
+    return {**kwargs, **spec.features_object().options()}
+
+
+# what a learner file keeps beside its spec, its own: the seed, and how trajectories are read
+# and fitted (``train`` exactly as written, whatever the defaults of a later version)
+FILE_OWN = ("seed", "chunk", "trajectories", "train")
+
+
 class NeuralSaving:
     """The saving half of :class:`~torchpref.features.NeuralActiveLearner`."""
+
+    def spec(self) -> LearnerSpec:
+        """The learner's recipe: its options as a :class:`~torchpref.spec.LearnerSpec`.
+
+        The options as given (the objective and batch size as resolved, beta 1 when left out);
+        :func:`~torchpref.learner.make_learner` of it builds this learner again.
+
+        Raises:
+            UnsupportedError: an option given as an object (a selector, objective or sampler
+                that is not a registry name), or options no spec can hold.
+        """
+        o = self.saved_options
+        for name in ("selector", "objective", "likelihood", "sampler"):
+            if o[name] is not None and not isinstance(o[name], str):
+                raise UnsupportedError(
+                    "cannot save the learner: give its selector, objective and sampler as registry names"
+                )
+        try:
+            return LearnerSpec(
+                method=o["selector"], objective=o["objective"], likelihood=o["likelihood"], beta=o["beta"],
+                delta=o["delta"], batch_size=o["batch_size"], prefilter=o["prefilter"],
+                samples=o["num_samples"], sampler=o["sampler"], prior=o["prior"],
+                allow_repeats=o["allow_repeats"], features="residual" if o["residual"] else "learned",
+                feature_net=o["net"], feature_dim=o["feature_dim"], ensemble=o["ensemble"],
+                pretrain=bool(o["pretrain"]), feature_net_options=options_text(None, o["net_options"]),
+                disagreement=o["disagreement"], bayesian_head=o["bayesian_head"],
+                train=TrainConfig(**o["train"]).text(),
+            )  # fmt: skip
+        except SpecError as err:
+            raise UnsupportedError(
+                f"cannot save the learner: its options make no learner spec: {err}"
+            ) from None
+
+    def config(self) -> dict[str, Any]:
+        """The learner's configuration as JSON: its spec's dict (:meth:`spec`), what a file carries."""
+        return self.spec().to_dict()
 
     def state_dict(self) -> dict[str, Any]:
         """The learner's whole state: CPU tensors by name, plus JSON-able ``options`` and ``state``.
@@ -197,7 +250,7 @@ class NeuralSaving:
         """
         state = self.state_dict()
         tensors = {k: v for k, v in state.items() if isinstance(v, Tensor)}
-        meta = {"options": state["options"], "state": state["state"]}
+        meta = {"config": self.config(), "options": state["options"], "state": state["state"]}
         write_learner_file(path, tensors, meta, SAVE_FORMAT, user=user, records=records, extra=extra)
 
     @staticmethod
@@ -237,6 +290,14 @@ class NeuralSaving:
         try:
             options = dict(saved_options(meta["options"]), pretrain=False)  # the saved parameters replace it
             options["train"] = TrainConfig(**options["train"])
+            if "config" in meta:  # the recipe the file carries (files before it: their options alone)
+                try:
+                    spec = LearnerSpec.from_dict(meta["config"])
+                except SpecError as err:
+                    what = f"{os.fspath(path)} holds a learner that cannot be built"
+                    raise ValidationError(f"{what}: {err}") from None
+                own = {k: options[k] for k in FILE_OWN}
+                options = {**neural_kwargs(spec), **own, "pretrain": False}
             _check_answered_indices(tensors, len(pool))
             if "w_true" in tensors and "w_true" not in overrides:
                 overrides["w_true"] = tensors["w_true"]

@@ -1,0 +1,548 @@
+"""Every rule a learner's options must fit, each stated once as a ``check_*`` function.
+
+:class:`~torchpref.spec.LearnerSpec` runs them all when it is made; the learners run the same
+functions on what they are given directly (names or objects). Each raises :class:`SpecError`,
+whose message names the options it is about as terms, so each caller words it in its own
+terms: the library as keywords (``objective="volume_removal"``), the command line as flags
+(``--objective volume_removal``, :meth:`SpecError.worded`).
+
+The rules:
+
+- an objective is defined for some likelihoods only (information gain needs probabilities that
+  sum to 1 over the answers, so not the paper's likelihood; volume removal has no form for tie
+  answers): :func:`check_objective_likelihood`;
+- tie answers (``weak``) need the weak likelihood, and its tie threshold ``delta`` goes with it
+  alone: :func:`check_ties`, :func:`check_delta`; the non-batch method has no tie answers;
+- an inferred rationality (``beta`` left out) is what ``prior="scaled"`` and ``beta_prior``
+  are about: :func:`check_person_model`;
+- the non-batch method asks one query at a time, and only it synthesises queries (``synthesis``):
+  :func:`check_batch_size`, :func:`check_synthesis`;
+- learned features choose from the pool, score exactly and fix the rationality (each member's
+  head carries the person's scale): :func:`check_features`; their own options (``disagreement``,
+  ``bayesian_head``, ``train``, ``feature_net_options``) go with them alone and are plain
+  values: :func:`check_learned_options`, :func:`check_train`, :func:`check_net_options`;
+  the ensemble's disagreement is a term of information gain under the softmax model:
+  :func:`check_disagreement`.
+
+Nothing here imports torch, so the command line checks a spec before it loads.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from .errors import UnsupportedError, ValidationError
+
+NONBATCH = "nonbatch"  # the method that synthesises each query instead of choosing from the pool
+SCORING = ("exact", "two_stage")
+BETA_SCORING = ("median", "joint")
+FEATURES = ("task", "learned", "residual")  # the task's own, learned from the answers, or both
+DEFAULT_DELTA = 1.0  # the weak likelihood's tie threshold when none is given
+# the likelihoods each built-in objective is defined for (its class's ``likelihoods``; a test
+# checks they agree; an objective registered at run time is asked itself)
+OBJECTIVE_LIKELIHOODS = {"information_gain": ("softmax", "weak"), "volume_removal": ("paper", "softmax")}
+TIES = ("weak",)  # the likelihoods with tie answers ("about the same")
+# how the non-batch method searches for its query (torchpref.optim's gradients, and "auto")
+SYNTHESIS = ("auto", "autograd", "finite_difference", "surrogate")
+
+
+# ---- errors worded by the caller --------------------------------------------------------------
+class SpecError(UnsupportedError, ValidationError):
+    """A learner configuration that cannot work, in one line naming the options involved.
+
+    Attributes:
+        template: the message with ``{name}`` fields for the options (see :meth:`worded`).
+        terms: the options' names and given values.
+    """
+
+    def __init__(self, template: str, **terms: Any):
+        """An error whose message is ``template`` with the options ``terms`` written as keywords.
+
+        The fields of ``template`` name ``terms``: ``{x}`` is the option with its value,
+        ``{x:name}`` the option alone, ``{x:value}`` its value alone (``{x:repr}``: as Python
+        writes it) and ``{x:=v}`` the option with the value ``v`` (JSON, else text).
+        """
+        self.template, self.terms = template, terms
+        super().__init__(self.worded(keyword))
+
+    def worded(self, word: Callable[[str, Any], str], name: Callable[[str], str] | None = None) -> str:
+        """The message with each option written by ``word(name, value)`` (and ``name(name)``).
+
+        ``name`` defaults to ``word(name, None)``. The library writes keywords
+        (:func:`keyword`); the command line writes flags.
+        """
+        name = name or (lambda n: word(n, None))
+        return self.template.format(**{k: _Term(k, v, word, name) for k, v in self.terms.items()})
+
+    def __reduce__(self):
+        """Pickled as its template and terms (it crosses to and from worker processes)."""
+        return _spec_error, (type(self), self.template, self.terms)
+
+
+def _spec_error(cls: type, template: str, terms: dict[str, Any]) -> SpecError:
+    return cls(template, **terms)
+
+
+def keyword(name: str, value: Any) -> str:
+    """An option as a keyword argument: ``objective="volume_removal"`` (the name alone for None)."""
+    if value is None:
+        return name
+    text = json.dumps(value) if isinstance(value, str) else repr(value)
+    return f"{name}={text}"
+
+
+class _Term:
+    def __init__(self, name: str, value: Any, word: Callable[[str, Any], str], bare: Callable[[str], str]):
+        self.name, self.value, self.word, self.bare = name, value, word, bare
+
+    def __format__(self, spec: str) -> str:
+        if spec == "name":
+            return self.bare(self.name)
+        if spec == "repr":
+            return repr(self.value)
+        if spec == "value":
+            value = self.value
+            return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+        if spec.startswith("="):
+            return self.word(self.name, _literal(spec[1:]))
+        return self.word(self.name, self.value)
+
+
+def _literal(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+# ---- the rules --------------------------------------------------------------------------------
+def likelihoods_of(objective: str) -> tuple[str, ...] | None:
+    """The likelihoods the objective named ``objective`` is defined for (None: unknown here).
+
+    The live registry answers when :mod:`torchpref.objectives` is loaded (so an objective
+    registered at run time is asked itself), else the built-in table.
+    """
+    registry = getattr(sys.modules.get("torchpref.objectives"), "OBJECTIVES", None)
+    if registry is not None and objective in registry:
+        return tuple(getattr(registry.get(objective), "likelihoods", ()) or ()) or None
+    return OBJECTIVE_LIKELIHOODS.get(objective)
+
+
+def default_objective(likelihood: str | None) -> str:
+    """The objective a learner uses unless given: volume removal for the paper's likelihood.
+
+    >>> default_objective(None), default_objective("weak"), default_objective("paper")
+    ('information_gain', 'information_gain', 'volume_removal')
+    """
+    return "volume_removal" if likelihood == "paper" else "information_gain"
+
+
+def default_batch_size(method: object) -> int:
+    """``b`` when none is given: 1 for the non-batch method, else 10 (the paper's).
+
+    >>> default_batch_size("nonbatch"), default_batch_size("greedy")
+    (1, 10)
+    """
+    return 1 if method == NONBATCH else 10
+
+
+def check_objective_likelihood(
+    objective: str, likelihood: str, supported: tuple[str, ...] | None, *, weak: bool = False
+) -> None:
+    """The rule of likelihood with objective: the objective is defined for ``supported`` only.
+
+    Args:
+        objective: the objective's name.
+        likelihood: the noise model's name.
+        supported: the likelihoods the objective is defined for (None: any).
+        weak: the tie answers were asked for as ``weak`` (named so in the error).
+    """
+    if supported is None or likelihood in supported:
+        return
+    if likelihood in TIES:
+        ties = "weak" if weak else "likelihood"
+        raise SpecError(
+            "{objective} has no form for tie answers ({" + ties + "}); "
+            "use {objective:=information_gain} or leave {objective:name} out",
+            objective=objective, **{ties: True if weak else likelihood},
+        )  # fmt: skip
+    why = ": the paper's likelihood does not sum to 1 over the answers" if likelihood == "paper" else ""
+    alternatives = " or ".join("{likelihood:=" + json.dumps(n) + "}" for n in supported)
+    raise SpecError(
+        "{objective} needs " + alternatives + ", not {likelihood}" + why
+        + "; use one of those or leave {likelihood:name} out",
+        objective=objective, likelihood=likelihood,
+    )  # fmt: skip
+
+
+def check_ties(weak: bool, likelihood: str | None, method: str | None = None) -> str | None:
+    """Tie answers (``weak``) need the weak likelihood, and a batch method.
+
+    Returns:
+        The likelihood the answers need: ``"weak"`` with ``weak``, else ``likelihood``.
+    """
+    if weak and likelihood not in (None, *TIES):
+        raise SpecError(
+            "{weak} answers need the weak likelihood, not {likelihood}; leave {likelihood:name} out",
+            weak=True, likelihood=likelihood,
+        )  # fmt: skip
+    if weak and method == NONBATCH:
+        raise SpecError("{weak} does not work with {method}; choose a batch method", weak=True, method=method)
+    return "weak" if weak else likelihood
+
+
+def check_delta(delta: float | None, likelihood: Any) -> None:
+    """``delta`` is the tie threshold of the weak likelihood given by name, and a positive number.
+
+    ``likelihood``: a name, None, or a noise model object (which carries its own ``delta``).
+    """
+    if delta is None:
+        return
+    check_positive_number(delta, "delta")
+    if likelihood is None or isinstance(likelihood, str):
+        if likelihood not in TIES:
+            raise SpecError(
+                "{delta} is the tie threshold of {likelihood:=weak}; add that or leave {delta:name} out",
+                delta=delta, likelihood=likelihood,
+            )  # fmt: skip
+    else:
+        raise SpecError(
+            "{delta} is given beside a noise model object; set it there (WeakPreference(delta=...))",
+            delta=delta,
+        )
+
+
+def infers_beta(beta: float | None, prior: str | None, likelihood: str | None) -> bool:
+    """Whether a learner of these options infers the rationality with the weights.
+
+    It does when ``beta`` is left out, unless a fixed-direction prior (``"ball"``,
+    ``"sphere"``) or the paper's likelihood (whose answer probabilities do not sum to 1, so it
+    cannot carry an inferred beta: the paper's fixed 1) is asked for.
+    """
+    return beta is None and prior in (None, "scaled") and likelihood != "paper"
+
+
+def check_person_model(
+    beta: float | None,
+    beta_prior: Any,
+    prior: str | None,
+    likelihood: str | None,
+    *,
+    inferred: bool | None = None,
+) -> tuple[float, float] | None:
+    """``beta``, ``beta_prior`` and ``prior`` fit together; ``beta`` and ``beta_prior`` are numbers.
+
+    Args:
+        beta: the fixed rationality, or None.
+        beta_prior: ``(median, sigma)`` of an inferred one, or None.
+        prior: the sampler's prior by name, or None.
+        likelihood: the noise model by name, or None.
+        inferred: whether the learner infers beta, where its objects decided it (default
+            :func:`infers_beta` of the names).
+
+    Returns:
+        ``beta_prior`` as ``(median, sigma)`` floats, or None.
+    """
+    if beta is not None:
+        check_positive_number(beta, "beta")
+    if prior == "scaled" and beta is not None:
+        raise SpecError("{prior} infers the rationality; leave {beta:name} out", prior=prior, beta=beta)
+    if prior == "scaled" and likelihood == "paper":
+        raise SpecError(
+            "{prior} infers the rationality, which {likelihood} cannot carry (its answer probabilities "
+            "do not sum to 1); use {likelihood:=softmax} or leave {prior:name} out",
+            prior=prior, likelihood=likelihood,
+        )  # fmt: skip
+    if beta_prior is None:
+        return None
+    if (
+        isinstance(beta_prior, (str, bytes))
+        or not hasattr(beta_prior, "__len__")
+        or len(beta_prior) != 2
+        or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            for v in beta_prior
+        )
+    ):
+        raise SpecError(
+            "{beta_prior:name} must be a pair of positive numbers (median, sigma), got {beta_prior:value}",
+            beta_prior=list(beta_prior) if isinstance(beta_prior, (list, tuple)) else beta_prior,
+        )
+    beta_prior = (float(beta_prior[0]), float(beta_prior[1]))
+    if not (infers_beta(beta, prior, likelihood) if inferred is None else inferred):
+        terms = {"beta_prior": list(beta_prior)}
+        if beta is not None:
+            terms["beta"] = beta
+        elif prior not in (None, "scaled"):
+            terms["prior"] = prior
+        elif likelihood == "paper":
+            terms["likelihood"] = likelihood
+        else:
+            raise SpecError(
+                "{beta_prior:name} is the prior of an inferred rationality, but the sampler or noise "
+                "model object given fixes it",
+                **terms,
+            )
+        fixes = next(k for k in terms if k != "beta_prior")
+        raise SpecError(
+            "{beta_prior:name} is the prior of an inferred rationality; it does not go with {" + fixes + "}",
+            **terms,
+        )
+    return beta_prior
+
+
+def check_batch_size(method: str, batch_size: int | None) -> int:
+    """``batch_size`` is a positive integer, and 1 for the non-batch method.
+
+    Returns:
+        The batch size, its default (:func:`default_batch_size`) when None.
+    """
+    if batch_size is None:
+        return default_batch_size(method)
+    check_count(batch_size, "batch_size")
+    if method == NONBATCH and batch_size != 1:
+        raise SpecError(
+            "the {method:value} method asks one query at a time; got {batch_size}",
+            method=method, batch_size=batch_size,
+        )  # fmt: skip
+    return batch_size
+
+
+def check_synthesis(method: str, synthesis: str) -> None:
+    """``synthesis`` is a known search, and how the non-batch method searches: it goes with it only."""
+    check_name(synthesis, "synthesis", SYNTHESIS)
+    if synthesis != "auto" and method != NONBATCH:
+        raise SpecError(
+            "{synthesis} is how the non-batch method searches for its query; it does not apply to {method}",
+            synthesis=synthesis, method=method,
+        )  # fmt: skip
+
+
+def check_features(
+    features: str,
+    method: str | None = None,
+    scoring: str = "exact",
+    *,
+    beta_prior: Any = None,
+    prior: str | None = None,
+    beta_scoring: str = "median",
+) -> None:
+    """Learned features choose from the pool, score exactly and fix the rationality.
+
+    Each member's head carries the person's scale (its length over ``beta``, 1 when left
+    out), so an inferred rationality's options (``beta_prior``, ``prior="scaled"``,
+    ``beta_scoring``) do not apply.
+    """
+    if features not in FEATURES:
+        raise SpecError(
+            "{features:name} must be one of " + ", ".join(FEATURES) + ", got {features:repr}",
+            features=features,
+        )
+    if features == "task":
+        return
+    if method == NONBATCH:
+        raise SpecError(
+            "{features} choose from the pool; {method} is not supported", features=features, method=method
+        )
+    if scoring != "exact":
+        raise SpecError(
+            "{features} score exactly; {scoring} is not supported", features=features, scoring=scoring
+        )
+    fixed = {"beta_prior": beta_prior, "prior": prior if prior == "scaled" else None,
+             "beta_scoring": beta_scoring if beta_scoring != "median" else None}  # fmt: skip
+    for name, value in fixed.items():
+        if value is not None:
+            raise SpecError(
+                "{features} fix the rationality (each member's head carries the person's scale); "
+                "{" + name + "} is about an inferred one, leave it out",
+                features=features, **{name: list(value) if isinstance(value, tuple) else value},
+            )  # fmt: skip
+
+
+def check_count(value: Any, name: str) -> None:
+    """``value`` (the option ``name``) is a positive integer."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SpecError("{" + name + ":name} must be an integer, got {" + name + ":repr}", **{name: value})
+    if value < 1:
+        raise SpecError("{" + name + ":name} must be positive, got {" + name + ":value}", **{name: value})
+
+
+def check_positive_number(value: Any, name: str) -> None:
+    """``value`` (the option ``name``) is a positive finite number."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not (math.isfinite(value) and value > 0)
+    ):
+        raise SpecError(
+            "{" + name + ":name} must be a positive finite number, got {" + name + ":value}", **{name: value}
+        )
+
+
+def check_name(
+    value: Any, name: str, known: tuple[str, ...] | None = None, *, optional: bool = False
+) -> None:
+    """``value`` (the option ``name``) is a name, one of ``known`` if given (None too if ``optional``)."""
+    if value is None and optional:
+        return
+    if not isinstance(value, str):
+        raise SpecError("{" + name + ":name} must be a name, got {" + name + ":value}", **{name: value})
+    if known is not None and value not in known:
+        raise SpecError("unknown {" + name + "}; known: " + ", ".join(known), **{name: value})
+
+
+# ---- learned features' own options ------------------------------------------------------------
+# the fields of torchpref.features.training.TrainConfig and their types (a test checks they agree)
+TRAIN_OPTIONS: dict[str, type] = {
+    "epochs": int, "lr": float, "weight_decay": float, "holdout": float, "patience": int,
+    "bootstrap": bool, "scale_lr": float, "folds": int, "min_steps": int, "exact_head": bool,
+    "head_decay": float, "learned_decay": float, "reselect": float, "shared_folds": bool,
+}  # fmt: skip
+TRAIN_PRESETS = ("legacy",)  # TrainConfig.legacy(): bootstrap, a held-out fifth, early stopping
+# the options that only learned features have (None: their default)
+LEARNED_OPTIONS = ("disagreement", "bayesian_head", "train", "feature_net_options")
+
+
+def option_value(text: str) -> Any:
+    """One ``key=value`` value as written in options text: ``true``/``false``, a number, else text.
+
+    >>> option_value("true"), option_value("200"), option_value("0.2"), option_value("relu")
+    (True, 200, 0.2, 'relu')
+    """
+    if text in ("true", "false"):
+        return text == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def write_value(value: Any) -> str:
+    """A value as options text writes it (:func:`option_value` reads it back)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def parse_options(text: Any, name: str, presets: tuple[str, ...] = ()) -> tuple[str | None, dict[str, Any]]:
+    """Options text (``"legacy,epochs=200"``) as its preset (or None) and its ``key=value`` pairs.
+
+    Raises:
+        SpecError: not text, or a part that is neither a preset (first) nor ``key=value``.
+    """
+    if not isinstance(text, str):
+        raise SpecError("{" + name + ":name} must be text such as a=1,b=true, got {" + name + ":repr}",
+                        **{name: text})  # fmt: skip
+    preset, options = None, {}
+    for i, part in enumerate(p.strip() for p in text.split(",")):
+        if i == 0 and part in presets:
+            preset = part
+            continue
+        key, eq, value = part.partition("=")
+        if not eq or not key.strip() or not value.strip() or key.strip() in options:
+            known = "".join(f"{p!r} or " for p in presets)
+            raise SpecError(
+                "{" + name + ":name} must be " + known + "key=value pairs separated by commas (each key "
+                "once), got {" + name + ":repr}",
+                **{name: text},
+            )  # fmt: skip
+        options[key.strip()] = option_value(value.strip())
+    return preset, options
+
+
+def options_text(preset: str | None, options: dict[str, Any]) -> str | None:
+    """Options text in its one written form: the preset, then the pairs sorted by key (None: empty)."""
+    parts = ([preset] if preset else []) + [f"{k}={write_value(options[k])}" for k in sorted(options)]
+    return ",".join(parts) or None
+
+
+def check_train(train: Any) -> str | None:
+    """``train`` is how each member is fitted: ``"legacy"`` and/or ``key=value`` pairs of its fields.
+
+    The keys are :data:`TRAIN_OPTIONS` (``TrainConfig``'s fields), each a value of its type and
+    not negative; a preset (:data:`TRAIN_PRESETS`) comes first.
+
+    Returns:
+        The text in its one written form (:func:`options_text`), or None for None.
+
+    >>> check_train("legacy, epochs=200,holdout=0")
+    'legacy,epochs=200,holdout=0.0'
+    """
+    if train is None:
+        return None
+    preset, options = parse_options(train, "train", TRAIN_PRESETS)
+    for key, value in options.items():
+        kind = TRAIN_OPTIONS.get(key)
+        if kind is None:
+            raise SpecError(
+                "unknown {train:name} option {option:repr}; known: " + ", ".join(TRAIN_OPTIONS),
+                train=train, option=key,
+            )  # fmt: skip
+        fits = isinstance(value, bool) if kind is bool else (
+            not isinstance(value, bool) and isinstance(value, int if kind is int else (int, float))
+        )  # fmt: skip
+        if not fits or (kind is not bool and not (math.isfinite(value) and value >= 0)):
+            what = {bool: "true or false", int: "a whole number, 0 or more", float: "a number, 0 or more"}
+            raise SpecError(
+                "{train:name} option " + key + " must be " + what[kind] + ", got {value:repr}",
+                train=train, value=value,
+            )  # fmt: skip
+        options[key] = float(value) if kind is float else value
+    return options_text(preset, options)
+
+
+def check_net_options(feature_net_options: Any) -> str | None:
+    """``feature_net_options`` are the learned net's keyword options as ``key=value`` pairs.
+
+    Which keys a net takes is its own (checked when it is built).
+
+    Returns:
+        The text in its one written form, or None for None.
+    """
+    if feature_net_options is None:
+        return None
+    _, options = parse_options(feature_net_options, "feature_net_options")
+    return options_text(None, options)
+
+
+def check_learned_options(features: str, **given: Any) -> None:
+    """The options of :data:`LEARNED_OPTIONS` in ``given`` (None: not given) need learned features."""
+    if features != "task":
+        return
+    for name in LEARNED_OPTIONS:
+        if given.get(name) is not None:
+            raise SpecError(
+                "{" + name + "} is an option of learned features; add {features:=learned} or leave {"
+                + name + ":name} out",
+                **{name: given[name]}, features=features,
+            )  # fmt: skip
+
+
+def check_disagreement(disagreement: bool | None, objective: str | None, likelihood: str | None) -> None:
+    """The ensemble's disagreement term is part of information gain under the softmax model.
+
+    Args:
+        disagreement: asked for (True), refused (False) or the default (None: where it applies).
+        objective: the objective's name (None: :func:`default_objective` of ``likelihood``).
+        likelihood: the noise model's name (None: the objective's own, softmax for information gain).
+    """
+    if not disagreement:
+        return
+    if likelihood not in (None, "softmax"):
+        raise SpecError(
+            "{disagreement} adds the ensemble's disagreement term to information gain under "
+            "{likelihood:=softmax}; it does not go with {likelihood}",
+            disagreement=True, likelihood=likelihood,
+        )  # fmt: skip
+    if objective not in (None, "information_gain"):
+        raise SpecError(
+            "{disagreement} adds the ensemble's disagreement term to {objective:=information_gain}; it "
+            "does not go with {objective}",
+            disagreement=True, objective=objective,
+        )  # fmt: skip
