@@ -84,14 +84,16 @@ def test_runs_under_one_seed_are_paired(batch_size_runs):
 
 
 @pytest.mark.slow
-def test_tasks_quick_plots_every_task_against_queries_and_time(tmp_path):
+def test_tasks_quick_plots_every_task_against_queries(tmp_path):
+    # the quick config draws the queries axis only (its x): the per-task plots against seconds
+    # are query-times quick's (same plotting path), lds quick draws both axes
     result = run_quick("tasks", tmp_path)
     assert result["failed"] == []
     folder = tmp_path / "tasks"
     report = (folder / "README.md").read_text()
     for task in ("driver", "mountain_car"):
-        for x in ("queries", "seconds"):
-            assert_plots(folder, f"{task}_alignment_vs_{x}")
+        assert_plots(folder, f"{task}_alignment_vs_queries")
+        assert not list(folder.glob(f"{task}_alignment_vs_seconds*"))
         assert f"## {task}" in report
     for label in labels("tasks"):
         assert f"| {label} |" in report

@@ -131,7 +131,7 @@ def learner_spec(learner: str, user: str, beta: float | None, quick: bool = Fals
     """
     from torchpref.spec import LearnerSpec
 
-    size = {"batch_size": 5, "samples": 100} if quick else {"batch_size": BATCH, "samples": SAMPLES}
+    size = {"batch_size": 10, "samples": 100} if quick else {"batch_size": BATCH, "samples": SAMPLES}
     return LearnerSpec(**size, **learner_options(learner, user, beta, reference))
 
 
