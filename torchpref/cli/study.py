@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from .common import UsageError, group_options, registry_choice
+from .common import UsageError, group_options, registry_choice, reworded
 
 NAME = "study"
 
@@ -14,7 +14,9 @@ NAME = "study"
 CREATE_GROUPS = {  # study create --help's sections: dests in order
     "task and pool": ["task", "pool"],
     "the learner": ["method", "queries", "batch_size", "weak", "delta", "seed", "objective", "likelihood",
-                    "beta", "samples", "prefilter", "population", "sampler", "prior", "features", "workers"],
+                    "beta", "samples", "prefilter", "population", "sampler", "prior", "workers"],
+    "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain",
+                         "feature_net_options", "disagreement", "bayesian_head", "train"],
     "what participants see": ["repeats", "frames", "fps", "no_clips", "public_url", "instructions"],
     "output": ["quiet", "debug"],
 }  # fmt: skip
@@ -22,8 +24,9 @@ CREATE_GROUPS = {  # study create --help's sections: dests in order
 
 def add_parser(sub) -> None:
     """Add ``study`` and its subcommands to the ``subparsers`` object ``sub``."""
-    from .names import NOISE_MODELS, NONBATCH, OBJECTIVES, PRIORS, SAMPLERS, SELECTORS
+    from .names import FEATURE_NETS, NOISE_MODELS, NONBATCH, OBJECTIVES, PRIORS, SAMPLERS, SELECTORS
     from .names import learner_defaults as _learner_defaults
+    from .run_flags import add_learned_flags
 
     learner = _learner_defaults()
     study = sub.add_parser(NAME, help="run a preference study with people (browser or terminal)")
@@ -66,8 +69,18 @@ def add_parser(sub) -> None:
         "--features",
         choices=("task", "learned", "residual"),
         default="task",
-        help="learn over the pool's features (task, the default) or learned ones (an ensemble of nets)",
+        help="learn over the pool's features (task, the default), learned ones (an ensemble of nets) "
+        "or residual ones (the task's, standardised, plus a small learned part)",
     )
+    create.add_argument("--ensemble", type=int, default=3, help="E, learned feature maps (default 3)")
+    create.add_argument("--feature-net", choices=FEATURE_NETS.names(), default="mlp", help="the learned net")
+    create.add_argument(
+        "--feature-dim", type=int, default=None, help="d of each learned feature map (default: the kind's)"
+    )
+    create.add_argument(
+        "--pretrain", action="store_true", help="self-supervised pre-training of the learned features"
+    )
+    add_learned_flags(create)
     create.add_argument("--seed", type=int, default=0, help="participant n learns with seed + n - 1")
     create.add_argument(
         "--objective", default=None, type=registry_choice(OBJECTIVES.names(), "objective"),
@@ -207,8 +220,9 @@ def _open(directory: str, readonly: bool = False):
 
 def execute_create(args) -> int:
     """Create the study folder ``args.dir`` and print its admin token."""
-    from torchpref.pool import QueryPool, versions
-    from torchpref.study import Study, StudyConfig, pool_identity
+    from torchpref.pool import QueryPool
+    from torchpref.spec import SpecError
+    from torchpref.study import Study
     from torchpref.study.instructions import FILENAME
 
     instructions = _read_instructions(args.instructions)
@@ -217,7 +231,29 @@ def execute_create(args) -> int:
         raise UsageError(
             f"--task {args.task} conflicts with the pool in {args.pool} (task '{pool.task_name}')"
         )
-    config = StudyConfig(
+    learned = {name: getattr(args, name) for name in LEARNED_FLAGS}
+    try:
+        config = study_config(args, pool, learned)
+    except SpecError as err:
+        raise reworded(err, args) from None
+    study, admin = Study.create(args.dir, config, workers=args.workers, progress=not args.quiet)
+    if instructions is not None:
+        (study.directory / FILENAME).write_text(instructions, encoding="utf-8")
+    print(json.dumps({"study": str(study.directory), "admin_token": admin}))
+    return 0
+
+
+# study create's flags of learned features, the study config's (and the learner spec's) fields
+LEARNED_FLAGS = ("ensemble", "feature_net", "feature_dim", "pretrain", "feature_net_options", "disagreement",
+                 "bayesian_head", "train")  # fmt: skip
+
+
+def study_config(args, pool, learned: dict):
+    """The :class:`~torchpref.study.StudyConfig` of ``study create``'s flags over ``pool``."""
+    from torchpref.pool import versions
+    from torchpref.study import StudyConfig, pool_identity
+
+    return StudyConfig(
         task=args.task,
         pool=str(Path(args.pool).resolve()),
         pool_identity=pool_identity(pool),
@@ -235,6 +271,7 @@ def execute_create(args) -> int:
         sampler=args.sampler,
         prior=args.prior,
         features=args.features,
+        **learned,
         clips=not args.no_clips,
         repeats=args.repeats,
         frames=args.frames,
@@ -243,11 +280,6 @@ def execute_create(args) -> int:
         versions=versions(),
         **({} if args.population is None else {"population": args.population}),
     )
-    study, admin = Study.create(args.dir, config, workers=args.workers, progress=not args.quiet)
-    if instructions is not None:
-        (study.directory / FILENAME).write_text(instructions, encoding="utf-8")
-    print(json.dumps({"study": str(study.directory), "admin_token": admin}))
-    return 0
 
 
 def _read_instructions(path: str | None) -> str | None:

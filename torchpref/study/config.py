@@ -9,7 +9,7 @@ from typing import Any
 
 from ..checks import check_integer, check_positive
 from ..errors import StudyError, ValidationError
-from ..spec import LearnerSpec
+from ..spec import FIELDS, LearnerSpec
 
 ANSWERS = ("left", "right")
 SAME = "same"
@@ -35,8 +35,12 @@ class StudyConfig:
         delta: the tie model's threshold (used when ``weak``).
         objective, likelihood, beta, samples, prefilter, sampler, prior: the learner's options
             (``None``: the learner's default).
-        features: ``"task"`` (the pool's features) or ``"learned"`` (an ensemble of feature
-            nets trained on the answers, :class:`~torchpref.features.NeuralActiveLearner`).
+        features: ``"task"`` (the pool's features), ``"learned"`` (an ensemble of feature
+            nets trained on the answers, :class:`~torchpref.features.NeuralActiveLearner`) or
+            ``"residual"`` (the pool's task features plus a small learned part).
+        ensemble, feature_net, feature_dim, pretrain, feature_net_options, disagreement,
+            bayesian_head, train: the learned features' options, as the learner spec's
+            (:class:`~torchpref.spec.LearnerSpec`; ``None``: the learner's default).
         clips: whether trajectories have video clips (a task that cannot render has none).
         repeats: queries asked a second time (sides swapped) to measure each participant's
             consistency, one per batch after the first; they are not told to the learner.
@@ -64,6 +68,14 @@ class StudyConfig:
     sampler: str = "adaptive_metropolis"
     prior: str | None = None
     features: str = "task"
+    ensemble: int = 3
+    feature_net: str = "mlp"
+    feature_dim: int | None = None
+    pretrain: bool = False
+    feature_net_options: str | None = None
+    disagreement: bool | None = None
+    bayesian_head: bool | None = None
+    train: str | None = None
     clips: bool = True
     repeats: int = 0
     frames: int = 60
@@ -125,10 +137,8 @@ class StudyConfig:
         Raises:
             SpecError: options that do not fit together.
         """
-        return LearnerSpec.from_settings(
-            {name: getattr(self, name) for name in ("method", "batch_size", "weak", "delta", "objective",
-             "likelihood", "beta", "samples", "prefilter", "sampler", "prior", "features")}
-        )  # fmt: skip
+        # every field of the config that is a field of the spec (the same names)
+        return LearnerSpec.from_settings({name: getattr(self, name) for name in SPEC_FIELDS})
 
     def learner_options(self) -> dict[str, Any]:
         """Keyword arguments for :class:`~torchpref.ActiveLearner` (all but pool, seed, device)."""
@@ -165,6 +175,8 @@ class StudyConfig:
         except (TypeError, ValueError) as err:
             raise StudyError(f"the study's stored configuration is damaged (table meta): {err}") from err
 
+
+SPEC_FIELDS = tuple(f.name for f in dataclasses.fields(StudyConfig) if f.name in FIELDS)
 
 _TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,), "None": (type(None),)}
 

@@ -502,9 +502,9 @@ def pool_task(config: StudyConfig, pool):
 
 def seeded_learner(config: StudyConfig, pool, seed: int, device):
     """A fresh learner of the study's configuration on ``pool``, seeded with ``seed``."""
-    from ..learner import ActiveLearner
+    from ..learner import make_learner
 
-    return ActiveLearner(pool, seed=seed, device=device, **config.learner_options())
+    return make_learner(config.learner_spec(), pool, seed=seed, device=device)
 
 
 def load_checkpoint(learner, meta: str, tensors: bytes, where: str):
