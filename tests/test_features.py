@@ -325,9 +325,15 @@ def test_the_cli_stores_a_black_box_simulators_trajectories_with_the_pool(tmp_pa
     assert cached and pool.raw_trajectories is not None and len(pool.raw_trajectories) == 20
 
 
-def test_a_saved_learned_run_resumes_exactly(tmp_path, capsys):
-    from torchpref.cli import main
+def test_a_saved_learned_run_resumes_exactly(tmp_path, capsys, monkeypatch):
+    import functools
 
+    import torchpref.learner.neural as learner_module
+    from torchpref.cli import main
+    from torchpref.features.training import pretrain
+
+    # 40 pre-training epochs (of 200) in every run: what is saved and resumed is the same
+    monkeypatch.setattr(learner_module, "pretrain_net", functools.partial(pretrain, epochs=40))
     base = ["run", "--task", "driver", "--pool-size", "100", "--batch-size", "10", "--samples", "50"]
     base += ["--holdout", "40", "--quiet", "--features", "learned", "--ensemble", "2", "--pretrain"]
     assert main([*base, "--queries", "20", "--out", str(tmp_path / "straight.json")]) == 0
