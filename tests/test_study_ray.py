@@ -195,7 +195,7 @@ def test_reproduce_on_a_ray_cluster_ends_with_143_on_sigterm_keeping_the_runs_do
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_a_pool_build_on_the_ray_cluster_at_ray_address_stops_on_ctrl_c_keeping_its_chunks(tmp_path, ray_head):
+def test_a_ray_pool_build_at_ray_address_stops_on_ctrl_c_keeping_its_chunks(tmp_path, ray_head):
     """``pool --backend ray`` joins the cluster that ``RAY_ADDRESS`` names, as ``ray.init`` does;
     Ctrl-C then gives 130 and one line, the chunks written so far kept and no temporary file."""
     address, head, _ = ray_head

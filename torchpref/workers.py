@@ -10,8 +10,12 @@ process of torchpref is started, signalled and stopped the same way:
   orphans. While they run, SIGTERM becomes ``SystemExit(143)`` (:func:`sigterm_raises`); on any
   exception, Ctrl-C included, the queued calls are cancelled and the workers terminated
   (:func:`stop_workers`) before it propagates.
-- :func:`run_ray` runs the same calls as Ray tasks, at most ``workers`` in flight, on a local
-  Ray started on loopback (or the cluster at ``address``) unless Ray is running already.
+- :func:`run_ray` runs the same calls as Ray tasks, at most ``workers`` in flight, on the Ray
+  that :func:`join_ray` connects to; SIGTERM (``SystemExit(143)``) and Ctrl-C end it as they
+  end :func:`run_processes`.
+- :func:`join_ray` is the one place that connects torchpref to Ray (the study's round worker
+  uses it too): a cluster's head, or a local Ray on loopback, with this process's own SIGTERM
+  and Ctrl-C handlers kept.
 - :func:`process_pool` is the executor :func:`run_processes` uses, for callers that submit work
   themselves (then wrap the loop in :func:`sigterm_raises` and call :func:`stop_workers` on an
   exception).
@@ -43,6 +47,7 @@ from .errors import MissingDependencyError
 
 __all__ = [
     "die_with_parent",
+    "join_ray",
     "process_pool",
     "run_processes",
     "run_ray",
@@ -170,6 +175,59 @@ def run_processes(
     ex.shutdown(wait=True)
 
 
+def join_ray(address: str | None = None, cpus: int = 1) -> bool:
+    """Connect this process to Ray, unless it is connected already.
+
+    It joins the cluster whose head is at ``address``, else the one that the ``RAY_ADDRESS``
+    environment variable names (as ``ray.init`` reads it), else starts a local Ray of ``cpus``
+    CPUs on 127.0.0.1 without a dashboard. Ray's usage statistics stay off unless
+    ``RAY_USAGE_STATS_ENABLED`` says otherwise, and the workers' output is not copied here.
+    In the main thread this process's SIGTERM and SIGINT handlers are kept: ``ray.init``
+    replaces SIGTERM's with one that ends the process with status 15, after a native stack
+    dump, wherever it is.
+
+    Args:
+        address: the head's ``host:port`` (as ``ray start --head`` prints it); None or
+            ``"local"``: ``RAY_ADDRESS``'s, else a local Ray.
+        cpus: the CPUs of a local Ray this starts.
+
+    Returns:
+        Whether this call connected (``ray.shutdown()`` is then the caller's, if wanted).
+
+    Raises:
+        MissingDependencyError: Ray is not installed.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise MissingDependencyError(
+            'Ray is not installed; install it with: pip install "torchpref[ray]"'
+        ) from None
+    if ray.is_initialized():
+        return False
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if address in (None, "", "local"):
+        address = os.environ.get("RAY_ADDRESS") or None
+    main = threading.current_thread() is threading.main_thread()
+    kept = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
+    try:
+        if address not in (None, "local"):
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(
+                address=address,
+                num_cpus=max(int(cpus), 1),
+                include_dashboard=False,
+                _node_ip_address="127.0.0.1",
+                log_to_driver=False,
+            )
+    finally:
+        for sig, handler in kept.items():
+            if handler is not None:  # None: not set from Python, nothing to put back
+                signal.signal(sig, handler)
+    return True
+
+
 def run_ray(
     fn: Callable[..., Any],
     calls: Sequence[tuple],
@@ -186,42 +244,34 @@ def run_ray(
         calls: the argument tuples, one per call.
         workers: tasks in flight (and the CPUs of a local Ray this starts).
         finish: called in this process with ``(i, result)`` as each task ends.
-        address: the Ray cluster to join; None: a local Ray on 127.0.0.1 without a dashboard.
-            Ignored when Ray is running already.
+        address: the Ray cluster to join (:func:`join_ray`; None: ``RAY_ADDRESS``'s, else a
+            local Ray of ``workers`` CPUs on 127.0.0.1). Ignored when Ray is connected already.
         shutdown: shut Ray down afterwards if this call started it.
 
     Raises:
         MissingDependencyError: Ray is not installed.
+        BaseException: Ctrl-C, or ``SystemExit(143)`` for SIGTERM (:func:`sigterm_raises`);
+            the tasks in flight end with the connection (at once with ``shutdown``, else when
+            this process ends).
     """
-    try:
-        import ray
-    except ImportError:
-        raise MissingDependencyError(
-            'the ray backend needs Ray; install it with: pip install "torchpref[ray]"'
-        ) from None
-    started = not ray.is_initialized()
-    if started:
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(
-                num_cpus=max(workers, 1),
-                include_dashboard=False,
-                _node_ip_address="127.0.0.1",
-                log_to_driver=False,
-            )
+    started = join_ray(address, cpus=workers)
+    import ray
+
     remote = ray.remote(num_cpus=1)(fn)
+    # No ray.cancel of the tasks in flight on an exception: in Ray 2.61 a cancel racing a task's
+    # reply fails a check that aborts this process (exit 1, forced or not). A job's tasks end
+    # with its connection (ray.shutdown, or this process's exit) all the same.
     try:
-        pending = {}
-        queue = list(enumerate(calls))
-        while queue or pending:
-            while queue and len(pending) < workers:
-                i, args = queue.pop(0)
-                pending[remote.remote(*args)] = i
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                finish(pending.pop(ref), ray.get(ref))
+        with sigterm_raises():
+            pending = {}
+            queue = list(enumerate(calls))
+            while queue or pending:
+                while queue and len(pending) < workers:
+                    i, args = queue.pop(0)
+                    pending[remote.remote(*args)] = i
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    finish(pending.pop(ref), ray.get(ref))
     finally:
         if started and shutdown:
             ray.shutdown()

@@ -163,25 +163,6 @@ class RoundShard:
         return out, times
 
 
-def _join(address: str) -> None:
-    """``ray.init`` at ``address``, keeping this process's own SIGTERM and SIGINT handlers.
-
-    Ray's replace them with ones that end the process at once; the round worker ends after
-    its round on SIGTERM and leaves Ctrl-C to the server.
-    """
-    import signal
-    import threading
-
-    import ray
-
-    main = threading.current_thread() is threading.main_thread()
-    kept = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
-    ray.init(address=address, log_to_driver=False)
-    for sig, handler in kept.items():
-        if handler is not None:
-            signal.signal(sig, handler)
-
-
 class RayRounds:
     """The round worker's side of the shards: which learner lives where, and what each holds.
 
@@ -215,8 +196,9 @@ class RayRounds:
     ):
         import ray
 
-        if not ray.is_initialized():
-            _join(address)
+        from ..workers import join_ray
+
+        join_ray(address)  # this process's SIGTERM and Ctrl-C handlers kept: see join_ray
         self.study = study
         self.config_json, self.device = study.config.to_json(), str(study.device)
         self.population = study.config.population_scoring()
