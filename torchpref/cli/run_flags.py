@@ -37,6 +37,7 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     from .names import (
         DEFAULT_BETA_PRIOR,
         FEATURE_NETS,
+        FEATURES,
         NOISE_MODELS,
         NONBATCH,
         OBJECTIVES,
@@ -217,7 +218,7 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     )
     run.add_argument(
         "--features",
-        choices=["task", "learned", "residual"],
+        choices=FEATURES,
         default="task",
         help="the learner's features: the task's hand-crafted ones, learned from the answers, or "
         "residual (the task's, standardised, plus a small learned part)",

@@ -73,26 +73,20 @@ def save_callback(path: str, extra: dict):
 
 
 def load_saved_run(args, pool, device, task, callbacks, user):
-    """The learner, user and records saved in ``--resume FILE``, over ``pool``."""
+    """The learner, user and records saved in ``--resume FILE``, over ``pool``.
+
+    The file's format picks the learner (:func:`torchpref.learner.load_learner`); learned
+    features' held-out pairs are simulated again (a task-features file carries its own).
+    """
     from torchpref.errors import TorchprefError
-    from torchpref.learner import load_checkpoint
+    from torchpref.experiment import learned_holdout
+    from torchpref.learner import load_learner
 
-    if args.features != "task":
-        from torchpref.experiment import learned_holdout
-        from torchpref.learner.neural import NeuralActiveLearner
-
-        try:
-            learner, saved_user, records = NeuralActiveLearner.resume(
-                args.resume, pool, task, device=device, workers=workers(args), callbacks=callbacks,
-                holdout=learned_holdout(vars(args), pool, task),
-            )  # fmt: skip
-        except TorchprefError as err:
-            raise UsageError(f"--resume {args.resume}: {err}") from None
-        return learner, saved_user if saved_user is not None else user, records
+    run = dict(device=device, task=task, workers=workers(args), callbacks=callbacks)
+    if args.features != "task":  # the saved run's recipe
+        run["holdout"] = learned_holdout(vars(args), pool, task)
     try:
-        saved = load_checkpoint(
-            args.resume, pool, device=device, task=task, workers=workers(args), callbacks=callbacks
-        )
+        learner, saved_user, records = load_learner(args.resume, pool, **run)
     except TorchprefError as err:
         raise UsageError(f"--resume {args.resume}: {err}") from None
-    return saved.learner, saved.user if saved.user is not None else user, list(saved.records)
+    return learner, saved_user if saved_user is not None else user, list(records)

@@ -14,9 +14,9 @@ NAME = "study"
 CREATE_GROUPS = {  # study create --help's sections: dests in order
     "task and pool": ["task", "pool"],
     "the learner": ["method", "queries", "batch_size", "weak", "delta", "seed", "objective", "likelihood",
-                    "beta", "samples", "prefilter", "population", "sampler", "prior", "workers"],
-    "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain",
-                         "feature_net_options", "disagreement", "bayesian_head", "train"],
+                    "beta", "samples", "prefilter", "population", "sampler", "prior", "workers", "features",
+                    "ensemble", "feature_net", "feature_dim", "pretrain", "feature_net_options",
+                    "disagreement", "bayesian_head", "train"],
     "what participants see": ["repeats", "frames", "fps", "no_clips", "public_url", "instructions"],
     "output": ["quiet", "debug"],
 }  # fmt: skip
@@ -24,7 +24,7 @@ CREATE_GROUPS = {  # study create --help's sections: dests in order
 
 def add_parser(sub) -> None:
     """Add ``study`` and its subcommands to the ``subparsers`` object ``sub``."""
-    from .names import FEATURE_NETS, NOISE_MODELS, NONBATCH, OBJECTIVES, PRIORS, SAMPLERS, SELECTORS
+    from .names import FEATURE_NETS, FEATURES, NOISE_MODELS, NONBATCH, OBJECTIVES, PRIORS, SAMPLERS, SELECTORS
     from .names import learner_defaults as _learner_defaults
     from .run_flags import add_learned_flags
 
@@ -67,7 +67,7 @@ def add_parser(sub) -> None:
     create.add_argument("--delta", type=float, default=1.0, help="the tie model's threshold (with --weak)")
     create.add_argument(
         "--features",
-        choices=("task", "learned", "residual"),
+        choices=FEATURES,
         default="task",
         help="learn over the pool's features (task, the default), learned ones (an ensemble of nets) "
         "or residual ones (the task's, standardised, plus a small learned part)",
@@ -231,7 +231,10 @@ def execute_create(args) -> int:
         raise UsageError(
             f"--task {args.task} conflicts with the pool in {args.pool} (task '{pool.task_name}')"
         )
-    learned = {name: getattr(args, name) for name in LEARNED_FLAGS}
+    from .names import LEARNED_OPTIONS
+
+    learned = {name: getattr(args, name) for name in ("ensemble", "feature_net", "feature_dim", "pretrain")}
+    learned.update({name: getattr(args, name) for name in LEARNED_OPTIONS})  # as the spec names them
     try:
         config = study_config(args, pool, learned)
     except SpecError as err:
@@ -241,11 +244,6 @@ def execute_create(args) -> int:
         (study.directory / FILENAME).write_text(instructions, encoding="utf-8")
     print(json.dumps({"study": str(study.directory), "admin_token": admin}))
     return 0
-
-
-# study create's flags of learned features, the study config's (and the learner spec's) fields
-LEARNED_FLAGS = ("ensemble", "feature_net", "feature_dim", "pretrain", "feature_net_options", "disagreement",
-                 "bayesian_head", "train")  # fmt: skip
 
 
 def study_config(args, pool, learned: dict):
