@@ -139,3 +139,17 @@ def test_the_cli_resumes_the_file_before_the_spec(tmp_path, monkeypatch):
         outs[name] = cases.strip(json.loads(out.read_text())["batches"])
     assert outs["learner_neural.safetensors"] == outs[cases.SAVES["run_learned"]]
     assert [b["queries"] for b in outs["learner_neural.safetensors"]] == [5, 10, 15]
+
+
+def test_a_studys_participant_learner_has_the_configs_learned_options(pool):
+    from torchpref.study import StudyConfig
+    from torchpref.study.study import seeded_learner
+
+    config = StudyConfig(
+        task="lds", pool="/p", pool_identity={}, features="residual", ensemble=2, samples=30, batch_size=3,
+        train="epochs=20", bayesian_head=False, disagreement=False,
+    )  # fmt: skip
+    learner = seeded_learner(config, pool, 7, "cpu")
+    assert type(learner) is NeuralActiveLearner and learner.seed == 7
+    assert learner.spec() == make_learner(config.learner_spec(), pool).spec()
+    assert (learner.train_config.epochs, learner.bayesian_head, learner.disagreement) == (20, False, False)
