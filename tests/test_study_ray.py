@@ -139,6 +139,64 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
     assert any(":actor_name:RoundShard" in text for text in logs)  # the draws ran on that cluster
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_with_no_free_cpu_on_the_cluster_the_rounds_run_here_until_it_has_one(
+    tmp_path, ray_head, monkeypatch, driver_pool, capsys
+):
+    """Another job holds the head's one CPU: no shard is started (it would wait for ever); the
+    rounds run here, said in one line; once the CPU is free, the next round goes to a shard.
+    Every batch and state is the local path's."""
+    import ray
+    from ray.util.placement_group import placement_group, remove_placement_group
+
+    from torchpref.workers import join_ray
+
+    address, head, _ = ray_head
+    config = make_config(driver_pool, queries=6, batch_size=2, clips=False)
+    local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
+    for i in range(2):
+        local.add_participant(f"P{i}")
+    local.store.close()
+    shutil.copytree(tmp_path / "local", tmp_path / "ray", ignore=shutil.ignore_patterns("*-shm"))
+    local, remote = Study(tmp_path / "local"), Study(tmp_path / "ray")
+    expected = run_study(local, Scheduler(local))
+    monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
+    assert not ray.is_initialized()
+    try:
+        join_ray(address)
+        held = placement_group([{"CPU": 1}])  # as another job's tasks would hold it
+        assert held.wait(60)
+        used = {}
+
+        def release(r: int, scheduler: Scheduler):
+            used[r] = scheduler.remote is not None
+            if r == 2:  # rounds 0 and 1 ran here
+                remove_placement_group(held)
+                deadline = time.monotonic() + 30
+                while ray.available_resources().get("CPU", 0) < 1:
+                    assert time.monotonic() < deadline, "the CPU was not given back within 30 s"
+                    time.sleep(0.1)
+                scheduler._cluster_retry_at = time.monotonic()  # not CLUSTER_RETRY_S later
+
+        scheduler = Scheduler(remote, ray_address=address)
+        got = run_study(remote, scheduler, before=release)
+        shards = scheduler.remote
+        assert shards is not None and shards.sent == {TOLD: 0, STATE: 2}  # round 2: both sent whole
+        scheduler.close()
+    finally:
+        ray.shutdown()
+    assert used == {0: False, 1: False, 2: False, 3: True, 4: True}  # before each round (4: none due)
+    assert got == expected
+    said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchpref study:")]
+    assert said == [
+        f"torchpref study: the Ray cluster at {address} has no free CPU for the round shards (1 of 1 "
+        "CPU each): 0 of its 1 CPUs free, 1 node; the rounds run here meanwhile (asked again every 30 s)",
+        f"torchpref study: the Ray cluster at {address} has free CPUs again; the rounds run there",
+    ]
+    assert head.poll() is None
+
+
 def _signalled_when(command, ready, sig, cwd, env=None) -> tuple[int, str]:
     """Run ``command`` (its Ctrl-C left at the default), send ``sig`` once ``ready()``, and wait.
 

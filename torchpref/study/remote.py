@@ -32,6 +32,8 @@ import math
 import time
 from typing import Any
 
+from ..errors import TorchprefError
+
 _OPENED: dict[tuple[str, str], tuple[Any, Any]] = {}  # (config JSON, device) -> (config, pool)
 TOLD, STATE = "told", "state"  # what a request sends: the new answers, or a whole state
 MISS = "miss"  # a shard's reply for a learner it does not hold in the state named
@@ -39,6 +41,10 @@ PER_SHARD = 16
 """Participants per shard before a round uses one more, until the shards' own times say: a
 shard's posterior draw has a fixed cost (its sampler's steps) of about as much as this many
 participants' part of a round (measured here: 0.2 to 0.35 s fixed, 9 to 22 ms a participant)."""
+
+
+class NoFreeCPU(TorchprefError, RuntimeError):
+    """The Ray cluster has too few free CPUs for the round shards (its message names them)."""
 
 
 def _opened(config_json: str, device: str):
@@ -178,11 +184,15 @@ class RayRounds:
     Args:
         study: the open study.
         address: the Ray cluster (``host:port`` of its head).
-        shards: how many shards (default: the cluster's free CPUs over ``cpus``, at least 1).
+        shards: how many shards (default: the cluster's free CPUs over ``cpus``).
         cpus: the CPUs each shard (a Ray actor) holds.
         per_shard: participants per shard before a round uses one more (None: measured).
         times: where the shards' call times go and are fitted (a
             :class:`~torchpref.study.scheduler.RoundTimes`; None: :data:`PER_SHARD` throughout).
+
+    Raises:
+        NoFreeCPU: the cluster has fewer free CPUs than the shards need (``shards * cpus``,
+            or ``cpus`` for one), rather than start shards that would wait for them.
     """
 
     def __init__(
@@ -202,8 +212,17 @@ class RayRounds:
         self.study = study
         self.config_json, self.device = study.config.to_json(), str(study.device)
         self.population = study.config.population_scoring()
-        if shards is None:  # the CPUs free now (another job's tasks may hold some)
-            shards = int(ray.available_resources().get("CPU", 0) // cpus)
+        free = ray.available_resources().get("CPU", 0.0)  # another job's tasks may hold some
+        if shards is None:
+            shards = int(free // cpus)
+        if shards < 1 or shards * cpus > free:  # an actor without its CPUs would wait for ever
+            total = ray.cluster_resources().get("CPU", 0.0)
+            nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
+            raise NoFreeCPU(
+                f"the Ray cluster at {address} has no free CPU for the round shards "
+                f"({max(shards, 1)} of {cpus:g} CPU each): {free:g} of its {total:g} CPUs free, "
+                f"{nodes} node{'s' * (nodes != 1)}"
+            )
         self.fixed_per_shard = None if per_shard is None else max(1, int(per_shard))
         self.shard_times = times  # the shards' calls: participants, seconds
         self._actor = ray.remote(num_cpus=cpus)(RoundShard)
@@ -407,4 +426,4 @@ class RayRounds:
             self.resident.pop(pid, None)
 
 
-__all__ = ["MISS", "STATE", "TOLD", "RayRounds", "RoundShard", "state_key"]
+__all__ = ["MISS", "STATE", "TOLD", "NoFreeCPU", "RayRounds", "RoundShard", "state_key"]

@@ -37,6 +37,9 @@ from .study import Study, learner_checkpoint, left_side
 
 MAX_BACKOFF_S = 60.0  # the longest wait between two attempts at a participant's failing batch
 POLL_S = 0.02  # how often an idle round loop looks for another connection's commit
+CLUSTER_RETRY_S = 30.0
+"""While the Ray cluster has no free CPU for the shards, the rounds run here and the cluster is
+asked again this often (seconds)."""
 ROUND_LOG_ENV = "TORCHPREF_STUDY_ROUND_LOG"
 """An environment variable: a file to which every round appends one JSON line (its size, its
 seconds and where they went: ``prepare``, ``ask``, ``store``; on Ray the ask's parts too)."""
@@ -104,6 +107,7 @@ class Scheduler:
         self.planted_repeats = study.config.planted_repeats  # fixed for the study's life
         self.population = study.config.population_scoring()  # how much each round computes
         self.remote = None  # the Ray shards (remote.RayRounds), started at the first round
+        self._cluster_retry_at: float | None = None  # rounds run here until then: no free CPU there
         self.phases: dict = {}  # where the last round's time went (ROUND_LOG_ENV)
 
     # ---- the round loop ----------------------------------------------------------------------
@@ -190,11 +194,31 @@ class Scheduler:
             out.write(json.dumps(line) + "\n")
 
     def shards(self):
-        """The Ray shards that hold the learners (:class:`~torchpref.study.remote.RayRounds`); None: here."""
-        if self.ray_address is not None and self.remote is None:
-            from .remote import RayRounds
+        """The Ray shards that hold the learners (:class:`~torchpref.study.remote.RayRounds`); None: here.
 
+        While the cluster has no free CPU for them, None (the rounds run here, which gives
+        the very same batches), with one line on stderr when that starts and one when it
+        ends; the cluster is asked again every :data:`CLUSTER_RETRY_S` seconds.
+        """
+        if self.ray_address is None or self.remote is not None:
+            return self.remote
+        now = time.monotonic()
+        if self._cluster_retry_at is not None and now < self._cluster_retry_at:
+            return None
+        from .remote import NoFreeCPU, RayRounds
+
+        try:
             self.remote = RayRounds(self.study, self.ray_address, times=RoundTimes(keep=64))
+        except NoFreeCPU as err:
+            if self._cluster_retry_at is None:
+                print(f"torchpref study: {err}; the rounds run here meanwhile (asked again every "
+                      f"{CLUSTER_RETRY_S:g} s)", file=sys.stderr, flush=True)  # fmt: skip
+            self._cluster_retry_at = now + CLUSTER_RETRY_S
+            return None
+        if self._cluster_retry_at is not None:
+            self._cluster_retry_at = None
+            print(f"torchpref study: the Ray cluster at {self.ray_address} has free CPUs again; "
+                  "the rounds run there", file=sys.stderr, flush=True)  # fmt: skip
         return self.remote
 
     def publish(self, running: dict | None) -> None:
