@@ -6,7 +6,8 @@ and saved learner files all build their learner from one
 (:func:`torchpref.learner.make_learner`), whether over the task's features or learned ones.
 
 Each rule of a learner's configuration is stated once, in :mod:`torchpref.spec_rules`, as a
-``check_*`` function that raises :class:`SpecError` (its names are importable from here too).
+``check_*`` function that raises :class:`SpecError` (:mod:`torchpref.spec_errors`); the names
+of both are importable from here too.
 :class:`LearnerSpec` runs them all when it is made; the learners run the same functions on what
 they are given directly (names or objects). An error names the options it is about as terms, so
 each caller words it in its own terms: the library as keywords (``objective="volume_removal"``),
@@ -38,6 +39,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from .spec_errors import SpecError, keyword
 from .spec_rules import (
     BETA_SCORING,
     DEFAULT_DELTA,
@@ -50,7 +52,6 @@ from .spec_rules import (
     TIES,
     TRAIN_OPTIONS,
     TRAIN_PRESETS,
-    SpecError,
     check_batch_size,
     check_count,
     check_delta,
@@ -67,7 +68,6 @@ from .spec_rules import (
     default_batch_size,
     default_objective,
     infers_beta,
-    keyword,
     likelihoods_of,
     options_text,
     parse_options,

@@ -171,9 +171,7 @@ class ActiveLearner(Saving, Asking):
         from .neural import NeuralActiveLearner
 
         if len(args) > 1:
-            raise ValidationError(
-                "with learned features give the learner's options by keyword (after the pool)"
-            )
+            raise ValidationError("with learned features give the options by keyword (after the pool)")
         named = {k: v for k, v in kwargs.items() if k in ("selector", "prior") and isinstance(v, str)}
         check_features(
             "learned", named.get("selector"), kwargs.pop("scoring", "exact"), prior=named.get("prior"),
