@@ -1,4 +1,9 @@
-"""What a learner with learned features learns: the options of ``ActiveLearner(features=...)``."""
+"""What a learner with learned features learns: the options of ``ActiveLearner(features=...)``.
+
+:class:`Learned` is the object a library caller passes; a learner spec
+(:class:`~torchpref.spec.LearnerSpec`, its ``features`` and learned options) makes one with
+:meth:`~torchpref.spec.LearnerSpec.features_object`.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +11,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from torchpref.errors import UnknownNameError, ValidationError
+from torchpref.spec import FEATURES
 
 from .training import TrainConfig
 
@@ -80,7 +86,7 @@ class Residual(Learned):
         return {**super().options(), "residual": True}
 
 
-FEATURE_KINDS = ("learned", "residual", "task")
+FEATURE_KINDS = tuple(sorted(FEATURES))  # the learner spec's kinds of features
 
 
 def learned_spec(features: str | Learned | None) -> Learned | None:
