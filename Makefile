@@ -32,6 +32,18 @@ $(VENV)/.dev: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -qq --no-build-isolation --no-compile "$(TORCH)" -e ".[dev]"
 	touch $@ $(VENV)/.core
 
+# Bytecode of what the suite imports (about 3 300 of the 15 000 installed files, about 11 CPU s),
+# compiled once after the install by importing it in two processes at once, so that pytest's two
+# workers do not each compile torch at their start (a fresh clone's first run, measured: pytest
+# about 10 s faster, the install about 9 s slower). Anything else compiles at its first import.
+WARM_1 = import torch, torch.testing, torch.distributed.tensor, pyro, sympy, torchpref, torchpref.learner, torchpref.pool
+WARM_2 = import ray, scipy.stats, matplotlib.pyplot, tensorboard, playwright.sync_api, gymnasium, pytest, xdist
+$(VENV)/.bytecode: $(VENV)/.dev
+	@PYTHONDONTWRITEBYTECODE= $(BIN)/python -c "$(WARM_1)" & first=$$!; \
+	  PYTHONDONTWRITEBYTECODE= $(BIN)/python -c "$(WARM_2)"; second=$$?; \
+	  wait $$first && exit $$second
+	touch $@
+
 demo: $(VENV)/.core
 	$(BIN)/torchpref run
 
@@ -42,7 +54,7 @@ WORKERS ?= auto
 # project's and the environment's, which pip left uncompiled) is compiled once, at its first
 # import, and its .pyc kept in __pycache__; with the variable set (as some machines set it),
 # every worker and every process a test starts would compile them again, every time.
-test: $(VENV)/.dev
+test: $(VENV)/.dev $(VENV)/.bytecode
 	$(BIN)/ruff check .
 	PYTHONDONTWRITEBYTECODE= OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
