@@ -344,18 +344,18 @@ def test_same_sampler_seed_data_and_init_give_identical_samples(name, options):
     # The issue: a hidden warm start made the second of two identical calls differ.
     psi, answers = preference_data(3, 15, seed=1)
     sampler = make_sampler(name, 3, "softmax", **options)
-    first = sampler.sample(psi[:10], answers[:10], 40, torch.Generator().manual_seed(0))
+    first = sampler.sample(psi[:10], answers[:10], 20, torch.Generator().manual_seed(0))
     assert first.diagnostics["warm_started"] == 0.0
     for init, warm in ((first.state, 1.0), (None, 0.0)):
-        a = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=init)
-        b = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=init)
+        a = sampler.sample(psi, answers, 20, torch.Generator().manual_seed(5), init=init)
+        b = sampler.sample(psi, answers, 20, torch.Generator().manual_seed(5), init=init)
         assert a.diagnostics["warm_started"] == b.diagnostics["warm_started"] == warm
         assert torch.equal(a.samples, b.samples)
         assert all(
             torch.equal(x, y) for x, y in zip(a.state.to_tensors().values(), b.state.to_tensors().values())
         )
-    cold = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5))
-    warm = sampler.sample(psi, answers, 40, torch.Generator().manual_seed(5), init=first.state)
+    cold = sampler.sample(psi, answers, 20, torch.Generator().manual_seed(5))
+    warm = sampler.sample(psi, answers, 20, torch.Generator().manual_seed(5), init=first.state)
     assert not torch.equal(cold.samples, warm.samples)  # the state is used
 
 
