@@ -38,9 +38,10 @@ class StudyConfig:
         features: ``"task"`` (the pool's features), ``"learned"`` (an ensemble of feature
             nets trained on the answers, :class:`~torchpref.features.NeuralActiveLearner`) or
             ``"residual"`` (the pool's task features plus a small learned part).
-        ensemble, feature_net, feature_dim, pretrain, feature_net_options, disagreement,
-            bayesian_head, train: the learned features' options, as the learner spec's
-            (:class:`~torchpref.spec.LearnerSpec`; ``None``: the learner's default).
+        ensemble, feature_net, feature_dim, pretrain: the learned features' members, net, d and
+            pre-training, as the learner spec's (:class:`~torchpref.spec.LearnerSpec`).
+        feature_net_options, disagreement, bayesian_head, train: learned features' own options,
+            as the spec's (``None``: the learner's default).
         clips: whether trajectories have video clips (a task that cannot render has none).
         repeats: queries asked a second time (sides swapped) to measure each participant's
             consistency, one per batch after the first; they are not told to the learner.
