@@ -153,3 +153,18 @@ def test_a_studys_participant_learner_has_the_configs_learned_options(pool):
     assert type(learner) is NeuralActiveLearner and learner.seed == 7
     assert learner.spec() == make_learner(config.learner_spec(), pool).spec()
     assert (learner.train_config.epochs, learner.bayesian_head, learner.disagreement) == (20, False, False)
+
+
+@pytest.mark.parametrize("name", ["learner_neural.safetensors", cases.SAVES["run_learned"]])
+def test_a_learned_option_given_beside_resume_is_checked_against_the_saved_run(name, tmp_path, capsys):
+    """A run records the learned options only when given: one it did not give is its default."""
+    from torchpref.cli import main
+
+    saved = tmp_path / name
+    shutil.copyfile(cases.HERE / name, saved)
+    assert main(["run", "--resume", str(saved), "--queries", "15", "--quiet", "--no-bayesian-head"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"error: --no-bayesian-head conflicts with the run saved in {saved} (no --bayesian-head); "
+        "leave --bayesian-head out to resume it"
+    )

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import argparse
 
-from .common import UsageError
+from .common import UsageError, flag, flag_words
+from .names import LEARNED_OPTIONS
 from .run_checks import workers
 from .run_flags import PARSER_DEFAULTS
 
@@ -32,16 +33,19 @@ def resume_arguments(args):
     saved = dict(meta.get("extra", {}).get("args") or {})
     if not saved:
         raise UsageError(f"--resume {args.resume}: not saved by torchpref run --save (no run flags in it)")
+    for key in LEARNED_OPTIONS:  # recorded only when given (torchpref.experiment.recorded)
+        saved.setdefault(key, None)
     merged = argparse.Namespace(**vars(args))
     for key, value in saved.items():
         if key in RESUME_OWN:
             continue
         given = getattr(args, key, None)
         if key in PARSER_DEFAULTS and given != PARSER_DEFAULTS[key] and given != value:
-            flag = "--" + key.replace("_", "-")
+            word, name = flag_words(args), flag(key)
+            was = word(key, value) if value is not None else f"no {name}"
             raise UsageError(
-                f"{flag} {given} conflicts with the run saved in {args.resume} ({flag} {value}); "
-                f"leave {flag} out to resume it"
+                f"{word(key, given)} conflicts with the run saved in {args.resume} ({was}); "
+                f"leave {name} out to resume it"
             )
         setattr(merged, key, value)
     if args.queries == PARSER_DEFAULTS.get("queries"):
