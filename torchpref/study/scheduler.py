@@ -37,6 +37,9 @@ from .study import Study, learner_checkpoint, left_side
 
 MAX_BACKOFF_S = 60.0  # the longest wait between two attempts at a participant's failing batch
 POLL_S = 0.02  # how often an idle round loop looks for another connection's commit
+STORE_AT_ONCE = 32
+"""A round stores this many participants' batches in one transaction (one sync to disk), so that
+the server's writes wait behind no long one."""
 CLUSTER_RETRY_S = 30.0
 """While the Ray cluster has no free CPU for the shards, the rounds run here and the cluster is
 asked again this often (seconds)."""
@@ -286,17 +289,31 @@ class Scheduler:
         self.phases = {"prepare": asked - began, "ask": stored - asked, "asked": len(ready)}
         if self.remote is not None:
             self.phases.update(self.remote.last)
+        todo = []  # (participant, learner, add_batches' arguments)
         for (participant, _, learning, queries, *_), (ids, indices, learner, checkpoint) in zip(
             ready, batches
         ):
             try:
-                added = self._store_batch(participant, learner, learning, queries, ids, indices, checkpoint)
+                args = self._batch(participant, learner, learning, queries, ids, indices, checkpoint)
+                todo.append((participant, learner, args))
             except Exception as err:
                 self._fail(participant.id, err, errors)
+        for start in range(0, len(todo), STORE_AT_ONCE):
+            group = todo[start : start + STORE_AT_ONCE]
+            try:
+                results = self.study.store.add_batches([args for *_, args in group])
+            except Exception as err:
+                for participant, *_ in group:
+                    self._fail(participant.id, err, errors)
                 continue
-            self._succeeded(participant.id)
-            if added:
-                out[participant.id] = added
+            for (participant, learner, _), added in zip(group, results):
+                if isinstance(added, StaleBatch):  # the next attempt rebuilds it from the database
+                    self.learners.pop(participant.id, None)
+                else:
+                    self.learners[participant.id] = learner
+                    if added:
+                        out[participant.id] = added
+                self._succeeded(participant.id)
         self.phases["store"] = time.perf_counter() - stored
         return out
 
@@ -371,9 +388,14 @@ class Scheduler:
         batches = ask_together(learners, sizes, self.population)
         return [(b.ids.tolist(), b.indices.tolist(), learner, None) for b, learner in zip(batches, learners)]
 
-    def _store_batch(
+    def _batch(
         self, participant: Participant, learner, learning, queries, ids, indices, checkpoint=None
-    ) -> list[Query]:
+    ) -> tuple:
+        """:meth:`Store.add_batches`' arguments for one participant's batch.
+
+        Its rows (a planted repeat among them, every side drawn, clips rendered where missing)
+        and the learner's checkpoint after it.
+        """
         config = self.study.config
         batch_no = queries[-1].batch + 1 if queries else 0
         rows = [{"learner_id": q, "pool_index": i} for q, i in zip(ids, indices)]
@@ -384,14 +406,7 @@ class Scheduler:
             row.setdefault("left_side", left_side(config.seed, participant.number, len(queries) + i))
         if config.clips:
             self._ensure_clips([row["pool_index"] for row in rows])
-        checkpoint, store = checkpoint or learner_checkpoint(learner), self.study.store
-        try:
-            added = store.add_batch(participant.id, batch_no, rows, checkpoint, expected=len(queries))
-        except StaleBatch:
-            self.learners.pop(participant.id, None)  # the next attempt rebuilds it from the database
-            return []
-        self.learners[participant.id] = learner
-        return added
+        return participant.id, batch_no, rows, checkpoint or learner_checkpoint(learner), len(queries)
 
     def _repeat(self, participant: Participant, learning, queries, batch_no: int):
         """``(position, row)`` of the repeat planted in this batch, or None.

@@ -415,28 +415,53 @@ class Store(Database):
             StaleBatch: the participant's queries changed meanwhile (another process, such as a
                 terminal session beside the server, handed out a batch first); nothing is stored.
         """
-        now = time.time()
         with self.transaction() as db:
-            start = db.execute("SELECT COUNT(*) FROM queries WHERE participant = ?", (pid,)).fetchone()[0]
-            answered = db.execute("SELECT COUNT(*) FROM answers WHERE participant = ?", (pid,)).fetchone()[0]
-            if start != expected or answered != start:
-                raise StaleBatch(
-                    f"participant {pid} now has {start} queries ({answered} answered), not the {expected} "
-                    "this batch was chosen after; another process handed out their next batch"
-                )
-            out = []
-            for i, row in enumerate(rows):
-                query = Query(
-                    f"q{secrets.token_hex(8)}", pid, start + i, batch, int(row["learner_id"]),
-                    int(row["pool_index"]), int(row["left_side"]), now, None, row.get("repeat_of"),
-                )  # fmt: skip
-                db.execute(
-                    "INSERT INTO queries (id, participant, seq, batch, learner_id, pool_index, left_side, "
-                    "created_at, shown_at, repeat_of) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    query_row(query),
-                )
-                out.append(query)
-            self._put_checkpoint(db, pid, batch, checkpoint, now)
+            return self._add_batch(db, pid, batch, rows, checkpoint, expected, time.time())
+
+    def _add_batch(
+        self, db, pid: str, batch: int, rows, checkpoint, expected: int, now: float
+    ) -> list[Query]:
+        """:meth:`add_batch`'s statements, in the transaction ``db`` (nothing written when stale)."""
+        start = db.execute("SELECT COUNT(*) FROM queries WHERE participant = ?", (pid,)).fetchone()[0]
+        answered = db.execute("SELECT COUNT(*) FROM answers WHERE participant = ?", (pid,)).fetchone()[0]
+        if start != expected or answered != start:
+            raise StaleBatch(
+                f"participant {pid} now has {start} queries ({answered} answered), not the {expected} "
+                "this batch was chosen after; another process handed out their next batch"
+            )
+        out = []
+        for i, row in enumerate(rows):
+            query = Query(
+                f"q{secrets.token_hex(8)}", pid, start + i, batch, int(row["learner_id"]),
+                int(row["pool_index"]), int(row["left_side"]), now, None, row.get("repeat_of"),
+            )  # fmt: skip
+            db.execute(
+                "INSERT INTO queries (id, participant, seq, batch, learner_id, pool_index, left_side, "
+                "created_at, shown_at, repeat_of) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                query_row(query),
+            )
+            out.append(query)
+        self._put_checkpoint(db, pid, batch, checkpoint, now)
+        return out
+
+    def add_batches(
+        self, batches: list[tuple[str, int, list[dict[str, Any]], tuple[int, str, bytes], int]]
+    ) -> list[list[Query] | StaleBatch]:
+        """Hand out several participants' batches (each :meth:`add_batch`'s arguments) in one transaction.
+
+        One commit (one sync to disk) for them all, as a round stores its batches; a stale one
+        (see :meth:`add_batch`) is left out and the others are stored.
+
+        Returns:
+            Per batch, its queries, or the :class:`StaleBatch` that says why it was left out.
+        """
+        now, out = time.time(), []
+        with self.transaction() as db:
+            for pid, batch, rows, checkpoint, expected in batches:
+                try:
+                    out.append(self._add_batch(db, pid, batch, rows, checkpoint, expected, now))
+                except StaleBatch as stale:
+                    out.append(stale)
         return out
 
     def put_checkpoint(self, pid: str, batch: int, checkpoint: tuple[int, str, bytes]) -> None:
