@@ -146,6 +146,7 @@ def test_with_no_free_cpu_on_the_cluster_the_rounds_run_here_until_it_has_one(
 ):
     """Another job holds the head's one CPU: no shard is started (it would wait for ever); the
     rounds run here, said in one line; once the CPU is free, the next round goes to a shard.
+    When that shard is lost and its CPU taken before a new one starts, the round runs here too.
     Every batch and state is the local path's."""
     import ray
     from ray.util.placement_group import placement_group, remove_placement_group
@@ -153,7 +154,7 @@ def test_with_no_free_cpu_on_the_cluster_the_rounds_run_here_until_it_has_one(
     from torchpref.workers import join_ray
 
     address, head, _ = ray_head
-    config = make_config(driver_pool, queries=6, batch_size=2, clips=False)
+    config = make_config(driver_pool, queries=8, batch_size=2, clips=False)
     local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
     for i in range(2):
         local.add_participant(f"P{i}")
@@ -162,38 +163,60 @@ def test_with_no_free_cpu_on_the_cluster_the_rounds_run_here_until_it_has_one(
     local, remote = Study(tmp_path / "local"), Study(tmp_path / "ray")
     expected = run_study(local, Scheduler(local))
     monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
+    monkeypatch.setattr("torchpref.study.remote.RELEASE_S", 0.5)  # the CPU is taken: no need to wait
     assert not ray.is_initialized()
+    held = []
+
+    def hold_the_cpu():  # as another job's tasks would
+        deadline = time.monotonic() + 30
+        while ray.available_resources().get("CPU", 0) < 1:
+            assert time.monotonic() < deadline, "the head's CPU was not free within 30 s"
+            time.sleep(0.1)
+        held.append(placement_group([{"CPU": 1}]))
+        assert held[-1].wait(60)
+
     try:
         join_ray(address)
-        held = placement_group([{"CPU": 1}])  # as another job's tasks would hold it
-        assert held.wait(60)
-        used = {}
+        hold_the_cpu()
+        used, seen = {}, {}
 
-        def release(r: int, scheduler: Scheduler):
+        def upset(r: int, scheduler: Scheduler):
             used[r] = scheduler.remote is not None
-            if r == 2:  # rounds 0 and 1 ran here
-                remove_placement_group(held)
-                deadline = time.monotonic() + 30
+            if r == 2:  # rounds 0 and 1 ran here; the CPU is given back
+                remove_placement_group(held.pop())
                 while ray.available_resources().get("CPU", 0) < 1:
-                    assert time.monotonic() < deadline, "the CPU was not given back within 30 s"
                     time.sleep(0.1)
                 scheduler._cluster_retry_at = time.monotonic()  # not CLUSTER_RETRY_S later
+            elif r == 3:  # round 2 ran on a shard; it is lost, and its CPU taken
+                seen["shards"] = scheduler.remote
+                ray.kill(scheduler.remote.shards[0], no_restart=True)
+                hold_the_cpu()
 
         scheduler = Scheduler(remote, ray_address=address)
-        got = run_study(remote, scheduler, before=release)
-        shards = scheduler.remote
-        assert shards is not None and shards.sent == {TOLD: 0, STATE: 2}  # round 2: both sent whole
+        got = run_study(remote, scheduler, before=upset)
         scheduler.close()
     finally:
+        for group in held:
+            remove_placement_group(group)
         ray.shutdown()
-    assert used == {0: False, 1: False, 2: False, 3: True, 4: True}  # before each round (4: none due)
+    assert used == {
+        0: False,
+        1: False,
+        2: False,
+        3: True,
+        4: False,
+        5: False,
+    }  # before each round (5: none due)
+    shards = seen["shards"]
+    assert shards.sent == {TOLD: 2, STATE: 2} and shards.replaced == 0  # round 2 whole, round 3 told: lost
     assert got == expected
     said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchpref study:")]
-    assert said == [
+    none_free = (
         f"torchpref study: the Ray cluster at {address} has no free CPU for the round shards (1 of 1 "
-        "CPU each): 0 of its 1 CPUs free, 1 node; the rounds run here meanwhile (asked again every 30 s)",
-        f"torchpref study: the Ray cluster at {address} has free CPUs again; the rounds run there",
-    ]
+        "CPU each): 0 of its 1 CPUs free, 1 node; the rounds run here meanwhile (asked again every 30 s)"
+    )
+    again = f"torchpref study: the Ray cluster at {address} has free CPUs again; the rounds run there"
+    assert said == [none_free, again, none_free]
     assert head.poll() is None
 
 

@@ -43,6 +43,10 @@ shard's posterior draw has a fixed cost (its sampler's steps) of about as much a
 participants' part of a round (measured here: 0.2 to 0.35 s fixed, 9 to 22 ms a participant)."""
 
 
+RELEASE_S = 10.0
+"""How long a lost shard's replacement waits for Ray to show its CPUs free again (seconds)."""
+
+
 class NoFreeCPU(TorchprefError, RuntimeError):
     """The Ray cluster has too few free CPUs for the round shards (its message names them)."""
 
@@ -192,7 +196,8 @@ class RayRounds:
 
     Raises:
         NoFreeCPU: the cluster has fewer free CPUs than the shards need (``shards * cpus``,
-            or ``cpus`` for one), rather than start shards that would wait for them.
+            or ``cpus`` for one), rather than start shards that would wait for them; from
+            :meth:`ask` likewise when a lost shard's CPU was taken before its replacement.
     """
 
     def __init__(
@@ -212,17 +217,11 @@ class RayRounds:
         self.study = study
         self.config_json, self.device = study.config.to_json(), str(study.device)
         self.population = study.config.population_scoring()
+        self.address, self.cpus = address, cpus
         free = ray.available_resources().get("CPU", 0.0)  # another job's tasks may hold some
         if shards is None:
             shards = int(free // cpus)
-        if shards < 1 or shards * cpus > free:  # an actor without its CPUs would wait for ever
-            total = ray.cluster_resources().get("CPU", 0.0)
-            nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
-            raise NoFreeCPU(
-                f"the Ray cluster at {address} has no free CPU for the round shards "
-                f"({max(shards, 1)} of {cpus:g} CPU each): {free:g} of its {total:g} CPUs free, "
-                f"{nodes} node{'s' * (nodes != 1)}"
-            )
+        self._check_free(max(shards, 1), free)
         self.fixed_per_shard = None if per_shard is None else max(1, int(per_shard))
         self.shard_times = times  # the shards' calls: participants, seconds
         self._actor = ray.remote(num_cpus=cpus)(RoundShard)
@@ -411,6 +410,22 @@ class RayRounds:
                 ray.kill(actor, no_restart=True)
         self.shards, self.home, self.resident, self.drops, self._primed = [], {}, {}, {}, set()
 
+    def _check_free(self, shards: int, free: float) -> None:
+        """Raise :class:`NoFreeCPU` unless ``free`` CPUs hold ``shards`` shards.
+
+        An actor without its CPUs would wait for them for ever, and the round with it.
+        """
+        import ray
+
+        if shards * self.cpus <= free:
+            return
+        total = ray.cluster_resources().get("CPU", 0.0)
+        nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
+        raise NoFreeCPU(
+            f"the Ray cluster at {self.address} has no free CPU for the round shards ({shards} of "
+            f"{self.cpus:g} CPU each): {free:g} of its {total:g} CPUs free, {nodes} node{'s' * (nodes != 1)}"
+        )
+
     def _replace(self, shard: int) -> None:
         import contextlib
 
@@ -418,6 +433,10 @@ class RayRounds:
 
         with contextlib.suppress(Exception):  # gone already, as a rule
             ray.kill(self.shards[shard], no_restart=True)
+        deadline = time.monotonic() + RELEASE_S  # Ray gives a dead actor's CPUs back a moment later
+        while (free := ray.available_resources().get("CPU", 0.0)) < self.cpus and time.monotonic() < deadline:
+            time.sleep(0.05)
+        self._check_free(1, free)  # else another job took its CPU: a new shard would wait for ever
         self.shards[shard] = self._new_shard()
         self._primed.discard(shard)
         self.replaced += 1

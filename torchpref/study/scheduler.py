@@ -213,16 +213,20 @@ class Scheduler:
         try:
             self.remote = RayRounds(self.study, self.ray_address, times=RoundTimes(keep=64))
         except NoFreeCPU as err:
-            if self._cluster_retry_at is None:
-                print(f"torchpref study: {err}; the rounds run here meanwhile (asked again every "
-                      f"{CLUSTER_RETRY_S:g} s)", file=sys.stderr, flush=True)  # fmt: skip
-            self._cluster_retry_at = now + CLUSTER_RETRY_S
+            self._without_cluster(err)
             return None
         if self._cluster_retry_at is not None:
             self._cluster_retry_at = None
             print(f"torchpref study: the Ray cluster at {self.ray_address} has free CPUs again; "
                   "the rounds run there", file=sys.stderr, flush=True)  # fmt: skip
         return self.remote
+
+    def _without_cluster(self, err: Exception) -> None:
+        """Run the rounds here for :data:`CLUSTER_RETRY_S` (said once until the cluster is back)."""
+        if self._cluster_retry_at is None:
+            print(f"torchpref study: {err}; the rounds run here meanwhile (asked again every "
+                  f"{CLUSTER_RETRY_S:g} s)", file=sys.stderr, flush=True)  # fmt: skip
+        self._cluster_retry_at = time.monotonic() + CLUSTER_RETRY_S
 
     def publish(self, running: dict | None) -> None:
         """Store the loop's state in the database (:meth:`Store.round_state` reads it).
@@ -382,7 +386,13 @@ class Scheduler:
         learners, sizes = [r[1] for r in ready], [r[4] for r in ready]
         remote = self.shards()
         if remote is not None:
-            return remote.ask([r[0] for r in ready], learners, sizes, [r[5] for r in ready])
+            from .remote import NoFreeCPU
+
+            try:
+                return remote.ask([r[0] for r in ready], learners, sizes, [r[5] for r in ready])
+            except NoFreeCPU as err:  # a lost shard's CPU was taken: here, with the learners as they are
+                self.close()
+                self._without_cluster(err)
         from ..learner.batched import ask_together
 
         batches = ask_together(learners, sizes, self.population)
