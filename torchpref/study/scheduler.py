@@ -266,7 +266,8 @@ class Scheduler:
 
         Each participant's learner takes the answers it has not seen; then the batches of all
         of them are chosen in one call (posteriors sampled and the pool scored as batched
-        tensors), and each is stored with its learner's checkpoint in its own transaction.
+        tensors), and each is stored with its learner's checkpoint, up to :data:`STORE_AT_ONCE`
+        of them in one transaction (a stale batch is left out alone: :meth:`Store.add_batches`).
         With ``errors="log"`` (the server's way) a participant whose step fails is logged and
         left for the next request to retry; ``errors="raise"`` raises it.
 
