@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from torchpref.errors import UnknownNameError, ValidationError
-from torchpref.spec import FEATURES
+from torchpref.spec_rules import FEATURES
 
 from .training import TrainConfig
 
