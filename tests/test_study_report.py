@@ -67,6 +67,8 @@ def test_report_page_embeds_every_figure_and_tables_the_alignment(answered, tmp_
         assert f"| {row['name']} |" in text and f"{row['alignment']:.3f}" in text
     header = text.splitlines()[text.splitlines().index("## Participants") + 2]
     assert header.startswith("| participant |") and "| alignment |" in header
+    # a study with a fixed beta has no carefulness to report (the inferred-beta study's test has it)
+    assert "carefulness" not in text and "rationality β" not in text
 
 
 def test_truth_by_id_equals_truth_by_name(answered):
@@ -197,7 +199,7 @@ def test_population_experiment_quick_mode(tmp_path, capsys):
     assert (tmp_path / "report" / "report.md").is_file() and (tmp_path / "truth.json").is_file()
 
 
-def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path, driver_pool, answered):
+def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path, driver_pool):
     pool = QueryPool.load(driver_pool)
     config = StudyConfig(
         task="driver",
@@ -225,7 +227,3 @@ def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path
         low, high = row["beta_interval"]
         assert low < row["beta_mean"] < high
         assert f"{row['beta_mean']:.3g} ({low:.3g} to {high:.3g})" in text
-    # a study with a fixed beta has no carefulness to report
-    fixed, _ = answered
-    fixed_page = write_report(fixed, tmp_path / "fixed", max_frames=5).read_text()
-    assert "carefulness" not in fixed_page and "rationality β" not in fixed_page
