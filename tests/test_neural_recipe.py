@@ -168,3 +168,12 @@ def test_a_learned_option_given_beside_resume_is_checked_against_the_saved_run(n
         f"error: --no-bayesian-head conflicts with the run saved in {saved} (no --bayesian-head); "
         "leave --bayesian-head out to resume it"
     )
+
+
+def test_either_learners_spec_makes_a_learner_of_the_same_configuration(pool):
+    spec = LearnerSpec(method="dpp", samples=30, batch_size=3, prior="sphere", beta=2.0)
+    learner = make_learner(spec, pool, seed=3)
+    made = learner.spec()
+    got = (made.method, made.prior, made.beta, made.samples, made.features)
+    assert got == ("dpp", "sphere", 2.0, 30, "task")
+    assert make_learner(made, pool, seed=3).config() == learner.config()

@@ -65,6 +65,17 @@ class Saving:
             **({"synthesis": self.synthesis} if self.synthesis != "auto" else {}),  # files before it: auto
         }
 
+    def spec(self) -> LearnerSpec:
+        """The learner's recipe, :class:`~torchpref.spec.LearnerSpec`, of its :meth:`config`.
+
+        Names and plain options only: a selector's or sampler's own options (a DPP's ``gamma``,
+        the chains) are the file's, beside it (:func:`~torchpref.learner.load_checkpoint`).
+
+        Raises:
+            UnsupportedError: a part given as an object that cannot be named (see :meth:`config`).
+        """
+        return LearnerSpec.from_config(self.config())
+
     def _selector_config(self) -> dict[str, Any]:
         if self.selector is None:
             if self.task is not None and spec_identity(self.task.spec()) != spec_identity(self.pool.spec):
