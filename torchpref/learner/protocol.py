@@ -12,6 +12,7 @@ from .records import Batch, BatchRecord
 
 if TYPE_CHECKING:
     from ..pool import QueryPool
+    from ..spec import LearnerSpec
     from ..users import User
 
 
@@ -63,3 +64,6 @@ class Learner(Protocol):
 
     def save(self, path: str | os.PathLike, **kwargs: Any) -> None:
         """Write the learner to one self-checking file (see :mod:`torchpref.learner.files`)."""
+
+    def spec(self) -> LearnerSpec:
+        """The learner's recipe (:func:`~torchpref.learner.make_learner` builds one from it)."""
