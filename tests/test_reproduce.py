@@ -47,7 +47,10 @@ def test_every_experiment_has_a_config_and_a_quick_section():
         load_config(name), load_config(name, quick=True)
 
 
-def test_lds_quick_writes_plots_and_tables_with_every_method_and_resumes(tmp_path):
+def test_lds_quick_writes_plots_and_tables_with_every_method_and_resumes(tmp_path, monkeypatch):
+    import importlib
+
+    report_module = importlib.import_module("torchpref.reproduce.report")  # the module, not the function
     first = run_quick("lds", tmp_path)
     runs = plan_runs(load_config("lds", quick=True))
     assert first["failed"] == [] and first["ran"] == len(runs) == 2 * 9
@@ -64,12 +67,19 @@ def test_lds_quick_writes_plots_and_tables_with_every_method_and_resumes(tmp_pat
     run = json.loads((folder / "successive_elimination" / "seed_0.json").read_text())
     assert {"config", "batches", "w_true"} <= set(run)
     assert run["reproduce"]["command"].startswith("torchpref run --task lds")
-    # resume: a second call finds every run and does no work
+    # resume: a second call finds every run and does no work. Its report and the --report-only
+    # one ask for the same two plots, of the same runs read back the same way as the first's
+    # (drawn and checked above): they are recorded here, not drawn again (~2 CPU s each)
+    asked = []
+    record = lambda curves, path, **kw: asked.append((path, kw["x"]))  # noqa: E731
+    monkeypatch.setattr(report_module, "plot_curves", record)
     again = run_quick("lds", tmp_path)
     assert again["ran"] == 0 and again["existing"] == len(runs)
     (folder / "wilcoxon.md").unlink()
     assert main(["reproduce", "lds", "--quick", "--out", str(tmp_path), "--report-only"]) == 0
     assert (folder / "wilcoxon.md").read_text() == wilcoxon
+    plots = [(folder / f"alignment_vs_{x}.png", x) for x in ("queries", "seconds")]
+    assert asked == plots + plots
 
 
 def test_runs_under_one_seed_are_paired(batch_size_runs):
