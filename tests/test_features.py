@@ -390,7 +390,9 @@ def test_the_cli_learns_features(tmp_path, capsys):
     assert main([*args[:-9], "--features", "learned", "--ensemble", "0"]) == 2
 
 
-def test_the_quick_experiment_runs(tmp_path):
+def test_the_quick_experiment_runs(tmp_path, monkeypatch):
+    from torchpref.reproduce import neural_features
+
     from .conftest import script_module
 
     args = ["--quick", "--targets", "T2", "--learners", "hand", "residual", "--out", str(tmp_path)]
@@ -404,9 +406,14 @@ def test_the_quick_experiment_runs(tmp_path):
         shares = [s for r in result["runs"] if r["learner"] == "residual" for s in r["learned_share"]]
         assert shares and all(0.0 <= s <= 1.0 for s in shares)
         assert (tmp_path / "accuracy_T2.png").stat().st_size > 0 and (tmp_path / "table.md").exists()
-        # a second run reads the finished runs back instead of repeating them
+        # a second run reads the finished runs back instead of repeating them; its report asks
+        # for the same plots (recorded here, not drawn again: the first run's are checked above)
+        drawn = sorted(p.name for p in tmp_path.glob("*.png"))
+        asked = []
+        monkeypatch.setattr(neural_features, "plot", lambda summary, path, *a, **kw: asked.append(path.name))
         again = module.main(args)
     assert [r["accuracy"] for r in again["runs"]] == [r["accuracy"] for r in result["runs"]]
+    assert sorted(asked) == drawn
 
 
 def test_the_offline_fit_experiment_runs(capsys):
