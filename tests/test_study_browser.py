@@ -58,8 +58,12 @@ def server(study):
     folder, _ = study
     log = folder.parent / "serve.log"
     # a fork of this process (torch imported already), SIGTERMed as a real server; the installed
-    # command's own start is tests/test_cli_study_links.py's
-    proc = CommandFork(["study", "serve", str(folder), "--host", "127.0.0.1", "--port", "0"], stderr=log)
+    # command's own start is tests/test_cli_study_links.py's. Its rounds run in a thread of the
+    # server (the round process's loop, without a spawned interpreter importing torch): the
+    # round process is the subject of tests/test_study_rounds.py, test_study_crash.py and
+    # test_study_load.py
+    command = ["study", "serve", str(folder), "--host", "127.0.0.1", "--port", "0", "--rounds", "thread"]
+    proc = CommandFork(command, stderr=log)
     try:
         line, deadline = "", time.monotonic() + 60
         with selectors.DefaultSelector() as sel:
