@@ -21,6 +21,10 @@ a round moves to another shard, and when a shard was lost (a new actor then take
 A learner's random streams live in the learner, so every participant gets the very queries and
 states the local path gives.
 
+While the cluster has no free CPU for a shard (at the start, or for a lost shard's
+replacement), no shard is started, since one would wait for its CPU for ever: :class:`NoFreeCPU`
+says so, and the scheduler runs the rounds in the worker meanwhile (the very same batches).
+
 A shard opens the study's pool by its path: the cluster's nodes must see the pool folder at the
 same path (the machine itself, or a shared filesystem).
 """
