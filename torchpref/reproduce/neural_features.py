@@ -188,7 +188,7 @@ QUICK = {
 }  # fmt: skip
 LEARNERS = ("hand", "residual", "learned")  # hand-crafted (Bayesian), residual, purely learned
 QUERIES = {"active": "successive_elimination", "random": "random"}
-# ablations of the residual learner with active querying (name -> learner options)
+# ablations of the residual learner with active querying (name -> its learner spec's options)
 ABLATIONS: dict[str, dict[str, Any]] = {
     "legacy_training": {"train": "legacy"},
     "no_disagreement": {"disagreement": False},
@@ -226,10 +226,11 @@ def run_one(target: str, learner: str, query: str, seed: int, cfg: dict, variant
         trajectories; 1: the true best).
     """
     torch.set_num_threads(1)
-    from torchpref import ActiveLearner, SimulatedUser
-    from torchpref.features import HeldOut, Learned, NeuralActiveLearner, Residual, TaskFeatures, spearman
-    from torchpref.features.training import TrainConfig
+    from torchpref import SimulatedUser
+    from torchpref.features import HeldOut, TaskFeatures, spearman
     from torchpref.features.trajectories import TrajectorySource
+    from torchpref.learner import make_learner
+    from torchpref.spec import LearnerSpec
     from torchpref.users import random_w_true
 
     start = time.perf_counter()
@@ -245,13 +246,14 @@ def run_one(target: str, learner: str, query: str, seed: int, cfg: dict, variant
     truth = holdout.psi @ w_true >= 0
     r_true_hold, r_true_pool = holdout.phi @ w_true, phi_pool @ w_true
     user = SimulatedUser(w_true, beta=cfg["beta"], seed=seed)
-    options = ABLATIONS[variant] if variant else {}
-    common = dict(
-        selector=QUERIES[query], objective="information_gain", beta=cfg["beta"], batch_size=cfg["batch"],
-        num_samples=cfg["samples"], seed=seed,
+    ablation = ABLATIONS[variant] if variant else {}
+    learned = {} if learner == "hand" else {"ensemble": cfg["ensemble"], **ablation}
+    spec = LearnerSpec(
+        method=QUERIES[query], objective="information_gain", beta=cfg["beta"], batch_size=cfg["batch"],
+        samples=cfg["samples"], features="task" if learner == "hand" else learner, **learned,
     )  # fmt: skip
+    model = make_learner(spec, pool, task=None if learner == "hand" else task, seed=seed)
     if learner == "hand":
-        model = ActiveLearner(pool, **common)
         task_map = TaskFeatures(task)
         phi_hold = features_of(holdout.source, task_map)
         phi_task_pool = features_of(source, task_map)
@@ -261,11 +263,6 @@ def run_one(target: str, learner: str, query: str, seed: int, cfg: dict, variant
             return phi_hold @ w, phi_task_pool @ w
 
     else:
-        train = TrainConfig.legacy() if options.get("train") == "legacy" else TrainConfig()
-        extra = {k: v for k, v in options.items() if k != "train"}
-        kind = Residual if learner == "residual" else Learned
-        spec = kind(ensemble=cfg["ensemble"], train=train, **extra)
-        model = NeuralActiveLearner(pool, task, **spec.options(), **common)
 
         def rewards():
             return model.reward(holdout.source).cpu(), model.reward(model.source).cpu()
