@@ -116,14 +116,22 @@ def main() -> None:
                     )
                     row[gradient] = (result, time.perf_counter() - start)
                 figures = {
-                    "task": name, "objective": a.objective, "M": a.M, "quick": a.quick, "query": q,
-                    "first_in_process": first_default_call, "load": os.getloadavg()[0],
+                    "task": name,
+                    "objective": a.objective,
+                    "M": a.M,
+                    "quick": a.quick,
+                    "query": q,
+                    "first_in_process": first_default_call,
+                    "load": os.getloadavg()[0],
                 }
                 first_default_call = False
                 for gradient, (result, seconds) in row.items():
                     figures[gradient] = {
-                        "value": result.value, "pool_value": result.pool_value, "seconds": seconds,
-                        "gradient": result.gradient, "source": result.source,
+                        "value": result.value,
+                        "pool_value": result.pool_value,
+                        "seconds": seconds,
+                        "gradient": result.gradient,
+                        "source": result.source,
                     }
                 done[q] = figures
                 if a.rows:
@@ -157,8 +165,11 @@ def main() -> None:
             }
             paper = [r["finite_difference"] for r in rows if "finite_difference" in r]
             if paper and len(paper) == len(rows):
-                ratios = [r["auto"]["value"] / r["finite_difference"]["value"] for r in rows
-                          if r["finite_difference"]["value"] > 0]
+                ratios = [
+                    r["auto"]["value"] / r["finite_difference"]["value"]
+                    for r in rows
+                    if r["finite_difference"]["value"] > 0
+                ]
                 paper_s = statistics.median(f["seconds"] for f in paper)
                 record.update(
                     paper_median_s=round(paper_s, 3),
