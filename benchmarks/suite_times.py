@@ -63,18 +63,19 @@ def main(argv: list[str]) -> int:
         return 2
     runs = [load(Path(a)) for a in argv]
     names = sorted(set().union(*runs), key=lambda n: -max(r.get(n, {}).get("cpu_s", 0) for r in runs))
-    head = "| file | tests | wall s | CPU s |" if len(runs) == 1 else (
-        "| file | tests before | wall s before | CPU s before | tests after | wall s after | CPU s after |"
-    )
+    two = "| file | tests before | wall s before | CPU s before | tests after | wall s after | CPU s after |"
+    head = "| file | tests | wall s | CPU s |" if len(runs) == 1 else two
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     for name in names:
         cells = []
         for run in runs:
             row = run.get(name)
-            cells += ["-", "-", "-"] if row is None else [
-                str(int(row["tests"])), f"{row['wall_s']:.1f}", f"{row['cpu_s']:.1f}"
-            ]
+            cells += (
+                ["-", "-", "-"]
+                if row is None
+                else [str(int(row["tests"])), f"{row['wall_s']:.1f}", f"{row['cpu_s']:.1f}"]
+            )
         print(f"| {name} | " + " | ".join(cells) + " |")
     cells = []
     for run in runs:
