@@ -60,6 +60,17 @@ def run_study(
     return out
 
 
+def twin_studies(tmp_path, pool, participants: int, **config) -> tuple[Study, Study]:
+    """Two copies of one new study (``tmp_path/local`` and ``tmp_path/ray``) with ``participants``."""
+    config = make_config(pool, clips=False, **config)
+    local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
+    for i in range(participants):
+        local.add_participant(f"P{i}")
+    local.store.close()
+    shutil.copytree(tmp_path / "local", tmp_path / "ray", ignore=shutil.ignore_patterns("*-shm"))
+    return Study(tmp_path / "local"), Study(tmp_path / "ray")
+
+
 def timeless(state):
     """A learner state without its timings (``*_seconds``) and the digests that cover them."""
     if isinstance(state, dict):
@@ -89,13 +100,7 @@ def test_rounds_on_a_ray_cluster_give_the_local_queries(tmp_path, ray_head, monk
     from torchpref.study.remote import RayRounds
 
     address, head, temp = ray_head
-    config = make_config(driver_pool, queries=12, batch_size=2, clips=False)  # conftest's pool, read-only
-    local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
-    for i in range(3):
-        local.add_participant(f"P{i}")
-    local.store.close()
-    shutil.copytree(tmp_path / "local", tmp_path / "ray", ignore=shutil.ignore_patterns("*-shm"))
-    local, remote = Study(tmp_path / "local"), Study(tmp_path / "ray")
+    local, remote = twin_studies(tmp_path, driver_pool, 3, queries=12, batch_size=2)  # the pool: read-only
     expected = run_study(local, Scheduler(local))
     monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
     assert not ray.is_initialized()
@@ -154,13 +159,7 @@ def test_with_no_free_cpu_on_the_cluster_the_rounds_run_here_until_it_has_one(
     from torchpref.workers import join_ray
 
     address, head, _ = ray_head
-    config = make_config(driver_pool, queries=8, batch_size=2, clips=False)
-    local, _ = Study.create(tmp_path / "local", config, workers=1, progress=False)
-    for i in range(2):
-        local.add_participant(f"P{i}")
-    local.store.close()
-    shutil.copytree(tmp_path / "local", tmp_path / "ray", ignore=shutil.ignore_patterns("*-shm"))
-    local, remote = Study(tmp_path / "local"), Study(tmp_path / "ray")
+    local, remote = twin_studies(tmp_path, driver_pool, 2, queries=8, batch_size=2)
     expected = run_study(local, Scheduler(local))
     monkeypatch.chdir(tmp_path)  # the cluster's workers import the installed torchpref, not ./
     monkeypatch.setattr("torchpref.study.remote.RELEASE_S", 0.5)  # the CPU is taken: no need to wait
