@@ -19,6 +19,8 @@ have run it, queries already in FILE are not run again, and the summary is compu
 FILE's queries below ``--queries``: a long comparison can be stopped and resumed, or split over
 processes with ``--only A:B``. A row's ``first_in_process`` marks the default's first call in its
 process, which includes fitting the surrogate; the default's median leaves those rows out.
+Each row has wall seconds and ``cpu_seconds`` (this process's CPU time: with one torch thread,
+unaffected by a pause of the process or by other work on the machine).
 
 Pools are the ones ``torchpref reproduce query-times`` uses (50 000 pairs; the simulators'
 are pairs of 317 trajectories), from the torchpref cache (built the first time).
@@ -108,13 +110,13 @@ def main() -> None:
                 objective = make_objective(a.objective, posterior_samples(pool, a.M, 5 + q, g))
                 row = {}
                 for gradient in ("auto",) if a.no_paper else ("auto", "finite_difference"):
-                    start = time.perf_counter()
+                    start, cpu = time.perf_counter(), time.process_time()
                     g = torch.Generator().manual_seed(q)
                     caps = paper_caps if gradient == "finite_difference" else {}
                     result = synthesize_query(
                         task, objective, pool=pool, gradient=gradient, generator=g, **caps
                     )
-                    row[gradient] = (result, time.perf_counter() - start)
+                    row[gradient] = (result, time.perf_counter() - start, time.process_time() - cpu)
                 figures = {
                     "task": name,
                     "objective": a.objective,
@@ -125,11 +127,12 @@ def main() -> None:
                     "load": os.getloadavg()[0],
                 }
                 first_default_call = False
-                for gradient, (result, seconds) in row.items():
+                for gradient, (result, seconds, cpu_seconds) in row.items():
                     figures[gradient] = {
                         "value": result.value,
                         "pool_value": result.pool_value,
                         "seconds": seconds,
+                        "cpu_seconds": cpu_seconds,
                         "gradient": result.gradient,
                         "source": result.source,
                     }
@@ -139,7 +142,7 @@ def main() -> None:
                         f.write(json.dumps(figures) + "\n")
                 print(  # per query, so that a long run that is stopped still says what it measured
                     f"{name} query {q}: "
-                    + ", ".join(f"{k} {r.value:.6g} in {s:.1f} s" for k, (r, s) in row.items()),
+                    + ", ".join(f"{k} {r.value:.6g} in {s:.1f} s" for k, (r, s, _) in row.items()),
                     file=sys.stderr,
                     flush=True,
                 )
