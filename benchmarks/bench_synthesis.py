@@ -103,13 +103,14 @@ def main() -> None:
             done = read_rows(a.rows, name, a.objective, a.M, a.quick) if a.rows else {}
             first, stop = (int(x) for x in a.only.split(":")) if a.only else (0, a.queries)
             first_default_call = True
+            gradients = ("auto",) if a.no_paper else ("auto", "finite_difference")
             for q in range(first, min(stop, a.queries)):
-                if q in done:
+                if q in done and all(g in done[q] for g in gradients):  # a --no-paper row lacks one
                     continue
                 g = torch.Generator().manual_seed(q)
                 objective = make_objective(a.objective, posterior_samples(pool, a.M, 5 + q, g))
                 row = {}
-                for gradient in ("auto",) if a.no_paper else ("auto", "finite_difference"):
+                for gradient in gradients:
                     start, cpu = time.perf_counter(), time.process_time()
                     g = torch.Generator().manual_seed(q)
                     caps = paper_caps if gradient == "finite_difference" else {}
