@@ -119,3 +119,30 @@ def test_reproduce_builds_no_parser_and_captures_no_output():
         names |= {node.id for node in nodes if isinstance(node, ast.Name)}
         assert "argparse" not in imported, path.name
         assert not {"redirect_stdout", "redirect_stderr"} & names, path.name
+
+
+@pytest.mark.parametrize(
+    ("address", "env", "in_flight"),
+    [(None, None, 2), ("10.0.0.5:6379", None, 5), (None, "10.0.0.5:6379", 5), ("local", None, 2)],
+)
+def test_a_ray_sweep_puts_every_run_in_flight_only_on_a_cluster(
+    address, env, in_flight, tmp_path, monkeypatch
+):
+    """On a cluster (``--address`` or ``RAY_ADDRESS``) its CPUs set the pace; a local Ray has ``workers``."""
+    from torchpref import workers
+    from torchpref.reproduce import sweep
+
+    if env is None:
+        monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    else:
+        monkeypatch.setenv("RAY_ADDRESS", env)
+    seen = {}
+
+    def fake_run_ray(fn, calls, in_flight, finish, *, address=None, shutdown=False):
+        seen["in_flight"] = in_flight
+
+    monkeypatch.setattr(workers, "run_ray", fake_run_ray)
+    runs = plan_runs(parse_config(small_config(seeds=5, methods=[{"method": "greedy"}]), "small"))
+    assert len(runs) == 5
+    sweep(runs, tmp_path / "out", workers=2, backend="ray", address=address, progress=False)
+    assert seen == {"in_flight": in_flight}

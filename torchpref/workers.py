@@ -175,6 +175,17 @@ def run_processes(
     ex.shutdown(wait=True)
 
 
+def cluster_address(address: str | None = None) -> str | None:
+    """The Ray cluster that :func:`join_ray` joins for ``address``; None: it starts a local Ray.
+
+    ``address`` itself, unless it is None, empty or ``"local"``; then the ``RAY_ADDRESS``
+    environment variable's, if set.
+    """
+    if address in (None, "", "local"):
+        address = os.environ.get("RAY_ADDRESS") or None
+    return None if address in (None, "local") else address
+
+
 def join_ray(address: str | None = None, cpus: int = 1) -> bool:
     """Connect this process to Ray, unless it is connected already.
 
@@ -206,16 +217,14 @@ def join_ray(address: str | None = None, cpus: int = 1) -> bool:
     if ray.is_initialized():
         return False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if address in (None, "", "local"):
-        address = os.environ.get("RAY_ADDRESS") or None
+    address = cluster_address(address)
     main = threading.current_thread() is threading.main_thread()
     kept = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)} if main else {}
     try:
-        if address not in (None, "local"):
+        if address is not None:
             ray.init(address=address, log_to_driver=False)
         else:
             ray.init(
-                address=address,
                 num_cpus=max(int(cpus), 1),
                 include_dashboard=False,
                 _node_ip_address="127.0.0.1",

@@ -207,7 +207,7 @@ def sweep(
     """
     from tqdm import tqdm
 
-    from ..workers import run_processes, run_ray
+    from ..workers import cluster_address, run_processes, run_ray
 
     out = Path(out)
     todo, existing = pending_runs(runs, out)
@@ -227,7 +227,7 @@ def sweep(
     if not todo:
         pass
     elif backend == "ray":  # on a cluster every run is submitted at once; its CPUs set the pace
-        in_flight = len(todo) if address else workers
+        in_flight = len(todo) if cluster_address(address) else workers
         run_ray(_safe_run, calls, in_flight, lambda _, r: finish(*r), address=address, shutdown=True)
     elif workers > 1 and len(todo) > 1:
         run_processes(_safe_run, calls, workers, lambda _, r: finish(*r))
