@@ -459,62 +459,94 @@ class AdaptiveMetropolis(Sampler):
         d, dev, dt = self.dim, self.device, self.dtype
         s_d = 2.4**2 / D
         rows, strict, tie = _pad_rows([self.split_rows(psi, answers) for psi, answers in data], d)
-        sphere = self.prior == "sphere"
+        rows_t = None if rows is None else rows.transpose(-1, -2)  # [G, d, n_pad]
+        if strict is not None and tie is None and bool(strict.all()):
+            strict = None  # no padding and no ties: the mask would keep every element
+        noise, sigma, tiny = self.noise, self.beta_sigma, torch.finfo(dt).tiny
         neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
-        sigma = self.beta_sigma
 
-        def log_target(X: Tensor, first: bool = False) -> Tensor:  # [G, C, D] -> [G, C]
-            if self.infers_beta:
-                z, lam = X[..., :d], X[..., d]
-                sq = z.square().sum(-1)
-                W = z * (lam.exp() / sq.sqrt().clamp_min(torch.finfo(dt).tiny))[..., None]
-                log_prior = -0.5 * (sq + ((lam - self.log_beta_median(z)) / sigma).square())
-                return _log_lik(self.noise, W, rows, strict, tie) + log_prior
-            sq = X.square().sum(-1)
-            if sphere:
-                W = X / sq.sqrt().clamp_min(torch.finfo(dt).tiny)[..., None]
-                return _log_lik(self.noise, W, rows, strict, tie) - 0.5 * sq
-            ll = _log_lik(self.noise, X, rows, strict, tie)
-            return ll if first else torch.where(sq <= 1, ll, neg_inf)
+        # log_target: [G, C, D] -> [G, C, 1] (a trailing 1 so that the acceptance broadcasts
+        # over the state's columns without a view per step); one closure per prior, so that
+        # the step does no Python branching.
+        if self.infers_beta:
+            fixed_median = self._metric is None
+            if fixed_median:
+                median = torch.full((G, C, 1), math.log(self.beta_median), device=dev, dtype=dt)
+
+            def log_target(X: Tensor) -> Tensor:
+                z, lam = X[..., :d], X[..., d:]
+                sq = z.square().sum(-1, keepdim=True)
+                W = z * (lam.exp() / sq.sqrt().clamp_min(tiny))
+                log_median = median if fixed_median else self.log_beta_median(z)[..., None]
+                log_prior = -0.5 * (sq + ((lam - log_median) / sigma).square())
+                return _log_lik(noise, W, rows_t, strict, tie) + log_prior
+
+            first_target = log_target
+        elif self.prior == "sphere":
+
+            def log_target(X: Tensor) -> Tensor:
+                sq = X.square().sum(-1, keepdim=True)
+                return _log_lik(noise, X / sq.sqrt().clamp_min(tiny), rows_t, strict, tie) - 0.5 * sq
+
+            first_target = log_target
+        else:
+
+            def log_target(X: Tensor) -> Tensor:
+                sq = X.square().sum(-1, keepdim=True)
+                return torch.where(sq <= 1, _log_lik(noise, X, rows_t, strict, tie), neg_inf)
+
+            def first_target(X: Tensor) -> Tensor:  # the starting points lie in the ball
+                return _log_lik(noise, X, rows_t, strict, tie)
 
         def proposal(states: Tensor) -> Tensor:  # [G, N, D] -> [G, D, D] lower Cholesky
             covs = torch.stack([torch.cov(chain.T).reshape(D, D) for chain in states])
             return _cholesky(covs, s_d, self.eps)
 
-        lp = log_target(x, first=True)
         total = warmup + self.thin * per_chain
-        Lt = proposal(x).transpose(-1, -2)  # [G, D, D]: increments are z @ L.T
+        thin = self.thin
         visited: list[Tensor] = []  # states since the last adaptation (warm-up only)
         kept: list[Tensor] = []
-        accepted: list[Tensor] = []  # [G, C] per sampling step
-        t = 0
-        while t < total:
-            # Blocks end at every adaptation point and at the end of warm-up.
-            B = min(self.adapt_every, warmup - t) if t < warmup else min(256, total - t)
-            z = torch.stack([torch.randn(B, C, D, generator=g, device=dev, dtype=dt) for g in gens], 1)
-            inc = _matvec(z, Lt[None, :, None])  # [B, G, C, D]
-            log_u = torch.stack(
-                [torch.rand(B, C, generator=g, device=dev, dtype=dt).log() for g in gens], 1
-            )  # [B, G, C]
-            for j in range(B):
-                prop = x + inc[j]
-                lp_prop = log_target(prop)
-                acc = log_u[j] < lp_prop - lp
-                x = torch.where(acc[..., None], prop, x)
-                lp = torch.where(acc, lp_prop, lp)
-                step = t + j + 1
-                if step > warmup:
-                    accepted.append(acc)
-                    if (step - warmup) % self.thin == 0:
-                        kept.append(x)
+        accepted: list[Tensor] = []  # [G, C, 1] per sampling step
+        # Inference mode: the same kernels as under no_grad, with less bookkeeping per
+        # operation (about a quarter of a step's time at these sizes); the results leave it
+        # through the functional stacks below, as ordinary tensors.
+        with torch.inference_mode():
+            lp = first_target(x)
+            Lt = proposal(x).transpose(-1, -2)  # [G, D, D]: increments are z @ L.T
+            t = 0
+            while t < total:
+                # Blocks end at every adaptation point and at the end of warm-up.
+                warming = t < warmup
+                B = min(self.adapt_every, warmup - t) if warming else min(256, total - t)
+                z = torch.stack([torch.randn(B, C, D, generator=g, device=dev, dtype=dt) for g in gens], 1)
+                inc = _matvec(z, Lt[None, :, None]).unbind(0)  # B x [G, C, D]
+                log_u = torch.stack(
+                    [torch.rand(B, C, generator=g, device=dev, dtype=dt).log() for g in gens], 1
+                )[..., None].unbind(0)  # B x [G, C, 1]
+                if warming:
+                    for j in range(B):
+                        prop = x + inc[j]
+                        lp_prop = log_target(prop)
+                        acc = log_u[j] < lp_prop - lp
+                        x = torch.where(acc, prop, x)
+                        lp = torch.where(acc, lp_prop, lp)
+                        visited.append(x)
                 else:
-                    visited.append(x)
-            t += B
-            if t <= warmup:
-                Lt = proposal(torch.cat(visited, 1)).transpose(-1, -2)
-                visited = []
+                    for j in range(B):
+                        prop = x + inc[j]
+                        lp_prop = log_target(prop)
+                        acc = log_u[j] < lp_prop - lp
+                        x = torch.where(acc, prop, x)
+                        lp = torch.where(acc, lp_prop, lp)
+                        accepted.append(acc)
+                        if (t + j + 1 - warmup) % thin == 0:
+                            kept.append(x)
+                t += B
+                if t <= warmup:
+                    Lt = proposal(torch.cat(visited, 1)).transpose(-1, -2)
+                    visited = []
         # [G, C, T, D] inside the ball (or the raw z, and log beta); accepted moves per participant
-        return torch.stack(kept, 2), torch.stack(accepted).sum((0, 2))
+        return torch.stack(kept, 2), torch.stack(accepted).sum((0, 2, 3))
 
     def split_rows(self, psi: Tensor, answers: Tensor) -> tuple[Tensor, Tensor]:
         """``[n, d]`` rows ``I_i psi_i`` (strict answers) or ``psi_i`` (ties), and ``[n]`` tie flags.
@@ -565,29 +597,32 @@ def _matvec(z: Tensor, Lt: Tensor) -> Tensor:
 
 
 def _log_lik(
-    noise: NoiseModel, W: Tensor, rows: Tensor | None, strict: Tensor | None, tie: Tensor | None
+    noise: NoiseModel, W: Tensor, rows_t: Tensor | None, strict: Tensor | None, tie: Tensor | None
 ) -> Tensor:
-    """Log likelihood of ``W [G, C, d]`` -> ``[G, C]`` under each participant's padded rows.
+    """Log likelihood of ``W [G, C, d]`` -> ``[G, C, 1]`` under each participant's padded rows.
 
-    ``rows [G, n_pad, d]`` (signed strict rows and tie rows, zeros after participant ``g``'s
-    ``n_g``); padded rows contribute exactly 0. The numbers are meant not to depend on the
-    padding or on the other participants: the noise model is applied to ``[G, C, n_pad]``
-    (a multiple of 64 elements per participant, so the CPU kernels' vector paths cover
-    every element, never a scalar tail), the sum over answers adds chunks of 64 in a fixed
-    pairwise tree that padding only feeds zeros, and the dot products are one batched
-    matrix product whose column count is a multiple of 64 (the BLAS computes each of them
-    the same way whatever the batch and padding: checked bitwise on MKL / AVX-512, one
+    ``rows_t [G, d, n_pad]`` (the transposed signed strict rows and tie rows, zeros after
+    participant ``g``'s ``n_g``); padded rows contribute exactly 0 (``strict [G, 1, n_pad]``
+    masks them out; ``None`` where no row is padded or a tie). The numbers are meant not to
+    depend on the padding or on the other participants: the noise model is applied to
+    ``[G, C, n_pad]`` (a multiple of 64 elements per participant, so the CPU kernels' vector
+    paths cover every element, never a scalar tail), the sum over answers adds chunks of 64
+    in a fixed pairwise tree that padding only feeds zeros, and the dot products are one
+    batched matrix product whose column count is a multiple of 64 (the BLAS computes each of
+    them the same way whatever the batch and padding: checked bitwise on MKL / AVX-512, one
     thread, in ``tests/test_posterior_population.py``; another BLAS, several threads or a
     GPU may round differently, and then the chains agree in distribution, not bitwise).
     """
-    if rows is None:
-        return W.new_zeros(W.shape[:-1])
-    y = W @ rows.transpose(-1, -2)  # [G, C, n_pad]
-    ll = torch.where(strict, noise.log_lik(y), 0.0)
+    if rows_t is None:
+        return W.new_zeros(*W.shape[:-1], 1)
+    y = W @ rows_t  # [G, C, n_pad]
+    ll = noise.log_lik(y)
+    if strict is not None:
+        ll = torch.where(strict, ll, 0.0)
     if tie is not None:
         ll = torch.where(tie, noise.log_lik_tie(y), ll)
     ll = ll.reshape(*ll.shape[:-1], -1, _CHUNK).sum(-1)  # [G, C, n_pad / 64]
     while ll.shape[-1] > 1:
         half = ll.shape[-1] // 2
         ll = ll[..., :half] + ll[..., half:]
-    return ll[..., 0]
+    return ll  # [G, C, 1]
