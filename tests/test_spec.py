@@ -167,7 +167,9 @@ def test_round_trips_through_a_dict_and_json():
                        batch_size=5, allow_repeats=True, features="learned", ensemble=2)  # fmt: skip
     assert LearnerSpec.from_dict(spec.to_dict()) == spec
     assert LearnerSpec.from_json(spec.to_json()) == spec
-    assert json.loads(spec.to_json())["beta"] == 1.0 and set(spec.to_dict()) == set(FIELDS)
+    # the sampler's and selector's options are left out when None (a spec made before them)
+    assert json.loads(spec.to_json())["beta"] == 1.0
+    assert set(spec.to_dict()) == set(FIELDS) - {"sampler_options", "selector_options"}
     inferred = LearnerSpec(beta_prior=(3, 1.5))
     assert LearnerSpec.from_json(inferred.to_json()) == inferred  # the pair comes back as a tuple
     with pytest.raises(SpecError, match="unknown learner option 'selector'; known: method, "):

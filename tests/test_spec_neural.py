@@ -154,7 +154,9 @@ def test_the_run_settings_record_a_learned_option_only_when_given():
 
     assert all(name in SETTINGS and SETTINGS[name] is None for name in LEARNED_OPTIONS)
     settings = run_settings(features="learned", train="epochs=20")
-    assert set(recorded(settings)) == set(SETTINGS) - {"feature_net_options", "disagreement", "bayesian_head"}
+    left_out = {"feature_net_options", "disagreement", "bayesian_head", "beta_scoring", "sampler_options",
+                "selector_options"}  # fmt: skip
+    assert set(recorded(settings)) == set(SETTINGS) - left_out
     assert learner_spec(settings).train == "epochs=20"
     assert learner_spec(recorded(run_settings())) == LearnerSpec(feature_dim=4)  # the flag's default
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ValidationError
-from .spec import LEARNED_OPTIONS, NONBATCH, LearnerSpec, default_batch_size
+from .spec import COMPONENT_OPTIONS, LEARNED_OPTIONS, NONBATCH, LearnerSpec, default_batch_size, parse_options
 
 # the task and pool when the settings leave them out
 RUN_DEFAULTS = {"task": "lds", "task_dim": 4, "pool_size": 50_000, "pool_seed": 0}
@@ -39,7 +39,8 @@ SETTINGS: dict[str, Any] = {
     "objective": None, "likelihood": None, "beta": None, "beta_prior": None, "weak": False,
     "delta": 1.0, "queries": 100, "batch_size": None, "prefilter": None, "scoring": "exact",
     "pool_size": None, "pool_seed": None, "pool": None, "pairs_from": None, "samples": 1000,
-    "sampler": "adaptive_metropolis", "prior": None, "user": "softmax", "user_beta": 1.0,
+    "sampler": "adaptive_metropolis", "prior": None, "beta_scoring": "median", "sampler_options": None,
+    "selector_options": None, "user": "softmax", "user_beta": 1.0,
     "user_agreement": None, "holdout": 1000, "w_true": None, "true_features": None,
     "allow_repeats": False, "synthesis": "auto", "seed": 0, "features": "task", "ensemble": 3,
     "feature_net": "mlp", "feature_dim": 4, "pretrain": False, "feature_net_options": None,
@@ -48,13 +49,26 @@ SETTINGS: dict[str, Any] = {
 }  # fmt: skip
 
 
+# settings recorded only when given (None: their default), so a run that does not set them reads
+# as a run made before they existed: learned features' own options, the sampler's and the
+# selector's options, and how an inferred beta is scored ("median", its default)
+RECORDED_WHEN_GIVEN = {**dict.fromkeys(LEARNED_OPTIONS + COMPONENT_OPTIONS), "beta_scoring": "median"}
+
+
 def recorded(settings: Mapping[str, Any]) -> dict[str, Any]:
     """The settings as a run records them (the run JSON's ``config``, a saved run's flags).
 
-    Learned features' own options (:data:`~torchpref.spec.LEARNED_OPTIONS`) left at None, their
-    default, are left out, so a run that does not set them reads as a run made before they existed.
+    The settings of :data:`RECORDED_WHEN_GIVEN` at their default are left out, so a run that does
+    not set them reads as a run made before they existed; the sampler's and selector's options
+    are recorded as dicts (the spec's), whether given as a mapping or as options text.
     """
-    return {k: v for k, v in settings.items() if not (k in LEARNED_OPTIONS and v is None)}
+    out = {
+        k: v for k, v in settings.items() if not (k in RECORDED_WHEN_GIVEN and v == RECORDED_WHEN_GIVEN[k])
+    }
+    for name in COMPONENT_OPTIONS:
+        if isinstance(out.get(name), str):
+            out[name] = parse_options(out[name], name)[1]
+    return out
 
 
 def run_settings(**given: Any) -> dict[str, Any]:

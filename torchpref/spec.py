@@ -42,6 +42,7 @@ from typing import Any
 from .spec_errors import SpecError, keyword
 from .spec_rules import (
     BETA_SCORING,
+    COMPONENT_OPTIONS,
     DEFAULT_DELTA,
     FEATURES,
     LEARNED_OPTIONS,
@@ -52,7 +53,10 @@ from .spec_rules import (
     TIES,
     TRAIN_OPTIONS,
     TRAIN_PRESETS,
+    PlainOptions,
+    changed_options,
     check_batch_size,
+    check_component_options,
     check_count,
     check_delta,
     check_disagreement,
@@ -70,6 +74,7 @@ from .spec_rules import (
     infers_beta,
     likelihoods_of,
     options_text,
+    own_options,
     parse_options,
 )
 
@@ -114,8 +119,14 @@ class LearnerSpec:
         train: how each member is fitted, as text: ``"legacy"`` (the earlier scheme) and/or
             ``key=value`` pairs of ``TrainConfig``'s fields, ``"epochs=200,lr=0.005"``
             (None: ``TrainConfig()``).
+        sampler_options: the sampler class's own keyword options, ``{"warmup": 100, "thin": 10}``
+            (None: its defaults); not those the learner sets (``prior``, ``beta``, ``device``, ...).
+        selector_options: the selector's own keyword options, ``{"bandwidth": 1.0}`` for
+            ``"dpp"`` (None: its defaults); not ``prefilter`` (a field of its own).
 
-    The last four are learned features' own (None with the task's).
+    The four before the last two are learned features' own (None with the task's). The last two
+    take a mapping or options text (``"warmup=100,thin=10"``) and hold a read-only dict
+    (:class:`~torchpref.spec_rules.PlainOptions`), left out of :meth:`to_dict` when None.
     """
 
     method: str = "successive_elimination"
@@ -143,6 +154,8 @@ class LearnerSpec:
     disagreement: bool | None = None
     bayesian_head: bool | None = None
     train: str | None = None
+    sampler_options: Mapping[str, Any] | None = None
+    selector_options: Mapping[str, Any] | None = None
 
     def __post_init__(self):
         for name in ("weak", "allow_repeats", "pretrain", "disagreement", "bayesian_head"):
@@ -187,6 +200,9 @@ class LearnerSpec:
         check_learned_options(self.features, **{name: getattr(self, name) for name in LEARNED_OPTIONS})
         if self.features != "task":
             check_disagreement(self.disagreement, self.objective, likelihood)
+        for kind, name in (("sampler", self.sampler), ("selector", self.method)):
+            options = check_component_options(kind, name, getattr(self, f"{kind}_options"))
+            object.__setattr__(self, f"{kind}_options", options)
 
     # ---- what the spec says ---------------------------------------------------------------
     @property
@@ -270,6 +286,9 @@ class LearnerSpec:
             prior=self.prior,
             allow_repeats=self.allow_repeats,
         )
+        for name in COMPONENT_OPTIONS:
+            if getattr(self, name) is not None:
+                kwargs[name] = dict(getattr(self, name))
         if self.features == "task":
             kwargs.update(scoring=self.scoring, beta_scoring=self.beta_scoring, synthesis=self.synthesis)
         else:  # the kind's name for its defaults, else its options
@@ -279,10 +298,19 @@ class LearnerSpec:
 
     # ---- serialising ----------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """Every field as a JSON-able dict (``beta_prior`` as a list)."""
+        """Every field as a JSON-able dict (``beta_prior`` as a list).
+
+        The sampler's and the selector's options are plain dicts, left out when None, so a spec
+        without them reads as one made before they existed.
+        """
         out = dataclasses.asdict(self)
         if out["beta_prior"] is not None:
             out["beta_prior"] = list(out["beta_prior"])
+        for name in COMPONENT_OPTIONS:
+            if out[name] is None:
+                del out[name]
+            else:
+                out[name] = dict(out[name])
         return out
 
     @classmethod
@@ -336,12 +364,15 @@ class LearnerSpec:
     def from_config(cls, config: Mapping[str, Any]) -> LearnerSpec:
         """The spec a saved learner's ``config`` (:meth:`ActiveLearner.config`) carries.
 
-        Selector and sampler options beyond the names (a DPP's ``gamma``, the chains) are the
-        file's own: :func:`~torchpref.learner.load_checkpoint` passes them beside the spec.
+        The selector's saved options, and the sampler's that differ from its defaults
+        (:func:`~torchpref.spec_rules.changed_options`), are its ``selector_options`` and
+        ``sampler_options``; the file's own objects carry them when it loads
+        (:func:`~torchpref.learner.load_checkpoint`).
         """
         selector = config["selector"]
         options = config.get("likelihood_options") or {}
-        prior = (config.get("sampler", {}).get("options") or {}).get("prior")
+        sampler_options = config.get("sampler", {}).get("options") or {}
+        prior = sampler_options.get("prior")
         return cls(
             method=selector["name"],
             objective=config["objective"],
@@ -358,6 +389,8 @@ class LearnerSpec:
             allow_repeats=config["allow_repeats"],
             beta_scoring=config.get("beta_scoring", "median"),
             synthesis=config.get("synthesis", "auto"),
+            sampler_options=changed_options("sampler", config["sampler"]["name"], sampler_options),
+            selector_options=dict(selector.get("options") or {}) or None,
         )
 
 
@@ -365,6 +398,7 @@ FIELDS = tuple(f.name for f in dataclasses.fields(LearnerSpec))
 
 __all__ = [
     "BETA_SCORING",
+    "COMPONENT_OPTIONS",
     "DEFAULT_DELTA",
     "FEATURES",
     "FIELDS",
@@ -377,8 +411,10 @@ __all__ = [
     "TRAIN_OPTIONS",
     "TRAIN_PRESETS",
     "LearnerSpec",
+    "PlainOptions",
     "SpecError",
     "check_batch_size",
+    "check_component_options",
     "check_count",
     "check_delta",
     "check_disagreement",
@@ -397,5 +433,6 @@ __all__ = [
     "keyword",
     "likelihoods_of",
     "options_text",
+    "own_options",
     "parse_options",
 ]

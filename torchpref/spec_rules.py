@@ -22,7 +22,10 @@ The rules:
   ``bayesian_head``, ``train``, ``feature_net_options``) go with them alone and are plain
   values: :func:`check_learned_options`, :func:`check_train`, :func:`check_net_options`;
   the ensemble's disagreement is a term of information gain under the softmax model:
-  :func:`check_disagreement`.
+  :func:`check_disagreement`;
+- the sampler's and the selector's own options (``sampler_options``, ``selector_options``) are
+  keywords of the chosen class's constructor (a selector function's), not those the learner sets
+  itself from its other options, with plain values: :func:`check_component_options`.
 
 Nothing here imports torch, so the command line checks a spec before it loads.
 """
@@ -476,3 +479,181 @@ def check_disagreement(disagreement: bool | None, objective: str | None, likelih
             "does not go with {objective}",
             disagreement=True, objective=objective,
         )  # fmt: skip
+
+
+# ---- the sampler's and the selector's own options ---------------------------------------------
+# each built-in sampler's and selector's own keyword options, by registry name (a test checks
+# they agree with the signatures; a name registered at run time is asked itself, by its signature)
+SAMPLER_OPTIONS: dict[str, tuple[str, ...]] = {
+    "adaptive_metropolis": ("num_chains", "warmup", "warm_warmup", "thin", "min_draws", "adapt_every",
+                            "warm_start", "eps", "diagnostics"),
+    "adaptive_metropolis_chain": ("burn_in", "thin", "initial_cov", "adapt_start", "adapt_every", "eps",
+                                  "warm_start"),
+    "nuts": ("warmup", "target_accept", "max_tree_depth", "full_mass", "jit_compile", "init_scale",
+             "progress_bar", "warm_start"),
+}  # fmt: skip
+SELECTOR_OPTIONS: dict[str, tuple[str, ...]] = {
+    "boundary_medoids": ("exact_max_dim", "num_directions", "max_iter"),
+    "dpp": ("gamma", "bandwidth", "min_quality", "tol"),
+    "greedy": (),
+    "medoids": ("max_iter",),
+    "random": (),
+    "successive_elimination": ("backend",),
+}
+# the constructor keywords the learner sets itself, from its own options (-> the option, if any)
+SAMPLER_SET = {"dim": None, "likelihood": "likelihood", "beta": "beta", "device": None, "dtype": None,
+               "num_threads": None, "prior": "prior", "beta_median": "beta_prior",
+               "beta_sigma": "beta_prior", "beta_metric": None}  # fmt: skip
+SELECTOR_SET = {"psi": None, "values": None, "b": "batch_size", "prefilter": "prefilter", "generator": None}
+COMPONENT_OPTIONS = ("sampler_options", "selector_options")  # the spec's fields of them (None: none)
+_REGISTRIES = {
+    "sampler": ("torchpref.posterior", "SAMPLERS"),
+    "selector": ("torchpref.selectors", "SELECTORS"),
+}
+
+
+class PlainOptions(dict):
+    """A read-only dict of plain options (text, numbers, true/false, None), hashable; equal to a dict.
+
+    >>> options = PlainOptions({"warmup": 100})
+    >>> options == {"warmup": 100}, hash(options) == hash(PlainOptions(warmup=100))
+    (True, True)
+    """
+
+    def _read_only(self, *args: Any, **kwargs: Any) -> Any:
+        raise TypeError("a learner spec's options are read-only; make a new spec (dataclasses.replace)")
+
+    __setitem__ = __delitem__ = __ior__ = clear = pop = popitem = setdefault = update = _read_only
+
+    def __hash__(self) -> int:  # type: ignore[override]
+        return hash(tuple(sorted(self.items())))
+
+    def __reduce__(self):
+        return PlainOptions, (dict(self),)
+
+
+def own_options(kind: str, name: Any) -> tuple[str, ...] | None:
+    """The keyword options of the sampler or selector ``name`` (``kind``) a spec may set.
+
+    The constructor's (a sampler class's) or the function's (a selector's keyword-only) keywords
+    other than those the learner sets itself (:data:`SAMPLER_SET`, :data:`SELECTOR_SET`). The
+    live registry answers when its module is loaded (so a name registered at run time is asked
+    itself), else the built-in tables; None: any (a ``**options`` signature), or unknown here.
+    """
+    import inspect
+
+    module, attribute = _REGISTRIES[kind]
+    registry = getattr(sys.modules.get(module), attribute, None)
+    if registry is None or not isinstance(name, str) or name not in registry:
+        return {"sampler": SAMPLER_OPTIONS, "selector": SELECTOR_OPTIONS}[kind].get(name)
+    made = registry.get(name)
+    params = inspect.signature(made.__init__ if kind == "sampler" else made).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return None
+    fixed = SAMPLER_SET if kind == "sampler" else SELECTOR_SET
+    kinds = inspect.Parameter
+    wanted = (kinds.POSITIONAL_OR_KEYWORD, kinds.KEYWORD_ONLY) if kind == "sampler" else (kinds.KEYWORD_ONLY,)
+    return tuple(n for n, p in params.items() if n != "self" and p.kind in wanted and n not in fixed)
+
+
+def _plain(value: Any) -> bool:
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return value is None or isinstance(value, (str, int, bool))
+
+
+def check_component_options(
+    kind: str, name: Any, options: Any, *, term: str | None = None
+) -> PlainOptions | None:
+    """``options`` are the sampler's or selector's own keyword options: known keys, plain values.
+
+    ``<kind>_options`` (``sampler_options``, ``selector_options``) is a mapping, or options
+    text (``"warmup=100,thin=10"``), of keywords of the chosen class's constructor (a selector
+    function's keyword options) other than those the learner sets itself from its own options
+    (``prior``, ``beta``, ``prefilter``, ...), each a plain JSON value; the non-batch method
+    has no selector.
+
+    Args:
+        kind: ``"sampler"`` or ``"selector"``.
+        name: the sampler's or selector's registry name (from the option ``term``).
+        options: the options, or None.
+        term: the option that names it in errors (default ``"sampler"``, ``"method"``).
+
+    Returns:
+        The options, read-only and sorted by key (:class:`PlainOptions`), or None for None.
+
+    >>> check_component_options("sampler", "adaptive_metropolis", "warmup=100,thin=10")
+    {'thin': 10, 'warmup': 100}
+    >>> check_component_options("sampler", "nuts", {"thin": 10})
+    Traceback (most recent call last):
+    ...
+    torchpref.spec_errors.SpecError: unknown sampler_options key 'thin' for sampler="nuts"; valid: warmup, ...
+    """
+    if options is None:
+        return None
+    field = f"{kind}_options"
+    term = term or ("sampler" if kind == "sampler" else "method")
+    if isinstance(options, str):
+        options = parse_options(options, field)[1]
+    if not hasattr(options, "items"):
+        raise SpecError(
+            "{" + field + ":name} must be a mapping of keyword options (or text such as a=1,b=true), "
+            "got {" + field + ":repr}",
+            **{field: options},
+        )
+    if kind == "selector" and name == NONBATCH and options:
+        raise SpecError(
+            "{" + term + "} synthesises its queries, with no selector; leave {" + field + ":name} out",
+            **{term: name, field: dict(options)},
+        )  # fmt: skip
+    valid = own_options(kind, name)
+    fixed = SAMPLER_SET if kind == "sampler" else SELECTOR_SET
+    known = "; valid: " + (", ".join(valid) or "none") if valid is not None else ""
+    for key, value in options.items():
+        terms = {field: dict(options), term: name}
+        if not isinstance(key, str):
+            raise SpecError("{" + field + ":name} keys must be names, got {key:repr}", **terms, key=key)
+        if key in fixed:
+            instead = fixed[key]
+            raise SpecError(
+                "{" + field + ":name} cannot set {key:repr}: the learner sets it"
+                + (" from {" + instead + ":name}; set that instead" if instead else " itself") + known,
+                **terms, key=key, **({instead: None} if instead and instead != term else {}),
+            )  # fmt: skip
+        if valid is not None and key not in valid:
+            raise SpecError(
+                "unknown {" + field + ":name} key {key:repr} for {" + term + "}" + known, **terms, key=key
+            )
+        if not _plain(value):
+            raise SpecError(
+                "{" + field + ":name} " + key + " must be a plain value (text, a number, true, false or "
+                "None), got {value:repr}",
+                **terms, value=value,
+            )  # fmt: skip
+    return PlainOptions(sorted(options.items()))
+
+
+def changed_options(kind: str, name: str, options: Any) -> dict[str, Any] | None:
+    """Of a built sampler's or selector's saved ``options``, its own that differ from its defaults.
+
+    Reads the defaults from the registry's signature (importing it: only what reads a saved
+    learner asks this). None: none differ.
+    """
+    import importlib
+    import inspect
+
+    if not options:
+        return None
+    module, attribute = _REGISTRIES[kind]
+    registry = getattr(importlib.import_module(module), attribute)
+    if name not in registry:
+        return None
+    made = registry.get(name)
+    params = inspect.signature(made.__init__ if kind == "sampler" else made).parameters
+    own = own_options(kind, name)
+    changed = {
+        key: value
+        for key, value in options.items()
+        if (own is None or key in own) and key in params and params[key].default != value
+    }
+    return changed or None

@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from torchpref.spec import (  # noqa: F401 (the learner's names and defaults, torch-free)
+    BETA_SCORING,
+    COMPONENT_OPTIONS,
     FEATURES,
     LEARNED_OPTIONS,
     NONBATCH,

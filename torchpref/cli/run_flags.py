@@ -18,7 +18,8 @@ from .run_pool import REFUSE_BUILD_SECONDS
 RUN_GROUPS = {  # run --help's sections: dests in order
     "task and pool": ["task", "task_dim", "pool", "pool_size", "pool_seed", "pairs_from", "holdout", "yes"],
     "the learner": ["method", "objective", "likelihood", "beta", "beta_prior", "weak", "delta", "batch_size",
-                    "prefilter", "scoring", "samples", "sampler", "prior", "allow_repeats", "synthesis"],
+                    "prefilter", "scoring", "samples", "sampler", "prior", "beta_scoring", "allow_repeats",
+                    "synthesis", "sampler_options", "selector_options"],
     "learned features": ["features", "ensemble", "feature_net", "feature_dim", "pretrain",
                          "feature_net_options", "disagreement", "bayesian_head", "train"],
     "queries and the simulated user": [
@@ -35,6 +36,7 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     Choices come from the registries and defaults from ``ActiveLearner``'s signature.
     """
     from .names import (
+        BETA_SCORING,
         DEFAULT_BETA_PRIOR,
         FEATURE_NETS,
         FEATURES,
@@ -165,6 +167,15 @@ def add_flags(run: argparse.ArgumentParser) -> None:
         "or on the unit sphere; default: the learner's, recorded in --out)",
     )
     run.add_argument(
+        "--beta-scoring",
+        default=learner["beta_scoring"],
+        type=registry_choice(list(BETA_SCORING), "beta-scoring"),
+        help="how the objective scores the samples of an inferred rationality: median (every sampled "
+        "direction at the posterior median of beta) or joint (each sample with its own beta; "
+        "default %(default)s)",
+    )
+    add_component_flags(run)
+    run.add_argument(
         "--user",
         default="softmax",
         type=registry_choice(USERS.names(), "user"),
@@ -263,6 +274,51 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     )
     group_options(run, RUN_GROUPS)
     PARSER_DEFAULTS.update({dest: run.get_default(dest) for dests in RUN_GROUPS.values() for dest in dests})
+
+
+def options_flag(name: str):
+    """An argparse ``type`` that reads ``key=value`` pairs (``warmup=100,thin=10``) into a dict.
+
+    >>> options_flag("sampler-options")("warmup=100, thin=10,eps=1e-5")
+    {'warmup': 100, 'thin': 10, 'eps': 1e-05}
+    """
+
+    def parse(text: str) -> dict:
+        from torchpref.spec import SpecError, parse_options
+
+        try:
+            return parse_options(text, name)[1]
+        except SpecError:
+            raise argparse.ArgumentTypeError(
+                f"must be key=value pairs separated by commas (each key once), got {text!r}"
+            ) from None
+
+    parse.__name__ = name  # argparse names the type in its messages
+    return parse
+
+
+def add_component_flags(parser: argparse.ArgumentParser) -> None:
+    """The sampler's and the selector's own options (the learner spec's), default None.
+
+    Parsed like ``--feature-net-options`` (``key=value`` pairs); which keys each takes, and
+    which it may not (those the other flags set), are the spec's rule.
+    """
+    parser.add_argument(
+        "--sampler-options",
+        default=None,
+        type=options_flag("sampler-options"),
+        metavar="KEY=VALUE,...",
+        help="the sampler's own options, e.g. warmup=100,thin=10 for adaptive_metropolis (default: the "
+        "sampler's; not those other flags set: --prior, --beta, --beta-prior, --device)",
+    )
+    parser.add_argument(
+        "--selector-options",
+        default=None,
+        type=options_flag("selector-options"),
+        metavar="KEY=VALUE,...",
+        help="the --method's own options, e.g. bandwidth=1.0 for dpp (default: the method's; "
+        "--prefilter is a flag of its own)",
+    )
 
 
 def add_learned_flags(parser: argparse.ArgumentParser) -> None:

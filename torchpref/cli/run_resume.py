@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import argparse
 
+from torchpref.experiment import RECORDED_WHEN_GIVEN
+
 from .common import UsageError, flag, flag_words
-from .names import LEARNED_OPTIONS
 from .run_checks import workers
 from .run_flags import PARSER_DEFAULTS
 
@@ -33,8 +34,8 @@ def resume_arguments(args):
     saved = dict(meta.get("extra", {}).get("args") or {})
     if not saved:
         raise UsageError(f"--resume {args.resume}: not saved by torchpref run --save (no run flags in it)")
-    for key in LEARNED_OPTIONS:  # recorded only when given (torchpref.experiment.recorded)
-        saved.setdefault(key, None)
+    for key, default in RECORDED_WHEN_GIVEN.items():  # recorded only when given (experiment.recorded)
+        saved.setdefault(key, default)
     merged = argparse.Namespace(**vars(args))
     for key, value in saved.items():
         if key in RESUME_OWN:

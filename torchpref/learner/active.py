@@ -12,7 +12,7 @@ import inspect
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -142,6 +142,12 @@ class ActiveLearner(Saving, Asking):
             makes the learner a :class:`~torchpref.features.NeuralActiveLearner` (the other
             options by keyword; ``holdout`` a :class:`~torchpref.features.HeldOut`; exact
             scoring only).
+        sampler_options: the sampler class's own keyword options for a sampler given by name
+            or class (``{"warmup": 100, "thin": 10}`` for ``"adaptive_metropolis"``); not those
+            the learner sets itself (``prior``, ``beta``, ``device``, ...). None: its defaults.
+        selector_options: the selector's own keyword options for a selector given by name
+            (``{"bandwidth": 1.0}`` for ``"dpp"``; a :class:`~torchpref.selectors.Selector`
+            carries its own). None: its defaults.
 
     Example:
         >>> import torch
@@ -211,6 +217,8 @@ class ActiveLearner(Saving, Asking):
         beta_prior: Sequence[float] | None = None,
         beta_scoring: str = "median",
         synthesis: str = "auto",
+        sampler_options: Mapping[str, Any] | None = None,
+        selector_options: Mapping[str, Any] | None = None,
     ):
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
@@ -219,7 +227,7 @@ class ActiveLearner(Saving, Asking):
         batch_size = default_batch_size(selector) if batch_size is None else batch_size
         check_batch(len(self.pool), batch_size)
         check_integer(num_samples, "num_samples")
-        self.selector = resolve_selector(selector, prefilter)
+        self.selector = resolve_selector(selector, prefilter, selector_options)
         if objective is None:
             given = sampler.noise if likelihood is None and isinstance(sampler, Sampler) else likelihood
             objective = default_objective(given)
@@ -239,7 +247,9 @@ class ActiveLearner(Saving, Asking):
         if prior == "scaled" and not isinstance(sampler, Sampler):
             median, sigma = self.beta_prior
             scale = {"beta_median": median * reference_beta(self.pool.psi), "beta_sigma": sigma}
-        self.sampler = resolve_sampler(sampler, prior, self.pool.dim, self.noise, self.device, scale)
+        self.sampler = resolve_sampler(
+            sampler, prior, self.pool.dim, self.noise, self.device, scale, sampler_options
+        )
         self.beta = None if self.sampler.infers_beta else self.noise.beta
         if beta_prior is not None:
             named = prior if prior is not None and prior == self.sampler.prior else None

@@ -25,7 +25,7 @@ from ..pool import QueryPool, content_hash, describe_spec, spec_identity
 from ..posterior import SAMPLERS, ChainState, make_sampler
 from ..posterior.samples import Samples
 from ..selectors import Selector
-from ..spec import LearnerSpec, SpecError
+from ..spec import COMPONENT_OPTIONS, LearnerSpec, SpecError
 from .files import read_learner_file, saved_user, write_learner_file
 from .options import NONBATCH
 from .records import BatchRecord
@@ -401,7 +401,7 @@ def load_checkpoint_of(cls: type, path: str | os.PathLike, pool: QueryPool, **ov
         else Selector(sel["name"], prefilter=sel["prefilter"], **sel["options"])
     )
     kwargs = spec.learner_kwargs()
-    for name in ("selector", "prefilter", "likelihood", "delta", "sampler", "prior"):
+    for name in ("selector", "prefilter", "likelihood", "delta", "sampler", "prior", *COMPONENT_OPTIONS):
         kwargs.pop(name, None)  # the file's own objects carry them, with their options
     learner = cls(
         pool,

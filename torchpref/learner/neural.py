@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -48,7 +48,7 @@ from ..features.training import pretrain as pretrain_net
 from ..features.trajectories import RawTrajectories, TrajectorySource
 from ..objectives import objective_factory, objective_name
 from ..posterior import make_sampler
-from ..spec import check_disagreement
+from ..spec import check_component_options, check_disagreement
 from .ensemble import (  # noqa: F401
     HeldOut,
     binary_entropy,
@@ -77,8 +77,9 @@ class NeuralActiveLearner(NeuralSaving):
     ``ActiveLearner(pool, features=Learned(...))`` makes one. The options that are not about
     the features (``selector``, ``objective``, ``likelihood``, ``beta``, ``delta``,
     ``batch_size``, ``prefilter``, ``num_samples``, ``sampler``, ``prior``,
-    ``allow_repeats``, ``callbacks``, ``seed``, ``device``, ``workers``) mean what they mean
-    for :class:`~torchpref.ActiveLearner`, and apply in every member's learned space.
+    ``allow_repeats``, ``sampler_options``, ``selector_options``, ``callbacks``, ``seed``,
+    ``device``, ``workers``) mean what they mean for :class:`~torchpref.ActiveLearner`, and
+    apply in every member's learned space.
 
     Args:
         pool: the candidate queries (its ``psi`` are what batches hand to users).
@@ -146,6 +147,8 @@ class NeuralActiveLearner(NeuralSaving):
         residual: bool = False,
         disagreement: bool | None = None,
         bayesian_head: bool = True,
+        sampler_options: Mapping[str, Any] | None = None,
+        selector_options: Mapping[str, Any] | None = None,
     ):
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
@@ -155,7 +158,7 @@ class NeuralActiveLearner(NeuralSaving):
         check_integer(num_samples, "num_samples")
         self.batch_size = default_batch_size(selector) if batch_size is None else batch_size
         check_batch(len(self.pool), self.batch_size)
-        self.selector = resolve_selector(selector, prefilter)
+        self.selector = resolve_selector(selector, prefilter, selector_options)
         if self.selector is None:
             raise ValidationError(
                 "learned features choose from the pool; the nonbatch method is not supported"
@@ -180,6 +183,9 @@ class NeuralActiveLearner(NeuralSaving):
         task_dim = TaskFeatures(self.task).feature_dim if self.residual else 0
         self.member_dim = int(feature_dim) + task_dim
         options = {} if prior is None else {"prior": prior}
+        if sampler_options is not None:
+            sampler_options = dict(check_component_options("sampler", sampler, sampler_options))
+        options.update(sampler_options or {})
         self.sampler = make_sampler(
             sampler, self.member_dim, likelihood=self.noise, device=self.device, **options
         )
@@ -194,6 +200,10 @@ class NeuralActiveLearner(NeuralSaving):
             "allow_repeats": allow_repeats, "seed": int(seed), "chunk": int(chunk),
             "residual": self.residual, "disagreement": self.disagreement, "bayesian_head": self.bayesian_head,
         }  # fmt: skip
+        if sampler_options is not None:  # only when given: a file without them reads as before them
+            self.saved_options["sampler_options"] = sampler_options
+        if selector_options is not None:
+            self.saved_options["selector_options"] = dict(selector_options)
         self.num_samples, self.allow_repeats, self.workers = int(num_samples), allow_repeats, workers
         self.train_config, self.chunk, self.seed = train or TrainConfig(), int(chunk), int(seed)
         self.callbacks = check_callbacks(callbacks)

@@ -97,6 +97,7 @@ class NeuralSaving:
                 pretrain=bool(o["pretrain"]), feature_net_options=options_text(None, o["net_options"]),
                 disagreement=o["disagreement"], bayesian_head=o["bayesian_head"],
                 train=TrainConfig(**o["train"]).text(),
+                sampler_options=o.get("sampler_options"), selector_options=o.get("selector_options"),
             )  # fmt: skip
         except SpecError as err:
             raise UnsupportedError(

@@ -7,8 +7,9 @@ fit are :mod:`torchpref.spec`'s, which these resolutions call on what they are g
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,6 +25,7 @@ from ..spec import (  # noqa: F401 (BETA_SCORING, NONBATCH, SCORING, default_bat
     BETA_SCORING,
     NONBATCH,
     SCORING,
+    check_component_options,
     check_delta,
     check_objective_likelihood,
     check_person_model,
@@ -68,18 +70,29 @@ def default_likelihood(objective: str | type[Objective] | Callable[..., Objectiv
     return cls.default_likelihood if cls is not None else "paper"
 
 
-def resolve_selector(selector, prefilter: int | None) -> Selector | None:
-    """The run's selector object (``None`` for the non-batch method)."""
+def resolve_selector(
+    selector, prefilter: int | None, options: Mapping[str, Any] | None = None
+) -> Selector | None:
+    """The run's selector object (``None`` for the non-batch method).
+
+    ``options``: the selector's own keyword options, for a selector given by name
+    (:func:`~torchpref.spec_rules.check_component_options`; a ``Selector`` carries its own).
+    """
     if isinstance(selector, Selector):
-        if prefilter is not None:
-            raise UnsupportedError(
-                f"prefilter={prefilter} given beside {selector!r}; set it on the Selector instead"
-            )
+        for given, what in ((prefilter, "prefilter"), (options, "selector_options")):
+            if given is not None:
+                raise UnsupportedError(
+                    f"{what}={given!r} given beside {selector!r}; set it on the Selector instead"
+                )
         return selector
+    if isinstance(selector, str):
+        options = check_component_options("selector", selector, options, term="selector")
+    elif options is not None:
+        options = check_component_options("selector", None, options, term="selector")
     if selector == NONBATCH:
         return None
     if isinstance(selector, str) or callable(selector):
-        return Selector(selector, prefilter=prefilter)
+        return Selector(selector, prefilter=prefilter, **(options or {}))
     raise TorchprefTypeError(
         f"selector must be a Selector, a selector function or a registry name, got {type(selector).__name__}"
     )
@@ -140,14 +153,29 @@ def resolve_prior(prior: str | None, beta: float | None, likelihood: object, sam
 
 
 def resolve_sampler(
-    sampler, prior: str | None, d: int, noise: NoiseModel, device: torch.device, scale: dict[str, float]
+    sampler,
+    prior: str | None,
+    d: int,
+    noise: NoiseModel,
+    device: torch.device,
+    scale: dict[str, float],
+    own: Mapping[str, Any] | None = None,
 ) -> Sampler:
     """The run's sampler object, under the run's noise model ``noise``, dimension, device and prior.
 
     ``scale``: the options of an inferred beta's prior (``beta_median``, ``beta_sigma``) for a
-    sampler made here under prior ``"scaled"``.
+    sampler made here under prior ``"scaled"``. ``own``: the sampler class's own keyword options
+    (:func:`~torchpref.spec_rules.check_component_options`), for a sampler given by name or class.
     """
+    if own is not None:
+        if isinstance(sampler, Sampler):
+            raise UnsupportedError(
+                f"sampler_options={dict(own)!r} given beside {sampler!r}; set them on the sampler instead"
+            )
+        name = sampler if isinstance(sampler, str) else getattr(sampler, "name", None)
+        own = check_component_options("sampler", name, own)
     options = {} if prior is None else {"prior": check_prior(prior)}
+    options.update(own or {})
     if prior == "scaled" and not isinstance(sampler, Sampler):
         options.update(scale)
     if isinstance(sampler, str):
