@@ -25,19 +25,18 @@ from torchpref.reproduce.same_work import (  # noqa: F401 (the harness's names, 
     SETTINGS,
     SPHERE,
     VARIANTS,
-    accepts_prior,
-    build_kwargs,
     jsonable,
     load_pool,
     parse_seeds,
     plan,
     quick_settings,
+    recorded_learner,
     result_path,
     run_config,
     run_one,
     sweep,
-    usable_variants,
     user_seed,
+    variant_spec,
     w_true_for,
     write_json_atomic,
 )
@@ -87,7 +86,6 @@ def main(argv: list[str] | None = None) -> int:
     command = (
         "python experiments/same_work.py " + shlex.join(argv) if argv else "python experiments/same_work.py"
     )
-    _, skipped = usable_variants(variants)
     if not a.report_only:
         result = sweep(
             settings,
@@ -102,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{result['ran']} runs done, {result['existing']} already there, {len(result['failed'])} failed",
             file=sys.stderr,
         )
-    md = write_report(out, report_dir, baseline=a.baseline, command=command, skipped=skipped)
+    md = write_report(out, report_dir, baseline=a.baseline, command=command)
     print(md.read_text())
     print(f"report: {md}", file=sys.stderr)
     return 1 if not a.report_only and result["failed"] else 0

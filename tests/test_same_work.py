@@ -27,7 +27,7 @@ TINY = {
     "user_beta": 1.0,
     "checkpoints": [10, 20],
 }
-VARIANTS = {"random": {"selector": "random"}, "se": {}}
+VARIANTS = {"random": {"method": "random"}, "se": {}}
 
 
 @pytest.fixture
@@ -93,14 +93,34 @@ def test_paired_table_and_report(swept, tmp_path):
     assert "python experiments/same_work.py x" in text
 
 
-def test_prior_variants_skipped_without_prior(sw, monkeypatch):
-    from torchpref.reproduce import same_work  # the script's harness lives there
+def test_every_variant_is_a_learner_spec_and_a_bad_one_stops_the_sweep_first(sw, tmp_path):
+    from torchpref.spec import SpecError
 
-    monkeypatch.setattr(same_work, "accepts_prior", lambda: False)
-    kept, skipped = sw.usable_variants({"se": {}, "se_sphere": {"prior": "sphere"}})
-    assert list(kept) == ["se"] and skipped == ["se_sphere"]
-    monkeypatch.setattr(same_work, "accepts_prior", lambda: True)
-    assert sw.usable_variants({"se_sphere": {"prior": "sphere"}}) == ({"se_sphere": {"prior": "sphere"}}, [])
+    for setting in sw.SETTINGS.values():
+        for fields in sw.VARIANTS.values():
+            spec = sw.variant_spec(setting, fields)
+            assert (spec.num_batch, spec.samples) == (setting["batch_size"], setting["samples"])
+    spec = sw.variant_spec(sw.SETTINGS["S2"], sw.VARIANTS["dpp_bw1"])
+    assert (spec.method, spec.selector_options, spec.likelihood) == ("dpp", {"bandwidth": 1.0}, "paper")
+    bad = {"se": {"objective": "information_gain", "likelihood": "paper"}}
+    with pytest.raises(SpecError, match='objective="information_gain" needs likelihood="softmax"'):
+        sw.sweep({"T": TINY}, bad, [0], tmp_path / "runs", workers=1, progress=False)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_the_committed_runs_keep_their_config(sw):
+    """A resumed sweep compares each run's config: every committed run's is the one recomputed today."""
+    from pathlib import Path
+
+    runs = sorted(
+        (Path(__file__).parents[1] / "docs/results/reproduce/same-work/runs").glob("*/*/seed_*.json")
+    )
+    assert len(runs) == 360
+    for path in runs:
+        data = json.loads(path.read_text())
+        setting, variant = path.parts[-3], path.parts[-2]
+        assert (data["setting"], data["variant"]) == (setting, variant)
+        assert data["config"] == sw.run_config(sw.SETTINGS[setting], sw.VARIANTS[variant]), path
 
 
 def test_wilcoxon_helper_handles_ties(sw):
@@ -116,9 +136,13 @@ def test_parse_seeds_and_variants(sw):
     assert sw.parse_seeds("3-5") == [3, 4, 5]
     assert sw.parse_seeds("4,0") == [0, 4]
     assert {"random", "se", "dpp", "dpp_ig", "se_sphere"} <= set(sw.VARIANTS)
-    built = sw.build_kwargs(sw.VARIANTS["dpp_bw1"])
-    assert repr(built["selector"]) == "Selector('dpp', bandwidth=1.0)"
     paper = {"objective": "volume_removal", "likelihood": "paper"}
-    assert sw.jsonable(sw.VARIANTS["dpp_bw1"]) == {"selector": "Selector('dpp', bandwidth=1.0)", **paper}
+    # recorded as the runs before the spec were: the selector (with its options) by keyword
+    assert sw.recorded_learner(sw.VARIANTS["dpp_bw1"]) == {
+        "selector": "Selector('dpp', bandwidth=1.0)",
+        **paper,
+    }
+    assert sw.recorded_learner(sw.VARIANTS["dpp_ig"]) == {"selector": "dpp", "objective": "information_gain",
+                                                          "likelihood": "softmax"}  # fmt: skip
     # the paper's variants name its configuration: the learner's defaults are information gain
-    assert sw.VARIANTS["se"] == paper and sw.VARIANTS["random"] == {"selector": "random", **paper}
+    assert sw.VARIANTS["se"] == paper and sw.VARIANTS["random"] == {"method": "random", **paper}

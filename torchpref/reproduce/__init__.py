@@ -153,7 +153,7 @@ def run_same_work(
         command=command,
     )
     baseline = cfg.get("baseline", "se")
-    write_report(runs_dir, folder, baseline=baseline, command=command, skipped=result["skipped_variants"])
+    write_report(runs_dir, folder, baseline=baseline, command=command)
     # the same curves as SVG + PNG through the shared plotting function
     for sname, per in load_runs(runs_dir).items():
         curves = [

@@ -14,13 +14,15 @@ Each run writes ``<out>/<setting>/<variant>/seed_<s>.json`` atomically; a stoppe
 where it stopped (existing files are kept). :mod:`torchpref.reproduce.same_work_report` writes
 the report; ``torchpref reproduce same-work`` and ``python experiments/same_work.py`` run both.
 
-Variants that set ``prior`` are skipped, with a message, while ``ActiveLearner`` takes no
-``prior`` argument.
+A variant is a learner's recipe: the fields of a :class:`~torchpref.spec.LearnerSpec` beside the
+setting's ``batch_size`` and ``samples`` (:func:`variant_spec`), built by
+:func:`torchpref.learner.make_learner`. A run's JSON records it as it always has
+(:func:`run_config`: the learner's keyword arguments, a DPP of its own bandwidth as
+``"Selector('dpp', bandwidth=1.0)"``), so a resumed sweep keeps the runs made before.
 """
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import os
@@ -55,12 +57,6 @@ def quick_settings() -> dict[str, dict[str, Any]]:
     return {name: {**cfg, "pool_size": 1_000, "samples": 100} for name, cfg in SETTINGS.items()}
 
 
-def _dpp_bandwidth(bandwidth: float):
-    from torchpref.selectors import Selector
-
-    return Selector("dpp", bandwidth=bandwidth)
-
-
 IG = {"objective": "information_gain", "likelihood": "softmax"}
 # The paper's configuration, named explicitly: the learner's own defaults are information gain
 # under softmax, so a variant that left them out would silently be IG.
@@ -68,16 +64,15 @@ PAPER = {"objective": "volume_removal", "likelihood": "paper"}
 SPHERE = {"prior": "sphere"}
 REPEATS = {"allow_repeats": True}
 
-# name -> ActiveLearner keyword arguments. A value ("selector", name, options) is built into a
-# torchpref.selectors.Selector inside the worker (the DPP bandwidth variants).
+# name -> the variant's LearnerSpec fields (beside the setting's batch_size and samples).
 # The DPP's default bandwidth is the median nearest-neighbour distance within its top-200
 # shortlist (about 0.3 for S2 and 0.9 for S3 late in a run, where the shortlist's median pairwise
 # distance is about 3.4 in both): bandwidth 1 is a fixed, moderately wider kernel, bandwidth 3
 # about the shortlist's typical pairwise distance (strong diversity).
 VARIANTS: dict[str, dict[str, Any]] = {
-    "random": {"selector": "random", **PAPER},
-    "random_softmax": {"selector": "random", "likelihood": "softmax"},
-    "random_softmax_sphere": {"selector": "random", "likelihood": "softmax", **SPHERE},
+    "random": {"method": "random", **PAPER},
+    "random_softmax": {"method": "random", "likelihood": "softmax"},
+    "random_softmax_sphere": {"method": "random", "likelihood": "softmax", **SPHERE},
     "se": {**PAPER},
     "se_repeats": {**PAPER, **REPEATS},
     "se_sphere": {**PAPER, **SPHERE},
@@ -85,32 +80,30 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "se_softmax_ig": {**IG},
     "se_softmax_ig_sphere": {**IG, **SPHERE},
     "se_softmax_ig_repeats": {**IG, **REPEATS},
-    "dpp": {"selector": "dpp", **PAPER},
-    "dpp_repeats": {"selector": "dpp", **PAPER, **REPEATS},
-    "dpp_ig": {"selector": "dpp", **IG},
-    "dpp_ig_repeats": {"selector": "dpp", **IG, **REPEATS},
-    "dpp_ig_sphere": {"selector": "dpp", **IG, **SPHERE},
-    "dpp_ig_sphere_repeats": {"selector": "dpp", **IG, **SPHERE, **REPEATS},
-    "dpp_bw1": {"selector": ("selector", "dpp", {"bandwidth": 1.0}), **PAPER},
-    "dpp_bw3": {"selector": ("selector", "dpp", {"bandwidth": 3.0}), **PAPER},
+    "dpp": {"method": "dpp", **PAPER},
+    "dpp_repeats": {"method": "dpp", **PAPER, **REPEATS},
+    "dpp_ig": {"method": "dpp", **IG},
+    "dpp_ig_repeats": {"method": "dpp", **IG, **REPEATS},
+    "dpp_ig_sphere": {"method": "dpp", **IG, **SPHERE},
+    "dpp_ig_sphere_repeats": {"method": "dpp", **IG, **SPHERE, **REPEATS},
+    "dpp_bw1": {"method": "dpp", "selector_options": {"bandwidth": 1.0}, **PAPER},
+    "dpp_bw3": {"method": "dpp", "selector_options": {"bandwidth": 3.0}, **PAPER},
 }
 
 # Measured earlier with the peers' code: 10 seeds, the same pools and w_true, not paired with ours.
 
 
-def accepts_prior() -> bool:
-    """Whether this torchpref's ActiveLearner takes a ``prior`` argument."""
-    from torchpref import ActiveLearner
+def variant_spec(setting: dict[str, Any], fields: dict[str, Any]):
+    """The :class:`~torchpref.spec.LearnerSpec` of a variant's ``fields`` under ``setting``.
 
-    return "prior" in inspect.signature(ActiveLearner).parameters
+    Raises:
+        SpecError: fields that are no learner option, or that break a rule.
+    """
+    from torchpref.spec import LearnerSpec
 
-
-def usable_variants(variants: dict[str, dict]) -> tuple[dict[str, dict], list[str]]:
-    """The variants this torchpref can run, and the names of those it cannot (they need ``prior``)."""
-    if accepts_prior():
-        return dict(variants), []
-    skipped = [name for name, kw in variants.items() if "prior" in kw]
-    return {n: kw for n, kw in variants.items() if n not in skipped}, skipped
+    return LearnerSpec.from_dict(
+        {"batch_size": setting["batch_size"], "samples": setting["samples"], **fields}
+    )
 
 
 def w_true_for(seed: int, dim: int) -> np.ndarray:
@@ -127,33 +120,36 @@ def user_seed(seed: int) -> int:
 
 
 def jsonable(value: Any) -> Any:
-    """A JSON-able description of a variant's keyword value."""
+    """A JSON-able description of a setting's or a variant's value."""
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
     if isinstance(value, dict):
         return {k: jsonable(v) for k, v in value.items()}
-    if isinstance(value, tuple) and len(value) == 3 and value[0] == "selector":  # a Selector spec
-        options = "".join(f", {k}={v!r}" for k, v in value[2].items())
-        return f"Selector({value[1]!r}{options})"
     if isinstance(value, (list, tuple)):
         return [jsonable(v) for v in value]
     return repr(value)
 
 
-def build_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """A variant's ActiveLearner keyword arguments, with Selector specs built."""
-    out = dict(kwargs)
-    sel = out.get("selector")
-    if isinstance(sel, tuple) and len(sel) == 3 and sel[0] == "selector":
-        from torchpref.selectors import Selector
+def recorded_learner(fields: dict[str, Any]) -> dict[str, Any]:
+    """A variant's fields as its runs record them: the ``ActiveLearner`` keyword arguments.
 
-        out["selector"] = Selector(sel[1], **sel[2])
+    ``method`` is ``selector``, and with ``selector_options`` the selector with its options as
+    ``"Selector('dpp', bandwidth=1.0)"``, the form of the runs made before the spec.
+    """
+    out = {}
+    for key, value in fields.items():
+        if key == "method":
+            options = fields.get("selector_options") or {}
+            written = "".join(f", {k}={v!r}" for k, v in options.items())
+            out["selector"] = f"Selector({value!r}{written})" if options else value
+        elif key != "selector_options":
+            out[key] = jsonable(value)
     return out
 
 
-def run_config(setting: dict[str, Any], kwargs: dict[str, Any]) -> dict[str, Any]:
+def run_config(setting: dict[str, Any], fields: dict[str, Any]) -> dict[str, Any]:
     """What a run's result depends on (kept in its JSON, compared when a sweep resumes)."""
-    return {"setting": jsonable(setting), "learner": jsonable(kwargs)}
+    return {"setting": jsonable(setting), "learner": recorded_learner(fields)}
 
 
 def result_path(out: str | os.PathLike, setting: str, variant: str, seed: int) -> Path:
@@ -195,21 +191,15 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     """Run one (setting, variant, seed) and write its JSON; returns the result."""
     import torch
 
-    from torchpref import ActiveLearner, SimulatedUser
+    from torchpref import SimulatedUser
+    from torchpref.learner import make_learner
 
     setting, seed = job["setting"], job["seed"]
     pool = load_pool(setting)
     w_true = torch.tensor(w_true_for(seed, setting["dim"]), dtype=torch.float32)
     user = SimulatedUser(w_true, kind=setting["user"], beta=setting["user_beta"], seed=user_seed(seed))
-    learner = ActiveLearner(
-        pool,
-        batch_size=setting["batch_size"],
-        num_samples=setting["samples"],
-        w_true=w_true,
-        seed=seed,
-        workers=1,
-        **build_kwargs(job["kwargs"]),
-    )
+    spec = variant_spec(setting, job["fields"])
+    learner = make_learner(spec, pool, seed=seed, w_true=w_true, workers=1)
     start = time.perf_counter()
     records = learner.run(user, max(setting["checkpoints"]))
     seconds = time.perf_counter() - start
@@ -225,7 +215,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         "setting": job["setting_name"],
         "variant": job["variant"],
         "seed": seed,
-        "config": run_config(setting, job["kwargs"]),
+        "config": run_config(setting, job["fields"]),
         "checkpoints": {str(n): records[queries.index(n)].alignment for n in setting["checkpoints"]},
         "queries": queries,
         "alignment": [r.alignment for r in records],
@@ -266,12 +256,12 @@ def plan(
     """
     todo, done = [], 0
     for sname, setting in settings.items():
-        for vname, kwargs in variants.items():
+        for vname, fields in variants.items():
             for seed in seeds:
                 path = result_path(out, sname, vname, seed)
                 if path.exists():
                     old = json.loads(path.read_text()).get("config")
-                    if old != run_config(setting, kwargs):
+                    if old != run_config(setting, fields):
                         raise SystemExit(
                             f"{path} was made under another configuration; use another --out or remove it"
                         )
@@ -282,7 +272,7 @@ def plan(
                         "setting_name": sname,
                         "setting": setting,
                         "variant": vname,
-                        "kwargs": kwargs,
+                        "fields": fields,
                         "seed": seed,
                         "path": str(path),
                         "command": command,
@@ -305,18 +295,18 @@ def sweep(
     ``workers > 1`` runs them in spawned processes (one torch thread each); 1 runs them here.
 
     Returns:
-        ``{"ran": int, "existing": int, "skipped_variants": [...], "failed": [(job, traceback)]}``.
+        ``{"ran": int, "existing": int, "failed": [(job, traceback)]}``.
+
+    Raises:
+        SpecError: a variant that is no learner spec under a setting (before any run).
     """
     import torch
     from tqdm import tqdm
 
-    runnable, skipped = usable_variants(variants)
-    if skipped:
-        print(
-            f"skipping {', '.join(skipped)}: this ActiveLearner takes no prior= argument yet",
-            file=sys.stderr,
-        )
-    todo, existing = plan(settings, runnable, seeds, out, command)
+    for setting in settings.values():
+        for fields in variants.values():
+            variant_spec(setting, fields)  # every recipe checked before the first run
+    todo, existing = plan(settings, variants, seeds, out, command)
     for setting in settings.values():  # build or load each pool once, before the workers need it
         load_pool(setting, progress=progress)
     failed = []
@@ -345,12 +335,7 @@ def sweep(
     bar.close()
     for job, err in failed:
         print(f"FAILED {job['setting_name']}/{job['variant']}/seed_{job['seed']}:\n{err}", file=sys.stderr)
-    return {
-        "ran": len(todo) - len(failed),
-        "existing": existing,
-        "skipped_variants": skipped,
-        "failed": failed,
-    }
+    return {"ran": len(todo) - len(failed), "existing": existing, "failed": failed}
 
 
 def parse_seeds(text: str) -> list[int]:

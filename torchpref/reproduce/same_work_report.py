@@ -240,7 +240,6 @@ def write_report(
     report_dir: str | os.PathLike,
     baseline: str = "se",
     command: str | None = None,
-    skipped: list[str] | None = None,
 ) -> Path:
     """Write ``same_work.md`` and one ``same_work_<setting>.png`` per setting into ``report_dir``.
 
@@ -274,9 +273,6 @@ def write_report(
     )
     if sweep_commands and sweep_commands != [command]:
         lines += ["The runs were made with:", "", "```", *sweep_commands, "```", ""]
-    if skipped:
-        names = ", ".join(f"`{s}`" for s in skipped)
-        lines += [f"Not run (this ActiveLearner takes no `prior` argument): {names}.", ""]
     variants_seen = order_variants({v for per in runs.values() for v in per})
     if variants_seen:
         lines += ["Variants (ActiveLearner keyword arguments beside the setting's):", ""]
