@@ -171,6 +171,11 @@ def test_the_run_settings_record_a_learned_option_only_when_given():
             "--likelihood softmax; it does not go with --likelihood paper",
         ),
         (
+            ["--features", "learned", "--beta-scoring", "joint"],
+            "error: --features learned fix the rationality (each member's head carries the person's scale); "
+            "--beta-scoring joint is about an inferred one, leave it out",
+        ),
+        (
             ["--features", "learned", "--beta-prior", "1,1"],
             "error: --features learned fix the rationality (each member's head carries the person's scale); "
             "--beta-prior 1.0,1.0 is about an inferred one, leave it out",
@@ -232,3 +237,16 @@ def test_the_neural_learners_own_checks_are_the_spec_rules():
         ActiveLearner(pool, features="learned", beta_prior=(1.0, 2.0))
     with pytest.raises(ValidationError, match="synthesis=.autograd. is how the non-batch method searches"):
         ActiveLearner(pool, features="learned", synthesis="autograd")
+
+
+def test_a_run_of_residual_features_takes_and_records_their_own_default_dim():
+    """``torchpref run --features residual`` learns Residual()'s one output, and says so in its config."""
+    from torchpref.experiment import learner_spec, recorded, run_settings
+    from torchpref.features import Learned, Residual
+
+    for kind, made in (("residual", Residual()), ("learned", Learned())):
+        settings = run_settings(features=kind)
+        assert learner_spec(settings).features_object().feature_dim == made.feature_dim
+        assert recorded(settings)["feature_dim"] == made.feature_dim
+    assert (Residual().feature_dim, Learned().feature_dim) == (1, 4)
+    assert recorded(run_settings(features="residual", feature_dim=2))["feature_dim"] == 2

@@ -227,3 +227,16 @@ def test_torchpref_run_takes_them_records_them_and_resumes_with_them(tmp_path, c
     assert main(["run", *common, "--sampler-options", "warmup", "--queries", "5"]) == 2
     err = capsys.readouterr().err.strip()
     assert "argument --sampler-options: must be key=value pairs" in err and "\n" not in err
+
+
+def test_torchpref_run_takes_beta_scoring_and_records_it_when_given(tmp_path):
+    from torchpref.cli import main
+
+    common = ["--pool-size", "60", "--batch-size", "5", "--samples", "40", "--holdout", "0", "--quiet"]
+    joint, median = tmp_path / "joint.json", tmp_path / "median.json"
+    assert main(["run", *common, "--queries", "10", "--beta-scoring", "joint", "--out", str(joint)]) == 0
+    assert main(["run", *common, "--queries", "10", "--out", str(median)]) == 0
+    assert json.loads(joint.read_text())["config"]["beta_scoring"] == "joint"
+    assert "beta_scoring" not in json.loads(median.read_text())["config"]  # the default, as before the flag
+    a, b = (json.loads(p.read_text())["batches"] for p in (joint, median))
+    assert a[0]["indices"] == b[0]["indices"] and a[1]["objective"] != b[1]["objective"]

@@ -25,7 +25,15 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ValidationError
-from .spec import COMPONENT_OPTIONS, LEARNED_OPTIONS, NONBATCH, LearnerSpec, default_batch_size, parse_options
+from .spec import (
+    COMPONENT_OPTIONS,
+    LEARNED_OPTIONS,
+    NONBATCH,
+    LearnerSpec,
+    default_batch_size,
+    default_feature_dim,
+    parse_options,
+)
 
 # the task and pool when the settings leave them out
 RUN_DEFAULTS = {"task": "lds", "task_dim": 4, "pool_size": 50_000, "pool_seed": 0}
@@ -43,7 +51,7 @@ SETTINGS: dict[str, Any] = {
     "selector_options": None, "user": "softmax", "user_beta": 1.0,
     "user_agreement": None, "holdout": 1000, "w_true": None, "true_features": None,
     "allow_repeats": False, "synthesis": "auto", "seed": 0, "features": "task", "ensemble": 3,
-    "feature_net": "mlp", "feature_dim": 4, "pretrain": False, "feature_net_options": None,
+    "feature_net": "mlp", "feature_dim": None, "pretrain": False, "feature_net_options": None,
     "disagreement": None, "bayesian_head": None, "train": None, "device": "cpu", "threads": None,
     "logdir": None, "out": None, "quiet": False, "save": None, "resume": None, "yes": False,
 }  # fmt: skip
@@ -60,7 +68,9 @@ def recorded(settings: Mapping[str, Any]) -> dict[str, Any]:
 
     The settings of :data:`RECORDED_WHEN_GIVEN` at their default are left out, so a run that does
     not set them reads as a run made before they existed; the sampler's and selector's options
-    are recorded as dicts (the spec's), whether given as a mapping or as options text.
+    are recorded as dicts (the spec's), whether given as a mapping or as options text; a
+    ``feature_dim`` left out as the one its kind of features takes
+    (:func:`~torchpref.spec.default_feature_dim`: 1 for residual features, else 4).
     """
     out = {
         k: v for k, v in settings.items() if not (k in RECORDED_WHEN_GIVEN and v == RECORDED_WHEN_GIVEN[k])
@@ -68,6 +78,8 @@ def recorded(settings: Mapping[str, Any]) -> dict[str, Any]:
     for name in COMPONENT_OPTIONS:
         if isinstance(out.get(name), str):
             out[name] = parse_options(out[name], name)[1]
+    if "feature_dim" in out and out["feature_dim"] is None:
+        out["feature_dim"] = default_feature_dim(out.get("features", "task"))
     return out
 
 

@@ -44,6 +44,7 @@ from .spec_rules import (
     BETA_SCORING,
     COMPONENT_OPTIONS,
     DEFAULT_DELTA,
+    DEFAULT_FEATURE_DIM,
     FEATURES,
     LEARNED_OPTIONS,
     NONBATCH,
@@ -70,6 +71,7 @@ from .spec_rules import (
     check_ties,
     check_train,
     default_batch_size,
+    default_feature_dim,
     default_objective,
     infers_beta,
     likelihoods_of,
@@ -109,7 +111,8 @@ class LearnerSpec:
         features: ``"task"`` (the pool's), ``"learned"`` or ``"residual"`` (the task's,
             standardised, plus a small learned part).
         feature_net, feature_dim, ensemble, pretrain: the learned features' net, ``d`` per
-            member (None: the kind's default), members and self-supervised pre-training.
+            member (None: the kind's default, :func:`default_feature_dim`: 4, residual 1),
+            members and self-supervised pre-training.
         feature_net_options: the net's keyword options as text, ``"hidden=16,layers=1"``
             (None: the kind's default).
         disagreement: score by the whole ensemble's information gain, which adds how much the
@@ -400,6 +403,7 @@ __all__ = [
     "BETA_SCORING",
     "COMPONENT_OPTIONS",
     "DEFAULT_DELTA",
+    "DEFAULT_FEATURE_DIM",
     "FEATURES",
     "FIELDS",
     "LEARNED_OPTIONS",
@@ -428,6 +432,7 @@ __all__ = [
     "check_ties",
     "check_train",
     "default_batch_size",
+    "default_feature_dim",
     "default_objective",
     "infers_beta",
     "keyword",

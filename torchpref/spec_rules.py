@@ -43,6 +43,9 @@ NONBATCH = "nonbatch"  # the method that synthesises each query instead of choos
 SCORING = ("exact", "two_stage")
 BETA_SCORING = ("median", "joint")
 FEATURES = ("task", "learned", "residual")  # the task's own, learned from the answers, or both
+# d of each member's learned part when none is given: a learned map's 4, residual features' small
+# repair of 1 (torchpref.features.Learned and Residual take these)
+DEFAULT_FEATURE_DIM = {"learned": 4, "residual": 1}
 DEFAULT_DELTA = 1.0  # the weak likelihood's tie threshold when none is given
 # the likelihoods each built-in objective is defined for (its class's ``likelihoods``; a test
 # checks they agree; an objective registered at run time is asked itself)
@@ -72,6 +75,15 @@ def default_objective(likelihood: str | None) -> str:
     ('information_gain', 'information_gain', 'volume_removal')
     """
     return "volume_removal" if likelihood == "paper" else "information_gain"
+
+
+def default_feature_dim(features: str) -> int:
+    """``feature_dim`` when none is given: 1 for residual features, else 4 (a learned map's).
+
+    >>> default_feature_dim("residual"), default_feature_dim("learned"), default_feature_dim("task")
+    (1, 4, 4)
+    """
+    return DEFAULT_FEATURE_DIM.get(features, DEFAULT_FEATURE_DIM["learned"])
 
 
 def default_batch_size(method: object) -> int:

@@ -236,7 +236,12 @@ def add_flags(run: argparse.ArgumentParser) -> None:
     )
     run.add_argument("--ensemble", type=int, default=3, help="E, learned feature maps (--features learned)")
     run.add_argument("--feature-net", choices=FEATURE_NETS.names(), default="mlp", help="learned feature net")
-    run.add_argument("--feature-dim", type=int, default=4, help="d of each learned feature map")
+    run.add_argument(
+        "--feature-dim",
+        type=int,
+        default=None,
+        help="d of each learned feature map (default 4; with --features residual: 1, its learned part)",
+    )
     run.add_argument(
         "--pretrain", action="store_true", help="self-supervised pre-training of the learned features"
     )

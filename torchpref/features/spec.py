@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from torchpref.errors import UnknownNameError, ValidationError
-from torchpref.spec_rules import FEATURES
+from torchpref.spec_rules import DEFAULT_FEATURE_DIM, FEATURES
 
 from .training import TrainConfig
 
@@ -45,7 +45,7 @@ class Learned:
     """
 
     net: str = "mlp"
-    feature_dim: int = 4
+    feature_dim: int = DEFAULT_FEATURE_DIM["learned"]
     ensemble: int = 3
     pretrain: bool = False
     net_options: dict[str, Any] | None = None
@@ -78,7 +78,7 @@ class Residual(Learned):
     (1, True)
     """
 
-    feature_dim: int = 1
+    feature_dim: int = DEFAULT_FEATURE_DIM["residual"]
     net_options: dict[str, Any] | None = field(default_factory=lambda: dict(RESIDUAL_NET))
 
     def options(self) -> dict[str, Any]:
