@@ -469,7 +469,7 @@ class AdaptiveMetropolis(Sampler):
         # over the state's columns without a view per step); one closure per prior, so that
         # the step does no Python branching.
         if self.infers_beta:
-            fixed_median = self._metric is None
+            fixed_median = self.beta_metric is None  # then log_beta_median is a constant
             if fixed_median:
                 median = torch.full((G, C, 1), math.log(self.beta_median), device=dev, dtype=dt)
 
