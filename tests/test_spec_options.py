@@ -240,3 +240,48 @@ def test_torchpref_run_takes_beta_scoring_and_records_it_when_given(tmp_path):
     assert "beta_scoring" not in json.loads(median.read_text())["config"]  # the default, as before the flag
     a, b = (json.loads(p.read_text())["batches"] for p in (joint, median))
     assert a[0]["indices"] == b[0]["indices"] and a[1]["objective"] != b[1]["objective"]
+
+
+def test_learners_drawn_together_keep_their_own_sampler_options(pool):
+    """A population's posteriors are drawn in groups of one sampler configuration, options included."""
+    from torchpref.learner.batched import draw_posteriors
+
+    def answered():
+        made = []
+        for options in (None, {"warmup": 20, "thin": 2}):
+            spec = LearnerSpec(batch_size=5, samples=40, sampler_options=options)
+            learner = make_learner(spec, pool, seed=1)
+            batch = learner.ask()
+            learner.tell(batch.ids, SimulatedUser(torch.tensor([1.0, 0.0, 0.0]), seed=0).answer(batch.psi))
+            made.append(learner)
+        return made
+
+    together, alone = answered(), answered()
+    draw_posteriors(together)
+    for a, b in zip(together, alone):
+        assert torch.equal(a.posterior().samples, b.posterior().samples)
+        assert a.posterior().diagnostics["steps"] == b.posterior().diagnostics["steps"]
+
+
+def test_a_study_config_holds_them_as_its_spec_and_study_create_takes_them(pool, tmp_path, capsys):
+    from torchpref.cli import main
+    from torchpref.study import StudyConfig
+    from torchpref.study.study import seeded_learner
+
+    base = dict(task="lds", pool="/p", pool_identity={}, method="dpp", samples=40)
+    config = StudyConfig(**base, sampler_options={"diagnostics": False}, selector_options={"gamma": 2.0})
+    spec = config.learner_spec()
+    assert (spec.sampler_options, spec.selector_options) == ({"diagnostics": False}, {"gamma": 2.0})
+    assert StudyConfig.from_json(config.to_json()) == config
+    assert "sampler_options" not in json.loads(StudyConfig(**base).to_json())  # stored as before them
+    learner = seeded_learner(config, pool, 1, "cpu")
+    assert learner.sampler.diagnostics is False and learner.selector.options == {"gamma": 2.0}
+    pool.save(tmp_path / "pool")
+    code = main(["study", "create", str(tmp_path / "s"), "--task", "lds", "--pool", str(tmp_path / "pool"),
+                 "--sampler-options", "thin=3,diagnostic=false", "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and not (tmp_path / "s").exists()
+    assert err.startswith(
+        "error: unknown --sampler-options key 'diagnostic' for --sampler adaptive_metropolis; valid: "
+        "num_chains,"
+    )

@@ -314,7 +314,7 @@ def add_component_flags(parser: argparse.ArgumentParser) -> None:
         type=options_flag("sampler-options"),
         metavar="KEY=VALUE,...",
         help="the sampler's own options, e.g. warmup=100,thin=10 for adaptive_metropolis (default: the "
-        "sampler's; not those other flags set: --prior, --beta, --beta-prior, --device)",
+        "sampler's; not those the learner sets from other flags, such as --prior)",
     )
     parser.add_argument(
         "--selector-options",

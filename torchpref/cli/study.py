@@ -16,7 +16,7 @@ CREATE_GROUPS = {  # study create --help's sections: dests in order
     "the learner": ["method", "queries", "batch_size", "weak", "delta", "seed", "objective", "likelihood",
                     "beta", "samples", "prefilter", "population", "sampler", "prior", "workers", "features",
                     "ensemble", "feature_net", "feature_dim", "pretrain", "feature_net_options",
-                    "disagreement", "bayesian_head", "train"],
+                    "disagreement", "bayesian_head", "train", "sampler_options", "selector_options"],
     "what participants see": ["repeats", "frames", "fps", "no_clips", "public_url", "instructions"],
     "output": ["quiet", "debug"],
 }  # fmt: skip
@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
     """Add ``study`` and its subcommands to the ``subparsers`` object ``sub``."""
     from .names import FEATURE_NETS, FEATURES, NOISE_MODELS, NONBATCH, OBJECTIVES, PRIORS, SAMPLERS, SELECTORS
     from .names import learner_defaults as _learner_defaults
-    from .run_flags import add_learned_flags
+    from .run_flags import add_component_flags, add_learned_flags
 
     learner = _learner_defaults()
     study = sub.add_parser(NAME, help="run a preference study with people (browser or terminal)")
@@ -81,6 +81,7 @@ def add_parser(sub) -> None:
         "--pretrain", action="store_true", help="self-supervised pre-training of the learned features"
     )
     add_learned_flags(create)
+    add_component_flags(create)
     create.add_argument("--seed", type=int, default=0, help="participant n learns with seed + n - 1")
     create.add_argument(
         "--objective", default=None, type=registry_choice(OBJECTIVES.names(), "objective"),
@@ -269,6 +270,8 @@ def study_config(args, pool, learned: dict):
         sampler=args.sampler,
         prior=args.prior,
         features=args.features,
+        sampler_options=args.sampler_options,
+        selector_options=args.selector_options,
         **learned,
         clips=not args.no_clips,
         repeats=args.repeats,

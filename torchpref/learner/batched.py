@@ -417,7 +417,12 @@ def _groups(items: Sequence, key) -> list[list]:
 
 
 def _sampler_key(learner) -> Hashable:
-    return (type(learner.sampler), repr(learner.sampler), learner.num_samples, str(learner.device))
+    # the repr names the model and the prior; the plain attributes are the sampler's own options
+    # (chains, warm-up, thinning, ...), which a group draws with its first learner's sampler
+    sampler = learner.sampler
+    plain = (str, int, float, tuple, torch.dtype, type(None))
+    options = sorted((k, v) for k, v in vars(sampler).items() if isinstance(v, plain))
+    return (type(sampler), repr(sampler), tuple(options), learner.num_samples, str(learner.device))
 
 
 def _scoring_key(learner) -> Hashable:

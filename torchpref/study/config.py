@@ -9,7 +9,7 @@ from typing import Any
 
 from ..checks import check_integer, check_positive
 from ..errors import StudyError, ValidationError
-from ..spec import FIELDS, LearnerSpec
+from ..spec import COMPONENT_OPTIONS, FIELDS, LearnerSpec
 
 ANSWERS = ("left", "right")
 SAME = "same"
@@ -42,6 +42,8 @@ class StudyConfig:
             pre-training, as the learner spec's (:class:`~torchpref.spec.LearnerSpec`).
         feature_net_options, disagreement, bayesian_head, train: learned features' own options,
             as the spec's (``None``: the learner's default).
+        sampler_options, selector_options: the sampler's and the selector's own keyword
+            options, as the spec's (``None``: their defaults; left out of :meth:`to_json` then).
         clips: whether trajectories have video clips (a task that cannot render has none).
         repeats: queries asked a second time (sides swapped) to measure each participant's
             consistency, one per batch after the first; they are not told to the learner.
@@ -77,6 +79,8 @@ class StudyConfig:
     disagreement: bool | None = None
     bayesian_head: bool | None = None
     train: str | None = None
+    sampler_options: dict[str, Any] | None = None
+    selector_options: dict[str, Any] | None = None
     clips: bool = True
     repeats: int = 0
     frames: int = 60
@@ -146,8 +150,14 @@ class StudyConfig:
         return self.learner_spec().learner_kwargs()
 
     def to_json(self) -> str:
-        """The configuration as JSON text."""
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """The configuration as JSON text (the sampler's and selector's options only when given)."""
+        data = dataclasses.asdict(self)
+        for name in COMPONENT_OPTIONS:
+            if data[name] is None:
+                del data[name]  # a study without them is stored as before they existed
+            else:
+                data[name] = dict(data[name])
+        return json.dumps(data, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> StudyConfig:
