@@ -250,3 +250,14 @@ def test_a_run_of_residual_features_takes_and_records_their_own_default_dim():
         assert recorded(settings)["feature_dim"] == made.feature_dim
     assert (Residual().feature_dim, Learned().feature_dim) == (1, 4)
     assert recorded(run_settings(features="residual", feature_dim=2))["feature_dim"] == 2
+
+
+def test_the_neural_learner_takes_the_kinds_default_dim_too():
+    from torchpref import QueryPool, envs
+    from torchpref.learner.neural import NeuralActiveLearner
+
+    task = envs.make("lds", dim=2)
+    pool = QueryPool.sample(task, 30, seed=0)
+    sizes = dict(ensemble=1, num_samples=20, batch_size=2)
+    assert NeuralActiveLearner(pool, task, **sizes).feature_dim == 4
+    assert NeuralActiveLearner(pool, task, residual=True, **sizes).feature_dim == 1

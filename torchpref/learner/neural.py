@@ -48,7 +48,7 @@ from ..features.training import pretrain as pretrain_net
 from ..features.trajectories import RawTrajectories, TrajectorySource
 from ..objectives import objective_factory, objective_name
 from ..posterior import make_sampler
-from ..spec import check_component_options, check_disagreement
+from ..spec import check_component_options, check_disagreement, default_feature_dim
 from .ensemble import (  # noqa: F401
     HeldOut,
     binary_entropy,
@@ -89,7 +89,8 @@ class NeuralActiveLearner(NeuralSaving):
             (:class:`~torchpref.features.ResidualFeatures`).
         net: learned feature net, a :data:`~torchpref.features.FEATURE_NETS` name (``"mlp"``,
             ``"conv"``).
-        feature_dim: ``d``, learned features per member.
+        feature_dim: ``d``, learned features per member (None: 4, or 1 with ``residual``, as
+            :class:`~torchpref.features.Learned` and :class:`~torchpref.features.Residual` have it).
         ensemble: E, members.
         pretrain: self-supervised pre-training of each member on the pool's trajectories.
         net_options: options of the net (``hidden``, ``layers``, ...).
@@ -120,7 +121,7 @@ class NeuralActiveLearner(NeuralSaving):
         task: Task | None = None,
         *,
         net: str = "mlp",
-        feature_dim: int = 4,
+        feature_dim: int | None = None,
         ensemble: int = 3,
         pretrain: bool = False,
         net_options: dict[str, Any] | None = None,
@@ -153,6 +154,8 @@ class NeuralActiveLearner(NeuralSaving):
         self.device = torch.device(device)
         self.pool = pool.to(self.device)
         FEATURE_NETS.get(net)
+        if feature_dim is None:
+            feature_dim = default_feature_dim("residual" if residual else "learned")
         check_integer(feature_dim, "feature_dim")
         check_integer(ensemble, "ensemble")
         check_integer(num_samples, "num_samples")
