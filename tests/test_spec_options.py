@@ -10,7 +10,7 @@ from torchpref import QueryPool, SimulatedUser, envs
 from torchpref.errors import UnsupportedError
 from torchpref.learner import ActiveLearner, load_learner, make_learner
 from torchpref.spec import LearnerSpec, SpecError
-from torchpref.spec_rules import SAMPLER_OPTIONS, SAMPLER_SET, SELECTOR_OPTIONS, SELECTOR_SET, PlainOptions
+from torchpref.spec_options import SAMPLER_OPTIONS, SAMPLER_SET, SELECTOR_OPTIONS, SELECTOR_SET, PlainOptions
 
 
 def flags(name, value):

@@ -129,7 +129,7 @@ class LearnerSpec:
 
     The four before the last two are learned features' own (None with the task's). The last two
     take a mapping or options text (``"warmup=100,thin=10"``) and hold a read-only dict
-    (:class:`~torchpref.spec_rules.PlainOptions`), left out of :meth:`to_dict` when None.
+    (:class:`~torchpref.spec_options.PlainOptions`), left out of :meth:`to_dict` when None.
     """
 
     method: str = "successive_elimination"
@@ -368,7 +368,7 @@ class LearnerSpec:
         """The spec a saved learner's ``config`` (:meth:`ActiveLearner.config`) carries.
 
         The selector's saved options, and the sampler's that differ from its defaults
-        (:func:`~torchpref.spec_rules.changed_options`), are its ``selector_options`` and
+        (:func:`~torchpref.spec_options.changed_options`), are its ``selector_options`` and
         ``sampler_options``; the file's own objects carry them when it loads
         (:func:`~torchpref.learner.load_checkpoint`).
         """
