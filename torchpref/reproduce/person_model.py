@@ -58,6 +58,7 @@ LEARNERS = ("default", "default_joint", "default_vr", "informed", "fixed1", "pap
 SCREENS = ("default_metric",)  # learners run by name only (--learners default_metric)
 ORACLE_BETAS = (10.0, 30.0, 100.0)
 BATCH, SAMPLES = 10, 1000
+QUICK_SAMPLER = "warmup=100,thin=10"  # quick mode: a short warm-up (it checks the grid's plumbing)
 CHECKPOINTS = (50, 100, 200)
 
 
@@ -131,7 +132,11 @@ def learner_spec(learner: str, user: str, beta: float | None, quick: bool = Fals
     """
     from torchpref.spec import LearnerSpec
 
-    size = {"batch_size": 10, "samples": 100} if quick else {"batch_size": BATCH, "samples": SAMPLES}
+    size = (
+        {"batch_size": 10, "samples": 100, "sampler_options": QUICK_SAMPLER}
+        if quick
+        else {"batch_size": BATCH, "samples": SAMPLES}
+    )
     return LearnerSpec(**size, **learner_options(learner, user, beta, reference))
 
 
@@ -147,11 +152,12 @@ def applies(learner: str, user: str) -> bool:
     return True
 
 
-def metric_sampler(default):
+def metric_sampler(default, sampler_options=None):
     """The sampler of learner ``default`` with the prior median of beta set per direction.
 
     The same sampler class, noise model and prior of beta, plus ``beta_metric`` from the pool
-    (:func:`torchpref.likelihood.reference_metric`).
+    (:func:`torchpref.likelihood.reference_metric`); ``sampler_options``: the sampler class's
+    own options that ``default`` was given (its spec's ``sampler_options``; None: the defaults).
     """
     from torchpref.likelihood import reference_metric
     from torchpref.posterior import make_sampler
@@ -165,6 +171,7 @@ def metric_sampler(default):
         beta_median=given.beta_median,
         beta_sigma=given.beta_sigma,
         beta_metric=reference_metric(default.pool.psi),
+        **dict(sampler_options or {}),
     )
 
 
@@ -249,7 +256,8 @@ def run_one(job: tuple[str, str, str, int, str, bool]) -> str:
     kwargs = dict(spec.learner_kwargs(), w_true=simulated.w_true, seed=seed)
     active = ActiveLearner(pool, **kwargs, task=made)
     if learner == "default_metric":  # the same learner, its sampler given the per-direction prior
-        active = ActiveLearner(pool, **{**kwargs, "sampler": metric_sampler(active)}, task=made)
+        own = kwargs.pop("sampler_options", None)  # the sampler built here carries them
+        active = ActiveLearner(pool, **{**kwargs, "sampler": metric_sampler(active, own)}, task=made)
     start = time.perf_counter()
     records = active.run(simulated, queries)
     result = {
