@@ -37,6 +37,14 @@ def unit_rows(M: int, d: int, seed: int = 0, dtype=torch.float32) -> torch.Tenso
     return w / w.norm(dim=1, keepdim=True)
 
 
+# The default sampler's draw is about 600 steps whatever M (300 of warm-up, 30 per kept sample of
+# each chain). A test that checks plumbing (two paths give the same batches, a run resumes
+# exactly, a study round ends) rather than the posterior passes this as a learner's
+# sampler_options: 200 steps, 100 of them warm-up. Tests of the sampler and the goldens keep
+# the defaults.
+SHORT_SAMPLER = {"warmup": 100, "thin": 10}
+
+
 def random_pool(K: int = 500, d: int = 4, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """``psi [K, d]`` and objective-like ``values [K]`` for selector tests."""
     g = torch.Generator().manual_seed(seed)

@@ -10,6 +10,8 @@ from torchpref.errors import ValidationError
 from torchpref.population import ask_together, draw_posteriors, score_together
 from torchpref.users import random_w_true
 
+from .conftest import SHORT_SAMPLER  # the checks compare two paths, not the posterior
+
 
 @pytest.fixture(scope="module")
 def pool():
@@ -17,7 +19,7 @@ def pool():
 
 
 def people(pool, P, **kw):
-    options = dict(batch_size=3, num_samples=120)
+    options = dict(batch_size=3, num_samples=120, sampler_options=SHORT_SAMPLER)
     options.update(kw)
     return [ActiveLearner(pool, seed=s, **options) for s in range(P)]
 
@@ -67,8 +69,9 @@ def test_mixed_configurations_are_grouped_and_still_exact(pool):
         dict(scoring="two_stage"),
         dict(),
     ]
-    mixed = [ActiveLearner(pool, seed=s, batch_size=3, num_samples=120, **c) for s, c in enumerate(configs)]
-    alone = [ActiveLearner(pool, seed=s, batch_size=3, num_samples=120, **c) for s, c in enumerate(configs)]
+    options = dict(batch_size=3, num_samples=120, sampler_options=SHORT_SAMPLER)
+    mixed = [ActiveLearner(pool, seed=s, **options, **c) for s, c in enumerate(configs)]
+    alone = [ActiveLearner(pool, seed=s, **options, **c) for s, c in enumerate(configs)]
     assert run(mixed, users(4), 3, together=True) == run(alone, users(4), 3, together=False)
 
 

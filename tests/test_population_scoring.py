@@ -13,6 +13,8 @@ from torchpref.objectives import InformationGain
 from torchpref.population import PopulationScoring, ask_together
 from torchpref.users import random_w_true
 
+from .conftest import SHORT_SAMPLER  # the checks compare scoring paths, not the posterior
+
 K, B_SIZE = 1500, 4  # shortlist B = 20 b = 80
 
 
@@ -22,7 +24,7 @@ def pool():
 
 
 def population(pool, P=3, device="cpu", **kw):
-    options = dict(batch_size=B_SIZE, num_samples=100, device=device)
+    options = dict(batch_size=B_SIZE, num_samples=100, device=device, sampler_options=SHORT_SAMPLER)
     options.update(kw)
     return [ActiveLearner(pool, seed=s, **options) for s in range(P)]
 

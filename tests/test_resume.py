@@ -16,7 +16,7 @@ from torchpref.errors import PoolError, UnsupportedError, ValidationError
 from torchpref.learner import ActiveLearner, load_checkpoint, read_checkpoint
 from torchpref.objectives import VolumeRemoval
 
-from .conftest import forked, run_fresh
+from .conftest import SHORT_SAMPLER, forked, run_fresh
 
 W_TRUE = [0.3, -0.5, 0.2, 0.7]
 SMALL_RUN = ["--task", "lds", "--pool-size", "500", "--samples", "100", "--holdout", "0", "--queries", "60"]
@@ -27,7 +27,8 @@ def make_pool(size: int = 300, seed: int = 0) -> QueryPool:
 
 
 def make_learner(pool: QueryPool, **options) -> ActiveLearner:
-    options = {"batch_size": 5, "num_samples": 100, "w_true": torch.tensor(W_TRUE), "seed": 1, **options}
+    options = {"batch_size": 5, "num_samples": 100, "w_true": torch.tensor(W_TRUE), "seed": 1,
+               "sampler_options": SHORT_SAMPLER, **options}  # fmt: skip
     return ActiveLearner(pool, **options)
 
 
