@@ -23,10 +23,13 @@ from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.server import create_app  # noqa: E402
 from torchpref.study.store import hash_token, outcome_of  # noqa: E402
 
+from .conftest import SHORT_SAMPLER  # noqa: E402
+
 
 def make_config(pool_dir, **kw):
     pool = QueryPool.load(pool_dir)
-    options = dict(queries=6, batch_size=3, samples=100, frames=3, fps=5)
+    # the study tests check the study's plumbing, not the posterior: a short sampler warm-up
+    options = dict(queries=6, batch_size=3, samples=100, frames=3, fps=5, sampler_options=SHORT_SAMPLER)
     options.update(kw)
     return StudyConfig(task="driver", pool=str(pool_dir), pool_identity=pool_identity(pool), **options)
 
