@@ -19,7 +19,7 @@ from torchpref.study.scheduler import Scheduler  # noqa: E402
 from torchpref.study.store import Query  # noqa: E402
 from torchpref.users import random_w_true  # noqa: E402
 
-from .conftest import script_module  # noqa: E402
+from .conftest import SHORT_SAMPLER, script_module  # noqa: E402
 
 
 def load_experiment():
@@ -31,7 +31,7 @@ def new_study(root: Path, driver_pool: Path) -> Study:
     pool = QueryPool.load(driver_pool)
     config = StudyConfig(
         task="driver", pool=str(driver_pool), pool_identity=pool_identity(pool), queries=6, batch_size=3,
-        samples=100, clips=False, repeats=1, beta=5.0, frames=5,
+        samples=100, clips=False, repeats=1, beta=5.0, frames=5, sampler_options=SHORT_SAMPLER,
     )  # fmt: skip
     return Study.create(root, config, workers=1, progress=False)[0]
 
@@ -211,6 +211,7 @@ def test_a_study_that_infers_beta_reports_each_participants_carefulness(tmp_path
         clips=False,
         repeats=2,
         frames=5,
+        sampler_options=SHORT_SAMPLER,
     )  # fmt: skip  (beta left out: each participant's rationality is inferred)
     study = Study.create(tmp_path / "s", config, workers=1, progress=False)[0]
     users = {}
