@@ -285,3 +285,20 @@ def test_a_study_config_holds_them_as_its_spec_and_study_create_takes_them(pool,
         "error: unknown --sampler-options key 'diagnostic' for --sampler adaptive_metropolis; valid: "
         "num_chains,"
     )
+
+
+def test_a_chain_sampler_given_a_number_for_its_first_covariance_saves_it(pool, tmp_path):
+    spec = LearnerSpec(sampler="adaptive_metropolis_chain", batch_size=5, samples=10,
+                       sampler_options={"initial_cov": 1e-3, "burn_in": 20, "thin": 2})  # fmt: skip
+    learner = make_learner(spec, pool, seed=0)
+    learner.run(SimulatedUser(torch.tensor([1.0, 0.0, 0.0]), seed=0), 5)
+    learner.save(tmp_path / "c.safetensors")
+    loaded = load_learner(tmp_path / "c.safetensors", pool)[0]
+    assert torch.equal(loaded.sampler.initial_chol, learner.sampler.initial_chol)
+    assert loaded.spec().sampler_options == {"burn_in": 20, "initial_cov": 1e-3, "thin": 2}
+    loaded.save(tmp_path / "again.safetensors")  # and again, from the loaded one
+    from torchpref.posterior import make_sampler
+
+    matrix = make_sampler("adaptive_metropolis_chain", 3, initial_cov=2 * torch.eye(3))  # a tensor, not saved
+    with pytest.raises(UnsupportedError, match="initial_cov of AdaptiveMetropolisChain is not a number"):
+        ActiveLearner(pool, sampler=matrix).save(tmp_path / "no.safetensors")

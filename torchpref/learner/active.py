@@ -250,6 +250,8 @@ class ActiveLearner(Saving, Asking):
         self.sampler = resolve_sampler(
             sampler, prior, self.pool.dim, self.noise, self.device, scale, sampler_options
         )
+        # the sampler's own options as given (its file writes a number given for initial_cov)
+        self.sampler_options = None if sampler_options is None else dict(sampler_options)
         self.beta = None if self.sampler.infers_beta else self.noise.beta
         if beta_prior is not None:
             named = prior if prior is not None and prior == self.sampler.prior else None

@@ -122,14 +122,17 @@ class Saving:
             if key == "dtype":
                 options[key] = str(sampler.dtype).removeprefix("torch.")
             elif key == "initial_cov":
-                default = torch.linalg.cholesky(
-                    param.default * torch.eye(sampler.state_width, device=sampler.device, dtype=sampler.dtype)
-                )
-                if not torch.equal(sampler.initial_chol, default):
+                given = (getattr(self, "sampler_options", None) or {}).get(key, param.default)
+                eye = torch.eye(sampler.state_width, device=sampler.device, dtype=sampler.dtype)
+                if not isinstance(given, (int, float)) or not torch.equal(
+                    sampler.initial_chol, torch.linalg.cholesky(given * eye)
+                ):
                     raise UnsupportedError(
                         f"cannot save the learner: sampler option initial_cov of {cls.__name__} is not "
-                        "its default, and only plain option values are saved"
+                        "a number it was given, and only plain option values are saved"
                     )
+                if given != param.default:  # a number given (sampler_options): files before it read the same
+                    options[key] = given
             elif hasattr(sampler, key):
                 options[key] = getattr(sampler, key)
             else:
@@ -417,6 +420,8 @@ def load_checkpoint_of(cls: type, path: str | os.PathLike, pool: QueryPool, **ov
         task=overrides.get("task"),
         workers=overrides.get("workers", cfg["workers"]),
     )
+    if spec.sampler_options is not None:  # what its sampler was made with, as a learner given them keeps
+        learner.sampler_options = dict(spec.sampler_options)
     state: dict[str, Any] = {k: v for k, v in tensors.items() if not k.startswith("user.")}
     state.update(config=cfg, pool=saved, state=meta["state"])
     try:
