@@ -59,10 +59,10 @@ def draw_all() -> dict[str, object]:
     out: dict[str, object] = {}
     for name, prior, lik, d, M, ties in cases():
         if prior == "scaled-metric":
-            metric = torch.eye(d) + 0.3 * torch.ones(d, d)
-            sampler = AdaptiveMetropolis(d, lik, prior="scaled", beta_metric=metric)
+            kw = {"prior": "scaled", "beta_metric": torch.eye(d) + 0.3 * torch.ones(d, d)}
         else:
-            sampler = AdaptiveMetropolis(d, lik, prior=prior)
+            kw = {"prior": prior}
+        sampler = AdaptiveMetropolis(d, lik, **kw)
         psi, answers = problem(90, d, seed=len(name), ties=ties)
         # G = 1: the prior (no answers), cold, then warm with more answers
         g = torch.Generator().manual_seed(1)
@@ -82,8 +82,8 @@ def draw_all() -> dict[str, object]:
         for p, s in enumerate(many):
             out[f"{name}/many{p}/samples"] = s.samples
             out[f"{name}/many{p}/diag"] = dict(s.diagnostics)
-        if M == 100 and not prior.startswith("scaled"):
-            chain = AdaptiveMetropolisChain(d, lik, prior=prior, burn_in=200, thin=5, warm_start=True)
+        if M == 100:
+            chain = AdaptiveMetropolisChain(d, lik, **kw, burn_in=200, thin=5, warm_start=True)
             g = torch.Generator().manual_seed(2)
             c1 = chain.sample(psi[:40], answers[:40], 60, generator=g)
             c2 = chain.sample(psi[:50], answers[:50], 60, generator=g, init=c1.state)

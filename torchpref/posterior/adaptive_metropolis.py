@@ -168,57 +168,61 @@ class AdaptiveMetropolisChain(Sampler):
 
         sphere, scaled = self.prior == "sphere", self.infers_beta
         warm = self.warm_start and init is not None
-        x = init.samples[-1].clone() if warm else self.draw_prior(1, gen)[0]
-        lp = (self.log_density if sphere or scaled else self.log_likelihood)(x[None], spsi, tpsi)[0]
-        L = self.initial_chol
-        count, mean, m2 = 0, torch.zeros(d, device=dev, dtype=sdt), torch.zeros(d, d, device=dev, dtype=sdt)
-        total = self.burn_in + self.thin * num_samples
-        kept: list[Tensor] = []
-        accepted: list[Tensor] = []
-        t = 0  # steps done
-        while t < total:
-            B = min(self.adapt_every, total - t)
-            inc = (torch.randn(B, d, generator=gen, device=dev, dtype=dt) @ L.T).unbind(0)
-            log_u = torch.rand(B, generator=gen, device=dev, dtype=dt).log().unbind(0)
-            history = [x]  # x_t .. x_{t+B-1} (the states before each step)
-            for j in range(B):
-                prop = x + inc[j]
-                if scaled:
-                    lp_prop = self.log_density(prop[None], spsi, tpsi)[0]
-                elif sphere:
-                    sq = prop.dot(prop)
-                    w = prop / sq.sqrt()
-                    ll = self.noise.log_lik(spsi @ w).sum()
-                    if ties:
-                        ll = ll + self.noise.log_lik_tie(tpsi @ w).sum()
-                    lp_prop = ll - 0.5 * sq
-                else:
-                    ll = self.noise.log_lik(spsi @ prop).sum()
-                    if ties:
-                        ll = ll + self.noise.log_lik_tie(tpsi @ prop).sum()
-                    lp_prop = torch.where(prop.dot(prop) <= 1, ll, neg_inf)
-                acc = log_u[j] < lp_prop - lp
-                x = torch.where(acc, prop, x)
-                lp = torch.where(acc, lp_prop, lp)
-                accepted.append(acc)
-                step = t + j + 1
-                if step > self.burn_in and (step - self.burn_in) % self.thin == 0:
-                    kept.append(x)
-                if j + 1 < B:
-                    history.append(x)
-            t += B
-            # Fold x_{t-B} .. x_{t-1} into the running moments (Chan et al.'s parallel update).
-            block = torch.stack(history).to(sdt)
-            nb = block.shape[0]
-            bmean = block.mean(0)
-            centred = block - bmean
-            delta = bmean - mean
-            new_count = count + nb
-            mean = mean + delta * (nb / new_count)
-            m2 = m2 + centred.T @ centred + torch.outer(delta, delta) * (count * nb / new_count)
-            count = new_count
-            if t >= self.adapt_start and count >= 2:
-                L = _cholesky((m2 / (count - 1)).to(dt), s_d, self.eps)
+        # Inference mode: the same kernels as under no_grad, less bookkeeping per operation;
+        # the results leave it through the functional stacks below, as ordinary tensors.
+        with torch.inference_mode():
+            x = init.samples[-1].clone() if warm else self.draw_prior(1, gen)[0]
+            lp = (self.log_density if sphere or scaled else self.log_likelihood)(x[None], spsi, tpsi)[0]
+            L = self.initial_chol
+            count, mean = 0, torch.zeros(d, device=dev, dtype=sdt)
+            m2 = torch.zeros(d, d, device=dev, dtype=sdt)
+            total = self.burn_in + self.thin * num_samples
+            kept: list[Tensor] = []
+            accepted: list[Tensor] = []
+            t = 0  # steps done
+            while t < total:
+                B = min(self.adapt_every, total - t)
+                inc = (torch.randn(B, d, generator=gen, device=dev, dtype=dt) @ L.T).unbind(0)
+                log_u = torch.rand(B, generator=gen, device=dev, dtype=dt).log().unbind(0)
+                history = [x]  # x_t .. x_{t+B-1} (the states before each step)
+                for j in range(B):
+                    prop = x + inc[j]
+                    if scaled:
+                        lp_prop = self.log_density(prop[None], spsi, tpsi)[0]
+                    elif sphere:
+                        sq = prop.dot(prop)
+                        w = prop / sq.sqrt()
+                        ll = self.noise.log_lik(spsi @ w).sum()
+                        if ties:
+                            ll = ll + self.noise.log_lik_tie(tpsi @ w).sum()
+                        lp_prop = ll - 0.5 * sq
+                    else:
+                        ll = self.noise.log_lik(spsi @ prop).sum()
+                        if ties:
+                            ll = ll + self.noise.log_lik_tie(tpsi @ prop).sum()
+                        lp_prop = torch.where(prop.dot(prop) <= 1, ll, neg_inf)
+                    acc = log_u[j] < lp_prop - lp
+                    x = torch.where(acc, prop, x)
+                    lp = torch.where(acc, lp_prop, lp)
+                    accepted.append(acc)
+                    step = t + j + 1
+                    if step > self.burn_in and (step - self.burn_in) % self.thin == 0:
+                        kept.append(x)
+                    if j + 1 < B:
+                        history.append(x)
+                t += B
+                # Fold x_{t-B} .. x_{t-1} into the running moments (Chan et al.'s parallel update).
+                block = torch.stack(history).to(sdt)
+                nb = block.shape[0]
+                bmean = block.mean(0)
+                centred = block - bmean
+                delta = bmean - mean
+                new_count = count + nb
+                mean = mean + delta * (nb / new_count)
+                m2 = m2 + centred.T @ centred + torch.outer(delta, delta) * (count * nb / new_count)
+                count = new_count
+                if t >= self.adapt_start and count >= 2:
+                    L = _cholesky((m2 / (count - 1)).to(dt), s_d, self.eps)
         chain = torch.stack(kept)  # M x d, inside the ball (or the raw z, and log beta)
         samples = normalise(chain[:, : self.dim])
         acc_rate = float(torch.stack(accepted).to(dt).mean())
