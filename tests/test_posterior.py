@@ -104,7 +104,11 @@ CASES = [
     ("adaptive_metropolis", "softmax", 3, 2000, {}),
     ("adaptive_metropolis_chain", "paper", 2, 300, {}),
     pytest.param("adaptive_metropolis_chain", "softmax", 3, 300, {}, marks=pytest.mark.slow),
-    pytest.param("nuts", "softmax", 2, 300, {"warmup": 150}, marks=pytest.mark.slow),
+    # NUTS: the smallest M/warmup at which, over generator seeds 0-4, the right sampler passes
+    # every seed and the planted wrong beta fails every seed (benchmarks/sampler_test_power.py):
+    # softmax d = 2 at 200/100 (150/75 passed 4 of 5), paper d = 3 at 300/150 (200/100 caught
+    # the wrong beta on 3 of 5 only)
+    pytest.param("nuts", "softmax", 2, 200, {"warmup": 100}, marks=pytest.mark.slow),
     pytest.param("nuts", "paper", 3, 300, {"warmup": 150}, marks=pytest.mark.slow),
 ]
 
