@@ -17,6 +17,8 @@ from torchpref.study import Study, StudyConfig, pool_identity
 from torchpref.study.terminal import TERMINAL, run_terminal
 from torchpref.users import USERS, TerminalUser
 
+from .conftest import SHORT_SAMPLER  # the terminal tests check the study loop, not the posterior
+
 
 @pytest.fixture(scope="module")
 def pool_dir(tmp_path_factory):
@@ -29,7 +31,7 @@ def pool_dir(tmp_path_factory):
 def make_study(directory, pool_dir, **options):
     """A study built the way ``torchpref study create`` builds it (no clips unless asked)."""
     pool = QueryPool.load(pool_dir)
-    settings = dict(queries=4, batch_size=2, samples=50, clips=False, frames=3)
+    settings = dict(queries=4, batch_size=2, samples=50, clips=False, frames=3, sampler_options=SHORT_SAMPLER)
     settings.update(options)
     config = StudyConfig(
         task="driver",
