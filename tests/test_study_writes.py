@@ -149,11 +149,15 @@ def test_the_queue_is_a_file_of_the_owner_alone_and_a_read_only_store_makes_none
 
 def test_the_committing_thread_ends_when_idle_and_comes_back(tmp_path, monkeypatch):
     monkeypatch.setattr(database, "COMMITTER_IDLE_S", 0.05)
+    # the committing threads of earlier tests' stores (still in a 2 s wait) are not this store's
+    earlier = set(threading.enumerate())
     store, asked = make_store(tmp_path, participants=1)
     ((pid, qids),) = asked.items()
 
     def committers() -> int:
-        return sum(t.name == "torchpref-commits" and t.is_alive() for t in threading.enumerate())
+        return sum(
+            t.name == "torchpref-commits" and t.is_alive() and t not in earlier for t in threading.enumerate()
+        )
 
     assert store.record_answer(pid, qids[0], "left").answered == 1
     deadline = time.monotonic() + 5
