@@ -3,7 +3,8 @@
 A hop is a call from a function of one torchpref module into a function of another (Python's
 profiler sees each call; frames outside torchpref, such as Starlette's or contextlib's, are
 looked through to the torchpref caller below them), each ordered pair of modules counted once
-along the path. Two paths, since the rounds run apart from the server:
+along the path; and the same between rooms (a subpackage of torchpref or a top-level module).
+Two paths, since the rounds run apart from the server:
 
 - the request path: ``POST /api/answer`` until its reply, then ``GET /api/query`` answered
   ``preparing`` and, once the batch is stored, ``GET /api/query`` with the next query; with
@@ -78,6 +79,20 @@ class Hops:
     def modules(self) -> set[str]:
         return {m for edge in self.edges for m in edge}
 
+    @property
+    def room_edges(self) -> set[tuple[str, str]]:
+        """The hops between rooms: a subpackage (``torchpref.learner``) or a top-level module."""
+        return {(room(a), room(b)) for a, b in self.edges if room(a) != room(b)}
+
+    @property
+    def rooms(self) -> set[str]:
+        return {room(m) for m in self.modules}
+
+
+def room(module: str) -> str:
+    """A module's room: its subpackage of torchpref (``torchpref.study``), or the module itself."""
+    return ".".join(module.split(".")[:2])
+
 
 def asgi(app, method: str, path: str, token: str, body: dict | None = None) -> dict:
     """One request to the ASGI app in this thread (Starlette's thread pool runs the handlers)."""
@@ -101,11 +116,15 @@ def asgi(app, method: str, path: str, token: str, body: dict | None = None) -> d
     return json.loads(b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body"))
 
 
-def documented(label: str) -> tuple[int, int]:
-    """``(hops, modules)`` that docs/architecture.md states for ``label`` (e.g. "request path")."""
+def documented(label: str, unit: str = "modules") -> tuple[int, int]:
+    """``(hops, modules)`` that docs/architecture.md states for ``label`` (e.g. "request path").
+
+    ``unit="rooms"``: ``(hops, rooms)`` of its ``**LABEL: N room hops over M rooms**``.
+    """
     text = DOC.read_text()
-    match = re.search(rf"\*\*{label}: (\d+) hops? over (\d+) modules\*\*", text)
-    assert match, f"docs/architecture.md states no '**{label}: N hops over M modules**'"
+    hops = "room hops?" if unit == "rooms" else "hops?"
+    match = re.search(rf"\*\*{label}: (\d+) {hops} over (\d+) {unit}\*\*", text)
+    assert match, f"docs/architecture.md states no '**{label}: N {hops} over M {unit}**'"
     return int(match.group(1)), int(match.group(2))
 
 
@@ -159,6 +178,8 @@ def test_the_request_path_has_the_documented_hops(traced):
     request, _ = traced
     print("request path:", len(request.edges), len(request.modules), [" -> ".join(e) for e in request.edges])
     assert (len(request.edges), len(request.modules)) == documented("request path")
+    print("rooms:", sorted(request.room_edges))
+    assert (len(request.room_edges), len(request.rooms)) == documented("request path", "rooms")
     assert not request.private
 
 
@@ -166,4 +187,6 @@ def test_the_round_path_has_the_documented_hops(traced):
     _, rounds = traced
     print("round path:", len(rounds.edges), len(rounds.modules), [" -> ".join(e) for e in rounds.edges])
     assert (len(rounds.edges), len(rounds.modules)) == documented("round path")
+    print("rooms:", sorted(rounds.room_edges))
+    assert (len(rounds.room_edges), len(rounds.rooms)) == documented("round path", "rooms")
     assert not rounds.private, sorted(rounds.private)
