@@ -599,8 +599,11 @@ SPHERE_CASES = [
     ("adaptive_metropolis", "softmax", 3, 2000, {}),
     ("adaptive_metropolis_chain", "softmax", 2, 300, {}),
     pytest.param("adaptive_metropolis_chain", "paper", 3, 300, {}, marks=pytest.mark.slow),
+    # NUTS, over generator seeds 0-4 (benchmarks/sampler_test_power.py --cases sphere --seeds 5):
+    # softmax d = 2 keeps 300/150 (at 200/100 the ball prior failed 4 of 5), paper d = 3 at
+    # 200/100 (right 5/5, ball prior rejected 5/5; at 150/75 the right sampler passed 3 of 5)
     pytest.param("nuts", "softmax", 2, 300, {"warmup": 150}, marks=pytest.mark.slow),
-    pytest.param("nuts", "paper", 3, 300, {"warmup": 150}, marks=pytest.mark.slow),
+    pytest.param("nuts", "paper", 3, 200, {"warmup": 100}, marks=pytest.mark.slow),
 ]
 
 
