@@ -466,8 +466,13 @@ class AdaptiveMetropolis(Sampler):
         rows_t = None if rows is None else rows.transpose(-1, -2)  # [G, d, n_pad]
         if strict is not None and tie is None and bool(strict.all()):
             strict = None  # no padding and no ties: the mask would keep every element
-        noise, sigma, tiny = self.noise, self.beta_sigma, torch.finfo(dt).tiny
-        neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
+        noise, tiny = self.noise, torch.finfo(dt).tiny
+        # 0-dim tensors in place of Python numbers: an operation with a number converts it to a
+        # tensor at every call (a copy, about a third of such an operation's time at these
+        # sizes); the values, and so every result, are the same
+        numbers = (-math.inf, 0.0, 1.0, 0.5, -0.5)
+        neg_inf, zero, one, half, minus_half = (torch.tensor(v, device=dev, dtype=dt) for v in numbers)
+        sigma = torch.tensor(self.beta_sigma, device=dev, dtype=dt)
 
         # log_target: [G, C, D] -> [G, C, 1] (a trailing 1 so that the acceptance broadcasts
         # over the state's columns without a view per step); one closure per prior, so that
@@ -479,28 +484,30 @@ class AdaptiveMetropolis(Sampler):
 
             def log_target(X: Tensor) -> Tensor:
                 z, lam = X[..., :d], X[..., d:]
-                sq = z.square().sum(-1, keepdim=True)
+                sq = (z * z).sum(-1, keepdim=True)
                 W = z * (lam.exp() / sq.sqrt().clamp_min(tiny))
                 log_median = median if fixed_median else self.log_beta_median(z)[..., None]
-                log_prior = -0.5 * (sq + ((lam - log_median) / sigma).square())
-                return _log_lik(noise, W, rows_t, strict, tie) + log_prior
+                scaled = (lam - log_median) / sigma
+                log_prior = minus_half * (sq + scaled * scaled)
+                return _log_lik(noise, W, rows_t, strict, tie, zero) + log_prior
 
             first_target = log_target
         elif self.prior == "sphere":
 
             def log_target(X: Tensor) -> Tensor:
-                sq = X.square().sum(-1, keepdim=True)
-                return _log_lik(noise, X / sq.sqrt().clamp_min(tiny), rows_t, strict, tie) - 0.5 * sq
+                sq = (X * X).sum(-1, keepdim=True)
+                W = X / sq.sqrt().clamp_min(tiny)
+                return _log_lik(noise, W, rows_t, strict, tie, zero) - half * sq
 
             first_target = log_target
         else:
 
             def log_target(X: Tensor) -> Tensor:
-                sq = X.square().sum(-1, keepdim=True)
-                return torch.where(sq <= 1, _log_lik(noise, X, rows_t, strict, tie), neg_inf)
+                sq = (X * X).sum(-1, keepdim=True)
+                return torch.where(sq <= one, _log_lik(noise, X, rows_t, strict, tie, zero), neg_inf)
 
             def first_target(X: Tensor) -> Tensor:  # the starting points lie in the ball
-                return _log_lik(noise, X, rows_t, strict, tie)
+                return _log_lik(noise, X, rows_t, strict, tie, zero)
 
         def proposal(states: Tensor) -> Tensor:  # [G, N, D] -> [G, D, D] lower Cholesky
             covs = torch.stack([torch.cov(chain.T).reshape(D, D) for chain in states])
@@ -601,7 +608,12 @@ def _matvec(z: Tensor, Lt: Tensor) -> Tensor:
 
 
 def _log_lik(
-    noise: NoiseModel, W: Tensor, rows_t: Tensor | None, strict: Tensor | None, tie: Tensor | None
+    noise: NoiseModel,
+    W: Tensor,
+    rows_t: Tensor | None,
+    strict: Tensor | None,
+    tie: Tensor | None,
+    zero: Tensor,
 ) -> Tensor:
     """Log likelihood of ``W [G, C, d]`` -> ``[G, C, 1]`` under each participant's padded rows.
 
@@ -616,13 +628,14 @@ def _log_lik(
     them the same way whatever the batch and padding: checked bitwise on MKL / AVX-512, one
     thread, in ``tests/test_posterior_population.py``; another BLAS, several threads or a
     GPU may round differently, and then the chains agree in distribution, not bitwise).
+    ``zero``: a 0-dim 0 of ``W``'s dtype (the masked value).
     """
     if rows_t is None:
         return W.new_zeros(*W.shape[:-1], 1)
-    y = W @ rows_t  # [G, C, n_pad]
+    y = torch.bmm(W, rows_t)  # [G, C, n_pad]: what W @ rows_t calls, without its checks
     ll = noise.log_lik(y)
     if strict is not None:
-        ll = torch.where(strict, ll, 0.0)
+        ll = torch.where(strict, ll, zero)
     if tie is not None:
         ll = torch.where(tie, noise.log_lik_tie(y), ll)
     ll = ll.reshape(*ll.shape[:-1], -1, _CHUNK).sum(-1)  # [G, C, n_pad / 64]
