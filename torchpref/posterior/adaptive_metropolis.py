@@ -164,7 +164,8 @@ class AdaptiveMetropolisChain(Sampler):
         ties = tpsi is not None and tpsi.shape[0] > 0
         sdt = _stats_dtype(dev, dt)
         s_d = 2.4**2 / d
-        neg_inf = torch.tensor(-math.inf, device=dev, dtype=dt)
+        # 0-dim tensors for the numbers of a step (a Python number is a tensor copy per call)
+        neg_inf, one, half = (torch.tensor(v, device=dev, dtype=dt) for v in (-math.inf, 1.0, 0.5))
 
         sphere, scaled = self.prior == "sphere", self.infers_beta
         warm = self.warm_start and init is not None
@@ -195,12 +196,12 @@ class AdaptiveMetropolisChain(Sampler):
                         ll = self.noise.log_lik(spsi @ w).sum()
                         if ties:
                             ll = ll + self.noise.log_lik_tie(tpsi @ w).sum()
-                        lp_prop = ll - 0.5 * sq
+                        lp_prop = ll - half * sq
                     else:
                         ll = self.noise.log_lik(spsi @ prop).sum()
                         if ties:
                             ll = ll + self.noise.log_lik_tie(tpsi @ prop).sum()
-                        lp_prop = torch.where(prop.dot(prop) <= 1, ll, neg_inf)
+                        lp_prop = torch.where(prop.dot(prop) <= one, ll, neg_inf)
                     acc = log_u[j] < lp_prop - lp
                     x = torch.where(acc, prop, x)
                     lp = torch.where(acc, lp_prop, lp)
