@@ -9,7 +9,9 @@ Record a run with ``TORCHPREF_TEST_TIMES``, then print it::
 
 Each test process (each pytest-xdist worker) writes one JSON file to the folder
 (``tests/conftest.py``). CPU seconds are the test process's and those of the subprocesses and
-servers it waited for; they hardly change when other jobs share the machine, wall seconds do.
+servers it waited for; they change less than wall seconds when other jobs share the machine
+(on a shared virtual machine they still grow, by up to half at a load of 4 to 5: compare runs
+made at the same load).
 A module's import is not counted (it happens at collection); its module- and session-scoped
 fixtures are, in the first test that uses them.
 """
