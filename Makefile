@@ -47,9 +47,12 @@ $(VENV)/.bytecode: $(VENV)/.dev
 demo: $(VENV)/.core
 	$(BIN)/torchpref run
 
-# The suite on every core (pytest-xdist): one worker per CPU, each test file on one worker, the
-# longest files first (tests/conftest.py). `make test WORKERS=0` runs it in this process alone.
-WORKERS ?= auto
+# The suite on every core (pytest-xdist): each test file on one worker, the longest files first
+# (tests/conftest.py). `make test WORKERS=0` runs it in this process alone.
+# One worker more than the CPUs: while a worker waits (a Ray head or a server starting, a
+# browser, a timeout a test checks) the others keep every core busy (2 cores, fresh clone,
+# measured: pytest 244 s with 3 workers against 271 s with 2).
+WORKERS ?= $(shell $(PYTHON) -c "import os; print(len(getattr(os, 'sched_getaffinity', lambda _: range(os.cpu_count() or 1))(0)) + 1)")
 # PYTHONDONTWRITEBYTECODE= (empty: unset for Python): each module the suite imports (the
 # project's and the environment's, which pip left uncompiled) is compiled once, at its first
 # import, and its .pyc kept in __pycache__; with the variable set (as some machines set it),
