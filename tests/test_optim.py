@@ -7,8 +7,9 @@ import math
 import pytest
 import torch
 
-from torchpref import envs
+from torchpref import envs, optim
 from torchpref.behaviour import optimal_behaviour
+from torchpref.finite_differences import FiniteDifferenceTask
 from torchpref.objectives import InformationGain, VolumeRemoval
 from torchpref.optim import QueryModule, from_unit, maximise_lbfgs, separation_penalty, synthesize_query
 from torchpref.surrogate import fit_surrogate, surrogate_for
@@ -335,6 +336,45 @@ def test_a_differentiable_task_that_asks_for_the_surrogate_gets_it_polished_thro
         synthesize_query(task, objective, pool=pool, gradient="autograd", polish=2)
     with pytest.raises(ValueError, match="polish refines surrogate candidates"):
         synthesize_query(SmoothTask(differentiable=False), objective, pool=pool, polish=1)
+
+
+def test_forward_differences_give_the_tasks_gradient_without_leaving_the_bounds():
+    task = SmoothTask(differentiable=True)
+    low, high = task.bounds(torch.float64, "cpu")
+    x = low + (high - low) * torch.rand(6, 4, generator=gen(40), dtype=torch.float64)
+    x[0], x[1, 2] = high, high[2]  # at the upper bound the step goes backwards
+    weights = torch.randn(6, 3, generator=gen(41), dtype=torch.float64)
+    exact = x.clone().requires_grad_()
+    (task.features(exact) * weights).sum().backward()
+    task.worst_violation = 0.0
+    moved = x.clone().requires_grad_()
+    phi = FiniteDifferenceTask(task).features(moved)
+    (phi * weights).sum().backward()
+    assert task.worst_violation <= 0.0
+    torch.testing.assert_close(phi.detach(), task.features(x), rtol=0, atol=0)
+    torch.testing.assert_close(moved.grad, exact.grad, rtol=1e-2, atol=5e-4)  # truncation error O(step)
+
+
+def test_a_task_with_costly_gradients_is_polished_through_forward_differences(monkeypatch):
+    task = SmoothTask(differentiable=True)
+    task.cheap_gradients = False  # as the MountainCar twin: the surrogate, then the polish
+    objective = objectives(3, seed=31)["info_gain"]
+    pool = random_pool(task, 200, seed=32)
+    built = []
+
+    class Counted(FiniteDifferenceTask):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            built.append(self)
+
+    monkeypatch.setattr(optim, "FiniteDifferenceTask", Counted)
+    polished = synthesize_query(task, objective, pool=pool, generator=gen(33))
+    assert polished.gradient == "surrogate" and len(built) == 1
+    raw = synthesize_query(task, objective, pool=pool, generator=gen(33), polish=0)
+    exact = synthesize_query(task, objective, pool=pool, generator=gen(33), gradient="autograd")
+    assert polished.value >= raw.value - 1e-12 and polished.value >= 0.999 * exact.value
+    phi = task.features(polished.inputs)
+    torch.testing.assert_close(polished.psi, phi[0] - phi[1], rtol=0, atol=1e-12)
 
 
 def test_surrogate_fit_checks_its_rows():

@@ -40,6 +40,7 @@ from torch import Tensor, nn
 
 from .checks import check_finite, check_integer
 from .errors import UnknownNameError, UnsupportedError, ValidationError
+from .finite_differences import FiniteDifferenceTask
 from .maximise import from_unit, maximise_finite_difference, maximise_lbfgs, to_unit
 from .surrogate import SurrogateTask, surrogate_for
 
@@ -239,9 +240,11 @@ def synthesize_query(
             ``"autograd"``, ``"surrogate"`` or ``"finite_difference"`` (forces SciPy's
             L-BFGS-B with finite differences).
         polish: surrogate only: how many of the best candidates (by the true objective) are
-            then optimised a few more L-BFGS iterations through the task itself with
-            autograd (default 2 where the task is differentiable with cheap gradients, else
-            0: the surrogate's optimum is near the true one, the polish closes the gap).
+            then optimised a few more L-BFGS iterations through the task itself: with autograd
+            where its gradients are cheap, else with gradients from batched forward differences
+            (:class:`~torchpref.finite_differences.FiniteDifferenceTask`); default 2 on a
+            differentiable task, else 0 (the surrogate's optimum is near the true one, the
+            polish closes the gap).
         max_evals: finite differences only: evaluation cap per start (default
             ``max_iter * (4 z + 2)``, about two gradients per iteration).
         fd_step: finite differences only: the step as a fraction of each input's range.
@@ -272,11 +275,11 @@ def synthesize_query(
     pool_starts = check_count(pool_starts, pool_default, "pool_starts", minimum=0)
     max_iter = check_count(max_iter, 20 if fd else 50, "max_iter", minimum=1)
     can_polish = gradient == "surrogate" and task.differentiable
-    polish = check_count(polish, 2 if can_polish and task.cheap_gradients else 0, "polish", minimum=0)
+    polish = check_count(polish, 2 if can_polish else 0, "polish", minimum=0)
     if polish and not can_polish:
         raise UnsupportedError(
-            "polish refines surrogate candidates with autograd: it needs gradient='surrogate' on a "
-            "differentiable task"
+            "polish refines surrogate candidates through the task itself: it needs gradient='surrogate' "
+            "on a differentiable task"
         )
     if not (isinstance(min_separation, (int, float)) and min_separation >= 0):
         raise ValidationError(f"min_separation must be a number >= 0, got {min_separation!r}")
@@ -364,7 +367,10 @@ def synthesize_query(
     )
 
 
-POLISH_ITER = 15
+POLISH_ITER = 15  # through autograd
+# Through forward differences each evaluation is a rollout, and a line search takes several:
+# 5 iterations kept MountainCar's queries within 0.5% of 15's at a third of the time.
+FD_POLISH_ITER = 5
 
 
 def _polished(
@@ -380,14 +386,16 @@ def _polished(
 ) -> Tensor:
     """The ``count`` best of ``candidates [S, 2, z]`` by their true ``values [S]``, optimised further.
 
-    A few L-BFGS iterations through the task itself (autograd), from the surrogate's answers
-    (``psi [S, d]`` their feature differences): ``[2 * count, 2, z]`` (each polished point and
-    its bound-snapped copy).
+    A few L-BFGS iterations through the task itself (autograd, or batched forward differences
+    where its autograd is costly), from the surrogate's answers (``psi [S, d]`` their feature
+    differences): ``[2 * count, 2, z]`` (each polished point and its bound-snapped copy).
     """
     values = torch.where(psi.norm(dim=-1) >= min_separation, values, torch.full_like(values, -math.inf))
     best = candidates[torch.topk(values, min(count, candidates.shape[0])).indices]
-    module = QueryModule(task, objective, best, low, high, min_separation)
-    theta, _ = maximise_lbfgs(module.values, module.box.theta, POLISH_ITER)
+    fd = not task.cheap_gradients
+    through = FiniteDifferenceTask(task) if fd else task
+    module = QueryModule(through, objective, best, low, high, min_separation)
+    theta, _ = maximise_lbfgs(module.values, module.box.theta, FD_POLISH_ITER if fd else POLISH_ITER)
     with torch.no_grad():
         module.box.theta.copy_(theta)
         found = module.inputs()
