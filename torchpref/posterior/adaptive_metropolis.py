@@ -535,21 +535,15 @@ class AdaptiveMetropolis(Sampler):
                 log_u = torch.stack(
                     [torch.rand(B, C, generator=g, device=dev, dtype=dt).log() for g in gens], 1
                 )[..., None].unbind(0)  # B x [G, C, 1]
-                if warming:
-                    for j in range(B):
-                        prop = x + inc[j]
-                        lp_prop = log_target(prop)
-                        acc = log_u[j] < lp_prop - lp
-                        x = torch.where(acc, prop, x)
-                        lp = torch.where(acc, lp_prop, lp)
+                for j in range(B):
+                    prop = x + inc[j]
+                    lp_prop = log_target(prop)
+                    acc = log_u[j] < lp_prop - lp
+                    x = torch.where(acc, prop, x)
+                    lp = torch.where(acc, lp_prop, lp)
+                    if warming:
                         visited.append(x)
-                else:
-                    for j in range(B):
-                        prop = x + inc[j]
-                        lp_prop = log_target(prop)
-                        acc = log_u[j] < lp_prop - lp
-                        x = torch.where(acc, prop, x)
-                        lp = torch.where(acc, lp_prop, lp)
+                    else:
                         accepted.append(acc)
                         if (t + j + 1 - warmup) % thin == 0:
                             kept.append(x)
