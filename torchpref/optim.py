@@ -369,7 +369,7 @@ def synthesize_query(
 
 POLISH_ITER = 15  # through autograd
 # Through forward differences each evaluation is a rollout, and a line search takes several:
-# 5 iterations kept MountainCar's queries within 0.5% of 15's at a third of the time.
+# on 4 MountainCar queries 5 iterations came within 2.1% of 15's value (0 to 2.1%) in a third of the time.
 FD_POLISH_ITER = 5
 
 
