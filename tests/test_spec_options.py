@@ -242,14 +242,22 @@ def test_torchpref_run_takes_beta_scoring_and_records_it_when_given(tmp_path):
     assert a[0]["indices"] == b[0]["indices"] and a[1]["objective"] != b[1]["objective"]
 
 
-def test_learners_drawn_together_keep_their_own_sampler_options(pool):
+@pytest.mark.parametrize(
+    ("sampler", "options"),
+    [
+        ("adaptive_metropolis", {"warmup": 20, "thin": 2}),
+        # the chain keeps its first covariance as a tensor (its Cholesky factor), not a number
+        ("adaptive_metropolis_chain", {"burn_in": 20, "thin": 2, "initial_cov": 1e-2}),
+    ],
+)
+def test_learners_drawn_together_keep_their_own_sampler_options(pool, sampler, options):
     """A population's posteriors are drawn in groups of one sampler configuration, options included."""
     from torchpref.learner.batched import draw_posteriors
 
     def answered():
         made = []
-        for options in (None, {"warmup": 20, "thin": 2}):
-            spec = LearnerSpec(batch_size=5, samples=40, sampler_options=options)
+        for own in ({k: v for k, v in options.items() if k != "initial_cov"}, options):
+            spec = LearnerSpec(batch_size=5, samples=40, sampler=sampler, sampler_options=own)
             learner = make_learner(spec, pool, seed=1)
             batch = learner.ask()
             learner.tell(batch.ids, SimulatedUser(torch.tensor([1.0, 0.0, 0.0]), seed=0).answer(batch.psi))

@@ -417,11 +417,16 @@ def _groups(items: Sequence, key) -> list[list]:
 
 
 def _sampler_key(learner) -> Hashable:
-    # the repr names the model and the prior; the plain attributes are the sampler's own options
-    # (chains, warm-up, thinning, ...), which a group draws with its first learner's sampler
+    # the repr names the model and the prior; the attributes are the sampler's own options
+    # (chains, warm-up, thinning, a chain's first covariance, ...), which a group draws with its
+    # first learner's sampler
     sampler = learner.sampler
     plain = (str, int, float, tuple, torch.dtype, type(None))
-    options = sorted((k, v) for k, v in vars(sampler).items() if isinstance(v, plain))
+    options = sorted(
+        (k, (tuple(v.shape), tuple(v.flatten().tolist())) if isinstance(v, Tensor) else v)
+        for k, v in vars(sampler).items()
+        if isinstance(v, plain) or (isinstance(v, Tensor) and v.numel() <= 4096)
+    )
     return (type(sampler), repr(sampler), tuple(options), learner.num_samples, str(learner.device))
 
 
