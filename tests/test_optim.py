@@ -63,6 +63,14 @@ def random_pool(task, K: int, seed: int) -> Pool:
     return Pool(task, task.sample_inputs(2 * K, generator=g, dtype=torch.float64).reshape(K, 2, -1))
 
 
+@pytest.fixture(scope="module")
+def surrogate_pool() -> Pool:
+    """The surrogate tests' pool of 200 ``SmoothTask`` queries, READ-ONLY: the surrogate is fitted
+    once per pool and task name (``surrogate_for``), so the black-box search and both polishes
+    share one fit (``SmoothTask``'s features do not depend on ``differentiable``)."""
+    return random_pool(SmoothTask(), 200, seed=32)
+
+
 def objectives(d: int, seed: int = 0):
     W = unit_rows(M, d, seed=seed, dtype=torch.float64)
     return {
@@ -295,10 +303,10 @@ def test_paper_style_path_uses_capped_finite_differences():
         synthesize_query(task, objective, gradient="autograd")
 
 
-def test_black_box_task_optimises_through_a_surrogate_and_asks_an_exact_query():
+def test_black_box_task_optimises_through_a_surrogate_and_asks_an_exact_query(surrogate_pool):
     task = SmoothTask(differentiable=False)
     objective = objectives(3, seed=23)["info_gain"]
-    pool = random_pool(task, 200, seed=24)
+    pool = surrogate_pool
     task.calls = 0
     result = synthesize_query(task, objective, pool=pool, generator=gen(25))
     assert result.gradient == "surrogate" and result.starts == 8 + 8
@@ -319,11 +327,11 @@ def test_black_box_task_optimises_through_a_surrogate_and_asks_an_exact_query():
     assert result.value >= 0.98 * fd.value
 
 
-def test_a_differentiable_task_that_asks_for_the_surrogate_gets_it_polished_through_autograd():
+def test_a_differentiable_task_that_asks_for_the_surrogate_gets_it_polished_through_autograd(surrogate_pool):
     task = SmoothTask(differentiable=True)
     task.surrogate_synthesis = True
     objective = objectives(3, seed=31)["info_gain"]
-    pool = random_pool(task, 200, seed=32)
+    pool = surrogate_pool
     polished = synthesize_query(task, objective, pool=pool, generator=gen(33))
     assert polished.gradient == "surrogate"
     raw = synthesize_query(task, objective, pool=pool, generator=gen(33), polish=0)
@@ -355,11 +363,11 @@ def test_forward_differences_give_the_tasks_gradient_without_leaving_the_bounds(
     torch.testing.assert_close(moved.grad, exact.grad, rtol=1e-2, atol=5e-4)  # truncation error O(step)
 
 
-def test_a_task_with_costly_gradients_is_polished_through_forward_differences(monkeypatch):
+def test_a_task_with_costly_gradients_is_polished_through_forward_differences(monkeypatch, surrogate_pool):
     task = SmoothTask(differentiable=True)
     task.cheap_gradients = False  # as the MountainCar twin: the surrogate, then the polish
     objective = objectives(3, seed=31)["info_gain"]
-    pool = random_pool(task, 200, seed=32)
+    pool = surrogate_pool
     built = []
 
     class Counted(FiniteDifferenceTask):
