@@ -45,17 +45,23 @@ def ball_transform(v: Tensor) -> tuple[Tensor, Tensor]:
     d = v.shape[-1]
     s2 = v.square().sum(-1)
     small = s2 < _SMALL**2
-    s = torch.where(small, torch.ones_like(s2), s2).sqrt()  # the "double where": no NaN gradients
+    # Where no |v| is small (a NUTS step's one point, almost always), the series branches are
+    # left out: torch.where(False, a, b) is b, and its gradient b's, bit for bit (the same ops
+    # in the same order, fewer nodes to differentiate: about 1.5x a potential and its gradient)
+    few = not bool(small.any())
+    s = s2.sqrt() if few else torch.where(small, torch.ones_like(s2), s2).sqrt()  # the "double where"
     # tanh(s)/s and its log; log sech^2(s) = 2 log 2 - 2 s - 2 softplus(-2 s).
     # tanh saturates to 1 in float32 from |v| ~ 9, and v / |v| can round to a norm just above 1:
     # a few ulps of margin keep w inside the ball as the docstring says
     inside = torch.tanh(s).clamp_max(1 - 8 * torch.finfo(v.dtype).eps)
-    ratio = torch.where(small, 1 - s2 / 3 + 2 * s2.square() / 15, inside / s)
+    ratio = inside / s if few else torch.where(small, 1 - s2 / 3 + 2 * s2.square() / 15, inside / s)
     e = torch.exp(-2 * s)
-    log_ratio_big = torch.log1p(-e) - torch.log1p(e) - torch.log(s)
-    log_ratio = torch.where(small, -s2 / 3 + 7 * s2.square() / 90, log_ratio_big)
-    log_sech2_big = 2 * math.log(2.0) - 2 * s - 2 * torch.nn.functional.softplus(-2 * s)
-    log_sech2 = torch.where(small, -s2 + s2.square() / 6, log_sech2_big)
+    log_ratio = torch.log1p(-e) - torch.log1p(e) - torch.log(s)
+    if not few:
+        log_ratio = torch.where(small, -s2 / 3 + 7 * s2.square() / 90, log_ratio)
+    log_sech2 = 2 * math.log(2.0) - 2 * s - 2 * torch.nn.functional.softplus(-2 * s)
+    if not few:
+        log_sech2 = torch.where(small, -s2 + s2.square() / 6, log_sech2)
     return ratio[..., None] * v, log_sech2 + (d - 1) * log_ratio
 
 
