@@ -374,10 +374,17 @@ def test_a_task_with_costly_gradients_is_polished_through_forward_differences(mo
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             built.append(self)
+            self.rollouts = 0
+
+        def features(self, inputs):
+            self.rollouts += bool(torch.is_grad_enabled() and inputs.requires_grad)
+            return super().features(inputs)
 
     monkeypatch.setattr(optim, "FiniteDifferenceTask", Counted)
     polished = synthesize_query(task, objective, pool=pool, generator=gen(33))
     assert polished.gradient == "surrogate" and len(built) == 1
+    # each rollout is costly: the start, then at most a capped line search per iteration
+    assert 1 < built[0].rollouts <= 1 + optim.FD_POLISH_ITER * optim.FD_POLISH_LINE_SEARCH
     raw = synthesize_query(task, objective, pool=pool, generator=gen(33), polish=0)
     exact = synthesize_query(task, objective, pool=pool, generator=gen(33), gradient="autograd")
     assert polished.value >= raw.value - 1e-12 and polished.value >= 0.999 * exact.value

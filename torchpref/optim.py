@@ -371,6 +371,10 @@ POLISH_ITER = 15  # through autograd
 # Through forward differences each evaluation is a rollout, and a line search takes several:
 # on 4 MountainCar queries 5 iterations came within 2.1% of 15's value (0 to 2.1%) in a third of the time.
 FD_POLISH_ITER = 5
+# Where the objective is flat at its best (volume removal near 0.5 late in a run), a line search
+# of 25 halvings found nothing better and cost up to 97 rollouts a query; 4 halvings gave the same
+# values on 20 unsaturated MountainCar posteriors.
+FD_POLISH_LINE_SEARCH = 4
 
 
 def _polished(
@@ -395,7 +399,12 @@ def _polished(
     fd = not task.cheap_gradients
     through = FiniteDifferenceTask(task) if fd else task
     module = QueryModule(through, objective, best, low, high, min_separation)
-    theta, _ = maximise_lbfgs(module.values, module.box.theta, FD_POLISH_ITER if fd else POLISH_ITER)
+    if fd:
+        theta, _ = maximise_lbfgs(
+            module.values, module.box.theta, FD_POLISH_ITER, max_line_search=FD_POLISH_LINE_SEARCH
+        )
+    else:
+        theta, _ = maximise_lbfgs(module.values, module.box.theta, POLISH_ITER)
     with torch.no_grad():
         module.box.theta.copy_(theta)
         found = module.inputs()
