@@ -87,13 +87,18 @@ class Data:
         return float(right.float().mean())
 
 
-def ensemble_reward(data: Data, n: int, w, seed: int, variant: str, task_features: bool = False):
-    """``[2 P]`` held-out rewards of an ensemble trained by the learner's code on ``n`` noisy answers."""
+def ensemble_reward(
+    data: Data, n: int, w, seed: int, variant: str, task_features: bool = False, train: dict | None = None
+):
+    """``[2 P]`` held-out rewards of an ensemble trained by the learner's code on ``n`` noisy answers.
+
+    ``train``: TrainConfig fields over the variant's (``--quick``: fewer steps).
+    """
     from torchpref.features.maps import MLPFeatures, TaskFeatures
     from torchpref.features.training import Member, TrainConfig, extend_roles, train_member
 
     fields, options, dim, ensemble = VARIANTS[variant]
-    config = TrainConfig(**fields)
+    config = TrainConfig(**{**fields, **(train or {})})
     pairs, answers = data.answers(n, w, seed)
     total = torch.zeros(data.held_states.shape[0])
     for e in range(ensemble):
@@ -112,9 +117,11 @@ def ensemble_reward(data: Data, n: int, w, seed: int, variant: str, task_feature
     return total
 
 
-def ensemble_accuracy(data: Data, n: int, w, seed: int, variant: str, task_features: bool = False) -> float:
+def ensemble_accuracy(
+    data: Data, n: int, w, seed: int, variant: str, task_features: bool = False, train: dict | None = None
+) -> float:
     """Held-out accuracy of :func:`ensemble_reward`."""
-    return data.accuracy(ensemble_reward(data, n, w, seed, variant, task_features), w)
+    return data.accuracy(ensemble_reward(data, n, w, seed, variant, task_features, train), w)
 
 
 def kernel_accuracy(
@@ -193,8 +200,10 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     from torchpref.users import random_w_true
 
+    train = None  # the variants' own TrainConfig fields
     if args.quick:
         args.seeds, args.answers, args.variants_at = 1, [20, 40], 40
+        train = {"epochs": 40}  # of 150: the quick run checks the pipeline, not the fits
     data = Data(200 if args.quick else 6000, 100 if args.quick else 2000)
     seeds = [100 + s for s in range(args.seeds)]
     ws = {s: random_w_true(4, s) for s in seeds}
@@ -213,7 +222,7 @@ def main(argv: list[str] | None = None) -> dict:
     for n in args.answers:
         row = {}
         for name, task_features in (("learned", False), ("task_features", True)):
-            rewards = {s: ensemble_reward(data, n, ws[s], s, "default", task_features) for s in seeds}
+            rewards = {s: ensemble_reward(data, n, ws[s], s, "default", task_features, train) for s in seeds}
             row[name] = _mean([data.accuracy(rewards[s], ws[s]) for s in seeds])
             row[f"{name}_wide_pairs"] = _mean([data.accuracy(rewards[s], ws[s], wide=True) for s in seeds])
         out["answers"][str(n)] = row
@@ -225,7 +234,9 @@ def main(argv: list[str] | None = None) -> dict:
         if name == "default" and str(n) in out["answers"]:  # the same fits as that answers row
             out["variants"][name] = out["answers"][str(n)]["learned"]
         else:
-            out["variants"][name] = _mean([ensemble_accuracy(data, n, ws[s], s, name) for s in seeds])
+            out["variants"][name] = _mean(
+                [ensemble_accuracy(data, n, ws[s], s, name, train=train) for s in seeds]
+            )
         print(name, round(out["variants"][name]["mean"], 3), flush=True)
     for bandwidth, penalty in [(2.0, 0.1), (4.0, 0.1), (4.0, 1.0)]:
         name = f"kernel, bandwidth {bandwidth:g}, penalty {penalty:g}"
