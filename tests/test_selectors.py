@@ -9,7 +9,6 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from scipy.spatial import ConvexHull
 
 from torchpref.selectors import SELECTORS, select
 from torchpref.selectors.base import top_indices
@@ -17,6 +16,15 @@ from torchpref.selectors.boundary import hull_vertices, support_points
 from torchpref.selectors.clustering import kmedoids
 
 from .conftest import random_pool
+
+
+def ConvexHull(points):  # noqa: N802  (scipy's class, imported at the first call)
+    """``scipy.spatial.ConvexHull(points)``: scipy.spatial is imported here, not at collection
+    (0.5 CPU s in every pytest-xdist worker, most of which run no test of this file)."""
+    from scipy.spatial import ConvexHull as hull
+
+    return hull(points)
+
 
 METHODS = ["boundary_medoids", "dpp", "greedy", "medoids", "random", "successive_elimination"]
 KEEPS_BEST = ["greedy", "successive_elimination", "dpp"]
