@@ -36,11 +36,17 @@ $(VENV)/.dev: pyproject.toml | $(BIN)/python
 # compiled once after the install by importing it in two processes at once, so that pytest's two
 # workers do not each compile torch at their start (a fresh clone's first run, measured: pytest
 # about 10 s faster, the install about 9 s slower). Anything else compiles at its first import.
+# After WARM_1, one `pytest --collect-only` writes the test files' assertion-rewritten bytecode
+# (tests/__pycache__/*-pytest-*.pyc, about 5 CPU s): each worker collects every file, and on a
+# fresh clone each would rewrite them all at once (measured: a collection 11.1 CPU s without that
+# cache, 6.0 with it). Its status is the test run's to report.
 WARM_1 = import torch, torch.testing, torch.distributed.tensor, pyro, sympy, torchpref, torchpref.learner, torchpref.pool
 WARM_2 = import ray, scipy.stats, matplotlib.pyplot, tensorboard, playwright.sync_api, gymnasium, pytest, xdist
+COLLECT = -m pytest -q --collect-only -p no:xdist -p no:cacheprovider
 $(VENV)/.bytecode: $(VENV)/.dev
-	@PYTHONDONTWRITEBYTECODE= $(BIN)/python -c "$(WARM_1)" & first=$$!; \
-	  PYTHONDONTWRITEBYTECODE= $(BIN)/python -c "$(WARM_2)"; second=$$?; \
+	@export PYTHONDONTWRITEBYTECODE= OMP_NUM_THREADS=1; \
+	  { $(BIN)/python -c "$(WARM_1)" && { $(BIN)/python $(COLLECT) >/dev/null 2>&1 || true; }; } & first=$$!; \
+	  $(BIN)/python -c "$(WARM_2)"; second=$$?; \
 	  wait $$first && exit $$second
 	touch $@
 
