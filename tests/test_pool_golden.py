@@ -6,6 +6,10 @@ recorded trajectories, a saved ``from_features`` pool and a ``torchpref run`` ca
 rebuilt here with the same call and compared file by file: manifests equal but for the build time
 and the package versions, chunk and pair files equal in every tensor byte and header field
 (safetensors writes its header fields in a random order, so headers are compared as JSON).
+The Driver pool is rebuilt in this process (``workers=1``): the chunks of spawned workers are
+written by the same code, and that they hold the tensors this process simulates (features,
+inputs, trajectories) is checked on Driver by ``tests/test_pool_trajectories.py`` and on
+Swimmer by ``tests/test_pool.py``.
 """
 
 import json
@@ -35,8 +39,8 @@ BUILDS = {
     "lds_pf": lambda d: QueryPool.build(
         envs.make("lds"), d, 300, seed=2, pairs_from=40, chunk_size=16, progress=False
     ),
-    "driver": lambda d: QueryPool.build(
-        envs.make("driver"), d, 60, seed=1, chunk_size=20, workers=2, progress=False
+    "driver": lambda d: QueryPool.build(  # the golden one was built by 2 workers
+        envs.make("driver"), d, 60, seed=1, chunk_size=20, workers=1, progress=False
     ),
     "driver_pf_traj": lambda d: QueryPool.build(
         envs.make("driver"), d, 20, seed=5, pairs_from=10, chunk_size=4, trajectories=True, progress=False

@@ -227,6 +227,9 @@ def assert_worker_built_chunks_carry_the_trajectories(tmp_path, backend):
     )
     assert torch.equal(pool.raw_trajectories.varying, local.raw_trajectories.varying)
     assert torch.equal(pool.raw_trajectories.constant, local.raw_trajectories.constant)
+    # the rest of each chunk too (tests/test_pool_golden.py rebuilds its Driver pool in-process)
+    assert torch.equal(pool.raw_trajectories.lengths, local.raw_trajectories.lengths)
+    assert torch.equal(pool.features, local.features) and torch.equal(pool.inputs, local.inputs)
 
 
 @pytest.mark.slow
