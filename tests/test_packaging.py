@@ -79,17 +79,15 @@ def test_wheel_contains_envs_and_imports(tmp_path):
         check=True,
         capture_output=True,
     )
+    # a process of its own with only the installed wheel on its path (run_fresh: a fork of one
+    # that has imported torch and nothing else, so PYTHONPATH goes on sys.path here, where a new
+    # interpreter would put it)
     code = (
+        "import os, sys; sys.path.insert(0, os.environ['PYTHONPATH']); "
         "import torchpref.envs as e; from torchpref.learner import ActiveLearner; "
         "print(e.__file__); print(e.make('lds', dim=2).feature_dim)"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=tmp_path,
-        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
-    )
+    out = run_fresh(code, cwd=tmp_path, env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"})
+    assert out.returncode == 0, out.stderr
     path, dim = out.stdout.split()
     assert path.startswith(str(target)) and dim == "2"
