@@ -49,9 +49,29 @@ def answered(tmp_path_factory, driver_pool):
     return study, truth
 
 
-def test_report_page_embeds_every_figure_and_tables_the_alignment(answered, tmp_path):
+@pytest.fixture(scope="module")
+def cli_report(answered, tmp_path_factory):
+    """``torchpref study report`` of the finished study with its truth file, drawn once for the
+    page's test and the command's (``write_report`` draws every figure: seconds of CPU): ``(the
+    report's folder, what the command printed)``. READ-ONLY."""
+    import contextlib
+    import io
+
     study, truth = answered
-    page = write_report(study, tmp_path / "report", truth, max_frames=5)
+    folder = tmp_path_factory.mktemp("cli_report")
+    good = folder / "truth.json"
+    good.write_text(json.dumps(truth))
+    out, printed = folder / "cli", io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        status = main(["study", "report", str(study.directory), "--out", str(out), "--truth", str(good),
+                       "--frames", "4"])  # fmt: skip
+    assert status == 0
+    return out, printed.getvalue()
+
+
+def test_report_page_embeds_every_figure_and_tables_the_alignment(answered, cli_report):
+    study, truth = answered
+    page = cli_report[0] / "report.md"  # write_report's page, through the command
     text = page.read_text()
     linked = set(re.findall(r"\]\(([^)]+)\)", text))
     pngs = {p.name for p in page.parent.glob("*.png")}
@@ -120,29 +140,12 @@ def test_same_answers_are_consistent_only_with_same():
     assert consistency_counts(queries) == (4, 2)
 
 
-def test_cli_report_and_clean_truth_errors(answered, tmp_path, capsys):
+def test_cli_report_and_clean_truth_errors(answered, cli_report, tmp_path, capsys):
     study, truth = answered
-    good = tmp_path / "truth.json"
-    good.write_text(json.dumps(truth))
+    written, printed = cli_report  # the command's run with a good truth file
+    assert printed.strip() == str(written / "report.md")
+    assert (written / "report.md").is_file()
     out = tmp_path / "cli"
-    assert (
-        main(
-            [
-                "study",
-                "report",
-                str(study.directory),
-                "--out",
-                str(out),
-                "--truth",
-                str(good),
-                "--frames",
-                "4",
-            ]
-        )
-        == 0
-    )
-    assert capsys.readouterr().out.strip() == str(out / "report.md")
-    assert (out / "report.md").is_file()
 
     cases = {
         "short": ({"sim-01": [1.0, 0.0]}, "has 2 weights but the pool's features have d = 4"),
