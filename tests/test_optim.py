@@ -392,6 +392,30 @@ def test_a_task_with_costly_gradients_is_polished_through_forward_differences(mo
     torch.testing.assert_close(polished.psi, phi[0] - phi[1], rtol=0, atol=1e-12)
 
 
+def test_the_polish_is_skipped_where_the_best_candidate_is_at_the_objectives_upper_bound(monkeypatch):
+    task = SmoothTask(differentiable=True)
+    task.cheap_gradients = False
+    objective = objectives(3, seed=31)["vr_softmax"]
+    pool = random_pool(task, 200, seed=32)
+    built = []
+    monkeypatch.setattr(optim, "FiniteDifferenceTask", lambda *a: built.append(1) or FiniteDifferenceTask(*a))
+    unpolished = synthesize_query(task, objective, pool=pool, generator=gen(33), polish=0)
+    objective.upper_bound = unpolished.value + 0.5 * optim.POLISH_SKIP_GAP  # the best is already there
+    at_bound = synthesize_query(task, objective, pool=pool, generator=gen(33))
+    assert not built and at_bound.value == unpolished.value
+    torch.testing.assert_close(at_bound.inputs, unpolished.inputs, rtol=0, atol=0)
+    objective.upper_bound = unpolished.value + 2 * optim.POLISH_SKIP_GAP
+    synthesize_query(task, objective, pool=pool, generator=gen(33))
+    assert len(built) == 1
+    # what makes skipping safe: volume removal never exceeds its bound, however sharp the samples
+    W, psi = unit_rows(500, 3, seed=5, dtype=torch.float64), torch.randn(4000, 3, generator=gen(6)) * 3
+    for likelihood in ("paper", "softmax"):
+        for scale in (0.1, 1.0, 30.0):
+            values = VolumeRemoval(W * scale, likelihood=likelihood)(psi.double())
+            assert float(values.max()) <= VolumeRemoval.upper_bound
+    assert InformationGain.upper_bound is None
+
+
 def test_surrogate_fit_checks_its_rows():
     task = SmoothTask(differentiable=False)
     x = task.sample_inputs(30, generator=gen(27), dtype=torch.float64)

@@ -80,6 +80,10 @@ class Objective(nn.Module, ABC):
     def _options(self) -> dict:
         return {}
 
+    #: The largest value the objective can take, where one is known (``None``: none known). A
+    #: query that reaches it cannot be improved on, whatever the samples.
+    upper_bound: float | None = None
+
     @property
     def dim(self) -> int:
         """``d``, the width of the samples (and of the ``psi`` it scores)."""
@@ -252,6 +256,9 @@ class VolumeRemoval(Objective):
     >>> VolumeRemoval(W)(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
     tensor([0.2256, 0.0000])
     """
+
+    # both forms are 1 minus the larger of two means that sum to at least 1
+    upper_bound = 0.5
 
     def __init__(
         self,

@@ -244,7 +244,8 @@ def synthesize_query(
             where its gradients are cheap, else with gradients from batched forward differences
             (:class:`~torchpref.finite_differences.FiniteDifferenceTask`); default 2 on a
             differentiable task, else 0 (the surrogate's optimum is near the true one, the
-            polish closes the gap).
+            polish closes the gap). Skipped when the best candidate is already within
+            ``POLISH_SKIP_GAP`` (1e-4) of the objective's ``upper_bound``.
         max_evals: finite differences only: evaluation cap per start (default
             ``max_iter * (4 z + 2)``, about two gradients per iteration).
         fd_step: finite differences only: the step as a fraction of each input's range.
@@ -335,7 +336,7 @@ def synthesize_query(
     candidates = torch.cat([init, *optimised])
     with torch.no_grad():
         values, psi = query_values(task, objective, candidates)
-    if polish:
+    if polish and _can_improve(objective, values, psi, min_separation):
         polished = _polished(task, objective, candidates, values, psi, polish, low, high, min_separation)
         with torch.no_grad():
             more_values, more_psi = query_values(task, objective, polished)
@@ -371,10 +372,26 @@ POLISH_ITER = 15  # through autograd
 # Through forward differences each evaluation is a rollout, and a line search takes several:
 # on 4 MountainCar queries 5 iterations came within 2.1% of 15's value (0 to 2.1%) in a third of the time.
 FD_POLISH_ITER = 5
-# Where the objective is flat at its best (volume removal near 0.5 late in a run), a line search
-# of 25 halvings found nothing better and cost up to 97 rollouts a query; 4 halvings gave the same
-# values on 20 unsaturated MountainCar posteriors.
+# Where the objective is flat at its best, a line search of 25 halvings found nothing better and cost
+# up to 97 rollouts a query. On 20 posteriors where it is not flat, 4 halvings gave the same values
+# on 12 and at least 0.993 of them on the others.
 FD_POLISH_LINE_SEARCH = 4
+
+
+# A candidate this close to the objective's upper bound is asked as it is: late in a MountainCar
+# run volume removal sits at 0.49996 to 0.5 from the pool alone, and the polish gained 4e-5.
+POLISH_SKIP_GAP = 1e-4
+
+
+def _can_improve(objective, values: Tensor, psi: Tensor, min_separation: float) -> bool:
+    """Whether polishing can pay: the best candidate is not within ``POLISH_SKIP_GAP`` of the bound.
+
+    ``values [S]`` and ``psi [S, d]`` are the candidates' (separated ones count); an objective
+    without a known ``upper_bound`` can always improve.
+    """
+    bound = getattr(objective, "upper_bound", None)
+    separated = values[psi.norm(dim=-1) >= min_separation]
+    return bound is None or not separated.numel() or float(separated.max()) < bound - POLISH_SKIP_GAP
 
 
 def _polished(
