@@ -104,11 +104,15 @@ def test_run_tasks_re_raises_a_tasks_error_and_stays_usable():
 
 
 def test_training_like_tasks_give_the_same_numbers_for_any_worker_count():
+    # the library's own Adam (what its training steps with; torch.optim.Adam's arithmetic, checked
+    # in test_optim): a torch.optim optimiser would import torch._dynamo here (1.8 CPU s)
+    from torchpref.adam import Adam
+
     def fit(seed):
         g = torch.Generator().manual_seed(seed)
         x, w = torch.randn(300, 20, generator=g), torch.zeros(20, requires_grad=True)
         y = x @ torch.randn(20, generator=g)
-        opt = torch.optim.Adam([w], lr=0.05)
+        opt = Adam([w], lr=0.05)
         for _ in range(50):
             loss = ((x @ w - y) ** 2).mean()
             opt.zero_grad()
