@@ -392,11 +392,13 @@ def test_a_task_with_costly_gradients_is_polished_through_forward_differences(mo
     torch.testing.assert_close(polished.psi, phi[0] - phi[1], rtol=0, atol=1e-12)
 
 
-def test_the_polish_is_skipped_where_the_best_candidate_is_at_the_objectives_upper_bound(monkeypatch):
+def test_the_polish_is_skipped_where_the_best_candidate_is_at_the_objectives_upper_bound(
+    monkeypatch, surrogate_pool
+):
     task = SmoothTask(differentiable=True)
     task.cheap_gradients = False
     objective = objectives(3, seed=31)["vr_softmax"]
-    pool = random_pool(task, 200, seed=32)
+    pool = surrogate_pool
     built = []
     monkeypatch.setattr(optim, "FiniteDifferenceTask", lambda *a: built.append(1) or FiniteDifferenceTask(*a))
     unpolished = synthesize_query(task, objective, pool=pool, generator=gen(33), polish=0)
