@@ -500,7 +500,7 @@ def test_a_revoked_participant_cannot_store_an_answer(study):
 
 
 def test_a_weak_study_takes_about_the_same(tmp_path, driver_pool):
-    config = make_config(driver_pool, weak=True, delta=0.5)
+    config = make_config(driver_pool, weak=True, delta=0.5, clips=False)  # the answers, not the clips
     study, _ = Study.create(tmp_path / "w", config, workers=1, progress=False)
     assert study.config.learner_options()["likelihood"] == "weak"
     p = study.add_participant()
@@ -554,7 +554,7 @@ def test_the_study_commands(tmp_path, driver_pool, capsys, monkeypatch):
 
 
 def test_planted_repeats_measure_consistency_without_reaching_the_learner(tmp_path, driver_pool):
-    config = make_config(driver_pool, queries=9, batch_size=3, repeats=5)
+    config = make_config(driver_pool, queries=9, batch_size=3, repeats=5, clips=False)  # no clip is read
     assert (config.num_batches, config.planted_repeats, config.total) == (3, 2, 11)
     study, _ = Study.create(tmp_path / "r", config, workers=1, progress=False)
     p = study.add_participant()
