@@ -234,9 +234,15 @@ def run_learner(seed: int, pool_size: int = 300, **options):
     return learner, records
 
 
-def test_seeded_runs_repeat_on_any_number_of_workers_and_records_carry_the_learning_scalars():
+@pytest.fixture(scope="module")
+def seed_3_run():
+    """``run_learner(3, workers=1)``, READ-ONLY (a test that runs the learner further makes its own)."""
+    return run_learner(3, workers=1)
+
+
+def test_seeded_runs_repeat_on_any_number_of_workers_and_records_carry_the_learning_scalars(seed_3_run):
     # the same seed twice, once on one worker thread and once on two: the same run
-    a, ra = run_learner(3, workers=1)
+    a, ra = seed_3_run
     b, rb = run_learner(3, workers=2)
     assert [r.indices for r in ra] == [r.indices for r in rb]
     assert torch.equal(a.psi, b.psi) and torch.equal(a.samples, b.samples)
@@ -247,7 +253,7 @@ def test_seeded_runs_repeat_on_any_number_of_workers_and_records_carry_the_learn
     json.dumps([r.to_json() for r in ra])
 
 
-def test_active_learner_with_learned_features_is_the_neural_learner():
+def test_active_learner_with_learned_features_is_the_neural_learner(seed_3_run):
     from torchpref import ActiveLearner
     from torchpref.features import Learned
 
@@ -259,7 +265,7 @@ def test_active_learner_with_learned_features_is_the_neural_learner():
     )  # fmt: skip
     assert isinstance(learner, NeuralActiveLearner) and learner.ensemble == 2
     records = learner.run(SimulatedUser(w, beta=10.0, seed=3), 15)
-    direct, direct_records = run_learner(3)
+    direct, direct_records = seed_3_run  # its run on one worker thread (the same on any number)
     assert [r.indices for r in records] == [r.indices for r in direct_records]
     torch.testing.assert_close(learner.psi, direct.psi)
     assert isinstance(ActiveLearner(small_pool(task), features="task"), ActiveLearner)
