@@ -13,9 +13,10 @@ from __future__ import annotations
 import argparse
 import html
 import importlib
-import logging
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
@@ -38,43 +39,22 @@ API_MODULES = {  # page -> an object its page must document
 }
 LINK = re.compile(r"""\b(href|src)\s*=\s*["']([^"']*)["']""")
 ID = re.compile(r"""\bid\s*=\s*["']([^"']+)["']""")
+BUILD_SECONDS = 300
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory) -> Path:
-    """The site, built by ``mkdocs build --strict`` in this process: what the command runs, less
-    a new interpreter and its torch import (the CLI page's hook imports the parser)."""
     for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
         importlib.import_module(module)  # the docs extra of dev: a missing package fails, never skips
-    from mkdocs.commands.build import build
-    from mkdocs.config import load_config
-    from mkdocs.exceptions import MkDocsException
-
     out = tmp_path_factory.mktemp("site")
-    warnings: list[str] = []  # what the command prints as "WARNING - ..." (its "mkdocs" logger)
-
-    class Keep(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            warnings.append(f"{record.levelname} - {record.getMessage()}")
-
-    keep = Keep(logging.WARNING)
-    logger = logging.getLogger("mkdocs")
-    logger.addHandler(keep)
-    previous = os.environ.get("NO_MKDOCS_2_WARNING")
-    os.environ["NO_MKDOCS_2_WARNING"] = "1"
-    try:
-        build(load_config(str(ROOT / "mkdocs.yml"), site_dir=str(out), strict=True))
-    except MkDocsException as err:  # strict mode: a warning aborts the build
-        pytest.fail(f"mkdocs build --strict failed: {err}\n" + "\n".join(warnings))
-    finally:
-        logger.removeHandler(keep)
-        if previous is None:
-            os.environ.pop("NO_MKDOCS_2_WARNING", None)
-        else:
-            os.environ["NO_MKDOCS_2_WARNING"] = previous
-    assert warnings == [], "\n".join(warnings)
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "OMP_NUM_THREADS": "1"}
+    config = str(ROOT / "mkdocs.yml")
+    command = [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", config, "-d", str(out)]
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=BUILD_SECONDS)
+    assert done.returncode == 0, f"mkdocs build --strict failed:\n{done.stdout}\n{done.stderr}"
+    assert "WARNING" not in done.stderr, done.stderr
     return out
 
 
