@@ -336,20 +336,20 @@ def synthesize_query(
     candidates = torch.cat([init, *optimised])
     with torch.no_grad():
         values, psi = query_values(task, objective, candidates)
-    if polish and _can_improve(objective, values, psi, min_separation):
-        polished = _polished(task, objective, candidates, values, psi, polish, low, high, min_separation)
+    score = _separated(values, psi, min_separation)
+    if polish and _can_improve(objective, score):
+        polished = _polished(task, objective, candidates, score, polish, low, high, min_separation)
         with torch.no_grad():
             more_values, more_psi = query_values(task, objective, polished)
         candidates = torch.cat([candidates, polished])
         values, psi = torch.cat([values, more_values]), torch.cat([psi, more_psi])
+        score = _separated(values, psi, min_separation)
     sources = kinds + ["optimised"] * (candidates.shape[0] - S)
-    separated = psi.norm(dim=-1) >= min_separation
-    if not bool(separated.any()):
+    if not bool((score > -math.inf).any()):
         raise ValidationError(
             f"every candidate query has |psi| < min_separation={min_separation:g}; the task's "
             "features barely change with its inputs, so lower min_separation"
         )
-    score = torch.where(separated, values, torch.full_like(values, -math.inf))
     is_pool = torch.tensor([k == "pool" for k in sources], device=device)
     pool_value = float(score[is_pool].max()) if bool(is_pool.any()) else -math.inf
     i = int(torch.argmax(score))
@@ -383,36 +383,38 @@ FD_POLISH_LINE_SEARCH = 4
 POLISH_SKIP_GAP = 1e-4
 
 
-def _can_improve(objective, values: Tensor, psi: Tensor, min_separation: float) -> bool:
+def _separated(values: Tensor, psi: Tensor, min_separation: float) -> Tensor:
+    """``values [S]``, with -inf where ``|psi| < min_separation`` (``psi [S, d]``): never chosen."""
+    return torch.where(psi.norm(dim=-1) >= min_separation, values, torch.full_like(values, -math.inf))
+
+
+def _can_improve(objective, score: Tensor) -> bool:
     """Whether polishing can pay: the best candidate is not within ``POLISH_SKIP_GAP`` of the bound.
 
-    ``values [S]`` and ``psi [S, d]`` are the candidates' (separated ones count); an objective
-    without a known ``upper_bound`` can always improve.
+    ``score [S]``: the candidates' :func:`_separated` values; an objective without a known
+    ``upper_bound`` can always improve.
     """
     bound = getattr(objective, "upper_bound", None)
-    separated = values[psi.norm(dim=-1) >= min_separation]
-    return bound is None or not separated.numel() or float(separated.max()) < bound - POLISH_SKIP_GAP
+    return bound is None or float(score.max()) < bound - POLISH_SKIP_GAP
 
 
 def _polished(
     task: Task,
     objective,
     candidates: Tensor,
-    values: Tensor,
-    psi: Tensor,
+    score: Tensor,
     count: int,
     low: Tensor,
     high: Tensor,
     min_separation: float,
 ) -> Tensor:
-    """The ``count`` best of ``candidates [S, 2, z]`` by their true ``values [S]``, optimised further.
+    """The ``count`` best of ``candidates [S, 2, z]`` by ``score [S]``, optimised further.
 
-    A few L-BFGS iterations through the task itself (autograd, or batched forward differences
-    where its autograd is costly), from the surrogate's answers (``psi [S, d]`` their feature
-    differences): ``[2 * count, 2, z]`` (each polished point and its bound-snapped copy).
+    ``score`` holds their true values, -inf where not separated. A few L-BFGS iterations through
+    the task itself (autograd, or batched forward differences where its autograd is costly), from
+    the surrogate's answers: ``[2 * count, 2, z]`` (each polished point and its bound-snapped copy).
     """
-    values = torch.where(psi.norm(dim=-1) >= min_separation, values, torch.full_like(values, -math.inf))
-    best = candidates[torch.topk(values, min(count, candidates.shape[0])).indices]
+    best = candidates[torch.topk(score, min(count, candidates.shape[0])).indices]
     fd = not task.cheap_gradients
     through = FiniteDifferenceTask(task) if fd else task
     module = QueryModule(through, objective, best, low, high, min_separation)
@@ -443,7 +445,7 @@ def _best_pool_queries(
     psi = psi.to(dtype=dtype, device=device)
     with torch.no_grad():
         values = objective(psi)
-    values = torch.where(psi.norm(dim=-1) >= min_separation, values, torch.full_like(values, -math.inf))
+    values = _separated(values, psi, min_separation)
     if exclude is not None:
         if not isinstance(exclude, Tensor) or exclude.dtype != torch.bool or exclude.shape != values.shape:
             raise ValidationError(f"exclude must be a bool tensor of shape ({values.shape[0]},)")
