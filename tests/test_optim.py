@@ -363,11 +363,10 @@ def test_forward_differences_give_the_tasks_gradient_without_leaving_the_bounds(
     torch.testing.assert_close(moved.grad, exact.grad, rtol=1e-2, atol=5e-4)  # truncation error O(step)
 
 
-def test_a_task_with_costly_gradients_is_polished_through_forward_differences(monkeypatch, surrogate_pool):
-    task = SmoothTask(differentiable=True)
-    task.cheap_gradients = False  # as the MountainCar twin: the surrogate, then the polish
-    objective = objectives(3, seed=31)["info_gain"]
-    pool = surrogate_pool
+@pytest.fixture
+def fd_polishes(monkeypatch) -> list:
+    """The ``FiniteDifferenceTask``s the polish builds, each counting its ``rollouts`` (its
+    differentiable calls, one batched simulation each)."""
     built = []
 
     class Counted(FiniteDifferenceTask):
@@ -381,6 +380,15 @@ def test_a_task_with_costly_gradients_is_polished_through_forward_differences(mo
             return super().features(inputs)
 
     monkeypatch.setattr(optim, "FiniteDifferenceTask", Counted)
+    return built
+
+
+def test_a_task_with_costly_gradients_is_polished_through_forward_differences(fd_polishes, surrogate_pool):
+    task = SmoothTask(differentiable=True)
+    task.cheap_gradients = False  # as the MountainCar twin: the surrogate, then the polish
+    objective = objectives(3, seed=31)["info_gain"]
+    pool = surrogate_pool
+    built = fd_polishes
     polished = synthesize_query(task, objective, pool=pool, generator=gen(33))
     assert polished.gradient == "surrogate" and len(built) == 1
     # each rollout is costly: the start, then at most a capped line search per iteration
@@ -393,14 +401,13 @@ def test_a_task_with_costly_gradients_is_polished_through_forward_differences(mo
 
 
 def test_the_polish_is_skipped_where_the_best_candidate_is_at_the_objectives_upper_bound(
-    monkeypatch, surrogate_pool
+    fd_polishes, surrogate_pool
 ):
     task = SmoothTask(differentiable=True)
     task.cheap_gradients = False
     objective = objectives(3, seed=31)["vr_softmax"]
     pool = surrogate_pool
-    built = []
-    monkeypatch.setattr(optim, "FiniteDifferenceTask", lambda *a: built.append(1) or FiniteDifferenceTask(*a))
+    built = fd_polishes
     unpolished = synthesize_query(task, objective, pool=pool, generator=gen(33), polish=0)
     objective.upper_bound = unpolished.value + 0.5 * optim.POLISH_SKIP_GAP  # the best is already there
     at_bound = synthesize_query(task, objective, pool=pool, generator=gen(33))
