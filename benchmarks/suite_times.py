@@ -12,6 +12,9 @@ Each test process (each pytest-xdist worker) writes one JSON file to the folder
 servers it waited for; they change less than wall seconds when other jobs share the machine
 (on a shared virtual machine they still grow, by up to half at a load of 4 to 5: compare runs
 made at the same load).
+Each test also records the whole machine's busy CPU seconds meanwhile (``/proc/stat``): in a
+run on one process (``-p no:xdist``) on an idle machine, it shows what the test's own figure
+misses (a Ray head's daemons, a browser, the fork server's workers, servers it does not wait for).
 A module's import is not counted (it happens at collection); its module- and session-scoped
 fixtures are, in the first test that uses them.
 """
@@ -37,23 +40,26 @@ def load(folder: Path) -> dict[str, dict[str, float]]:
     return total
 
 
-def costliest_tests(folder: Path, count: int) -> list[tuple[str, float, float]]:
-    """The ``count`` tests that took most CPU: ``(node id, wall s, CPU s)``, the most first.
+def costliest_tests(folder: Path, count: int) -> list[tuple]:
+    """The ``count`` tests that took most CPU: ``(node id, wall s, CPU s[, machine CPU s])``,
+    the most first.
 
     A test's module- and session-scoped fixtures count in the first test that uses them.
     """
     tests = []
     for path in sorted(folder.glob("*.json")):
         for row in json.loads(path.read_text()).values():
-            tests += [(node, wall, cpu) for node, (wall, cpu) in row.get("per_test", {}).items()]
+            for node, (wall, cpu, *machine) in row.get("per_test", {}).items():
+                tests.append((node, wall, cpu, *machine))
     return sorted(tests, key=lambda t: -t[2])[:count]
 
 
 def main(argv: list[str]) -> int:
     if len(argv) == 3 and argv[0] == "--tests" and argv[1].isdigit():
-        print("| test | wall s | CPU s |\n|---|---|---|")
-        for node, wall, cpu in costliest_tests(Path(argv[2]), int(argv[1])):
-            print(f"| {node} | {wall:.1f} | {cpu:.1f} |")
+        print("| test | wall s | CPU s | machine CPU s |\n|---|---|---|---|")
+        for node, wall, cpu, *machine in costliest_tests(Path(argv[2]), int(argv[1])):
+            cells = [f"{wall:.1f}", f"{cpu:.1f}", f"{machine[0]:.1f}" if machine else "-"]
+            print(f"| {node} | " + " | ".join(cells) + " |")
         return 0
     if len(argv) not in (1, 2):
         print(__doc__.strip().splitlines()[0], file=sys.stderr)

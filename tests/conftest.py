@@ -125,6 +125,36 @@ def forked(target, *args):
     return process
 
 
+def worker_processes(pid: int) -> list[tuple[int, str]]:
+    """``(pid, command line)`` of the live worker processes that process ``pid``'s pools run:
+    the children of its fork server (torchpref.workers) and any children it spawned (Linux /proc).
+    """
+
+    def children(parent: int) -> list[tuple[int, str]]:
+        out = []
+        for entry in os.listdir("/proc"):
+            if not entry.isdigit():
+                continue
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                with open(f"/proc/{entry}/cmdline", "rb") as f:
+                    cmd = f.read().replace(b"\0", b" ").decode()
+            except (OSError, IndexError):
+                continue
+            if int(fields[1]) == parent and fields[0] != "Z":
+                out.append((int(entry), cmd))
+        return out
+
+    workers = []
+    for child, cmd in children(pid):
+        if "multiprocessing.forkserver" in cmd:
+            workers += children(child)
+        elif "spawn_main" in cmd:
+            workers.append((child, cmd))
+    return workers
+
+
 def _command_in_fork(args: list[str], out_fd: int, read_fd: int, err_path: str | None) -> None:
     os.close(read_fd)
     os.dup2(out_fd, 1)
@@ -525,16 +555,47 @@ def pytest_runtest_protocol(item, nextitem):
 
     def cpu() -> float:
         own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime + _FORKS_CPU[0]
+        forks = _FORKS_CPU[0] + _fork_server_cpu()
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime + forks
 
-    wall, start = time.perf_counter(), cpu()
+    wall, start, machine = time.perf_counter(), cpu(), _machine_cpu()
     yield
-    wall, start = time.perf_counter() - wall, cpu() - start
+    wall, start, machine = time.perf_counter() - wall, cpu() - start, _machine_cpu() - machine
     entry = _TIMES.setdefault(item.path.name, [0, 0.0, 0.0, {}])
     entry[0] += 1
     entry[1] += wall
     entry[2] += start
-    entry[3][item.nodeid] = [round(wall, 3), round(start, 3)]
+    entry[3][item.nodeid] = [round(wall, 3), round(start, 3), round(machine, 2)]
+
+
+_SERVER_CPU: dict[int, float] = {}  # fork server pid -> its CPU seconds and its ended workers'
+
+
+def _fork_server_cpu() -> float:
+    """CPU seconds of this process's fork servers so far, their ended workers' included (the
+    pools' workers fork from one, torchpref.workers: their CPU is not this process's children's)."""
+    import multiprocessing.forkserver as fs
+
+    pid = getattr(getattr(fs, "_forkserver", None), "_forkserver_pid", None)
+    if pid is not None:
+        try:  # utime, stime, cutime, cstime (/proc/PID/stat fields 14 to 17)
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            _SERVER_CPU[pid] = sum(map(int, fields[11:15])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError):
+            pass
+    return sum(_SERVER_CPU.values())
+
+
+def _machine_cpu() -> float:
+    """Busy CPU seconds of the whole machine so far (/proc/stat; 0 where there is none): in a
+    run on one process it shows what a test's counted CPU misses (daemons such as a Ray head's,
+    a browser, servers it does not wait for)."""
+    try:
+        with open("/proc/stat") as stat:
+            user, nice, system, _idle, _iowait, irq, softirq = map(int, stat.readline().split()[1:8])
+    except (OSError, ValueError):
+        return 0.0
+    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
 
 
 def pytest_sessionfinish(session):

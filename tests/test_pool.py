@@ -135,7 +135,7 @@ def test_cache_reuses_pools(tmp_path, monkeypatch, lds):
 @pytest.mark.slow
 @pytest.mark.slow
 def test_simulator_pool_is_the_same_for_one_and_two_workers_and_resumes(tmp_path):
-    # Two spawned workers give the pool one process gives (chunk seeds and assembly do not depend
+    # Two worker processes give the pool one process gives (chunk seeds and assembly do not depend
     # on the workers: this was also checked on LDS, by the same build path, costing two more
     # worker processes), and the workers can import and simulate a MuJoCo task.
     task = envs.make("swimmer")  # mujoco: the envs extra

@@ -6,7 +6,7 @@ recorded trajectories, a saved ``from_features`` pool and a ``torchpref run`` ca
 rebuilt here with the same call and compared file by file: manifests equal but for the build time
 and the package versions, chunk and pair files equal in every tensor byte and header field
 (safetensors writes its header fields in a random order, so headers are compared as JSON).
-The Driver pool is rebuilt in this process (``workers=1``): the chunks of spawned workers are
+The Driver pool is rebuilt in this process (``workers=1``): the chunks of worker processes are
 written by the same code, and that they hold the tensors this process simulates (features,
 inputs, trajectories) is checked on Driver by ``tests/test_pool_trajectories.py`` and on
 Swimmer by ``tests/test_pool.py``.

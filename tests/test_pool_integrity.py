@@ -28,7 +28,7 @@ from torchpref.pool import (
 from torchpref.pool.assemble import assemble
 from torchpref.resources import available_memory_bytes, estimate_pool_bytes
 
-from .conftest import forked
+from .conftest import forked, worker_processes
 
 
 @pytest.fixture
@@ -499,25 +499,8 @@ def test_temporary_files_are_unique_per_writer(tmp_path):
 
 # ---- workers die with their parent ------------------------------------------------------------
 def _slow_build(out: Path) -> None:
-    """A build of two spawned workers that would run for minutes (a fork of this process)."""
+    """A build of two workers that would run for minutes (a fork of this process)."""
     QueryPool.build(envs.make("lds", dim=2), out, 5_000_000, chunk_size=2_000, workers=2, progress=False)
-
-
-def _children(pid):
-    """(pid, command line) of the live processes whose parent is ``pid`` (from /proc)."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        fields = stat.rsplit(")", 1)[1].split()
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out.append((int(entry), cmd))
-    return out
 
 
 def _alive(pid):
@@ -529,12 +512,12 @@ def _alive(pid):
 
 def _start_build_and_wait_for_workers(out):
     # The building process is a fork of this one (its torch is imported already); its two
-    # workers are spawned by the pool as in any run.
+    # workers are started by the pool as in any run.
     proc = forked(_slow_build, out)
     deadline = time.time() + 60
     workers = []
     while time.time() < deadline and proc.is_alive():
-        workers = [pid for pid, cmd in _children(proc.pid) if "spawn_main" in cmd]
+        workers = [pid for pid, _ in worker_processes(proc.pid)]
         if len(workers) == 2 and list(out.glob("chunk_*.safetensors")):
             break
         time.sleep(0.02)

@@ -11,6 +11,8 @@ import pytest
 
 from torchpref.workers import run_processes, sigterm_raises
 
+from .conftest import worker_processes
+
 
 def _fail_on(x: int, bad: int) -> int:
     if x == bad:
@@ -19,30 +21,18 @@ def _fail_on(x: int, bad: int) -> int:
     return x
 
 
-def _spawned_workers() -> set[int]:
-    """Process ids of this process's spawned workers (children running ``spawn_main``; Linux /proc)."""
-    out = set()
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                parent = int(f.read().rsplit(")", 1)[1].split()[1])
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                spawned = b"spawn_main" in f.read()
-        except (OSError, IndexError, ValueError):
-            continue
-        if parent == os.getpid() and spawned:
-            out.add(int(entry))
-    return out
-
-
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="lists child processes through /proc")
 def test_a_failing_call_raises_here_and_leaves_no_worker_behind():
-    assert not _spawned_workers()
-    with pytest.raises(ValueError, match="call 1 failed"):
-        run_processes(_fail_on, [(i, 1) for i in range(8)], 2, lambda i, r: None)
-    assert not _spawned_workers()  # stopped and joined before the error reached this frame
+    assert not worker_processes(os.getpid())
+    started = []
+
+    def finish(i, result):
+        started.extend(worker_processes(os.getpid()))
+
+    with pytest.raises(ValueError, match="call 5 failed"):
+        run_processes(_fail_on, [(i, 5) for i in range(8)], 2, finish)
+    assert started  # the workers were seen while they ran
+    assert not worker_processes(os.getpid())  # stopped and joined before the error reached this frame
 
 
 def test_sigterm_raises_systemexit_over_the_default_handler_and_leaves_others_alone():
@@ -64,3 +54,34 @@ def test_sigterm_raises_systemexit_over_the_default_handler_and_leaves_others_al
         assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # restored afterwards
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def _environ(name: str) -> str | None:
+    return os.environ.get(name)
+
+
+def test_workers_see_the_environment_of_their_pools_start(monkeypatch):
+    """Workers fork from a server started with the environment of the first pool; each pool's
+    workers still see this process's environment as it is when the pool starts."""
+    results = {}
+    monkeypatch.delenv("TORCHPREF_TEST_WORKER_ENV", raising=False)
+    run_processes(_environ, [("TORCHPREF_TEST_WORKER_ENV",)], 1, results.__setitem__)  # the server runs
+    assert results == {0: None}
+    monkeypatch.setenv("TORCHPREF_TEST_WORKER_ENV", "set after the server started")
+    run_processes(_environ, [("TORCHPREF_TEST_WORKER_ENV",)], 1, results.__setitem__)
+    assert results == {0: "set after the server started"}
+
+
+def _pool_in_a_fork() -> None:
+    results = {}
+    run_processes(divmod, [(7, 2)], 1, results.__setitem__)
+    raise SystemExit(0 if results == {0: (3, 1)} else 3)
+
+
+def test_a_fork_of_a_process_with_a_fork_server_runs_pools_of_its_own():
+    from .conftest import forked
+
+    run_processes(divmod, [(1, 1)], 1, lambda i, r: None)  # this process's fork server runs
+    child = forked(_pool_in_a_fork)
+    child.join(60)
+    assert child.exitcode == 0

@@ -1,15 +1,15 @@
-"""Worker processes: spawned local pools and Ray, for work that runs one call per task.
+"""Worker processes: local pools and Ray, for work that runs one call per task.
 
 Pools (chunk simulation), clips (rendering) and sweeps share this module, so that every worker
 process of torchpref is started, signalled and stopped the same way:
 
-- :func:`run_processes` runs ``fn(*calls[i])`` in freshly spawned processes and hands each result
+- :func:`run_processes` runs ``fn(*calls[i])`` in new worker processes and hands each result
   to ``finish(i, result)`` in this process as it arrives (in completion order). The workers run
-  :func:`worker_init`: one torch thread, Ctrl-C left to the parent, and death with the parent
-  (``PR_SET_PDEATHSIG`` on Linux, and a watch thread everywhere), so a killed parent leaves no
-  orphans. While they run, SIGTERM becomes ``SystemExit(143)`` (:func:`sigterm_raises`); on any
-  exception, Ctrl-C included, the queued calls are cancelled and the workers terminated
-  (:func:`stop_workers`) before it propagates.
+  :func:`worker_init`: this process's environment, one torch thread, Ctrl-C left to the parent,
+  and death with the parent (a watch thread), so a killed parent leaves no orphans. While they
+  run, SIGTERM becomes ``SystemExit(143)`` (:func:`sigterm_raises`); on any exception, Ctrl-C
+  included, the queued calls are cancelled and the workers terminated (:func:`stop_workers`)
+  before it propagates.
 - :func:`run_ray` runs the same calls as Ray tasks, at most ``workers`` in flight, on the Ray
   that :func:`join_ray` connects to; SIGTERM (``SystemExit(143)``) and Ctrl-C end it as they
   end :func:`run_processes`.
@@ -20,8 +20,14 @@ process of torchpref is started, signalled and stopped the same way:
   themselves (then wrap the loop in :func:`sigterm_raises` and call :func:`stop_workers` on an
   exception).
 
-``fn`` must be a module-level function (spawned workers import it by name) whose arguments and
-result pickle.
+Workers are forked from one server process that has imported torch (multiprocessing's
+"forkserver", started by this process's first pool and kept until it ends), not spawned as
+new interpreters: a pool's start then costs no import of torch (2 to 3 CPU s) in each worker.
+The server is single-threaded, so forking it is safe where forking this process (torch's
+threads, a server's) is not. Where there is no forkserver (Windows) the workers are spawned.
+
+``fn`` must be a module-level function (workers import it by name) whose arguments and result
+pickle.
 
 >>> results = {}
 >>> run_processes(divmod, [(7, 2), (9, 4)], 1, results.__setitem__)
@@ -53,16 +59,22 @@ __all__ = [
     "run_ray",
     "sigterm_raises",
     "stop_workers",
+    "worker_context",
     "worker_init",
 ]
 
 
-def worker_init(parent: int | None = None) -> None:
+def worker_init(parent: int | None = None, environ: dict[str, str] | None = None) -> None:
     """Set up a worker process: one torch thread, Ctrl-C left to the parent, death with ``parent``.
 
     Args:
         parent: the parent's process id (``os.getpid()`` there); None: outlive it.
+        environ: the parent's environment (``dict(os.environ)``), to take instead of this
+            process's (a forked worker has its fork server's); None: keep this one.
     """
+    if environ is not None:
+        os.environ.clear()
+        os.environ.update(environ)
     torch.set_num_threads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if parent is not None:
@@ -72,25 +84,47 @@ def worker_init(parent: int | None = None) -> None:
 def die_with_parent(parent: int) -> None:
     """End this process when process ``parent`` ends (at once if it has ended already).
 
-    On Linux the kernel sends SIGKILL when the parent dies (``PR_SET_PDEATHSIG``); a daemon thread
-    also checks the parent id every second, where ``prctl`` is missing or the spawning thread is gone.
+    ``parent`` is this process's parent (a spawned worker's) or its fork server's client (a
+    forked worker's). For the parent itself, on Linux, the kernel sends SIGKILL when it dies
+    (``PR_SET_PDEATHSIG``). A daemon thread also waits for ``parent``'s end: on a pidfd where
+    there is one (Linux), else checking every second.
     """
-    if sys.platform.startswith("linux"):
+    if os.getppid() == parent and sys.platform.startswith("linux"):
         with contextlib.suppress(Exception):
             import ctypes
 
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
-    if os.getppid() != parent:  # the parent died before the line above
+    watched = None
+    with contextlib.suppress(AttributeError, OSError):
+        watched = os.pidfd_open(parent)
+    if watched is None and not _alive(parent):
         os._exit(1)
 
     def watch() -> None:
-        while True:
+        if watched is not None:
+            import select
+
+            select.select([watched], [], [])  # readable once ``parent`` has ended
+            os._exit(1)
+        while _alive(parent):
             time.sleep(1.0)
-            if os.getppid() != parent:
-                os._exit(1)
+        os._exit(1)
 
     threading.Thread(target=watch, name="torchpref-parent-watch", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (this process's parent, or a fork server's client)."""
+    if os.getppid() == pid:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # it exists, another user's
+    return True
 
 
 @contextlib.contextmanager
@@ -132,21 +166,60 @@ def stop_workers(executor: ProcessPoolExecutor) -> None:
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
-    """``workers`` spawned processes set up by :func:`worker_init` to die with this process."""
-    import multiprocessing as mp
+    """``workers`` worker processes set up by :func:`worker_init`, to die with this process.
 
+    They fork from the fork server (:func:`worker_context`) and take this process's environment.
+    """
     return ProcessPoolExecutor(
         max_workers=workers,
-        mp_context=mp.get_context("spawn"),
+        mp_context=worker_context(),
         initializer=worker_init,
-        initargs=(os.getpid(),),
+        initargs=(os.getpid(), dict(os.environ)),
     )
+
+
+FORK_SERVER_IMPORTS = ["torchpref.workers"]  # and torch with it: what every worker needs first
+
+
+def worker_context():
+    """The multiprocessing context of torchpref's workers (where there is no fork server: spawn).
+
+    Its server imports ``FORK_SERVER_IMPORTS`` when it starts, at this process's first pool.
+    """
+    import multiprocessing as mp
+
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    context = mp.get_context("forkserver")
+    context.set_forkserver_preload(FORK_SERVER_IMPORTS)  # read when the server starts
+    return context
+
+
+def _forget_fork_server() -> None:
+    # A forked child inherits its parent's record of the fork server, which it cannot use (the
+    # server is not its child: multiprocessing's check of it raises) and which would keep the
+    # server alive (its "alive" pipe): the child starts a server of its own if it needs one.
+    # multiprocessing keeps that record in private attributes: read defensively.
+    import multiprocessing.forkserver as fs
+
+    server = getattr(fs, "_forkserver", None)
+    if server is None or getattr(server, "_forkserver_pid", None) is None:
+        return
+    with contextlib.suppress(Exception):
+        os.close(server._forkserver_alive_fd)
+    with contextlib.suppress(Exception):
+        server._forkserver_address = server._forkserver_alive_fd = server._forkserver_pid = None
+        server._lock = threading.Lock()  # another thread may have held it at the fork
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_fork_server)
 
 
 def run_processes(
     fn: Callable[..., Any], calls: Sequence[tuple], workers: int, finish: Callable[[int, Any], None]
 ) -> None:
-    """Run ``fn(*calls[i])`` for every ``i`` in at most ``workers`` spawned processes.
+    """Run ``fn(*calls[i])`` for every ``i`` in at most ``workers`` worker processes.
 
     Args:
         fn: a module-level function.

@@ -198,7 +198,7 @@ def sweep(
 ) -> dict[str, Any]:
     """Run every missing run and write its JSON; finished ones are kept (resume).
 
-    ``backend="process"`` runs them here (``workers=1``) or in spawned processes with one torch
+    ``backend="process"`` runs them here (``workers=1``) or in worker processes with one torch
     thread each; ``"ray"`` submits them as Ray tasks to a local Ray (``num_cpus=workers``) or
     the cluster at ``address``. The JSON files are written here either way.
 

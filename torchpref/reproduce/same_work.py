@@ -292,7 +292,7 @@ def sweep(
 ) -> dict[str, Any]:
     """Run every missing (setting, variant, seed); existing JSON files are kept.
 
-    ``workers > 1`` runs them in spawned processes (one torch thread each); 1 runs them here.
+    ``workers > 1`` runs them in worker processes (one torch thread each); 1 runs them here.
 
     Returns:
         ``{"ran": int, "existing": int, "failed": [(job, traceback)]}``.

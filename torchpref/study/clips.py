@@ -10,7 +10,7 @@ Trajectories are numbered per pool (:func:`trajectory_inputs`, :func:`pair_traje
 pool's query ``k`` has trajectories ``2k`` (side A) and ``2k + 1`` (side B).
 
 :func:`render_clips` splits the rendering over worker processes the way the pool builder does:
-spawned workers with one torch thread, each rebuilding the task from its registry name (or the
+worker processes with one torch thread, each rebuilding the task from its registry name (or the
 import path the user gave) and dying with the parent.
 """
 
@@ -351,7 +351,7 @@ def _worker_recipe(task: Task) -> tuple[_Recipe | None, str]:
     elif name in envs.TASKS and isinstance(envs.TASKS.get(name), str):
         recipe = ("make", name, dict(task.options))
     elif name in envs.TASKS:
-        return None, f"task '{name}' was registered at run time (envs.register), which spawned workers lack"
+        return None, f"task '{name}' was registered at run time (envs.register), which worker processes lack"
     else:
         return None, f"task '{name}' is not in the task registry, so workers cannot rebuild it"
     try:
@@ -381,7 +381,7 @@ def render_clips(
 ) -> list[str]:
     """Render many trajectories to clips in ``store`` and return their ids, in order.
 
-    The work is split over ``workers`` spawned processes (one torch thread each, Ctrl-C left
+    The work is split over ``workers`` worker processes (one torch thread each, Ctrl-C left
     to this process, killed when it dies), each rebuilding the task from its registry name and
     options, or from the import path it was loaded from. A task that cannot be rebuilt there
     (registered at run time, or not from the registry) renders in this process instead, with a

@@ -7,7 +7,8 @@ there (:meth:`Store.round_state`): when the round running started, how many part
 holds, and the measured round times. Both runners below answer the server's questions from
 the database alone:
 
-- :class:`RoundProcess` (what ``torchpref study serve`` runs): one spawned worker process
+- :class:`RoundProcess` (what ``torchpref study serve`` runs): one worker process (forked
+  from torchpref's fork server, :mod:`torchpref.workers`, so a restart takes no import of torch)
   that holds its own interpreter lock, so a round never delays a request. It has one torch
   thread and a lower CPU priority than the server (:data:`WORKER_NICE`), ignores Ctrl-C (the
   server stops it), dies with the server (SIGKILL included), ends after its round on SIGTERM
@@ -195,23 +196,20 @@ class RoundProcess(_Runner):
         self._supervisor.start()
         self._started.wait(60)
 
-    def _spawn(self):
-        import multiprocessing as mp
+    def _start_worker(self):
+        from ..workers import worker_context
 
-        proc = mp.get_context("spawn").Process(
-            target=round_worker, args=(str(self.directory), self.device, os.getpid(), self.ray_address),
-            name="torchpref-rounds", daemon=True,
-        )  # fmt: skip
+        args = (str(self.directory), self.device, os.getpid(), self.ray_address, dict(os.environ))
+        proc = worker_context().Process(target=round_worker, args=args, name="torchpref-rounds", daemon=True)
         proc.start()
         return proc
 
     def _supervise(self) -> None:
-        # the worker is spawned from this thread, which lives as long as it does: Linux's
-        # PR_SET_PDEATHSIG fires when the spawning thread ends
+        # the worker dies with this process (it watches its pid), not with this thread
         delay = 1.0
         while not self._stopping.is_set():
             began = time.monotonic()
-            self.process = self._spawn()
+            self.process = self._start_worker()
             self._started.set()
             while self.process.is_alive() and not self._stopping.is_set():
                 self.process.join(0.2)
@@ -268,7 +266,9 @@ class _Flag:
         return self.flag
 
 
-def round_worker(directory: str, device: str, parent: int, ray_address: str | None = None) -> None:
+def round_worker(
+    directory: str, device: str, parent: int, ray_address: str | None = None, environ: dict | None = None
+) -> None:
     """The worker process's body: the round loop of the study in ``directory`` until SIGTERM.
 
     Args:
@@ -276,12 +276,13 @@ def round_worker(directory: str, device: str, parent: int, ray_address: str | No
         device: where the learners compute.
         parent: the server's process id (the worker dies with it).
         ray_address: a Ray cluster for the rounds' draws and scoring (None: here).
+        environ: the server's environment (None: this process's own).
     """
     from ..workers import worker_init
     from .scheduler import Scheduler
     from .study import Study
 
-    worker_init(parent)
+    worker_init(parent, environ)
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICE)  # on a busy machine requests come first, then rounds
     stop = _Flag()
