@@ -497,7 +497,8 @@ def _start_ray_head():
         head = subprocess.Popen(
             [str(exe), "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}",
              "--num-cpus=1", "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}",
-             "--object-store-memory=100000000", *(f"--{p}-port={n}" for p, n in ports.items())],
+             "--object-store-memory=100000000", *(f"--{p}-port={n}" for p, n in ports.items()),
+             "--no-monitor", "--include-log-monitor=false"],  # no autoscaler, no log copies: 2 CPU s less
             env=dict(os.environ, RAY_USAGE_STATS_ENABLED="0"),  # with the first user's TORCHPREF_CACHE
             stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
         )  # fmt: skip
