@@ -15,6 +15,7 @@ links and images ``[text](target)``, reference definitions ``[label]: target`` a
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from urllib.parse import unquote
@@ -40,13 +41,12 @@ INTERNAL = [
 
 def markdown_files(root: Path) -> list[Path]:
     """Every Markdown file under ``root`` that belongs to the repository's text."""
+    skipped = lambda d: d.startswith(".") or d.endswith(".egg-info") or d in SKIP_DIRS  # noqa: E731
     files = []
-    for path in sorted(root.rglob("*.md")):
-        parts = path.relative_to(root).parts[:-1]
-        if any(p.startswith(".") or p.endswith(".egg-info") or p in SKIP_DIRS for p in parts):
-            continue
-        files.append(path)
-    return files
+    for folder, subfolders, names in os.walk(root):  # a skipped folder (.venv) is not walked
+        subfolders[:] = [d for d in subfolders if not skipped(d)]
+        files += [Path(folder) / name for name in names if name.endswith(".md")]
+    return sorted(files)
 
 
 def prose(text: str) -> str:

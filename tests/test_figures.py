@@ -1,14 +1,16 @@
 """Figures a reviewer would accept: integer N ticks, readable seconds, legend beside the data, SE bands."""
 
+from importlib.util import find_spec
 from types import SimpleNamespace
 
 import pytest
+import torch
 
-pytest.importorskip("matplotlib")
-import torch  # noqa: E402
+from torchpref import reproduce
+from torchpref.reproduce import Curve, TaskSpec, method_style, plot_curves, plot_title
 
-from torchpref import reproduce  # noqa: E402
-from torchpref.reproduce import Curve, TaskSpec, method_style, plot_curves, plot_title  # noqa: E402
+# found, not imported: every xdist worker collects every file, and matplotlib takes 0.3 CPU s
+pytestmark = pytest.mark.skipif(find_spec("matplotlib") is None, reason="the figures need matplotlib")
 
 
 def _curves(labels=("greedy", "dpp_ig"), seeds=2, batch=1, n=10):
