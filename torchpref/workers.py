@@ -199,10 +199,9 @@ def _forget_fork_server() -> None:
     # A forked child inherits its parent's record of the fork server, which it cannot use (the
     # server is not its child: multiprocessing's check of it raises) and which would keep the
     # server alive (its "alive" pipe): the child starts a server of its own if it needs one.
-    # multiprocessing keeps that record in private attributes: read defensively.
-    import multiprocessing.forkserver as fs
-
-    server = getattr(fs, "_forkserver", None)
+    # multiprocessing keeps that record in private attributes: read defensively. Nothing is
+    # imported here (a fork's child may not import while another thread of the parent held a lock).
+    server = getattr(sys.modules.get("multiprocessing.forkserver"), "_forkserver", None)
     if server is None or getattr(server, "_forkserver_pid", None) is None:
         return
     with contextlib.suppress(Exception):
