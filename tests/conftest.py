@@ -125,6 +125,18 @@ def forked(target, *args):
     return process
 
 
+def _process_stats() -> list[tuple[int, list[str]]]:
+    """``(pid, fields)`` of every process (Linux /proc): the fields of ``/proc/PID/stat`` after
+    its command name, from the state (then ppid, pgrp, session, ...)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            out.append((int(stat.parent.name), stat.read_text().rsplit(")", 1)[1].split()))
+        except (OSError, IndexError):
+            continue  # ended meanwhile
+    return out
+
+
 def worker_processes(pid: int) -> list[tuple[int, str]]:
     """``(pid, command line)`` of the live worker processes that process ``pid``'s pools run:
     the children of its fork server (torchpref.workers) and any children it spawned (Linux /proc).
@@ -132,19 +144,11 @@ def worker_processes(pid: int) -> list[tuple[int, str]]:
 
     def children(parent: int) -> list[tuple[int, str]]:
         out = []
-        for entry in os.listdir("/proc"):
-            if not entry.isdigit():
-                continue
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-                with open(f"/proc/{entry}/cmdline", "rb") as f:
-                    cmd = f.read().replace(b"\0", b" ").decode()
-            except (OSError, IndexError):
-                continue
+        for child, fields in _process_stats():
             if int(fields[1]) == parent and fields[0] != "Z":
-                out.append((int(entry), cmd))
-        return out
+                with contextlib.suppress(OSError):  # ended meanwhile
+                    out.append((child, Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")))
+        return [(child, cmd.decode()) for child, cmd in out]
 
     workers = []
     for child, cmd in children(pid):
@@ -471,15 +475,7 @@ def free_port() -> int:
 
 def _session_members(sid: int) -> list[int]:
     """The processes in session ``sid`` (the head's own session: what it started)."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[3]) == sid:  # after the command: state, ppid, pgrp, session
-            pids.append(int(stat.parent.name))
-    return pids
+    return [pid for pid, fields in _process_stats() if int(fields[3]) == sid]
 
 
 def _start_ray_head():
