@@ -571,9 +571,8 @@ _SERVER_CPU: dict[int, float] = {}  # fork server pid -> its CPU seconds and its
 def _fork_server_cpu() -> float:
     """CPU seconds of this process's fork servers so far, their ended workers' included (the
     pools' workers fork from one, torchpref.workers: their CPU is not this process's children's)."""
-    import multiprocessing.forkserver as fs
-
-    pid = getattr(getattr(fs, "_forkserver", None), "_forkserver_pid", None)
+    server = getattr(sys.modules.get("multiprocessing.forkserver"), "_forkserver", None)  # no import
+    pid = getattr(server, "_forkserver_pid", None)
     if pid is not None:
         try:  # utime, stime, cutime, cstime (/proc/PID/stat fields 14 to 17)
             fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
