@@ -19,6 +19,10 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# torch picks its vector kernels by the CPU, and AVX-512's sums differ from AVX2's in the last
+# bits (seen: a golden run's values at the 10th digit); the golden files were written with AVX2's
+# (tests/golden/cases.py), so every test process runs them, whatever the machine offers.
+os.environ.setdefault("ATEN_CPU_CAPABILITY", "avx2")
 # One pool cache per test process (per xdist worker), removed at exit: the suite never writes to
 # the user's ~/.cache/torchpref, and two workers never build into one cache folder.
 _CACHE = tempfile.mkdtemp(prefix="torchpref-test-cache-")
@@ -514,8 +518,9 @@ def _start_ray_head():
     deadline = time.monotonic() + 60
     while not os.path.exists(os.path.join(temp, "ray_current_cluster")):
         if head.poll() is not None or time.monotonic() > deadline:
+            said = Path(log).read_text()[-3000:]  # before stop() removes the folder
             stop()
-            pytest.fail("ray start --head did not come up:\n" + Path(log).read_text()[-3000:])
+            pytest.fail("ray start --head did not come up:\n" + said)
         time.sleep(0.2)
     return (f"127.0.0.1:{port}", head, Path(temp)), stop
 

@@ -18,6 +18,11 @@ from .golden import cases
 GOLDEN = cases.HERE
 
 
+def test_the_suite_runs_the_kernels_the_golden_files_were_written_with():
+    # where this fails, every byte-for-byte comparison below may fail in the last digits alone
+    assert torch.backends.cpu.get_cpu_capability() == cases.CAPABILITY, "set ATEN_CPU_CAPABILITY=avx2"
+
+
 def golden(name: str) -> str:
     return (GOLDEN / name).read_text()
 
