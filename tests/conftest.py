@@ -129,6 +129,18 @@ def forked(target, *args):
     return process
 
 
+def fork_server() -> int:
+    """The process id of this test process's fork server (torchpref.workers), started if it is
+    not running: a fork of this process forks its workers from it (no server of its own)."""
+    import multiprocessing.forkserver
+
+    from torchpref.workers import worker_context
+
+    worker_context()  # the server's imports
+    multiprocessing.forkserver.ensure_running()
+    return multiprocessing.forkserver._forkserver._forkserver_pid
+
+
 def _process_stats() -> list[tuple[int, list[str]]]:
     """``(pid, fields)`` of every process (Linux /proc): the fields of ``/proc/PID/stat`` after
     its command name, from the state (then ppid, pgrp, session, ...)."""
@@ -194,6 +206,7 @@ class CommandFork:
     """
 
     def __init__(self, args, stderr=None):
+        fork_server()  # the command's pools (a study's round worker) fork from this process's
         read_fd, write_fd = os.pipe()
         self.args = ["torchpref", *map(str, args)]
         self._process = forked(_command_in_fork, self.args[1:], write_fd, read_fd, stderr and str(stderr))

@@ -370,10 +370,10 @@ ALLOWED_PRIVATE = {
     },
     "torchpref.workers": {
         "os._exit": "the documented way to end a worker process at once (no cleanup handlers)",
-        # multiprocessing has no public way for a forked child to drop its parent's fork server
-        "server._forkserver_address": "multiprocessing's fork server record, reset in a forked child",
-        "server._forkserver_alive_fd": "its pipe that keeps the parent's server alive, closed there",
-        "server._forkserver_pid": "its process id (not the child's to check), reset there",
+        # multiprocessing has no public way for a forked child to use its parent's fork server
+        "server._forkserver_address": "multiprocessing's fork server record: its socket, checked in a fork",
+        "server._forkserver_alive_fd": "its pipe that keeps the server alive, closed where it has gone",
+        "server._forkserver_pid": "its process id (not a fork's to waitpid), checked with signal 0",
         "server._lock": "its lock, new in the child (another thread may have held it at the fork)",
     },
 }

@@ -28,7 +28,7 @@ from torchpref.pool import (
 from torchpref.pool.assemble import assemble
 from torchpref.resources import available_memory_bytes, estimate_pool_bytes
 
-from .conftest import forked, worker_processes
+from .conftest import fork_server, forked, worker_processes
 
 
 @pytest.fixture
@@ -512,12 +512,14 @@ def _alive(pid):
 
 def _start_build_and_wait_for_workers(out):
     # The building process is a fork of this one (its torch is imported already); its two
-    # workers are started by the pool as in any run.
+    # workers are started by the pool as in any run, from this process's fork server, which the
+    # fork shares (this process runs no pool meanwhile: the server's workers are the build's).
+    fork_server()
     proc = forked(_slow_build, out)
     deadline = time.time() + 60
     workers = []
     while time.time() < deadline and proc.is_alive():
-        workers = [pid for pid, _ in worker_processes(proc.pid)]
+        workers = [pid for pid, _ in worker_processes(os.getpid())]
         if len(workers) == 2 and list(out.glob("chunk_*.safetensors")):
             break
         time.sleep(0.02)

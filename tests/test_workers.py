@@ -5,6 +5,7 @@
 """
 
 import os
+import sys
 import time
 
 import pytest
@@ -72,16 +73,63 @@ def test_workers_see_the_environment_of_their_pools_start(monkeypatch):
     assert results == {0: "set after the server started"}
 
 
-def _pool_in_a_fork() -> None:
-    results = {}
+def _say(text: str) -> None:
+    print(text, flush=True)
+    print(text.upper(), file=sys.stderr, flush=True)
+
+
+def test_workers_write_to_the_stdout_and_stderr_their_pool_started_with(tmp_path):
+    """Not to those of their fork server (started by an earlier pool, with other descriptors)."""
+    run_processes(divmod, [(1, 1)], 1, lambda i, r: None)  # the server runs
+    saved = os.dup(1), os.dup(2)
+    try:
+        for fd, name in ((1, "out"), (2, "err")):
+            os.dup2(os.open(tmp_path / name, os.O_WRONLY | os.O_CREAT, 0o600), fd)
+        run_processes(_say, [("from a worker",)], 1, lambda i, r: None)
+    finally:
+        for fd, copy in zip((1, 2), saved):
+            os.dup2(copy, fd)
+            os.close(copy)
+    assert (tmp_path / "out").read_text() == "from a worker\n"
+    assert (tmp_path / "err").read_text() == "FROM A WORKER\n"
+
+
+def _pool_in_a_fork(server: int, address: str | None = None) -> None:
+    import multiprocessing.forkserver
+
+    record = multiprocessing.forkserver._forkserver
+    if address is not None:  # as where the parent has ended and its temporary folder is gone
+        record._forkserver_address = address
+    results, parents = {}, {}
     run_processes(divmod, [(7, 2)], 1, results.__setitem__)
-    raise SystemExit(0 if results == {0: (3, 1)} else 3)
+    run_processes(os.getppid, [()], 1, parents.__setitem__)
+    own = record._forkserver_pid
+    assert results == {0: (3, 1)}, results
+    assert parents == {0: own}, (parents, own)  # its workers' parent: the server it uses
+    if address is None:
+        assert own == server, (own, server)  # the parent's
+    else:
+        assert own != server and own in {p for p, _ in _children(os.getpid())}, (own, server)
+    raise SystemExit(0)
 
 
-def test_a_fork_of_a_process_with_a_fork_server_runs_pools_of_its_own():
-    from .conftest import forked
+def _children(pid: int) -> list[tuple[int, str]]:
+    from .conftest import _process_stats
 
-    run_processes(divmod, [(1, 1)], 1, lambda i, r: None)  # this process's fork server runs
-    child = forked(_pool_in_a_fork)
+    return [(p, fields[0]) for p, fields in _process_stats() if int(fields[1]) == pid]
+
+
+def test_a_fork_runs_its_pools_on_its_parents_fork_server():
+    from .conftest import fork_server, forked
+
+    child = forked(_pool_in_a_fork, fork_server())
+    child.join(60)
+    assert child.exitcode == 0
+
+
+def test_a_fork_whose_parents_fork_server_is_gone_starts_its_own(tmp_path):
+    from .conftest import fork_server, forked
+
+    child = forked(_pool_in_a_fork, fork_server(), str(tmp_path / "gone"))
     child.join(60)
     assert child.exitcode == 0

@@ -24,7 +24,10 @@ Workers are forked from one server process that has imported torch (multiprocess
 "forkserver", started by this process's first pool and kept until it ends), not spawned as
 new interpreters: a pool's start then costs no import of torch (2 to 3 CPU s) in each worker.
 The server is single-threaded, so forking it is safe where forking this process (torch's
-threads, a server's) is not. Where there is no forkserver (Windows) the workers are spawned.
+threads, a server's) is not. A fork of this process forks its workers from the same server
+(while it runs). Each worker takes the environment, folder, stdout and stderr of the process
+that started its pool, as they are then (:func:`worker_args`). Where there is no forkserver
+(Windows) the workers are spawned.
 
 ``fn`` must be a module-level function (workers import it by name) whose arguments and result
 pickle.
@@ -52,6 +55,7 @@ import torch
 from .errors import MissingDependencyError
 
 __all__ = [
+    "CallerStdio",
     "die_with_parent",
     "join_ray",
     "process_pool",
@@ -59,26 +63,69 @@ __all__ = [
     "run_ray",
     "sigterm_raises",
     "stop_workers",
+    "worker_args",
     "worker_context",
     "worker_init",
 ]
 
 
-def worker_init(parent: int | None = None, environ: dict[str, str] | None = None) -> None:
+def worker_init(
+    parent: int | None = None, environ: dict[str, str] | None = None, stdio: CallerStdio | None = None
+) -> None:
     """Set up a worker process: one torch thread, Ctrl-C left to the parent, death with ``parent``.
 
     Args:
         parent: the parent's process id (``os.getpid()`` there); None: outlive it.
         environ: the parent's environment (``dict(os.environ)``), to take instead of this
             process's (a forked worker has its fork server's); None: keep this one.
+        stdio: the parent's stdout and stderr (:class:`CallerStdio`), to write to instead of
+            this process's (a forked worker has its fork server's); None: keep these.
     """
     if environ is not None:
         os.environ.clear()
         os.environ.update(environ)
+    for fd, sent in zip((1, 2), stdio.fds if stdio is not None else ()):
+        if sent is not None and sent != fd:
+            os.dup2(sent, fd)
+            os.close(sent)
     torch.set_num_threads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if parent is not None:
         die_with_parent(parent)
+
+
+class CallerStdio:
+    """This process's stdout and stderr (file descriptors 1 and 2) for a worker it starts.
+
+    Pickled into a worker's start (``multiprocessing``), the two descriptors go with it, and
+    :func:`worker_init` makes them the worker's own: its output goes where the starting
+    process's goes at that moment, not where its fork server's went. ``fds`` holds them in the
+    worker (None for one that was closed here).
+    """
+
+    def __init__(self, fds: tuple[int | None, int | None] = (1, 2)):
+        self.fds = fds
+
+    def __reduce__(self):
+        from multiprocessing import reduction
+
+        sent = []
+        for fd in self.fds:
+            try:
+                os.fstat(fd)
+                sent.append(reduction.DupFd(fd))
+            except (OSError, TypeError):  # closed here (or None)
+                sent.append(None)
+        return (_arrived, tuple(sent))
+
+
+def _arrived(*sent: Any) -> CallerStdio:
+    return CallerStdio(tuple(None if one is None else one.detach() for one in sent))
+
+
+def worker_args() -> tuple[int, dict[str, str], CallerStdio]:
+    """:func:`worker_init`'s arguments for a worker of this process: its pid, environment and stdio."""
+    return os.getpid(), dict(os.environ), CallerStdio()
 
 
 def die_with_parent(parent: int) -> None:
@@ -168,13 +215,14 @@ def stop_workers(executor: ProcessPoolExecutor) -> None:
 def process_pool(workers: int) -> ProcessPoolExecutor:
     """``workers`` worker processes set up by :func:`worker_init`, to die with this process.
 
-    They fork from the fork server (:func:`worker_context`) and take this process's environment.
+    They fork from the fork server (:func:`worker_context`) and take this process's environment,
+    stdout and stderr.
     """
     return ProcessPoolExecutor(
         max_workers=workers,
         mp_context=worker_context(),
         initializer=worker_init,
-        initargs=(os.getpid(), dict(os.environ)),
+        initargs=worker_args(),
     )
 
 
@@ -195,24 +243,42 @@ def worker_context():
     return context
 
 
-def _forget_fork_server() -> None:
-    # A forked child inherits its parent's record of the fork server, which it cannot use (the
-    # server is not its child: multiprocessing's check of it raises) and which would keep the
-    # server alive (its "alive" pipe): the child starts a server of its own if it needs one.
-    # multiprocessing keeps that record in private attributes: read defensively. Nothing is
-    # imported here (a fork's child may not import while another thread of the parent held a lock).
+def _share_fork_server() -> None:
+    # A forked child inherits its parent's record of the fork server (the server's socket and the
+    # write end of the "alive" pipe that keeps it running) and forks its workers from that server
+    # too: no server of its own (an interpreter and torch's import, 2 to 3 CPU s). Its workers
+    # still take the child's environment, folder and death (worker_init, multiprocessing's
+    # preparation data). multiprocessing checks that the server runs with waitpid, which only the
+    # process that started it may call: the child checks with signal 0 and the socket's path (the
+    # parent's temporary folder, removed when the parent ends) and, where the server has gone,
+    # starts a server of its own. multiprocessing keeps that record in private attributes: read
+    # defensively. Nothing is imported here (a fork's child may not import while another thread
+    # of the parent held a lock).
     server = getattr(sys.modules.get("multiprocessing.forkserver"), "_forkserver", None)
-    if server is None or getattr(server, "_forkserver_pid", None) is None:
+    pid = getattr(server, "_forkserver_pid", None)
+    if pid is None:
         return
+    start_own = type(server).ensure_running
+
+    def ensure_running() -> None:
+        address = server._forkserver_address
+        running = server._forkserver_pid == pid and _alive(pid) and isinstance(address, str)
+        if running and (address.startswith("\0") or os.path.exists(address)):  # "\0": an abstract socket
+            return
+        with server._lock:
+            vars(server).pop("ensure_running", None)
+            with contextlib.suppress(OSError, TypeError):
+                os.close(server._forkserver_alive_fd)
+            server._forkserver_address = server._forkserver_alive_fd = server._forkserver_pid = None
+        start_own(server)
+
     with contextlib.suppress(Exception):
-        os.close(server._forkserver_alive_fd)
-    with contextlib.suppress(Exception):
-        server._forkserver_address = server._forkserver_alive_fd = server._forkserver_pid = None
         server._lock = threading.Lock()  # another thread may have held it at the fork
+        server.ensure_running = ensure_running  # the one connect_to_new_process calls
 
 
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_fork_server)
+    os.register_at_fork(after_in_child=_share_fork_server)
 
 
 def run_processes(

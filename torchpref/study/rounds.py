@@ -197,9 +197,9 @@ class RoundProcess(_Runner):
         self._started.wait(60)
 
     def _start_worker(self):
-        from ..workers import worker_context
+        from ..workers import worker_args, worker_context
 
-        args = (str(self.directory), self.device, os.getpid(), self.ray_address, dict(os.environ))
+        args = (str(self.directory), self.device, self.ray_address, worker_args())
         proc = worker_context().Process(target=round_worker, args=args, name="torchpref-rounds", daemon=True)
         proc.start()
         return proc
@@ -266,23 +266,21 @@ class _Flag:
         return self.flag
 
 
-def round_worker(
-    directory: str, device: str, parent: int, ray_address: str | None = None, environ: dict | None = None
-) -> None:
+def round_worker(directory: str, device: str, ray_address: str | None = None, init: tuple = ()) -> None:
     """The worker process's body: the round loop of the study in ``directory`` until SIGTERM.
 
     Args:
         directory: the study folder.
         device: where the learners compute.
-        parent: the server's process id (the worker dies with it).
         ray_address: a Ray cluster for the rounds' draws and scoring (None: here).
-        environ: the server's environment (None: this process's own).
+        init: the server's :func:`~torchpref.workers.worker_args` (its pid: the worker dies with
+            it; its environment, stdout and stderr); empty: this process's own.
     """
     from ..workers import worker_init
     from .scheduler import Scheduler
     from .study import Study
 
-    worker_init(parent, environ)
+    worker_init(*init)
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICE)  # on a busy machine requests come first, then rounds
     stop = _Flag()
