@@ -397,10 +397,13 @@ def pytest_collection_modifyitems(config, items):
 # ---- files that share a costly thing run on one worker, one after the other -----------------
 # `--dist loadfile` hands each file to one xdist worker; the files of a group below go to one
 # worker together (in LONGEST_FIRST's order), so that what they share (one Chromium, one Ray
-# head) is started once there and stopped after the group's last test (`group_resource`).
+# head) is started once there and stopped after the group's last test (`group_resource`). The
+# files that call run_fresh share its process (2 to 3 CPU s to start, once in each worker).
 GROUPS = {
     "test_study_browser.py": "browser", "test_study_page.py": "browser", "test_study_learned.py": "browser",
     "test_reproduce.py": "ray", "test_study_ray.py": "ray",
+    **dict.fromkeys(("test_docs_examples.py", "test_readme.py", "test_headless.py", "test_packaging.py",
+                     "test_resume.py", "test_callbacks.py", "test_cli_fast.py", "test_tosser.py"), "fresh"),
 }  # fmt: skip
 
 
