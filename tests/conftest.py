@@ -199,14 +199,17 @@ class CommandFork:
     For a server a test talks to, stops or SIGKILLs (``torchpref study serve``): the fork has
     imported torch and torchpref already, so each start costs no interpreter start or torch
     import (2 to 3 CPU s). ``stdout`` is a text pipe of what the command prints; its stderr is
-    appended to ``stderr`` (a path; default ``/dev/null``); ``pid``, ``poll()``, ``wait(timeout)``
+    appended to ``stderr`` (a path; default ``/dev/null``); ``workers=False`` for a command that
+    starts no worker process (``--rounds thread``), else this process's fork server is started
+    first, for the fork to share; ``pid``, ``poll()``, ``wait(timeout)``
     (``subprocess.TimeoutExpired`` after ``timeout``), ``send_signal``, ``terminate``, ``kill``
     and ``returncode`` are a ``Popen``'s (``-N`` after signal N). A test of the installed
     command, of its interpreter's start or of its imports starts a real subprocess instead.
     """
 
-    def __init__(self, args, stderr=None):
-        fork_server()  # the command's pools (a study's round worker) fork from this process's
+    def __init__(self, args, stderr=None, workers=True):
+        if workers:  # the command's worker processes (a study's round process) fork from this one's
+            fork_server()
         read_fd, write_fd = os.pipe()
         self.args = ["torchpref", *map(str, args)]
         self._process = forked(_command_in_fork, self.args[1:], write_fd, read_fd, stderr and str(stderr))

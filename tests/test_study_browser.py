@@ -63,7 +63,7 @@ def server(study):
     # round process is the subject of tests/test_study_rounds.py, test_study_crash.py and
     # test_study_load.py
     command = ["study", "serve", str(folder), "--host", "127.0.0.1", "--port", "0", "--rounds", "thread"]
-    proc = CommandFork(command, stderr=log)
+    proc = CommandFork(command, stderr=log, workers=False)
     try:
         line, deadline = "", time.monotonic() + 60
         with selectors.DefaultSelector() as sel:

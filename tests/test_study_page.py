@@ -56,7 +56,7 @@ def _serve(folder):
     token = json.loads(_cli("study", "add-participant", str(folder)))["token"]
     # a fork of this process (torch imported already): the installed command's own start is
     # tests/test_cli_study_links.py's; its rounds in a thread (as tests/test_study_browser.py's)
-    proc = CommandFork(["study", "serve", str(folder), "--port", "0", "--rounds", "thread"])
+    proc = CommandFork(["study", "serve", str(folder), "--port", "0", "--rounds", "thread"], workers=False)
     line, deadline = "", time.monotonic() + 60
     while not line and time.monotonic() < deadline and proc.poll() is None:
         line = proc.stdout.readline()
