@@ -80,11 +80,15 @@ def _say(text: str) -> None:
 
 def test_workers_write_to_the_stdout_and_stderr_their_pool_started_with(tmp_path):
     """Not to those of their fork server (started by an earlier pool, with other descriptors)."""
-    run_processes(divmod, [(1, 1)], 1, lambda i, r: None)  # the server runs
+    from .conftest import fork_server
+
+    fork_server()
     saved = os.dup(1), os.dup(2)
     try:
         for fd, name in ((1, "out"), (2, "err")):
-            os.dup2(os.open(tmp_path / name, os.O_WRONLY | os.O_CREAT, 0o600), fd)
+            file = os.open(tmp_path / name, os.O_WRONLY | os.O_CREAT, 0o600)
+            os.dup2(file, fd)
+            os.close(file)
         run_processes(_say, [("from a worker",)], 1, lambda i, r: None)
     finally:
         for fd, copy in zip((1, 2), saved):
@@ -109,14 +113,11 @@ def _pool_in_a_fork(server: int, address: str | None = None) -> None:
     if address is None:
         assert own == server, (own, server)  # the parent's
     else:
-        assert own != server and own in {p for p, _ in _children(os.getpid())}, (own, server)
+        from .conftest import _process_stats
+
+        children = {p for p, fields in _process_stats() if int(fields[1]) == os.getpid()}
+        assert own != server and own in children, (own, server)  # its own, its child
     raise SystemExit(0)
-
-
-def _children(pid: int) -> list[tuple[int, str]]:
-    from .conftest import _process_stats
-
-    return [(p, fields[0]) for p, fields in _process_stats() if int(fields[1]) == pid]
 
 
 def test_a_fork_runs_its_pools_on_its_parents_fork_server():
