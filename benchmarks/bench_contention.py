@@ -24,31 +24,17 @@ against another checkout with ``PYTHONPATH=that/checkout`` to compare before and
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import statistics
-import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
-SPIN = "while True:\n    pass\n"
-
-
-@contextlib.contextmanager
-def competitors(n: int) -> Iterator[None]:
-    """``n`` busy processes for the duration of the block."""
-    procs = [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(n)]
-    try:
-        time.sleep(0.5 if n else 0.0)  # let them start spinning
-        yield
-    finally:
-        for p in procs:
-            p.kill()
-        for p in procs:
-            p.wait()
+sys.path.insert(0, str(Path(__file__).parent))
+from common import competitors  # noqa: E402
 
 
 def single_calls(make: Callable[[], Callable[[], object]], calls: int) -> dict[str, float]:

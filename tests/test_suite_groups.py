@@ -1,10 +1,15 @@
 """The suite's scheduling (tests/conftest.py) names real files, and every file that shares a
-costly process is in the group that starts it once per xdist worker."""
+costly process is in the group that starts it once per xdist worker; the benchmark that times
+the suite on a fresh clone reads what it reports."""
 
+import json
 import re
+import subprocess
 from pathlib import Path
 
-from .conftest import GROUPS, LONGEST_FIRST
+import pytest
+
+from .conftest import GROUPS, LONGEST_FIRST, script_module
 
 TESTS = Path(__file__).resolve().parent
 USES = {  # group -> what its files call or ask for
@@ -25,3 +30,35 @@ def test_every_file_that_shares_a_costly_process_is_in_its_group():
         members = {name for name, g in GROUPS.items() if g == group}
         assert users, group  # the pattern still finds its files
         assert users <= members, (group, sorted(users - members))
+
+
+def test_the_fresh_clone_benchmark_times_each_commit_in_turn(tmp_path, capsys):
+    # a repository whose .ci/run prints a pytest summary (or fails): the benchmark clones each
+    # commit, runs it, reads pytest's time from the log and keeps the log, not the clone
+    repo = tmp_path / "repo"
+    (repo / ".ci").mkdir(parents=True)
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    passing = "echo '3 passed, 1 skipped in 1.25s (0:00:01)'"
+    for last in (passing, "echo '1 failed, 2 passed in 0.50s'; exit 1"):
+        (repo / ".ci" / "run").write_text(f"echo installing\n{last}\n")
+        subprocess.run([*git, "add", "."], check=True)
+        subprocess.run([*git, "commit", "-q", "-m", "x"], check=True)
+    old, new = (
+        subprocess.run([*git, "rev-parse", "--short", rev], capture_output=True, text=True).stdout.strip()
+        for rev in ("HEAD~1", "HEAD")
+    )
+    with script_module("benchmarks/suite_fresh_clone.py", "suite_fresh_clone") as bench:
+        out = tmp_path / "out"
+        code = bench.main(["--repo", str(repo), "--out", str(out), "--rounds", "2", "HEAD~1", "HEAD"])
+        rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+        assert code == 1  # the failing commit's exit status
+        assert [(r["round"], r["commit"], r["rc"], r["pytest_s"]) for r in rows] == [
+            (1, old, 0, 1.25), (1, new, 1, 0.5), (2, old, 0, 1.25), (2, new, 1, 0.5)
+        ]  # fmt: skip
+        assert rows[1]["tests"] == "1 failed, 2 passed"
+        assert all(r["ci_run_s"] >= 0 and r["steal"] >= 0 and Path(r["log"]).is_file() for r in rows)
+        assert not (out / f"{old}-1" / "clone").exists()
+        with pytest.raises(SystemExit):
+            bench.main(["--repo", str(repo), "no-such-commit"])
+        assert "'no-such-commit' is not a commit of" in capsys.readouterr().err
