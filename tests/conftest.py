@@ -365,30 +365,35 @@ def script_module(relative_path: str, name: str):
 
 # The files that take longest run first, so that the xdist workers finish together (a long file
 # started last would leave one core idle while it runs). Measured with TORCHPREF_TEST_TIMES
-# (benchmarks/suite_times.py), wall seconds under two workers; order within a file is kept. A
-# group (GROUPS below) runs where its first file stands: the Ray group at test_reproduce.py,
-# the browser group at test_study_page.py.
+# (benchmarks/suite_times.py), wall seconds under three workers on two cores, a group's files
+# summed; order within a file is kept. A group (GROUPS below) runs where its first file stands:
+# the Ray group (67 s) at test_reproduce.py, the run_fresh group (42 s) at test_docs_examples.py,
+# the browser group (32 s) at test_study_page.py. Files not named run after these, by name.
 LONGEST_FIRST = (
-    "test_posterior.py",
-    "test_reproduce.py",
-    "test_features.py",
-    "test_study_page.py",
+    "test_reproduce.py",  # the Ray group
+    "test_posterior.py",  # 57 s
+    "test_docs_examples.py",  # the run_fresh group
+    "test_study_page.py",  # the browser group
+    "test_features.py",  # 30 s
     "test_optim.py",
     "test_person_model.py",
-    "test_pool.py",
-    "test_docs_examples.py",
-    "test_population_scoring.py",
-    "test_study_report.py",
-    "test_posterior_population.py",
-    "test_pool_integrity.py",
-    "test_docs_site.py",
-    "test_cli.py",
+    "test_pool_ray.py",
     "test_cli_interrupt.py",
+    "test_docs_site.py",
+    "test_study_report.py",
+    "test_envs.py",  # 10 s
+    "test_study.py",
+    "test_cli.py",
     "test_study_clips.py",
-    "test_readme.py",
-    "test_envs.py",
+    "test_pool_integrity.py",
+    "test_study_terminal.py",
+    "test_mountain_car.py",
     "test_doctests.py",
-    "test_packaging.py",
+    "test_pool.py",
+    "test_study_rounds.py",
+    "test_study_server.py",
+    "test_workers.py",
+    "test_posterior_population.py",  # 6 s
 )
 
 
@@ -421,6 +426,10 @@ def pytest_xdist_make_scheduler(config, log):
             path = nodeid.split("::", 1)[0]
             return GROUPS.get(path.rsplit("/", 1)[-1], path)
 
+    # xdist hands out the files with the most tests first unless told not to (its
+    # --no-loadscope-reorder): test_selectors' 272 quick tests before the Ctrl-C test's 14 s,
+    # which then ran last while the other workers had finished. Ours go in LONGEST_FIRST's order.
+    config.option.loadscopereorder = False
     return GroupedFileScheduling(config, log)
 
 

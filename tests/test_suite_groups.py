@@ -6,10 +6,17 @@ import json
 import re
 import subprocess
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
-from .conftest import GROUPS, LONGEST_FIRST, script_module
+from .conftest import (
+    GROUPS,
+    LONGEST_FIRST,
+    pytest_collection_modifyitems,
+    pytest_xdist_make_scheduler,
+    script_module,
+)
 
 TESTS = Path(__file__).resolve().parent
 USES = {  # group -> what its files call or ask for
@@ -62,3 +69,46 @@ def test_the_fresh_clone_benchmark_times_each_commit_in_turn(tmp_path, capsys):
         with pytest.raises(SystemExit):
             bench.main(["--repo", str(repo), "no-such-commit"])
         assert "'no-such-commit' is not a commit of" in capsys.readouterr().err
+
+
+class Worker:
+    """What xdist's scheduler asks of a worker: the first node id of each unit it is sent."""
+
+    shutting_down = False
+
+    def __init__(self, name: str, collection: list[str]):
+        self.gateway, self.collection, self.sent = SimpleNamespace(id=name), collection, []
+
+    def send_runtest_some(self, indexes: list[int]) -> None:
+        self.sent.append(self.collection[indexes[0]].split("::")[0].removeprefix("tests/"))
+
+    def shutdown(self) -> None:
+        pass
+
+
+def test_the_scheduler_hands_out_the_longest_files_first_not_the_most_tests(pytestconfig):
+    # xdist's own order is by number of tests: test_selectors' 272 before the Ctrl-C test's 2
+    counts = [("test_selectors.py", 272), ("test_cli_interrupt.py", 2), ("test_posterior.py", 65)]
+    counts += [("test_readme.py", 1), ("test_study_ray.py", 4), ("test_reproduce.py", 17)]
+    counts += [("test_docs_examples.py", 20)]
+    items = [SimpleNamespace(path=Path(f), nodeid=f"tests/{f}::t{i}") for f, n in counts for i in range(n)]
+    pytest_collection_modifyitems(pytestconfig, items)
+    options = {"dist": "loadfile", "tx": ["3*popen"]}
+    config = SimpleNamespace(getvalue=options.__getitem__, option=SimpleNamespace(loadscopereorder=True))
+    scheduler = pytest_xdist_make_scheduler(config, None)
+    workers = [Worker(f"gw{k}", [item.nodeid for item in items]) for k in range(3)]
+    for worker in workers:
+        scheduler.add_node(worker)
+        scheduler.add_node_collection(worker, worker.collection)
+    scheduler.schedule()
+    # the Ray group (at its first file), the run_fresh group (test_readme in it), then the files
+    # in LONGEST_FIRST's order and the others after them; by test count, test_selectors would lead
+    assert [w.sent for w in workers] == [
+        ["test_reproduce.py"],
+        ["test_posterior.py"],
+        ["test_docs_examples.py"],
+    ]
+    assert [scope.removeprefix("tests/") for scope in scheduler.workqueue] == [
+        "test_cli_interrupt.py",
+        "test_selectors.py",
+    ]
