@@ -56,8 +56,10 @@ demo: $(VENV)/.core
 # The suite on every core (pytest-xdist): each test file on one worker, the longest files first
 # (tests/conftest.py). `make test WORKERS=0` runs it in this process alone.
 # One worker more than the CPUs: while a worker waits (a Ray head or a server starting, a
-# browser, a timeout a test checks) the others keep every core busy (2 cores, fresh clone,
-# measured: pytest 244 s with 3 workers against 271 s with 2).
+# browser, a timeout a test checks) the others keep every core busy. Measured on 2 cores: with
+# pytest-xdist's own order of files, 244 s with 3 workers against 271 s with 2 (a fresh clone);
+# with the longest files first, as now, equal within the machine's drift (in place, alternated:
+# 198.6 and 216.2 s with 3, 204.4 and 196.3 s with 2, the 2 leaving about 20 CPU s idle).
 WORKERS ?= $(shell $(PYTHON) -c "import os; print(len(getattr(os, 'sched_getaffinity', lambda _: range(os.cpu_count() or 1))(0)) + 1)")
 # PYTHONDONTWRITEBYTECODE= (empty: unset for Python): each module the suite imports (the
 # project's and the environment's, which pip left uncompiled) is compiled once, at its first
