@@ -40,7 +40,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_nonbatch import make_objective, posterior_samples  # noqa: E402
-from common import emit  # noqa: E402
+from common import competitors, emit  # noqa: E402
 
 POOLS = {  # task -> (pool_size, pairs_from), as in torchpref/reproduce/configs/query_times.toml
     "driver": (50_000, None),
@@ -49,11 +49,6 @@ POOLS = {  # task -> (pool_size, pairs_from), as in torchpref/reproduce/configs/
     "swimmer": (50_000, 317),
     "tosser": (50_000, 317),
 }
-
-
-def busy_loop() -> None:
-    while True:
-        sum(i * i for i in range(10_000))
 
 
 def read_rows(path: Path, task: str, objective: str, M: int, quick: bool) -> dict[int, dict]:
@@ -85,15 +80,10 @@ def main() -> None:
         a.tasks, a.queries, a.M = "mountain_car", 1, 100
         paper_caps = {"num_starts": 1, "pool_starts": 1, "max_iter": 2}
 
-    import multiprocessing as mp
-
     from torchpref.experiment import open_pool, run_settings
     from torchpref.optim import synthesize_query
 
-    busy = [mp.Process(target=busy_loop, daemon=True) for _ in range(a.busy)]
-    for proc in busy:
-        proc.start()
-    try:
+    with competitors(a.busy):
         for name in a.tasks.split(","):
             size, pairs_from = POOLS[name]
             if a.quick:
@@ -184,9 +174,6 @@ def main() -> None:
                     pool_mean_value=statistics.fmean(f["pool_value"] for f in paper),
                 )
             emit(record)
-    finally:
-        for proc in busy:
-            proc.terminate()
 
 
 if __name__ == "__main__":
